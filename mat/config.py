@@ -1,0 +1,52 @@
+"""The hyper-parameters of one MAT site, as a frozen dataclass."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+GRANULARITIES = ("sample", "token", "universal")
+
+
+@dataclass(frozen=True)
+class PerturbationConfig:
+    """What one perturbation site does; see `MomentPerturbation` for the update.
+
+    >>> PerturbationConfig(eps=0.5).granularity
+    'sample'
+    """
+
+    eps: float = 1.0  # radius of the L2 (Frobenius) ball delta is projected onto
+    step_size: float = 1.0  # alpha: length of each step D_t / ||D_t||_F (1.0 is the paper)
+    lr: float = 1.0  # eta: cancels under the unit-norm step; kept so the maths reads like the paper
+    betas: tuple[float, float] = (0.9, 0.999)  # rho1, rho2: moment smoothing, as in Adam
+    eps_div: float = 1e-8  # inside sqrt(v_hat + eps_div), as the paper writes it (Adam puts it outside)
+    granularity: str = "sample"  # "sample": one delta per sample, reset per batch (the paper)
+    # "token": like "sample" but the norm and the ball are per position (per last-axis vector)
+    # "universal": one vector over the feature axis, shared by every sample and position, kept
+    # across batches (the reference DialMAT code)
+    init_std: float = 0.0  # >0: a fresh delta starts at N(0, init_std^2), drawn from the site's own
+    # generator and projected into the ball; 0 starts at zero (the paper, HLSM-MAT, DialMAT)
+
+    def __post_init__(self) -> None:
+        for field in ("eps", "step_size", "lr", "eps_div"):
+            value = getattr(self, field)
+            if not (isinstance(value, (int, float)) and value > 0):
+                raise ValueError(f"MAT config: {field} must be a number > 0, got {value!r}")
+        if self.granularity not in GRANULARITIES:
+            raise ValueError(
+                f"MAT config: unknown granularity {self.granularity!r}; "
+                f"valid: {', '.join(GRANULARITIES)}"
+            )
+        if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
+            raise ValueError(f"MAT config: betas must be two numbers in [0, 1), got {self.betas!r}")
+        if not self.init_std >= 0:
+            raise ValueError(f"MAT config: init_std must be >= 0, got {self.init_std!r}")
+        object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))
+
+    @property
+    def persistent(self) -> bool:
+        """True when delta and its moments carry over from one batch to the next."""
+        return self.granularity == "universal"
+
+    def to_dict(self) -> dict:
+        return asdict(self)

@@ -1,0 +1,269 @@
+"""AdversarialTrainer: the passes, backward calls and MAT updates of one training step."""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+import torch.distributed as dist
+from torch import nn
+
+from mat.batchnorm import frozen_batchnorm_stats
+from mat.consistency import symmetric_kl
+from mat.perturbation import MomentPerturbation
+from mat.update import mean_group_norm
+
+MODES = ("ascent", "free")
+
+Closure = Callable[[], "torch.Tensor | tuple[torch.Tensor, torch.Tensor]"]
+
+
+@dataclass(frozen=True)
+class StepStats:
+    """What one `AdversarialTrainer.step` did."""
+
+    clean_loss: float | None  # pass 0's task loss (ascent mode); None in free mode
+    adv_loss: float  # mean task loss of the perturbed passes
+    losses: tuple[float, ...]  # every pass's task loss, in order
+    kl: float | None  # mean consistency term over the perturbed passes, when it is on
+    delta_norm: dict[str, float]  # per site: mean group norm of the delta of the last pass
+    skipped: dict[str, int]  # per site: updates skipped in this step (non-finite gradient)
+    passes: int  # forward/backward passes run
+
+
+class AdversarialTrainer:
+    """Runs MAT around a user's forward, for one or several sites at once.
+
+    `closure()` runs the forward on the current batch and returns the scalar task loss, or
+    `(loss, logits)` when the consistency term is on. `step(closure)` runs the passes and their
+    backward calls and updates every site's delta; the caller then calls `optimizer.step()` and
+    `optimizer.zero_grad()` as usual. Parameter gradients are only ever added to, so the
+    caller's gradient accumulation survives; nothing calls `zero_grad()` or `retain_graph`.
+
+    Modes:
+    - "ascent" (FreeLB / HLSM-MAT): K = `steps` passes per batch. Pass 0 adds zeros, so its loss
+      is the clean loss, and its gradient gives the first MAT update; pass k uses the delta after
+      k updates. Each pass's loss is backpropagated with weight 1/K (pass 0: `clean_weight`/K),
+      so parameter gradients are the mean over the passes. Per-sample deltas start afresh each
+      batch.
+    - "free" (the reference DialMAT code's intent): one pass per batch with the current delta, and
+      one update from the gradient that same backward produced: no extra passes. It needs a
+      delta that outlives the batch, so every site must be granularity "universal".
+
+    Options: `kl_weight` adds weight * symmetric_kl(perturbed logits, clean logits) to each
+    perturbed pass (default 0: the paper has no such term; HLSM-MAT used 1.5). `scaler` is a
+    `torch.amp.GradScaler`: losses are scaled for backward and delta gradients unscaled; a
+    non-finite gradient skips that site's update and is counted. `model` is used for two things:
+    under DDP its first K-1 passes run in `no_sync()`, so K passes cost one all-reduce; and with
+    `freeze_bn=True` (default) the batch-norm running statistics are restored after each extra
+    pass, so they move once per batch as in clean training.
+
+    >>> model = nn.Sequential(nn.Embedding(10, 8), nn.Flatten(), nn.Linear(24, 2))
+    >>> pert = MomentPerturbation(model[0], eps=0.1)
+    >>> trainer = AdversarialTrainer({"tok": pert}, steps=3, mode="ascent")
+    >>> x, y = torch.tensor([[1, 2, 3]]), torch.tensor([1])
+    >>> stats = trainer.step(lambda: nn.functional.cross_entropy(model(x), y))
+    >>> stats.passes, round(stats.delta_norm["tok"], 4)
+    (3, 0.1)
+    """
+
+    def __init__(
+        self,
+        sites: Mapping[str, MomentPerturbation]
+        | Iterable[tuple[str, MomentPerturbation]]
+        | MomentPerturbation,
+        steps: int | None = None,
+        mode: str = "ascent",
+        *,
+        clean_weight: float = 1.0,
+        kl_weight: float = 0.0,
+        scaler: Any = None,
+        model: nn.Module | None = None,
+        freeze_bn: bool = True,
+    ) -> None:
+        self.sites = _named_sites(sites)
+        if mode not in MODES:
+            raise ValueError(f"AdversarialTrainer: unknown mode {mode!r}; valid: {', '.join(MODES)}")
+        if steps is None:
+            steps = 3 if mode == "ascent" else 1
+        if mode == "ascent" and not (isinstance(steps, int) and steps >= 2):
+            raise ValueError(
+                f"AdversarialTrainer: ascent mode needs steps >= 2 (pass 0 is the clean pass), "
+                f"got {steps!r}"
+            )
+        if mode == "free":
+            if steps != 1:
+                raise ValueError(f"AdversarialTrainer: free mode runs one pass, got steps={steps}")
+            if kl_weight:
+                raise ValueError("AdversarialTrainer: free mode has no clean pass to be consistent with; set kl_weight=0")
+            per_batch = [n for n, p in self.sites.items() if not p.config.persistent]
+            if per_batch:
+                raise ValueError(
+                    f"AdversarialTrainer: free mode carries delta from batch to batch, which needs "
+                    f"granularity='universal'; sites {per_batch} are per-sample "
+                    f"(use mode='ascent' for those)"
+                )
+        if not clean_weight > 0:
+            raise ValueError(
+                f"AdversarialTrainer: clean_weight must be > 0 (pass 0's gradient is also the "
+                f"first ascent direction), got {clean_weight!r}"
+            )
+        if kl_weight < 0:
+            raise ValueError(f"AdversarialTrainer: kl_weight must be >= 0, got {kl_weight!r}")
+        self.steps, self.mode = steps, mode
+        self.clean_weight, self.kl_weight = float(clean_weight), float(kl_weight)
+        self.scaler, self.model, self.freeze_bn = scaler, model, freeze_bn
+
+    def step(
+        self, closure: Closure, masks: Mapping[str, torch.Tensor | None] | None = None
+    ) -> StepStats:
+        """Run the passes for one batch; `masks` maps site names to padding masks for it."""
+        unknown = sorted(set(masks or {}) - set(self.sites))
+        if unknown:
+            raise KeyError(f"masks given for unknown sites {unknown}; sites: {sorted(self.sites)}")
+        skipped_before = {n: p.skipped for n, p in self.sites.items()}
+        for name, pert in self.sites.items():
+            pert.set_mask((masks or {}).get(name))
+            if not pert.config.persistent:
+                pert.reset()  # a new batch: per-sample deltas start again
+        try:
+            if self.mode == "free":
+                losses, kls, norms = self._free(closure)
+                clean = None
+            else:
+                losses, kls, norms = self._ascent(closure)
+                clean = losses[0]
+        finally:
+            for pert in self.sites.values():
+                pert.disarm()
+                pert.set_mask(None)
+        perturbed = losses if clean is None else losses[1:]
+        return StepStats(
+            clean_loss=clean,
+            adv_loss=sum(perturbed) / len(perturbed),
+            losses=tuple(losses),
+            kl=sum(kls) / len(kls) if kls else None,
+            delta_norm=norms,
+            skipped={n: p.skipped - skipped_before[n] for n, p in self.sites.items()},
+            passes=len(losses),
+        )
+
+    # -- the two schedules -------------------------------------------------------------------------
+
+    def _free(self, closure: Closure) -> tuple[list[float], list[float], dict[str, float]]:
+        for pert in self.sites.values():
+            pert.arm()
+        loss, _ = _loss_and_logits(closure(), need_logits=False)
+        norms = self._norms()  # the delta this pass used
+        self._backward(loss, weight=1.0)
+        self._update(weight=1.0)
+        return [float(loss.detach())], [], norms
+
+    def _ascent(self, closure: Closure) -> tuple[list[float], list[float], dict[str, float]]:
+        losses: list[torch.Tensor] = []
+        kls: list[torch.Tensor] = []
+        clean_logits = None
+        norms: dict[str, float] = {}
+        for k in range(self.steps):
+            last = k == self.steps - 1
+            for pert in self.sites.values():
+                pert.arm(clean=k == 0)
+            sync = self._no_sync() if not last else contextlib.nullcontext()
+            bn = frozen_batchnorm_stats(self.model if self.freeze_bn and k > 0 else None)
+            with sync, bn:
+                loss, logits = _loss_and_logits(closure(), need_logits=self.kl_weight > 0)
+                total = loss
+                if k == 0:
+                    clean_logits = None if logits is None else logits.detach()
+                    weight = self.clean_weight / self.steps
+                else:
+                    weight = 1.0 / self.steps
+                    if self.kl_weight > 0:
+                        kl = symmetric_kl(logits, clean_logits)
+                        kls.append(kl.detach())
+                        total = loss + self.kl_weight * kl
+                if last:
+                    norms = self._norms()
+                self._backward(total, weight)
+            losses.append(loss.detach())
+            # After the last pass only a persistent delta has a future; per-sample ones are reset.
+            if not last or any(p.config.persistent for p in self.sites.values()):
+                self._update(weight, only_persistent=last)
+        return [float(x) for x in losses], [float(x) for x in kls], norms
+
+    # -- pieces -----------------------------------------------------------------------------------
+
+    def _backward(self, total: torch.Tensor, weight: float) -> None:
+        scaled = total * weight
+        if self.scaler is not None:
+            scaled = self.scaler.scale(scaled)
+        scaled.backward()
+
+    def _update(self, weight: float, only_persistent: bool = False) -> None:
+        # Divide out the pass weight and the loss scale: the moments see the gradient of the
+        # pass's own objective, the same scale in every pass.
+        scale = weight * (self.scaler.get_scale() if self.scaler is not None else 1.0)
+        sync = dist.is_available() and dist.is_initialized()
+        for pert in self.sites.values():
+            if only_persistent and not pert.config.persistent:
+                continue
+            pert.update(grad_scale=scale, sync=sync)
+
+    def _norms(self) -> dict[str, float]:
+        norms = {}
+        for name, pert in self.sites.items():
+            added = pert.pass_delta
+            norms[name] = 0.0 if added is None else mean_group_norm(added, pert.config.granularity)
+        return norms
+
+    def _no_sync(self) -> contextlib.AbstractContextManager:
+        no_sync = getattr(self.model, "no_sync", None)
+        return no_sync() if callable(no_sync) else contextlib.nullcontext()
+
+
+def _loss_and_logits(out: Any, need_logits: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+    if isinstance(out, (tuple, list)):
+        if len(out) != 2:
+            raise TypeError(f"closure must return loss or (loss, logits), got {len(out)} values")
+        loss, logits = out
+    else:
+        loss, logits = out, None
+    if not (isinstance(loss, torch.Tensor) and loss.ndim == 0 and loss.is_floating_point()):
+        raise TypeError(
+            f"closure must return a scalar floating-point loss tensor (or (loss, logits)), "
+            f"got {type(loss).__name__}{'' if not isinstance(loss, torch.Tensor) else tuple(loss.shape)}"
+        )
+    if need_logits and not isinstance(logits, torch.Tensor):
+        raise TypeError("kl_weight > 0: the closure must return (loss, logits)")
+    return loss, logits
+
+
+def _named_sites(sites: Any) -> dict[str, MomentPerturbation]:
+    if isinstance(sites, MomentPerturbation):
+        pairs = [(sites.name, sites)]
+    elif isinstance(sites, Mapping):
+        pairs = list(sites.items())
+    else:
+        pairs = list(sites)
+    if not pairs:
+        raise ValueError("AdversarialTrainer needs at least one MomentPerturbation site")
+    named: dict[str, MomentPerturbation] = {}
+    seen_modules: dict[int, str] = {}
+    for name, pert in pairs:
+        if not isinstance(pert, MomentPerturbation):
+            raise TypeError(f"site '{name}': expected a MomentPerturbation, got {type(pert).__name__}")
+        if name in named:
+            raise ValueError(f"site name '{name}' used twice; each site needs its own name")
+        other = seen_modules.get(id(pert.module))
+        if other is not None:
+            raise ValueError(
+                f"sites '{other}' and '{name}' perturb the same module "
+                f"({type(pert.module).__name__}); give each site its own module"
+            )
+        seen_modules[id(pert.module)] = name
+        pert.name = name
+        named[name] = pert
+    return named

@@ -1,0 +1,86 @@
+"""The MAT update of the paper, on plain tensors.
+
+For one site, with g the gradient of the loss E with respect to delta and t the number of
+*updates* so far (not of forward calls):
+
+    m_t   = rho1 * m_{t-1} + (1 - rho1) * g
+    v_t   = rho2 * v_{t-1} + (1 - rho2) * g^2
+    m_hat = m_t / (1 - rho1^t)          v_hat = v_t / (1 - rho2^t)
+    D_t   = eta * m_hat / sqrt(v_hat + eps_div)
+    delta <- Proj_{||delta|| <= eps}(delta + alpha * D_t / ||D_t||_F)
+
+The norms are per group: per sample (all axes but the first) for "sample", per position (the
+last axis) for "token", over the whole tensor for "universal".
+"""
+
+from __future__ import annotations
+
+import torch
+
+from mat.config import PerturbationConfig
+
+
+def group_dims(granularity: str, ndim: int) -> tuple[int, ...]:
+    """The axes one norm is taken over, for a delta with `ndim` axes.
+
+    >>> group_dims("sample", 3), group_dims("token", 3), group_dims("universal", 1)
+    ((1, 2), (2,), (0,))
+    """
+    if granularity == "sample":
+        return tuple(range(1, ndim))
+    if granularity == "token":
+        return (ndim - 1,)
+    return tuple(range(ndim))
+
+
+def group_norm(x: torch.Tensor, dims: tuple[int, ...]) -> torch.Tensor:
+    """Frobenius norm of x over `dims`, kept broadcastable against x."""
+    if not dims:  # a (B,) delta: each sample is one number
+        return x.abs()
+    return x.pow(2).sum(dim=dims, keepdim=True).sqrt()
+
+
+def mean_group_norm(x: torch.Tensor, granularity: str) -> float:
+    """Mean over groups of the groups' norms: how far, on average, a sample (position) moved."""
+    dims = group_dims(granularity, x.ndim)
+    return float(group_norm(x.detach().float(), dims).mean())
+
+
+def project_(delta: torch.Tensor, eps: float, dims: tuple[int, ...]) -> torch.Tensor:
+    """Project each group of delta onto the ball of radius eps, in place: scale by min(1, eps/||.||)."""
+    norm = group_norm(delta, dims)
+    tiny = torch.finfo(delta.dtype).tiny  # a zero group stays zero instead of 0/0
+    return delta.mul_((eps / norm.clamp_min(tiny)).clamp(max=1.0))
+
+
+@torch.no_grad()
+def moment_update_(
+    delta: torch.Tensor,
+    m: torch.Tensor,
+    v: torch.Tensor,
+    grad: torch.Tensor,
+    t: int,
+    config: PerturbationConfig,
+) -> None:
+    """One MAT step, in place on delta, m and v. `t` is the 1-based count of this update.
+
+    m and v keep their raw (uncorrected) values; the bias-corrected ones are temporaries, so the
+    correction never compounds from one step to the next (HLSM-MAT overwrote them).
+
+    >>> d, m, v = torch.zeros(1, 2), torch.zeros(1, 2), torch.zeros(1, 2)
+    >>> moment_update_(d, m, v, torch.tensor([[3.0, 4.0]]), 1, PerturbationConfig(eps=10.0))
+    >>> [round(x, 4) for x in d[0].tolist()]  # D_1 = sign(g) here, then normalised to length 1
+    [0.7071, 0.7071]
+    """
+    rho1, rho2 = config.betas
+    m.mul_(rho1).add_(grad, alpha=1.0 - rho1)
+    v.mul_(rho2).addcmul_(grad, grad, value=1.0 - rho2)
+    m_hat = m / (1.0 - rho1**t)
+    v_hat = v / (1.0 - rho2**t)
+    direction = m_hat.mul_(config.lr).div_(v_hat.add_(config.eps_div).sqrt_())  # D_t
+    dims = group_dims(config.granularity, delta.ndim)
+    # The step has length alpha whatever eta is: eta only scales D_t, and the norm divides it out.
+    tiny = torch.finfo(direction.dtype).tiny
+    direction.div_(group_norm(direction, dims).clamp_min(tiny))
+    delta.add_(direction, alpha=config.step_size)
+    project_(delta, config.eps, dims)
