@@ -19,7 +19,9 @@ class PerturbationConfig:
     step_size: float = 1.0  # alpha: length of each step D_t / ||D_t||_F (1.0 is the paper)
     lr: float = 1.0  # eta: cancels under the unit-norm step; kept so the maths reads like the paper
     betas: tuple[float, float] = (0.9, 0.999)  # rho1, rho2: moment smoothing, as in Adam
-    eps_div: float = 1e-8  # inside sqrt(v_hat + eps_div), as the paper writes it (Adam puts it outside)
+    eps_div: float = (
+        1e-8  # inside sqrt(v_hat + eps_div), as the paper writes it (Adam puts it outside)
+    )
     granularity: str = "sample"  # "sample": one delta per sample, reset per batch (the paper)
     # "token": like "sample" but the norm and the ball are per position (per last-axis vector)
     # "universal": one vector over the feature axis, shared by every sample and position, kept

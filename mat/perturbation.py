@@ -152,7 +152,7 @@ class MomentPerturbation:
         return True
 
     def norm(self) -> float:
-        """Mean norm of the current delta's groups (per sample, per position, or whole); 0 if none."""
+        """Mean norm of delta's groups (per sample, position, or whole); 0 before any forward."""
         return 0.0 if self.delta is None else mean_group_norm(self.delta, self.config.granularity)
 
     @property
@@ -233,8 +233,8 @@ class MomentPerturbation:
             )
         if not y.is_floating_point():
             raise TypeError(
-                f"MAT site '{self.name}': {type(self.module).__name__} returned a {y.dtype} tensor; "
-                f"MAT perturbs floating-point embeddings (float32, float16, bfloat16, ...)"
+                f"MAT site '{self.name}': {type(self.module).__name__} returned a {y.dtype} "
+                f"tensor; MAT perturbs floating-point embeddings (float32, float16, bfloat16, ...)"
             )
         return y, rebuild
 

@@ -86,7 +86,9 @@ class AdversarialTrainer:
     ) -> None:
         self.sites = _named_sites(sites)
         if mode not in MODES:
-            raise ValueError(f"AdversarialTrainer: unknown mode {mode!r}; valid: {', '.join(MODES)}")
+            raise ValueError(
+                f"AdversarialTrainer: unknown mode {mode!r}; valid: {', '.join(MODES)}"
+            )
         if steps is None:
             steps = 3 if mode == "ascent" else 1
         if mode == "ascent" and not (isinstance(steps, int) and steps >= 2):
@@ -98,7 +100,10 @@ class AdversarialTrainer:
             if steps != 1:
                 raise ValueError(f"AdversarialTrainer: free mode runs one pass, got steps={steps}")
             if kl_weight:
-                raise ValueError("AdversarialTrainer: free mode has no clean pass to be consistent with; set kl_weight=0")
+                raise ValueError(
+                    "AdversarialTrainer: free mode has no clean pass to be consistent with; "
+                    "set kl_weight=0"
+                )
             per_batch = [n for n, p in self.sites.items() if not p.config.persistent]
             if per_batch:
                 raise ValueError(
@@ -232,9 +237,10 @@ def _loss_and_logits(out: Any, need_logits: bool) -> tuple[torch.Tensor, torch.T
     else:
         loss, logits = out, None
     if not (isinstance(loss, torch.Tensor) and loss.ndim == 0 and loss.is_floating_point()):
+        shape = tuple(loss.shape) if isinstance(loss, torch.Tensor) else ""
         raise TypeError(
             f"closure must return a scalar floating-point loss tensor (or (loss, logits)), "
-            f"got {type(loss).__name__}{'' if not isinstance(loss, torch.Tensor) else tuple(loss.shape)}"
+            f"got {type(loss).__name__}{shape}"
         )
     if need_logits and not isinstance(logits, torch.Tensor):
         raise TypeError("kl_weight > 0: the closure must return (loss, logits)")
@@ -254,7 +260,9 @@ def _named_sites(sites: Any) -> dict[str, MomentPerturbation]:
     seen_modules: dict[int, str] = {}
     for name, pert in pairs:
         if not isinstance(pert, MomentPerturbation):
-            raise TypeError(f"site '{name}': expected a MomentPerturbation, got {type(pert).__name__}")
+            raise TypeError(
+                f"site '{name}': expected a MomentPerturbation, got {type(pert).__name__}"
+            )
         if name in named:
             raise ValueError(f"site name '{name}' used twice; each site needs its own name")
         other = seen_modules.get(id(pert.module))

@@ -47,7 +47,7 @@ def mean_group_norm(x: torch.Tensor, granularity: str) -> float:
 
 
 def project_(delta: torch.Tensor, eps: float, dims: tuple[int, ...]) -> torch.Tensor:
-    """Project each group of delta onto the ball of radius eps, in place: scale by min(1, eps/||.||)."""
+    """Project each group of delta onto the eps-ball, in place: times min(1, eps / norm)."""
     norm = group_norm(delta, dims)
     tiny = torch.finfo(delta.dtype).tiny  # a zero group stays zero instead of 0/0
     return delta.mul_((eps / norm.clamp_min(tiny)).clamp(max=1.0))

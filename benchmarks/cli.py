@@ -1,0 +1,92 @@
+"""The `dialmat` command line (also `python -m benchmarks`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from importlib import metadata
+
+EXAMPLES = """\
+examples:
+  dialmat perf mat                  time MAT's free and ascent modes against a clean step
+  dialmat perf mat --json perf.json also write the figures as JSON ('-' for stdout)
+  dialmat perf mat --device cuda    the same on a GPU (peak memory from the CUDA allocator)
+"""
+
+
+def version() -> str:
+    try:
+        return metadata.version("dialmat")
+    except metadata.PackageNotFoundError:  # running from a checkout that is not installed
+        return "unknown (not installed)"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="dialmat",
+        description="DialMAT: moment-based adversarial training, its policy and its benchmarks.",
+        epilog=EXAMPLES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=f"dialmat {version()}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    perf = sub.add_parser(
+        "perf",
+        help="performance suite: measured ratios, side by side in one run",
+        epilog=EXAMPLES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    perf.add_argument(
+        "suite", nargs="?", default="mat", choices=["mat"], help="what to measure (default: mat)"
+    )
+    perf.add_argument("--device", default="cpu", help="cpu (default) or cuda[:N]")
+    perf.add_argument(
+        "--rounds",
+        type=int,
+        default=None,
+        help="timing rounds, one step of every mode each (default 40)",
+    )
+    perf.add_argument(
+        "--no-memory", dest="memory", action="store_false", help="skip the peak-memory runs"
+    )
+    perf.add_argument(
+        "--quick", action="store_true", help="a tiny model, a few seconds (a smoke run)"
+    )
+    perf.add_argument(
+        "--json", metavar="PATH", help="also write the results as JSON; '-' for stdout"
+    )
+    perf.set_defaults(func=_perf)
+    return parser
+
+
+def _perf(args: argparse.Namespace) -> int:
+    from benchmarks import perf_mat
+    from benchmarks.io import atomic_write_json
+
+    if args.rounds is not None and args.rounds < 1:
+        raise SystemExit(f"dialmat perf: --rounds must be >= 1, got {args.rounds}")
+    cfg = perf_mat.config_from_args(args.quick, args.device, args.rounds, args.memory)
+    result = perf_mat.run(cfg)
+    if args.json == "-":
+        print(json.dumps(result, indent=2))
+    else:
+        print(perf_mat.format_table(result))
+        if args.json:
+            atomic_write_json(args.json, result)
+            print(f"\nwrote {args.json}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 0
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,55 @@
+"""The `dialmat` command line, run as a user runs it: in a subprocess."""
+
+import json
+import subprocess
+import sys
+from importlib import metadata
+
+import pytest
+
+from benchmarks.io import atomic_write_text
+
+
+def dialmat(*args, check=True):
+    proc = subprocess.run(
+        [sys.executable, "-m", "benchmarks", *args], capture_output=True, text=True, timeout=300
+    )
+    if check:
+        assert proc.returncode == 0, proc.stderr
+    return proc
+
+
+def test_version_and_help():
+    assert dialmat("--version").stdout.strip() == f"dialmat {metadata.version('dialmat')}"
+    out = dialmat("--help").stdout
+    assert "perf" in out and "examples:" in out
+
+
+def test_perf_mat_reports_every_mode(tmp_path):
+    path = tmp_path / "perf.json"
+    proc = dialmat("perf", "mat", "--quick", "--json", str(path))
+    assert "ascent K=3" in proc.stdout and "x clean" in proc.stdout
+    result = json.loads(path.read_text())
+    rows = {r["mode"]: r for r in result["rows"]}
+    assert list(rows) == ["clean", "free", "ascent K=2", "ascent K=3"]
+    assert [r["passes"] for r in rows.values()] == [1, 1, 2, 3]
+    assert rows["clean"]["ratio"] == pytest.approx(1.0)
+    for r in rows.values():
+        assert r["ms_per_step"] > 0 and r["peak_mb"] is not None
+        assert r["ratio"] > 0
+    assert rows["ascent K=3"]["target"] == pytest.approx(3.15)
+
+
+def test_perf_rejects_bad_input():
+    proc = dialmat("perf", "mat", "--rounds", "0", check=False)
+    assert proc.returncode != 0 and "--rounds must be >= 1" in proc.stderr
+    proc = dialmat("perf", "gpu-magic", check=False)
+    assert proc.returncode != 0 and "invalid choice: 'gpu-magic'" in proc.stderr
+
+
+def test_atomic_write_leaves_the_old_file_on_failure(tmp_path):
+    path = atomic_write_text(tmp_path / "a.txt", "old")
+    with pytest.raises(TypeError):
+        atomic_write_text(path, 123)  # fails while writing
+    assert path.read_text() == "old"
+    assert [p.name for p in tmp_path.iterdir()] == ["a.txt"]  # no temporary file left behind

@@ -1,0 +1,116 @@
+"""DDP with gloo, 2 CPU processes: the same parameter gradients as one process on the whole batch,
+one all-reduce for K passes, and a universal delta that stays identical across ranks."""
+
+import multiprocessing as mp
+
+import pytest
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from torch import nn
+from torch.distributed.algorithms.ddp_comm_hooks.default_hooks import allreduce_hook
+from torch.nn.parallel import DistributedDataParallel as DDP
+
+import mat
+
+BATCH, LENGTH, WORLD = 8, 5, 2
+# With the gradient of a per-rank *mean* loss, each sample's delta gradient is WORLD times the
+# single-process one. m_hat / sqrt(v_hat) is exactly scale-invariant only without eps_div, so the
+# comparison uses a negligible one.
+TINY_EPS_DIV = 1e-30
+
+
+class Model(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.tok = nn.Embedding(20, 6)
+        self.head = nn.Sequential(nn.Linear(6, 12), nn.Tanh(), nn.Linear(12, 4))
+
+    def forward(self, tokens):
+        return self.head(self.tok(tokens))
+
+
+def data():
+    g = torch.Generator().manual_seed(5)
+    return torch.randint(0, 20, (BATCH, LENGTH), generator=g), torch.randint(
+        0, 4, (BATCH,), generator=g
+    )
+
+
+def loss_of(model, tokens, labels):
+    return F.cross_entropy(model(tokens).mean(dim=1), labels)
+
+
+def run(model, inner, tokens, labels, ddp_model=None):
+    """One ascent step (per-sample sites), then two free steps (a universal site)."""
+    pert = mat.MomentPerturbation(inner.tok, eps=0.5, step_size=0.2, eps_div=TINY_EPS_DIV)
+    ascent = mat.AdversarialTrainer({"txt": pert}, steps=3, model=ddp_model)
+    ascent.step(lambda: loss_of(model, tokens, labels))
+    ascent_grads = [p.grad.clone() for p in inner.parameters()]
+    pert.remove()
+    for p in inner.parameters():
+        p.grad = None
+    uni = mat.MomentPerturbation(inner.tok, eps=0.5, step_size=0.2, granularity="universal")
+    free = mat.AdversarialTrainer({"txt": uni}, mode="free", model=ddp_model)
+    for _ in range(2):
+        free.step(lambda: loss_of(model, tokens, labels))
+    return ascent_grads, uni.delta.clone()
+
+
+def worker(rank, store, out):
+    dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=WORLD)
+    torch.manual_seed(0)
+    inner = Model()
+    model = DDP(inner)
+    calls = []
+
+    def counting(state, bucket):
+        calls.append(1)
+        return allreduce_hook(state, bucket)
+
+    model.register_comm_hook(dist.group.WORLD, counting)
+    tokens, labels = data()
+    share = slice(rank * BATCH // WORLD, (rank + 1) * BATCH // WORLD)
+    tokens, labels = tokens[share], labels[share]
+    loss_of(model, tokens, labels).backward()  # how many buckets one synced backward reduces
+    buckets = len(calls)
+    for p in inner.parameters():
+        p.grad = None
+    calls.clear()
+    ascent_grads, delta = run(model, inner, tokens, labels, ddp_model=model)
+    torch.save({"grads": ascent_grads, "delta": delta, "buckets": buckets, "calls": calls}, out)
+    dist.destroy_process_group()
+
+
+def test_ddp_matches_one_process_on_the_whole_batch(tmp_path):
+    ctx = mp.get_context("spawn")
+    outs = [tmp_path / f"rank{r}.pt" for r in range(WORLD)]
+    procs = [
+        ctx.Process(target=worker, args=(r, tmp_path / "store", outs[r])) for r in range(WORLD)
+    ]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(timeout=120)
+    assert all(p.exitcode == 0 for p in procs), [p.exitcode for p in procs]
+    results = [torch.load(o) for o in outs]
+
+    torch.manual_seed(0)
+    single = Model()
+    tokens, labels = data()
+    grads, delta = run(single, single, tokens, labels)
+
+    for res in results:
+        for got, want in zip(res["grads"], grads):
+            torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-7)
+        # ascent: 3 passes, the first two in no_sync(): one synced backward's worth of buckets.
+        # free: 2 steps of one synced pass each.
+        assert len(res["calls"]) == res["buckets"] * (1 + 2)
+        torch.testing.assert_close(res["delta"], delta, rtol=1e-5, atol=1e-7)
+    assert torch.equal(results[0]["delta"], results[1]["delta"])
+
+
+@pytest.fixture(autouse=True)
+def _gloo_available():
+    if not dist.is_available() or not dist.is_gloo_available():
+        pytest.skip("torch.distributed with gloo is not available in this build")
