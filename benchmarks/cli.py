@@ -48,6 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="timing rounds, one step of every mode each (default 40)",
     )
+    perf.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's)")
     perf.add_argument(
         "--no-memory", dest="memory", action="store_false", help="skip the peak-memory runs"
     )
@@ -65,9 +66,11 @@ def _perf(args: argparse.Namespace) -> int:
     from benchmarks import perf_mat
     from benchmarks.io import atomic_write_json
 
-    if args.rounds is not None and args.rounds < 1:
-        raise SystemExit(f"dialmat perf: --rounds must be >= 1, got {args.rounds}")
-    cfg = perf_mat.config_from_args(args.quick, args.device, args.rounds, args.memory)
+    for flag in ("rounds", "threads"):
+        value = getattr(args, flag)
+        if value is not None and value < 1:
+            raise SystemExit(f"dialmat perf: --{flag} must be >= 1, got {value}")
+    cfg = perf_mat.config_from_args(args.quick, args.device, args.rounds, args.memory, args.threads)
     result = perf_mat.run(cfg)
     if args.json == "-":
         print(json.dumps(result, indent=2))

@@ -12,6 +12,7 @@ import statistics
 import time
 from dataclasses import asdict, dataclass, replace
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -34,6 +35,7 @@ class MatPerfConfig:
     warmup: int = 2  # untimed steps per mode first (allocator, thread pools)
     memory: bool = True  # also measure peak memory (CPU: one subprocess per mode)
     device: str = "cpu"
+    threads: int | None = None  # CPU threads for torch; None keeps torch's default
     seed: int = 0
 
 
@@ -117,6 +119,8 @@ def _rss_mb() -> float:
 
 
 def _cpu_peak_worker(cfg: MatPerfConfig, mode: str, passes: int) -> float:
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
     runner = Runner(cfg, mode, passes)
     before = _rss_mb()
     for _ in range(cfg.warmup + cfg.memory_steps):
@@ -139,6 +143,8 @@ def run(cfg: MatPerfConfig = MatPerfConfig(), progress: bool = True) -> dict:
     """Measure every mode; returns a JSON-ready dict with one row per mode."""
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise RuntimeError(f"perf mat: device {cfg.device!r} asked for, but CUDA is not available")
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
     runners = {name: Runner(cfg, name, passes) for name, passes, _ in MODES}
     for runner in runners.values():
         for _ in range(cfg.warmup):
@@ -165,7 +171,9 @@ def run(cfg: MatPerfConfig = MatPerfConfig(), progress: bool = True) -> dict:
     for name, passes, target in MODES:
         # The ratio is the median of per-round ratios: a round times every mode within a second,
         # so load that comes and goes on a shared machine cancels out of each pair.
-        ratio = statistics.median(a / b for a, b in zip(times[name], times["clean"]))
+        ratios = np.array(times[name]) / np.array(times["clean"])
+        ratio = float(np.median(ratios))
+        low, high = _bootstrap_median_ci(ratios)
         mem = memory[name]
         rows.append(
             {
@@ -173,6 +181,7 @@ def run(cfg: MatPerfConfig = MatPerfConfig(), progress: bool = True) -> dict:
                 "passes": passes,
                 "ms_per_step": statistics.median(times[name]) * 1e3,
                 "ratio": ratio,
+                "ratio_ci95": [low, high],
                 "target": target,
                 "met": None if target is None else ratio <= target,
                 "peak_mb": mem,
@@ -187,8 +196,16 @@ def run(cfg: MatPerfConfig = MatPerfConfig(), progress: bool = True) -> dict:
         "device": _device_name(cfg.device),
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
+        "seconds_per_round": times,  # raw per-round step times, for anyone re-analysing
         "rows": rows,
     }
+
+
+def _bootstrap_median_ci(x: np.ndarray, reps: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """95% percentile-bootstrap interval of the median of x."""
+    rng = np.random.default_rng(seed)
+    medians = np.median(rng.choice(x, size=(reps, len(x)), replace=True), axis=1)
+    return float(np.percentile(medians, 2.5)), float(np.percentile(medians, 97.5))
 
 
 def _device_name(device: str) -> str:
@@ -209,13 +226,14 @@ def format_table(result: dict) -> str:
         f"batch {cfg['batch']} x {cfg['seq_len']} tokens"
     )
     header = (
-        f"{'mode':<12} {'passes':>6} {'ms/step':>9} {'x clean':>8} {'target':>8} {'met':>4} "
+        f"{'mode':<12} {'passes':>6} {'ms/step':>9} {'x clean':>8} {'95% CI':>13} "
+        f"{'target':>8} {'met':>4} "
         f"{'peak MB':>8} {'x clean':>8}"
     )
     lines: list[str] = [
         f"MAT overhead: {model}, on {result['device']}, torch {result['torch']}",
-        f"ratios: median over {cfg['rounds']} rounds, each timing one step of every mode; "
-        f"{memory_note}",
+        f"x clean: median over {cfg['rounds']} rounds of per-round ratios (a round times one "
+        f"step of every mode), with a bootstrap 95% CI; {memory_note}",
         "",
         header,
     ]
@@ -224,14 +242,17 @@ def format_table(result: dict) -> str:
         met = "-" if r["met"] is None else ("yes" if r["met"] else "NO")
         mem = "-" if r["peak_mb"] is None else f"{r['peak_mb']:.1f}"
         mem_ratio = "-" if r["memory_ratio"] is None else f"{r['memory_ratio']:.2f}"
+        ci = "[{:.2f}, {:.2f}]".format(*r["ratio_ci95"])
         lines.append(
             f"{r['mode']:<12} {r['passes']:>6} {r['ms_per_step']:>9.2f} {r['ratio']:>8.2f} "
-            f"{target:>8} {met:>4} {mem:>8} {mem_ratio:>8}"
+            f"{ci:>13} {target:>8} {met:>4} {mem:>8} {mem_ratio:>8}"
         )
     return "\n".join(lines)
 
 
-def config_from_args(quick: bool, device: str, rounds: int | None, memory: bool) -> MatPerfConfig:
+def config_from_args(
+    quick: bool, device: str, rounds: int | None, memory: bool, threads: int | None
+) -> MatPerfConfig:
     cfg = QUICK if quick else MatPerfConfig()
-    cfg = replace(cfg, device=device, memory=memory)
+    cfg = replace(cfg, device=device, memory=memory, threads=threads)
     return cfg if rounds is None else replace(cfg, rounds=rounds)

@@ -59,7 +59,8 @@ class AdversarialTrainer:
     non-finite gradient skips that site's update and is counted. `model` is used for two things:
     under DDP its first K-1 passes run in `no_sync()`, so K passes cost one all-reduce; and with
     `freeze_bn=True` (default) the batch-norm running statistics are restored after each extra
-    pass, so they move once per batch as in clean training.
+    pass, so they move once per batch as in clean training. Each site takes its key as its
+    `name` (used in error messages); a site name or module given twice is an error.
 
     >>> model = nn.Sequential(nn.Embedding(10, 8), nn.Flatten(), nn.Linear(24, 2))
     >>> pert = MomentPerturbation(model[0], eps=0.1)

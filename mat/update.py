@@ -37,7 +37,7 @@ def group_norm(x: torch.Tensor, dims: tuple[int, ...]) -> torch.Tensor:
     """Frobenius norm of x over `dims`, kept broadcastable against x."""
     if not dims:  # a (B,) delta: each sample is one number
         return x.abs()
-    return x.pow(2).sum(dim=dims, keepdim=True).sqrt()
+    return torch.linalg.vector_norm(x, dim=dims, keepdim=True)
 
 
 def mean_group_norm(x: torch.Tensor, granularity: str) -> float:

@@ -156,6 +156,17 @@ def test_own_generator_leaves_the_global_stream_alone():
     assert pert.delta.norm(dim=1).max() <= 1.0 + 1e-6
 
 
+def test_random_start_respects_the_padding_mask():
+    lin = nn.Linear(3, 4)
+    pert = mat.MomentPerturbation(lin, eps=0.5, init_std=1.0)
+    assert pert.delta is None  # nothing before the first forward
+    pert.set_mask(torch.tensor([[1, 0, 1]]))
+    with pert.armed():
+        lin(torch.randn(1, 3, 3))
+    assert torch.equal(pert.delta[0, 1], torch.zeros(4))
+    assert pert.delta.norm().item() == pytest.approx(0.5, abs=1e-6)  # N(0, 1) start, projected
+
+
 def test_bad_input_gets_clear_errors():
     with pytest.raises(ValueError, match="eps must be a number > 0"):
         mat.MomentPerturbation(nn.Linear(2, 2), eps=0.0)
