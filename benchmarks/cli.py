@@ -64,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _perf(args: argparse.Namespace) -> int:
     from benchmarks import perf_mat
-    from benchmarks.io import atomic_write_json
+    from encoders.atomic import atomic_write_json
 
     for flag in ("rounds", "threads"):
         value = getattr(args, flag)

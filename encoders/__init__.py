@@ -1,2 +1,39 @@
-"""Text and image encoders (CLIP, DeBERTa, ResNet, and third-party ones through pluggy
-entry points), and the on-disk feature cache. Not built yet; see issue 3."""
+"""Text and image encoders behind one interface, registered through pluggy, and the feature cache.
+
+>>> import encoders
+>>> enc = encoders.create_encoder("tiny-resnet")
+>>> enc.modality, enc.embed_dim
+('image', 64)
+"""
+
+from encoders.base import MODALITIES, Encoder, Features
+from encoders.hookspecs import hookimpl, hookspec
+from encoders.plugins import DEFAULT_PLUGINS, load_plugins, plugin_errors, plugin_manager
+from encoders.registry import (
+    EncoderInfo,
+    EncoderRegistrationError,
+    UnknownEncoderError,
+    create_encoder,
+    encoder_info,
+    list_encoders,
+)
+from encoders.weights import WeightsNotFoundError
+
+__all__ = [
+    "DEFAULT_PLUGINS",
+    "MODALITIES",
+    "Encoder",
+    "EncoderInfo",
+    "EncoderRegistrationError",
+    "Features",
+    "UnknownEncoderError",
+    "WeightsNotFoundError",
+    "create_encoder",
+    "encoder_info",
+    "hookimpl",
+    "hookspec",
+    "list_encoders",
+    "load_plugins",
+    "plugin_errors",
+    "plugin_manager",
+]

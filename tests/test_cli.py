@@ -7,7 +7,7 @@ from importlib import metadata
 
 import pytest
 
-from benchmarks.io import atomic_write_text
+from encoders.atomic import atomic_write_text
 
 
 def dialmat(*args, check=True):

@@ -1,4 +1,4 @@
-"""Small file helpers: every file this project writes is written atomically."""
+"""Atomic file writes: every file this project writes is written through these."""
 
 from __future__ import annotations
 

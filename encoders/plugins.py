@@ -1,0 +1,106 @@
+"""The one pluggy plugin manager of dialmat: built-ins and entry points, loaded lazily.
+
+Built-in plugins are registered from `DEFAULT_PLUGINS` through the same hook as third-party ones,
+which are found through the entry-point groups (`dialmat.encoders`, and those later packages
+add). Loading happens on first use, once. Environment switches (as pytest and llm have):
+
+- `DIALMAT_DISABLE_PLUGIN_AUTOLOAD=1`: load no entry-point plugins (built-ins still load);
+- `DIALMAT_LOAD_PLUGINS=a,b`: load only the entry-point plugins named a and b ('' for none).
+
+A plugin that fails to import is reported by plugin and distribution name, with its error, and
+the others still load; `plugin_errors()` lists the failures.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import warnings
+from importlib import metadata
+from types import ModuleType
+
+import pluggy
+
+from encoders import hookspecs
+
+PROJECT = "dialmat"
+DEFAULT_PLUGINS = ("encoders.clip", "encoders.deberta", "encoders.resnet")
+ENTRY_POINT_GROUPS = ["dialmat.encoders"]
+
+
+class PluginManager(pluggy.PluginManager):
+    """pluggy's manager plus where each plugin came from and what failed to load."""
+
+    def __init__(self) -> None:
+        super().__init__(PROJECT)
+        self.add_hookspecs(hookspecs)
+        self.loaded = False
+        self.distributions: dict[str, str] = {}  # plugin name -> distribution name
+        self.errors: list[str] = []
+        self.default_plugins: list[str] = list(DEFAULT_PLUGINS)
+        self.groups: list[str] = list(ENTRY_POINT_GROUPS)
+
+    def distribution_of(self, plugin_name: str) -> str | None:
+        return self.distributions.get(plugin_name)
+
+
+_manager = PluginManager()
+
+
+def plugin_manager() -> PluginManager:
+    return _manager
+
+
+def add_hookspecs(module: ModuleType, group: str, defaults: tuple[str, ...] = ()) -> None:
+    """Let a higher package (policies, benchmarks) add hooks, an entry-point group, built-ins."""
+    pm = plugin_manager()
+    pm.add_hookspecs(module)
+    if group not in pm.groups:
+        pm.groups.append(group)
+    for name in defaults:
+        if name not in pm.default_plugins:
+            pm.default_plugins.append(name)
+    pm.loaded = False  # load again, for the new group and built-ins
+
+
+def load_plugins() -> None:
+    """Register the built-ins and the entry-point plugins, once (idempotent)."""
+    pm = plugin_manager()
+    if pm.loaded:
+        return
+    pm.loaded = True
+    for name in pm.default_plugins:
+        if pm.get_plugin(name) is None:
+            _register(pm, name, lambda name=name: importlib.import_module(name), None)
+    if os.environ.get("DIALMAT_DISABLE_PLUGIN_AUTOLOAD"):
+        return
+    only = os.environ.get("DIALMAT_LOAD_PLUGINS")
+    allowed = None if only is None else {n.strip() for n in only.split(",") if n.strip()}
+    for group in pm.groups:
+        for ep in metadata.entry_points(group=group):
+            if allowed is not None and ep.name not in allowed:
+                continue
+            if pm.get_plugin(ep.name) is not None or pm.is_blocked(ep.name):
+                continue
+            dist = ep.dist.name if ep.dist is not None else None
+            _register(pm, ep.name, ep.load, dist)
+
+
+def _register(pm: PluginManager, name: str, load, dist: str | None) -> None:
+    try:
+        plugin = load()
+    except Exception as exc:  # one broken plugin must not take the others down
+        where = f" from distribution {dist!r}" if dist else ""
+        message = f"Error importing dialmat plugin {name!r}{where}: {type(exc).__name__}: {exc}"
+        pm.errors.append(message)
+        warnings.warn(message, stacklevel=3)
+        return
+    pm.register(plugin, name=name)
+    if dist:
+        pm.distributions[name] = dist
+
+
+def plugin_errors() -> list[str]:
+    """Messages for the plugins that failed to import or to register, in order."""
+    load_plugins()
+    return list(plugin_manager().errors)

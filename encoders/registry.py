@@ -1,0 +1,115 @@
+"""Encoder names -> factories, filled by plugins through `register_encoders(register)`."""
+
+from __future__ import annotations
+
+import difflib
+import fnmatch
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from encoders.base import MODALITIES, Encoder
+from encoders.plugins import load_plugins, plugin_manager
+
+
+@dataclass(frozen=True)
+class EncoderInfo:
+    name: str
+    factory: Callable[..., Encoder]
+    modality: str
+    description: str
+    plugin: str  # the plugin module that registered it
+    distribution: str | None  # the installed distribution it came from, if any
+
+
+class EncoderRegistrationError(ValueError):
+    """A plugin registered an encoder wrongly (a name taken, an unknown modality)."""
+
+
+class UnknownEncoderError(KeyError):
+    def __str__(self) -> str:  # KeyError would quote the whole message
+        return str(self.args[0])
+
+
+def _collect() -> dict[str, EncoderInfo]:
+    load_plugins()
+    pm = plugin_manager()
+    found: dict[str, EncoderInfo] = {}
+    for impl in pm.hook.register_encoders.get_hookimpls():
+        plugin_name = pm.get_name(impl.plugin) or repr(impl.plugin)
+        dist = pm.distribution_of(plugin_name)
+
+        def register(
+            name: str,
+            factory: Callable[..., Encoder],
+            *,
+            modality: str,
+            description: str = "",
+            _plugin: str = plugin_name,
+            _dist: str | None = dist,
+        ) -> None:
+            if modality not in MODALITIES:
+                raise EncoderRegistrationError(
+                    f"plugin {_plugin!r} registers encoder {name!r} with modality {modality!r}; "
+                    f"valid: {', '.join(MODALITIES)}"
+                )
+            if name in found:
+                raise EncoderRegistrationError(
+                    f"encoder {name!r} is registered twice: by plugin {found[name].plugin!r} "
+                    f"and by plugin {_plugin!r}; rename one of them"
+                )
+            found[name] = EncoderInfo(name, factory, modality, description, _plugin, _dist)
+
+        try:
+            impl.function(*[{"register": register}[arg] for arg in impl.argnames])
+        except EncoderRegistrationError:
+            raise
+        except Exception as exc:  # report the plugin, keep the others
+            where = f" from distribution {dist!r}" if dist else ""
+            message = (
+                f"dialmat plugin {plugin_name!r}{where} failed in register_encoders: "
+                f"{type(exc).__name__}: {exc}"
+            )
+            if message not in pm.errors:
+                pm.errors.append(message)
+                warnings.warn(message, stacklevel=3)
+    return found
+
+
+def list_encoders(pattern: str | None = None) -> list[str]:
+    """Registered encoder names, sorted; `pattern` is an fnmatch filter. Builds nothing.
+
+    >>> "tiny-resnet" in list_encoders("tiny-*")
+    True
+    """
+    names = sorted(_collect())
+    return [n for n in names if pattern is None or fnmatch.fnmatchcase(n, pattern)]
+
+
+def encoder_info(name: str) -> EncoderInfo:
+    """The registration of one encoder; an unknown name lists close matches and every name."""
+    infos = _collect()
+    if name not in infos:
+        close = difflib.get_close_matches(name, infos, n=3, cutoff=0.5)
+        hint = f" Did you mean: {', '.join(close)}?" if close else ""
+        raise UnknownEncoderError(
+            f"Unknown encoder {name!r}.{hint} Available: {', '.join(sorted(infos))}"
+        )
+    return infos[name]
+
+
+def create_encoder(name: str, pretrained: bool | str = False, **overrides: Any) -> Encoder:
+    """Build a registered encoder; the network is never touched.
+
+    `pretrained=False` (the default) gives random weights; a path (or a tag of a local cache)
+    loads real ones, or fails naming what it looked for. `overrides` change the architecture
+    config (None values are dropped, so unset CLI options can be passed straight through).
+
+    >>> enc = create_encoder("tiny-clip-text")
+    >>> enc.encode(["go to the red ball"]).tokens.shape[-1] == enc.embed_dim
+    True
+    """
+    info = encoder_info(name)
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    return info.factory(pretrained=pretrained, **overrides)
