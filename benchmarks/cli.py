@@ -12,6 +12,7 @@ examples:
   dialmat perf mat                  time MAT's free and ascent modes against a clean step
   dialmat perf mat --json perf.json also write the figures as JSON ('-' for stdout)
   dialmat perf mat --device cuda    the same on a GPU (peak memory from the CUDA allocator)
+  dialmat encoders 'tiny-*'         list encoders, their modality, plugin and description
 """
 
 
@@ -59,7 +60,26 @@ def build_parser() -> argparse.ArgumentParser:
         "--json", metavar="PATH", help="also write the results as JSON; '-' for stdout"
     )
     perf.set_defaults(func=_perf)
+
+    enc = sub.add_parser("encoders", help="list the registered encoders (builds none)")
+    enc.add_argument("pattern", nargs="?", default=None, help="fnmatch filter, e.g. 'tiny-*'")
+    enc.set_defaults(func=_encoders)
     return parser
+
+
+def _encoders(args: argparse.Namespace) -> int:
+    import encoders
+
+    names = encoders.list_encoders(args.pattern)
+    rows = [encoders.encoder_info(n) for n in names]
+    width = max([len(n) for n in names] + [4])
+    print(f"{'name':<{width}}  {'modality':<8}  {'plugin':<18}  description")
+    for info in rows:
+        plugin = info.plugin + (f" ({info.distribution})" if info.distribution else "")
+        print(f"{info.name:<{width}}  {info.modality:<8}  {plugin:<18}  {info.description}")
+    for error in encoders.plugin_errors():
+        print(f"warning: {error}", file=sys.stderr)
+    return 0
 
 
 def _perf(args: argparse.Namespace) -> int:

@@ -47,6 +47,7 @@ def build_clip(arch: str, pretrained: bool | str, seed: int) -> tuple[torch.nn.M
     from open_clip.model import CLIP
 
     cfg = _config(arch)
+    path = None if pretrained is False or pretrained is None else _find_weights(arch, pretrained)
     if "custom_text" in cfg or "hf_model_name" in cfg.get("text_cfg", {}):
         raise ValueError(
             f"open_clip architecture {arch!r} has a Hugging Face text tower; use a plain CLIP"
@@ -54,9 +55,8 @@ def build_clip(arch: str, pretrained: bool | str, seed: int) -> tuple[torch.nn.M
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         model = CLIP(**cfg)
-    if pretrained is False or pretrained is None:
+    if path is None:
         return model, "random"
-    path = _find_weights(arch, pretrained)
     state = load_state_file(path)
     model.load_state_dict(state, strict=True)
     return model, str(path)

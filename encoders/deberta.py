@@ -1,8 +1,8 @@
 """Built-in plugin: DeBERTa token features through transformers.
 
 Offline, a DeBERTa-v3 sentencepiece file is usually not at hand; with `pretrained=False` the
-tokenizer is then trained on a given corpus (WordPiece, with the `tokenizers` library, in well
-under a second) and its vocabulary is part of the fingerprint.
+tokenizer is then built from a given corpus (WordPiece, with the `tokenizers` library, in
+milliseconds) and its vocabulary is part of the fingerprint.
 """
 
 from __future__ import annotations
@@ -59,21 +59,29 @@ DEFAULT_CORPUS = (
 )
 
 
-def train_tokenizer(corpus: tuple[str, ...] | list[str], vocab_size: int = 400):
-    """A WordPiece tokenizer trained on `corpus`, as a transformers fast tokenizer."""
-    from tokenizers import Tokenizer, models, normalizers, pre_tokenizers, processors, trainers
+def train_tokenizer(corpus: tuple[str, ...] | list[str]):
+    """A WordPiece tokenizer whose vocabulary is built from `corpus`, as a fast tokenizer.
+
+    The vocabulary is the corpus's words plus its single characters (as word starts and as
+    "##" continuations, so unseen words split into characters instead of [UNK]), sorted: the
+    same corpus always gives the same ids. (The `tokenizers` trainers order ties differently
+    from run to run, which would change the features of identical weights.)
+    """
+    from tokenizers import Tokenizer, models, normalizers, pre_tokenizers, processors
     from transformers import PreTrainedTokenizerFast
 
     specials = ["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]"]
-    tok = Tokenizer(models.WordPiece(unk_token="[UNK]"))
-    tok.normalizer = normalizers.Sequence([normalizers.NFKC(), normalizers.Lowercase()])
-    tok.pre_tokenizer = pre_tokenizers.Whitespace()
-    tok.train_from_iterator(
-        list(corpus),
-        trainers.WordPieceTrainer(
-            vocab_size=vocab_size, special_tokens=specials, show_progress=False
-        ),
-    )
+    normalizer = normalizers.Sequence([normalizers.NFKC(), normalizers.Lowercase()])
+    pre = pre_tokenizers.Whitespace()
+    words = set()
+    for line in corpus:
+        words.update(w for w, _ in pre.pre_tokenize_str(normalizer.normalize_str(line)))
+    chars = {c for w in words for c in w}
+    pieces = sorted(words | chars) + sorted(f"##{c}" for c in chars)
+    vocab = {tok: i for i, tok in enumerate(specials + pieces)}
+    tok = Tokenizer(models.WordPiece(vocab=vocab, unk_token="[UNK]"))
+    tok.normalizer = normalizer
+    tok.pre_tokenizer = pre
     tok.post_processor = processors.TemplateProcessing(
         single="[CLS] $A [SEP]", special_tokens=[("[CLS]", 2), ("[SEP]", 3)]
     )

@@ -39,15 +39,16 @@ class ResNetEncoder(Encoder):
         import timm
         from timm.models.resnet import BasicBlock, ResNet
 
+        weights = "random"
+        if pretrained is not False and pretrained is not None:
+            weights = _find_weights(arch, pretrained)  # before building: fail fast
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             if arch == "tiny":
                 model = ResNet(BasicBlock, num_classes=0, **TINY)
             else:
                 model = timm.create_model(arch, pretrained=False, num_classes=0)
-        weights = "random"
-        if pretrained is not False and pretrained is not None:
-            weights = _find_weights(arch, pretrained)
+        if weights != "random":
             state = {k: v for k, v in load_state_file(weights).items() if not k.startswith("fc.")}
             model.load_state_dict(state, strict=True)
         super().__init__(

@@ -1,0 +1,36 @@
+"""Tests never touch the network, and see only the built-in plugins unless a test adds one."""
+
+import os
+import tempfile
+
+_hub = tempfile.mkdtemp(prefix="dialmat-test-hub-")
+os.environ.update(
+    {
+        "HF_HUB_OFFLINE": "1",
+        "TRANSFORMERS_OFFLINE": "1",
+        "HF_HOME": _hub,  # an empty cache: no test can pass by finding real weights
+        "HF_HUB_CACHE": os.path.join(_hub, "hub"),
+        "DIALMAT_DISABLE_PLUGIN_AUTOLOAD": "1",
+    }
+)
+
+import pytest  # noqa: E402
+
+import encoders  # noqa: E402
+
+
+@pytest.fixture
+def register_plugin():
+    """Register plugin objects in-process for one test; unregistered afterwards."""
+    pm = encoders.plugin_manager()
+    names = []
+
+    def register(plugin, name):
+        encoders.load_plugins()
+        pm.register(plugin, name=name)
+        names.append(name)
+
+    yield register
+    for name in names:
+        pm.unregister(name=name)
+        pm.errors[:] = [e for e in pm.errors if repr(name) not in e]

@@ -1,0 +1,146 @@
+"""The plugin system: in-process plugins, real entry-point discovery, and the errors."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+import encoders
+
+DIST = Path(__file__).parent / "plugin_dist"
+
+
+class Doubler(encoders.Encoder):
+    modality, embed_dim = "text", 2
+
+    def __init__(self):
+        super().__init__("doubler", {}, "random")
+
+    def encode(self, batch):
+        pooled = torch.tensor([[float(len(s)), 2.0 * len(s)] for s in batch])
+        return encoders.Features(
+            pooled=pooled, tokens=pooled[:, None], mask=torch.ones(len(batch), 1, dtype=torch.bool)
+        )
+
+
+class DoublerPlugin:
+    @encoders.hookimpl
+    def register_encoders(self, register):
+        register(
+            "doubler", lambda pretrained=False: Doubler(), modality="text", description="len x 2"
+        )
+
+
+def test_a_plugin_registered_in_process_lists_and_builds(register_plugin):
+    assert "doubler" not in encoders.list_encoders()
+    register_plugin(DoublerPlugin(), "doubler-plugin")
+    assert "doubler" in encoders.list_encoders("d*")
+    info = encoders.encoder_info("doubler")
+    assert (info.plugin, info.modality, info.description) == ("doubler-plugin", "text", "len x 2")
+    out = encoders.create_encoder("doubler").encode(["abc"])
+    assert out.pooled.tolist() == [[3.0, 6.0]]
+
+
+def test_after_the_fixture_the_plugin_is_gone():
+    assert "doubler" not in encoders.list_encoders()
+
+
+def test_a_duplicate_name_names_both_plugins(register_plugin):
+    class Clash:
+        @encoders.hookimpl
+        def register_encoders(self, register):
+            register("tiny-resnet", lambda pretrained=False: None, modality="image")
+
+    register_plugin(Clash(), "clash")
+    with pytest.raises(encoders.EncoderRegistrationError) as err:
+        encoders.list_encoders()
+    message = str(err.value)
+    assert "'tiny-resnet' is registered twice" in message
+    assert "'encoders.resnet'" in message and "'clash'" in message
+
+
+def test_a_plugin_that_raises_is_reported_and_the_others_still_list(register_plugin):
+    class Raises:
+        @encoders.hookimpl
+        def register_encoders(self, register):
+            raise RuntimeError("no GPU here")
+
+    register_plugin(Raises(), "raises")
+    with pytest.warns(UserWarning, match="'raises' failed in register_encoders: RuntimeError"):
+        names = encoders.list_encoders()
+    assert "tiny-clip-text" in names
+    assert any("'raises'" in e for e in encoders.plugin_errors())
+
+
+def test_unknown_name_offers_close_matches_and_all_names():
+    with pytest.raises(encoders.UnknownEncoderError) as err:
+        encoders.create_encoder("tiny-reznet")
+    message = str(err.value)
+    assert "Unknown encoder 'tiny-reznet'. Did you mean: tiny-resnet" in message
+    assert "Available: clip-image, clip-text, deberta" in message
+
+
+@pytest.fixture(scope="module")
+def installed(tmp_path_factory):
+    """The example distribution, really installed (into a temporary target) by pip."""
+    target = tmp_path_factory.mktemp("site")
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "--quiet",
+            "--no-deps",
+            "--no-build-isolation",
+            "--target",
+            str(target),
+            str(DIST),
+        ],
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
+    return target
+
+
+def list_in_subprocess(site, **env):
+    code = (
+        "import json, warnings, encoders\n"
+        "warnings.simplefilter('ignore')\n"
+        "names = encoders.list_encoders()\n"
+        "info = encoders.encoder_info('demo-bow') if 'demo-bow' in names else None\n"
+        "print(json.dumps({'names': names, 'errors': encoders.plugin_errors(),"
+        " 'dist': info and info.distribution,"
+        " 'shape': info and list("
+        "encoders.create_encoder('demo-bow').encode(['a b c']).tokens.shape)}))"
+    )
+    environ = {k: v for k, v in os.environ.items() if not k.startswith("DIALMAT_")}
+    environ.update(PYTHONPATH=str(site), **env)
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=environ, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout)
+
+
+def test_entry_point_plugins_are_discovered_and_a_broken_one_is_reported(installed):
+    got = list_in_subprocess(installed)
+    assert "demo-bow" in got["names"] and "tiny-resnet" in got["names"]
+    assert got["dist"] == "dialmat-demo-plugin"
+    assert got["shape"] == [1, 3, 8]
+    assert any(
+        "'broken' from distribution 'dialmat-demo-plugin'" in e and "broken on purpose" in e
+        for e in got["errors"]
+    ), got["errors"]
+
+
+def test_environment_switches_restrict_autoload(installed):
+    off = list_in_subprocess(installed, DIALMAT_DISABLE_PLUGIN_AUTOLOAD="1")
+    assert "demo-bow" not in off["names"] and "tiny-resnet" in off["names"] and not off["errors"]
+    only = list_in_subprocess(installed, DIALMAT_LOAD_PLUGINS="demo")
+    assert "demo-bow" in only["names"] and not only["errors"]  # 'broken' was not even imported
