@@ -9,6 +9,7 @@ from importlib import metadata
 
 EXAMPLES = """\
 examples:
+  dialmat perf                      every measurement: MAT overhead, featurisation and cache
   dialmat perf mat                  time MAT's free and ascent modes against a clean step
   dialmat perf mat --json perf.json also write the figures as JSON ('-' for stdout)
   dialmat perf mat --device cuda    the same on a GPU (peak memory from the CUDA allocator)
@@ -40,7 +41,11 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     perf.add_argument(
-        "suite", nargs="?", default="mat", choices=["mat"], help="what to measure (default: mat)"
+        "suite",
+        nargs="?",
+        default="all",
+        choices=["all", "mat", "encoders"],
+        help="what to measure (default: all)",
     )
     perf.add_argument("--device", default="cpu", help="cpu (default) or cuda[:N]")
     perf.add_argument(
@@ -90,14 +95,29 @@ def _perf(args: argparse.Namespace) -> int:
         value = getattr(args, flag)
         if value is not None and value < 1:
             raise SystemExit(f"dialmat perf: --{flag} must be >= 1, got {value}")
-    cfg = perf_mat.config_from_args(args.quick, args.device, args.rounds, args.memory, args.threads)
-    result = perf_mat.run(cfg)
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    results, tables = {}, []
+    if args.suite in ("all", "mat"):
+        cfg = perf_mat.config_from_args(
+            args.quick, args.device, args.rounds, args.memory, args.threads
+        )
+        results["mat"] = perf_mat.run(cfg)
+        tables.append(perf_mat.format_table(results["mat"]))
+    if args.suite in ("all", "encoders"):
+        from benchmarks import perf_encoders
+
+        kwargs = {"items": 64, "repeats": 1} if args.quick else {}
+        results["encoders"] = perf_encoders.run(**kwargs)
+        tables.append(perf_encoders.format_table(results["encoders"]))
     if args.json == "-":
-        print(json.dumps(result, indent=2))
+        print(json.dumps(results, indent=2))
     else:
-        print(perf_mat.format_table(result))
+        print("\n\n".join(tables))
         if args.json:
-            atomic_write_json(args.json, result)
+            atomic_write_json(args.json, results)
             print(f"\nwrote {args.json}")
     return 0
 

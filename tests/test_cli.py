@@ -29,7 +29,7 @@ def test_perf_mat_reports_every_mode(tmp_path):
     path = tmp_path / "perf.json"
     proc = dialmat("perf", "mat", "--quick", "--json", str(path))
     assert "ascent K=3" in proc.stdout and "x clean" in proc.stdout
-    result = json.loads(path.read_text())
+    result = json.loads(path.read_text())["mat"]
     rows = {r["mode"]: r for r in result["rows"]}
     assert list(rows) == ["clean", "free", "ascent K=2", "ascent K=3"]
     assert [r["passes"] for r in rows.values()] == [1, 1, 2, 3]
@@ -38,6 +38,22 @@ def test_perf_mat_reports_every_mode(tmp_path):
         assert r["ms_per_step"] > 0 and r["peak_mb"] is not None
         assert r["ratio"] > 0
     assert rows["ascent K=3"]["target"] == pytest.approx(3.15)
+
+
+def test_perf_encoders_reports_every_tiny_encoder():
+    result = json.loads(dialmat("perf", "encoders", "--quick", "--json", "-").stdout)["encoders"]
+    rows = {r["encoder"]: r for r in result["rows"]}
+    assert set(rows) == {"tiny-clip-image", "tiny-clip-text", "tiny-deberta", "tiny-resnet"}
+    for r in rows.values():
+        assert r["encode_per_s"] > 0 and r["cached_per_s"] > 0
+        assert r["speedup"] == pytest.approx(r["cached_per_s"] / r["encode_per_s"])
+        assert r["unit"] == ("frames/s" if r["modality"] == "image" else "sentences/s")
+
+
+def test_encoders_command_lists_modality_and_plugin():
+    out = dialmat("encoders", "tiny-*").stdout
+    assert "tiny-deberta" in out and "encoders.deberta" in out
+    assert not any(line.startswith("clip-text") for line in out.splitlines())  # filtered out
 
 
 def test_perf_rejects_bad_input():
