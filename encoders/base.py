@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 MODALITIES = ("text", "image")
@@ -88,3 +89,40 @@ class Encoder(nn.Module, metaclass=abc.ABCMeta):
         # A frozen encoder stays in eval mode when a parent module calls .train().
         frozen = not any(p.requires_grad for p in self.parameters())
         return super().train(False if frozen else mode)
+
+
+class ImageEncoder(Encoder):
+    """An image encoder whose preprocessing is: resize (bicubic) and normalise by mean and std."""
+
+    modality = "image"
+    mean: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    std: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    image_size: int | None = None  # None keeps the frames' own size
+
+    def preprocessing(self) -> dict[str, Any]:
+        return {
+            "resize": self.image_size,
+            "interpolation": "bicubic",
+            "mean": self.mean,
+            "std": self.std,
+        }
+
+    def prepare(self, frames: torch.Tensor) -> torch.Tensor:
+        """uint8 RGB frames (N, H, W, 3) -> the model's normalised float input."""
+        device = next(self.parameters()).device
+        return frames_to_input(frames, self.image_size, self.mean, self.std, device)
+
+
+def frames_to_input(frames: torch.Tensor, size: int | None, mean, std, device) -> torch.Tensor:
+    """uint8 RGB frames (N, H, W, 3) -> normalised float (N, 3, size, size)."""
+    if frames.dtype != torch.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
+        raise ValueError(
+            f"image encoders take uint8 RGB frames of shape (N, H, W, 3), got "
+            f"{frames.dtype} {tuple(frames.shape)}"
+        )
+    x = frames.to(device).permute(0, 3, 1, 2).float().div_(255)
+    if size is not None and tuple(x.shape[-2:]) != (size, size):
+        x = F.interpolate(x, size=(size, size), mode="bicubic", antialias=True, align_corners=False)
+    m = torch.tensor(mean, device=device).view(1, 3, 1, 1)
+    s = torch.tensor(std, device=device).view(1, 3, 1, 1)
+    return (x - m) / s

@@ -6,9 +6,8 @@ import copy
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 
-from encoders.base import Encoder, Features
+from encoders.base import Encoder, Features, ImageEncoder
 from encoders.hookspecs import hookimpl
 from encoders.weights import (
     WeightsNotFoundError,
@@ -127,8 +126,8 @@ class ClipText(Encoder):
         )
 
 
-class ClipImage(Encoder):
-    modality = "image"
+class ClipImage(ImageEncoder):
+    mean, std = MEAN, STD
 
     def __init__(self, name: str, arch: str, pretrained: bool | str = False, seed: int = 0):
         model, weights = build_clip(arch, pretrained, seed)
@@ -145,31 +144,12 @@ class ClipImage(Encoder):
         self.image_size = size if isinstance(size, int) else size[0]
         self.freeze()
 
-    def preprocessing(self) -> dict[str, Any]:
-        return {"resize": self.image_size, "interpolation": "bicubic", "mean": MEAN, "std": STD}
-
     @torch.no_grad()
     def encode(self, batch: torch.Tensor) -> Features:
-        x = _frames_to_input(batch, self.image_size, MEAN, STD, next(self.parameters()).device)
-        out = self.visual(x)
+        out = self.visual(self.prepare(batch))
         if isinstance(out, tuple):
             return Features(pooled=out[0], tokens=out[1])
         return Features(pooled=out)
-
-
-def _frames_to_input(frames: torch.Tensor, size: int | None, mean, std, device) -> torch.Tensor:
-    """uint8 RGB frames (N, H, W, 3) -> normalised float (N, 3, size, size)."""
-    if frames.dtype != torch.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
-        raise ValueError(
-            f"image encoders take uint8 RGB frames of shape (N, H, W, 3), got "
-            f"{frames.dtype} {tuple(frames.shape)}"
-        )
-    x = frames.to(device).permute(0, 3, 1, 2).float().div_(255)
-    if size is not None and tuple(x.shape[-2:]) != (size, size):
-        x = F.interpolate(x, size=(size, size), mode="bicubic", antialias=True, align_corners=False)
-    m = torch.tensor(mean, device=device).view(1, 3, 1, 1)
-    s = torch.tensor(std, device=device).view(1, 3, 1, 1)
-    return (x - m) / s
 
 
 @hookimpl

@@ -2,12 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 import torch
 
-from encoders.base import Encoder, Features
-from encoders.clip import _frames_to_input
+from encoders.base import Features, ImageEncoder
 from encoders.hookspecs import hookimpl
 from encoders.weights import (
     WeightsNotFoundError,
@@ -23,10 +20,10 @@ STD = (0.229, 0.224, 0.225)
 TINY = {"layers": (1, 1, 1, 1), "channels": (8, 16, 32, 64), "stem_width": 8}
 
 
-class ResNetEncoder(Encoder):
+class ResNetEncoder(ImageEncoder):
     """Pooled (N, C) features and the last stage's grid as (N, h*w, C) tokens."""
 
-    modality = "image"
+    mean, std = MEAN, STD
 
     def __init__(
         self,
@@ -61,13 +58,9 @@ class ResNetEncoder(Encoder):
         self.image_size = image_size
         self.freeze()
 
-    def preprocessing(self) -> dict[str, Any]:
-        return {"resize": self.image_size, "interpolation": "bicubic", "mean": MEAN, "std": STD}
-
     @torch.no_grad()
     def encode(self, batch: torch.Tensor) -> Features:
-        x = _frames_to_input(batch, self.image_size, MEAN, STD, next(self.parameters()).device)
-        grid = self.model.forward_features(x)  # (N, C, h, w)
+        grid = self.model.forward_features(self.prepare(batch))  # (N, C, h, w)
         tokens = grid.flatten(2).transpose(1, 2)
         return Features(pooled=tokens.mean(dim=1), tokens=tokens)
 
