@@ -75,9 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
 def _encoders(args: argparse.Namespace) -> int:
     import encoders
 
-    names = encoders.list_encoders(args.pattern)
-    rows = [encoders.encoder_info(n) for n in names]
-    width = max([len(n) for n in names] + [4])
+    rows = encoders.encoder_infos(args.pattern)
+    width = max([len(info.name) for info in rows] + [4])
     print(f"{'name':<{width}}  {'modality':<8}  {'plugin':<18}  description")
     for info in rows:
         plugin = info.plugin + (f" ({info.distribution})" if info.distribution else "")

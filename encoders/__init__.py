@@ -15,6 +15,7 @@ from encoders.registry import (
     UnknownEncoderError,
     create_encoder,
     encoder_info,
+    encoder_infos,
     list_encoders,
 )
 from encoders.weights import WeightsNotFoundError
@@ -30,6 +31,7 @@ __all__ = [
     "WeightsNotFoundError",
     "create_encoder",
     "encoder_info",
+    "encoder_infos",
     "hookimpl",
     "hookspec",
     "list_encoders",

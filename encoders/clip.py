@@ -15,6 +15,7 @@ from encoders.weights import (
     hub_cache_dir,
     load_state_file,
     looks_like_path,
+    wants_weights,
 )
 
 # A CLIP small enough for tests and the quick preset: builds in a few milliseconds.
@@ -41,12 +42,15 @@ def _config(arch: str) -> dict[str, Any]:
     return cfg
 
 
-def build_clip(arch: str, pretrained: bool | str, seed: int) -> tuple[torch.nn.Module, str]:
-    """An open_clip CLIP (random, seeded, or with local weights) and where its weights came from."""
+def build_clip(
+    arch: str, pretrained: bool | str, seed: int
+) -> tuple[torch.nn.Module, dict[str, Any], str]:
+    """An open_clip CLIP (random, seeded, or with local weights), its config, and where its
+    weights came from."""
     from open_clip.model import CLIP
 
     cfg = _config(arch)
-    path = None if pretrained is False or pretrained is None else _find_weights(arch, pretrained)
+    path = _find_weights(arch, pretrained) if wants_weights(pretrained) else None
     if "custom_text" in cfg or "hf_model_name" in cfg.get("text_cfg", {}):
         raise ValueError(
             f"open_clip architecture {arch!r} has a Hugging Face text tower; use a plain CLIP"
@@ -55,10 +59,9 @@ def build_clip(arch: str, pretrained: bool | str, seed: int) -> tuple[torch.nn.M
         torch.manual_seed(seed)
         model = CLIP(**cfg)
     if path is None:
-        return model, "random"
-    state = load_state_file(path)
-    model.load_state_dict(state, strict=True)
-    return model, str(path)
+        return model, cfg, "random"
+    model.load_state_dict(load_state_file(path), strict=True)
+    return model, cfg, str(path)
 
 
 def _find_weights(arch: str, pretrained: bool | str) -> str:
@@ -93,11 +96,11 @@ class ClipText(Encoder):
     modality = "text"
 
     def __init__(self, name: str, arch: str, pretrained: bool | str = False, seed: int = 0):
-        model, weights = build_clip(arch, pretrained, seed)
-        super().__init__(name, {"family": "open_clip", "arch": arch, **_config(arch)}, weights)
+        model, cfg, weights = build_clip(arch, pretrained, seed)
+        super().__init__(name, {"family": "open_clip", "arch": arch, **cfg}, weights)
         self.model = model
         self.model.visual = None  # the text encoder carries no image tower
-        self.embed_dim = _config(arch)["embed_dim"]
+        self.embed_dim = cfg["embed_dim"]
         self.context_length = model.context_length
         import open_clip
 
@@ -112,11 +115,13 @@ class ClipText(Encoder):
 
     @torch.no_grad()
     def encode(self, batch: list[str]) -> Features:
+        from open_clip.transformer import text_global_pool
+
         m = self.model
         ids = self.tokenizer(list(batch)).to(m.token_embedding.weight.device)
         x = m.token_embedding(ids) + m.positional_embedding
         x = m.ln_final(m.transformer(x, attn_mask=m.attn_mask))
-        pooled = x[torch.arange(len(ids)), ids.argmax(dim=-1)]  # the end-of-text token
+        pooled = text_global_pool(x, ids, m.text_pool_type, eos_token_id=m.text_eos_id)
         proj = m.text_projection
         project = proj if isinstance(proj, torch.nn.Module) else (lambda t: t @ proj)
         mask = ids != 0
@@ -130,8 +135,7 @@ class ClipImage(ImageEncoder):
     mean, std = MEAN, STD
 
     def __init__(self, name: str, arch: str, pretrained: bool | str = False, seed: int = 0):
-        model, weights = build_clip(arch, pretrained, seed)
-        cfg = _config(arch)
+        model, cfg, weights = build_clip(arch, pretrained, seed)
         super().__init__(name, {"family": "open_clip", "arch": arch, **cfg}, weights)
         self.visual = model.visual
         if hasattr(self.visual, "output_tokens"):

@@ -14,7 +14,7 @@ import torch
 
 from encoders.base import Encoder, Features
 from encoders.hookspecs import hookimpl
-from encoders.weights import WeightsNotFoundError, hub_cache_dir
+from encoders.weights import WeightsNotFoundError, hub_cache_dir, wants_weights
 
 # Sizes of the released checkpoints (their config.json), so a random model has the right shape.
 ARCHS: dict[str, dict[str, Any]] = {
@@ -110,7 +110,7 @@ class DebertaEncoder(Encoder):
     ):
         from transformers import AutoModel, AutoTokenizer, DebertaV2Config, DebertaV2Model
 
-        if pretrained is False or pretrained is None:
+        if not wants_weights(pretrained):
             tokenizer = train_tokenizer(corpus)
             if arch not in ARCHS:
                 raise KeyError(

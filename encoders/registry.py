@@ -77,14 +77,19 @@ def _collect() -> dict[str, EncoderInfo]:
     return found
 
 
+def encoder_infos(pattern: str | None = None) -> list[EncoderInfo]:
+    """The registrations whose names match the fnmatch `pattern`, sorted by name."""
+    infos = _collect()
+    return [infos[n] for n in sorted(infos) if pattern is None or fnmatch.fnmatchcase(n, pattern)]
+
+
 def list_encoders(pattern: str | None = None) -> list[str]:
     """Registered encoder names, sorted; `pattern` is an fnmatch filter. Builds nothing.
 
     >>> "tiny-resnet" in list_encoders("tiny-*")
     True
     """
-    names = sorted(_collect())
-    return [n for n in names if pattern is None or fnmatch.fnmatchcase(n, pattern)]
+    return [info.name for info in encoder_infos(pattern)]
 
 
 def encoder_info(name: str) -> EncoderInfo:

@@ -12,6 +12,7 @@ from encoders.weights import (
     hub_cache_dir,
     load_state_file,
     looks_like_path,
+    wants_weights,
 )
 
 MEAN = (0.485, 0.456, 0.406)  # ImageNet statistics, as timm's ResNets expect
@@ -36,9 +37,8 @@ class ResNetEncoder(ImageEncoder):
         import timm
         from timm.models.resnet import BasicBlock, ResNet
 
-        weights = "random"
-        if pretrained is not False and pretrained is not None:
-            weights = _find_weights(arch, pretrained)  # before building: fail fast
+        # Find the weights before building: a missing file fails at once.
+        weights = _find_weights(arch, pretrained) if wants_weights(pretrained) else "random"
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             if arch == "tiny":

@@ -12,6 +12,11 @@ class WeightsNotFoundError(FileNotFoundError):
     """Pretrained weights were asked for and are not on this machine."""
 
 
+def wants_weights(pretrained: bool | str | None) -> bool:
+    """True when pretrained names weights to load (a path, a tag, or True for the default)."""
+    return pretrained is not False and pretrained is not None
+
+
 def looks_like_path(value: str) -> bool:
     return (
         os.sep in value

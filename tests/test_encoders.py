@@ -49,7 +49,7 @@ def test_the_fingerprint_follows_the_weights():
 
 @pytest.mark.parametrize("name", ["tiny-clip-text", "tiny-clip-image"])
 def test_clip_weights_load_from_a_checkpoint_file(name, tmp_path):
-    model, _ = build_clip("tiny", False, seed=7)
+    model, _, _ = build_clip("tiny", False, seed=7)
     path = tmp_path / "clip.pt"
     torch.save(model.state_dict(), path)
     loaded = encoders.create_encoder(name, pretrained=str(path))
