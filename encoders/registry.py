@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import difflib
 import fnmatch
+import inspect
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -117,4 +118,13 @@ def create_encoder(name: str, pretrained: bool | str = False, **overrides: Any) 
     """
     info = encoder_info(name)
     overrides = {k: v for k, v in overrides.items() if v is not None}
+    params = inspect.signature(info.factory).parameters
+    if not any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        options = sorted(k for k in params if k != "pretrained")
+        unknown = sorted(set(overrides) - set(options))
+        if unknown:
+            raise TypeError(
+                f"encoder {name!r} has no option {', '.join(map(repr, unknown))}; "
+                f"its options: {', '.join(options) or 'none'}"
+            )
     return info.factory(pretrained=pretrained, **overrides)

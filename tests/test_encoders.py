@@ -101,6 +101,13 @@ def test_missing_weights_say_what_was_looked_for():
         encoders.create_encoder("deberta", pretrained=True)
 
 
+def test_an_unknown_option_names_the_encoder_and_its_options():
+    with pytest.raises(
+        TypeError, match="'tiny-resnet' has no option 'colour'; its options: image_size, seed"
+    ):
+        encoders.create_encoder("tiny-resnet", colour="red")
+
+
 def test_image_encoders_reject_frames_of_the_wrong_kind():
     enc = encoders.create_encoder("tiny-resnet")
     with pytest.raises(
