@@ -104,3 +104,36 @@ def plugin_errors() -> list[str]:
     """Messages for the plugins that failed to import or to register, in order."""
     load_plugins()
     return list(plugin_manager().errors)
+
+
+def call_register_hook(hook: str, make_register, reraise: type[Exception]) -> None:
+    """Call every plugin's `hook(register)`, with `make_register(plugin, distribution)` handing
+    each its own `register`; a plugin that raises is reported and skipped (its `reraise`
+    errors, which are the registering code's own, propagate)."""
+    load_plugins()
+    pm = plugin_manager()
+    for impl in getattr(pm.hook, hook).get_hookimpls():
+        plugin_name = pm.get_name(impl.plugin) or repr(impl.plugin)
+        dist = pm.distribution_of(plugin_name)
+        try:
+            impl.function(make_register(plugin_name, dist))
+        except reraise:
+            raise
+        except Exception as exc:  # report the plugin, keep the others
+            where = f" from distribution {dist!r}" if dist else ""
+            message = (
+                f"dialmat plugin {plugin_name!r}{where} failed in {hook}: "
+                f"{type(exc).__name__}: {exc}"
+            )
+            if message not in pm.errors:
+                pm.errors.append(message)
+                warnings.warn(message, stacklevel=4)
+
+
+def unknown_name(kind: str, name: str, names) -> str:
+    """lm-eval's message: "Unknown task 'x'. Did you mean: y? Available: ..."."""
+    import difflib
+
+    close = difflib.get_close_matches(name, list(names), n=3, cutoff=0.5)
+    hint = f" Did you mean: {', '.join(close)}?" if close else ""
+    return f"Unknown {kind} {name!r}.{hint} Available: {', '.join(sorted(names))}"

@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-import difflib
 import fnmatch
 import inspect
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 from encoders.base import MODALITIES, Encoder
-from encoders.plugins import load_plugins, plugin_manager
+from encoders.plugins import call_register_hook, unknown_name
 
 
 @dataclass(frozen=True)
@@ -34,47 +32,27 @@ class UnknownEncoderError(KeyError):
 
 
 def _collect() -> dict[str, EncoderInfo]:
-    load_plugins()
-    pm = plugin_manager()
     found: dict[str, EncoderInfo] = {}
-    for impl in pm.hook.register_encoders.get_hookimpls():
-        plugin_name = pm.get_name(impl.plugin) or repr(impl.plugin)
-        dist = pm.distribution_of(plugin_name)
 
+    def make_register(plugin: str, dist: str | None):
         def register(
-            name: str,
-            factory: Callable[..., Encoder],
-            *,
-            modality: str,
-            description: str = "",
-            _plugin: str = plugin_name,
-            _dist: str | None = dist,
+            name: str, factory: Callable[..., Encoder], *, modality: str, description: str = ""
         ) -> None:
             if modality not in MODALITIES:
                 raise EncoderRegistrationError(
-                    f"plugin {_plugin!r} registers encoder {name!r} with modality {modality!r}; "
+                    f"plugin {plugin!r} registers encoder {name!r} with modality {modality!r}; "
                     f"valid: {', '.join(MODALITIES)}"
                 )
             if name in found:
                 raise EncoderRegistrationError(
                     f"encoder {name!r} is registered twice: by plugin {found[name].plugin!r} "
-                    f"and by plugin {_plugin!r}; rename one of them"
+                    f"and by plugin {plugin!r}; rename one of them"
                 )
-            found[name] = EncoderInfo(name, factory, modality, description, _plugin, _dist)
+            found[name] = EncoderInfo(name, factory, modality, description, plugin, dist)
 
-        try:
-            impl.function(*[{"register": register}[arg] for arg in impl.argnames])
-        except EncoderRegistrationError:
-            raise
-        except Exception as exc:  # report the plugin, keep the others
-            where = f" from distribution {dist!r}" if dist else ""
-            message = (
-                f"dialmat plugin {plugin_name!r}{where} failed in register_encoders: "
-                f"{type(exc).__name__}: {exc}"
-            )
-            if message not in pm.errors:
-                pm.errors.append(message)
-                warnings.warn(message, stacklevel=3)
+        return register
+
+    call_register_hook("register_encoders", make_register, EncoderRegistrationError)
     return found
 
 
@@ -97,11 +75,7 @@ def encoder_info(name: str) -> EncoderInfo:
     """The registration of one encoder; an unknown name lists close matches and every name."""
     infos = _collect()
     if name not in infos:
-        close = difflib.get_close_matches(name, infos, n=3, cutoff=0.5)
-        hint = f" Did you mean: {', '.join(close)}?" if close else ""
-        raise UnknownEncoderError(
-            f"Unknown encoder {name!r}.{hint} Available: {', '.join(sorted(infos))}"
-        )
+        raise UnknownEncoderError(unknown_name("encoder", name, infos))
     return infos[name]
 
 

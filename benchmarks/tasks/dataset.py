@@ -1,0 +1,117 @@
+"""Load a split of a dataset folder: ours (with `dataset.json`) or real ALFRED/DialFRED data.
+
+Layout: `ROOT/<split>/**/traj_data.json` (ALFRED nests task/trial folders; we write one folder
+per trajectory), or for DialFRED's challenge test set any `*.json` in `ROOT/<split>/`. The
+pseudo splits of the paper's protocol are halves of valid_unseen with no layout in both: our
+generator lists them in `dataset.json`; for other data the layout (ALFRED's floor plan) goes to
+pseudo_valid or pseudo_test by the parity of its CRC-32, so the halves are fixed for everyone.
+
+A file that breaks the schema is reported and skipped; the rest of the split loads.
+"""
+
+from __future__ import annotations
+
+import json
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from benchmarks.tasks.episodes import SubgoalEpisode, Trajectory
+from benchmarks.tasks.traj import TrajFormatError, read_trajectory
+
+SPLITS = ("train", "valid_seen", "valid_unseen", "pseudo_valid", "pseudo_test")
+PSEUDO_SPLITS = ("pseudo_valid", "pseudo_test")  # both halves of valid_unseen
+MANIFEST = "dataset.json"
+
+
+class UnknownSplitError(ValueError):
+    pass
+
+
+@dataclass
+class LoadResult:
+    """The trajectories that loaded, and one error per file that did not."""
+
+    split: str
+    trajectories: list[Trajectory] = field(default_factory=list)
+    errors: list[TrajFormatError] = field(default_factory=list)
+
+    def episodes(self) -> list[SubgoalEpisode]:
+        return [e for t in self.trajectories for e in t.episodes()]
+
+    def report(self) -> str:
+        """One line per bad file, for the end of a run."""
+        head = f"{self.split}: {len(self.trajectories)} trajectories loaded"
+        if not self.errors:
+            return head
+        return "\n".join([f"{head}, {len(self.errors)} skipped:"] + [f"  {e}" for e in self.errors])
+
+
+def read_manifest(root: str | Path) -> dict | None:
+    path = Path(root) / MANIFEST
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc}); regenerate the dataset") from exc
+
+
+def layout_key(traj: Trajectory) -> str:
+    """What "the same layout" means: our generator's layout hash, ALFRED's floor plan."""
+    for key in ("layout", "floor_plan", "scene_num"):
+        if key in traj.scene:
+            return str(traj.scene[key])
+    return traj.task_id
+
+
+def pseudo_half(key: str) -> str:
+    return PSEUDO_SPLITS[zlib.crc32(key.encode()) % 2]
+
+
+def load_split(root: str | Path, split: str, annotation: int = 0) -> LoadResult:
+    """Every trajectory of `split` under `root`, bad files reported in `.errors`.
+
+    >>> import tempfile
+    >>> try:
+    ...     load_split(tempfile.mkdtemp(), "test")
+    ... except UnknownSplitError as exc:
+    ...     print(exc)
+    unknown split 'test'; valid: train, valid_seen, valid_unseen, pseudo_valid, pseudo_test
+    """
+    root = Path(root)
+    manifest = read_manifest(root)
+    known = list(manifest["splits"]) if manifest else list(SPLITS)
+    if split not in known and not (root / split).is_dir():
+        raise UnknownSplitError(f"unknown split {split!r}; valid: {', '.join(known)}")
+    folder = root / ("valid_unseen" if split in PSEUDO_SPLITS else split)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: no such split folder under {root}")
+    files = sorted(folder.rglob("traj_data.json")) or sorted(folder.glob("*.json"))
+    wanted = set(manifest["splits"][split]) if manifest else None
+    result = LoadResult(split)
+    for path in files:
+        if any(part.startswith(".") for part in path.relative_to(folder).parts):
+            continue  # temporary or rejected-seed records, not data
+        if wanted is not None and path.parent.name not in wanted:
+            continue  # our folders are named by task_id; a pseudo split lists its half
+        try:
+            traj = read_trajectory(path, split, annotation)
+        except TrajFormatError as exc:
+            result.errors.append(exc)
+            continue
+        if manifest is None and split in PSEUDO_SPLITS and pseudo_half(layout_key(traj)) != split:
+            continue
+        result.trajectories.append(traj)
+    if wanted is not None:
+        missing = wanted - {t.path.parent.name for t in result.trajectories}
+        missing -= {e.path.parent.name for e in result.errors if e.path is not None}
+        for name in sorted(missing):
+            result.errors.append(
+                TrajFormatError(
+                    folder / name / "traj_data.json",
+                    "<file>",
+                    f"listed in {MANIFEST} but missing; regenerate to restore it",
+                )
+            )
+    return result

@@ -1,0 +1,58 @@
+"""dialgrid: the built-in DialFRED-style task on BabyAI levels (minigrid), registered as a plugin.
+
+>>> task = DialGridTask()
+>>> task.actions[:3], task.presets
+(('RotateLeft_90', 'RotateRight_90', 'MoveAhead_25'), ('quick', 'standard', 'tiny'))
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from benchmarks.tasks.base import Task
+from encoders.hookspecs import hookimpl
+
+
+class DialGridTask(Task):
+    name = "dialgrid"
+    description = "DialFRED-style subgoal episodes with an oracle, on BabyAI levels (built in)"
+
+    def __init__(self) -> None:
+        from benchmarks.tasks.dialgrid.config import PRESETS
+        from benchmarks.tasks.dialgrid.world import ACTIONS, OBJECTS
+
+        self.actions, self.objects, self.presets = ACTIONS, OBJECTS, tuple(PRESETS)
+
+    def config(self, preset: str, **overrides: Any):
+        from benchmarks.tasks.dialgrid.config import preset as make
+
+        return make(preset, **overrides)
+
+    def generate(
+        self,
+        preset: str,
+        out: str | Path,
+        jobs: int | None = None,
+        progress: bool = True,
+        overwrite: bool = False,
+        **overrides: Any,
+    ) -> dict:
+        """Generate (or finish generating) the preset's dataset in `out`; returns the manifest."""
+        from benchmarks.tasks.dialgrid.generate import generate
+
+        return generate(self.config(preset, **overrides), out, jobs, progress, overwrite)
+
+    def make_env(self, max_steps: int = 100, max_fails: int = 10, **options: Any):
+        from benchmarks.tasks.dialgrid.env import DialGridEnv
+
+        if options:
+            raise TypeError(
+                f"dialgrid's environment takes max_steps and max_fails, not {', '.join(options)}"
+            )
+        return DialGridEnv(max_steps, max_fails)
+
+
+@hookimpl
+def register_tasks(register):
+    register("dialgrid", DialGridTask, description=DialGridTask.description)

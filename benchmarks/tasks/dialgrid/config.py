@@ -1,0 +1,154 @@
+"""dialgrid's configuration: levels, splits and presets (named tables of overrides).
+
+Seen configurations make up train and valid_seen (new seeds); valid_unseen uses held-out
+configurations (other room sizes and distractor counts) and its own seeds, and is halved into
+pseudo_valid and pseudo_test by layout. Seeds start at different bases per split, and the
+generator also drops any seed whose layout already occurred anywhere in the dataset.
+
+>>> cfg = preset("quick")
+>>> [s.name for s in cfg.splits], cfg.frame_size
+(['train', 'valid_seen', 'valid_unseen'], 56)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from benchmarks.tasks.dialgrid.world import Level
+
+
+def _single_room(name: str, room_size: int, dists: int, actions: tuple, instrs: tuple) -> Level:
+    """minigrid's LevelGen confined to one room: no doors, locks or location words."""
+    kwargs = dict(
+        room_size=room_size,
+        num_rows=1,
+        num_cols=1,
+        num_dists=dists,
+        locked_room_prob=0.0,
+        locations=False,
+        unblocking=False,
+        implicit_unlock=False,
+        action_kinds=actions,
+        instr_kinds=instrs,
+    )
+    return Level(name, None, tuple(kwargs.items()))
+
+
+LEVELS = {
+    level.name: level
+    for level in (
+        # quick, seen
+        Level("GoToLocal", "BabyAI-GoToLocal-v0"),
+        Level("PickupLoc", "BabyAI-PickupLoc-v0"),
+        Level("PutNextLocal", "BabyAI-PutNextLocal-v0"),
+        _single_room("SeqLocal", 8, 8, ("goto", "pickup"), ("seq",)),
+        # quick, unseen: smaller rooms, other distractor counts
+        Level("GoToLocalS7N5", "BabyAI-GoToLocalS7N5-v0"),
+        _single_room("PickupLocalS7N6", 7, 6, ("pickup",), ("action",)),
+        Level("PutNextS6N3", "BabyAI-PutNextS6N3-v0"),
+        _single_room("SeqLocalS7N6", 7, 6, ("goto", "pickup", "putnext"), ("seq",)),
+        # standard, seen: multi-room levels
+        Level("GoToSeq", "BabyAI-GoToSeq-v0"),
+        Level("SynthSeq", "BabyAI-SynthSeq-v0"),
+        Level("BossLevel", "BabyAI-BossLevel-v0"),
+        # standard, unseen
+        Level("MiniBossLevel", "BabyAI-MiniBossLevel-v0"),
+        Level("SynthLoc", "BabyAI-SynthLoc-v0"),
+    )
+}
+
+
+@dataclass(frozen=True)
+class SplitSpec:
+    name: str
+    levels: tuple[str, ...]
+    per_level: int  # trajectories per level configuration
+    seed_base: int  # seeds count up from here, so splits never share a seed
+
+
+@dataclass(frozen=True)
+class DialGridConfig:
+    splits: tuple[SplitSpec, ...]
+    frame_size: int = 56  # egocentric RGB side, a multiple of BabyAI's 7x7 view
+    ambiguity: float = 0.5  # share of subgoals with same-type distractors shown without colour
+    max_steps: int = 100  # per subgoal episode; the agent's budget
+    max_fails: int = 10  # actions that change nothing, as ALFRED's API failures
+    seed: int = 0  # offsets every split's seeds: another seed, another dataset
+
+    def __post_init__(self) -> None:
+        if self.frame_size < 7 or self.frame_size % 7:
+            raise ValueError(f"frame_size must be a positive multiple of 7, got {self.frame_size}")
+        if not 0.0 <= self.ambiguity <= 1.0:
+            raise ValueError(f"ambiguity must be in [0, 1], got {self.ambiguity}")
+        if self.max_steps < 1 or self.max_fails < 1:
+            raise ValueError("max_steps and max_fails must be >= 1")
+        for split in self.splits:
+            unknown = [name for name in split.levels if name not in LEVELS]
+            if unknown:
+                raise ValueError(
+                    f"split {split.name!r}: unknown level {unknown[0]!r}; valid: "
+                    + ", ".join(LEVELS)
+                )
+
+    @property
+    def tile_size(self) -> int:
+        return self.frame_size // 7
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> DialGridConfig:
+        splits = tuple(
+            SplitSpec(s["name"], tuple(s["levels"]), s["per_level"], s["seed_base"])
+            for s in data["splits"]
+        )
+        return cls(**{**data, "splits": splits})
+
+
+QUICK_SEEN = ("GoToLocal", "PickupLoc", "PutNextLocal", "SeqLocal")
+QUICK_UNSEEN = ("GoToLocalS7N5", "PickupLocalS7N6", "PutNextS6N3", "SeqLocalS7N6")
+STANDARD_SEEN = ("GoToSeq", "SynthSeq", "BossLevel")
+STANDARD_UNSEEN = ("MiniBossLevel", "SynthLoc")
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # ~1,500 trajectories in single rooms: generates in well under a minute on 2 cores
+    "quick": dict(
+        splits=(
+            SplitSpec("train", QUICK_SEEN, 250, 0),
+            SplitSpec("valid_seen", QUICK_SEEN, 50, 1_000_000),
+            SplitSpec("valid_unseen", QUICK_UNSEEN, 100, 2_000_000),
+        ),
+        max_steps=100,
+    ),
+    # multi-room levels with doors, locks and long missions
+    "standard": dict(
+        splits=(
+            SplitSpec("train", STANDARD_SEEN, 2000, 0),
+            SplitSpec("valid_seen", STANDARD_SEEN, 100, 1_000_000),
+            SplitSpec("valid_unseen", STANDARD_UNSEEN, 200, 2_000_000),
+        ),
+        max_steps=600,
+    ),
+    # a few trajectories, for tests and smoke runs
+    "tiny": dict(
+        splits=(
+            SplitSpec("train", QUICK_SEEN, 3, 0),
+            SplitSpec("valid_seen", QUICK_SEEN, 1, 1_000_000),
+            SplitSpec("valid_unseen", QUICK_UNSEEN, 2, 2_000_000),
+        ),
+    ),
+}
+
+
+def preset(name: str, **overrides: Any) -> DialGridConfig:
+    """The preset's config with `overrides` applied (fields of DialGridConfig)."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown dialgrid preset {name!r}; valid: {', '.join(PRESETS)}")
+    fields = {f.name for f in dataclasses.fields(DialGridConfig)}
+    bad = sorted(set(overrides) - fields)
+    if bad:
+        raise ValueError(f"unknown dialgrid option {bad[0]!r}; valid: {', '.join(sorted(fields))}")
+    return DialGridConfig(**{**PRESETS[name], **overrides})

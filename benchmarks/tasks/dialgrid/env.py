@@ -1,0 +1,124 @@
+"""dialgrid's online environment: subgoal episodes on BabyAI, with the oracle answering.
+
+>>> import tempfile
+>>> from benchmarks.tasks.dataset import load_split
+>>> from benchmarks.tasks.dialgrid.config import DialGridConfig, SplitSpec
+>>> from benchmarks.tasks.dialgrid.generate import generate
+>>> root = tempfile.mkdtemp()
+>>> _ = generate(DialGridConfig(splits=(SplitSpec("train", ("GoToLocal",), 1, 0),)), root,
+...              jobs=1, progress=False)
+>>> episode = load_split(root, "train").episodes()[0]
+>>> env = DialGridEnv()
+>>> env.reset(episode).shape
+(56, 56, 3)
+>>> for a in episode.trajectory.subgoal_actions(episode.index):  # the expert's own actions
+...     result = env.step(ACTION_INDEX[a.action])
+>>> result.success, result.done, result.steps == episode.expert_length
+(True, True, True)
+>>> env.ask("appearance", "no-such-object") is None
+True
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from benchmarks.tasks.base import StepResult, SubgoalEnv
+from benchmarks.tasks.dialgrid import oracle, world
+from benchmarks.tasks.dialgrid.world import ACTION_INDEX, ACTIONS, STOP, Level
+from benchmarks.tasks.episodes import QUESTION_TYPES, SubgoalEpisode
+
+__all__ = ["ACTION_INDEX", "DialGridEnv"]
+
+
+class DialGridEnv(SubgoalEnv):
+    """Reset to (trajectory, subgoal k): the level is rebuilt from its seed and the expert's
+    actions before k are replayed; then the agent acts until success, <<stop>>, max_steps or
+    max_fails. Success is the state check on the subgoal's specific target after every step.
+    """
+
+    actions = ACTIONS
+
+    def __init__(self, max_steps: int = 100, max_fails: int = 10) -> None:
+        if max_steps < 1 or max_fails < 1:
+            raise ValueError("max_steps and max_fails must be >= 1")
+        self.max_steps, self.max_fails = max_steps, max_fails
+        self._envs: dict[str, object] = {}  # one minigrid env per level configuration
+        self.world = None  # the minigrid env of the current episode (scripted agents read it)
+        self.episode: SubgoalEpisode | None = None
+        self.done = True
+
+    def reset(self, episode: SubgoalEpisode) -> np.ndarray:
+        scene = episode.trajectory.scene
+        try:
+            level = Level(
+                scene["level"]["name"],
+                scene["level"]["env_id"],
+                tuple(scene["level"]["kwargs"].items()),
+            )
+            seed, k = int(scene["seed"]), episode.index
+            verb, ids, goal = scene["verbs"][k], scene["targets"][k], scene["end_pose"][k]
+        except (KeyError, TypeError, IndexError) as exc:
+            raise ValueError(
+                f"{episode.trajectory.path}: not a dialgrid trajectory (scene/dialgrid field "
+                f"{exc} missing); dialgrid can only replay data it generated"
+            ) from exc
+        key = repr(level)
+        if key not in self._envs:
+            self._envs[key] = level.make()
+        env = self.world = self._envs[key]
+        world.quiet_reset(env, seed)
+        objects = world.objects_by_id(env)  # ids refer to the objects as they are at reset
+        for a in episode.trajectory.prefix_actions(k):
+            env.step(ACTION_INDEX[a.action])
+        self.targets = [objects[oid] for oid in ids]
+        self.verb, self.goal = verb, tuple(goal)
+        self.tile = int(scene.get("frame_size", 56)) // 7
+        self.episode, self.done = episode, False
+        self.steps = self.fails = self.questions = self.invalid_questions = 0
+        return world.frame(env, self.tile)
+
+    def step(self, action: int) -> StepResult:
+        if self.done:
+            raise RuntimeError("the episode is over; call reset() for the next one")
+        if not 0 <= action < len(ACTIONS):
+            raise ValueError(f"action {action} is not in 0..{len(ACTIONS) - 1} ({ACTIONS})")
+        env = self.world
+        self.steps += 1
+        failed = False
+        if action != STOP:
+            before = world.state_before(env)
+            env.step(action)
+            failed = world.step_failed(env, action, before)
+            self.fails += failed
+        success = world.satisfied(env, self.verb, self.targets)
+        self.done = (
+            success
+            or action == STOP
+            or self.steps >= self.max_steps
+            or self.fails >= self.max_fails
+        )
+        return StepResult(
+            world.frame(env, self.tile), self.done, success, failed, self.steps, self.fails
+        )
+
+    def ask(self, qtype: str, noun: str | None = None) -> str | None:
+        """Location, appearance (of a noun of this subgoal) or direction; None if invalid."""
+        if self.episode is None:
+            raise RuntimeError("call reset() before ask()")
+        self.questions += 1
+        env = self.world
+        if qtype == "direction":
+            return oracle.direction_answer(world.pose(env), self.goal)
+        target = next((t for t in self.targets if t.type == noun), None)
+        if qtype not in QUESTION_TYPES or target is None:
+            self.invalid_questions += 1
+            return None
+        if qtype == "appearance":
+            state = None
+            if target.type == "door":
+                state = "locked" if target.is_locked else "open" if target.is_open else "closed"
+            return oracle.appearance_answer(target.type, target.color, state)
+        pos = world.position(env, target)
+        room = world.room_phrase(env, pos) if pos is not None else None
+        return oracle.location_answer(world.pose(env), target.type, target.color, pos, room)

@@ -1,0 +1,47 @@
+"""Frames of a trajectory: our compact `frames.npz`, or ALFRED's `raw_images/` folder."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.tasks.episodes import Trajectory
+
+FRAMES_KEY = "frames"
+
+
+def save_frames(path: Path, frames: np.ndarray) -> None:
+    """Write uint8 (N, H, W, 3) frames compressed (flat BabyAI tiles compress about 20x)."""
+    with open(path, "wb") as f:
+        np.savez_compressed(f, **{FRAMES_KEY: frames})
+
+
+def load_frames(traj: Trajectory) -> np.ndarray:
+    """All frames of `traj` as uint8 (N, H, W, 3); a clear error when there are none."""
+    where = traj.frames_path
+    if where is None:
+        raise FileNotFoundError(
+            f"trajectory {traj.task_id!r} ({traj.path}) has no frames: expected frames.npz or "
+            "raw_images/ beside its traj_data.json"
+        )
+    if where.suffix == ".npz":
+        with np.load(where) as data:
+            if FRAMES_KEY not in data:
+                raise ValueError(f"{where}: no array named {FRAMES_KEY!r}")
+            frames = data[FRAMES_KEY]
+        if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
+            raise ValueError(
+                f"{where}: frames must be uint8 (N, H, W, 3), got {frames.dtype} {frames.shape}"
+            )
+        return frames
+    from PIL import Image  # ALFRED renders: jpg files named like the json's png names
+
+    images = []
+    for name in traj.image_names:
+        stem = Path(name).stem
+        matches = sorted(where.glob(stem + ".*"))
+        if not matches:
+            raise FileNotFoundError(f"{where}: no image {stem}.* for trajectory {traj.task_id!r}")
+        images.append(np.asarray(Image.open(matches[0]).convert("RGB")))
+    return np.stack(images)
