@@ -14,6 +14,12 @@ examples:
   dialmat perf mat --json perf.json also write the figures as JSON ('-' for stdout)
   dialmat perf mat --device cuda    the same on a GPU (peak memory from the CUDA allocator)
   dialmat encoders 'tiny-*'         list encoders, their modality, plugin and description
+  dialmat tasks                     list tasks, their presets and plugin
+  dialmat data --preset quick --out data/quick
+                                    generate the built-in dialgrid dataset (resumes if killed)
+  dialmat data --preset quick --out data/q2 --set ambiguity=0.8 --set seed=1
+                                    the same with overrides of the preset's config
+  dialmat scripted data/quick       score the expert, random and scripted agents on its splits
 """
 
 
@@ -44,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
         "suite",
         nargs="?",
         default="all",
-        choices=["all", "mat", "encoders"],
+        choices=["all", "mat", "encoders", "tasks"],
         help="what to measure (default: all)",
     )
     perf.add_argument("--device", default="cpu", help="cpu (default) or cuda[:N]")
@@ -69,7 +75,118 @@ def build_parser() -> argparse.ArgumentParser:
     enc = sub.add_parser("encoders", help="list the registered encoders (builds none)")
     enc.add_argument("pattern", nargs="?", default=None, help="fnmatch filter, e.g. 'tiny-*'")
     enc.set_defaults(func=_encoders)
+
+    tasks = sub.add_parser("tasks", help="list the registered tasks (builds none)")
+    tasks.set_defaults(func=_tasks)
+
+    data = sub.add_parser(
+        "data",
+        help="generate a task's dataset (traj_data.json + frames), in parallel, resumable",
+        epilog=EXAMPLES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    data.add_argument("--task", default="dialgrid", help="a task that generates data")
+    data.add_argument("--preset", default="quick", help="quick (default), standard or tiny")
+    data.add_argument("--out", required=True, help="the dataset folder")
+    data.add_argument("--jobs", type=int, default=None, help="worker processes (default: cores)")
+    data.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config field, e.g. ambiguity=0.8, frame_size=112, seed=1",
+    )
+    data.add_argument(
+        "--overwrite", action="store_true", help="replace a dataset of another config"
+    )
+    data.add_argument("--no-progress", dest="progress", action="store_false")
+    data.set_defaults(func=_data)
+
+    scripted = sub.add_parser("scripted", help="score dialgrid's scripted agents on a dataset")
+    scripted.add_argument("root", help="a dialgrid dataset folder")
+    scripted.add_argument(
+        "--splits", default="train,valid_seen,valid_unseen,pseudo_valid,pseudo_test"
+    )
+    scripted.add_argument("--episodes", type=int, default=200, help="per split (default 200)")
+    scripted.add_argument("--json", metavar="PATH", help="also write the results as JSON")
+    scripted.set_defaults(func=_scripted)
     return parser
+
+
+def _tasks(args: argparse.Namespace) -> int:
+    from benchmarks.tasks import task_infos
+
+    rows = task_infos()
+    print(f"{'name':<10}  {'presets':<22}  {'plugin':<28}  description")
+    for info in rows:
+        presets = ", ".join(info.factory().presets) or "-"
+        plugin = info.plugin + (f" ({info.distribution})" if info.distribution else "")
+        print(f"{info.name:<10}  {presets:<22}  {plugin:<28}  {info.description}")
+    return 0
+
+
+def _parse_overrides(pairs: list[str]) -> dict:
+    values = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"dialmat: --set wants KEY=VALUE, got {pair!r}")
+        try:
+            values[key] = json.loads(text)
+        except json.JSONDecodeError:
+            values[key] = text
+    return values
+
+
+def _data(args: argparse.Namespace) -> int:
+    from benchmarks.tasks import UnknownTaskError, create_task
+
+    try:
+        task = create_task(args.task)
+    except UnknownTaskError as exc:
+        raise SystemExit(f"dialmat data: {exc}") from None
+    if not task.presets:
+        raise SystemExit(f"dialmat data: task {args.task!r} does not generate data")
+    if args.preset not in task.presets:
+        raise SystemExit(
+            f"dialmat data: task {args.task!r} has no preset {args.preset!r}; valid: "
+            + ", ".join(task.presets)
+        )
+    if args.jobs is not None and args.jobs < 1:
+        raise SystemExit(f"dialmat data: --jobs must be >= 1, got {args.jobs}")
+    try:
+        manifest = task.generate(
+            args.preset,
+            args.out,
+            jobs=args.jobs,
+            progress=args.progress,
+            overwrite=args.overwrite,
+            **_parse_overrides(args.overrides),
+        )
+    except (ValueError, TypeError) as exc:
+        raise SystemExit(f"dialmat data: {exc}") from None
+    for split, ids in manifest["splits"].items():
+        episodes = manifest["subgoal_episodes"].get(split)
+        extra = f", {episodes} subgoal episodes" if episodes is not None else ""
+        print(f"{split:<13} {len(ids):>5} trajectories{extra}")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _scripted(args: argparse.Namespace) -> int:
+    from benchmarks import task_check
+    from benchmarks.tasks import UnknownSplitError
+    from encoders.atomic import atomic_write_json
+
+    try:
+        results = task_check.run(args.root, args.splits.split(","), args.episodes)
+    except (UnknownSplitError, FileNotFoundError) as exc:
+        raise SystemExit(f"dialmat scripted: {exc}") from None
+    print(task_check.format_table(results))
+    if args.json:
+        atomic_write_json(args.json, results)
+    return 0
 
 
 def _encoders(args: argparse.Namespace) -> int:
@@ -111,6 +228,12 @@ def _perf(args: argparse.Namespace) -> int:
         kwargs = {"items": 64, "repeats": 1} if args.quick else {}
         results["encoders"] = perf_encoders.run(**kwargs)
         tables.append(perf_encoders.format_table(results["encoders"]))
+    if args.suite in ("all", "tasks"):
+        from benchmarks import perf_tasks
+
+        kwargs = {"per_level": 10, "rounds": 1} if args.quick else {}
+        results["tasks"] = perf_tasks.run(**kwargs)
+        tables.append(perf_tasks.format_table(results["tasks"]))
     if args.json == "-":
         print(json.dumps(results, indent=2))
     else:

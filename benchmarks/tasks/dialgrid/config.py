@@ -114,10 +114,10 @@ STANDARD_SEEN = ("GoToSeq", "SynthSeq", "BossLevel")
 STANDARD_UNSEEN = ("MiniBossLevel", "SynthLoc")
 
 PRESETS: dict[str, dict[str, Any]] = {
-    # ~1,500 trajectories in single rooms: generates in well under a minute on 2 cores
+    # ~2,600 trajectories in single rooms: about 25 s on 2 cores
     "quick": dict(
         splits=(
-            SplitSpec("train", QUICK_SEEN, 250, 0),
+            SplitSpec("train", QUICK_SEEN, 500, 0),
             SplitSpec("valid_seen", QUICK_SEEN, 50, 1_000_000),
             SplitSpec("valid_unseen", QUICK_UNSEEN, 100, 2_000_000),
         ),

@@ -153,14 +153,17 @@ def _splits(cfg: DialGridConfig, accepted: dict) -> dict:
     splits: dict[str, list[str]] = {s.name: [] for s in cfg.splits}
     episodes: dict[str, int] = {s.name: 0 for s in cfg.splits}
     halves: dict[str, list[str]] = {name: [] for name in PSEUDO_SPLITS}
+    half_episodes = {name: 0 for name in PSEUDO_SPLITS}
     for (split, _), outcomes in accepted.items():
         splits[split] += [o.task_id for o in outcomes]
         episodes[split] += sum(o.episodes for o in outcomes)
         if split == "valid_unseen":  # every layout is unique, so alternating keeps them apart
             for i, o in enumerate(outcomes):
                 halves[PSEUDO_SPLITS[i % 2]].append(o.task_id)
+                half_episodes[PSEUDO_SPLITS[i % 2]] += o.episodes
     if "valid_unseen" in splits:
         splits.update(halves)
+        episodes.update(half_episodes)
     return {"splits": splits, "subgoal_episodes": episodes}
 
 
