@@ -34,3 +34,20 @@ def register_plugin():
     for name in names:
         pm.unregister(name=name)
         pm.errors[:] = [e for e in pm.errors if repr(name) not in e]
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory):
+    """dialgrid's tiny preset, generated once per session (a few seconds)."""
+    from benchmarks.tasks import create_task
+
+    root = tmp_path_factory.mktemp("dialgrid-tiny")
+    create_task("dialgrid").generate("tiny", root, jobs=1, progress=False)
+    return root
+
+
+@pytest.fixture
+def dialgrid_env():
+    from benchmarks.tasks.dialgrid.env import DialGridEnv
+
+    return DialGridEnv()

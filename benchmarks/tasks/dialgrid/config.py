@@ -76,12 +76,15 @@ class DialGridConfig:
     max_steps: int = 100  # per subgoal episode; the agent's budget
     max_fails: int = 10  # actions that change nothing, as ALFRED's API failures
     seed: int = 0  # offsets every split's seeds: another seed, another dataset
+    scale: float = 1.0  # multiplies every split's size (at least 1 trajectory per level)
 
     def __post_init__(self) -> None:
         if self.frame_size < 7 or self.frame_size % 7:
             raise ValueError(f"frame_size must be a positive multiple of 7, got {self.frame_size}")
         if not 0.0 <= self.ambiguity <= 1.0:
             raise ValueError(f"ambiguity must be in [0, 1], got {self.ambiguity}")
+        if self.scale <= 0:
+            raise ValueError(f"scale must be > 0, got {self.scale}")
         if self.max_steps < 1 or self.max_fails < 1:
             raise ValueError("max_steps and max_fails must be >= 1")
         for split in self.splits:
@@ -91,6 +94,9 @@ class DialGridConfig:
                     f"split {split.name!r}: unknown level {unknown[0]!r}; valid: "
                     + ", ".join(LEVELS)
                 )
+
+    def per_level(self, split: SplitSpec) -> int:
+        return max(1, round(split.per_level * self.scale))
 
     @property
     def tile_size(self) -> int:

@@ -68,7 +68,7 @@ def generate(
     out = Path(out)
     header = _start(cfg, out, overwrite)
     jobs = max(1, jobs or os.cpu_count() or 1)
-    wanted = {(s.name, lvl): s.per_level for s in cfg.splits for lvl in s.levels}
+    wanted = {(s.name, lvl): cfg.per_level(s) for s in cfg.splits for lvl in s.levels}
     next_seed = {(s.name, lvl): s.seed_base + cfg.seed for s in cfg.splits for lvl in s.levels}
     accepted: dict[tuple[str, str], list[Outcome]] = {key: [] for key in wanted}
     layouts: dict[str, str] = {}  # layout -> task_id, over the whole dataset

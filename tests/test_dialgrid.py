@@ -1,0 +1,185 @@
+"""dialgrid: expert and random scores, splits, determinism, resume, and the environment."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from benchmarks.metrics import summarize
+from benchmarks.tasks import SPLITS, VectorEnv, create_task, load_split
+from benchmarks.tasks.dialgrid.config import DialGridConfig, SplitSpec, preset
+from benchmarks.tasks.dialgrid.env import DialGridEnv
+from benchmarks.tasks.dialgrid.generate import DatasetMismatchError, generate
+from benchmarks.tasks.dialgrid.scripted import (
+    AskAppearanceAgent,
+    ExpertAgent,
+    NearestAgent,
+    RandomAgent,
+)
+from benchmarks.tasks.dialgrid.world import ACTION_INDEX, FORWARD, LEFT, PICKUP, RIGHT, TOGGLE
+from benchmarks.tasks.rollout import rollout, rollout_many
+
+
+@pytest.mark.parametrize("split", SPLITS)
+def test_expert_scores_one_and_random_scores_low(tiny_dataset, dialgrid_env, split):
+    episodes = load_split(tiny_dataset, split).episodes()
+    assert episodes
+    expert = summarize([rollout(dialgrid_env, e, ExpertAgent()) for e in episodes])
+    assert expert["sr"] == expert["pwsr"] == 1.0
+    random = summarize([rollout(dialgrid_env, e, RandomAgent()) for e in episodes])
+    assert random["sr"] < 0.5
+
+
+def test_asking_for_appearance_resolves_ambiguity(tmp_path):
+    cfg = preset("tiny", ambiguity=1.0, splits=(SplitSpec("train", ("GoToLocal",), 40, 0),))
+    generate(cfg, tmp_path, jobs=1, progress=False)
+    env = DialGridEnv()
+    vague = [e for e in load_split(tmp_path, "train").episodes() if e.subgoal.ambiguous]
+    assert len(vague) >= 20
+    nearest = summarize([rollout(env, e, NearestAgent()) for e in vague])
+    asking = summarize([rollout(env, e, AskAppearanceAgent()) for e in vague])
+    assert asking["sr"] >= nearest["sr"] + 0.25
+    assert asking["questions_per_episode"] == 1.0 and nearest["questions_per_episode"] == 0.0
+
+
+def test_splits_share_no_layouts_where_they_must_not(tiny_dataset):
+    layouts = {
+        s: {t.scene["layout"] for t in load_split(tiny_dataset, s).trajectories} for s in SPLITS
+    }
+    manifest = json.loads((tiny_dataset / "dataset.json").read_text())
+    levels = {s: {i.rsplit("-", 1)[0] for i in ids} for s, ids in manifest["splits"].items()}
+    assert not layouts["train"] & layouts["valid_unseen"]
+    assert not levels["train"] & levels["valid_unseen"]  # held-out level configurations
+    assert levels["train"] == levels["valid_seen"]
+    assert not layouts["train"] & layouts["valid_seen"]
+    assert not layouts["pseudo_valid"] & layouts["pseudo_test"]
+    assert layouts["pseudo_valid"] | layouts["pseudo_test"] == layouts["valid_unseen"]
+
+
+def _snapshot(root):
+    out = {}
+    for path in sorted(root.rglob("traj_data.json")):
+        frames = np.load(path.parent / "frames.npz")["frames"]
+        out[str(path.relative_to(root))] = (path.read_text(), frames.tobytes())
+    return out
+
+
+def test_generation_is_deterministic_across_job_counts(tmp_path, tiny_dataset):
+    generate(preset("tiny"), tmp_path / "two", jobs=2, progress=False)
+    assert _snapshot(tmp_path / "two") == _snapshot(tiny_dataset)
+
+
+def test_killed_generation_resumes_without_rewriting(tmp_path):
+    out = tmp_path / "data"
+    args = [
+        sys.executable,
+        "-m",
+        "benchmarks",
+        "data",
+        "--preset",
+        "quick",
+        "--out",
+        str(out),
+        "--jobs",
+        "1",
+        "--no-progress",
+        "--set",
+        "scale=0.1",
+    ]
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while len(list(out.glob("train/*/traj_data.json"))) < 20 and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = {p.parent.name: os.stat(p).st_mtime_ns for p in out.glob("train/*/traj_data.json")}
+    assert 20 <= len(done) < 200
+    assert not json.loads((out / "dataset.json").read_text())["complete"]
+    # finish it with a smaller config would be refused; the same config resumes
+    with pytest.raises(DatasetMismatchError, match="another config"):
+        generate(preset("quick", scale=0.2), out, jobs=2, progress=False)
+    manifest = generate(preset("quick", scale=0.1), out, jobs=2, progress=False)
+    for name, mtime in done.items():  # finished folders were read, not written again
+        assert os.stat(out / "train" / name / "traj_data.json").st_mtime_ns == mtime
+    assert not list(out.glob("*/.*.*"))  # no temporary folders left behind
+    whole = generate(preset("quick", scale=0.1), tmp_path / "whole", jobs=2, progress=False)
+    assert manifest["splits"] == whole["splits"]
+    some = sorted(done)[:5] + manifest["splits"]["pseudo_test"][:5]
+    for name in some:
+        split = "train" if name in done else "valid_unseen"
+        a = (out / split / name / "traj_data.json").read_text()
+        assert a == (tmp_path / "whole" / split / name / "traj_data.json").read_text()
+
+
+def test_reset_replays_to_the_recorded_frame(tiny_dataset, dialgrid_env):
+    for traj in load_split(tiny_dataset, "train").trajectories:
+        frames = traj.frames()
+        assert frames.shape[1:] == (56, 56, 3) and len(frames) == len(traj.low_actions) + 1
+        for episode in traj.episodes():
+            start = len(traj.prefix_actions(episode.index))
+            np.testing.assert_array_equal(dialgrid_env.reset(episode), frames[start])
+
+
+def test_failures_count_actions_that_change_nothing(tiny_dataset):
+    walls = 0
+    for episode in load_split(tiny_dataset, "train").episodes():
+        env = DialGridEnv(max_steps=50, max_fails=3)
+        env.reset(episode)
+        u = env.world
+        for _ in range(4):  # face an empty cell: picking up or toggling there changes nothing
+            if u.grid.get(*u.front_pos) is None:
+                break
+            env.step(LEFT)
+        if u.grid.get(*u.front_pos) is not None or u.carrying is not None:
+            continue
+        results = [env.step(TOGGLE), env.step(PICKUP), env.step(TOGGLE)]
+        assert [r.failed for r in results] == [True, True, True]
+        assert results[-1].done and results[-1].fails == 3 and not results[-1].success
+        with pytest.raises(RuntimeError, match="episode is over"):
+            env.step(FORWARD)
+        env.reset(episode)
+        for _ in range(4):  # face a wall: moving forward changes nothing
+            front = u.grid.get(*u.front_pos)
+            if front is not None and front.type == "wall":
+                result = env.step(FORWARD)
+                assert result.failed and result.fails == 1
+                walls += 1
+                break
+            env.step(RIGHT)
+    assert walls >= 1
+
+
+def test_stop_ends_the_episode(tiny_dataset, dialgrid_env):
+    episode = load_split(tiny_dataset, "train").episodes()[0]
+    dialgrid_env.reset(episode)
+    result = dialgrid_env.step(ACTION_INDEX["<<stop>>"])
+    assert result.done and not result.success and result.steps == 1
+
+
+def test_vector_env_matches_one_at_a_time(tiny_dataset, dialgrid_env):
+    episodes = load_split(tiny_dataset, "valid_unseen").episodes()
+    single = [rollout(dialgrid_env, e, RandomAgent(seed=1)) for e in episodes]
+    venv = VectorEnv(DialGridEnv, 4)
+    assert rollout_many(venv, episodes, lambda: RandomAgent(seed=1)) == single
+
+
+def test_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="multiple of 7"):
+        DialGridConfig(splits=(), frame_size=50)
+    with pytest.raises(ValueError, match="unknown level 'Nope'"):
+        DialGridConfig(splits=(SplitSpec("train", ("Nope",), 1, 0),))
+    with pytest.raises(ValueError, match="unknown dialgrid preset 'huge'"):
+        create_task("dialgrid").generate("huge", "/nonexistent")
+
+
+def test_frame_size_is_configurable(tmp_path):
+    cfg = preset("tiny", frame_size=21, splits=(SplitSpec("train", ("GoToLocal",), 1, 0),))
+    generate(cfg, tmp_path, jobs=1, progress=False)
+    traj = load_split(tmp_path, "train").trajectories[0]
+    assert traj.frames().shape[1:] == (21, 21, 3)
+    assert DialGridEnv().reset(traj.episodes()[0]).shape == (21, 21, 3)
