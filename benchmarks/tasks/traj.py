@@ -87,7 +87,7 @@ def parse_trajectory(
 
     plan = field.get(data, "plan", dict)
     high = field.get(plan, "high_pddl", list, "plan.")
-    if high and _verb(field, high[-1], len(high) - 1)[0] == "NoOp":
+    if high and _verb(field, high[-1], len(high) - 1)[0] == ("NoOp",):
         high = high[:-1]  # ALFRED's end marker, not a subgoal
     if len(high) != len(descs):
         raise field.error(
