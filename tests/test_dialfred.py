@@ -75,8 +75,8 @@ def _dialfred(task_id):
             "task_desc": "",
             "high_descs": [
                 "go to the table. <<dir>> you should turn left.",
-                "pick up the cup, go to the sink. <<loc>> cup <<ans>> the cup is to your left on the "
-                "table. <<app>> cup <<ans>> the cup is white and made of ceramic.",
+                "pick up the cup, go to the sink. <<loc>> cup <<ans>> the cup is to your left "
+                "on the table. <<app>> cup <<ans>> the cup is white and made of ceramic.",
             ],
         },
     ]
