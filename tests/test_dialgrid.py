@@ -183,3 +183,15 @@ def test_frame_size_is_configurable(tmp_path):
     traj = load_split(tmp_path, "train").trajectories[0]
     assert traj.frames().shape[1:] == (21, 21, 3)
     assert DialGridEnv().reset(traj.episodes()[0]).shape == (21, 21, 3)
+
+
+def test_multi_room_levels_replay_and_keep_their_limits(tmp_path):
+    cfg = preset("standard", splits=(SplitSpec("train", ("BossLevel", "GoToSeq"), 3, 0),))
+    generate(cfg, tmp_path, jobs=1, progress=False)
+    episodes = load_split(tmp_path, "train").episodes()
+    assert max(e.expert_length for e in episodes) > 100 or len(episodes) > 5
+    env = DialGridEnv()  # the limits come with the data: 600 steps for standard
+    expert = summarize([rollout(env, e, ExpertAgent()) for e in episodes])
+    assert expert["sr"] == expert["pwsr"] == 1.0
+    assert env.max_steps == 600
+    assert any("room" in a.text for e in episodes for a in e.subgoal.answers)

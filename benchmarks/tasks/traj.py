@@ -104,7 +104,12 @@ def parse_trajectory(
         if structured is not None:
             answers = _structured_qa(field, structured, k)
         necessary = _necessary(field, labels, k) if labels is not None else ()
-        ambiguous = bool(scene.get("ambiguous", [False] * len(high))[k]) if scene else False
+        flags = field.check(scene.get("ambiguous", [False] * len(high)), list, "dialgrid.ambiguous")
+        if len(flags) != len(high):
+            raise field.error(
+                "dialgrid.ambiguous", f"has {len(flags)} flags for {len(high)} subgoals"
+            )
+        ambiguous = bool(flags[k])
         subgoals.append(Subgoal(k, shown[k], verbs, nouns, answers, necessary, ambiguous))
     lows = field.get(plan, "low_actions", list, "plan.")
     low_actions = tuple(_low_action(field, a, j, len(high)) for j, a in enumerate(lows))

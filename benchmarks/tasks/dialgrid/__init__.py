@@ -43,7 +43,7 @@ class DialGridTask(Task):
 
         return generate(self.config(preset, **overrides), out, jobs, progress, overwrite)
 
-    def make_env(self, max_steps: int = 100, max_fails: int = 10, **options: Any):
+    def make_env(self, max_steps: int | None = None, max_fails: int | None = None, **options: Any):
         from benchmarks.tasks.dialgrid.env import DialGridEnv
 
         if options:

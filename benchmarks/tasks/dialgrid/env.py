@@ -35,14 +35,15 @@ class DialGridEnv(SubgoalEnv):
     """Reset to (trajectory, subgoal k): the level is rebuilt from its seed and the expert's
     actions before k are replayed; then the agent acts until success, <<stop>>, max_steps or
     max_fails. Success is the state check on the subgoal's specific target after every step.
+    The limits are the dataset's (stored with each trajectory) unless given here.
     """
 
     actions = ACTIONS
 
-    def __init__(self, max_steps: int = 100, max_fails: int = 10) -> None:
-        if max_steps < 1 or max_fails < 1:
+    def __init__(self, max_steps: int | None = None, max_fails: int | None = None) -> None:
+        if (max_steps is not None and max_steps < 1) or (max_fails is not None and max_fails < 1):
             raise ValueError("max_steps and max_fails must be >= 1")
-        self.max_steps, self.max_fails = max_steps, max_fails
+        self.limits = max_steps, max_fails
         self._envs: dict[str, object] = {}  # one minigrid env per level configuration
         self.world = None  # the minigrid env of the current episode (scripted agents read it)
         self.episode: SubgoalEpisode | None = None
@@ -74,6 +75,8 @@ class DialGridEnv(SubgoalEnv):
         self.targets = [objects[oid] for oid in ids]
         self.verb, self.goal = verb, tuple(goal)
         self.tile = int(scene.get("frame_size", 56)) // 7
+        self.max_steps = self.limits[0] or int(scene.get("max_steps", 100))
+        self.max_fails = self.limits[1] or int(scene.get("max_fails", 10))
         self.episode, self.done = episode, False
         self.steps = self.fails = self.questions = self.invalid_questions = 0
         return world.frame(env, self.tile)

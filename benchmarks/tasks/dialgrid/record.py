@@ -114,6 +114,8 @@ def record(env, level: Level, seed: int, split: str, cfg: DialGridConfig):
             "seed": seed,
             "layout": layout,
             "frame_size": cfg.frame_size,
+            "max_steps": cfg.max_steps,
+            "max_fails": cfg.max_fails,
             "minigrid_version": metadata.version("minigrid"),
         },
         "plan": {
