@@ -97,7 +97,11 @@ def test_killed_generation_resumes_without_rewriting(tmp_path):
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    done = {p.parent.name: os.stat(p).st_mtime_ns for p in out.glob("train/*/traj_data.json")}
+    done = {  # finished folders; a temporary .name.xxx folder may hold the one being written
+        p.parent.name: os.stat(p).st_mtime_ns
+        for p in out.glob("train/*/traj_data.json")
+        if not p.parent.name.startswith(".")
+    }
     assert 20 <= len(done) < 200
     assert not json.loads((out / "dataset.json").read_text())["complete"]
     # finish it with a smaller config would be refused; the same config resumes
