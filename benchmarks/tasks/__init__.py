@@ -5,7 +5,7 @@
 ('quick', 'standard', 'tiny')
 """
 
-from benchmarks.tasks.base import StepResult, SubgoalEnv, Task, VectorEnv
+from benchmarks.tasks.base import StepResult, SubgoalEnv, Task, TaskUnsupportedError, VectorEnv
 from benchmarks.tasks.dataset import SPLITS, LoadResult, UnknownSplitError, load_split
 from benchmarks.tasks.episodes import (
     QUESTION_TYPES,
@@ -37,6 +37,7 @@ __all__ = [
     "Task",
     "TaskInfo",
     "TaskRegistrationError",
+    "TaskUnsupportedError",
     "Trajectory",
     "TrajFormatError",
     "UnknownSplitError",

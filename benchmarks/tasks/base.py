@@ -46,6 +46,10 @@ class SubgoalEnv(ABC):
         """The oracle's answer now, or None when the question is invalid for this subgoal."""
 
 
+class TaskUnsupportedError(NotImplementedError):
+    """The task does not offer this (no generator, no simulator here): by design, not unfinished."""
+
+
 class Task(ABC):
     """A benchmark task: its action and object vocabularies, data and environment."""
 
@@ -56,7 +60,7 @@ class Task(ABC):
     presets: tuple[str, ...] = ()  # those generate() knows; () when the data comes from elsewhere
 
     def generate(self, preset: str, out: str | Path, **options: Any) -> dict:
-        raise NotImplementedError(
+        raise TaskUnsupportedError(
             f"task {self.name!r} does not generate data; point it at an existing dataset folder"
         )
 
@@ -64,7 +68,7 @@ class Task(ABC):
         return load_split(root, split)
 
     def make_env(self, **options: Any) -> SubgoalEnv:
-        raise NotImplementedError(f"task {self.name!r} has no online environment")
+        raise TaskUnsupportedError(f"task {self.name!r} has no online environment")
 
 
 class VectorEnv:

@@ -12,7 +12,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from benchmarks.tasks.base import SubgoalEnv, Task
+from benchmarks.tasks.base import SubgoalEnv, Task, TaskUnsupportedError
 from encoders.hookspecs import hookimpl
 
 # ALFRED's low-level action vocabulary (E.T.'s, with the stop token)
@@ -43,7 +43,7 @@ class DialFredTask(Task):
 
     def make_env(self, **options: Any) -> SubgoalEnv:
         if self.env_factory is None:
-            raise NotImplementedError(
+            raise TaskUnsupportedError(
                 "task 'dialfred' has no online environment here: AI2-THOR is not installed. "
                 "Offline training and evaluation on its data work; for online evaluation pass "
                 "DialFredTask(env_factory=...) an AI2-THOR adapter implementing "

@@ -72,7 +72,7 @@ def parse_trajectory(
     if not 0 <= annotation < len(anns):
         raise field.error("turk_annotations.anns", f"has no annotation {annotation}")
     ann = field.check(anns[annotation], dict, f"turk_annotations.anns[{annotation}]")
-    descs = _strings(field, ann, f"turk_annotations.anns[{annotation}].high_descs")
+    descs = _strings(field, ann, "high_descs", f"turk_annotations.anns[{annotation}].")
     goal = ann.get("task_desc", "")
     qa = _appended_qa(field, anns, len(descs))
     shown = [QA_MARK.split(d, maxsplit=1)[0].strip() for d in descs]
@@ -160,10 +160,10 @@ class _Fields:
         return self.check(obj[key], kind, prefix + key)
 
 
-def _strings(field: _Fields, obj: dict, name: str) -> list[str]:
-    values = field.get(obj, name.rsplit(".", 1)[1], list, name.rsplit(".", 1)[0] + ".")
+def _strings(field: _Fields, obj: dict, key: str, prefix: str) -> list[str]:
+    values = field.get(obj, key, list, prefix)
     for i, v in enumerate(values):
-        field.check(v, str, f"{name}[{i}]")
+        field.check(v, str, f"{prefix}{key}[{i}]")
     return values
 
 
@@ -196,10 +196,9 @@ def _low_action(field: _Fields, a: Any, j: int, n_subgoals: int) -> LowAction:
         raise field.error(
             f"plan.low_actions[{j}].high_idx", f"{high_idx} is not a subgoal (0..{n_subgoals - 1})"
         )
-    object_id = (
-        a.get("api_action", {}).get("objectId") if isinstance(a.get("api_action"), dict) else None
-    )
-    obj = str(object_id).split("|")[0].lower() if object_id else None
+    api = a.get("api_action")
+    object_id = api.get("objectId") if isinstance(api, dict) else None
+    obj = str(object_id).split("|")[0].lower() if object_id else None  # "Mug|+01.1|..." -> mug
     return LowAction(name, high_idx, obj)
 
 

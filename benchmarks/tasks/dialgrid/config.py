@@ -119,33 +119,23 @@ QUICK_UNSEEN = ("GoToLocalS7N5", "PickupLocalS7N6", "PutNextS6N3", "SeqLocalS7N6
 STANDARD_SEEN = ("GoToSeq", "SynthSeq", "BossLevel")
 STANDARD_UNSEEN = ("MiniBossLevel", "SynthLoc")
 
+
+def _splits(seen: tuple, unseen: tuple, train: int, valid_seen: int, valid_unseen: int):
+    """The three splits; seeds start 1e6 apart so no two splits ever share one."""
+    return (
+        SplitSpec("train", seen, train, 0),
+        SplitSpec("valid_seen", seen, valid_seen, 1_000_000),
+        SplitSpec("valid_unseen", unseen, valid_unseen, 2_000_000),
+    )
+
+
 PRESETS: dict[str, dict[str, Any]] = {
     # ~2,600 trajectories in single rooms: about 25 s on 2 cores
-    "quick": dict(
-        splits=(
-            SplitSpec("train", QUICK_SEEN, 500, 0),
-            SplitSpec("valid_seen", QUICK_SEEN, 50, 1_000_000),
-            SplitSpec("valid_unseen", QUICK_UNSEEN, 100, 2_000_000),
-        ),
-        max_steps=100,
-    ),
+    "quick": dict(splits=_splits(QUICK_SEEN, QUICK_UNSEEN, 500, 50, 100), max_steps=100),
     # multi-room levels with doors, locks and long missions
-    "standard": dict(
-        splits=(
-            SplitSpec("train", STANDARD_SEEN, 2000, 0),
-            SplitSpec("valid_seen", STANDARD_SEEN, 100, 1_000_000),
-            SplitSpec("valid_unseen", STANDARD_UNSEEN, 200, 2_000_000),
-        ),
-        max_steps=600,
-    ),
+    "standard": dict(splits=_splits(STANDARD_SEEN, STANDARD_UNSEEN, 2000, 100, 200), max_steps=600),
     # a few trajectories, for tests and smoke runs
-    "tiny": dict(
-        splits=(
-            SplitSpec("train", QUICK_SEEN, 3, 0),
-            SplitSpec("valid_seen", QUICK_SEEN, 1, 1_000_000),
-            SplitSpec("valid_unseen", QUICK_UNSEEN, 2, 2_000_000),
-        ),
-    ),
+    "tiny": dict(splits=_splits(QUICK_SEEN, QUICK_UNSEEN, 3, 1, 2)),
 }
 
 

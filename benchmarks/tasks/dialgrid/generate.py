@@ -188,7 +188,7 @@ def _init(cfg_dict: dict, out: str) -> None:
 
 
 def _pool(jobs: int, cfg: DialGridConfig, out: Path):
-    _init(cfg.to_dict(), str(out))
+    _init(cfg.to_dict(), str(out))  # jobs=1 works in this process
     if jobs == 1:
         return None
     # spawn: no inherited torch threads or locks from a parent that imported torch
@@ -207,7 +207,9 @@ def _work(job: Job) -> Outcome:
         return Outcome(job, task_id, None, reason=info["reason"])
     if (folder / "traj_data.json").exists():  # finished earlier: read, never rewrite
         return _outcome(job, json.loads((folder / "traj_data.json").read_text()))
-    env = envs.get(job.level) or envs.setdefault(job.level, level.make())
+    if job.level not in envs:
+        envs[job.level] = level.make()
+    env = envs[job.level]
     try:
         traj, frames = record(env, level, job.seed, job.split, cfg)
     except Rejected as exc:

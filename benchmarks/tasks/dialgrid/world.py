@@ -9,13 +9,14 @@ their id, the type, colour and position they had at reset.
 from __future__ import annotations
 
 import contextlib
-import importlib
+import hashlib
 import io
 from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
 import minigrid  # noqa: F401  (registers the BabyAI-* ids)
+from minigrid.envs.babyai.core.levelgen import LevelGen
 from minigrid.envs.babyai.core.verifier import (
     AfterInstr,
     AndInstr,
@@ -56,10 +57,7 @@ class Level:
         """A fresh, unwrapped environment (the gym wrappers only add checks we do not need)."""
         if self.env_id is not None:
             return gym.make(self.env_id, **dict(self.kwargs)).unwrapped
-        module = importlib.import_module("minigrid.envs.babyai.core.levelgen")
-        return module.LevelGen(
-            **{k: list(v) if isinstance(v, tuple) else v for k, v in self.kwargs}
-        )
+        return LevelGen(**{k: list(v) if isinstance(v, tuple) else v for k, v in self.kwargs})
 
     def describe(self) -> dict[str, Any]:
         return {"name": self.name, "env_id": self.env_id, "kwargs": dict(self.kwargs)}
@@ -181,8 +179,6 @@ def _names(n: int, three: tuple[str, ...]) -> list[str]:
 
 def layout_hash(env) -> str:
     """What makes two episodes "the same layout": grid, agent pose and mission."""
-    import hashlib
-
     h = hashlib.sha1(env.grid.encode().tobytes())
     h.update(repr((pose(env), env.mission)).encode())
     return h.hexdigest()[:16]
