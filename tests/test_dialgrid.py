@@ -104,6 +104,8 @@ def test_killed_generation_resumes_without_rewriting(tmp_path):
     }
     assert 20 <= len(done) < 200
     assert not json.loads((out / "dataset.json").read_text())["complete"]
+    with pytest.raises(ValueError, match="did not finish; run the same"):
+        load_split(out, "train")
     # finish it with a smaller config would be refused; the same config resumes
     with pytest.raises(DatasetMismatchError, match="another config"):
         generate(preset("quick", scale=0.2), out, jobs=2, progress=False)

@@ -81,6 +81,11 @@ def load_split(root: str | Path, split: str, annotation: int = 0) -> LoadResult:
     """
     root = Path(root)
     manifest = read_manifest(root)
+    if manifest is not None and not manifest.get("complete"):
+        raise ValueError(
+            f"{root}: its generation did not finish; run the same `dialmat data` command again "
+            "to complete it (finished trajectories are kept)"
+        )
     known = list(manifest["splits"]) if manifest else list(SPLITS)
     if split not in known and not (root / split).is_dir():
         raise UnknownSplitError(f"unknown split {split!r}; valid: {', '.join(known)}")
