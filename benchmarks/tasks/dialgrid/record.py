@@ -61,19 +61,19 @@ def record(env, level: Level, seed: int, split: str, cfg: DialGridConfig):
     end_pose: dict[int, tuple] = {}
     frames = [world.frame(env, cfg.tile_size)]
     low_actions: list[dict] = []
+    bot = BabyAIBot(env)  # must be built right after reset
     k = _advance(env, verbs, candidates, targets, 0, snapshots, end_pose, objects)
-    try:
-        bot = BabyAIBot(env)  # must be built right after reset
-        while k < n:
-            if len(low_actions) >= 4 * env.max_steps:
-                raise Rejected(f"the bot did not finish in {len(low_actions)} steps")
+    while k < n:
+        if len(low_actions) >= 4 * env.max_steps:
+            raise Rejected(f"the bot did not finish in {len(low_actions)} steps")
+        try:
             action = int(bot.replan())
-            low_actions.append(_low_action(env, action, k, ids))
-            env.step(action)
-            frames.append(world.frame(env, cfg.tile_size))
-            k = _advance(env, verbs, candidates, targets, k, snapshots, end_pose, objects)
-    except (AssertionError, RecursionError, TypeError, IndexError) as exc:  # the bot's own failures
-        raise Rejected(f"the bot failed: {type(exc).__name__}: {exc}") from exc
+        except (AssertionError, RecursionError, TypeError, IndexError) as exc:  # the bot's own
+            raise Rejected(f"the bot failed: {type(exc).__name__}: {exc}") from exc
+        low_actions.append(_low_action(env, action, k, ids))
+        env.step(action)
+        frames.append(world.frame(env, cfg.tile_size))
+        k = _advance(env, verbs, candidates, targets, k, snapshots, end_pose, objects)
     lengths = np.bincount([a["high_idx"] for a in low_actions], minlength=n)
     if not lengths.any():
         raise Rejected("every subgoal was satisfied at reset")
