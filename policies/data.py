@@ -1,0 +1,104 @@
+"""What the policy learns from: `Demo`s (one subgoal episode each), and their words.
+
+The benchmarks turn a task's episodes into `Demo`s; this package never sees a task, so any
+source of demonstrations (the built-in task, DialFRED, a user's own) trains the same way.
+
+>>> import numpy as np
+>>> demo = Demo("t0:0", "go to the ball", (qa_statement("appearance", "ball", "The ball is red."),),
+...             np.zeros((2, 8, 8, 3), np.uint8), (2, 0), (-1, -1))
+>>> demo.answers[0]
+'what does the ball look like? The ball is red.'
+>>> Vocab.build(["go to the ball"]).encode("go to the box")
+[2, 3, 4, 1]
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+QUESTION_TYPES = ("location", "appearance", "direction")  # DialFRED's three, in its order
+CHOICES = ("none", *QUESTION_TYPES)  # what the Questioner chooses among
+QUESTIONS = {  # DialFRED's question templates, in words
+    "location": "where is the {noun}?",
+    "appearance": "what does the {noun} look like?",
+    "direction": "which direction should I go?",
+}
+
+
+def qa_statement(qtype: str, noun: str | None, answer: str) -> str:
+    """One (question, answer) pair of the dialogue D, as one string the encoders read."""
+    if qtype not in QUESTIONS:
+        raise ValueError(f"unknown question type {qtype!r}; valid: {', '.join(QUESTION_TYPES)}")
+    return f"{QUESTIONS[qtype].format(noun=noun)} {answer}"
+
+
+@dataclass(frozen=True)
+class Demo:
+    """One expert subgoal episode.
+
+    `frames[t]` is what the agent saw before the expert's `actions[t]`; `objects[t]` is the
+    object class index of an interaction, -1 for none. `answers` are the QA statements the
+    oracle gave at the subgoal's start, any subset of which training shows the performer.
+    `question` is the necessary-question label for the Questioner's pretraining: an index into
+    `CHOICES` (0 = none) and an object index (-1 for none or direction).
+    """
+
+    key: str
+    instruction: str
+    answers: tuple[str, ...]
+    frames: np.ndarray  # uint8 (T, H, W, 3)
+    actions: tuple[int, ...]
+    objects: tuple[int, ...]
+    question: tuple[int, int] = (0, -1)
+
+    def __post_init__(self) -> None:
+        t = len(self.actions)
+        if t == 0 or len(self.objects) != t or len(self.frames) != t:
+            raise ValueError(
+                f"demo {self.key!r}: needs T >= 1 actions with one object and one frame each; "
+                f"got {t} actions, {len(self.objects)} objects, {len(self.frames)} frames"
+            )
+
+
+_WORD = re.compile(r"[a-z0-9]+|[^\sa-z0-9]")
+
+
+def words(text: str) -> list[str]:
+    """Lower-cased words and punctuation marks."""
+    return _WORD.findall(text.lower())
+
+
+@dataclass(frozen=True)
+class Vocab:
+    """Word -> index for the trainable word embeddings; 0 pads, 1 is unknown."""
+
+    words: tuple[str, ...]
+
+    @classmethod
+    def build(cls, texts: Iterable[str]) -> Vocab:
+        seen = sorted({w for text in texts for w in words(text)})
+        return cls(("<pad>", "<unk>", *seen))
+
+    def __len__(self) -> int:
+        return len(self.words)
+
+    def encode(self, text: str) -> list[int]:
+        index = self._index
+        return [index.get(w, 1) for w in words(text)] or [1]
+
+    @property
+    def _index(self) -> dict[str, int]:
+        cached = self.__dict__.get("_index_cache")
+        if cached is None:
+            cached = {w: i for i, w in enumerate(self.words)}
+            object.__setattr__(self, "_index_cache", cached)
+        return cached
+
+
+def all_texts(demos: Sequence[Demo]) -> list[str]:
+    """Every distinct instruction and QA statement, in a stable order."""
+    return sorted({d.instruction for d in demos} | {a for d in demos for a in d.answers})

@@ -1,0 +1,155 @@
+"""Features of the frozen encoders: computed live (`Featurizer`) or once into tables (`FeatureTables`).
+
+Both give the same thing for the same input, so training from the cache and evaluating online
+with live frames see one representation:
+- text, per role: `(tokens (N, L, D), mask (N, L), pooled (N, D))`, or for the `words` role
+  `(ids (N, L), mask (N, L), None)`;
+- frames, per role: one vector per frame (N, F): the pooled feature, and with `image_grid`
+  the flattened grid/patch features after it.
+
+>>> import numpy as np
+>>> from policies.config import PolicyConfig
+>>> from policies.data import Vocab
+>>> fz = Featurizer(PolicyConfig(), Vocab.build(["go to the ball"]))
+>>> fz.frames(np.zeros((3, 56, 56, 3), np.uint8))["resnet"].shape
+(3, 320)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import encoders
+from encoders.cache import FeatureCache, data_fingerprint
+from policies.config import WORDS, PolicyConfig
+from policies.data import Demo, Vocab
+
+TextFeatures = tuple[torch.Tensor, torch.Tensor, "torch.Tensor | None"]
+
+
+class Featurizer:
+    """The frozen encoders of a config's roles, run on raw strings and frames."""
+
+    def __init__(self, config: PolicyConfig, vocab: Vocab, device: str = "cpu") -> None:
+        self.config, self.vocab = config, vocab
+        self.encoders: dict[str, encoders.Encoder] = {}
+        for role in (*config.text, *config.image):
+            if role == WORDS:
+                continue
+            enc = encoders.create_encoder(config.encoder_for(role)).freeze().to(device)
+            expected = "image" if role in config.image else "text"
+            if enc.modality != expected:
+                raise ValueError(
+                    f"policy config: role {role!r} is a {expected} role but encoder "
+                    f"{enc.name!r} is a {enc.modality} encoder"
+                )
+            self.encoders[role] = enc
+
+    def text_dims(self) -> dict[str, int]:
+        return {r: self.encoders[r].embed_dim for r in self.config.text if r != WORDS}
+
+    def frame_dims(self, frame_shape: tuple[int, int, int]) -> dict[str, int]:
+        probe = self.frames(np.zeros((1, *frame_shape), np.uint8))
+        return {r: v.shape[1] for r, v in probe.items()}
+
+    @torch.no_grad()
+    def text(self, strings: Sequence[str]) -> dict[str, TextFeatures]:
+        out: dict[str, TextFeatures] = {}
+        for role in self.config.text:
+            if role == WORDS:
+                out[role] = _pad_ids([self.vocab.encode(s) for s in strings])
+            else:
+                f = self.encoders[role].encode(list(strings))
+                out[role] = (f.tokens.float().cpu(), f.mask.cpu(), f.pooled.float().cpu())
+        return out
+
+    @torch.no_grad()
+    def frames(self, frames: np.ndarray) -> dict[str, np.ndarray]:
+        batch = torch.from_numpy(np.ascontiguousarray(frames))
+        return {
+            r: _frame_vectors(self.encoders[r].encode(batch), self.config.image_grid)
+            for r in self.config.image
+        }
+
+
+class FeatureTables:
+    """Every text and frame of a set of demos, featurised once (through the feature cache).
+
+    `text(strings)` and `frames(i)` look up what `Featurizer.text` / `Featurizer.frames` would
+    compute for the strings / for demo i's frames.
+    """
+
+    def __init__(
+        self,
+        featurizer: Featurizer,
+        demos: Sequence[Demo],
+        cache_dir: str | Path | None = None,
+        progress: bool = False,
+    ) -> None:
+        self.featurizer = featurizer
+        config = featurizer.config
+        texts = {d.instruction for d in demos} | {a for d in demos for a in d.answers}
+        self.strings = sorted(texts | {""})  # "" fills unused answer slots
+        self.row = {s: i for i, s in enumerate(self.strings)}
+        self.offsets = np.cumsum([0] + [len(d.frames) for d in demos])
+        cache = FeatureCache(cache_dir) if cache_dir is not None else None
+        self._text: dict[str, TextFeatures] = {}
+        for role in config.text:
+            if role == WORDS or cache is None:
+                self._text[role] = featurizer.text(self.strings)[role]
+                continue
+            c = cache.features(featurizer.encoders[role], self.strings, progress=progress)
+            self._text[role] = (
+                torch.from_numpy(np.array(c.tokens, np.float32)),
+                torch.from_numpy(np.array(c.mask, bool)),
+                torch.from_numpy(np.array(c.pooled, np.float32)),
+            )
+        all_frames = np.concatenate([d.frames for d in demos]) if demos else None
+        self._frames: dict[str, np.ndarray] = {}
+        for role in config.image:
+            enc = featurizer.encoders[role]
+            if cache is None:
+                self._frames[role] = featurizer.frames(all_frames)[role]
+                continue
+            fp = data_fingerprint(all_frames)
+            c = cache.features(enc, torch.from_numpy(all_frames), fp, 256, progress)
+            parts = [np.asarray(c.pooled, np.float32)]
+            if config.image_grid and c.tokens is not None:
+                parts.append(np.asarray(c.tokens, np.float32).reshape(len(all_frames), -1))
+            self._frames[role] = np.concatenate(parts, axis=1)
+
+    def text(self, strings: Sequence[str]) -> dict[str, TextFeatures]:
+        rows = torch.tensor([self.row[s] for s in strings], dtype=torch.long)
+        out = {}
+        for role, (tokens, mask, pooled) in self._text.items():
+            m = mask[rows]
+            length = max(int(m.sum(1).max()), 1)  # trim the padding no string here needs
+            out[role] = (
+                tokens[rows, :length],
+                m[:, :length],
+                None if pooled is None else pooled[rows],
+            )
+        return out
+
+    def frames(self, i: int) -> dict[str, np.ndarray]:
+        a, b = self.offsets[i], self.offsets[i + 1]
+        return {role: table[a:b] for role, table in self._frames.items()}
+
+
+def _frame_vectors(features: encoders.Features, grid: bool) -> np.ndarray:
+    parts = [features.pooled.float().cpu().numpy()]
+    if grid and features.tokens is not None:
+        parts.append(features.tokens.float().cpu().reshape(len(features.pooled), -1).numpy())
+    return np.concatenate(parts, axis=1)
+
+
+def _pad_ids(ids: list[list[int]]) -> TextFeatures:
+    length = max(len(x) for x in ids)
+    out = torch.zeros(len(ids), length, dtype=torch.long)
+    for i, x in enumerate(ids):
+        out[i, : len(x)] = torch.tensor(x)
+    return out, out != 0, None
