@@ -55,9 +55,7 @@ def collate(
     objects = torch.full((b, t), IGNORE, dtype=torch.long)
     prev_actions = torch.full((b, t), num_actions, dtype=torch.long)  # the start token
     prev_objects = torch.full((b, t), num_objects, dtype=torch.long)  # "no object"
-    frame_feats = {
-        role: torch.zeros(b, t, feats.shape[1]) for role, feats in frames[0].items()
-    }
+    frame_feats = {role: torch.zeros(b, t, feats.shape[1]) for role, feats in frames[0].items()}
     for i, demo in enumerate(demos):
         n = len(demo.actions)
         frame_mask[i, :n] = True

@@ -135,7 +135,9 @@ def replace(config: Any, overrides: dict[str, Any], what: str) -> Any:
     names = [f.name for f in dataclasses.fields(config)]
     unknown = sorted(set(overrides) - set(names))
     if unknown:
-        raise KeyError(f"{what} config has no field {', '.join(unknown)}; valid: {', '.join(names)}")
+        raise ValueError(
+            f"{what} config has no field {', '.join(unknown)}; valid: {', '.join(names)}"
+        )
     values = {}
     for key, value in overrides.items():
         current = getattr(config, key)

@@ -9,7 +9,7 @@ source of demonstrations (the built-in task, DialFRED, a user's own) trains the 
 >>> demo.answers[0]
 'what does the ball look like? The ball is red.'
 >>> Vocab.build(["go to the ball"]).encode("go to the box")
-[2, 3, 4, 1]
+[3, 5, 4, 1]
 """
 
 from __future__ import annotations

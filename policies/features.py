@@ -1,4 +1,4 @@
-"""Features of the frozen encoders: computed live (`Featurizer`) or once into tables (`FeatureTables`).
+"""Frozen encoders' features: computed live (`Featurizer`) or once, into `FeatureTables`.
 
 Both give the same thing for the same input, so training from the cache and evaluating online
 with live frames see one representation:
@@ -92,6 +92,8 @@ class FeatureTables:
     ) -> None:
         self.featurizer = featurizer
         config = featurizer.config
+        if not demos:
+            raise ValueError("FeatureTables: no demos to featurise (is the split empty?)")
         texts = {d.instruction for d in demos} | {a for d in demos for a in d.answers}
         self.strings = sorted(texts | {""})  # "" fills unused answer slots
         self.row = {s: i for i, s in enumerate(self.strings)}

@@ -273,15 +273,7 @@ class MAPer(nn.Module):
         Returns (loss, action logits).
         """
         logits, obj_logits = self(inputs)
-        n_act = int((actions != -100).sum()) if counts is None else counts[0]
-        loss = F.cross_entropy(logits.flatten(0, 1), actions.flatten(), reduction="sum")
-        loss = loss / max(n_act, 1)
-        if obj_logits is not None:
-            n_obj = int((objects != -100).sum()) if counts is None else counts[1]
-            if n_obj:
-                term = F.cross_entropy(obj_logits.flatten(0, 1), objects.flatten(), reduction="sum")
-                loss = loss + object_weight * term / n_obj
-        return loss, logits
+        return imitation_loss(logits, obj_logits, actions, objects, counts, object_weight), logits
 
     @torch.no_grad()
     def begin(self, inputs: Inputs) -> list[dict]:
@@ -298,6 +290,26 @@ class MAPer(nn.Module):
         """Feed steps t0.. (frames, previous actions of `inputs`); their logits (B, T_new, ...)."""
         steps, times = self._steps(inputs, t0)
         return self._heads(self.encoder(steps, times, times, caches))
+
+
+def imitation_loss(
+    logits: torch.Tensor,
+    obj_logits: torch.Tensor | None,
+    actions: torch.Tensor,
+    objects: torch.Tensor,
+    counts: tuple[int, int] | None = None,
+    object_weight: float = 1.0,
+) -> torch.Tensor:
+    """`MAPer.loss` from logits already computed (a DDP wrapper's forward gives those)."""
+    n_act = int((actions != -100).sum()) if counts is None else counts[0]
+    loss = F.cross_entropy(logits.flatten(0, 1), actions.flatten(), reduction="sum")
+    loss = loss / max(n_act, 1)
+    if obj_logits is not None:
+        n_obj = int((objects != -100).sum()) if counts is None else counts[1]
+        if n_obj:
+            term = F.cross_entropy(obj_logits.flatten(0, 1), objects.flatten(), reduction="sum")
+            loss = loss + object_weight * term / n_obj
+    return loss
 
 
 def _sinusoid(length: int, d: int) -> torch.Tensor:

@@ -26,8 +26,8 @@ import fnmatch
 from dataclasses import dataclass
 from typing import Any
 
-from encoders.plugins import add_hookspecs, call_register_hook, unknown_name
 from encoders.hookspecs import hookimpl
+from encoders.plugins import add_hookspecs, call_register_hook, unknown_name
 from policies import hookspecs
 from policies.config import PolicyConfig, replace
 

@@ -1,0 +1,66 @@
+"""Checkpoints: written atomically, read back only when they are what the caller expects.
+
+>>> import tempfile, pathlib
+>>> path = pathlib.Path(tempfile.mkdtemp()) / "ckpt.pt"
+>>> save(path, {"step": 3}, kind="performer", variant="dialmat")
+>>> load(path, kind="performer", variant="dialmat")["step"]
+3
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+FORMAT = 1  # bump when what a checkpoint holds changes; older ones are refused, not misread
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, unreadable, or from another variant, kind or version."""
+
+
+def save(path: str | os.PathLike, payload: dict[str, Any], *, kind: str, variant: str) -> None:
+    """torch.save through a temporary file and a rename: a kill leaves the old file or the new."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = {"format": FORMAT, "kind": kind, "variant": variant, **payload}
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(data, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load(path: str | os.PathLike, *, kind: str, variant: str | None = None) -> dict[str, Any]:
+    """The checkpoint at `path`, checked to be a `kind` checkpoint of this format (and variant)."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # truncated, not a torch file, ...
+        problem = f"{type(exc).__name__}: {exc}"
+        raise CheckpointError(f"{path}: unreadable checkpoint ({problem})") from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        found = data.get("format") if isinstance(data, dict) else type(data).__name__
+        raise CheckpointError(
+            f"{path}: checkpoint format {found!r}, this dialmat reads format {FORMAT}; "
+            f"retrain with this version"
+        )
+    if data.get("kind") != kind:
+        raise CheckpointError(f"{path}: a {data.get('kind')!r} checkpoint, expected {kind!r}")
+    if variant is not None and data.get("variant") != variant:
+        raise CheckpointError(
+            f"{path}: made by variant {data.get('variant')!r}, not {variant!r}; use another "
+            f"run folder or the same variant"
+        )
+    return data

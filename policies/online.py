@@ -1,0 +1,159 @@
+"""Online episodes: the performer acts, the questioner asks, the oracle answers, many at once.
+
+The environment is any vector environment with `num_envs`, `reset(episodes) -> frames`,
+`step(actions) -> (frames, done, results)` (results with `done`, `success`, `steps`, `fails`)
+and `ask(i, qtype, noun) -> answer or None` (None: an invalid question); the benchmarks'
+`VectorEnv` is one. Episodes go `num_envs` at a time; every tick, one featurisation of the
+frames and one forward of the performer serve all of them. The performer runs incrementally
+(`MAPer.extend`): only when an answer changes the language is the history run again.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import torch
+from tqdm import tqdm
+
+from policies.data import qa_statement
+from policies.maper import Inputs
+from policies.policy import Performer
+
+
+class Questioner(Protocol):
+    def questions(
+        self,
+        instructions: Sequence[str],
+        frames: torch.Tensor,
+        step: int,
+        slots: Sequence[int] | None = None,
+    ) -> list[list[tuple[str, str | None]]]: ...
+
+
+@dataclass
+class EpisodeRecord:
+    index: int  # position in the episodes given
+    success: bool
+    steps: int
+    fails: int
+    asked: list[tuple[int, str, str | None, bool]] = field(default_factory=list)
+    # (step, question type, noun, valid) of every question, in order
+
+
+def run_episodes(
+    performer: Performer,
+    venv: Any,
+    episodes: Sequence[Any],
+    instructions: Sequence[str],
+    questioner: Questioner,
+    on_done: Callable[[EpisodeRecord, Any, int], None] | None = None,
+    max_questions: int = 100,
+    progress: bool = False,
+) -> list[EpisodeRecord]:
+    """Every episode to its end; `on_done(record, venv, env_index)` runs as each one ends
+    (before its environment is reused), for whatever else the caller reads from it."""
+    if len(episodes) != len(instructions):
+        raise ValueError(f"{len(episodes)} episodes but {len(instructions)} instructions")
+    model = performer.model
+    was = model.training
+    model.eval()
+    records: list[EpisodeRecord] = []
+    bar = tqdm(total=len(episodes), desc="episodes", unit="ep", disable=not progress)
+    for start in range(0, len(episodes), venv.num_envs):
+        chunk = range(start, min(start + venv.num_envs, len(episodes)))
+        records += _run_chunk(
+            performer, venv, episodes, instructions, questioner, chunk, on_done, max_questions, bar
+        )
+    bar.close()
+    model.train(was)
+    return records
+
+
+def _run_chunk(performer, venv, episodes, instructions, questioner, chunk, on_done, limit, bar):
+    model, featurizer, spec = performer.model, performer.featurizer, performer.spec
+    m = len(chunk)
+    texts = [instructions[j] for j in chunk]
+    frames = venv.reset([episodes[j] for j in chunk])
+    answers: list[list[str]] = [[] for _ in range(m)]
+    records: list[EpisodeRecord | None] = [None] * m
+    asked: list[list] = [[] for _ in range(m)]
+    n_actions, n_objects = len(spec.actions), len(spec.objects)
+    takes_object = torch.tensor([a in spec.object_actions for a in spec.actions])
+    prev_a = torch.full((m,), n_actions, dtype=torch.long)
+    prev_o = torch.full((m,), n_objects, dtype=torch.long)
+    history: list[tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]] = []
+    caches = None
+    t = 0
+    while any(r is None for r in records):
+        active = [i for i in range(m) if records[i] is None]
+        feats = _frame_features(featurizer, frames, active, m)
+        vectors = torch.cat([feats[r] for r in spec.config.image], 1)
+        questions = questioner.questions([texts[i] for i in active], vectors[active], t, active)
+        changed = False
+        for i, qs in zip(active, questions):
+            for qtype, noun in qs:
+                if len(asked[i]) >= limit:
+                    break
+                answer = venv.ask(i, qtype, noun)
+                asked[i].append((t, qtype, noun, answer is not None))
+                if answer is not None:
+                    answers[i].append(qa_statement(qtype, noun, answer))
+                    changed = True
+        history.append((feats, prev_a, prev_o))
+        if caches is None or changed:  # the language changed: run the whole history again
+            full = _inputs(featurizer, texts, answers, history).to(performer.device)
+            caches = model.begin(full)
+            logits, obj_logits = model.extend(caches, full, 0)
+        else:
+            step = _inputs(featurizer, texts, answers, history[-1:], language=False)
+            logits, obj_logits = model.extend(caches, step.to(performer.device), t)
+        action = logits[:, -1].argmax(-1).cpu()
+        obj = torch.zeros_like(action) if obj_logits is None else obj_logits[:, -1].argmax(-1).cpu()
+        frames, _, results = venv.step(action.tolist() + [0] * (venv.num_envs - m))
+        for i in active:
+            r = results[i]
+            if r is not None and r.done:
+                records[i] = EpisodeRecord(chunk[i], bool(r.success), r.steps, r.fails, asked[i])
+                if on_done is not None:
+                    on_done(records[i], venv, i)
+                bar.update(1)
+        prev_a = action
+        prev_o = torch.where(takes_object[action], obj, n_objects)
+        t += 1
+    return records
+
+
+def _frame_features(featurizer, frames, active: list[int], m: int) -> dict[str, torch.Tensor]:
+    """Features of the running episodes' frames; finished ones get zeros (their outputs are
+    never read, and their frames need not be encoded)."""
+    live = featurizer.frames(frames[active])
+    out = {}
+    for role, v in live.items():
+        full = torch.zeros(m, v.shape[1])
+        full[active] = torch.from_numpy(v)
+        out[role] = full
+    return out
+
+
+def _inputs(featurizer, texts, answers, steps, language: bool = True) -> Inputs:
+    """Inputs of the chunk: the language (unless not needed) and the given steps."""
+    frames = {r: torch.stack([s[0][r] for s in steps], 1) for r in steps[0][0]}
+    m, t = len(texts), len(steps)
+    if language:
+        slots = max(1, max(len(a) for a in answers))
+        flat = [a[j] if j < len(a) else "" for a in answers for j in range(slots)]
+        text, answer_feats = featurizer.text(texts), featurizer.text(flat)
+        mask = torch.tensor([[j < len(a) for j in range(slots)] for a in answers])
+    else:
+        text, answer_feats, mask = {}, {}, torch.zeros(m, 1, dtype=torch.bool)
+    return Inputs(
+        text=text,
+        answers=answer_feats,
+        answer_mask=mask,
+        frames=frames,
+        frame_mask=torch.ones(m, t, dtype=torch.bool),
+        prev_actions=torch.stack([s[1] for s in steps], 1),
+        prev_objects=torch.stack([s[2] for s in steps], 1),
+    )
