@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 from importlib import metadata
@@ -20,6 +21,15 @@ examples:
   dialmat data --preset quick --out data/q2 --set ambiguity=0.8 --set seed=1
                                     the same with overrides of the preset's config
   dialmat scripted data/quick       score the expert, random and scripted agents on its splits
+  dialmat policies                  list the policy variants (DialMAT, baseline, ablations)
+  dialmat train --variant dialmat --preset quick --seed 0 --out runs/dialmat-0
+                                    train the performer (with MAT) and the Questioner
+  dialmat train --variant baseline --preset quick --out runs/b0 --set train.epochs=4
+                                    the same with an override of the preset's config
+  dialmat eval --run runs/dialmat-0 --split pseudo_test
+                                    online evaluation, the oracle answering the Questioner
+  dialmat eval --run runs/dialmat-0 --split pseudo_test --questioner never
+                                    the same performer, never asking
 """
 
 
@@ -111,7 +121,150 @@ def build_parser() -> argparse.ArgumentParser:
     scripted.add_argument("--episodes", type=int, default=200, help="per split (default 200)")
     scripted.add_argument("--json", metavar="PATH", help="also write the results as JSON")
     scripted.set_defaults(func=_scripted)
+
+    policies = sub.add_parser("policies", help="list the policy variants (builds none)")
+    policies.add_argument("pattern", nargs="?", default=None, help="fnmatch filter")
+    policies.set_defaults(func=_policies)
+
+    train = sub.add_parser(
+        "train",
+        help="train one run: performer (imitation, with MAT) then Questioner (supervised + RL)",
+        epilog=EXAMPLES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    train.add_argument("--variant", default="dialmat", help="see dialmat policies")
+    train.add_argument("--task", default=None, help="the preset's task unless given")
+    train.add_argument("--preset", default="quick", help="quick (default) or tiny")
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--out", required=True, help="the run folder (resumed if it exists)")
+    train.add_argument("--data", default=None, help="dataset folder (default: under DIALMAT_HOME)")
+    train.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override a preset field: policy.d_model=32, train.epochs=4, questioner.rl_batch=8",
+    )
+    train.add_argument(
+        "--device", default="cpu", help="cpu (default) or cuda; under torchrun cuda:LOCAL_RANK"
+    )
+    train.add_argument("--no-progress", dest="progress", action="store_false")
+    train.set_defaults(func=_train)
+
+    ev = sub.add_parser(
+        "eval",
+        help="evaluate a trained run online on a split",
+        epilog=EXAMPLES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ev.add_argument("--run", required=True, help="a run folder made by dialmat train")
+    ev.add_argument(
+        "--split", default="pseudo_test", help="pseudo_test (default), pseudo_valid, ..."
+    )
+    ev.add_argument(
+        "--questioner", default="learned", help="learned (default), never, all or appearance"
+    )
+    ev.add_argument("--episodes", type=int, default=None, help="only the first N episodes")
+    ev.add_argument("--envs", type=int, default=None, help="episodes stepped together")
+    ev.add_argument("--json", metavar="PATH", help="also write the result there ('-': stdout)")
+    ev.add_argument("--no-progress", dest="progress", action="store_false")
+    ev.set_defaults(func=_eval)
     return parser
+
+
+def _policies(args: argparse.Namespace) -> int:
+    from policies.variants import make_config, variant_infos
+
+    rows = variant_infos(args.pattern)
+    width = max([len(info.name) for info in rows] + [4])
+    print(f"{'name':<{width}}  {'text':<20}  {'image':<20}  {'MAT sites':<16}  description")
+    for info in rows:
+        cfg = make_config(info.name)
+        sites = ", ".join(cfg.mat_sites) or "none"
+        text, image = " + ".join(cfg.text), " + ".join(cfg.image)
+        print(f"{info.name:<{width}}  {text:<20}  {image:<20}  {sites:<16}  {info.description}")
+    return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    from benchmarks import run
+    from benchmarks.presets import run_preset
+    from policies.variants import UnknownVariantError
+
+    try:
+        preset = run_preset(args.preset, _parse_overrides(args.overrides))
+        if args.task is not None and args.task != preset.task:
+            import dataclasses
+
+            preset = dataclasses.replace(preset, task=args.task)
+        with _distributed(args.device) as device:
+            info = run.train_run(
+                args.variant, preset, args.seed, args.out, args.data, args.progress, device
+            )
+    except (UnknownVariantError, KeyError) as exc:
+        raise SystemExit(f"dialmat train: {exc.args[0]}") from None
+    except (ValueError, TypeError) as exc:
+        raise SystemExit(f"dialmat train: {exc}") from None
+    print(f"trained {info['variant']} (seed {info['seed']}) in {args.out}")
+    return 0
+
+
+@contextlib.contextmanager
+def _distributed(device: str):
+    """Under torchrun (WORLD_SIZE > 1): a process group, gloo on CPU and NCCL on GPUs."""
+    import os
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        yield device
+        return
+    import torch
+    import torch.distributed as dist
+
+    if device.startswith("cuda"):
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        torch.cuda.set_device(local)
+        device, backend = f"cuda:{local}", "nccl"
+    else:
+        backend = "gloo"
+    dist.init_process_group(backend)
+    try:
+        yield device
+    finally:
+        dist.destroy_process_group()
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from benchmarks import run
+    from benchmarks.tasks import UnknownSplitError
+
+    if args.questioner not in run.QUESTIONERS:
+        raise SystemExit(
+            f"dialmat eval: unknown questioner {args.questioner!r}; valid: "
+            + ", ".join(run.QUESTIONERS)
+        )
+    try:
+        result = run.eval_run(
+            args.run, args.split, args.questioner, args.episodes, args.envs, args.progress
+        )
+    except (UnknownSplitError, ValueError) as exc:
+        raise SystemExit(f"dialmat eval: {exc}") from None
+    s = result["summary"]
+    if args.json == "-":
+        print(json.dumps(result, indent=2))
+        return 0
+    print(
+        f"{result['run']['variant']} on {args.split} ({s['episodes']} episodes, questioner "
+        f"{args.questioner}): SR {s['sr']:.3f}  PWSR {s['pwsr']:.3f}  "
+        f"questions/episode {s['questions_per_episode']:.2f}  "
+        f"invalid {s['invalid_question_rate']:.2f}"
+    )
+    if args.json:
+        from encoders.atomic import atomic_write_json
+
+        atomic_write_json(args.json, result)
+    return 0
 
 
 def _tasks(args: argparse.Namespace) -> int:

@@ -145,8 +145,24 @@ def replace(config: Any, overrides: dict[str, Any], what: str) -> Any:
             value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
         if isinstance(current, PerturbationConfig) and isinstance(value, dict):
             value = dataclasses.replace(current, **value)
+        _check_type(what, key, current, value)
         values[key] = value
     return dataclasses.replace(config, **values)
+
+
+def _check_type(what: str, key: str, current: Any, value: Any) -> None:
+    """A value of the field's own type (an int where a float goes is fine)."""
+    if isinstance(current, bool) or isinstance(value, bool):
+        ok = isinstance(value, type(current))
+    elif isinstance(current, float):
+        ok = isinstance(value, (int, float))
+    else:
+        ok = isinstance(value, type(current))
+    if not ok:
+        raise ValueError(
+            f"{what} config: {key} must be of type {type(current).__name__} (like {current!r}), "
+            f"got {value!r}"
+        )
 
 
 def _check(ok: bool, message: str) -> None:

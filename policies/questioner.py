@@ -236,6 +236,6 @@ def pretrain(
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
-            total += float(loss) * len(rows)
+            total += float(loss.detach()) * len(rows)
         history.append(total / len(demos))
     return history

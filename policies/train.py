@@ -197,7 +197,8 @@ def train_performer(
                 return _loss(net, inputs, actions, objects, batch_counts, config)
 
             if adversary is not None:
-                stats = adversary.step(closure, masks=model.site_masks(inputs))
+                masks = {k: v for k, v in model.site_masks(inputs).items() if k in sites}
+                stats = adversary.step(closure, masks=masks)
                 loss_value = stats.clean_loss
             else:
                 loss = closure()
@@ -222,7 +223,9 @@ def train_performer(
                         f"the data (last at epoch {state.epoch}, batch {state.batch})"
                     )
             optimizer.zero_grad(set_to_none=True)
-            schedule.step()
+            with warnings.catch_warnings():  # the schedule counts batches, skipped ones too
+                warnings.filterwarnings("ignore", "Detected call of `lr_scheduler.step()`")
+                schedule.step()
             state.batch += 1
             state.step += 1
             done_batches += 1

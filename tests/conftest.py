@@ -51,3 +51,41 @@ def dialgrid_env():
     from benchmarks.tasks.dialgrid.env import DialGridEnv
 
     return DialGridEnv()
+
+
+TINY_POLICY = {"d_model": 16, "heads": 2, "ff": 32, "layers": 1}
+
+
+@pytest.fixture(scope="session")
+def tiny_demos(tiny_dataset):
+    """(task, train demos, pseudo_valid demos, pseudo_test episodes) of the tiny dataset."""
+    from benchmarks.policy_data import demos_from_episodes
+    from benchmarks.tasks import create_task
+
+    task = create_task("dialgrid")
+    train = demos_from_episodes(task.load(tiny_dataset, "train").episodes(), task)
+    valid = demos_from_episodes(task.load(tiny_dataset, "pseudo_valid").episodes(), task)
+    test = task.load(tiny_dataset, "pseudo_test").episodes()
+    return task, train, valid, test
+
+
+@pytest.fixture
+def make_performer(tiny_demos):
+    """make_performer(variant, seed=0, **policy overrides) -> (Performer, tables, val tables)."""
+    import torch
+
+    from benchmarks.policy_data import make_spec
+    from policies.features import FeatureTables
+    from policies.policy import Performer
+    from policies.variants import make_config
+
+    task, train, valid, _ = tiny_demos
+
+    def make(variant="dialmat", seed=0, **overrides):
+        config = make_config(variant, **{**TINY_POLICY, **overrides})
+        torch.manual_seed(seed)
+        performer = Performer(make_spec(variant, config, task, train))
+        tables = FeatureTables(performer.featurizer, train)
+        return performer, tables, FeatureTables(performer.featurizer, valid)
+
+    return make

@@ -1,0 +1,86 @@
+"""Run presets: which data, which encoders, how long to train, for every variant alike.
+
+A preset names the task's data preset and the base configs a variant's overrides apply to.
+`--set section.field=value` changes one field (sections: policy, train, questioner, run).
+
+>>> p = run_preset("quick", {"train.epochs": 3})
+>>> p.train.epochs, p.task_preset
+(3, 'quick')
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from policies.config import QuestionerConfig, TrainConfig, replace
+
+
+@dataclass(frozen=True)
+class RunPreset:
+    name: str
+    task: str = "dialgrid"
+    task_preset: str = "quick"
+    policy: dict[str, Any] = field(default_factory=dict)  # PolicyConfig overrides, every variant
+    train: TrainConfig = TrainConfig()
+    questioner: QuestionerConfig = QuestionerConfig()
+    eval_envs: int = 64  # episodes stepped together in online evaluation
+    description: str = ""
+
+
+PRESETS = {
+    "quick": RunPreset(
+        "quick",
+        task_preset="quick",
+        train=TrainConfig(epochs=12),
+        description="the embedded default: tiny encoders, single-room BabyAI levels, CPU minutes",
+    ),
+    "tiny": RunPreset(
+        "tiny",
+        task_preset="tiny",
+        policy={"d_model": 16, "heads": 2, "ff": 32, "layers": 1},
+        train=TrainConfig(epochs=2, batch_size=4, checkpoint_every=2),
+        questioner=QuestionerConfig(pretrain_epochs=2, rl_episodes=8, rl_batch=4),
+        eval_envs=4,
+        description="seconds: for tests and smoke runs",
+    ),
+}
+
+
+def run_preset(name: str, overrides: dict[str, Any] | None = None) -> RunPreset:
+    """The named preset with `section.field` overrides applied (each checked by name)."""
+    if name not in PRESETS:
+        from encoders.plugins import unknown_name
+
+        raise KeyError(unknown_name("preset", name, PRESETS))
+    preset = PRESETS[name]
+    sections: dict[str, dict[str, Any]] = {}
+    for key, value in (overrides or {}).items():
+        section, dot, fieldname = key.partition(".")
+        if not dot or section not in ("policy", "train", "questioner", "run"):
+            raise ValueError(
+                f"override {key!r}: write section.field with section one of policy, train, "
+                f"questioner, run (e.g. train.epochs=4, policy.d_model=32)"
+            )
+        sections.setdefault(section, {})[fieldname] = value
+    if "policy" in sections:
+        from policies.config import PolicyConfig
+
+        merged = {**preset.policy, **sections["policy"]}
+        replace(PolicyConfig(), merged, "policy")  # checks names and values now
+        preset = dataclasses.replace(preset, policy=merged)
+    if "train" in sections:
+        preset = dataclasses.replace(
+            preset, train=replace(preset.train, sections["train"], "train")
+        )
+    if "questioner" in sections:
+        q = replace(preset.questioner, sections["questioner"], "questioner")
+        preset = dataclasses.replace(preset, questioner=q)
+    if "run" in sections:
+        allowed = {"eval_envs"}
+        bad = sorted(set(sections["run"]) - allowed)
+        if bad:
+            raise ValueError(f"run config has no field {', '.join(bad)}; valid: eval_envs")
+        preset = dataclasses.replace(preset, **sections["run"])
+    return preset

@@ -1,0 +1,325 @@
+"""One run: data -> features -> performer training -> Questioner training -> online evaluation.
+
+A run folder holds `run.json` (what the run is: variant, task, preset, seed, every config, the
+versions) and one artefact per finished stage: `performer/best.pt` with `performer/done`, then
+`questioner.pt`, then `eval/<split>-<questioner>.json`. Every file is written atomically and a
+stage in progress checkpoints itself, so `train_run` on a killed run's folder carries on from
+where it stopped and reaches the same numbers; a folder of another variant, config or format
+version is refused.
+
+>>> sorted(QUESTIONERS)
+['all', 'appearance', 'learned', 'never']
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import platform
+from collections.abc import Sequence
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from benchmarks.metrics import EpisodeOutcome, summarize
+from benchmarks.policy_data import demos_from_episodes, make_spec
+from benchmarks.presets import RunPreset
+from benchmarks.tasks import create_task
+from benchmarks.tasks.base import Task, VectorEnv
+from encoders.atomic import atomic_write_json, atomic_write_text
+from policies import checkpoint
+from policies.features import FeatureTables
+from policies.policy import Performer, PolicySpec
+from policies.questioner import AskAll, AskAppearance, LearnedQuestioner, NeverAsk, QuestionerNet
+from policies.questioner import pretrain as pretrain_questioner
+from policies.rl import train_rl
+from policies.train import train_performer
+from policies.variants import make_config, variant_info
+
+FORMAT = 1  # of run.json; a folder of another format is refused
+QUESTIONERS = ("learned", "never", "all", "appearance")
+
+
+class RunFolderError(ValueError):
+    """The run folder holds another run (variant, config, seed, format) or is incomplete."""
+
+
+def home() -> Path:
+    """Where shared data and the feature cache live (DIALMAT_HOME, default ~/.cache/dialmat)."""
+    return Path(os.environ.get("DIALMAT_HOME", Path.home() / ".cache" / "dialmat"))
+
+
+def default_data(preset: RunPreset) -> Path:
+    return home() / "data" / f"{preset.task}-{preset.task_preset}"
+
+
+def versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for dist in ("dialmat", "torch", "minigrid", "open_clip_torch", "timm", "transformers"):
+        try:
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            out[dist] = "not installed"
+    return out
+
+
+def describe(variant: str, preset: RunPreset, seed: int, data: Path) -> dict[str, Any]:
+    """What run.json records, and what must match for a folder to be resumed."""
+    config = make_config(variant, **preset.policy)
+    return {
+        "format": FORMAT,
+        "variant": variant,
+        "task": preset.task,
+        "preset": preset.name,
+        "task_preset": preset.task_preset,
+        "seed": seed,
+        "data": str(data),
+        "policy": dataclasses.asdict(config),
+        "train": dataclasses.asdict(dataclasses.replace(preset.train, seed=seed)),
+        "questioner": dataclasses.asdict(dataclasses.replace(preset.questioner, seed=seed)),
+        "eval_envs": preset.eval_envs,
+    }
+
+
+def train_run(
+    variant: str,
+    preset: RunPreset,
+    seed: int,
+    out: str | Path,
+    data: str | Path | None = None,
+    progress: bool = True,
+    device: str = "cpu",
+) -> dict[str, Any]:
+    """Train the performer and the Questioner of one run (resuming a killed one); run.json.
+
+    Under torchrun, every rank trains the performer (DDP) and rank 0 alone then trains the
+    Questioner; rank 0 makes the data and the feature cache first, the others then read them.
+    """
+    variant_info(variant)  # an unknown variant fails here, before any work
+    out = Path(out)
+    data = Path(data) if data is not None else default_data(preset)
+    info = describe(variant, preset, seed, data)
+    rank, world = _rank_world()
+    task = create_task(preset.task)
+    if rank == 0:
+        _claim(out, info)
+        if task.presets:
+            task.generate(preset.task_preset, data, progress=progress)  # resumes; no-op if done
+    _barrier(world)
+    if rank != 0:
+        _claim(out, info)  # checks what rank 0 wrote
+    train = demos_from_episodes(_split(task, data, "train").episodes(), task)
+    valid = demos_from_episodes(_split(task, data, "pseudo_valid").episodes(), task)
+    config = make_config(variant, **preset.policy)
+    spec = make_spec(variant, config, task, train)
+    train_config = dataclasses.replace(preset.train, seed=seed)
+    torch.manual_seed(seed)  # the performer's initial weights
+    performer = Performer(spec, device)
+    cache = home() / "features"
+    if not (out / "performer" / "done").exists():
+        tables = vtables = None
+        for turn in (0, 1):  # rank 0 fills the cache, then the others read it
+            if (rank == 0) == (turn == 0):
+                tables = FeatureTables(performer.featurizer, train, cache, progress)
+                vtables = FeatureTables(performer.featurizer, valid, cache, progress)
+            _barrier(world)
+        state = train_performer(
+            performer, train_config, train, tables, valid, vtables, out / "performer", progress
+        )
+        if rank == 0:
+            atomic_write_json(out / "performer" / "history.json", state.__dict__)
+            atomic_write_text(out / "performer" / "done", "")
+        _barrier(world)
+    if rank != 0:
+        return info
+    performer = load_performer(out, variant, device)
+    if not (out / "questioner.pt").exists():
+        _train_questioner(performer, task, data, train, preset, seed, out, progress)
+    return info
+
+
+def _train_questioner(performer, task, data, train, preset, seed, out, progress) -> None:
+    spec = performer.spec
+    qconfig = dataclasses.replace(preset.questioner, seed=seed)
+    frame_dim = sum(performer.featurizer.frame_dims(spec.frame_shape).values())
+    torch.manual_seed(seed + 1)  # the Questioner's initial weights, whatever came before
+    net = QuestionerNet(len(spec.vocab), frame_dim, len(spec.objects), qconfig)
+    first = performer.featurizer.frames(np.stack([d.frames[0] for d in train]))
+    frames = torch.cat([torch.from_numpy(first[r]) for r in spec.config.image], 1)
+    pre = pretrain_questioner(net, spec.vocab, train, frames, qconfig)
+    rl_episodes = _split(task, data, "valid_seen").episodes()  # as in the paper: RL on valid_seen
+    venv = VectorEnv(task.make_env, qconfig.rl_batch)
+    history = train_rl(
+        net,
+        spec.vocab,
+        performer,
+        venv,
+        rl_episodes,
+        [e.subgoal.instruction for e in rl_episodes],
+        qconfig,
+        out,
+        spec.variant,
+        progress,
+    )
+    payload = {
+        "spec": spec.to_dict(),
+        "net": net.state_dict(),
+        "config": dataclasses.asdict(qconfig),
+    }
+    payload["history"] = {"pretrain": pre, "rl": history}
+    checkpoint.save(out / "questioner.pt", payload, kind="questioner", variant=spec.variant)
+
+
+def load_performer(out: str | Path, variant: str | None = None, device: str = "cpu") -> Performer:
+    saved = checkpoint.load(Path(out) / "performer" / "best.pt", kind="performer", variant=variant)
+    performer = Performer(PolicySpec.from_dict(saved["spec"]), device)
+    performer.model.load_state_dict(saved["model"])
+    return performer
+
+
+def load_questioner(out: str | Path, performer: Performer, name: str):
+    """The run's learned Questioner (greedy), or one of the simple ones by name."""
+    spec = performer.spec
+    if name == "never":
+        return NeverAsk()
+    if name == "all":
+        return AskAll(spec.objects)
+    if name == "appearance":
+        return AskAppearance(spec.objects)
+    if name != "learned":
+        raise ValueError(f"unknown questioner {name!r}; valid: {', '.join(QUESTIONERS)}")
+    saved = checkpoint.load(Path(out) / "questioner.pt", kind="questioner", variant=spec.variant)
+    from policies.config import QuestionerConfig
+
+    qconfig = QuestionerConfig(**saved["config"])
+    frame_dim = sum(performer.featurizer.frame_dims(spec.frame_shape).values())
+    net = QuestionerNet(len(spec.vocab), frame_dim, len(spec.objects), qconfig)
+    net.load_state_dict(saved["net"])
+    net.eval()
+    return LearnedQuestioner(net, spec.vocab, spec.objects, qconfig.ask_every)
+
+
+def eval_run(
+    out: str | Path,
+    split: str,
+    questioner: str = "learned",
+    episodes: int | None = None,
+    envs: int | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Online evaluation of a trained run on a split; writes eval/<split>-<questioner>.json."""
+    out = Path(out)
+    info = read_run(out)
+    if not (out / "performer" / "done").exists() or not (out / "questioner.pt").exists():
+        raise RunFolderError(f"{out}: training has not finished; run dialmat train on it first")
+    task = create_task(info["task"])
+    performer = load_performer(out, info["variant"])
+    asker = load_questioner(out, performer, questioner)
+    eps = _split(task, Path(info["data"]), split).episodes()
+    eps = eps if episodes is None else eps[:episodes]
+    venv = VectorEnv(task.make_env, envs or info["eval_envs"])
+    outcomes = evaluate(performer, venv, eps, asker, progress)
+    result = {
+        "run": info,
+        "split": split,
+        "questioner": questioner,
+        "summary": summarize(outcomes),
+        "episodes": [o.to_dict() for o in outcomes],
+    }
+    atomic_write_json(out / "eval" / f"{split}-{questioner}.json", result)
+    return result
+
+
+def evaluate(
+    performer, venv, episodes: Sequence, questioner, progress=False
+) -> list[EpisodeOutcome]:
+    """Episodes online, `venv.num_envs` at a time, as `EpisodeOutcome`s in episode order."""
+    from policies.online import run_episodes
+
+    records = run_episodes(
+        performer,
+        venv,
+        episodes,
+        [e.subgoal.instruction for e in episodes],
+        questioner,
+        progress=progress,
+    )
+    return [
+        EpisodeOutcome(
+            episodes[r.index].key,
+            r.success,
+            r.steps,
+            episodes[r.index].expert_length,
+            r.fails,
+            len(r.asked),
+            sum(not valid for *_, valid in r.asked),
+        )
+        for r in records
+    ]
+
+
+def read_run(out: Path) -> dict[str, Any]:
+    path = out / "run.json"
+    if not path.is_file():
+        raise RunFolderError(f"{out}: not a run folder (no run.json); train one with dialmat train")
+    import json
+
+    info = json.loads(path.read_text())
+    if info.get("format") != FORMAT:
+        raise RunFolderError(
+            f"{path}: run format {info.get('format')!r}, this dialmat reads {FORMAT}; retrain"
+        )
+    return info
+
+
+def _claim(out: Path, info: dict[str, Any]) -> None:
+    """Write run.json, or check that the one there describes this same run."""
+    path = out / "run.json"
+    if path.exists():
+        existing = read_run(out)
+        mine = {k: v for k, v in info.items() if k != "versions"}
+        theirs = {k: v for k, v in existing.items() if k != "versions"}
+        if _json(mine) != _json(theirs):
+            diff = sorted(
+                k for k in set(mine) | set(theirs) if _json(mine.get(k)) != _json(theirs.get(k))
+            )
+            raise RunFolderError(
+                f"{out} holds another run (differs in: {', '.join(diff)}); pass another --out"
+            )
+        return
+    atomic_write_json(path, {**info, "versions": versions()})
+
+
+def _rank_world() -> tuple[int, int]:
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def _barrier(world: int) -> None:
+    if world > 1:
+        import torch.distributed as dist
+
+        dist.barrier()
+
+
+def _json(x: Any) -> str:
+    import json
+
+    return json.dumps(x, sort_keys=True, default=str)
+
+
+def _split(task: Task, data: Path, split: str):
+    result = task.load(data, split)
+    if result.errors:
+        import warnings
+
+        warnings.warn(result.report(), stacklevel=2)
+    if not result.trajectories:
+        raise RunFolderError(f"{data}: split {split!r} has no trajectories")
+    return result

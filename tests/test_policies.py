@@ -1,0 +1,197 @@
+"""The variant registry, training (determinism, NaN handling) and batched online episodes."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from benchmarks.tasks.base import VectorEnv
+from encoders import hookimpl
+from policies import variants
+from policies.config import TrainConfig
+from policies.online import run_episodes
+from policies.questioner import AskAll, LearnedQuestioner, NeverAsk, QuestionerNet
+from policies.train import NonFiniteLossError, train_performer
+
+ONE_EPOCH = TrainConfig(epochs=1, batch_size=4, checkpoint_every=1000)
+
+
+def _params(model):
+    return {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny models: threads only add noise
+    yield
+    torch.set_num_threads(before)
+
+
+def test_the_paper_rows_and_ablations_are_registered():
+    names = [info.name for info in variants.variant_infos()]
+    for name in (
+        "baseline",
+        "dialmat-no-mat",
+        "dialmat-clip-text",
+        "dialmat-mat-action",
+        "dialmat-mat-text",
+        "dialmat-mat-image",
+        "dialmat",
+    ):
+        assert name in names
+    base = variants.make_config("baseline")
+    assert (base.text, base.image, base.mat_sites) == (("words",), ("resnet",), ())
+    clip = variants.make_config("dialmat-clip-text")
+    assert clip.text == ("clip-text",) and clip.mat_sites == ("txt", "ans", "img", "act")
+    assert variants.make_config("dialmat-mat-action").mat_sites == ("act",)
+    assert variants.make_config("dialmat-no-mat").image == ("clip-image", "resnet")
+
+
+@pytest.mark.parametrize("name", [info.name for info in variants.variant_infos()])
+def test_every_variant_builds_trains_and_acts(name, make_performer, tiny_demos, tmp_path):
+    task, train, valid, test = tiny_demos
+    performer, tables, vtables = make_performer(name)
+    before = _params(performer.model)
+    state = train_performer(
+        performer, ONE_EPOCH, train, tables, valid, vtables, tmp_path, progress=False, max_batches=1
+    )
+    assert state.step == 1
+    after = performer.model.state_dict()
+    assert any(not torch.equal(before[k], after[k]) for k in before), "no weight moved"
+    venv = VectorEnv(task.make_env, 1)
+    (record,) = run_episodes(performer, venv, test[:1], [test[0].subgoal.instruction], NeverAsk())
+    assert record.steps >= 1 and record.asked == []
+
+
+def test_mat_sites_make_the_training_step_differ(make_performer, tiny_demos, tmp_path):
+    # Same seed, same batch: with MAT on, the update is not the clean one.
+    _, train, valid, _ = tiny_demos
+    runs = {}
+    for name in ("dialmat", "dialmat-no-mat"):
+        performer, tables, vtables = make_performer(name, dropout=0.0, input_dropout=0.0)
+        train_performer(
+            performer, ONE_EPOCH, train, tables, valid, vtables, tmp_path / name, False, 1
+        )
+        runs[name] = performer.model.state_dict()
+    assert any(not torch.equal(runs["dialmat"][k], runs["dialmat-no-mat"][k]) for k in runs["dialmat"])
+
+
+def test_a_third_party_variant_registers_and_bad_overrides_are_named(register_plugin):
+    class Plugin:
+        @hookimpl
+        def register_policies(self, register):
+            register("mine", {"mat_sites": ("img",), "d_model": 32}, description="ours")
+
+    register_plugin(Plugin(), "my-variants")
+    info = variants.variant_info("mine")
+    assert info.plugin == "my-variants" and variants.make_config("mine").d_model == 32
+
+    class Broken:
+        @hookimpl
+        def register_policies(self, register):
+            register("broken", {"no_such_field": 1})
+
+    register_plugin(Broken(), "broken-variants")
+    with pytest.raises(variants.VariantRegistrationError, match="broken-variants.*no_such_field"):
+        variants.variant_infos()
+
+
+def test_an_unknown_variant_lists_the_known_ones():
+    with pytest.raises(variants.UnknownVariantError) as err:
+        variants.make_config("dialmatt")
+    assert "Did you mean: dialmat" in str(err.value) and "baseline" in str(err.value)
+
+
+def test_training_is_bit_identical_for_the_same_seed(make_performer, tiny_demos, tmp_path):
+    _, train, valid, _ = tiny_demos
+    results = []
+    for i in range(2):
+        performer, tables, vtables = make_performer("dialmat", seed=3)
+        config = dataclasses.replace(ONE_EPOCH, epochs=2, seed=3)
+        state = train_performer(
+            performer, config, train, tables, valid, vtables, tmp_path / str(i), False
+        )
+        results.append((performer.model.state_dict(), state.history))
+    (a, ha), (b, hb) = results
+    assert ha == hb
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+class PoisonedTables:
+    """A feature source whose frames for some demos are NaN (as a corrupted cache would be)."""
+
+    def __init__(self, tables, bad):
+        self.tables, self.bad = tables, set(bad)
+
+    def text(self, strings):
+        return self.tables.text(strings)
+
+    def frames(self, i):
+        out = self.tables.frames(i)
+        if i in self.bad:
+            out = {k: np.full_like(v, np.nan) for k, v in out.items()}
+        return out
+
+
+def test_a_nan_batch_is_skipped_and_recorded(make_performer, tiny_demos, tmp_path):
+    _, train, valid, _ = tiny_demos
+    performer, tables, vtables = make_performer("dialmat-no-mat")
+    config = dataclasses.replace(ONE_EPOCH, batch_size=len(train))  # one batch per epoch
+    poisoned = PoisonedTables(tables, {0})
+    with pytest.warns(UserWarning, match="non-finite"):
+        state = train_performer(
+            performer, config, train, poisoned, valid, vtables, tmp_path, False
+        )
+    assert state.skipped == [{"epoch": 0, "batch": 0}]
+    assert all(torch.isfinite(p).all() for p in performer.model.parameters())
+
+
+def test_nan_everywhere_stops_training_with_a_clear_error(make_performer, tiny_demos, tmp_path):
+    _, train, valid, _ = tiny_demos
+    performer, tables, vtables = make_performer("dialmat-no-mat")
+    poisoned = PoisonedTables(tables, range(len(train)))
+    config = dataclasses.replace(ONE_EPOCH, epochs=20)
+    with pytest.warns(UserWarning), pytest.raises(NonFiniteLossError, match="non-finite"):
+        train_performer(performer, config, train, poisoned, valid, vtables, tmp_path, False)
+
+
+def _records(performer, task, episodes, questioner, envs):
+    venv = VectorEnv(task.make_env, envs)
+    texts = [e.subgoal.instruction for e in episodes]
+    return [
+        (r.index, r.success, r.steps, r.fails, r.asked)
+        for r in run_episodes(performer, venv, episodes, texts, questioner)
+    ]
+
+
+@pytest.mark.parametrize("asker", ["never", "all", "learned"])
+def test_batched_episodes_equal_one_at_a_time(asker, make_performer, tiny_demos):
+    # Padding, finished environments and re-running the history after an answer must not
+    # change anyone's actions: 4 environments at once give what 1 at a time gives.
+    task, train, _, test = tiny_demos
+    performer, _, _ = make_performer("dialmat")
+    if asker == "never":
+        q = NeverAsk()
+    elif asker == "all":
+        q = AskAll(task.objects)
+    else:
+        torch.manual_seed(0)
+        frame_dim = sum(performer.featurizer.frame_dims(performer.spec.frame_shape).values())
+        net = QuestionerNet(len(performer.spec.vocab), frame_dim, len(task.objects), _qconfig())
+        with torch.no_grad():  # make it ask location questions, about whichever noun
+            net.choice_head.bias.copy_(torch.tensor([0.0, 9.0, 0.0, 0.0]))
+        q = LearnedQuestioner(net.eval(), performer.spec.vocab, task.objects, ask_every=2)
+    episodes = test[:6]
+    single = _records(performer, task, episodes, q, 1)
+    batched = _records(performer, task, episodes, q, 4)
+    assert single == batched
+    if asker == "all":
+        assert all(len(asked) >= 1 for *_, asked in single)
+
+
+def _qconfig():
+    from policies.config import QuestionerConfig
+
+    return QuestionerConfig(embed=8, hidden=16)
