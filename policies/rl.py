@@ -152,8 +152,8 @@ def _update(net, optimizer, records, trace, config: QuestionerConfig, chunk: int
     torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
     optimizer.step()
     return {
-        "actor_loss": float(actor),
-        "critic_loss": float(critic),
+        "actor_loss": float(actor.detach()),
+        "critic_loss": float(critic.detach()),
         "mean_return": float(g.mean()),
         "questions": sum(len(r.asked) for r in records) / len(records),
     }

@@ -75,7 +75,9 @@ def test_mat_sites_make_the_training_step_differ(make_performer, tiny_demos, tmp
             performer, ONE_EPOCH, train, tables, valid, vtables, tmp_path / name, False, 1
         )
         runs[name] = performer.model.state_dict()
-    assert any(not torch.equal(runs["dialmat"][k], runs["dialmat-no-mat"][k]) for k in runs["dialmat"])
+    assert any(
+        not torch.equal(runs["dialmat"][k], runs["dialmat-no-mat"][k]) for k in runs["dialmat"]
+    )
 
 
 def test_a_third_party_variant_registers_and_bad_overrides_are_named(register_plugin):
@@ -141,9 +143,7 @@ def test_a_nan_batch_is_skipped_and_recorded(make_performer, tiny_demos, tmp_pat
     config = dataclasses.replace(ONE_EPOCH, batch_size=len(train))  # one batch per epoch
     poisoned = PoisonedTables(tables, {0})
     with pytest.warns(UserWarning, match="non-finite"):
-        state = train_performer(
-            performer, config, train, poisoned, valid, vtables, tmp_path, False
-        )
+        state = train_performer(performer, config, train, poisoned, valid, vtables, tmp_path, False)
     assert state.skipped == [{"epoch": 0, "batch": 0}]
     assert all(torch.isfinite(p).all() for p in performer.model.parameters())
 
