@@ -39,8 +39,8 @@ TextFeatures = tuple[torch.Tensor, torch.Tensor, "torch.Tensor | None"]
 class Inputs:
     """One batch of B subgoal episodes of up to T steps, featurised.
 
-    `answers[role]` holds B*A strings' features (A answer slots per sample, row-major);
-    `answer_mask` (B, A) says which slots are real. `prev_actions[:, t]` is the action before
+    `answers[role]` holds B*A strings' features (A answer slots per sample, row-major), read
+    token by token like the instruction; `answer_mask` (B, A) says which slots are real. `prev_actions[:, t]` is the action before
     step t (`num_actions`, the start token, at t = 0) and `prev_objects` its object
     (`num_objects` for none).
     """
@@ -101,37 +101,6 @@ class TextInput(nn.Module):
         return torch.cat(hs, 1), self.mask(feats)
 
 
-class AnswerInput(nn.Module):
-    """h_ans: one token per QA statement (per encoder with the sequence join)."""
-
-    def __init__(self, config: PolicyConfig, dims: dict[str, int], words: nn.Embedding | None):
-        super().__init__()
-        self.roles, self.join, self.words = config.text, config.join, words
-        d = config.d_model
-        if words is not None:
-            self.proj = nn.Linear(words.embedding_dim, d)
-        elif self.join == "feature" or len(self.roles) == 1:
-            self.proj = nn.Linear(sum(dims[r] for r in self.roles), d)
-        else:
-            self.projs = nn.ModuleDict({r: nn.Linear(dims[r], d) for r in self.roles})
-
-    def per_answer(self) -> int:
-        feature = self.words is not None or self.join == "feature" or len(self.roles) == 1
-        return 1 if feature else len(self.roles)
-
-    def forward(self, feats: dict[str, TextFeatures], answer_mask: torch.Tensor) -> torch.Tensor:
-        b, a = answer_mask.shape
-        if self.words is not None:
-            ids, mask, _ = feats[WORDS]
-            w = mask.unsqueeze(-1).float()
-            pooled = (self.words(ids) * w).sum(1) / w.sum(1).clamp_min(1)  # mean word vector
-            return self.proj(pooled).view(b, a, -1)
-        if self.per_answer() == 1:
-            return self.proj(torch.cat([feats[r][2] for r in self.roles], -1)).view(b, a, -1)
-        hs = [self.projs[r](feats[r][2]).view(b, a, 1, -1) for r in self.roles]
-        return torch.cat(hs, 2).view(b, a * len(self.roles), -1)
-
-
 class ImageInput(nn.Module):
     """h_img: per frame, [h_cimg; h_res] on the feature axis (or one token per encoder)."""
 
@@ -185,7 +154,9 @@ class MAPer(nn.Module):
         words = nn.Embedding(vocab_size, config.words_dim) if WORDS in config.text else None
         self.words = words
         self.txt_in = TextInput(config, text_dims, words)
-        self.ans_in = AnswerInput(config, text_dims, words)
+        # h_ans: the QA statements' tokens, joined like the instruction's (the reference code
+        # appends the QA text to the instruction; one pooled vector per answer loses its words)
+        self.ans_in = TextInput(config, text_dims, words)
         self.img_in = ImageInput(config, frame_dims)
         self.act_in = ActionInput(d, num_actions, num_objects)
         self.modality = nn.Embedding(4, d)  # txt, ans, img, act
@@ -203,17 +174,24 @@ class MAPer(nn.Module):
         """Padding masks of each site's output, for `AdversarialTrainer.step(masks=...)`."""
         return {
             "txt": self.txt_in.mask(inputs.text),
-            "ans": inputs.answer_mask.repeat_interleave(self.ans_in.per_answer(), 1),
+            "ans": self._answer_token_mask(inputs),
             "img": inputs.frame_mask,
             "act": inputs.frame_mask,
         }
+
+    def _answer_token_mask(self, inputs: Inputs) -> torch.Tensor:
+        """(B * A, L_ans): real tokens of real answers (unused slots hold the empty string)."""
+        tokens = self.ans_in.mask(inputs.answers)
+        return tokens & inputs.answer_mask.reshape(-1, 1)
 
     # -- the sequence ---------------------------------------------------------------------------
 
     def _language(self, inputs: Inputs) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         txt, txt_mask = self.txt_in(inputs.text)
-        ans = self.ans_in(inputs.answers, inputs.answer_mask)
-        ans_mask = inputs.answer_mask.repeat_interleave(self.ans_in.per_answer(), 1)
+        ans, _ = self.ans_in(inputs.answers)  # (B * A, L_ans, d)
+        b = inputs.answer_mask.shape[0]
+        ans = ans.reshape(b, -1, ans.shape[-1])  # an episode's answers one after the other
+        ans_mask = self._answer_token_mask(inputs).reshape(b, -1)
         x = torch.cat(
             [
                 self._embed(txt, torch.arange(txt.shape[1]), 0),

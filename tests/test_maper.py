@@ -476,15 +476,22 @@ def test_site_masks_fit_the_outputs_and_mark_exactly_what_the_steps_see(kind):
     steps = [[True] * 5, [True] * 3 + [False] * 2]
     assert masks["img"].tolist() == masks["act"].tolist() == steps
     roles = len(model.config.text)
+    # Answers are read token by token like the instruction: rows are the B * A answer slots
+    # (3, 2, 4, 1 real tokens in role 0; padded to 5 + r in role r); an unused slot is all False.
+    slots = [s for sample in ANSWER_SLOTS for s in sample]
+    answer_tokens = zip((3, 2, 4, 1), slots)
     if kind == "sequence":  # every encoder's tokens in turn; role r has 4 + r and 2 + r tokens
         txt = [
             sum(([True] * (k + r) + [False] * (5 - k) for r in range(roles)), []) for k in (4, 2)
         ]
-        ans = [[True] * 4, [True] * 2 + [False] * 2]  # one token per (slot, encoder)
-    else:  # one encoder's tokens (the last one's) and one token per answer
+        ans = [
+            sum(([used and j < k + r for j in range(5 + r)] for r in range(roles)), [])
+            for k, used in answer_tokens
+        ]
+    else:  # one encoder's tokens (the last one's)
         r = roles - 1
         txt = [[True] * (k + r) + [False] * (5 - k) for k in (4, 2)]
-        ans = [list(slots) for slots in ANSWER_SLOTS]
+        ans = [[used and j < k + r for j in range(5 + r)] for k, used in answer_tokens]
     assert masks["txt"].tolist() == txt
     assert masks["ans"].tolist() == ans
 
