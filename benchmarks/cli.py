@@ -206,7 +206,10 @@ def _train(args: argparse.Namespace) -> int:
         raise SystemExit(f"dialmat train: {exc.args[0]}") from None
     except (ValueError, TypeError) as exc:
         raise SystemExit(f"dialmat train: {exc}") from None
-    print(f"trained {info['variant']} (seed {info['seed']}) in {args.out}")
+    import os
+
+    if os.environ.get("RANK", "0") == "0":  # under torchrun, one line for the run
+        print(f"trained {info['variant']} (seed {info['seed']}) in {args.out}")
     return 0
 
 

@@ -40,9 +40,9 @@ class Inputs:
     """One batch of B subgoal episodes of up to T steps, featurised.
 
     `answers[role]` holds B*A strings' features (A answer slots per sample, row-major), read
-    token by token like the instruction; `answer_mask` (B, A) says which slots are real. `prev_actions[:, t]` is the action before
-    step t (`num_actions`, the start token, at t = 0) and `prev_objects` its object
-    (`num_objects` for none).
+    token by token like the instruction; `answer_mask` (B, A) says which slots are real.
+    `prev_actions[:, t]` is the action before step t (`num_actions`, the start token, at
+    t = 0) and `prev_objects` its object (`num_objects` for none).
     """
 
     text: dict[str, TextFeatures]

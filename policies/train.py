@@ -12,6 +12,7 @@ are summed over ranks (a DDP comm hook), so the update equals the single-process
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 import warnings
@@ -70,6 +71,8 @@ class TrainState:
     skipped: list[dict] = field(default_factory=list)  # batches whose loss was not finite
     history: list[dict] = field(default_factory=list)  # per epoch: train and val loss
     best: dict | None = None  # {"epoch", "val_loss"} of the weights kept
+    epoch_losses: list[float] = field(default_factory=list)  # of the epoch in progress, so the
+    epoch_norms: list[float] = field(default_factory=list)  # history is exact across a resume
 
 
 def make_batch(
@@ -176,7 +179,7 @@ def train_performer(
     while state.epoch < config.epochs:
         order = torch.randperm(len(demos), generator=_generator(config.seed, state.epoch, -1))
         model.train()
-        losses = []
+        losses, norms = state.epoch_losses, state.epoch_norms
         while state.batch < per_epoch:
             if max_batches is not None and done_batches >= max_batches:
                 bar.close()
@@ -187,14 +190,19 @@ def train_performer(
             answers = choose_answers([demos[i] for i in rows], config.answer_rate, gen)
             batch_counts = counts([demos[i] for i in rows])
             mine = list(range(rank, len(rows), world))  # this rank's share of the global batch
+            # A rank with no share (a last batch smaller than the world) still joins the
+            # all-reduce, with one sample weighted zero.
+            weight = 1.0 if mine else 0.0
+            mine = mine or [0]
             inputs, actions, objects = make_batch(
                 demos, source, [rows[j] for j in mine], [answers[j] for j in mine], performer
             )
             inputs = inputs.to(performer.device)
             actions, objects = actions.to(performer.device), objects.to(performer.device)
 
-            def closure(inputs=inputs, actions=actions, objects=objects, batch_counts=batch_counts):
-                return _loss(net, inputs, actions, objects, batch_counts, config)
+            closure = functools.partial(
+                _loss, net, inputs, actions, objects, batch_counts, config, weight
+            )
 
             if adversary is not None:
                 masks = {k: v for k, v in model.site_masks(inputs).items() if k in sites}
@@ -205,7 +213,7 @@ def train_performer(
                 loss.backward()
                 loss_value = float(loss.detach())
             if _all_finite(loss_value, params, world):
-                torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
+                norms.append(float(torch.nn.utils.clip_grad_norm_(params, config.grad_clip)))
                 optimizer.step()
                 losses.append(_global_sum(loss_value, world))
             else:
@@ -240,6 +248,7 @@ def train_performer(
             {
                 "epoch": state.epoch,
                 "train_loss": float(np.mean(losses)) if losses else float("nan"),
+                "grad_norm": float(np.mean(norms)) if norms else float("nan"),  # before clipping
                 "val_loss": val,
                 "lr": optimizer.param_groups[0]["lr"],
             }
@@ -255,6 +264,7 @@ def train_performer(
                 )
         state.epoch += 1
         state.batch = 0
+        state.epoch_losses, state.epoch_norms = [], []
         save_last()
     bar.close()
     return state
@@ -292,9 +302,10 @@ def validation_loss(
     return total
 
 
-def _loss(net, inputs, actions, objects, batch_counts, config):
+def _loss(net, inputs, actions, objects, batch_counts, config, weight=1.0):
     logits, obj_logits = net(inputs)  # through a DDP wrapper when there is one, for its hooks
-    return imitation_loss(logits, obj_logits, actions, objects, batch_counts, config.object_weight)
+    loss = imitation_loss(logits, obj_logits, actions, objects, batch_counts, config.object_weight)
+    return loss * weight if weight != 1.0 else loss
 
 
 def _generator(seed: int, epoch: int, batch: int) -> torch.Generator:
@@ -311,9 +322,9 @@ def _rank_world() -> tuple[int, int]:
 def _ddp(model: torch.nn.Module) -> torch.nn.Module:
     from torch.nn.parallel import DistributedDataParallel
 
-    net = DistributedDataParallel(model, find_unused_parameters=True)
+    net = DistributedDataParallel(model)
 
-    def sum_hook(_state: Any, bucket: Any) -> torch.futures.Future:
+    def sum_hook(_state, bucket):  # no annotations: DDP checks them against its own types
         # Sum, not DDP's mean: each rank's loss is already divided by the global batch's counts.
         fut = dist.all_reduce(bucket.buffer(), async_op=True).get_future()
         return fut.then(lambda f: f.value()[0])

@@ -1,0 +1,190 @@
+"""Whole runs through the command line: train, eval, a real SIGKILL and resume, DDP, bad input."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from benchmarks import run
+from benchmarks.cli import main
+from benchmarks.presets import run_preset
+
+NO_DROPOUT = ["--set", "policy.dropout=0.0", "--set", "policy.input_dropout=0.0"]
+LONGER = ["--set", "train.epochs=4", "--set", "questioner.rl_episodes=24"]
+
+
+@pytest.fixture
+def env(tmp_path, monkeypatch):
+    home = tmp_path / "home"
+    monkeypatch.setenv("DIALMAT_HOME", str(home))
+    e = dict(os.environ, DIALMAT_HOME=str(home), OMP_NUM_THREADS="1")
+    return e
+
+
+def _train_cmd(out, data, *extra):
+    return [
+        sys.executable,
+        "-m",
+        "benchmarks",
+        "train",
+        "--preset",
+        "tiny",
+        "--out",
+        str(out),
+        "--data",
+        str(data),
+        "--no-progress",
+        *extra,
+    ]
+
+
+def _weights(path, key):
+    return torch.load(path, map_location="cpu", weights_only=False)[key]
+
+
+def _same(a, b):
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def _kill_when(cmd, env, path: Path, timeout=300) -> bool:
+    """Start cmd, SIGKILL it as soon as `path` exists; True if it was still running then."""
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    start = time.monotonic()
+    while not path.exists():
+        if proc.poll() is not None or time.monotonic() - start > timeout:
+            proc.kill()
+            raise AssertionError(f"{path} never appeared (rc {proc.returncode})")
+        time.sleep(0.005)
+    running = proc.poll() is None
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    return running
+
+
+@pytest.mark.slow
+def test_a_killed_run_resumes_to_the_same_numbers(tiny_dataset, tmp_path, env):
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    subprocess.run(_train_cmd(whole, tiny_dataset, *LONGER), env=env, check=True)
+    # Killed twice: in the middle of performer training, then in the middle of RL.
+    assert _kill_when(
+        _train_cmd(killed, tiny_dataset, *LONGER), env, killed / "performer" / "last.pt"
+    )
+    assert not (killed / "performer" / "done").exists()
+    assert _kill_when(_train_cmd(killed, tiny_dataset, *LONGER), env, killed / "questioner-rl.pt")
+    assert not (killed / "questioner.pt").exists()
+    subprocess.run(_train_cmd(killed, tiny_dataset, *LONGER), env=env, check=True)
+    assert not list(killed.rglob(".*.tmp"))  # no half-written file left behind
+    for name, key in (("performer/best.pt", "model"), ("questioner.pt", "net")):
+        assert _same(_weights(whole / name, key), _weights(killed / name, key)), name
+    history = [json.loads((f / "performer" / "history.json").read_text()) for f in (whole, killed)]
+    assert history[0] == history[1]
+    rl = [_weights(f / "questioner.pt", "history") for f in (whole, killed)]
+    assert rl[0] == rl[1]
+    results = []
+    for folder in (whole, killed):
+        assert main(["eval", "--run", str(folder), "--split", "pseudo_test", "--no-progress"]) == 0
+        results.append(json.loads((folder / "eval" / "pseudo_test-learned.json").read_text()))
+    assert results[0]["episodes"] == results[1]["episodes"]
+    assert results[0]["summary"] == results[1]["summary"]
+
+
+@pytest.mark.slow
+def test_torchrun_with_two_processes_matches_one(tiny_dataset, tmp_path, env):
+    one, two = tmp_path / "one", tmp_path / "two"
+    steps = ["--set", "questioner.rl_episodes=4", "--variant", "dialmat", *NO_DROPOUT]
+    subprocess.run(_train_cmd(one, tiny_dataset, *steps), env=env, check=True)
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2"]
+    cmd = _train_cmd(two, tiny_dataset, *steps)
+    subprocess.run([*torchrun, *cmd[1:]], env=env, check=True)
+    a = _weights(one / "performer" / "best.pt", "model")
+    b = _weights(two / "performer" / "best.pt", "model")
+    assert a.keys() == b.keys()
+    # Gradients summed in another order are equal up to rounding, not bit for bit; where a true
+    # gradient is ~0 (attention's key bias) AdamW's g / sqrt(v) turns that rounding into steps
+    # of up to lr * 1e-2; so weights agree to 1e-4 and losses to 1e-4 relative (a rank that
+    # normalised by its own share instead of the global batch would be off by ~2x).
+    for k in a:
+        assert torch.allclose(a[k], b[k], atol=1e-4, rtol=0), k
+    one_state = _weights(one / "performer" / "last.pt", "state")
+    two_state = _weights(two / "performer" / "last.pt", "state")
+    assert one_state["step"] == two_state["step"] > 0
+    for h1, h2 in zip(one_state["history"], two_state["history"], strict=True):
+        assert h1["train_loss"] == pytest.approx(h2["train_loss"], rel=1e-4)
+        assert h1["val_loss"] == pytest.approx(h2["val_loss"], rel=1e-4)
+        assert h1["grad_norm"] == pytest.approx(h2["grad_norm"], rel=1e-4)  # AdamW hides a scale
+
+
+def test_train_and_eval_through_the_cli(tiny_dataset, tmp_path, env, capsys):
+    out = tmp_path / "run"
+    args = ["train", "--preset", "tiny", "--out", str(out), "--data", str(tiny_dataset)]
+    assert main([*args, "--variant", "baseline", "--no-progress"]) == 0
+    info = json.loads((out / "run.json").read_text())
+    assert info["variant"] == "baseline" and info["policy"]["text"] == ["words"]
+    assert "torch" in info["versions"]
+    for questioner in ("never", "all"):
+        assert main(["eval", "--run", str(out), "--questioner", questioner, "--no-progress"]) == 0
+    never = json.loads((out / "eval" / "pseudo_test-never.json").read_text())
+    asked = json.loads((out / "eval" / "pseudo_test-all.json").read_text())
+    assert never["summary"]["questions_per_episode"] == 0
+    assert asked["summary"]["questions_per_episode"] >= 1
+    assert len(never["episodes"]) == never["summary"]["episodes"] > 0
+    assert "SR" in capsys.readouterr().out
+    # Trained already: a rerun with the same arguments does nothing and changes nothing.
+    before = (out / "questioner.pt").stat().st_mtime_ns
+    assert main([*args, "--variant", "baseline", "--no-progress"]) == 0
+    assert (out / "questioner.pt").stat().st_mtime_ns == before
+
+
+def test_a_run_folder_of_another_run_is_refused(tiny_dataset, tmp_path, env):
+    out = tmp_path / "run"
+    preset = run_preset("tiny", {"train.epochs": 1, "questioner.rl_episodes": 4})
+    run.train_run("dialmat-no-mat", preset, 0, out, tiny_dataset, progress=False)
+    with pytest.raises(run.RunFolderError, match="differs in: .*variant"):
+        run.train_run("dialmat", preset, 0, out, tiny_dataset, progress=False)
+    with pytest.raises(run.RunFolderError, match="seed"):
+        run.train_run("dialmat-no-mat", preset, 1, out, tiny_dataset, progress=False)
+    info = json.loads((out / "run.json").read_text())
+    (out / "run.json").write_text(json.dumps({**info, "format": 0}))
+    with pytest.raises(run.RunFolderError, match="run format 0"):
+        run.eval_run(out, "pseudo_test", progress=False)
+
+
+def test_bad_input_gets_a_clear_error(tiny_dataset, tmp_path, env, capsys):
+    out = str(tmp_path / "run")
+    data = ["--data", str(tiny_dataset)]
+    cases = [
+        (["train", "--variant", "dialmatt", "--out", out, *data], "Did you mean: dialmat"),
+        (["train", "--preset", "huge", "--out", out, *data], "Unknown preset 'huge'"),
+        (["train", "--out", out, "--set", "train.epoch=3", *data], "no field epoch"),
+        (["train", "--out", out, "--set", "train.epochs=three", *data], "must be of type int"),
+        (["train", "--out", out, "--set", "epochs=3", *data], "section.field"),
+        (["eval", "--run", str(tmp_path)], "not a run folder"),
+        (["eval", "--run", out, "--questioner", "oracle"], "unknown questioner 'oracle'"),
+    ]
+    for argv, message in cases:
+        with pytest.raises(SystemExit) as err:
+            main(argv)
+        assert message in str(err.value), (argv, str(err.value))
+    assert not (tmp_path / "run").exists()  # nothing started
+
+
+def test_an_unknown_split_is_named(tiny_dataset, tmp_path, env):
+    out = tmp_path / "run"
+    preset = run_preset("tiny", {"train.epochs": 1, "questioner.rl_episodes": 4})
+    run.train_run("dialmat-no-mat", preset, 0, out, tiny_dataset, progress=False)
+    with pytest.raises(SystemExit, match="pseudo_tset"):
+        main(["eval", "--run", str(out), "--split", "pseudo_tset"])
+
+
+def test_policies_lists_every_variant(capsys):
+    assert main(["policies"]) == 0
+    out = capsys.readouterr().out
+    for name in ("baseline", "dialmat-no-mat", "dialmat-clip-text", "dialmat-mat-action"):
+        assert name in out
+    assert "words" in out and "txt, ans, img, act" in out
