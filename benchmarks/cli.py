@@ -10,7 +10,8 @@ from importlib import metadata
 
 EXAMPLES = """\
 examples:
-  dialmat perf                      every measurement: MAT overhead, featurisation and cache
+  dialmat perf                      every measurement: MAT, encoders, tasks, the policy
+  dialmat perf policies             training from the cache vs re-encoding; batched evaluation
   dialmat perf mat                  time MAT's free and ascent modes against a clean step
   dialmat perf mat --json perf.json also write the figures as JSON ('-' for stdout)
   dialmat perf mat --device cuda    the same on a GPU (peak memory from the CUDA allocator)
@@ -60,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
         "suite",
         nargs="?",
         default="all",
-        choices=["all", "mat", "encoders", "tasks"],
+        choices=["all", "mat", "encoders", "tasks", "policies"],
         help="what to measure (default: all)",
     )
     perf.add_argument("--device", default="cpu", help="cpu (default) or cuda[:N]")
@@ -390,6 +391,13 @@ def _perf(args: argparse.Namespace) -> int:
         kwargs = {"per_level": 10, "rounds": 1} if args.quick else {}
         results["tasks"] = perf_tasks.run(**kwargs)
         tables.append(perf_tasks.format_table(results["tasks"]))
+    if args.suite in ("all", "policies"):
+        from benchmarks import perf_policies
+
+        kwargs = {"scale": 0.02, "batches": 3, "batch_size": 8, "episodes": 4, "envs": 4}
+        kwargs["rounds"] = 1
+        results["policies"] = perf_policies.run(**(kwargs if args.quick else {}))
+        tables.append(perf_policies.format_table(results["policies"]))
     if args.json == "-":
         print(json.dumps(results, indent=2))
     else:
