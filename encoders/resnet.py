@@ -33,6 +33,7 @@ class ResNetEncoder(ImageEncoder):
         pretrained: bool | str = False,
         image_size: int | None = 224,
         seed: int = 0,
+        output_stride: int = 32,
     ):
         import timm
         from timm.models.resnet import BasicBlock, ResNet
@@ -41,16 +42,28 @@ class ResNetEncoder(ImageEncoder):
         weights = _find_weights(arch, pretrained) if wants_weights(pretrained) else "random"
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
+            # output_stride 8 or 16 dilates the last stages instead of striding them: a finer
+            # grid from the same weights (E.T.'s ResNet features are a 7x7 grid).
+            if output_stride not in (8, 16, 32):
+                raise ValueError(f"ResNet output_stride must be 8, 16 or 32, got {output_stride}")
             if arch == "tiny":
-                model = ResNet(BasicBlock, num_classes=0, **TINY)
+                model = ResNet(BasicBlock, num_classes=0, output_stride=output_stride, **TINY)
             else:
-                model = timm.create_model(arch, pretrained=False, num_classes=0)
+                model = timm.create_model(
+                    arch, pretrained=False, num_classes=0, output_stride=output_stride
+                )
         if weights != "random":
             state = {k: v for k, v in load_state_file(weights).items() if not k.startswith("fc.")}
             model.load_state_dict(state, strict=True)
         super().__init__(
             name,
-            {"family": "timm", "arch": arch, "tiny": TINY if arch == "tiny" else None},
+            {
+                "family": "timm",
+                "arch": arch,
+                "tiny": TINY if arch == "tiny" else None,
+                # only when it changes something, so existing fingerprints (and caches) hold
+                **({"output_stride": output_stride} if output_stride != 32 else {}),
+            },
             weights,
         )
         self.model = model
@@ -93,16 +106,17 @@ def _find_weights(arch: str, pretrained: bool | str) -> str:
 def register_encoders(register):
     register(
         "resnet",
-        lambda pretrained=False, arch="resnet18", image_size=224, seed=0: ResNetEncoder(
-            "resnet", arch, pretrained, image_size, seed
+        lambda pretrained=False, arch="resnet18", image_size=224, seed=0, output_stride=32: (
+            ResNetEncoder("resnet", arch, pretrained, image_size, seed, output_stride)
         ),
         modality="image",
-        description="timm ResNet (arch=resnet18, resnet50, ...): pooled and grid features",
+        description="timm ResNet (arch=resnet18, resnet50, ...; output_stride=8 for a finer "
+        "grid): pooled and grid features",
     )
     register(
         "tiny-resnet",
-        lambda pretrained=False, image_size=None, seed=0: ResNetEncoder(
-            "tiny-resnet", "tiny", pretrained, image_size, seed
+        lambda pretrained=False, image_size=None, seed=0, output_stride=32: ResNetEncoder(
+            "tiny-resnet", "tiny", pretrained, image_size, seed, output_stride
         ),
         modality="image",
         description="a 4-stage, 8-64 channel ResNet at the frames' own size, for tests",

@@ -30,6 +30,10 @@ QUICK_ENCODERS = (  # role -> registered encoder, for the quick preset and tests
     ("resnet", "tiny-resnet"),
 )
 
+# The tiny ResNet keeps a 7x7 grid of 56x56 frames (one feature per BabyAI cell), as E.T.'s
+# ResNet features are a 7x7 grid: whether an object is in the cell just ahead decides a pickup.
+QUICK_OPTIONS = (("resnet", "output_stride", 8),)
+
 
 @dataclass(frozen=True)
 class PolicyConfig:
@@ -41,10 +45,13 @@ class PolicyConfig:
     # "sequence": h_a tokens then h_b tokens, as the reference code does
     image_grid: bool = True  # also feed each image encoder's grid/patch features (flattened):
     # pooled features of a small frame lose where things are, which a navigating agent needs
+    grid_attention: bool = True  # also pool each frame's grid cells by attention from the
+    # language (see MAPer's ImageInput); False is the paper's plain [h_cimg; h_res] projection
     mat_sites: tuple[str, ...] = MAT_SITES  # which of h_txt, h_ans, h_img, h_act get a delta
     mat: PerturbationConfig = field(default_factory=lambda: PerturbationConfig(eps=1.0))
     mat_steps: int = 2  # AdversarialTrainer ascent passes: one clean pass + K-1 perturbed
     encoders: tuple[tuple[str, str], ...] = QUICK_ENCODERS  # role -> encoder name
+    encoder_options: tuple[tuple[str, str, Any], ...] = QUICK_OPTIONS  # (role, option, value)
     d_model: int = 64
     layers: int = 2
     heads: int = 4
@@ -73,6 +80,10 @@ class PolicyConfig:
     def encoder_for(self, role: str) -> str:
         """The registered encoder that plays `role` (a name that is not a role is itself)."""
         return dict(self.encoders).get(role, role)
+
+    def options_for(self, role: str) -> dict[str, Any]:
+        """The options its encoder is built with (`create_encoder(name, **options)`)."""
+        return {key: value for r, key, value in self.encoder_options if r == role}
 
 
 @dataclass(frozen=True)

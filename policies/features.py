@@ -11,8 +11,8 @@ with live frames see one representation:
 >>> from policies.config import PolicyConfig
 >>> from policies.data import Vocab
 >>> fz = Featurizer(PolicyConfig(), Vocab.build(["go to the ball"]))
->>> fz.frames(np.zeros((3, 56, 56, 3), np.uint8))["resnet"].shape
-(3, 320)
+>>> fz.frames(np.zeros((3, 56, 56, 3), np.uint8))["resnet"].shape  # pooled 64 + 7 x 7 x 64
+(3, 3200)
 """
 
 from __future__ import annotations
@@ -40,7 +40,8 @@ class Featurizer:
         for role in (*config.text, *config.image):
             if role == WORDS:
                 continue
-            enc = encoders.create_encoder(config.encoder_for(role)).freeze().to(device)
+            name, options = config.encoder_for(role), config.options_for(role)
+            enc = encoders.create_encoder(name, **options).freeze().to(device)
             expected = "image" if role in config.image else "text"
             if enc.modality != expected:
                 raise ValueError(
@@ -55,6 +56,18 @@ class Featurizer:
     def frame_dims(self, frame_shape: tuple[int, int, int]) -> dict[str, int]:
         probe = self.frames(np.zeros((1, *frame_shape), np.uint8))
         return {r: v.shape[1] for r, v in probe.items()}
+
+    def frame_grids(self, frame_shape: tuple[int, int, int]) -> dict[str, tuple[int, int]]:
+        """(cells, channels) of each image role whose vectors end with a grid."""
+        if not self.config.image_grid:
+            return {}
+        probe = torch.zeros((1, *frame_shape), dtype=torch.uint8)
+        out = {}
+        for role in self.config.image:
+            tokens = self.encoders[role].encode(probe).tokens
+            if tokens is not None:
+                out[role] = (tokens.shape[1], tokens.shape[2])
+        return out
 
     @torch.no_grad()
     def text(self, strings: Sequence[str]) -> dict[str, TextFeatures]:

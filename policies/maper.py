@@ -102,9 +102,20 @@ class TextInput(nn.Module):
 
 
 class ImageInput(nn.Module):
-    """h_img: per frame, [h_cimg; h_res] on the feature axis (or one token per encoder)."""
+    """h_img: per frame, [h_cimg; h_res] on the feature axis (or one token per encoder).
 
-    def __init__(self, config: PolicyConfig, dims: dict[str, int]):
+    With `grid_attention`, each encoder's grid cells (`grids[role]` = (cells, channels), stored
+    after its pooled vector) are also attention-pooled with a query made from the language, and
+    the result (cell features plus a learned embedding of the cell's place) is added: a frame is
+    one token, and "where is the purple box" is the one thing about it a step needs.
+    """
+
+    def __init__(
+        self,
+        config: PolicyConfig,
+        dims: dict[str, int],
+        grids: dict[str, tuple[int, int]] | None = None,
+    ):
         super().__init__()
         self.roles, d = config.image, config.d_model
         self.feature = config.join == "feature" or len(self.roles) == 1
@@ -112,15 +123,43 @@ class ImageInput(nn.Module):
             self.proj = nn.Linear(sum(dims[r] for r in self.roles), d)
         else:
             self.projs = nn.ModuleDict({r: nn.Linear(dims[r], d) for r in self.roles})
+        self.grids = {r: g for r, g in (grids or {}).items() if config.grid_attention}
+        if self.grids:
+            self.query = nn.Linear(d, d)
+            self.cells = nn.ModuleDict({r: nn.Linear(c, d) for r, (_, c) in self.grids.items()})
+            self.places = nn.ParameterDict(
+                {r: nn.Parameter(torch.zeros(p, d)) for r, (p, _) in self.grids.items()}
+            )
 
     def per_step(self) -> int:
         return 1 if self.feature else len(self.roles)
 
-    def forward(self, frames: dict[str, torch.Tensor]) -> torch.Tensor:
-        """(B, T, per_step * d): a step's tokens side by side, split again by the caller."""
+    def forward(
+        self, frames: dict[str, torch.Tensor], language: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """(B, T, per_step * d): a step's tokens side by side, split again by the caller.
+        `language` (B, d) is the query of the grid attention."""
         if self.feature:
-            return self.proj(torch.cat([frames[r] for r in self.roles], -1))
-        return torch.cat([self.projs[r](frames[r]) for r in self.roles], -1)
+            out = self.proj(torch.cat([frames[r] for r in self.roles], -1))
+            for role in self.grids:
+                out = out + self._attend(role, frames[role], language)
+            return out
+        return torch.cat(
+            [
+                self.projs[r](frames[r])
+                + (self._attend(r, frames[r], language) if r in self.grids else 0.0)
+                for r in self.roles
+            ],
+            -1,
+        )
+
+    def _attend(self, role: str, frames: torch.Tensor, language: torch.Tensor) -> torch.Tensor:
+        p, c = self.grids[role]
+        b, t, _ = frames.shape
+        cells = self.cells[role](frames[..., -p * c :].reshape(b, t, p, c)) + self.places[role]
+        q = self.query(language)[:, None, :, None]  # (B, 1, d, 1)
+        weights = (cells @ q).squeeze(-1).div(cells.shape[-1] ** 0.5).softmax(-1)  # (B, T, P)
+        return (weights.unsqueeze(-1) * cells).sum(2)
 
 
 class ActionInput(nn.Module):
@@ -147,6 +186,7 @@ class MAPer(nn.Module):
         num_actions: int,
         num_objects: int = 0,
         vocab_size: int = 0,
+        frame_grids: dict[str, tuple[int, int]] | None = None,
     ) -> None:
         super().__init__()
         self.config, d = config, config.d_model
@@ -157,7 +197,7 @@ class MAPer(nn.Module):
         # h_ans: the QA statements' tokens, joined like the instruction's (the reference code
         # appends the QA text to the instruction; one pooled vector per answer loses its words)
         self.ans_in = TextInput(config, text_dims, words)
-        self.img_in = ImageInput(config, frame_dims)
+        self.img_in = ImageInput(config, frame_dims, frame_grids)
         self.act_in = ActionInput(d, num_actions, num_objects)
         self.modality = nn.Embedding(4, d)  # txt, ans, img, act
         self.register_buffer("pe", _sinusoid(config.max_len, d), persistent=False)
@@ -186,7 +226,10 @@ class MAPer(nn.Module):
 
     # -- the sequence ---------------------------------------------------------------------------
 
-    def _language(self, inputs: Inputs) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _language(
+        self, inputs: Inputs
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Language tokens, their query and key times, and their masked mean (B, d)."""
         txt, txt_mask = self.txt_in(inputs.text)
         ans, _ = self.ans_in(inputs.answers)  # (B * A, L_ans, d)
         b = inputs.answer_mask.shape[0]
@@ -202,10 +245,14 @@ class MAPer(nn.Module):
         mask = torch.cat([txt_mask, ans_mask], 1)
         queries = torch.full(mask.shape, -1, dtype=torch.long, device=x.device)
         keys = torch.where(mask, queries, torch.full_like(queries, NEVER))
-        return x, queries, keys
+        w = mask.unsqueeze(-1).to(x.dtype)
+        summary = (torch.cat([txt, ans], 1) * w).sum(1) / w.sum(1).clamp_min(1)
+        return x, queries, keys, summary
 
-    def _steps(self, inputs: Inputs, t0: int) -> tuple[torch.Tensor, torch.Tensor]:
-        img = self.img_in(inputs.frames)  # (B, T, n * d)
+    def _steps(
+        self, inputs: Inputs, t0: int, language: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        img = self.img_in(inputs.frames, language)  # (B, T, n * d)
         b, t, _ = img.shape
         n, d = self.img_in.per_step(), self.config.d_model
         steps = torch.arange(t0, t0 + t)
@@ -229,8 +276,8 @@ class MAPer(nn.Module):
     # -- training and inference -----------------------------------------------------------------
 
     def forward(self, inputs: Inputs) -> tuple[torch.Tensor, torch.Tensor | None]:
-        lang, lang_q, lang_k = self._language(inputs)
-        steps, times = self._steps(inputs, 0)
+        lang, lang_q, lang_k, summary = self._language(inputs)
+        steps, times = self._steps(inputs, 0, summary)
         x = torch.cat([lang, steps], 1)
         out = self.encoder(x, torch.cat([lang_q, times], 1), torch.cat([lang_k, times], 1))
         return self._heads(out[:, lang.shape[1] :])
@@ -257,8 +304,9 @@ class MAPer(nn.Module):
     def begin(self, inputs: Inputs) -> list[dict]:
         """Run the language (instruction + answers) once; the caches `extend` appends to."""
         caches = self.encoder.new_caches()
-        lang, q, k = self._language(inputs)
+        lang, q, k, summary = self._language(inputs)
         self.encoder(lang, q, k, caches)
+        caches[0]["language"] = summary  # the grid attention's query, for every later step
         return caches
 
     @torch.no_grad()
@@ -266,7 +314,7 @@ class MAPer(nn.Module):
         self, caches: list[dict], inputs: Inputs, t0: int
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Feed steps t0.. (frames, previous actions of `inputs`); their logits (B, T_new, ...)."""
-        steps, times = self._steps(inputs, t0)
+        steps, times = self._steps(inputs, t0, caches[0]["language"])
         return self._heads(self.encoder(steps, times, times, caches))
 
 

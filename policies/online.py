@@ -51,9 +51,17 @@ def run_episodes(
     on_done: Callable[[EpisodeRecord, Any, int], None] | None = None,
     max_questions: int = 100,
     progress: bool = False,
+    repeat_failed: bool = False,
 ) -> list[EpisodeRecord]:
     """Every episode to its end; `on_done(record, venv, env_index)` runs as each one ends
-    (before its environment is reused), for whatever else the caller reads from it."""
+    (before its environment is reused), for whatever else the caller reads from it.
+
+    Actions are the performer's argmax, except that unless `repeat_failed` an action that just
+    failed (changed nothing) is not chosen again at once: the expert never fails, so a policy
+    imitating it has never seen what to do after a failure, and greedy decoding in an unchanged
+    state repeats the failed action until max_fails. This generalises the reference code's
+    obstruction detection (a failed MoveAhead becomes a rotation) to every action.
+    """
     if len(episodes) != len(instructions):
         raise ValueError(f"{len(episodes)} episodes but {len(instructions)} instructions")
     model = performer.model
@@ -64,14 +72,25 @@ def run_episodes(
     for start in range(0, len(episodes), venv.num_envs):
         chunk = range(start, min(start + venv.num_envs, len(episodes)))
         records += _run_chunk(
-            performer, venv, episodes, instructions, questioner, chunk, on_done, max_questions, bar
+            performer,
+            venv,
+            episodes,
+            instructions,
+            questioner,
+            chunk,
+            on_done,
+            max_questions,
+            bar,
+            repeat_failed,
         )
     bar.close()
     model.train(was)
     return records
 
 
-def _run_chunk(performer, venv, episodes, instructions, questioner, chunk, on_done, limit, bar):
+def _run_chunk(
+    performer, venv, episodes, instructions, questioner, chunk, on_done, limit, bar, repeat_failed
+):
     model, featurizer, spec = performer.model, performer.featurizer, performer.spec
     m = len(chunk)
     texts = [instructions[j] for j in chunk]
@@ -83,6 +102,7 @@ def _run_chunk(performer, venv, episodes, instructions, questioner, chunk, on_do
     takes_object = torch.tensor([a in spec.object_actions for a in spec.actions])
     prev_a = torch.full((m,), n_actions, dtype=torch.long)
     prev_o = torch.full((m,), n_objects, dtype=torch.long)
+    failed = torch.zeros(m, dtype=torch.bool)  # the previous action changed nothing
     history: list[tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]] = []
     caches = None
     t = 0
@@ -109,11 +129,16 @@ def _run_chunk(performer, venv, episodes, instructions, questioner, chunk, on_do
         else:
             step = _inputs(featurizer, texts, answers, history[-1:], language=False)
             logits, obj_logits = model.extend(caches, step.to(performer.device), t)
-        action = logits[:, -1].argmax(-1).cpu()
+        scores = logits[:, -1].float().cpu()
+        if not repeat_failed and failed.any():
+            rows = failed.nonzero()[:, 0]
+            scores[rows, prev_a[rows]] = float("-inf")
+        action = scores.argmax(-1)
         obj = torch.zeros_like(action) if obj_logits is None else obj_logits[:, -1].argmax(-1).cpu()
         frames, _, results = venv.step(action.tolist() + [0] * (venv.num_envs - m))
         for i in active:
             r = results[i]
+            failed[i] = r is not None and r.failed
             if r is not None and r.done:
                 records[i] = EpisodeRecord(chunk[i], bool(r.success), r.steps, r.fails, asked[i])
                 if on_done is not None:

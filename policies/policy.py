@@ -55,6 +55,7 @@ class PolicySpec:
         for key in ("text", "image", "mat_sites"):
             cfg[key] = tuple(cfg[key])
         cfg["encoders"] = tuple(tuple(pair) for pair in cfg["encoders"])
+        cfg["encoder_options"] = tuple(tuple(t) for t in cfg.get("encoder_options", ()))
         return cls(
             data["variant"],
             PolicyConfig(**cfg),
@@ -79,6 +80,7 @@ class Performer:
             num_actions=len(spec.actions),
             num_objects=len(spec.objects),
             vocab_size=len(spec.vocab),
+            frame_grids=self.featurizer.frame_grids(spec.frame_shape),
         ).to(device)
 
     def state_dict(self) -> dict[str, torch.Tensor]:

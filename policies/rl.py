@@ -50,7 +50,9 @@ def decision_rewards(
 
 
 def discounted(rewards: Sequence[float], gamma: float) -> list[float]:
-    """>>> discounted([1.0, 0.0, 1.0], 0.5)
+    """Discounted returns, each reward's own included.
+
+    >>> discounted([1.0, 0.0, 1.0], 0.5)
     [1.25, 0.5, 1.0]
     """
     out, g = [], 0.0

@@ -50,6 +50,16 @@ def test_perf_encoders_reports_every_tiny_encoder():
         assert r["unit"] == ("frames/s" if r["modality"] == "image" else "sentences/s")
 
 
+def test_perf_policies_reports_both_pairs():
+    r = json.loads(dialmat("perf", "policies", "--quick", "--json", "-").stdout)["policies"]
+    assert r["cached_samples_per_s"] > 0 and r["live_samples_per_s"] > 0
+    assert r["cached_over_live"] == pytest.approx(
+        r["cached_samples_per_s"] / r["live_samples_per_s"]
+    )
+    assert r["batched_steps_per_s"] > 0 and r["single_steps_per_s"] > 0
+    assert r["same_steps"]  # batching changes the speed, never the episodes
+
+
 def test_encoders_command_lists_modality_and_plugin():
     out = dialmat("encoders", "tiny-*").stdout
     assert "tiny-deberta" in out and "encoders.deberta" in out

@@ -26,6 +26,7 @@ ANSWER_SLOTS = ((True, True), (True, False))  # sample 1's second answer slot is
 NUM_ACTIONS, NUM_OBJECTS, VOCAB = 5, 3, 20
 TEXT_DIMS = {"clip-text": 6, "deberta": 5}
 FRAME_DIMS = {"clip-image": 7, "resnet": 4}
+FRAME_GRIDS = {"clip-image": (3, 2), "resnet": (2, 2)}  # (cells, channels) at each vector's end
 TINY = dict(d_model=16, heads=2, ff=32, layers=2, dropout=0.0, input_dropout=0.0)
 KINDS = ("feature", "sequence", "words")
 
@@ -55,6 +56,7 @@ def tiny_model(kind: str, seed: int = 0, num_objects: int = NUM_OBJECTS, **extra
         num_actions=NUM_ACTIONS,
         num_objects=num_objects,
         vocab_size=VOCAB if kind == "words" else 0,
+        frame_grids={r: FRAME_GRIDS[r] for r in config.image},
     )
 
 

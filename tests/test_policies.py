@@ -195,3 +195,42 @@ def _qconfig():
     from policies.config import QuestionerConfig
 
     return QuestionerConfig(embed=8, hidden=16)
+
+
+class LoggingVectorEnv(VectorEnv):
+    """A real VectorEnv that remembers, per env, each action and whether it failed."""
+
+    def __init__(self, make_env, n):
+        super().__init__(make_env, n)
+        self.log = [[] for _ in range(n)]
+
+    def step(self, actions):
+        frames, done, results = super().step(actions)
+        for i, r in enumerate(results):
+            if r is not None:
+                self.log[i].append((int(actions[i]), r.failed))
+        return frames, done, results
+
+
+@pytest.mark.parametrize("repeat_failed", [False, True])
+def test_a_failed_action_is_not_repeated_at_once(repeat_failed, make_performer, tiny_demos):
+    task, _, _, test = tiny_demos
+    performer, _, _ = make_performer("dialmat-no-mat", seed=1)
+    venv = LoggingVectorEnv(task.make_env, 1)
+    repeats = 0
+    for episode in test:
+        venv.log = [[]]
+        run_episodes(
+            performer,
+            venv,
+            [episode],
+            [episode.subgoal.instruction],
+            NeverAsk(),
+            repeat_failed=repeat_failed,
+        )
+        log = venv.log[0]
+        repeats += sum(a == b and failed for (a, failed), (b, _) in zip(log, log[1:]))
+    if repeat_failed:
+        assert repeats > 0  # an untrained greedy policy does loop on a failure
+    else:
+        assert repeats == 0
