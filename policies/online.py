@@ -17,7 +17,7 @@ from typing import Any, Protocol
 import torch
 from tqdm import tqdm
 
-from policies.data import qa_statement
+from policies.data import QUESTION_TYPES, qa_statement
 from policies.maper import Inputs
 from policies.policy import Performer
 
@@ -95,7 +95,9 @@ def _run_chunk(
     m = len(chunk)
     texts = [instructions[j] for j in chunk]
     frames = venv.reset([episodes[j] for j in chunk])
-    answers: list[list[str]] = [[] for _ in range(m)]
+    # The latest answer of each question type (DialFRED replaces the QA when it asks again),
+    # in the order training shows them: location, appearance, direction.
+    latest: list[dict[str, str]] = [{} for _ in range(m)]
     records: list[EpisodeRecord | None] = [None] * m
     asked: list[list] = [[] for _ in range(m)]
     n_actions, n_objects = len(spec.actions), len(spec.objects)
@@ -119,8 +121,10 @@ def _run_chunk(
                 answer = venv.ask(i, qtype, noun)
                 asked[i].append((t, qtype, noun, answer is not None))
                 if answer is not None:
-                    answers[i].append(qa_statement(qtype, noun, answer))
-                    changed = True
+                    statement = qa_statement(qtype, noun, answer)
+                    changed = changed or latest[i].get(qtype) != statement
+                    latest[i][qtype] = statement
+        answers = [[d[q] for q in QUESTION_TYPES if q in d] for d in latest]
         history.append((feats, prev_a, prev_o))
         if caches is None or changed:  # the language changed: run the whole history again
             full = _inputs(featurizer, texts, answers, history).to(performer.device)

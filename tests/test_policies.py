@@ -172,6 +172,8 @@ def test_batched_episodes_equal_one_at_a_time(asker, make_performer, tiny_demos)
     # change anyone's actions: 4 environments at once give what 1 at a time gives.
     task, train, _, test = tiny_demos
     performer, _, _ = make_performer("dialmat")
+    with torch.no_grad():  # decisive logits: batch-size rounding (~1e-7) cannot flip an argmax
+        performer.model.action_head.weight.mul_(100)
     if asker == "never":
         q = NeverAsk()
     elif asker == "all":
