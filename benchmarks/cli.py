@@ -100,14 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     data.add_argument("--preset", default="quick", help="quick (default), standard or tiny")
     data.add_argument("--out", required=True, help="the dataset folder")
     data.add_argument("--jobs", type=int, default=None, help="worker processes (default: cores)")
-    data.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config field, e.g. ambiguity=0.8, frame_size=112, seed=1",
-    )
+    _add_overrides(data, "KEY", "a config field, e.g. ambiguity=0.8, frame_size=112, seed=1")
     data.add_argument(
         "--overwrite", action="store_true", help="replace a dataset of another config"
     )
@@ -139,13 +132,10 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--out", required=True, help="the run folder (resumed if it exists)")
     train.add_argument("--data", default=None, help="dataset folder (default: under DIALMAT_HOME)")
-    train.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="SECTION.KEY=VALUE",
-        help="override a preset field: policy.d_model=32, train.epochs=4, questioner.rl_batch=8",
+    _add_overrides(
+        train,
+        "SECTION.KEY",
+        "a preset field: policy.d_model=32, train.epochs=4, questioner.rl_batch=8",
     )
     train.add_argument(
         "--device", default="cpu", help="cpu (default) or cuda; under torchrun cuda:LOCAL_RANK"
@@ -172,6 +162,17 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--no-progress", dest="progress", action="store_false")
     ev.set_defaults(func=_eval)
     return parser
+
+
+def _add_overrides(parser: argparse.ArgumentParser, key: str, what: str) -> None:
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar=f"{key}=VALUE",
+        help=f"override {what} (repeatable)",
+    )
 
 
 def _policies(args: argparse.Namespace) -> int:

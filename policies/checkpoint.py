@@ -10,11 +10,12 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
+
+from encoders.atomic import atomic_open
 
 FORMAT = 1  # bump when what a checkpoint holds changes; older ones are refused, not misread
 
@@ -25,19 +26,8 @@ class CheckpointError(ValueError):
 
 def save(path: str | os.PathLike, payload: dict[str, Any], *, kind: str, variant: str) -> None:
     """torch.save through a temporary file and a rename: a kill leaves the old file or the new."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    data = {"format": FORMAT, "kind": kind, "variant": variant, **payload}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(data, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_open(path, "wb") as f:
+        torch.save({"format": FORMAT, "kind": kind, "variant": variant, **payload}, f)
 
 
 def load(path: str | os.PathLike, *, kind: str, variant: str | None = None) -> dict[str, Any]:
