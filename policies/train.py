@@ -147,10 +147,17 @@ def train_performer(
         schedule.load_state_dict(saved["schedule"])
         for name, site in sites.items():
             site.load_state_dict(saved["mat"][name])
-        torch.set_rng_state(saved["rng"])
+        rngs = saved["rng"]
+        if len(rngs) != world:
+            raise checkpoint.CheckpointError(
+                f"{last}: saved by {len(rngs)} processes, resumed by {world}; resume with "
+                f"the same number (the dropout streams are per process)"
+            )
+        torch.set_rng_state(rngs[rank])
         state = TrainState(**saved["state"])
 
     def save_last() -> None:
+        rngs = _gather(torch.get_rng_state(), world)  # every rank's dropout stream
         if rank == 0:
             payload = {
                 "spec": spec.to_dict(),
@@ -159,7 +166,7 @@ def train_performer(
                 "optimizer": optimizer.state_dict(),
                 "schedule": schedule.state_dict(),
                 "mat": {name: site.state_dict() for name, site in sites.items()},
-                "rng": torch.get_rng_state(),
+                "rng": rngs,
                 "state": state.__dict__,
             }
             checkpoint.save(last, payload, kind="performer-train", variant=spec.variant)
@@ -176,97 +183,106 @@ def train_performer(
     done_batches = 0
     started = time.perf_counter()
     samples = 0
-    while state.epoch < config.epochs:
-        order = torch.randperm(len(demos), generator=_generator(config.seed, state.epoch, -1))
-        model.train()
-        losses, norms = state.epoch_losses, state.epoch_norms
-        while state.batch < per_epoch:
-            if max_batches is not None and done_batches >= max_batches:
-                bar.close()
-                return state
-            rows = order[state.batch * config.batch_size : (state.batch + 1) * config.batch_size]
-            rows = rows.tolist()
-            gen = _generator(config.seed, state.epoch, state.batch)
-            answers = choose_answers([demos[i] for i in rows], config.answer_rate, gen)
-            batch_counts = counts([demos[i] for i in rows])
-            mine = list(range(rank, len(rows), world))  # this rank's share of the global batch
-            # A rank with no share (a last batch smaller than the world) still joins the
-            # all-reduce, with one sample weighted zero.
-            weight = 1.0 if mine else 0.0
-            mine = mine or [0]
-            inputs, actions, objects = make_batch(
-                demos, source, [rows[j] for j in mine], [answers[j] for j in mine], performer
-            )
-            inputs = inputs.to(performer.device)
-            actions, objects = actions.to(performer.device), objects.to(performer.device)
-
-            closure = functools.partial(
-                _loss, net, inputs, actions, objects, batch_counts, config, weight
-            )
-
-            if adversary is not None:
-                masks = {k: v for k, v in model.site_masks(inputs).items() if k in sites}
-                stats = adversary.step(closure, masks=masks)
-                loss_value = stats.clean_loss
-            else:
-                loss = closure()
-                loss.backward()
-                loss_value = float(loss.detach())
-            if _all_finite(loss_value, params, world):
-                norms.append(float(torch.nn.utils.clip_grad_norm_(params, config.grad_clip)))
-                optimizer.step()
-                losses.append(_global_sum(loss_value, world))
-            else:
-                state.skipped.append({"epoch": state.epoch, "batch": state.batch})
-                warnings.warn(
-                    f"training {spec.variant}: non-finite loss or gradient at epoch "
-                    f"{state.epoch} batch {state.batch}; skipped that update "
-                    f"({len(state.skipped)} skipped so far)",
-                    stacklevel=2,
+    try:
+        while state.epoch < config.epochs:
+            order = torch.randperm(len(demos), generator=_generator(config.seed, state.epoch, -1))
+            model.train()
+            losses, norms = state.epoch_losses, state.epoch_norms
+            while state.batch < per_epoch:
+                if max_batches is not None and done_batches >= max_batches:
+                    return state
+                rows = order[
+                    state.batch * config.batch_size : (state.batch + 1) * config.batch_size
+                ]
+                rows = rows.tolist()
+                gen = _generator(config.seed, state.epoch, state.batch)
+                answers = choose_answers([demos[i] for i in rows], config.answer_rate, gen)
+                batch_counts = counts([demos[i] for i in rows])
+                mine = list(range(rank, len(rows), world))  # this rank's share of the global batch
+                # A rank with no share (a last batch smaller than the world) still joins the
+                # all-reduce, with one sample weighted zero.
+                weight = 1.0 if mine else 0.0
+                mine = mine or [0]
+                inputs, actions, objects = make_batch(
+                    demos, source, [rows[j] for j in mine], [answers[j] for j in mine], performer
                 )
-                if len(state.skipped) > max(10, total // 10):
-                    raise NonFiniteLossError(
-                        f"training {spec.variant}: {len(state.skipped)} of {state.step + 1} "
-                        f"updates had a non-finite loss or gradient; lower the lr or check "
-                        f"the data (last at epoch {state.epoch}, batch {state.batch})"
+                inputs = inputs.to(performer.device)
+                actions, objects = actions.to(performer.device), objects.to(performer.device)
+
+                closure = functools.partial(
+                    _loss, net, inputs, actions, objects, batch_counts, config, weight
+                )
+
+                if adversary is not None:
+                    masks = {k: v for k, v in model.site_masks(inputs).items() if k in sites}
+                    stats = adversary.step(closure, masks=masks)
+                    loss_value = stats.clean_loss
+                else:
+                    loss = closure()
+                    loss.backward()
+                    loss_value = float(loss.detach())
+                if _all_finite(loss_value, params, world):
+                    norms.append(float(torch.nn.utils.clip_grad_norm_(params, config.grad_clip)))
+                    optimizer.step()
+                    losses.append(_global_sum(loss_value, world))
+                else:
+                    state.skipped.append({"epoch": state.epoch, "batch": state.batch})
+                    warnings.warn(
+                        f"training {spec.variant}: non-finite loss or gradient at epoch "
+                        f"{state.epoch} batch {state.batch}; skipped that update "
+                        f"({len(state.skipped)} skipped so far)",
+                        stacklevel=2,
                     )
-            optimizer.zero_grad(set_to_none=True)
-            with warnings.catch_warnings():  # the schedule counts batches, skipped ones too
-                warnings.filterwarnings("ignore", "Detected call of `lr_scheduler.step()`")
-                schedule.step()
-            state.batch += 1
-            state.step += 1
-            done_batches += 1
-            samples += len(rows)
-            rate = samples / max(time.perf_counter() - started, 1e-9)
-            bar.update(1)
-            bar.set_postfix(epoch=state.epoch, loss=f"{loss_value:.3f}", samples_s=f"{rate:.0f}")
-            if state.step % config.checkpoint_every == 0:
-                save_last()
-        val = validation_loss(performer, val_demos, val_source, config)
-        state.history.append(
-            {
-                "epoch": state.epoch,
-                "train_loss": float(np.mean(losses)) if losses else float("nan"),
-                "grad_norm": float(np.mean(norms)) if norms else float("nan"),  # before clipping
-                "val_loss": val,
-                "lr": optimizer.param_groups[0]["lr"],
-            }
-        )
-        if state.best is None or val < state.best["val_loss"]:
-            state.best = {"epoch": state.epoch, "val_loss": val}
-            if rank == 0:
-                checkpoint.save(
-                    out / "best.pt",
-                    {"spec": spec.to_dict(), "model": model.state_dict(), "best": state.best},
-                    kind="performer",
-                    variant=spec.variant,
+                    if len(state.skipped) > max(10, total // 10):
+                        raise NonFiniteLossError(
+                            f"training {spec.variant}: {len(state.skipped)} of {state.step + 1} "
+                            f"updates had a non-finite loss or gradient; lower the lr or check "
+                            f"the data (last at epoch {state.epoch}, batch {state.batch})"
+                        )
+                optimizer.zero_grad(set_to_none=True)
+                with warnings.catch_warnings():  # the schedule counts batches, skipped ones too
+                    warnings.filterwarnings("ignore", "Detected call of `lr_scheduler.step()`")
+                    schedule.step()
+                state.batch += 1
+                state.step += 1
+                done_batches += 1
+                samples += len(rows)
+                rate = samples / max(time.perf_counter() - started, 1e-9)
+                bar.update(1)
+                bar.set_postfix(
+                    epoch=state.epoch, loss=f"{loss_value:.3f}", samples_s=f"{rate:.0f}"
                 )
-        state.epoch += 1
-        state.batch = 0
-        state.epoch_losses, state.epoch_norms = [], []
-        save_last()
-    bar.close()
+                if state.step % config.checkpoint_every == 0:
+                    save_last()
+            val = validation_loss(performer, val_demos, val_source, config)
+            state.history.append(
+                {
+                    "epoch": state.epoch,
+                    "train_loss": float(np.mean(losses)) if losses else float("nan"),
+                    "grad_norm": float(np.mean(norms))
+                    if norms
+                    else float("nan"),  # before clipping
+                    "val_loss": val,
+                    "lr": optimizer.param_groups[0]["lr"],
+                }
+            )
+            if state.best is None or val < state.best["val_loss"]:
+                state.best = {"epoch": state.epoch, "val_loss": val}
+                if rank == 0:
+                    checkpoint.save(
+                        out / "best.pt",
+                        {"spec": spec.to_dict(), "model": model.state_dict(), "best": state.best},
+                        kind="performer",
+                        variant=spec.variant,
+                    )
+            state.epoch += 1
+            state.batch = 0
+            state.epoch_losses, state.epoch_norms = [], []
+            save_last()
+    finally:
+        bar.close()
+        for site in sites.values():  # the model is left as it came, without MAT's hooks
+            site.remove()
     return state
 
 
@@ -342,6 +358,14 @@ def _all_finite(loss: float, params: list[torch.Tensor], world: int) -> bool:
         dist.all_reduce(flag, op=dist.ReduceOp.MIN)
         ok = bool(flag.item())
     return ok
+
+
+def _gather(obj: Any, world: int) -> list[Any]:
+    if world == 1:
+        return [obj]
+    out: list[Any] = [None] * world
+    dist.all_gather_object(out, obj)
+    return out
 
 
 def _global_sum(value: float, world: int) -> float:
