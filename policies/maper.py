@@ -317,6 +317,17 @@ class MAPer(nn.Module):
         steps, times = self._steps(inputs, t0, caches[0]["language"])
         return self._heads(self.encoder(steps, times, times, caches))
 
+    def step(
+        self, caches: list[dict], inputs: Inputs, t: int
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """One online step: `inputs` holds step t alone; logits (B, actions), (B, objects)."""
+        if inputs.prev_actions.shape[1] != 1:
+            raise ValueError(
+                f"MAPer.step feeds one step, got {inputs.prev_actions.shape[1]}; use extend()"
+            )
+        logits, objects = self.extend(caches, inputs, t)
+        return logits[:, 0], None if objects is None else objects[:, 0]
+
 
 def imitation_loss(
     logits: torch.Tensor,

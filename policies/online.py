@@ -132,7 +132,9 @@ def _run_chunk(
             logits, obj_logits = model.extend(caches, full, 0)
         else:
             step = _inputs(featurizer, texts, answers, history[-1:], language=False)
-            logits, obj_logits = model.extend(caches, step.to(performer.device), t)
+            logits, obj_logits = model.step(caches, step.to(performer.device), t)
+            logits = logits[:, None]
+            obj_logits = None if obj_logits is None else obj_logits[:, None]
         scores = logits[:, -1].float().cpu()
         if not repeat_failed and failed.any():
             rows = failed.nonzero()[:, 0]

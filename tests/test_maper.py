@@ -261,6 +261,12 @@ def test_begin_extend_matches_the_full_forward(kind):
     torch.testing.assert_close(torch.cat([first, *rest], 1), full_act, atol=1e-5, rtol=0)
     torch.testing.assert_close(first_obj, full_obj[:, :2], atol=1e-5, rtol=0)
 
+    caches = model.begin(inputs)  # step(): the one-step form online inference uses
+    stepped = [model.step(caches, steps_of(inputs, t, t + 1), t)[0] for t in range(T)]
+    torch.testing.assert_close(torch.stack(stepped, 1), full_act, atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="one step"):
+        model.step(model.begin(inputs), steps_of(inputs, 0, 2), 0)
+
 
 # -- 3. the loss ----------------------------------------------------------------------------------
 
