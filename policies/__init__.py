@@ -1,2 +1,44 @@
-"""The reference policy (MAPer performer + Questioner), its variants (DialMAT, the
-baseline, the paper's ablations), training and online inference. Not built yet; see issue 5."""
+"""The reference policy: MAPer (the performer) and the Questioner, the variants (DialMAT, the
+baseline, the paper's ablations), training with MAT, and online episodes.
+
+This package never sees a task: demonstrations come in as `Demo`s and environments are duck-typed
+(see `policies.online`), so the built-in task, DialFRED or a user's own feed it alike.
+
+>>> import policies
+>>> policies.make_config("dialmat-mat-action").mat_sites
+('act',)
+>>> "baseline" in [v.name for v in policies.variant_infos()]
+True
+"""
+
+from policies.config import PolicyConfig, QuestionerConfig, TrainConfig
+from policies.data import Demo, Vocab, qa_statement
+from policies.maper import MAPer
+from policies.online import EpisodeRecord, run_episodes
+from policies.policy import Performer, PolicySpec
+from policies.questioner import AskAll, AskAppearance, LearnedQuestioner, NeverAsk, QuestionerNet
+from policies.train import train_performer
+from policies.variants import make_config, variant_info, variant_infos
+
+__all__ = [
+    "AskAll",
+    "AskAppearance",
+    "Demo",
+    "EpisodeRecord",
+    "LearnedQuestioner",
+    "MAPer",
+    "NeverAsk",
+    "Performer",
+    "PolicyConfig",
+    "PolicySpec",
+    "QuestionerConfig",
+    "QuestionerNet",
+    "TrainConfig",
+    "Vocab",
+    "make_config",
+    "qa_statement",
+    "run_episodes",
+    "train_performer",
+    "variant_info",
+    "variant_infos",
+]
