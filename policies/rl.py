@@ -157,5 +157,6 @@ def _update(net, optimizer, records, trace, config: QuestionerConfig, chunk: int
         "actor_loss": float(actor.detach()),
         "critic_loss": float(critic.detach()),
         "mean_return": float(g.mean()),
+        "mean_value": float(v.detach().mean()),
         "questions": sum(len(r.asked) for r in records) / len(records),
     }

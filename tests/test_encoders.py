@@ -103,7 +103,8 @@ def test_missing_weights_say_what_was_looked_for():
 
 def test_an_unknown_option_names_the_encoder_and_its_options():
     with pytest.raises(
-        TypeError, match="'tiny-resnet' has no option 'colour'; its options: image_size, seed"
+        TypeError,
+        match="'tiny-resnet' has no option 'colour'; its options: image_size, output_stride, seed",
     ):
         encoders.create_encoder("tiny-resnet", colour="red")
 

@@ -106,7 +106,8 @@ def test_actor_critic_trains_the_critic(make_performer, tiny_demos):
     config = QuestionerConfig(embed=8, hidden=16, rl_episodes=48, rl_batch=4, rl_lr=1e-2, seed=1)
     torch.manual_seed(0)
     net = QuestionerNet(len(performer.spec.vocab), frame_dim, len(task.objects), config)
-    venv = VectorEnv(lambda: task.make_env(max_steps=12), 4)
+    value_before = net.value_head.weight.detach().clone()
+    venv = VectorEnv(lambda: task.make_env(max_steps=30), 4)
     history = train_rl(
         net,
         performer.spec.vocab,
@@ -119,7 +120,12 @@ def test_actor_critic_trains_the_critic(make_performer, tiny_demos):
     )
     critic = [h["critic_loss"] for h in history]
     assert len(critic) == 12
-    assert np.mean(critic[-3:]) < 0.5 * np.mean(critic[:3])  # the reference's never falls
+    # The critic is trained: its head moved (the reference's V, cut out of the graph, never
+    # does), its loss fell, and its estimate closed in on the returns it saw.
+    assert not torch.equal(net.value_head.weight, value_before)
+    assert np.mean(critic[-3:]) < 0.5 * critic[0]
+    gap = [abs(h["mean_value"] - h["mean_return"]) for h in history]
+    assert np.mean(gap[-3:]) < 0.5 * gap[0]
     assert all(np.isfinite(h["actor_loss"]) for h in history)
 
 
