@@ -241,7 +241,7 @@ def train_performer(
                         )
                 optimizer.zero_grad(set_to_none=True)
                 with warnings.catch_warnings():  # the schedule counts batches, skipped ones too
-                    warnings.filterwarnings("ignore", "Detected call of `lr_scheduler.step()`")
+                    warnings.filterwarnings("ignore", "Detected call of `lr_scheduler")
                     schedule.step()
                 state.batch += 1
                 state.step += 1
