@@ -34,6 +34,18 @@ examples:
 """
 
 
+ABLATE_EXAMPLES = """\
+examples:
+  dialmat ablate --preset quick --out results/quick
+                      the seven variants x 3 seeds on the built-in task; the paper's table
+  dialmat ablate --preset quick --out results/q --variants dialmat,dialmat-no-mat --seeds 0,1
+                      a subset
+  dialmat ablate --preset quick --out results/q4 --set train.epochs=4 --jobs 2
+                      an override of every run, two runs at a time
+  dialmat report results/quick      re-render the table, CSV and plot from results.json
+"""
+
+
 def version() -> str:
     try:
         return metadata.version("dialmat")
@@ -143,6 +155,38 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--no-progress", dest="progress", action="store_false")
     train.set_defaults(func=_train)
 
+    ab = sub.add_parser(
+        "ablate",
+        help="the main job: every variant x seed trained and evaluated, the paper's Table 1",
+        epilog=ABLATE_EXAMPLES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ab.add_argument("--preset", default="quick", help="quick (default) or tiny")
+    ab.add_argument("--out", required=True, help="the results folder (resumed if it exists)")
+    ab.add_argument("--variants", default=None, help="comma-separated (default: all seven)")
+    ab.add_argument("--seeds", default=None, help="comma-separated (default: 0..N-1 of the preset)")
+    ab.add_argument("--jobs", type=int, default=1, help="runs in parallel processes (default 1)")
+    ab.add_argument("--data", default=None, help="dataset folder (default: under DIALMAT_HOME)")
+    ab.add_argument("--split", default="pseudo_test")
+    ab.add_argument("--questioner", default="learned", help="learned (default), never, all, ...")
+    ab.add_argument(
+        "--restart", action="store_true", help="start over in a folder of another config"
+    )
+    ab.add_argument(
+        "--results-format",
+        default="markdown",
+        choices=["markdown", "csv", "json"],
+        help="what to print when done (all are written)",
+    )
+    _add_overrides(ab, "SECTION.KEY", "a preset field of every run, e.g. train.epochs=4")
+    ab.add_argument("--no-progress", dest="progress", action="store_false")
+    ab.set_defaults(func=_ablate)
+
+    rep = sub.add_parser("report", help="re-render an ablation's table and plot from results.json")
+    rep.add_argument("results", help="the results folder (or its results.json)")
+    rep.add_argument("--results-format", default="markdown", choices=["markdown", "csv", "json"])
+    rep.set_defaults(func=_report)
+
     ev = sub.add_parser(
         "eval",
         help="evaluate a trained run online on a split",
@@ -238,6 +282,75 @@ def _distributed(device: str):
         yield device
     finally:
         dist.destroy_process_group()
+
+
+def _ablate(args: argparse.Namespace) -> int:
+    from benchmarks import ablate
+    from policies.variants import UnknownVariantError
+
+    if args.jobs < 1:
+        raise SystemExit(f"dialmat ablate: --jobs must be >= 1, got {args.jobs}")
+    try:
+        variants = tuple(_names(args.variants)) if args.variants else ablate.PAPER_VARIANTS
+        count = ablate.SEEDS.get(args.preset, 3)
+        seeds = tuple(int(s) for s in _names(args.seeds)) if args.seeds else tuple(range(count))
+        config = ablate.AblationConfig(
+            args.preset,
+            variants,
+            seeds,
+            _parse_overrides(args.overrides),
+            args.split,
+            args.questioner,
+        )
+        results = ablate.ablate(config, args.out, args.jobs, args.restart, args.data, args.progress)
+    except (UnknownVariantError, KeyError) as exc:
+        raise SystemExit(f"dialmat ablate: {exc.args[0]}") from None
+    except ValueError as exc:
+        raise SystemExit(f"dialmat ablate: {exc}") from None
+    _print_results(results, args.results_format, args.out)
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from benchmarks import report
+
+    path = Path(args.results)
+    path = path / "results.json" if path.is_dir() else path
+    if not path.is_file():
+        raise SystemExit(f"dialmat report: {path} does not exist; run dialmat ablate first")
+    try:
+        results = json.loads(path.read_text())
+        written = report.render(results, path.parent)
+    except (ValueError, KeyError) as exc:
+        raise SystemExit(f"dialmat report: {path} is not an ablation's results ({exc})") from None
+    _print_results(results, args.results_format, path.parent)
+    print("wrote " + ", ".join(str(p) for p in written), file=sys.stderr)
+    return 0
+
+
+def _print_results(results: dict, fmt: str, out) -> None:
+    from pathlib import Path
+
+    from benchmarks import report
+
+    if fmt == "json":
+        print(
+            json.dumps(
+                {k: v for k, v in results.items() if k != "runs"}
+                | {"table": report.table_rows(results)},
+                indent=2,
+            )
+        )
+    elif fmt == "csv":
+        print((Path(out) / "results.csv").read_text(), end="")
+    else:
+        print(report.format_table(results))
+
+
+def _names(text: str) -> list[str]:
+    return [t.strip() for t in text.split(",") if t.strip()]
 
 
 def _eval(args: argparse.Namespace) -> int:

@@ -1,0 +1,124 @@
+"""The ablation runner and its report, on the tiny preset: files, resume, refusals, CIs."""
+
+import itertools
+import json
+
+import numpy as np
+import pytest
+
+from benchmarks import ablate, report
+from benchmarks.cli import main
+
+SMALL = {"train.epochs": 1, "questioner.rl_episodes": 4}
+
+
+@pytest.fixture
+def home(tmp_path, monkeypatch):
+    monkeypatch.setenv("DIALMAT_HOME", str(tmp_path / "home"))
+
+
+def _config(**kw):
+    base = dict(preset="tiny", variants=("baseline", "dialmat"), seeds=(0, 1), overrides=SMALL)
+    return ablate.AblationConfig(**{**base, **kw})
+
+
+def test_bootstrap_ci_matches_every_resample_enumerated():
+    values = [0.3, 0.4, 0.5]
+    # Second route: the 27 equally likely resamples of 3 seeds are the bootstrap distribution
+    # of the mean; its 2.5% and 97.5% quantiles (0.3 and 0.5: each extreme has mass 1/27).
+    means = [np.mean(c) for c in itertools.product(values, repeat=3)]
+    lo, hi = np.quantile(means, [0.025, 0.975], method="inverted_cdf")
+    ci = report.bootstrap_ci(values, resamples=200_000, seed=1)
+    assert ci == pytest.approx((lo, hi), abs=1e-9)
+    narrow = report.bootstrap_ci([0.30, 0.31, 0.32, 0.33, 0.34, 0.35, 0.36, 0.37])
+    assert 0.30 < narrow[0] < 0.335 < narrow[1] < 0.37
+    assert report.bootstrap_ci([0.7]) == (0.7, 0.7)
+
+
+def test_ablation_writes_table_csv_json_and_resumes(tiny_dataset, tmp_path, home, capsys):
+    out = tmp_path / "results"
+    results = ablate.ablate(_config(), out, jobs=2, data=tiny_dataset, progress=False)
+    assert [(r["variant"], r["seed"]) for r in results["runs"]] == [
+        ("baseline", 0),
+        ("baseline", 1),
+        ("dialmat", 0),
+        ("dialmat", 1),
+    ]
+    assert all(r["summary"]["episodes"] == len(r["episodes"]) > 0 for r in results["runs"])
+    assert results["git_commit"] and results["versions"]["torch"]
+    rows = report.table_rows(results)
+    assert [r["variant"] for r in rows] == ["baseline", "dialmat"]  # the paper's order
+    for row in rows:
+        per_seed = [r["summary"]["sr"] for r in results["runs"] if r["variant"] == row["variant"]]
+        assert row["sr"] == pytest.approx(np.mean(per_seed)) and row["seeds"] == 2
+    csv_lines = (out / "results.csv").read_text().splitlines()
+    assert csv_lines[0].startswith("variant,seed,episodes,sr,pwsr") and len(csv_lines) == 5
+    assert "| Baseline (`baseline`) | 2 |" in (out / "results.md").read_text()
+    png = out / "results.png"
+    if png.exists():
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    # Killed after three runs: the fourth's result is missing. A rerun does only that one and
+    # ends with the same results.
+    kept = ablate.run_dir(out, "baseline", 0) / "eval" / "pseudo_test-learned.json"
+    stamp = kept.stat().st_mtime_ns
+    lost = ablate.run_dir(out, "dialmat", 1)
+    (lost / "eval" / "pseudo_test-learned.json").unlink()
+    (out / "results.json").unlink()
+    again = ablate.ablate(_config(), out, jobs=1, data=tiny_dataset, progress=False)
+    assert kept.stat().st_mtime_ns == stamp
+    assert again["runs"] == results["runs"]
+
+    # The report re-renders from results.json alone.
+    (out / "results.md").unlink()
+    assert main(["report", str(out)]) == 0
+    assert report.format_table(again) in capsys.readouterr().out
+    assert (out / "results.md").exists()
+
+
+def test_a_folder_of_another_ablation_is_refused(tiny_dataset, tmp_path, home):
+    out = tmp_path / "results"
+    ablate.ablate(
+        _config(variants=("baseline",), seeds=(0,)), out, data=tiny_dataset, progress=False
+    )
+    with pytest.raises(ablate.AblationFolderError, match="differs in: seeds"):
+        ablate.ablate(
+            _config(variants=("baseline",), seeds=(0, 1)), out, data=tiny_dataset, progress=False
+        )
+    restarted = ablate.ablate(
+        _config(variants=("baseline",), seeds=(1,)),
+        out,
+        restart=True,
+        data=tiny_dataset,
+        progress=False,
+    )
+    assert [r["seed"] for r in restarted["runs"]] == [1]
+    assert not ablate.run_dir(out, "baseline", 0).exists()
+
+
+def test_bad_input_is_refused_before_any_work(tmp_path, home):
+    out = str(tmp_path / "results")
+    cases = [
+        (["--variants", "baseline,dialmatt"], "Did you mean: dialmat"),
+        (["--preset", "huge"], "Unknown preset 'huge'"),
+        (["--set", "train.epochz=1"], "no field epochz"),
+        (["--set", "train.epochs=1.5"], "must be of type int"),
+        (["--questioner", "oracle"], "unknown questioner"),
+        (["--seeds", "0,0"], "given twice"),
+        (["--jobs", "0"], "--jobs must be >= 1"),
+    ]
+    for extra, message in cases:
+        with pytest.raises(SystemExit) as err:
+            main(["ablate", "--out", out, *extra])
+        assert message in str(err.value), (extra, str(err.value))
+    assert not (tmp_path / "results").exists()
+    with pytest.raises(SystemExit, match="does not exist"):
+        main(["report", out])
+
+
+def test_ablate_help_has_examples(capsys):
+    with pytest.raises(SystemExit):
+        main(["ablate", "--help"])
+    text = capsys.readouterr().out
+    assert "examples:" in text and "dialmat report" in text
+    json.dumps(ablate.AblationConfig().to_dict())  # the config is JSON as written
