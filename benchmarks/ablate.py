@@ -25,7 +25,7 @@ from typing import Any
 from tqdm import tqdm
 
 from benchmarks import report, run
-from benchmarks.presets import run_preset
+from benchmarks.presets import check_weights, run_preset
 from encoders.atomic import atomic_write_json
 from policies.variants import variant_info
 
@@ -38,7 +38,7 @@ PAPER_VARIANTS = (
     "dialmat-mat-text",
     "dialmat-mat-image",
 )
-SEEDS = {"quick": 3, "tiny": 2}  # default number of seeds per preset
+SEEDS = {"quick": 3, "standard": 5, "paper": 3, "tiny": 2}  # default number of seeds per preset
 SHARED_SPLITS = ("train", "pseudo_valid")  # the splits whose features every run reads
 
 
@@ -67,7 +67,7 @@ class AblationConfig:
             raise ValueError(
                 f"unknown questioner {self.questioner!r}; valid: {', '.join(run.QUESTIONERS)}"
             )
-        run_preset(self.preset, self.overrides)
+        check_weights(run_preset(self.preset, self.overrides), self.variants)
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

@@ -140,7 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     train.add_argument("--variant", default="dialmat", help="see dialmat policies")
     train.add_argument("--task", default=None, help="the preset's task unless given")
-    train.add_argument("--preset", default="quick", help="quick (default) or tiny")
+    train.add_argument("--preset", default="quick", help="quick (default), standard, paper or tiny")
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--out", required=True, help="the run folder (resumed if it exists)")
     train.add_argument("--data", default=None, help="dataset folder (default: under DIALMAT_HOME)")
@@ -161,7 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=ABLATE_EXAMPLES,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    ab.add_argument("--preset", default="quick", help="quick (default) or tiny")
+    ab.add_argument("--preset", default="quick", help="quick (default), standard, paper or tiny")
     ab.add_argument("--out", required=True, help="the results folder (resumed if it exists)")
     ab.add_argument("--variants", default=None, help="comma-separated (default: all seven)")
     ab.add_argument("--seeds", default=None, help="comma-separated (default: 0..N-1 of the preset)")
@@ -250,7 +250,7 @@ def _train(args: argparse.Namespace) -> int:
             )
     except (UnknownVariantError, KeyError) as exc:
         raise SystemExit(f"dialmat train: {exc.args[0]}") from None
-    except (ValueError, TypeError) as exc:
+    except (ValueError, TypeError, FileNotFoundError) as exc:
         raise SystemExit(f"dialmat train: {exc}") from None
     import os
 
@@ -305,7 +305,7 @@ def _ablate(args: argparse.Namespace) -> int:
         results = ablate.ablate(config, args.out, args.jobs, args.restart, args.data, args.progress)
     except (UnknownVariantError, KeyError) as exc:
         raise SystemExit(f"dialmat ablate: {exc.args[0]}") from None
-    except ValueError as exc:
+    except (ValueError, FileNotFoundError) as exc:  # FileNotFoundError: weights not on disk
         raise SystemExit(f"dialmat ablate: {exc}") from None
     _print_results(results, args.results_format, args.out)
     return 0

@@ -36,6 +36,47 @@ PRESETS = {
         train=TrainConfig(epochs=12),
         description="the embedded default: tiny encoders, single-room BabyAI levels, CPU minutes",
     ),
+    "standard": RunPreset(
+        "standard",
+        task_preset="standard",
+        policy={"d_model": 128, "heads": 4, "ff": 256},
+        train=TrainConfig(epochs=20),
+        questioner=QuestionerConfig(rl_episodes=1024),
+        description="multi-room BabyAI levels, more data, a wider model: hours on CPU",
+    ),
+    "paper": RunPreset(
+        "paper",
+        task_preset="standard",
+        policy={
+            # The paper's encoders, from local weights only (nothing downloads at run time).
+            "encoders": (
+                ("clip-text", "clip-text"),
+                ("deberta", "deberta"),
+                ("clip-image", "clip-image"),
+                ("resnet", "resnet"),
+            ),
+            "encoder_options": (
+                ("clip-text", "arch", "ViT-L-14"),
+                ("clip-text", "pretrained", "openai"),
+                ("clip-image", "arch", "ViT-L-14"),
+                ("clip-image", "pretrained", "openai"),
+                ("deberta", "arch", "deberta-v3-base"),
+                ("deberta", "pretrained", True),
+                ("resnet", "arch", "resnet50"),
+                ("resnet", "pretrained", True),
+            ),
+            # E.T.'s sizes: width 768, 12 heads, 2 layers, visual dropout 0.3.
+            "d_model": 768,
+            "heads": 12,
+            "ff": 768,
+            "layers": 2,
+            "words_dim": 768,
+            "input_dropout": 0.3,
+        },
+        train=TrainConfig(epochs=20, batch_size=8, lr=1e-4, weight_decay=0.33, milestones=(0.5,)),
+        questioner=QuestionerConfig(embed=256, hidden=512, pretrain_epochs=10, rl_episodes=1000),
+        description="CLIP ViT-L/14, DeBERTa-v3-base, ResNet-50 from local weights, E.T. sizes; GPU",
+    ),
     "tiny": RunPreset(
         "tiny",
         task_preset="tiny",
@@ -65,11 +106,11 @@ def run_preset(name: str, overrides: dict[str, Any] | None = None) -> RunPreset:
             )
         sections.setdefault(section, {})[fieldname] = value
     if "policy" in sections:
-        from policies.config import PolicyConfig
-
         merged = {**preset.policy, **sections["policy"]}
-        replace(PolicyConfig(), merged, "policy")  # checks names and values now
         preset = dataclasses.replace(preset, policy=merged)
+    from policies.config import PolicyConfig
+
+    replace(PolicyConfig(), preset.policy, "policy")  # checks names and values now
     if "train" in sections:
         preset = dataclasses.replace(
             preset, train=replace(preset.train, sections["train"], "train")
@@ -84,3 +125,21 @@ def run_preset(name: str, overrides: dict[str, Any] | None = None) -> RunPreset:
             raise ValueError(f"run config has no field {', '.join(bad)}; valid: eval_envs")
         preset = dataclasses.replace(preset, **sections["run"])
     return preset
+
+
+def check_weights(preset: RunPreset, variants) -> None:
+    """Build every encoder a preset's variants need, so that missing pretrained weights fail
+    now, naming the encoder and where they were looked for, not after data and training."""
+    from policies.data import Vocab
+    from policies.features import Featurizer
+    from policies.variants import make_config
+
+    if not any(key == "pretrained" for _, key, _ in preset.policy.get("encoder_options", ())):
+        return
+    seen = set()
+    for variant in variants:
+        config = make_config(variant, **preset.policy)
+        key = (config.text, config.image, config.encoders, config.encoder_options)
+        if key not in seen:
+            seen.add(key)
+            Featurizer(config, Vocab(("<pad>", "<unk>")))

@@ -26,7 +26,7 @@ import torch
 
 from benchmarks.metrics import EpisodeOutcome, summarize
 from benchmarks.policy_data import demos_from_episodes, make_spec
-from benchmarks.presets import RunPreset
+from benchmarks.presets import RunPreset, check_weights
 from benchmarks.tasks import create_task
 from benchmarks.tasks.base import Task, VectorEnv
 from encoders.atomic import atomic_write_json, atomic_write_text
@@ -99,6 +99,7 @@ def train_run(
     Questioner; rank 0 makes the data and the feature cache first, the others then read them.
     """
     variant_info(variant)  # an unknown variant fails here, before any work
+    check_weights(preset, [variant])  # and missing pretrained weights
     out = Path(out)
     data = Path(data) if data is not None else default_data(preset)
     info = describe(variant, preset, seed, data)

@@ -106,6 +106,7 @@ def test_bad_input_is_refused_before_any_work(tmp_path, home):
         (["--questioner", "oracle"], "unknown questioner"),
         (["--seeds", "0,0"], "given twice"),
         (["--jobs", "0"], "--jobs must be >= 1"),
+        (["--preset", "paper"], "are not on this machine"),  # CLIP ViT-L/14, before any work
     ]
     for extra, message in cases:
         with pytest.raises(SystemExit) as err:
@@ -114,6 +115,22 @@ def test_bad_input_is_refused_before_any_work(tmp_path, home):
     assert not (tmp_path / "results").exists()
     with pytest.raises(SystemExit, match="does not exist"):
         main(["report", out])
+
+
+def test_every_preset_is_a_valid_config():
+    from benchmarks.presets import PRESETS, run_preset
+    from policies.variants import make_config
+
+    for name in PRESETS:
+        preset = run_preset(name)
+        for variant in ablate.PAPER_VARIANTS:
+            make_config(variant, **preset.policy)  # raises on a bad field or value
+    paper = run_preset("paper")
+    assert (
+        paper.policy["d_model"] == 768
+        and ("clip-text", "arch", "ViT-L-14") in paper.policy["encoder_options"]
+    )
+    assert run_preset("standard").task_preset == "standard"
 
 
 def test_ablate_help_has_examples(capsys):
