@@ -512,6 +512,13 @@ def _perf(args: argparse.Namespace) -> int:
         kwargs["rounds"] = 1
         results["policies"] = perf_policies.run(**(kwargs if args.quick else {}))
         tables.append(perf_policies.format_table(results["policies"]))
+    if args.suite == "all":
+        from benchmarks.perf_summary import format_summary, summary_rows
+
+        tables.append(format_summary(results))
+        results["summary"] = [
+            {"measurement": m, "ratio": r, "of": k} for m, r, k in summary_rows(results)
+        ]
     if args.json == "-":
         print(json.dumps(results, indent=2))
     else:

@@ -60,6 +60,17 @@ def test_perf_policies_reports_both_pairs():
     assert r["same_steps"]  # batching changes the speed, never the episodes
 
 
+def test_perf_all_prints_one_table_of_every_ratio():
+    r = json.loads(dialmat("perf", "--quick", "--no-memory", "--json", "-").stdout)
+    summary = {row["measurement"]: row["ratio"] for row in r["summary"]}
+    k2 = next(row for row in r["mat"]["rows"] if row["mode"] == "ascent K=2")
+    assert summary["MAT ascent K=2 step over a clean step"] == k2["ratio"]
+    assert summary["dialgrid generation over the bare bot"] == r["tasks"]["generate_over_bot"]
+    assert summary["training from the cache over re-encoding"] == r["policies"]["cached_over_live"]
+    assert summary["batched evaluation over one at a time"] == r["policies"]["batched_over_single"]
+    assert sum("cache read over encoding" in m for m in summary) == 4  # the tiny encoders
+
+
 def test_encoders_command_lists_modality_and_plugin():
     out = dialmat("encoders", "tiny-*").stdout
     assert "tiny-deberta" in out and "encoders.deberta" in out
