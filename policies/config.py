@@ -43,6 +43,8 @@ class PolicyConfig:
     image: tuple[str, ...] = ("clip-image", "resnet")  # roles of the frame encoders
     join: str = "feature"  # "feature": [h_a; h_b] per token, as the paper writes it;
     # "sequence": h_a tokens then h_b tokens, as the reference code does
+    answers: str = "tokens"  # "tokens": each QA statement token by token, like the
+    # instruction; "pooled": one sentence vector per statement (CLIP's way; ~3x cheaper)
     image_grid: bool = True  # also feed each image encoder's grid/patch features (flattened):
     # pooled features of a small frame lose where things are, which a navigating agent needs
     grid_attention: bool = True  # also pool each frame's grid cells by attention from the
@@ -63,6 +65,10 @@ class PolicyConfig:
 
     def __post_init__(self) -> None:
         _check(self.join in JOINS, f"join must be one of {JOINS}, got {self.join!r}")
+        _check(
+            self.answers in ("tokens", "pooled"),
+            f"answers must be 'tokens' or 'pooled', got {self.answers!r}",
+        )
         unknown = sorted(set(self.mat_sites) - set(MAT_SITES))
         _check(not unknown, f"unknown MAT sites {unknown}; valid: {', '.join(MAT_SITES)}")
         _check(bool(self.text), "text needs at least one encoder role")

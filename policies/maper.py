@@ -101,6 +101,34 @@ class TextInput(nn.Module):
         return torch.cat(hs, 1), self.mask(feats)
 
 
+class PooledAnswerInput(nn.Module):
+    """h_ans with `answers="pooled"`: one token per QA statement, its sentence vectors joined
+    (one token per encoder with the sequence join); word embeddings are averaged."""
+
+    def __init__(self, config: PolicyConfig, dims: dict[str, int], words: nn.Embedding | None):
+        super().__init__()
+        self.roles, self.words, d = config.text, words, config.d_model
+        self.per_answer = 1 if words is not None or config.join == "feature" else len(self.roles)
+        if words is not None:
+            self.proj = nn.Linear(words.embedding_dim, d)
+        elif self.per_answer == 1:
+            self.proj = nn.Linear(sum(dims[r] for r in self.roles), d)
+        else:
+            self.projs = nn.ModuleDict({r: nn.Linear(dims[r], d) for r in self.roles})
+
+    def forward(self, feats: dict[str, TextFeatures], answer_mask: torch.Tensor) -> torch.Tensor:
+        b, a = answer_mask.shape
+        if self.words is not None:
+            ids, mask, _ = feats[WORDS]
+            w = mask.unsqueeze(-1).float()
+            pooled = (self.words(ids) * w).sum(1) / w.sum(1).clamp_min(1)
+            return self.proj(pooled).view(b, a, -1)
+        if self.per_answer == 1:
+            return self.proj(torch.cat([feats[r][2] for r in self.roles], -1)).view(b, a, -1)
+        hs = [self.projs[r](feats[r][2]).view(b, a, 1, -1) for r in self.roles]
+        return torch.cat(hs, 2).view(b, a * len(self.roles), -1)
+
+
 class ImageInput(nn.Module):
     """h_img: per frame, [h_cimg; h_res] on the feature axis (or one token per encoder).
 
@@ -195,8 +223,11 @@ class MAPer(nn.Module):
         self.words = words
         self.txt_in = TextInput(config, text_dims, words)
         # h_ans: the QA statements' tokens, joined like the instruction's (the reference code
-        # appends the QA text to the instruction; one pooled vector per answer loses its words)
-        self.ans_in = TextInput(config, text_dims, words)
+        # appends the QA text to the instruction), or one pooled vector per statement
+        if config.answers == "tokens":
+            self.ans_in: nn.Module = TextInput(config, text_dims, words)
+        else:
+            self.ans_in = PooledAnswerInput(config, text_dims, words)
         self.img_in = ImageInput(config, frame_dims, frame_grids)
         self.act_in = ActionInput(d, num_actions, num_objects)
         self.modality = nn.Embedding(4, d)  # txt, ans, img, act
@@ -220,7 +251,10 @@ class MAPer(nn.Module):
         }
 
     def _answer_token_mask(self, inputs: Inputs) -> torch.Tensor:
-        """(B * A, L_ans): real tokens of real answers (unused slots hold the empty string)."""
+        """The mask of `ans_in`'s output: (B * A, L_ans) real tokens of real answers (unused
+        slots hold the empty string), or with pooled answers (B, A * per answer)."""
+        if isinstance(self.ans_in, PooledAnswerInput):
+            return inputs.answer_mask.repeat_interleave(self.ans_in.per_answer, 1)
         tokens = self.ans_in.mask(inputs.answers)
         return tokens & inputs.answer_mask.reshape(-1, 1)
 
@@ -231,9 +265,12 @@ class MAPer(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Language tokens, their query and key times, and their masked mean (B, d)."""
         txt, txt_mask = self.txt_in(inputs.text)
-        ans, _ = self.ans_in(inputs.answers)  # (B * A, L_ans, d)
         b = inputs.answer_mask.shape[0]
-        ans = ans.reshape(b, -1, ans.shape[-1])  # an episode's answers one after the other
+        if isinstance(self.ans_in, PooledAnswerInput):
+            ans = self.ans_in(inputs.answers, inputs.answer_mask)  # (B, A * per answer, d)
+        else:
+            ans, _ = self.ans_in(inputs.answers)  # (B * A, L_ans, d)
+            ans = ans.reshape(b, -1, ans.shape[-1])  # an episode's answers one after the other
         ans_mask = self._answer_token_mask(inputs).reshape(b, -1)
         x = torch.cat(
             [

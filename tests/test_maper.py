@@ -28,7 +28,8 @@ TEXT_DIMS = {"clip-text": 6, "deberta": 5}
 FRAME_DIMS = {"clip-image": 7, "resnet": 4}
 FRAME_GRIDS = {"clip-image": (3, 2), "resnet": (2, 2)}  # (cells, channels) at each vector's end
 TINY = dict(d_model=16, heads=2, ff=32, layers=2, dropout=0.0, input_dropout=0.0)
-KINDS = ("feature", "sequence", "words")
+KINDS = ("feature", "sequence", "words", "feature-pooled", "sequence-pooled", "words-pooled")
+# "-pooled": answers="pooled", one vector per QA statement instead of its tokens
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -41,9 +42,13 @@ def one_thread():
 
 
 def tiny_config(kind: str, **extra) -> PolicyConfig:
+    kind, pooled = kind.removesuffix("-pooled"), kind.endswith("-pooled")
+    answers = "pooled" if pooled else "tokens"
     if kind == "words":  # the baseline: trainable word embeddings, ResNet frames
-        return PolicyConfig(text=("words",), image=("resnet",), words_dim=8, **TINY, **extra)
-    return PolicyConfig(join=kind, **TINY, **extra)
+        return PolicyConfig(
+            text=("words",), image=("resnet",), words_dim=8, answers=answers, **TINY, **extra
+        )
+    return PolicyConfig(join=kind, answers=answers, **TINY, **extra)
 
 
 def tiny_model(kind: str, seed: int = 0, num_objects: int = NUM_OBJECTS, **extra) -> MAPer:
@@ -51,11 +56,11 @@ def tiny_model(kind: str, seed: int = 0, num_objects: int = NUM_OBJECTS, **extra
     torch.manual_seed(seed)
     return MAPer(
         config,
-        {} if kind == "words" else TEXT_DIMS,
+        {} if kind.startswith("words") else TEXT_DIMS,
         {r: FRAME_DIMS[r] for r in config.image},
         num_actions=NUM_ACTIONS,
         num_objects=num_objects,
-        vocab_size=VOCAB if kind == "words" else 0,
+        vocab_size=VOCAB if kind.startswith("words") else 0,
         frame_grids={r: FRAME_GRIDS[r] for r in config.image},
     )
 
@@ -488,7 +493,7 @@ def test_site_masks_fit_the_outputs_and_mark_exactly_what_the_steps_see(kind):
     # (3, 2, 4, 1 real tokens in role 0; padded to 5 + r in role r); an unused slot is all False.
     slots = [s for sample in ANSWER_SLOTS for s in sample]
     answer_tokens = zip((3, 2, 4, 1), slots)
-    if kind == "sequence":  # every encoder's tokens in turn; role r has 4 + r and 2 + r tokens
+    if kind.startswith("sequence"):  # every encoder's tokens in turn; role r: 4 + r, 2 + r
         txt = [
             sum(([True] * (k + r) + [False] * (5 - k) for r in range(roles)), []) for k in (4, 2)
         ]
@@ -500,6 +505,9 @@ def test_site_masks_fit_the_outputs_and_mark_exactly_what_the_steps_see(kind):
         r = roles - 1
         txt = [[True] * (k + r) + [False] * (5 - k) for k in (4, 2)]
         ans = [[used and j < k + r for j in range(5 + r)] for k, used in answer_tokens]
+    if kind.endswith("-pooled"):  # one token per answer slot (per encoder with sequence)
+        per = roles if kind.startswith("sequence") else 1
+        ans = [sum(([used] * per for used in sample), []) for sample in ANSWER_SLOTS]
     assert masks["txt"].tolist() == txt
     assert masks["ans"].tolist() == ans
 

@@ -236,3 +236,13 @@ def test_a_failed_action_is_not_repeated_at_once(repeat_failed, make_performer, 
         assert repeats > 0  # an untrained greedy policy does loop on a failure
     else:
         assert repeats == 0
+
+
+def test_pooled_answers_train_and_are_read_online(make_performer, tiny_demos, tmp_path):
+    task, train, valid, test = tiny_demos
+    performer, tables, vtables = make_performer("dialmat", answers="pooled")
+    train_performer(performer, ONE_EPOCH, train, tables, valid, vtables, tmp_path, False, 1)
+    venv = VectorEnv(task.make_env, 2)
+    texts = [e.subgoal.instruction for e in test[:2]]
+    records = run_episodes(performer, venv, test[:2], texts, AskAll(task.objects))
+    assert all(len(r.asked) >= 1 for r in records)
