@@ -46,6 +46,10 @@ class AblationFolderError(ValueError):
     """The results folder holds an ablation of another config."""
 
 
+class RunFailedError(RuntimeError):
+    """One run of the ablation raised; the others were cancelled or kept."""
+
+
 @dataclass(frozen=True)
 class AblationConfig:
     preset: str = "quick"
@@ -117,7 +121,17 @@ def ablate(
                 for v, s in todo
             }
             for future in as_completed(futures):
-                future.result()  # a failed run stops the ablation with its error
+                try:
+                    future.result()
+                except Exception as exc:  # stop at once, naming the run; finished runs stay
+                    for other in futures:
+                        other.cancel()
+                    variant, seed = futures[future]
+                    raise RunFailedError(
+                        f"run {variant} seed {seed} failed ({type(exc).__name__}: {exc}); its "
+                        f"folder is {run_dir(out, variant, seed)}. Finished runs are kept: the "
+                        f"same command resumes"
+                    ) from exc
                 results = collect(config, out)
                 bar.update(1)
     bar.close()

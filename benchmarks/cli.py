@@ -305,7 +305,7 @@ def _ablate(args: argparse.Namespace) -> int:
         results = ablate.ablate(config, args.out, args.jobs, args.restart, args.data, args.progress)
     except (UnknownVariantError, KeyError) as exc:
         raise SystemExit(f"dialmat ablate: {exc.args[0]}") from None
-    except (ValueError, FileNotFoundError) as exc:  # FileNotFoundError: weights not on disk
+    except (ValueError, FileNotFoundError, ablate.RunFailedError) as exc:  # weights not on disk
         raise SystemExit(f"dialmat ablate: {exc}") from None
     _print_results(results, args.results_format, args.out)
     return 0

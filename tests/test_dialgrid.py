@@ -201,3 +201,13 @@ def test_multi_room_levels_replay_and_keep_their_limits(tmp_path):
     assert expert["sr"] == expert["pwsr"] == 1.0
     assert env.max_steps == 600
     assert any("room" in a.text for e in episodes for a in e.subgoal.answers)
+
+
+def test_generating_a_finished_dataset_again_writes_nothing(tiny_dataset):
+    # Runs in parallel processes each call generate() on the shared dataset; a rewrite would
+    # show a reader an unfinished manifest for a moment (a real failure of a parallel ablation).
+    manifest = tiny_dataset / "dataset.json"
+    before = manifest.stat().st_mtime_ns, manifest.read_text()
+    again = create_task("dialgrid").generate("tiny", tiny_dataset, jobs=1, progress=False)
+    assert (manifest.stat().st_mtime_ns, manifest.read_text()) == before
+    assert again["complete"] is True

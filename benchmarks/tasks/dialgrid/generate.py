@@ -66,6 +66,9 @@ def generate(
 ) -> dict:
     """Write the dataset of `cfg` to `out` (resuming what is there); returns the manifest."""
     out = Path(out)
+    done = _finished(cfg, out)
+    if done is not None:  # nothing to do, and nothing rewritten: concurrent readers are safe
+        return done
     header = _start(cfg, out, overwrite)
     jobs = max(1, jobs or os.cpu_count() or 1)
     wanted = {(s.name, lvl): cfg.per_level(s) for s in cfg.splits for lvl in s.levels}
@@ -118,13 +121,29 @@ def generate(
     return manifest
 
 
-def _start(cfg: DialGridConfig, out: Path, overwrite: bool) -> dict:
-    header = {
+def _header(cfg: DialGridConfig) -> dict:
+    return {
         "task": "dialgrid",
         "format": FORMAT,
         "config": json.loads(json.dumps(cfg.to_dict())),
         "minigrid_version": metadata.version("minigrid"),
     }
+
+
+def _finished(cfg: DialGridConfig, out: Path) -> dict | None:
+    """The manifest of a finished dataset of exactly this config, else None."""
+    path = out / MANIFEST
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    header = _header(cfg)
+    same = {k: old.get(k) for k in header} == header
+    return old if same and old.get("complete") else None
+
+
+def _start(cfg: DialGridConfig, out: Path, overwrite: bool) -> dict:
+    header = _header(cfg)
     path = out / MANIFEST
     if path.exists():
         old = json.loads(path.read_text())
