@@ -140,10 +140,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     train.add_argument("--variant", default="dialmat", help="see dialmat policies")
     train.add_argument("--task", default=None, help="the preset's task unless given")
-    train.add_argument("--preset", default="quick", help="quick (default), standard, paper or tiny")
+    _add_run_options(train, "the run folder (resumed if it exists)")
     train.add_argument("--seed", type=int, default=0)
-    train.add_argument("--out", required=True, help="the run folder (resumed if it exists)")
-    train.add_argument("--data", default=None, help="dataset folder (default: under DIALMAT_HOME)")
     _add_overrides(
         train,
         "SECTION.KEY",
@@ -161,12 +159,10 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=ABLATE_EXAMPLES,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    ab.add_argument("--preset", default="quick", help="quick (default), standard, paper or tiny")
-    ab.add_argument("--out", required=True, help="the results folder (resumed if it exists)")
+    _add_run_options(ab, "the results folder (resumed if it exists)")
     ab.add_argument("--variants", default=None, help="comma-separated (default: all seven)")
     ab.add_argument("--seeds", default=None, help="comma-separated (default: 0..N-1 of the preset)")
     ab.add_argument("--jobs", type=int, default=1, help="runs in parallel processes (default 1)")
-    ab.add_argument("--data", default=None, help="dataset folder (default: under DIALMAT_HOME)")
     ab.add_argument("--split", default="pseudo_test")
     ab.add_argument("--questioner", default="learned", help="learned (default), never, all, ...")
     ab.add_argument(
@@ -206,6 +202,15 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--no-progress", dest="progress", action="store_false")
     ev.set_defaults(func=_eval)
     return parser
+
+
+def _add_run_options(parser: argparse.ArgumentParser, out_help: str) -> None:
+    """--preset, --out and --data, as train and ablate both take them."""
+    parser.add_argument(
+        "--preset", default="quick", help="quick (default), standard, paper or tiny"
+    )
+    parser.add_argument("--out", required=True, help=out_help)
+    parser.add_argument("--data", default=None, help="dataset folder (default: under DIALMAT_HOME)")
 
 
 def _add_overrides(parser: argparse.ArgumentParser, key: str, what: str) -> None:

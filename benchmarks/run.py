@@ -36,7 +36,7 @@ from policies.policy import Performer, PolicySpec
 from policies.questioner import AskAll, AskAppearance, LearnedQuestioner, NeverAsk, QuestionerNet
 from policies.questioner import pretrain as pretrain_questioner
 from policies.rl import train_rl
-from policies.train import train_performer
+from policies.train import barrier, rank_world, train_performer
 from policies.variants import make_config, variant_info
 
 FORMAT = 1  # of run.json; a folder of another format is refused
@@ -103,13 +103,13 @@ def train_run(
     out = Path(out)
     data = Path(data) if data is not None else default_data(preset)
     info = describe(variant, preset, seed, data)
-    rank, world = _rank_world()
+    rank, world = rank_world()
     task = create_task(preset.task)
     if rank == 0:
         _claim(out, info)
         if task.presets:
             task.generate(preset.task_preset, data, progress=progress)  # resumes; no-op if done
-    _barrier(world)
+    barrier(world)
     if rank != 0:
         _claim(out, info)  # checks what rank 0 wrote
     train = demos_from_episodes(_split(task, data, "train").episodes(), task)
@@ -126,14 +126,14 @@ def train_run(
             if (rank == 0) == (turn == 0):
                 tables = FeatureTables(performer.featurizer, train, cache, progress)
                 vtables = FeatureTables(performer.featurizer, valid, cache, progress)
-            _barrier(world)
+            barrier(world)
         state = train_performer(
             performer, train_config, train, tables, valid, vtables, out / "performer", progress
         )
         if rank == 0:
             atomic_write_json(out / "performer" / "history.json", state.__dict__)
             atomic_write_text(out / "performer" / "done", "")
-        _barrier(world)
+        barrier(world)
     if rank != 0:
         return info
     performer = load_performer(out, variant, device)
@@ -292,21 +292,6 @@ def _claim(out: Path, info: dict[str, Any]) -> None:
             )
         return
     atomic_write_json(path, {**info, "versions": versions()})
-
-
-def _rank_world() -> tuple[int, int]:
-    import torch.distributed as dist
-
-    if dist.is_available() and dist.is_initialized():
-        return dist.get_rank(), dist.get_world_size()
-    return 0, 1
-
-
-def _barrier(world: int) -> None:
-    if world > 1:
-        import torch.distributed as dist
-
-        dist.barrier()
 
 
 def _json(x: Any) -> str:

@@ -130,6 +130,15 @@ def call_register_hook(hook: str, make_register, reraise: type[Exception]) -> No
                 warnings.warn(message, stacklevel=4)
 
 
+def check_unique(found: dict, kind: str, name: str, plugin: str, error: type[Exception]) -> None:
+    """A name belongs to one plugin: a second registration names both plugins."""
+    if name in found:
+        raise error(
+            f"{kind} {name!r} is registered twice: by plugin {found[name].plugin!r} and by "
+            f"plugin {plugin!r}; rename one of them"
+        )
+
+
 def unknown_name(kind: str, name: str, names) -> str:
     """lm-eval's message: "Unknown task 'x'. Did you mean: y? Available: ..."."""
     import difflib

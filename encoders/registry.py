@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from encoders.base import MODALITIES, Encoder
-from encoders.plugins import call_register_hook, unknown_name
+from encoders.plugins import call_register_hook, check_unique, unknown_name
 
 
 @dataclass(frozen=True)
@@ -43,11 +43,7 @@ def _collect() -> dict[str, EncoderInfo]:
                     f"plugin {plugin!r} registers encoder {name!r} with modality {modality!r}; "
                     f"valid: {', '.join(MODALITIES)}"
                 )
-            if name in found:
-                raise EncoderRegistrationError(
-                    f"encoder {name!r} is registered twice: by plugin {found[name].plugin!r} "
-                    f"and by plugin {plugin!r}; rename one of them"
-                )
+            check_unique(found, "encoder", name, plugin, EncoderRegistrationError)
             found[name] = EncoderInfo(name, factory, modality, description, plugin, dist)
 
         return register

@@ -12,6 +12,7 @@ are summed over ranks (a DDP comm hook), so the update equals the single-process
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import time
@@ -118,7 +119,7 @@ def train_performer(
     out = Path(out)
     spec = performer.spec
     model = performer.model
-    rank, world = _rank_world()
+    rank, world = rank_world()
     net = _ddp(model) if world > 1 else model
     sites = {
         name: mat.MomentPerturbation(
@@ -161,7 +162,7 @@ def train_performer(
         if rank == 0:
             payload = {
                 "spec": spec.to_dict(),
-                "train_config": _plain(config),
+                "train_config": dataclasses.asdict(config),
                 "model": model.state_dict(),
                 "optimizer": optimizer.state_dict(),
                 "schedule": schedule.state_dict(),
@@ -170,7 +171,7 @@ def train_performer(
                 "state": state.__dict__,
             }
             checkpoint.save(last, payload, kind="performer-train", variant=spec.variant)
-        _barrier(world)
+        barrier(world)
 
     bar = tqdm(
         total=total,
@@ -329,7 +330,8 @@ def _generator(seed: int, epoch: int, batch: int) -> torch.Generator:
     return torch.Generator().manual_seed(((seed * 1_000_003 + epoch) * 1_000_003 + batch) % 2**63)
 
 
-def _rank_world() -> tuple[int, int]:
+def rank_world() -> tuple[int, int]:
+    """(rank, world size) under torch.distributed, (0, 1) without it."""
     if dist.is_available() and dist.is_initialized():
         return dist.get_rank(), dist.get_world_size()
     return 0, 1
@@ -376,19 +378,13 @@ def _global_sum(value: float, world: int) -> float:
     return float(t.item())
 
 
-def _barrier(world: int) -> None:
+def barrier(world: int) -> None:
     if world > 1:
         dist.barrier()
 
 
-def _plain(config: Any) -> dict:
-    import dataclasses
-
-    return dataclasses.asdict(config)
-
-
 def _check_same_run(saved: dict, spec, config: TrainConfig, path: Path) -> None:
-    mine = {"spec": spec.to_dict(), "train_config": _plain(config)}
+    mine = {"spec": spec.to_dict(), "train_config": dataclasses.asdict(config)}
     theirs = {"spec": saved.get("spec"), "train_config": saved.get("train_config")}
     if _normal(mine) != _normal(theirs):
         raise checkpoint.CheckpointError(

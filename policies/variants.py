@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from encoders.hookspecs import hookimpl
-from encoders.plugins import add_hookspecs, call_register_hook, unknown_name
+from encoders.plugins import add_hookspecs, call_register_hook, check_unique, unknown_name
 from policies import hookspecs
 from policies.config import PolicyConfig, replace
 
@@ -87,11 +87,7 @@ def _collect() -> dict[str, VariantInfo]:
 
     def make_register(plugin: str, dist: str | None):
         def register(name: str, overrides: dict[str, Any], *, description: str = "") -> None:
-            if name in found:
-                raise VariantRegistrationError(
-                    f"policy variant {name!r} is registered twice: by plugin "
-                    f"{found[name].plugin!r} and by plugin {plugin!r}; rename one of them"
-                )
+            check_unique(found, "policy variant", name, plugin, VariantRegistrationError)
             try:
                 replace(PolicyConfig(), dict(overrides), f"variant {name!r}")
             except (KeyError, ValueError, TypeError) as exc:

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 from benchmarks import hookspecs
 from benchmarks.tasks.base import Task
-from encoders.plugins import add_hookspecs, call_register_hook, unknown_name
+from encoders.plugins import add_hookspecs, call_register_hook, check_unique, unknown_name
 
 DEFAULT_PLUGINS = ("benchmarks.tasks.dialgrid", "benchmarks.tasks.dialfred")
 add_hookspecs(hookspecs, "dialmat.tasks", DEFAULT_PLUGINS)
@@ -41,11 +41,7 @@ def _collect() -> dict[str, TaskInfo]:
 
     def make_register(plugin: str, dist: str | None):
         def register(name: str, factory: Callable[[], Task], *, description: str = "") -> None:
-            if name in found:
-                raise TaskRegistrationError(
-                    f"task {name!r} is registered twice: by plugin {found[name].plugin!r} and by "
-                    f"plugin {plugin!r}; rename one of them"
-                )
+            check_unique(found, "task", name, plugin, TaskRegistrationError)
             found[name] = TaskInfo(name, factory, description, plugin, dist)
 
         return register
