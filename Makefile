@@ -6,9 +6,9 @@ BIN    := $(VENV)/bin
 
 .PHONY: demo test lint clean
 
-# The main job: for now the MAT performance benchmark.
+# The main job: the quick ablation (7 variants x 3 seeds, the paper's Table 1 layout).
 demo: $(VENV)/.installed
-	$(BIN)/dialmat perf mat
+	$(BIN)/dialmat ablate --preset quick --out results/quick
 
 test: $(VENV)/.installed
 	$(BIN)/python -m pytest

@@ -27,7 +27,7 @@ from tqdm import tqdm
 from benchmarks import report, run
 from benchmarks.presets import check_weights, run_preset
 from encoders.atomic import atomic_write_json
-from policies.variants import variant_info
+from policies.variants import make_config, variant_info
 
 PAPER_VARIANTS = (
     "baseline",
@@ -104,6 +104,8 @@ def ablate(
         for s in config.seeds
         if not _eval_file(config, run_dir(out, v, s)).exists()
     ]
+    # The longest first (MAT's extra passes), so that the last runs to finish are short ones.
+    todo.sort(key=lambda run_: not make_config(run_[0], **preset.policy).mat_sites)
     total = len(config.variants) * len(config.seeds)
     bar = tqdm(
         total=total,
@@ -115,7 +117,9 @@ def ablate(
     results = collect(config, out)
     if todo:
         ctx = get_context("spawn")  # fresh interpreters: no torch state shared with the parent
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+        # A fresh process per run, too: a worker reused for run after run grew to 2 GB and ran
+        # its later evaluations 2x slower than a fresh process did, on the same episodes.
+        with ProcessPoolExecutor(jobs, mp_context=ctx, max_tasks_per_child=1) as pool:
             futures = {
                 pool.submit(_one, config, v, s, str(run_dir(out, v, s)), str(data)): (v, s)
                 for v, s in todo
@@ -154,7 +158,6 @@ def _shared_stages(config: AblationConfig, preset, data: Path, progress: bool) -
     from benchmarks.tasks import create_task
     from policies.data import Vocab, all_texts
     from policies.features import FeatureTables, Featurizer
-    from policies.variants import make_config
 
     task = create_task(preset.task)
     if task.presets:

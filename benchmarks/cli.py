@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import sys
 from importlib import metadata
 
@@ -41,7 +42,7 @@ examples:
   dialmat ablate --preset quick --out results/q --variants dialmat,dialmat-no-mat --seeds 0,1
                       a subset
   dialmat ablate --preset quick --out results/q4 --set train.epochs=4 --jobs 2
-                      an override of every run, two runs at a time
+                      an override of every run, two runs at a time (default: one per core)
   dialmat report results/quick      re-render the table, CSV and plot from results.json
 """
 
@@ -162,7 +163,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_options(ab, "the results folder (resumed if it exists)")
     ab.add_argument("--variants", default=None, help="comma-separated (default: all seven)")
     ab.add_argument("--seeds", default=None, help="comma-separated (default: 0..N-1 of the preset)")
-    ab.add_argument("--jobs", type=int, default=1, help="runs in parallel processes (default 1)")
+    ab.add_argument(
+        "--jobs",
+        type=int,
+        default=None,
+        help="runs in parallel processes, one thread each (default: the machine's cores)",
+    )
     ab.add_argument("--split", default="pseudo_test")
     ab.add_argument("--questioner", default="learned", help="learned (default), never, all, ...")
     ab.add_argument(
@@ -293,8 +299,9 @@ def _ablate(args: argparse.Namespace) -> int:
     from benchmarks import ablate
     from policies.variants import UnknownVariantError
 
-    if args.jobs < 1:
+    if args.jobs is not None and args.jobs < 1:
         raise SystemExit(f"dialmat ablate: --jobs must be >= 1, got {args.jobs}")
+    jobs = args.jobs or os.cpu_count() or 1
     try:
         variants = tuple(_names(args.variants)) if args.variants else ablate.PAPER_VARIANTS
         count = ablate.SEEDS.get(args.preset, 3)
@@ -307,7 +314,7 @@ def _ablate(args: argparse.Namespace) -> int:
             args.split,
             args.questioner,
         )
-        results = ablate.ablate(config, args.out, args.jobs, args.restart, args.data, args.progress)
+        results = ablate.ablate(config, args.out, jobs, args.restart, args.data, args.progress)
     except (UnknownVariantError, KeyError) as exc:
         raise SystemExit(f"dialmat ablate: {exc.args[0]}") from None
     except (ValueError, FileNotFoundError, ablate.RunFailedError) as exc:  # weights not on disk

@@ -33,7 +33,12 @@ PRESETS = {
     "quick": RunPreset(
         "quick",
         task_preset="quick",
-        train=TrainConfig(epochs=12),
+        # Within 15 minutes for 7 variants x 3 seeds on 2 cores: one pooled vector per answer
+        # (the answers' tokens cost 3x), no dropout on the attention weights (on CPU that alone
+        # draws a (B, heads, S, S) mask per layer), 4 epochs, 64 episodes of Questioner RL.
+        policy={"answers": "pooled", "attention_dropout": 0.0},
+        train=TrainConfig(epochs=4),
+        questioner=QuestionerConfig(rl_episodes=64),
         description="the embedded default: tiny encoders, single-room BabyAI levels, CPU minutes",
     ),
     "standard": RunPreset(

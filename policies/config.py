@@ -58,7 +58,9 @@ class PolicyConfig:
     layers: int = 2
     heads: int = 4
     ff: int = 128
-    dropout: float = 0.1  # transformer dropout (E.T.: 0.1)
+    dropout: float = 0.1  # transformer dropout after attention and MLP (E.T.: 0.1)
+    attention_dropout: float = 0.1  # on the attention weights (E.T.: 0.1); on CPU, > 0 makes
+    # attention take its unfused path and draw a (B, heads, S, S) mask every layer
     input_dropout: float = 0.1  # on the projected inputs (E.T.'s visual dropout is 0.3)
     max_len: int = 512  # longest position the sinusoidal encoding is built for
     words_dim: int = 64  # width of the word embeddings of the `words` role
@@ -79,6 +81,10 @@ class PolicyConfig:
             f"{WORDS!r} (trainable word embeddings) stands alone, got text={self.text}",
         )
         _check(self.d_model % self.heads == 0, "d_model must be a multiple of heads")
+        _check(
+            all(0.0 <= p < 1.0 for p in (self.dropout, self.attention_dropout, self.input_dropout)),
+            "dropout, attention_dropout and input_dropout must be in [0, 1)",
+        )
         _check(self.mat_steps >= 2, "mat_steps counts the clean pass too: it must be >= 2")
         if isinstance(self.mat, dict):
             object.__setattr__(self, "mat", PerturbationConfig(**self.mat))

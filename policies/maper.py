@@ -182,12 +182,20 @@ class ImageInput(nn.Module):
         )
 
     def _attend(self, role: str, frames: torch.Tensor, language: torch.Tensor) -> torch.Tensor:
+        """Attention pooling of a frame's grid cells (W x_p + b + place_p), queried by the
+        language. Computed without building the (B, T, P, d) cells: a cell's score is
+        x_p . (W^T q) + (b + place_p) . q, and since the weights sum to 1 the pooled cell is
+        W (sum_p w_p x_p) + b + sum_p w_p place_p."""
         p, c = self.grids[role]
         b, t, _ = frames.shape
-        cells = self.cells[role](frames[..., -p * c :].reshape(b, t, p, c)) + self.places[role]
-        q = self.query(language)[:, None, :, None]  # (B, 1, d, 1)
-        weights = (cells @ q).squeeze(-1).div(cells.shape[-1] ** 0.5).softmax(-1)  # (B, T, P)
-        return (weights.unsqueeze(-1) * cells).sum(2)
+        x = frames[..., -p * c :].reshape(b, t, p, c)
+        lin, places = self.cells[role], self.places[role]
+        q = self.query(language)  # (B, d)
+        scores = x @ (q @ lin.weight)[:, None, :, None]  # (B, T, P, 1)
+        scores = scores.squeeze(-1) + (q @ (lin.bias + places).T)[:, None, :]
+        weights = scores.div(lin.out_features**0.5).softmax(-1)  # (B, T, P)
+        pooled = (weights.unsqueeze(-2) @ x).squeeze(-2)  # (B, T, c)
+        return lin(pooled) + weights @ places
 
 
 class ActionInput(nn.Module):
@@ -233,7 +241,9 @@ class MAPer(nn.Module):
         self.modality = nn.Embedding(4, d)  # txt, ans, img, act
         self.register_buffer("pe", _sinusoid(config.max_len, d), persistent=False)
         self.drop = nn.Dropout(config.input_dropout)
-        self.encoder = Transformer(d, config.heads, config.ff, config.layers, config.dropout)
+        self.encoder = Transformer(
+            d, config.heads, config.ff, config.layers, config.dropout, config.attention_dropout
+        )
         self.action_head = nn.Linear(d, num_actions)
         self.object_head = nn.Linear(d, num_objects) if num_objects else None
 

@@ -102,19 +102,21 @@ def _run_chunk(
     asked: list[list] = [[] for _ in range(m)]
     n_actions, n_objects = len(spec.actions), len(spec.objects)
     takes_object = torch.tensor([a in spec.object_actions for a in spec.actions])
+    # The model runs the live episodes only: `live` holds their environment indices, in the
+    # order of the rows of every tensor below (the history and the key/value caches too).
+    live = list(range(m))
     prev_a = torch.full((m,), n_actions, dtype=torch.long)
     prev_o = torch.full((m,), n_objects, dtype=torch.long)
     failed = torch.zeros(m, dtype=torch.bool)  # the previous action changed nothing
     history: list[tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]] = []
     caches = None
     t = 0
-    while any(r is None for r in records):
-        active = [i for i in range(m) if records[i] is None]
-        feats = _frame_features(featurizer, frames, active, m)
+    while live:
+        feats = {r: torch.from_numpy(v) for r, v in featurizer.frames(frames[live]).items()}
         vectors = torch.cat([feats[r] for r in spec.config.image], 1)
-        questions = questioner.questions([texts[i] for i in active], vectors[active], t, active)
+        questions = questioner.questions([texts[i] for i in live], vectors, t, live)
         changed = False
-        for i, qs in zip(active, questions):
+        for i, qs in zip(live, questions):
             for qtype, noun in qs:
                 if len(asked[i]) >= limit:
                     break
@@ -124,14 +126,14 @@ def _run_chunk(
                     statement = qa_statement(qtype, noun, answer)
                     changed = changed or latest[i].get(qtype) != statement
                     latest[i][qtype] = statement
-        answers = [[d[q] for q in QUESTION_TYPES if q in d] for d in latest]
         history.append((feats, prev_a, prev_o))
         if caches is None or changed:  # the language changed: run the whole history again
-            full = _inputs(featurizer, texts, answers, history).to(performer.device)
-            caches = model.begin(full)
-            logits, obj_logits = model.extend(caches, full, 0)
+            answers = [[latest[i][q] for q in QUESTION_TYPES if q in latest[i]] for i in live]
+            full = _inputs(featurizer, [texts[i] for i in live], answers, history)
+            caches = model.begin(full.to(performer.device))
+            logits, obj_logits = model.extend(caches, full.to(performer.device), 0)
         else:
-            step = _inputs(featurizer, texts, answers, history[-1:], language=False)
+            step = _inputs(featurizer, [texts[i] for i in live], None, history[-1:])
             logits, obj_logits = model.step(caches, step.to(performer.device), t)
             logits = logits[:, None]
             obj_logits = None if obj_logits is None else obj_logits[:, None]
@@ -141,38 +143,49 @@ def _run_chunk(
             scores[rows, prev_a[rows]] = float("-inf")
         action = scores.argmax(-1)
         obj = torch.zeros_like(action) if obj_logits is None else obj_logits[:, -1].argmax(-1).cpu()
-        frames, _, results = venv.step(action.tolist() + [0] * (venv.num_envs - m))
-        for i in active:
+        actions = [0] * venv.num_envs
+        for row, i in enumerate(live):
+            actions[i] = int(action[row])
+        frames, _, results = venv.step(actions)
+        keep = []
+        for row, i in enumerate(live):
             r = results[i]
-            failed[i] = r is not None and r.failed
+            failed[row] = r is not None and r.failed
             if r is not None and r.done:
                 records[i] = EpisodeRecord(chunk[i], bool(r.success), r.steps, r.fails, asked[i])
                 if on_done is not None:
                     on_done(records[i], venv, i)
                 bar.update(1)
+            else:
+                keep.append(row)
         prev_a = action
         prev_o = torch.where(takes_object[action], obj, n_objects)
+        if len(keep) < len(live):  # drop the finished episodes' rows everywhere
+            rows = torch.tensor(keep, dtype=torch.long)
+            live = [live[row] for row in keep]
+            prev_a, prev_o, failed = prev_a[rows], prev_o[rows], failed[rows]
+            history = [
+                ({r: v[rows] for r, v in f.items()}, a[rows], o[rows]) for f, a, o in history
+            ]
+            caches = _select_rows(caches, rows) if live else None
         t += 1
     return records
 
 
-def _frame_features(featurizer, frames, active: list[int], m: int) -> dict[str, torch.Tensor]:
-    """Features of the running episodes' frames; finished ones get zeros (their outputs are
-    never read, and their frames need not be encoded)."""
-    live = featurizer.frames(frames[active])
-    out = {}
-    for role, v in live.items():
-        full = torch.zeros(m, v.shape[1])
-        full[active] = torch.from_numpy(v)
-        out[role] = full
-    return out
+def _select_rows(caches: list[dict], rows: torch.Tensor) -> list[dict]:
+    """The key/value caches of `MAPer.begin`/`extend` for the given batch rows only."""
+    return [
+        {k: None if v is None else v.index_select(0, rows.to(v.device)) for k, v in c.items()}
+        for c in caches
+    ]
 
 
-def _inputs(featurizer, texts, answers, steps, language: bool = True) -> Inputs:
-    """Inputs of the chunk: the language (unless not needed) and the given steps."""
+def _inputs(featurizer, texts, answers, steps) -> Inputs:
+    """Inputs of the live episodes: the language (unless `answers` is None: not needed) and
+    the given steps."""
     frames = {r: torch.stack([s[0][r] for s in steps], 1) for r in steps[0][0]}
     m, t = len(texts), len(steps)
-    if language:
+    if answers is not None:
         slots = max(1, max(len(a) for a in answers))
         flat = [a[j] if j < len(a) else "" for a in answers for j in range(slots)]
         text, answer_feats = featurizer.text(texts), featurizer.text(flat)

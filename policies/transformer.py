@@ -28,9 +28,11 @@ NEVER = 1 << 30  # the time of a padded language key
 
 
 class Block(nn.Module):
-    def __init__(self, d: int, heads: int, ff: int, dropout: float) -> None:
+    def __init__(
+        self, d: int, heads: int, ff: int, dropout: float, attention_dropout: float
+    ) -> None:
         super().__init__()
-        self.heads, self.dropout = heads, dropout
+        self.heads, self.attention_dropout = heads, attention_dropout
         self.ln1, self.ln2 = nn.LayerNorm(d), nn.LayerNorm(d)
         self.qkv = nn.Linear(d, 3 * d)
         self.proj = nn.Linear(d, d)
@@ -45,16 +47,25 @@ class Block(nn.Module):
             if "k" in cache:
                 k, v = torch.cat([cache["k"], k], 2), torch.cat([cache["v"], v], 2)
             cache["k"], cache["v"] = k, v
-        p = self.dropout if self.training else 0.0
+        p = self.attention_dropout if self.training else 0.0
         att = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed[:, None], dropout_p=p)
         x = x + self.drop(self.proj(att.transpose(1, 2).reshape(b, s, d)))
         return x + self.drop(self.mlp(self.ln2(x)))
 
 
 class Transformer(nn.Module):
-    def __init__(self, d: int, heads: int, ff: int, layers: int, dropout: float) -> None:
+    def __init__(
+        self,
+        d: int,
+        heads: int,
+        ff: int,
+        layers: int,
+        dropout: float,
+        attention_dropout: float | None = None,
+    ) -> None:
         super().__init__()
-        self.blocks = nn.ModuleList(Block(d, heads, ff, dropout) for _ in range(layers))
+        attention = dropout if attention_dropout is None else attention_dropout
+        self.blocks = nn.ModuleList(Block(d, heads, ff, dropout, attention) for _ in range(layers))
         self.norm = nn.LayerNorm(d)
 
     def new_caches(self) -> list[dict]:

@@ -2,6 +2,11 @@
 
 import itertools
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -139,3 +144,37 @@ def test_ablate_help_has_examples(capsys):
     text = capsys.readouterr().out
     assert "examples:" in text and "dialmat report" in text
     json.dumps(ablate.AblationConfig().to_dict())  # the config is JSON as written
+
+
+@pytest.mark.slow
+def test_a_killed_ablation_resumes_to_the_table_of_an_uninterrupted_one(tiny_dataset, tmp_path):
+    """A real SIGKILL of the whole process group (the CLI and its workers) while runs are in
+    flight; the same command then finishes, and every run's episodes and the printed table
+    equal those of an ablation that was never interrupted."""
+    env = dict(os.environ, DIALMAT_HOME=str(tmp_path / "home"), OMP_NUM_THREADS="1")
+
+    def cmd(out):
+        sets = [a for k, v in SMALL.items() for a in ("--set", f"{k}={v}")]
+        return [sys.executable, "-m", "benchmarks", "ablate", "--preset", "tiny", "--out",
+                str(out), "--data", str(tiny_dataset), "--variants", "baseline,dialmat",
+                "--seeds", "0,1", "--jobs", "2", "--no-progress", *sets]  # fmt: skip
+
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    printed = subprocess.run(cmd(whole), env=env, check=True, capture_output=True, text=True)
+    proc = subprocess.Popen(
+        cmd(killed), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )  # fmt: skip
+    first = killed / "runs" / "dialmat-s0" / "eval" / "pseudo_test-learned.json"
+    start = time.monotonic()
+    while not first.exists():
+        assert proc.poll() is None and time.monotonic() - start < 300, "no run finished"
+        time.sleep(0.01)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    finished = sorted(p.parent.parent.name for p in killed.glob("runs/*/eval/*.json"))
+    assert 1 <= len(finished) < 4, finished  # killed with runs still to do
+    again = subprocess.run(cmd(killed), env=env, check=True, capture_output=True, text=True)
+    assert again.stdout == printed.stdout  # the same table
+    a, b = (json.loads((d / "results.json").read_text()) for d in (whole, killed))
+    assert a["runs"] == b["runs"] and len(a["runs"]) == 4

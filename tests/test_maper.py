@@ -27,7 +27,9 @@ NUM_ACTIONS, NUM_OBJECTS, VOCAB = 5, 3, 20
 TEXT_DIMS = {"clip-text": 6, "deberta": 5}
 FRAME_DIMS = {"clip-image": 7, "resnet": 4}
 FRAME_GRIDS = {"clip-image": (3, 2), "resnet": (2, 2)}  # (cells, channels) at each vector's end
-TINY = dict(d_model=16, heads=2, ff=32, layers=2, dropout=0.0, input_dropout=0.0)
+TINY = dict(
+    d_model=16, heads=2, ff=32, layers=2, dropout=0.0, attention_dropout=0.0, input_dropout=0.0
+)
 KINDS = ("feature", "sequence", "words", "feature-pooled", "sequence-pooled", "words-pooled")
 # "-pooled": answers="pooled", one vector per QA statement instead of its tokens
 
@@ -236,6 +238,27 @@ def test_feature_join_uses_every_text_encoder():
     changed.text["clip-text"][2][0] += 1.0
     with torch.no_grad():
         assert_differs(model(changed)[0][0, 0], model(inputs)[0][0, 0])
+
+
+def test_grid_attention_equals_attention_over_the_projected_cells():
+    """The pooled cells are computed without building (B, T, P, d); the second route builds
+    every cell W x_p + b + place_p and attends over them as written."""
+    model = tiny_model("feature").eval()
+    img = model.img_in
+    g = torch.Generator().manual_seed(3)
+    for role in img.grids:
+        torch.nn.init.normal_(img.places[role], generator=g)  # zero at init: make them count
+    frames = {r: torch.randn(B, T, FRAME_DIMS[r], generator=g) for r in img.roles}
+    language = torch.randn(B, model.config.d_model, generator=g)
+    for role, (p, c) in img.grids.items():
+        cells = img.cells[role](frames[role][..., -p * c :].reshape(B, T, p, c))
+        cells = cells + img.places[role]
+        q = img.query(language)
+        scores = torch.einsum("btpd,bd->btp", cells, q) / model.config.d_model**0.5
+        expected = torch.einsum("btp,btpd->btd", scores.softmax(-1), cells)
+        with torch.no_grad():
+            got = img._attend(role, frames[role], language)
+        torch.testing.assert_close(got, expected.detach(), rtol=1e-5, atol=1e-6)
 
 
 # -- 2. incremental decoding ----------------------------------------------------------------------

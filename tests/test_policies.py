@@ -70,7 +70,9 @@ def test_mat_sites_make_the_training_step_differ(make_performer, tiny_demos, tmp
     _, train, valid, _ = tiny_demos
     runs = {}
     for name in ("dialmat", "dialmat-no-mat"):
-        performer, tables, vtables = make_performer(name, dropout=0.0, input_dropout=0.0)
+        performer, tables, vtables = make_performer(
+            name, dropout=0.0, attention_dropout=0.0, input_dropout=0.0
+        )
         train_performer(
             performer, ONE_EPOCH, train, tables, valid, vtables, tmp_path / name, False, 1
         )

@@ -16,6 +16,7 @@ from benchmarks.cli import main
 from benchmarks.presets import run_preset
 
 NO_DROPOUT = ["--set", "policy.dropout=0.0", "--set", "policy.input_dropout=0.0"]
+NO_DROPOUT += ["--set", "policy.attention_dropout=0.0"]
 LONGER = ["--set", "train.epochs=4", "--set", "questioner.rl_episodes=24"]
 
 

@@ -66,7 +66,11 @@ class DialGridEnv(SubgoalEnv):
             ) from exc
         key = repr(level)
         if key not in self._envs:
-            self._envs[key] = level.make()
+            made = level.make()
+            # minigrid's step() and reset() build a symbolic observation that nothing here reads
+            # (frames come from world.frame): about a sixth of an online evaluation's time
+            made.gen_obs = _no_observation
+            self._envs[key] = made
         env = self.world = self._envs[key]
         world.quiet_reset(env, seed)
         objects = world.objects_by_id(env)  # ids refer to the objects as they are at reset
@@ -125,3 +129,7 @@ class DialGridEnv(SubgoalEnv):
         pos = world.position(env, target)
         room = world.room_phrase(env, pos) if pos is not None else None
         return oracle.location_answer(world.pose(env), target.type, target.color, pos, room)
+
+
+def _no_observation() -> None:
+    return None
