@@ -25,7 +25,8 @@ from typing import Any
 from tqdm import tqdm
 
 from benchmarks import report, run
-from benchmarks.presets import check_weights, run_preset
+from benchmarks.presets import RunPreset, check_weights, run_preset
+from benchmarks.tasks import TaskUnsupportedError, create_task
 from encoders.atomic import atomic_write_json
 from policies.variants import make_config, variant_info
 
@@ -58,9 +59,20 @@ class AblationConfig:
     overrides: dict[str, Any] = field(default_factory=dict)  # --set section.field=value
     split: str = "pseudo_test"
     questioner: str = "learned"
+    task: str | None = None  # the preset's own task unless given (another registered task)
+
+    def resolved_preset(self) -> RunPreset:
+        """The preset every run uses: overrides applied, the task replaced if given."""
+        preset = run_preset(self.preset, self.overrides)
+        return dataclasses.replace(preset, task=self.task) if self.task else preset
 
     def check(self) -> None:
         """Every name and value, before any work."""
+        task = create_task(self.resolved_preset().task)  # an unknown task fails here
+        try:
+            task.make_env()  # every run evaluates online: a task without an env fails now
+        except TaskUnsupportedError as exc:
+            raise ValueError(f"the ablation evaluates online, and {exc}") from None
         for variant in self.variants:
             variant_info(variant)
         if not self.variants or not self.seeds:
@@ -71,7 +83,7 @@ class AblationConfig:
             raise ValueError(
                 f"unknown questioner {self.questioner!r}; valid: {', '.join(run.QUESTIONERS)}"
             )
-        check_weights(run_preset(self.preset, self.overrides), self.variants)
+        check_weights(self.resolved_preset(), self.variants)
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -94,8 +106,10 @@ def ablate(
     """Run (or finish) the ablation in `out`; returns the results (also in results.json)."""
     config.check()
     out = Path(out)
+    preset = config.resolved_preset()
+    if data is None and not create_task(preset.task).presets:
+        raise ValueError(f"task {preset.task!r} generates no data: pass its data with --data")
     _claim(out, config, restart)
-    preset = run_preset(config.preset, config.overrides)
     data = Path(data) if data is not None else run.default_data(preset)
     _shared_stages(config, preset, data, progress)
     todo = [
@@ -147,15 +161,13 @@ def _one(config: AblationConfig, variant: str, seed: int, folder: str, data: str
     import torch
 
     torch.set_num_threads(1)  # runs are the parallelism; threads would fight over the cores
-    preset = run_preset(config.preset, config.overrides)
-    run.train_run(variant, preset, seed, folder, data, progress=False)
+    run.train_run(variant, config.resolved_preset(), seed, folder, data, progress=False)
     run.eval_run(folder, config.split, config.questioner, progress=False)
 
 
 def _shared_stages(config: AblationConfig, preset, data: Path, progress: bool) -> None:
     """The dataset and the feature cache, once for every run."""
     from benchmarks.policy_data import demos_from_episodes
-    from benchmarks.tasks import create_task
     from policies.data import Vocab, all_texts
     from policies.features import FeatureTables, Featurizer
 

@@ -169,6 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="runs in parallel processes, one thread each (default: the machine's cores)",
     )
+    ab.add_argument("--task", default=None, help="the preset's task unless given (with --data)")
     ab.add_argument("--split", default="pseudo_test")
     ab.add_argument("--questioner", default="learned", help="learned (default), never, all, ...")
     ab.add_argument(
@@ -313,6 +314,7 @@ def _ablate(args: argparse.Namespace) -> int:
             _parse_overrides(args.overrides),
             args.split,
             args.questioner,
+            args.task,
         )
         results = ablate.ablate(config, args.out, jobs, args.restart, args.data, args.progress)
     except (UnknownVariantError, KeyError) as exc:

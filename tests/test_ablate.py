@@ -111,6 +111,8 @@ def test_bad_input_is_refused_before_any_work(tmp_path, home):
         (["--questioner", "oracle"], "unknown questioner"),
         (["--seeds", "0,0"], "given twice"),
         (["--jobs", "0"], "--jobs must be >= 1"),
+        (["--task", "dialgridd"], "Unknown task 'dialgridd'"),
+        (["--task", "dialfred", "--data", out], "evaluates online, and task 'dialfred' has no"),
         (["--preset", "paper"], "are not on this machine"),  # CLIP ViT-L/14, before any work
     ]
     for extra, message in cases:
