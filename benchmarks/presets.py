@@ -34,18 +34,19 @@ PRESETS = {
     "quick": RunPreset(
         "quick",
         task_preset="quick",
-        # Within 15 minutes for 7 variants x 3 seeds on 2 cores: one pooled vector per answer
-        # (the answers' tokens cost 3x), no dropout on the attention weights (on CPU that alone
-        # draws a (B, heads, S, S) mask per layer), 4 epochs, 64 episodes of Questioner RL.
-        # MAT's radius 0.3 was chosen on pseudo_valid (SR 0.342, against 0.336 at 1.0, 0.314
-        # at 3.0 and 0.336 without MAT; 3 seeds each, within noise of each other).
+        # Within 15 minutes for 7 variants x 3 seeds on 2 cores, even when the machine runs
+        # 20-30% slow: one pooled vector per answer (the answers' tokens cost 3x), no dropout
+        # on the attention weights (on CPU that alone draws a (B, heads, S, S) mask per layer),
+        # 3 epochs, 3 of Questioner pretraining and 32 RL episodes (two updates).
+        # MAT's radius 0.3 was chosen on pseudo_valid, at 4 epochs (SR 0.342, against 0.336 at
+        # 1.0, 0.314 at 3.0 and 0.336 without MAT; 3 seeds each, within noise of each other).
         policy={
             "answers": "pooled",
             "attention_dropout": 0.0,
             "mat": PerturbationConfig(eps=0.3, step_size=0.3),
         },
-        train=TrainConfig(epochs=4),
-        questioner=QuestionerConfig(rl_episodes=64),
+        train=TrainConfig(epochs=3),
+        questioner=QuestionerConfig(pretrain_epochs=3, rl_episodes=32, rl_batch=16),
         description="the embedded default: tiny encoders, single-room BabyAI levels, CPU minutes",
     ),
     "standard": RunPreset(
