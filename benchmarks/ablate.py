@@ -68,7 +68,8 @@ class AblationConfig:
 
     def check(self) -> None:
         """Every name and value, before any work."""
-        task = create_task(self.resolved_preset().task)  # an unknown task fails here
+        preset = self.resolved_preset()  # an unknown preset or override fails here
+        task = create_task(preset.task)  # and an unknown task here
         try:
             task.make_env()  # every run evaluates online: a task without an env fails now
         except TaskUnsupportedError as exc:
@@ -83,7 +84,7 @@ class AblationConfig:
             raise ValueError(
                 f"unknown questioner {self.questioner!r}; valid: {', '.join(run.QUESTIONERS)}"
             )
-        check_weights(self.resolved_preset(), self.variants)
+        check_weights(preset, self.variants)
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

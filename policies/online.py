@@ -114,7 +114,8 @@ def _run_chunk(
     while live:
         feats = {r: torch.from_numpy(v) for r, v in featurizer.frames(frames[live]).items()}
         vectors = torch.cat([feats[r] for r in spec.config.image], 1)
-        questions = questioner.questions([texts[i] for i in live], vectors, t, live)
+        live_texts = [texts[i] for i in live]
+        questions = questioner.questions(live_texts, vectors, t, live)
         changed = False
         for i, qs in zip(live, questions):
             for qtype, noun in qs:
@@ -129,11 +130,11 @@ def _run_chunk(
         history.append((feats, prev_a, prev_o))
         if caches is None or changed:  # the language changed: run the whole history again
             answers = [[latest[i][q] for q in QUESTION_TYPES if q in latest[i]] for i in live]
-            full = _inputs(featurizer, [texts[i] for i in live], answers, history)
-            caches = model.begin(full.to(performer.device))
-            logits, obj_logits = model.extend(caches, full.to(performer.device), 0)
+            full = _inputs(featurizer, live_texts, answers, history).to(performer.device)
+            caches = model.begin(full)
+            logits, obj_logits = model.extend(caches, full, 0)
         else:
-            step = _inputs(featurizer, [texts[i] for i in live], None, history[-1:])
+            step = _inputs(featurizer, live_texts, None, history[-1:])
             logits, obj_logits = model.step(caches, step.to(performer.device), t)
             logits = logits[:, None]
             obj_logits = None if obj_logits is None else obj_logits[:, None]
