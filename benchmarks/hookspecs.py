@@ -1,8 +1,16 @@
-"""The task hook: plugins hand over task names and factories; listing builds no task."""
+"""The run-preset hook: plugins hand over named tables of run-config overrides.
 
-from encoders.hookspecs import hookspec
+A plugin marks its implementation with this package's `hookimpl`.
+"""
+
+from pluggy import HookimplMarker, HookspecMarker
+
+hookspec = HookspecMarker("dialmat")
+hookimpl = HookimplMarker("dialmat")
 
 
 @hookspec
-def register_tasks(register):
-    """Call register(name, factory, description=...) for each task; factory() -> Task."""
+def register_presets(register):
+    """Call register(name, overrides, description=..., seeds=N) for each run preset; overrides
+    is a nested dict of `RunConfig` fields (e.g. {"train": {"epochs": 3}}), seeds the number of
+    seeds an ablation runs by default."""

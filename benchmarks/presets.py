@@ -1,158 +1,147 @@
-"""Run presets: which data, which encoders, how long to train, for every variant alike.
+"""Run presets: named tables of overrides over `RunConfig`'s defaults (which are the paper's).
 
-A preset names the task's data preset and the base configs a variant's overrides apply to.
-`--set section.field=value` changes one field (sections: policy, train, questioner, run).
+A preset says which task data, encoders, sizes and training lengths every variant of a run
+shares, and how many seeds an ablation runs by default. The built-ins are registered through
+the `register_presets` hook (entry-point group `dialmat.presets`), the door a third party uses.
 
->>> p = run_preset("quick", {"train.epochs": 3})
->>> p.train.epochs, p.task_preset
-(3, 'quick')
+>>> preset_info("quick").seeds
+3
+>>> preset_info("quick").value["train"]["epochs"]
+3
 """
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass, field
-from typing import Any
+from benchmarks.hookspecs import hookimpl
+from encoders.registry import Entry, RegistrationError, Registry, UnknownNameError
+from policies.config import PAPER_ARCHS, TINY_ENCODERS
+from policies.overrides import merge
 
-from mat import PerturbationConfig
-from policies.config import QuestionerConfig, TrainConfig, replace
+# The CPU scale the small presets share: tiny frozen encoders and a width-64 model, trained at
+# a higher lr than E.T.'s width-768 one wants, and a small Questioner.
+SMALL = {
+    "policy": {
+        **TINY_ENCODERS,
+        "grid_attention": True,  # which cell holds the named object is what a pickup needs
+        "d_model": 64,
+        "heads": 4,
+        "ff": 128,
+        "input_dropout": 0.1,
+        "words_dim": 64,
+    },
+    "train": {"epochs": 8, "batch_size": 32, "lr": 1e-3, "weight_decay": 0.01, "milestones": (0.75,)},
+    "questioner": {"embed": 32, "hidden": 64, "pretrain_epochs": 6, "rl_episodes": 256},
+}
 
-
-@dataclass(frozen=True)
-class RunPreset:
-    name: str
-    task: str = "dialgrid"
-    task_preset: str = "quick"
-    policy: dict[str, Any] = field(default_factory=dict)  # PolicyConfig overrides, every variant
-    train: TrainConfig = TrainConfig()
-    questioner: QuestionerConfig = QuestionerConfig()
-    eval_envs: int = 64  # episodes stepped together in online evaluation
-    description: str = ""
-
-
-PRESETS = {
-    "quick": RunPreset(
-        "quick",
-        task_preset="quick",
-        # Within 15 minutes for 7 variants x 3 seeds on 2 cores, even when the machine runs
-        # 20-30% slow: one pooled vector per answer (the answers' tokens cost 3x), no dropout
-        # on the attention weights (on CPU that alone draws a (B, heads, S, S) mask per layer),
-        # 3 epochs, 3 of Questioner pretraining and 32 RL episodes (two updates).
-        # MAT's radius 0.3 was chosen on pseudo_valid, at 4 epochs (SR 0.342, against 0.336 at
-        # 1.0, 0.314 at 3.0 and 0.336 without MAT; 3 seeds each, within noise of each other).
-        policy={
-            "answers": "pooled",
-            "attention_dropout": 0.0,
-            "mat": PerturbationConfig(eps=0.3, step_size=0.3),
+BUILTIN = {  # name -> (overrides, seeds of an ablation, description)
+    "quick": (
+        merge(
+            SMALL,
+            {
+                "task": {"name": "dialgrid", "preset": "quick"},
+                # Within 15 minutes for 7 variants x 3 seeds on 2 cores, even when the machine
+                # runs 20-30% slow: one pooled vector per answer (the answers' tokens cost 3x),
+                # no dropout on the attention weights (on CPU that alone draws a
+                # (B, heads, S, S) mask per layer), 3 epochs, 3 of Questioner pretraining and
+                # 32 RL episodes (two updates). MAT's radius 0.3 at every site was chosen on
+                # pseudo_valid, at 4 epochs (SR 0.342, against 0.336 at 1.0, 0.314 at 3.0 and
+                # 0.336 without MAT; 3 seeds each, within noise of each other).
+                "policy": {
+                    "answers": "pooled",
+                    "attention_dropout": 0.0,
+                    "mat": {"eps": 0.3, "step_size": 0.3},
+                },
+                "train": {"epochs": 3},
+                "questioner": {"pretrain_epochs": 3, "rl_episodes": 32, "rl_batch": 16},
+            },
+        ),
+        3,
+        "the embedded default: tiny encoders, single-room BabyAI levels, CPU minutes",
+    ),
+    "standard": (
+        merge(
+            SMALL,
+            {
+                "task": {"name": "dialgrid", "preset": "standard"},
+                "policy": {"d_model": 128, "heads": 4, "ff": 256},
+                "train": {"epochs": 20},
+                "questioner": {"rl_episodes": 1024},
+            },
+        ),
+        5,
+        "multi-room BabyAI levels, more data, a wider model: hours on CPU",
+    ),
+    "paper": (
+        {
+            "task": {"name": "dialgrid", "preset": "standard"},
+            # The paper's encoders, from local weights only (nothing downloads at run time);
+            # every other value is a default, and the defaults are the paper's (E.T.'s sizes).
+            "policy": {
+                "encoder_options": (
+                    *PAPER_ARCHS,
+                    ("clip-text", "pretrained", "openai"),
+                    ("clip-image", "pretrained", "openai"),
+                    ("deberta", "pretrained", True),
+                    ("resnet", "pretrained", True),
+                )
+            },
         },
-        train=TrainConfig(epochs=3),
-        questioner=QuestionerConfig(pretrain_epochs=3, rl_episodes=32, rl_batch=16),
-        description="the embedded default: tiny encoders, single-room BabyAI levels, CPU minutes",
+        3,
+        "CLIP ViT-L/14, DeBERTa-v3-base, ResNet-50 from local weights, E.T. sizes; GPU",
     ),
-    "standard": RunPreset(
-        "standard",
-        task_preset="standard",
-        policy={"d_model": 128, "heads": 4, "ff": 256},
-        train=TrainConfig(epochs=20),
-        questioner=QuestionerConfig(rl_episodes=1024),
-        description="multi-room BabyAI levels, more data, a wider model: hours on CPU",
-    ),
-    "paper": RunPreset(
-        "paper",
-        task_preset="standard",
-        policy={
-            # The paper's encoders, from local weights only (nothing downloads at run time).
-            "encoders": (
-                ("clip-text", "clip-text"),
-                ("deberta", "deberta"),
-                ("clip-image", "clip-image"),
-                ("resnet", "resnet"),
-            ),
-            "encoder_options": (
-                ("clip-text", "arch", "ViT-L-14"),
-                ("clip-text", "pretrained", "openai"),
-                ("clip-image", "arch", "ViT-L-14"),
-                ("clip-image", "pretrained", "openai"),
-                ("deberta", "arch", "deberta-v3-base"),
-                ("deberta", "pretrained", True),
-                ("resnet", "arch", "resnet50"),
-                ("resnet", "pretrained", True),
-            ),
-            # E.T.'s sizes: width 768, 12 heads, 2 layers, visual dropout 0.3.
-            "d_model": 768,
-            "heads": 12,
-            "ff": 768,
-            "layers": 2,
-            "words_dim": 768,
-            "input_dropout": 0.3,
-        },
-        train=TrainConfig(epochs=20, batch_size=8, lr=1e-4, weight_decay=0.33, milestones=(0.5,)),
-        questioner=QuestionerConfig(embed=256, hidden=512, pretrain_epochs=10, rl_episodes=1000),
-        description="CLIP ViT-L/14, DeBERTa-v3-base, ResNet-50 from local weights, E.T. sizes; GPU",
-    ),
-    "tiny": RunPreset(
-        "tiny",
-        task_preset="tiny",
-        policy={"d_model": 16, "heads": 2, "ff": 32, "layers": 1},
-        train=TrainConfig(epochs=2, batch_size=4, checkpoint_every=2),
-        questioner=QuestionerConfig(pretrain_epochs=2, rl_episodes=8, rl_batch=4),
-        eval_envs=4,
-        description="seconds: for tests and smoke runs",
+    "tiny": (
+        merge(
+            SMALL,
+            {
+                "task": {"name": "dialgrid", "preset": "tiny"},
+                "policy": {"d_model": 16, "heads": 2, "ff": 32, "layers": 1},
+                "train": {"epochs": 2, "batch_size": 4, "checkpoint_every": 2},
+                "questioner": {"pretrain_epochs": 2, "rl_episodes": 8, "rl_batch": 4},
+                "eval": {"envs": 4},
+            },
+        ),
+        2,
+        "seconds: for tests and smoke runs",
     ),
 }
 
 
-def run_preset(name: str, overrides: dict[str, Any] | None = None) -> RunPreset:
-    """The named preset with `section.field` overrides applied (each checked by name)."""
-    if name not in PRESETS:
-        from encoders.plugins import unknown_name
-
-        raise KeyError(unknown_name("preset", name, PRESETS))
-    preset = PRESETS[name]
-    sections: dict[str, dict[str, Any]] = {}
-    for key, value in (overrides or {}).items():
-        section, dot, fieldname = key.partition(".")
-        if not dot or section not in ("policy", "train", "questioner", "run"):
-            raise ValueError(
-                f"override {key!r}: write section.field with section one of policy, train, "
-                f"questioner, run (e.g. train.epochs=4, policy.d_model=32)"
-            )
-        sections.setdefault(section, {})[fieldname] = value
-    if "policy" in sections:
-        merged = {**preset.policy, **sections["policy"]}
-        preset = dataclasses.replace(preset, policy=merged)
-    from policies.config import PolicyConfig
-
-    replace(PolicyConfig(), preset.policy, "policy")  # checks names and values now
-    if "train" in sections:
-        preset = dataclasses.replace(
-            preset, train=replace(preset.train, sections["train"], "train")
-        )
-    if "questioner" in sections:
-        q = replace(preset.questioner, sections["questioner"], "questioner")
-        preset = dataclasses.replace(preset, questioner=q)
-    if "run" in sections:
-        allowed = {"eval_envs"}
-        bad = sorted(set(sections["run"]) - allowed)
-        if bad:
-            raise ValueError(f"run config has no field {', '.join(bad)}; valid: eval_envs")
-        preset = dataclasses.replace(preset, **sections["run"])
-    return preset
+class PresetRegistrationError(RegistrationError):
+    """A plugin registered a preset wrongly (a name taken, an unknown config field)."""
 
 
-def check_weights(preset: RunPreset, variants) -> None:
-    """Build every encoder a preset's variants need, so that missing pretrained weights fail
-    now, naming the encoder and where they were looked for, not after data and training."""
-    from policies.data import Vocab
-    from policies.features import Featurizer
-    from policies.variants import make_config
+class UnknownPresetError(UnknownNameError):
+    pass
 
-    if not any(key == "pretrained" for _, key, _ in preset.policy.get("encoder_options", ())):
-        return
-    seen = set()
-    for variant in variants:
-        config = make_config(variant, **preset.policy)
-        key = (config.text, config.image, config.encoders, config.encoder_options)
-        if key not in seen:
-            seen.add(key)
-            Featurizer(config, Vocab(("<pad>", "<unk>")))
+
+@hookimpl
+def register_presets(register):
+    for name, (overrides, seeds, description) in BUILTIN.items():
+        register(name, overrides, description=description, seeds=seeds)
+
+
+def _check(entry: Entry) -> None:
+    from benchmarks.config import RunConfig
+    from policies.overrides import apply
+
+    seeds = entry.info.setdefault("seeds", 3)
+    if not isinstance(seeds, int) or seeds < 1:
+        raise ValueError(f"seeds must be an int >= 1, got {seeds!r}")
+    apply(RunConfig("dialmat", entry.name), entry.value)  # every key and value, at registration
+
+
+PRESETS = Registry(
+    "preset",
+    "register_presets",
+    "benchmarks.hookspecs",
+    "dialmat.presets",
+    ("benchmarks.presets",),
+    check=_check,
+    registration_error=PresetRegistrationError,
+    unknown_error=UnknownPresetError,
+)
+
+
+def preset_info(name: str) -> Entry:
+    """The registration of a preset: `.value` its overrides, `.seeds`, `.description`."""
+    return PRESETS.get(name)

@@ -8,8 +8,9 @@
 
 from encoders.base import MODALITIES, Encoder, Features
 from encoders.hookspecs import hookimpl, hookspec
-from encoders.plugins import DEFAULT_PLUGINS, load_plugins, plugin_errors, plugin_manager
-from encoders.registry import (
+from encoders.create import (
+    DEFAULT_PLUGINS,
+    ENCODERS,
     EncoderInfo,
     EncoderRegistrationError,
     UnknownEncoderError,
@@ -18,11 +19,18 @@ from encoders.registry import (
     encoder_infos,
     list_encoders,
 )
+from encoders.plugins import load_plugins, plugin_errors, plugin_manager
+from encoders.registry import Entry, RegistrationError, Registry, UnknownNameError
 from encoders.weights import WeightsNotFoundError
 
 __all__ = [
     "DEFAULT_PLUGINS",
+    "ENCODERS",
+    "Entry",
     "MODALITIES",
+    "RegistrationError",
+    "Registry",
+    "UnknownNameError",
     "Encoder",
     "EncoderInfo",
     "EncoderRegistrationError",

@@ -1,8 +1,9 @@
 """The one pluggy plugin manager of dialmat: built-ins and entry points, loaded lazily.
 
-Built-in plugins are registered from `DEFAULT_PLUGINS` through the same hook as third-party ones,
-which are found through the entry-point groups (`dialmat.encoders`, and those later packages
-add). Loading happens on first use, once. Environment switches (as pytest and llm have):
+Each `encoders.registry.Registry` (encoders, tasks, policy variants, presets) adds its hook spec,
+its entry-point group (`dialmat.encoders`, ...) and its built-in plugins here the first time it is
+read; built-ins are registered through the same hook as third-party plugins. Loading happens on
+first use, once per new group. Environment switches (as pytest and llm have):
 
 - `DIALMAT_DISABLE_PLUGIN_AUTOLOAD=1`: load no entry-point plugins (built-ins still load);
 - `DIALMAT_LOAD_PLUGINS=a,b`: load only the entry-point plugins named a and b ('' for none).
@@ -21,11 +22,7 @@ from types import ModuleType
 
 import pluggy
 
-from encoders import hookspecs
-
 PROJECT = "dialmat"
-DEFAULT_PLUGINS = ("encoders.clip", "encoders.deberta", "encoders.resnet")
-ENTRY_POINT_GROUPS = ["dialmat.encoders"]
 
 
 class PluginManager(pluggy.PluginManager):
@@ -33,15 +30,12 @@ class PluginManager(pluggy.PluginManager):
 
     def __init__(self) -> None:
         super().__init__(PROJECT)
-        self.add_hookspecs(hookspecs)
         self.loaded = False
         self.distributions: dict[str, str] = {}  # plugin name -> distribution name
         self.errors: list[str] = []
-        self.default_plugins: list[str] = list(DEFAULT_PLUGINS)
-        self.groups: list[str] = list(ENTRY_POINT_GROUPS)
-
-    def distribution_of(self, plugin_name: str) -> str | None:
-        return self.distributions.get(plugin_name)
+        self.default_plugins: list[str] = []
+        self.groups: list[str] = []
+        self.spec_modules: set[str] = set()
 
 
 _manager = PluginManager()
@@ -52,8 +46,11 @@ def plugin_manager() -> PluginManager:
 
 
 def add_hookspecs(module: ModuleType, group: str, defaults: tuple[str, ...] = ()) -> None:
-    """Let a higher package (policies, benchmarks) add hooks, an entry-point group, built-ins."""
+    """Add a package's hooks, its entry-point group and its built-ins (once; then a no-op)."""
     pm = plugin_manager()
+    if module.__name__ in pm.spec_modules:
+        return
+    pm.spec_modules.add(module.__name__)
     pm.add_hookspecs(module)
     if group not in pm.groups:
         pm.groups.append(group)
@@ -114,7 +111,7 @@ def call_register_hook(hook: str, make_register, reraise: type[Exception]) -> No
     pm = plugin_manager()
     for impl in getattr(pm.hook, hook).get_hookimpls():
         plugin_name = pm.get_name(impl.plugin) or repr(impl.plugin)
-        dist = pm.distribution_of(plugin_name)
+        dist = pm.distributions.get(plugin_name)
         try:
             impl.function(make_register(plugin_name, dist))
         except reraise:
@@ -128,21 +125,3 @@ def call_register_hook(hook: str, make_register, reraise: type[Exception]) -> No
             if message not in pm.errors:
                 pm.errors.append(message)
                 warnings.warn(message, stacklevel=4)
-
-
-def check_unique(found: dict, kind: str, name: str, plugin: str, error: type[Exception]) -> None:
-    """A name belongs to one plugin: a second registration names both plugins."""
-    if name in found:
-        raise error(
-            f"{kind} {name!r} is registered twice: by plugin {found[name].plugin!r} and by "
-            f"plugin {plugin!r}; rename one of them"
-        )
-
-
-def unknown_name(kind: str, name: str, names) -> str:
-    """lm-eval's message: "Unknown task 'x'. Did you mean: y? Available: ..."."""
-    import difflib
-
-    close = difflib.get_close_matches(name, list(names), n=3, cutoff=0.5)
-    hint = f" Did you mean: {', '.join(close)}?" if close else ""
-    return f"Unknown {kind} {name!r}.{hint} Available: {', '.join(sorted(names))}"

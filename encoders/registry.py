@@ -1,100 +1,122 @@
-"""Encoder names -> factories, filled by plugins through `register_encoders(register)`."""
+"""One registry class for everything plugins register: encoders, tasks, policy variants, presets.
+
+A `Registry` is a kind of thing ("encoder"), the hook plugins implement to hand theirs over
+(`register_encoders(register)`), the module holding that hook's spec, the entry-point group
+third parties declare and the built-in plugins. Its hook spec is added to the one plugin
+manager the first time the registry is read, not when a module is imported. Each plugin's
+`register(name, value, description=..., **info)` goes through the same checks: a name taken
+twice names both plugins; a `check` the registry was given validates each registration; a
+plugin that raises is reported (with its distribution) and the others still register. Reading
+an unknown name suggests close matches and lists every name.
+
+>>> from encoders.create import ENCODERS
+>>> entry = ENCODERS.get("tiny-resnet")
+>>> entry.plugin, entry.modality
+('encoders.resnet', 'image')
+"""
 
 from __future__ import annotations
 
+import difflib
 import fnmatch
-import inspect
-from collections.abc import Callable
-from dataclasses import dataclass
+import importlib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from typing import Any
 
-from encoders.base import MODALITIES, Encoder
-from encoders.plugins import call_register_hook, check_unique, unknown_name
+from encoders import plugins
 
 
-@dataclass(frozen=True)
-class EncoderInfo:
-    name: str
-    factory: Callable[..., Encoder]
-    modality: str
-    description: str
-    plugin: str  # the plugin module that registered it
-    distribution: str | None  # the installed distribution it came from, if any
+class RegistrationError(ValueError):
+    """A plugin registered something wrongly (a name taken twice, a bad value)."""
 
 
-class EncoderRegistrationError(ValueError):
-    """A plugin registered an encoder wrongly (a name taken, an unknown modality)."""
-
-
-class UnknownEncoderError(KeyError):
+class UnknownNameError(KeyError):
     def __str__(self) -> str:  # KeyError would quote the whole message
         return str(self.args[0])
 
 
-def _collect() -> dict[str, EncoderInfo]:
-    found: dict[str, EncoderInfo] = {}
+@dataclass(frozen=True)
+class Entry:
+    """One registration; the extra keywords it was registered with read as attributes too."""
 
-    def make_register(plugin: str, dist: str | None):
-        def register(
-            name: str, factory: Callable[..., Encoder], *, modality: str, description: str = ""
-        ) -> None:
-            if modality not in MODALITIES:
-                raise EncoderRegistrationError(
-                    f"plugin {plugin!r} registers encoder {name!r} with modality {modality!r}; "
-                    f"valid: {', '.join(MODALITIES)}"
-                )
-            check_unique(found, "encoder", name, plugin, EncoderRegistrationError)
-            found[name] = EncoderInfo(name, factory, modality, description, plugin, dist)
+    name: str
+    value: Any  # a factory (encoders, tasks), a table of overrides (variants), a preset
+    description: str
+    plugin: str  # the plugin that registered it
+    distribution: str | None  # the installed distribution it came from, if any
+    info: Mapping[str, Any] = field(default_factory=dict)  # e.g. modality, label, paper
 
-        return register
-
-    call_register_hook("register_encoders", make_register, EncoderRegistrationError)
-    return found
+    def __getattr__(self, key: str) -> Any:
+        info = self.__dict__.get("info", {})
+        if key in info:
+            return info[key]
+        raise AttributeError(f"{type(self).__name__} {self.name!r} has no {key!r}")
 
 
-def encoder_infos(pattern: str | None = None) -> list[EncoderInfo]:
-    """The registrations whose names match the fnmatch `pattern`, sorted by name."""
-    infos = _collect()
-    return [infos[n] for n in sorted(infos) if pattern is None or fnmatch.fnmatchcase(n, pattern)]
+class Registry:
+    """Names -> entries, filled by the plugins that implement `hook`."""
+
+    def __init__(
+        self,
+        kind: str,
+        hook: str,
+        hookspecs: str,
+        group: str,
+        defaults: tuple[str, ...] = (),
+        check: Callable[[Entry], None] | None = None,
+        registration_error: type[RegistrationError] = RegistrationError,
+        unknown_error: type[UnknownNameError] = UnknownNameError,
+    ) -> None:
+        self.kind, self.hook, self.hookspecs, self.group = kind, hook, hookspecs, group
+        self.defaults, self.check = defaults, check
+        self.registration_error, self.unknown_error = registration_error, unknown_error
+
+    def entries(self, pattern: str | None = None) -> list[Entry]:
+        """The entries whose names match the fnmatch `pattern`, in registration order."""
+        found = self._collect()
+        return [e for n, e in found.items() if pattern is None or fnmatch.fnmatchcase(n, pattern)]
+
+    def names(self, pattern: str | None = None) -> list[str]:
+        """Registered names, sorted."""
+        return sorted(e.name for e in self.entries(pattern))
+
+    def get(self, name: str) -> Entry:
+        found = self._collect()
+        if name not in found:
+            raise self.unknown_error(unknown_name(self.kind, name, found))
+        return found[name]
+
+    def _collect(self) -> dict[str, Entry]:
+        plugins.add_hookspecs(importlib.import_module(self.hookspecs), self.group, self.defaults)
+        found: dict[str, Entry] = {}
+
+        def make_register(plugin: str, dist: str | None):
+            def register(name: str, value: Any, *, description: str = "", **info: Any) -> None:
+                if name in found:
+                    raise self.registration_error(
+                        f"{self.kind} {name!r} is registered twice: by plugin "
+                        f"{found[name].plugin!r} and by plugin {plugin!r}; rename one of them"
+                    )
+                entry = Entry(name, value, description, plugin, dist, dict(info))
+                if self.check is not None:
+                    try:
+                        self.check(entry)
+                    except (ValueError, TypeError, KeyError) as exc:
+                        message = exc.args[0] if isinstance(exc, KeyError) else exc
+                        raise self.registration_error(
+                            f"plugin {plugin!r} registers {self.kind} {name!r} wrongly: {message}"
+                        ) from None
+                found[name] = entry
+
+            return register
+
+        plugins.call_register_hook(self.hook, make_register, self.registration_error)
+        return found
 
 
-def list_encoders(pattern: str | None = None) -> list[str]:
-    """Registered encoder names, sorted; `pattern` is an fnmatch filter. Builds nothing.
-
-    >>> "tiny-resnet" in list_encoders("tiny-*")
-    True
-    """
-    return [info.name for info in encoder_infos(pattern)]
-
-
-def encoder_info(name: str) -> EncoderInfo:
-    """The registration of one encoder; an unknown name lists close matches and every name."""
-    infos = _collect()
-    if name not in infos:
-        raise UnknownEncoderError(unknown_name("encoder", name, infos))
-    return infos[name]
-
-
-def create_encoder(name: str, pretrained: bool | str = False, **overrides: Any) -> Encoder:
-    """Build a registered encoder; the network is never touched.
-
-    `pretrained=False` (the default) gives random weights; a path (or a tag of a local cache)
-    loads real ones, or fails naming what it looked for. `overrides` change the architecture
-    config (None values are dropped, so unset CLI options can be passed straight through).
-
-    >>> enc = create_encoder("tiny-clip-text")
-    >>> enc.encode(["go to the red ball"]).tokens.shape[-1] == enc.embed_dim
-    True
-    """
-    info = encoder_info(name)
-    overrides = {k: v for k, v in overrides.items() if v is not None}
-    params = inspect.signature(info.factory).parameters
-    if not any(p.kind is p.VAR_KEYWORD for p in params.values()):
-        options = sorted(k for k in params if k != "pretrained")
-        unknown = sorted(set(overrides) - set(options))
-        if unknown:
-            raise TypeError(
-                f"encoder {name!r} has no option {', '.join(map(repr, unknown))}; "
-                f"its options: {', '.join(options) or 'none'}"
-            )
-    return info.factory(pretrained=pretrained, **overrides)
+def unknown_name(kind: str, name: str, names) -> str:
+    """lm-eval's message: "Unknown task 'x'. Did you mean: y? Available: ..."."""
+    close = difflib.get_close_matches(name, list(names), n=3, cutoff=0.5)
+    hint = f" Did you mean: {', '.join(close)}?" if close else ""
+    return f"Unknown {kind} {name!r}.{hint} Available: {', '.join(sorted(names))}"

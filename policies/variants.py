@@ -2,7 +2,8 @@
 
 The built-ins are the paper's Table 1 rows plus two more MAT ablations; they are registered
 through the same `register_policies` hook a third party uses (entry-point group
-`dialmat.policies`).
+`dialmat.policies`). A registration carries the variant's Table 1 label and, where the paper
+has the row, its SR and PWSR; the built-ins register in the table's order.
 
 | variant | text | image | MAT sites |
 | --- | --- | --- | --- |
@@ -14,108 +15,116 @@ through the same `register_policies` hook a third party uses (entry-point group
 | `dialmat-mat-image` | CLIP text + DeBERTa | CLIP image + ResNet | img |
 | `dialmat` | CLIP text + DeBERTa | CLIP image + ResNet | txt, ans, img, act |
 
->>> make_config("dialmat-mat-action").mat_sites
+>>> make_config("dialmat-mat-action").mat.sites
 ('act',)
 >>> make_config("baseline").text
 ('words',)
+>>> variant_info("dialmat").label, variant_info("dialmat").paper
+('DialMAT', (0.39, 0.23))
 """
 
 from __future__ import annotations
 
-import fnmatch
-from dataclasses import dataclass
 from typing import Any
 
-from encoders.hookspecs import hookimpl
-from encoders.plugins import add_hookspecs, call_register_hook, check_unique, unknown_name
-from policies import hookspecs
-from policies.config import PolicyConfig, replace
+from encoders.registry import Entry, RegistrationError, Registry, UnknownNameError
+from policies.config import PolicyConfig
+from policies.hookspecs import hookimpl
+from policies.overrides import apply
 
-add_hookspecs(hookspecs, "dialmat.policies", ("policies.variants",))
+VariantInfo = Entry  # .value is the overrides; .label and .paper as registered
 
-PAPER_ROWS = (  # Table 1 of the paper, in its order, with its labels
-    ("baseline", "Baseline"),
-    ("dialmat-no-mat", "w/o MAT"),
-    ("dialmat-clip-text", "CLIP text encoder"),
-    ("dialmat-mat-action", "MAT for action"),
-    ("dialmat", "DialMAT"),
-)
-
-BUILTIN = {
-    "baseline": (
-        {"text": ("words",), "image": ("resnet",), "mat_sites": ()},
+NO_MAT = {"mat": {"sites": ()}}
+BUILTIN = (  # name, overrides, Table 1 label, the paper's (SR, PWSR) or None, description
+    (
+        "baseline",
+        {"text": ("words",), "image": ("resnet",), **NO_MAT},
+        "Baseline",
+        (0.31, 0.19),
         "DialFRED's performer: E.T. with trainable word embeddings and ResNet frames, no MAT",
     ),
-    "dialmat-no-mat": ({"mat_sites": ()}, "DialMAT without MAT (the paper's 'w/o MAT')"),
-    "dialmat-clip-text": (
+    ("dialmat-no-mat", NO_MAT, "w/o MAT", (0.34, 0.20), "DialMAT without MAT"),
+    (
+        "dialmat-clip-text",
         {"text": ("clip-text",)},
+        "CLIP text encoder",
+        (0.35, 0.22),
         "DialMAT with CLIP as the only text encoder (no DeBERTa)",
     ),
-    "dialmat-mat-action": ({"mat_sites": ("act",)}, "DialMAT with MAT on h_act only"),
-    "dialmat-mat-text": ({"mat_sites": ("txt", "ans")}, "DialMAT with MAT on h_txt and h_ans only"),
-    "dialmat-mat-image": ({"mat_sites": ("img",)}, "DialMAT with MAT on h_img only"),
-    "dialmat": ({}, "DialMAT: CLIP + DeBERTa text, CLIP + ResNet frames, MAT on all four inputs"),
-}
+    (
+        "dialmat-mat-action",
+        {"mat": {"sites": ("act",)}},
+        "MAT for action",
+        (0.36, 0.21),
+        "DialMAT with MAT on h_act only",
+    ),
+    (
+        "dialmat-mat-text",
+        {"mat": {"sites": ("txt", "ans")}},
+        "MAT for text",
+        None,
+        "DialMAT with MAT on h_txt and h_ans only",
+    ),
+    (
+        "dialmat-mat-image",
+        {"mat": {"sites": ("img",)}},
+        "MAT for image",
+        None,
+        "DialMAT with MAT on h_img only",
+    ),
+    (
+        "dialmat",
+        {},
+        "DialMAT",
+        (0.39, 0.23),
+        "DialMAT: CLIP + DeBERTa text, CLIP + ResNet frames, MAT on all four inputs",
+    ),
+)
 
 
-@dataclass(frozen=True)
-class VariantInfo:
-    name: str
-    overrides: dict[str, Any]
-    description: str
-    plugin: str
-    distribution: str | None
-
-
-class VariantRegistrationError(ValueError):
+class VariantRegistrationError(RegistrationError):
     """A plugin registered a variant wrongly (a name taken, an unknown config field)."""
 
 
-class UnknownVariantError(KeyError):
-    def __str__(self) -> str:
-        return str(self.args[0])
+class UnknownVariantError(UnknownNameError):
+    pass
 
 
 @hookimpl
 def register_policies(register):
-    for name, (overrides, description) in BUILTIN.items():
-        register(name, overrides, description=description)
+    for name, overrides, label, paper, description in BUILTIN:
+        register(name, overrides, description=description, label=label, paper=paper)
 
 
-def _collect() -> dict[str, VariantInfo]:
-    found: dict[str, VariantInfo] = {}
-
-    def make_register(plugin: str, dist: str | None):
-        def register(name: str, overrides: dict[str, Any], *, description: str = "") -> None:
-            check_unique(found, "policy variant", name, plugin, VariantRegistrationError)
-            try:
-                replace(PolicyConfig(), dict(overrides), f"variant {name!r}")
-            except (KeyError, ValueError, TypeError) as exc:
-                raise VariantRegistrationError(
-                    f"plugin {plugin!r} registers variant {name!r} with bad overrides: {exc}"
-                ) from None
-            found[name] = VariantInfo(name, dict(overrides), description, plugin, dist)
-
-        return register
-
-    call_register_hook("register_policies", make_register, VariantRegistrationError)
-    return found
+def _check(entry: Entry) -> None:
+    entry.info.setdefault("label", entry.name)
+    entry.info.setdefault("paper", None)
+    apply(PolicyConfig(), entry.value, "policy")  # every key and value, at registration
 
 
-def variant_infos(pattern: str | None = None) -> list[VariantInfo]:
-    """Registrations whose names match the fnmatch `pattern`, sorted by name."""
-    infos = _collect()
-    return [infos[n] for n in sorted(infos) if pattern is None or fnmatch.fnmatchcase(n, pattern)]
+VARIANTS = Registry(
+    "policy variant",
+    "register_policies",
+    "policies.hookspecs",
+    "dialmat.policies",
+    ("policies.variants",),
+    check=_check,
+    registration_error=VariantRegistrationError,
+    unknown_error=UnknownVariantError,
+)
 
 
-def variant_info(name: str) -> VariantInfo:
-    infos = _collect()
-    if name not in infos:
-        raise UnknownVariantError(unknown_name("policy variant", name, infos))
-    return infos[name]
+def variant_infos(pattern: str | None = None) -> list[Entry]:
+    """Registrations whose names match the fnmatch `pattern`, in registration order."""
+    return VARIANTS.entries(pattern)
+
+
+def variant_info(name: str) -> Entry:
+    return VARIANTS.get(name)
 
 
 def make_config(name: str, base: PolicyConfig | None = None, **overrides: Any) -> PolicyConfig:
-    """The variant's config: `base` (a preset's) with the variant's overrides, then `overrides`."""
-    config = replace(base or PolicyConfig(), variant_info(name).overrides, f"variant {name!r}")
-    return replace(config, overrides, "policy") if overrides else config
+    """The variant's config: `base` (a preset's) with the variant's overrides, then `overrides`
+    (nested or dotted keys, e.g. `**{"mat.txt.eps": 0.3}`)."""
+    config = apply(base or PolicyConfig(), variant_info(name).value, "policy")
+    return apply(config, overrides, "policy")

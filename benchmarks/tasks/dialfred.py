@@ -13,7 +13,7 @@ from collections.abc import Callable
 from typing import Any
 
 from benchmarks.tasks.base import SubgoalEnv, Task, TaskUnsupportedError
-from encoders.hookspecs import hookimpl
+from benchmarks.tasks.hookspecs import hookimpl
 
 # ALFRED's low-level action vocabulary (E.T.'s, with the stop token)
 ALFRED_ACTIONS = (

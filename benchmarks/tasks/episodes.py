@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.tasks.frames import load_frames
+
 QUESTION_TYPES = ("location", "appearance", "direction")  # DialFRED's three, in its order
 
 
@@ -88,9 +90,7 @@ class Trajectory:
 
     def frames(self) -> np.ndarray:
         """All frames, uint8 (N, H, W, 3); frame i precedes action image_actions[i]."""
-        from benchmarks.tasks.frames import load_frames
-
-        return load_frames(self)
+        return load_frames(self.frames_path, self.image_names, f"{self.task_id!r} ({self.path})")
 
 
 @dataclass(frozen=True)

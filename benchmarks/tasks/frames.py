@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-
-from benchmarks.tasks.episodes import Trajectory
 
 FRAMES_KEY = "frames"
 
@@ -17,13 +16,13 @@ def save_frames(path: Path, frames: np.ndarray) -> None:
         np.savez_compressed(f, **{FRAMES_KEY: frames})
 
 
-def load_frames(traj: Trajectory) -> np.ndarray:
-    """All frames of `traj` as uint8 (N, H, W, 3); a clear error when there are none."""
-    where = traj.frames_path
+def load_frames(where: Path | None, image_names: Sequence[str], owner: str) -> np.ndarray:
+    """The frames at `where` (a frames.npz, or a raw_images/ folder holding `image_names`) as
+    uint8 (N, H, W, 3); `owner` names the trajectory in the errors."""
     if where is None:
         raise FileNotFoundError(
-            f"trajectory {traj.task_id!r} ({traj.path}) has no frames: expected frames.npz or "
-            "raw_images/ beside its traj_data.json"
+            f"trajectory {owner} has no frames: expected frames.npz or raw_images/ beside its "
+            "traj_data.json"
         )
     if where.suffix == ".npz":
         with np.load(where) as data:
@@ -38,10 +37,10 @@ def load_frames(traj: Trajectory) -> np.ndarray:
     from PIL import Image  # ALFRED renders: jpg files named like the json's png names
 
     images = []
-    for name in traj.image_names:
+    for name in image_names:
         stem = Path(name).stem
         matches = sorted(where.glob(stem + ".*"))
         if not matches:
-            raise FileNotFoundError(f"{where}: no image {stem}.* for trajectory {traj.task_id!r}")
+            raise FileNotFoundError(f"{where}: no image {stem}.* for trajectory {owner}")
         images.append(np.asarray(Image.open(matches[0]).convert("RGB")))
     return np.stack(images)

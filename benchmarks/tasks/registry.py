@@ -6,54 +6,47 @@ distribution's `dialmat.tasks` entry point, the same way.
 
 from __future__ import annotations
 
-import fnmatch
-from collections.abc import Callable
-from dataclasses import dataclass
-
-from benchmarks import hookspecs
 from benchmarks.tasks.base import Task
-from encoders.plugins import add_hookspecs, call_register_hook, check_unique, unknown_name
+from encoders.registry import Entry, RegistrationError, Registry, UnknownNameError
 
 DEFAULT_PLUGINS = ("benchmarks.tasks.dialgrid", "benchmarks.tasks.dialfred")
-add_hookspecs(hookspecs, "dialmat.tasks", DEFAULT_PLUGINS)
+
+TaskInfo = Entry  # .value is the factory
 
 
-@dataclass(frozen=True)
-class TaskInfo:
-    name: str
-    factory: Callable[[], Task]
-    description: str
-    plugin: str
-    distribution: str | None
-
-
-class TaskRegistrationError(ValueError):
+class TaskRegistrationError(RegistrationError):
     """A plugin registered a task wrongly (a name taken twice)."""
 
 
-class UnknownTaskError(KeyError):
-    def __str__(self) -> str:
-        return str(self.args[0])
+class UnknownTaskError(UnknownNameError):
+    pass
 
 
-def _collect() -> dict[str, TaskInfo]:
-    found: dict[str, TaskInfo] = {}
-
-    def make_register(plugin: str, dist: str | None):
-        def register(name: str, factory: Callable[[], Task], *, description: str = "") -> None:
-            check_unique(found, "task", name, plugin, TaskRegistrationError)
-            found[name] = TaskInfo(name, factory, description, plugin, dist)
-
-        return register
-
-    call_register_hook("register_tasks", make_register, TaskRegistrationError)
-    return found
+def _check(entry: Entry) -> None:
+    if not callable(entry.value):
+        raise TypeError(f"its factory must be callable, got {entry.value!r}")
 
 
-def task_infos(pattern: str | None = None) -> list[TaskInfo]:
+TASKS = Registry(
+    "task",
+    "register_tasks",
+    "benchmarks.tasks.hookspecs",
+    "dialmat.tasks",
+    DEFAULT_PLUGINS,
+    check=_check,
+    registration_error=TaskRegistrationError,
+    unknown_error=UnknownTaskError,
+)
+
+
+def task_infos(pattern: str | None = None) -> list[Entry]:
     """Registrations whose names match the fnmatch `pattern`, sorted by name."""
-    infos = _collect()
-    return [infos[n] for n in sorted(infos) if pattern is None or fnmatch.fnmatchcase(n, pattern)]
+    return sorted(TASKS.entries(pattern), key=lambda e: e.name)
+
+
+def task_presets(entry: Entry) -> tuple[str, ...]:
+    """The data presets a task generates, read from its class: no task is built."""
+    return tuple(getattr(entry.value, "presets", ()))
 
 
 def create_task(name: str) -> Task:
@@ -67,7 +60,4 @@ def create_task(name: str) -> Task:
     ...     print(exc)
     Unknown task 'dialgridd'. Did you mean: dialgrid, dialfred? Available: dialfred, dialgrid
     """
-    infos = _collect()
-    if name not in infos:
-        raise UnknownTaskError(unknown_name("task", name, infos))
-    return infos[name].factory()
+    return TASKS.get(name).value()

@@ -11,18 +11,18 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.tasks.base import Task
-from encoders.hookspecs import hookimpl
+from benchmarks.tasks.hookspecs import hookimpl
 
 
 class DialGridTask(Task):
     name = "dialgrid"
     description = "DialFRED-style subgoal episodes with an oracle, on BabyAI levels (built in)"
+    presets = ("quick", "standard", "tiny")  # dialgrid.config.PRESETS' names (a test checks)
 
     def __init__(self) -> None:
-        from benchmarks.tasks.dialgrid.config import PRESETS
         from benchmarks.tasks.dialgrid.world import ACTIONS, OBJECTS
 
-        self.actions, self.objects, self.presets = ACTIONS, OBJECTS, tuple(PRESETS)
+        self.actions, self.objects = ACTIONS, OBJECTS
 
     def config(self, preset: str, **overrides: Any):
         from benchmarks.tasks.dialgrid.config import preset as make

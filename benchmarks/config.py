@@ -1,0 +1,116 @@
+"""One typed config per run, resolved once from a preset, a variant and overrides.
+
+`resolve` is the only place a (preset, variant, overrides) triple becomes a config: the
+`RunConfig` it returns is validated, written whole to the run's `run.json` (and to an
+ablation's `results.json`), and passed down as it is; workers receive it, never a preset name
+to resolve again. The order is: the defaults (the paper's), the preset's table, the variant's
+table (over `policy`), then the overrides (`--set`, nested or dotted, merged into what is
+there: a sibling field is never reset).
+
+>>> cfg = resolve("quick", "dialmat", seed=1, overrides={"policy.mat.txt.eps": 0.5})
+>>> cfg.policy.mat.txt.eps, cfg.policy.mat.txt.step_size, cfg.policy.mat.ans.eps
+(0.5, 0.3, 0.3)
+>>> cfg.train.seed, cfg.task.preset
+(1, 'quick')
+>>> from policies.overrides import from_data, to_data
+>>> from_data(RunConfig, to_data(cfg)) == cfg
+True
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from benchmarks.presets import preset_info
+from policies.config import PolicyConfig, QuestionerConfig, TrainConfig
+from policies.overrides import ConfigError, apply, merge
+from policies.variants import make_config
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    """Which registered task, and which of its data presets (`dialmat data --preset`)."""
+
+    name: str = "dialgrid"
+    preset: str = "standard"
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Online evaluation."""
+
+    envs: int = 64  # episodes stepped together (one batched policy forward per tick)
+
+    def __post_init__(self) -> None:
+        if self.envs < 1:
+            raise ValueError(f"envs must be >= 1, got {self.envs}")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything one run is: what `run.json` records and what must match to resume it."""
+
+    variant: str
+    preset: str
+    seed: int = 0  # of the performer's and the Questioner's weights and training streams
+    task: TaskConfig = TaskConfig()
+    data: str = ""  # the dataset folder; resolve() puts the default one (under DIALMAT_HOME)
+    policy: PolicyConfig = PolicyConfig()
+    train: TrainConfig = TrainConfig()
+    questioner: QuestionerConfig = QuestionerConfig()
+    eval: EvalConfig = EvalConfig()
+
+
+# Fields resolve's own arguments set (the CLI's --variant, --preset, --seed): not overrides.
+FIXED = {"variant": "variant", "preset": "preset", "seed": "seed", "train.seed": "seed"}
+FIXED["questioner.seed"] = "seed"
+
+
+def resolve(
+    preset: str,
+    variant: str,
+    seed: int = 0,
+    overrides: Mapping[str, Any] | None = None,
+) -> RunConfig:
+    """The run's config: defaults, then the preset, the variant and `overrides` (see above)."""
+    table = preset_info(preset).value
+    config = apply(RunConfig(variant, preset), table)
+    config = dataclasses.replace(config, policy=make_config(variant, config.policy))
+    overrides = dict(overrides or {})
+    for key, flag in FIXED.items():
+        if _has(overrides, key):
+            raise ConfigError(f"{key} is not an override: give it with --{flag}")
+    config = apply(config, overrides)
+    config = dataclasses.replace(
+        config,
+        seed=seed,
+        train=dataclasses.replace(config.train, seed=seed),
+        questioner=dataclasses.replace(config.questioner, seed=seed),
+    )
+    if not config.data:
+        config = dataclasses.replace(config, data=str(default_data(config.task)))
+    return config
+
+
+def home() -> Path:
+    """Where shared data and the feature cache live (DIALMAT_HOME, default ~/.cache/dialmat)."""
+    return Path(os.environ.get("DIALMAT_HOME", Path.home() / ".cache" / "dialmat"))
+
+
+def default_data(task: TaskConfig) -> Path:
+    return home() / "data" / f"{task.name}-{task.preset}"
+
+
+def _has(overrides: Mapping[str, Any], dotted: str) -> bool:
+    """Whether the nested or dotted `overrides` set the field at `dotted`."""
+    node: Any = merge(overrides)
+    for part in dotted.split("."):
+        if not isinstance(node, Mapping) or part not in node:
+            return False
+        node = node[part]
+    return True

@@ -1,0 +1,86 @@
+"""The encoder registry, filled by plugins through `register_encoders(register)`, and
+`create_encoder`, which builds one by name.
+
+>>> "tiny-resnet" in list_encoders("tiny-*")
+True
+"""
+
+from __future__ import annotations
+
+import inspect
+from typing import Any
+
+from encoders.base import MODALITIES, Encoder
+from encoders.registry import Entry, RegistrationError, Registry, UnknownNameError
+
+DEFAULT_PLUGINS = ("encoders.clip", "encoders.deberta", "encoders.resnet")
+
+EncoderInfo = Entry  # .value is the factory; .modality the one it was registered with
+
+
+class EncoderRegistrationError(RegistrationError):
+    """A plugin registered an encoder wrongly (a name taken, an unknown modality)."""
+
+
+class UnknownEncoderError(UnknownNameError):
+    pass
+
+
+def _check(entry: Entry) -> None:
+    modality = entry.info.get("modality")
+    if modality not in MODALITIES:
+        raise ValueError(f"modality {modality!r}; valid: {', '.join(MODALITIES)}")
+    if not callable(entry.value):
+        raise TypeError(f"its factory must be callable, got {entry.value!r}")
+
+
+ENCODERS = Registry(
+    "encoder",
+    "register_encoders",
+    "encoders.hookspecs",
+    "dialmat.encoders",
+    DEFAULT_PLUGINS,
+    check=_check,
+    registration_error=EncoderRegistrationError,
+    unknown_error=UnknownEncoderError,
+)
+
+
+def encoder_infos(pattern: str | None = None) -> list[Entry]:
+    """The registrations whose names match the fnmatch `pattern`, sorted by name."""
+    return sorted(ENCODERS.entries(pattern), key=lambda e: e.name)
+
+
+def list_encoders(pattern: str | None = None) -> list[str]:
+    """Registered encoder names, sorted; `pattern` is an fnmatch filter. Builds nothing."""
+    return ENCODERS.names(pattern)
+
+
+def encoder_info(name: str) -> Entry:
+    """The registration of one encoder; an unknown name lists close matches and every name."""
+    return ENCODERS.get(name)
+
+
+def create_encoder(name: str, pretrained: bool | str = False, **overrides: Any) -> Encoder:
+    """Build a registered encoder; the network is never touched.
+
+    `pretrained=False` (the default) gives random weights; a path (or a tag of a local cache)
+    loads real ones, or fails naming what it looked for. `overrides` change the architecture
+    config (None values are dropped, so unset CLI options can be passed straight through).
+
+    >>> enc = create_encoder("tiny-clip-text")
+    >>> enc.encode(["go to the red ball"]).tokens.shape[-1] == enc.embed_dim
+    True
+    """
+    factory = encoder_info(name).value
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    params = inspect.signature(factory).parameters
+    if not any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        options = sorted(k for k in params if k != "pretrained")
+        unknown = sorted(set(overrides) - set(options))
+        if unknown:
+            raise TypeError(
+                f"encoder {name!r} has no option {', '.join(map(repr, unknown))}; "
+                f"its options: {', '.join(options) or 'none'}"
+            )
+    return factory(pretrained=pretrained, **overrides)

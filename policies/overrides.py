@@ -1,0 +1,219 @@
+"""Typed config trees: overrides merged in at any depth, and configs rebuilt from their JSON.
+
+Every config of a run is a frozen dataclass whose fields are plain values, tuples or more
+frozen dataclasses. `apply` merges a nested mapping of overrides into one: a mapping given
+for a dataclass field merges into that field's value (its other fields are kept), anything
+else replaces the value after a type check against the field's annotation. Keys may be dotted
+(`{"mat.txt.eps": 0.3}` is `{"mat": {"txt": {"eps": 0.3}}}`), and a dataclass may name fields
+that a key it does not have falls through to (`BROADCAST`): `MatConfig`'s `{"eps": 0.3}` sets
+the radius of all four sites. Errors name the full dotted path, the expected type or the valid
+keys, with close matches.
+
+>>> from mat import PerturbationConfig
+>>> cfg = apply(PerturbationConfig(eps=0.3, step_size=0.3), {"eps": 0.5})
+>>> cfg.eps, cfg.step_size
+(0.5, 0.3)
+>>> from_data(PerturbationConfig, to_data(cfg)) == cfg
+True
+>>> parse_assignments(["train.epochs=4", "policy.mat.txt.eps=0.3"])
+{'train': {'epochs': 4}, 'policy': {'mat': {'txt': {'eps': 0.3}}}}
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import json
+import types
+import typing
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """An override or a saved config that does not fit the config tree (path, type, value)."""
+
+
+def apply(config: Any, overrides: Mapping[str, Any], path: str = "") -> Any:
+    """`config` (a dataclass instance) with the nested, possibly dotted, `overrides` merged in."""
+    if not overrides:
+        return config
+    hints = _hints(type(config))
+    changes: dict[str, Any] = {}
+    for key, value in _nest(overrides, path).items():
+        where = _join(path, key)
+        if key not in hints:
+            targets = [f for f in getattr(config, "BROADCAST", ()) if key in _hints(type(getattr(config, f)))]
+            if not targets:
+                raise ConfigError(_unknown(where, key, hints))
+            for target in targets:  # a field of every site: set it on each of them
+                current = changes.get(target, getattr(config, target))
+                changes[target] = apply(current, {key: value}, _join(path, target))
+            continue
+        current = changes.get(key, getattr(config, key))
+        if dataclasses.is_dataclass(current) and isinstance(value, Mapping):
+            changes[key] = apply(current, value, where)
+        else:
+            changes[key] = coerce(value, hints[key], where)
+    try:
+        return dataclasses.replace(config, **changes)
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"{path or type(config).__name__}: {exc}") from None
+
+
+def from_data(cls: type, data: Any, path: str = "") -> Any:
+    """The `cls` instance that `to_data` wrote (JSON lists become tuples, dicts dataclasses).
+
+    A key the class has no field for is an error, naming it; a missing one takes the default.
+    """
+    return coerce(data, cls, path or cls.__name__)
+
+
+def to_data(config: Any) -> Any:
+    """Plain JSON-ready data of a config tree (dataclasses -> dicts, tuples -> lists)."""
+    if dataclasses.is_dataclass(config) and not isinstance(config, type):
+        return {f.name: to_data(getattr(config, f.name)) for f in dataclasses.fields(config)}
+    if isinstance(config, (tuple, list)):
+        return [to_data(v) for v in config]
+    if isinstance(config, Mapping):
+        return {k: to_data(v) for k, v in config.items()}
+    return config
+
+
+def coerce(value: Any, hint: Any, path: str) -> Any:
+    """`value` as the annotation `hint` wants it, or a `ConfigError` naming `path`."""
+    if hint is Any:
+        return _frozen(value)
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arm in (a for a in args if a is not type(None)):
+            try:
+                return coerce(value, arm, path)
+            except ConfigError as exc:
+                errors.append(exc)
+        raise errors[0]
+    if dataclasses.is_dataclass(hint):
+        if isinstance(value, hint):
+            return value
+        if not isinstance(value, Mapping):
+            raise ConfigError(_wrong(path, hint.__name__ + " (a JSON object)", value))
+        hints = _hints(hint)
+        unknown = [k for k in value if k not in hints]
+        if unknown:
+            raise ConfigError(_unknown(_join(path, unknown[0]), unknown[0], hints))
+        fields = {k: coerce(v, hints[k], _join(path, k)) for k, v in value.items()}
+        try:
+            return hint(**fields)
+        except (ValueError, TypeError) as exc:
+            raise ConfigError(f"{path}: {exc}") from None
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(_wrong(path, _name(hint), value))
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(coerce(v, args[0], f"{path}[{i}]") for i, v in enumerate(value))
+        if args and len(args) != len(value):
+            raise ConfigError(_wrong(path, _name(hint), value))
+        return tuple(coerce(v, a, f"{path}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+    if origin is dict or hint is dict:
+        if not isinstance(value, Mapping):
+            raise ConfigError(_wrong(path, "a JSON object", value))
+        return dict(value)
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(_wrong(path, "float", value))
+        return float(value)
+    if hint in (int, str, bool):
+        if isinstance(value, bool) != (hint is bool) or not isinstance(value, hint):
+            raise ConfigError(_wrong(path, hint.__name__, value))
+        return value
+    return value
+
+
+def parse_assignments(pairs: Iterable[str]) -> dict[str, Any]:
+    """`--set` arguments (`a.b.c=VALUE`) as one nested mapping; VALUE is JSON or a bare word.
+
+    A value that starts like JSON (`{`, `[`, `"`) must be valid JSON: the error says so.
+    """
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        if not sep or not key or any(not part for part in key.split(".")):
+            raise ConfigError(f"--set wants KEY=VALUE with a dotted KEY (train.epochs=4), got {pair!r}")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError as exc:
+            if text.strip()[:1] in ("{", "[", '"'):
+                raise ConfigError(f"--set {key}: malformed JSON {text!r} ({exc})") from None
+            value = text  # a bare word: policy.answers=pooled
+        _merge_into(out, _nest({key: value}, ""))
+    return out
+
+
+def merge(*tables: Mapping[str, Any]) -> dict[str, Any]:
+    """Nested override tables merged left to right (a later leaf wins; mappings merge).
+
+    >>> merge({"train": {"epochs": 8, "lr": 1e-3}}, {"train.epochs": 3})
+    {'train': {'epochs': 3, 'lr': 0.001}}
+    """
+    out: dict[str, Any] = {}
+    for table in tables:
+        _merge_into(out, _nest(table, ""))
+    return out
+
+
+def _nest(overrides: Mapping[str, Any], path: str) -> dict[str, Any]:
+    """Dotted keys split into nested mappings, merged with the undotted ones."""
+    out: dict[str, Any] = {}
+    for key, value in overrides.items():
+        if not isinstance(key, str) or not key:
+            raise ConfigError(f"{path or 'config'}: override keys are field names, got {key!r}")
+        head, _, rest = key.partition(".")
+        _merge_into(out, {head: {rest: value} if rest else value})
+    return {k: _nest(v, _join(path, k)) if _is_nested(v) else v for k, v in out.items()}
+
+
+def _is_nested(value: Any) -> bool:
+    return isinstance(value, Mapping) and any("." in str(k) for k in value)
+
+
+def _merge_into(out: dict[str, Any], new: Mapping[str, Any]) -> None:
+    for key, value in new.items():
+        if isinstance(value, Mapping):  # copied, never shared: later merges write into it
+            if not isinstance(out.get(key), dict):
+                out[key] = {}
+            _merge_into(out[key], value)
+        else:
+            out[key] = value
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    names = {f.name for f in dataclasses.fields(cls)}
+    return {k: v for k, v in typing.get_type_hints(cls).items() if k in names}
+
+
+def _frozen(value: Any) -> Any:
+    if isinstance(value, list):
+        return tuple(_frozen(v) for v in value)
+    return value
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def _unknown(where: str, key: str, valid: Iterable[str]) -> str:
+    valid = sorted(valid)
+    close = difflib.get_close_matches(key, valid, n=3, cutoff=0.6)
+    hint = f" Did you mean: {', '.join(close)}?" if close else ""
+    return f"unknown config key {where!r}.{hint} Valid keys there: {', '.join(valid)}"
+
+
+def _wrong(path: str, expected: str, value: Any) -> str:
+    return f"{path} must be {expected}, got {value!r} ({type(value).__name__})"
+
+
+def _name(hint: Any) -> str:
+    return str(hint).replace("typing.", "")
