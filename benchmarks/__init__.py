@@ -2,3 +2,7 @@
 
 The top of the import chain (benchmarks -> policies -> encoders -> mat); nothing imports it.
 """
+
+from benchmarks.hookspecs import hookimpl
+
+__all__ = ["hookimpl"]

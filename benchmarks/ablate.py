@@ -10,7 +10,6 @@ ablation rerun with the same arguments skips finished runs and resumes the other
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import platform
@@ -25,21 +24,16 @@ from typing import Any
 from tqdm import tqdm
 
 from benchmarks import report, run
-from benchmarks.presets import RunPreset, check_weights, run_preset
+from benchmarks.config import RunConfig, home, resolve
+from benchmarks.policy_data import demos_from_episodes
+from benchmarks.presets import preset_info
 from benchmarks.tasks import TaskUnsupportedError, create_task
 from encoders.atomic import atomic_write_json
-from policies.variants import make_config, variant_info
+from policies.data import Vocab, all_texts
+from policies.features import FeatureTables, Featurizer
+from policies.overrides import merge, to_data
+from policies.variants import BUILTIN_VARIANTS, variant_infos
 
-PAPER_VARIANTS = (
-    "baseline",
-    "dialmat-no-mat",
-    "dialmat-clip-text",
-    "dialmat-mat-action",
-    "dialmat",
-    "dialmat-mat-text",
-    "dialmat-mat-image",
-)
-SEEDS = {"quick": 3, "standard": 5, "paper": 3, "tiny": 2}  # default number of seeds per preset
 SHARED_SPLITS = ("train", "pseudo_valid")  # the splits whose features every run reads
 
 
@@ -53,29 +47,35 @@ class RunFailedError(RuntimeError):
 
 @dataclass(frozen=True)
 class AblationConfig:
+    """What an ablation is: every variant x seed of one preset, with the same overrides.
+
+    `seeds=()` takes the preset's number of seeds (0..N-1); `runs()` resolves every run's
+    `RunConfig` once, here, and those configs are what the workers receive.
+    """
+
     preset: str = "quick"
-    variants: tuple[str, ...] = PAPER_VARIANTS
-    seeds: tuple[int, ...] = (0, 1, 2)
-    overrides: dict[str, Any] = field(default_factory=dict)  # --set section.field=value
+    variants: tuple[str, ...] = BUILTIN_VARIANTS
+    seeds: tuple[int, ...] = ()
+    overrides: dict[str, Any] = field(default_factory=dict)  # --set key=value, nested
     split: str = "pseudo_test"
     questioner: str = "learned"
-    task: str | None = None  # the preset's own task unless given (another registered task)
 
-    def resolved_preset(self) -> RunPreset:
-        """The preset every run uses: overrides applied, the task replaced if given."""
-        preset = run_preset(self.preset, self.overrides)
-        return dataclasses.replace(preset, task=self.task) if self.task else preset
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "overrides", merge(self.overrides))
+        if not self.seeds:
+            count = preset_info(self.preset).seeds  # an unknown preset fails here
+            object.__setattr__(self, "seeds", tuple(range(count)))
 
-    def check(self) -> None:
-        """Every name and value, before any work."""
-        preset = self.resolved_preset()  # an unknown preset or override fails here
-        task = create_task(preset.task)  # and an unknown task here
-        try:
-            task.make_env()  # every run evaluates online: a task without an env fails now
-        except TaskUnsupportedError as exc:
-            raise ValueError(f"the ablation evaluates online, and {exc}") from None
-        for variant in self.variants:
-            variant_info(variant)
+    def runs(self) -> dict[tuple[str, int], RunConfig]:
+        """(variant, seed) -> that run's config, resolved once."""
+        return {
+            (v, s): resolve(self.preset, v, s, self.overrides)
+            for v in self.variants
+            for s in self.seeds
+        }
+
+    def check(self) -> dict[tuple[str, int], RunConfig]:
+        """Every name and value, before any work; returns the runs' configs."""
         if not self.variants or not self.seeds:
             raise ValueError("an ablation needs at least one variant and one seed")
         if len(set(self.variants)) != len(self.variants) or len(set(self.seeds)) != len(self.seeds):
@@ -84,12 +84,19 @@ class AblationConfig:
             raise ValueError(
                 f"unknown questioner {self.questioner!r}; valid: {', '.join(run.QUESTIONERS)}"
             )
-        check_weights(preset, self.variants)
+        runs = self.runs()  # an unknown variant, key or value fails here
+        first = next(iter(runs.values()))
+        task = create_task(first.task.name)  # and an unknown task here
+        try:
+            task.make_env()  # every run evaluates online: a task without an env fails now
+        except TaskUnsupportedError as exc:
+            raise ValueError(f"the ablation evaluates online, and {exc}") from None
+        run.check_data(first, task)
+        run.check_weights(runs.values())
+        return runs
 
     def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["variants"], d["seeds"] = list(self.variants), list(self.seeds)
-        return d
+        return to_data(self)
 
 
 def run_dir(out: Path, variant: str, seed: int) -> Path:
@@ -101,43 +108,34 @@ def ablate(
     out: str | Path,
     jobs: int = 1,
     restart: bool = False,
-    data: str | Path | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Run (or finish) the ablation in `out`; returns the results (also in results.json)."""
-    config.check()
+    runs = config.check()
     out = Path(out)
-    preset = config.resolved_preset()
-    if data is None and not create_task(preset.task).presets:
-        raise ValueError(f"task {preset.task!r} generates no data: pass its data with --data")
     _claim(out, config, restart)
-    data = Path(data) if data is not None else run.default_data(preset)
-    _shared_stages(config, preset, data, progress)
-    todo = [
-        (v, s)
-        for v in config.variants
-        for s in config.seeds
-        if not _eval_file(config, run_dir(out, v, s)).exists()
-    ]
+    _shared_stages(runs.values(), progress)
+    todo = [key for key in runs if not _eval_file(config, run_dir(out, *key)).exists()]
     # The longest first (MAT's extra passes), so that the last runs to finish are short ones.
-    todo.sort(key=lambda run_: not make_config(run_[0], **preset.policy).mat_sites)
-    total = len(config.variants) * len(config.seeds)
+    todo.sort(key=lambda key: not runs[key].policy.mat.sites)
     bar = tqdm(
-        total=total,
-        initial=total - len(todo),
+        total=len(runs),
+        initial=len(runs) - len(todo),
         desc="ablation runs",
         unit="run",
         disable=not progress,
     )
-    results = collect(config, out)
+    results = collect(config, out, runs)
     if todo:
         ctx = get_context("spawn")  # fresh interpreters: no torch state shared with the parent
         # A fresh process per run, too: a worker reused for run after run grew to 2 GB and ran
         # its later evaluations 2x slower than a fresh process did, on the same episodes.
         with ProcessPoolExecutor(jobs, mp_context=ctx, max_tasks_per_child=1) as pool:
             futures = {
-                pool.submit(_one, config, v, s, str(run_dir(out, v, s)), str(data)): (v, s)
-                for v, s in todo
+                pool.submit(
+                    run_one, runs[key], str(run_dir(out, *key)), config.split, config.questioner
+                ): key
+                for key in todo
             }
             for future in as_completed(futures):
                 try:
@@ -151,63 +149,71 @@ def ablate(
                         f"folder is {run_dir(out, variant, seed)}. Finished runs are kept: the "
                         f"same command resumes"
                     ) from exc
-                results = collect(config, out)
+                results = collect(config, out, runs)
                 bar.update(1)
     bar.close()
     report.render(results, out)
     return results
 
 
-def _one(config: AblationConfig, variant: str, seed: int, folder: str, data: str) -> None:
+def run_one(config: RunConfig, folder: str, split: str, questioner: str) -> None:
+    """One run in a worker process: train (resuming), then evaluate; the config as resolved."""
     import torch
 
     torch.set_num_threads(1)  # runs are the parallelism; threads would fight over the cores
-    run.train_run(variant, config.resolved_preset(), seed, folder, data, progress=False)
-    run.eval_run(folder, config.split, config.questioner, progress=False)
+    run.train_run(config, folder, progress=False)
+    run.eval_run(folder, split, questioner, progress=False)
 
 
-def _shared_stages(config: AblationConfig, preset, data: Path, progress: bool) -> None:
+def _shared_stages(configs, progress: bool) -> None:
     """The dataset and the feature cache, once for every run."""
-    from benchmarks.policy_data import demos_from_episodes
-    from policies.data import Vocab, all_texts
-    from policies.features import FeatureTables, Featurizer
-
-    task = create_task(preset.task)
+    configs = list(configs)
+    first = configs[0]
+    task = create_task(first.task.name)
+    data = Path(first.data)
     if task.presets:
-        task.generate(preset.task_preset, data, progress=progress)
+        task.generate(first.task.preset, data, progress=progress)
     # The same tables train_run builds (one per split), so every run's lookups are cache hits.
     splits = [demos_from_episodes(task.load(data, s).episodes(), task) for s in SHARED_SPLITS]
     vocab = Vocab.build(all_texts(splits[0]))
     seen = set()
-    for variant in config.variants:
-        cfg = make_config(variant, **preset.policy)
+    for config in configs:
+        cfg = config.policy
         key = (cfg.text, cfg.image, cfg.encoders, cfg.encoder_options, cfg.image_grid)
         if key not in seen:
             seen.add(key)
             featurizer = Featurizer(cfg, vocab)
             for demos in splits:
-                FeatureTables(featurizer, demos, run.home() / "features", progress)
+                FeatureTables(featurizer, demos, home() / "features", progress)
 
 
 def _eval_file(config: AblationConfig, folder: Path) -> Path:
     return folder / "eval" / f"{config.split}-{config.questioner}.json"
 
 
-def collect(config: AblationConfig, out: Path) -> dict[str, Any]:
-    """results.json from what has finished: per run its metrics and every episode's outcome."""
-    runs = []
-    for variant in config.variants:
-        for seed in config.seeds:
-            path = _eval_file(config, run_dir(out, variant, seed))
-            entry: dict[str, Any] = {"variant": variant, "seed": seed}
-            if path.exists():
-                result = json.loads(path.read_text())
-                entry.update(summary=result["summary"], episodes=result["episodes"])
-            runs.append(entry)
+def collect(
+    config: AblationConfig, out: Path, runs: dict[tuple[str, int], RunConfig]
+) -> dict[str, Any]:
+    """results.json from what has finished: per run its config, metrics and every episode's
+    outcome; per variant its Table 1 label and the paper's numbers, in the table's order."""
+    entries = []
+    for (variant, seed), run_config in runs.items():
+        path = _eval_file(config, run_dir(out, variant, seed))
+        entry: dict[str, Any] = {"variant": variant, "seed": seed, "config": to_data(run_config)}
+        if path.exists():
+            result = json.loads(path.read_text())
+            entry.update(summary=result["summary"], episodes=result["episodes"])
+        entries.append(entry)
+    table = [
+        {"name": e.name, "label": e.label, "paper": e.paper}
+        for e in variant_infos()
+        if e.name in config.variants
+    ]
     results = {
-        "format": 1,
+        "format": 2,
         "config": config.to_dict(),
-        "runs": runs,
+        "variants": table,
+        "runs": entries,
         "versions": run.versions(),
         "git_commit": _git_commit(),
         "machine": {

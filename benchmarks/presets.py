@@ -15,7 +15,7 @@ from __future__ import annotations
 from benchmarks.hookspecs import hookimpl
 from encoders.registry import Entry, RegistrationError, Registry, UnknownNameError
 from policies.config import PAPER_ARCHS, TINY_ENCODERS
-from policies.overrides import merge
+from policies.overrides import check_keys, merge
 
 # The CPU scale the small presets share: tiny frozen encoders and a width-64 model, trained at
 # a higher lr than E.T.'s width-768 one wants, and a small Questioner.
@@ -29,7 +29,13 @@ SMALL = {
         "input_dropout": 0.1,
         "words_dim": 64,
     },
-    "train": {"epochs": 8, "batch_size": 32, "lr": 1e-3, "weight_decay": 0.01, "milestones": (0.75,)},
+    "train": {
+        "epochs": 8,
+        "batch_size": 32,
+        "lr": 1e-3,
+        "weight_decay": 0.01,
+        "milestones": (0.75,),
+    },
     "questioner": {"embed": 32, "hidden": 64, "pretrain_epochs": 6, "rl_episodes": 256},
 }
 
@@ -122,12 +128,11 @@ def register_presets(register):
 
 def _check(entry: Entry) -> None:
     from benchmarks.config import RunConfig
-    from policies.overrides import apply
 
     seeds = entry.info.setdefault("seeds", 3)
     if not isinstance(seeds, int) or seeds < 1:
         raise ValueError(f"seeds must be an int >= 1, got {seeds!r}")
-    apply(RunConfig("dialmat", entry.name), entry.value)  # every key and value, at registration
+    check_keys(RunConfig, entry.value)  # every key and type, at registration
 
 
 PRESETS = Registry(

@@ -6,8 +6,6 @@ over seeds (rliable's way: resample the seeds of a variant, take the mean).
 
 >>> bootstrap_ci([0.3, 0.4, 0.5], resamples=2000, seed=0)  # 3 seeds: each extreme has mass 1/27
 (0.3, 0.5)
->>> round(mean([0.3, 0.4, 0.5]), 3)
-0.4
 """
 
 from __future__ import annotations
@@ -23,26 +21,6 @@ import numpy as np
 from encoders.atomic import atomic_open, atomic_write_text
 
 METRICS = ("sr", "pwsr", "questions_per_episode")
-LABELS = {  # the paper's Table 1 rows, then our extra ablations
-    "baseline": "Baseline",
-    "dialmat-no-mat": "w/o MAT",
-    "dialmat-clip-text": "CLIP text encoder",
-    "dialmat-mat-action": "MAT for action",
-    "dialmat-mat-text": "MAT for text",
-    "dialmat-mat-image": "MAT for image",
-    "dialmat": "DialMAT",
-}
-PAPER = {  # SR, PWSR on DialFRED's pseudo_test, from the paper
-    "baseline": (0.31, 0.19),
-    "dialmat-no-mat": (0.34, 0.20),
-    "dialmat-clip-text": (0.35, 0.22),
-    "dialmat-mat-action": (0.36, 0.21),
-    "dialmat": (0.39, 0.23),
-}
-
-
-def mean(values: Sequence[float]) -> float:
-    return float(np.mean(values))
 
 
 def bootstrap_ci(
@@ -60,22 +38,22 @@ def bootstrap_ci(
 
 
 def table_rows(results: dict[str, Any]) -> list[dict[str, Any]]:
-    """Per variant, in the paper's order: seeds done, and each metric's mean and CI."""
+    """Per variant, in the table's order (the variants' registration order): seeds done, and
+    each metric's mean and CI; the label and the paper's numbers come from results.json."""
     runs = results["runs"]
-    order = [v for v in results["config"]["variants"]]
-    order.sort(key=lambda v: list(LABELS).index(v) if v in LABELS else len(LABELS))
     rows = []
-    for variant in order:
-        done = [r for r in runs if r["variant"] == variant and r.get("summary")]
+    for variant in results["variants"]:
+        name = variant["name"]
+        done = [r for r in runs if r["variant"] == name and r.get("summary")]
         if not done:
             continue
-        row = {"variant": variant, "label": LABELS.get(variant, variant), "seeds": len(done)}
+        row = {"variant": name, "label": variant["label"], "seeds": len(done)}
         for m in METRICS:
             values = [r["summary"][m] for r in sorted(done, key=lambda r: r["seed"])]
-            row[m] = mean(values)
+            row[m] = float(np.mean(values))
             row[f"{m}_ci"] = bootstrap_ci(values)
             row[f"{m}_values"] = values
-        row["paper"] = PAPER.get(variant)
+        row["paper"] = tuple(variant["paper"]) if variant["paper"] else None
         rows.append(row)
     return rows
 

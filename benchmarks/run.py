@@ -13,10 +13,10 @@ version is refused.
 
 from __future__ import annotations
 
-import dataclasses
-import os
+import json
 import platform
-from collections.abc import Sequence
+import warnings
+from collections.abc import Iterable, Sequence
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -24,36 +24,31 @@ from typing import Any
 import numpy as np
 import torch
 
+from benchmarks.config import RunConfig, home
 from benchmarks.metrics import EpisodeOutcome, summarize
 from benchmarks.policy_data import demos_from_episodes, make_spec
-from benchmarks.presets import RunPreset, check_weights
 from benchmarks.tasks import create_task
 from benchmarks.tasks.base import Task, VectorEnv
 from encoders.atomic import atomic_write_json, atomic_write_text
 from policies import checkpoint
-from policies.features import FeatureTables
+from policies.config import QuestionerConfig
+from policies.data import Vocab
+from policies.distributed import barrier, rank_world
+from policies.features import FeatureTables, Featurizer
+from policies.online import run_episodes
+from policies.overrides import ConfigError, from_data, to_data
 from policies.policy import Performer, PolicySpec
 from policies.questioner import AskAll, AskAppearance, LearnedQuestioner, NeverAsk, QuestionerNet
 from policies.questioner import pretrain as pretrain_questioner
 from policies.rl import train_rl
-from policies.train import barrier, rank_world, train_performer
-from policies.variants import make_config, variant_info
+from policies.train import train_performer
 
-FORMAT = 1  # of run.json; a folder of another format is refused
+FORMAT = 2  # of run.json; a folder of another format is refused
 QUESTIONERS = ("learned", "never", "all", "appearance")
 
 
 class RunFolderError(ValueError):
     """The run folder holds another run (variant, config, seed, format) or is incomplete."""
-
-
-def home() -> Path:
-    """Where shared data and the feature cache live (DIALMAT_HOME, default ~/.cache/dialmat)."""
-    return Path(os.environ.get("DIALMAT_HOME", Path.home() / ".cache" / "dialmat"))
-
-
-def default_data(preset: RunPreset) -> Path:
-    return home() / "data" / f"{preset.task}-{preset.task_preset}"
 
 
 def versions() -> dict[str, str]:
@@ -66,58 +61,53 @@ def versions() -> dict[str, str]:
     return out
 
 
-def describe(variant: str, preset: RunPreset, seed: int, data: Path) -> dict[str, Any]:
-    """What run.json records, and what must match for a folder to be resumed."""
-    config = make_config(variant, **preset.policy)
-    return {
-        "format": FORMAT,
-        "variant": variant,
-        "task": preset.task,
-        "preset": preset.name,
-        "task_preset": preset.task_preset,
-        "seed": seed,
-        "data": str(data),
-        "policy": dataclasses.asdict(config),
-        "train": dataclasses.asdict(dataclasses.replace(preset.train, seed=seed)),
-        "questioner": dataclasses.asdict(dataclasses.replace(preset.questioner, seed=seed)),
-        "eval_envs": preset.eval_envs,
-    }
+def check_weights(configs: Iterable[RunConfig]) -> None:
+    """Build every encoder the runs need that loads pretrained weights, so that missing weights
+    fail now, naming the encoder and where they were looked for, not after data and training."""
+    seen = set()
+    for config in configs:
+        policy = config.policy
+        if not any(key == "pretrained" for _, key, _ in policy.encoder_options):
+            continue
+        key = (policy.text, policy.image, policy.encoders, policy.encoder_options)
+        if key not in seen:
+            seen.add(key)
+            Featurizer(policy, Vocab(("<pad>", "<unk>")))
+
+
+def check_data(config: RunConfig, task: Task) -> None:
+    """A task that generates no data needs its data folder there (`--data`)."""
+    if not task.presets and not Path(config.data).is_dir():
+        raise RunFolderError(
+            f"task {config.task.name!r} generates no data and {config.data} is not a folder: "
+            "pass its data with --data"
+        )
 
 
 def train_run(
-    variant: str,
-    preset: RunPreset,
-    seed: int,
-    out: str | Path,
-    data: str | Path | None = None,
-    progress: bool = True,
-    device: str = "cpu",
-) -> dict[str, Any]:
+    config: RunConfig, out: str | Path, progress: bool = True, device: str = "cpu"
+) -> RunConfig:
     """Train the performer and the Questioner of one run (resuming a killed one); run.json.
 
     Under torchrun, every rank trains the performer (DDP) and rank 0 alone then trains the
     Questioner; rank 0 makes the data and the feature cache first, the others then read them.
     """
-    variant_info(variant)  # an unknown variant fails here, before any work
-    check_weights(preset, [variant])  # and missing pretrained weights
-    out = Path(out)
-    data = Path(data) if data is not None else default_data(preset)
-    info = describe(variant, preset, seed, data)
+    check_weights([config])  # missing pretrained weights fail here, before any work
+    out, data = Path(out), Path(config.data)
     rank, world = rank_world()
-    task = create_task(preset.task)
+    task = create_task(config.task.name)
+    check_data(config, task)
     if rank == 0:
-        _claim(out, info)
+        _claim(out, config)
         if task.presets:
-            task.generate(preset.task_preset, data, progress=progress)  # resumes; no-op if done
+            task.generate(config.task.preset, data, progress=progress)  # resumes; no-op if done
     barrier(world)
     if rank != 0:
-        _claim(out, info)  # checks what rank 0 wrote
+        _claim(out, config)  # checks what rank 0 wrote
     train = demos_from_episodes(_split(task, data, "train").episodes(), task)
     valid = demos_from_episodes(_split(task, data, "pseudo_valid").episodes(), task)
-    config = make_config(variant, **preset.policy)
-    spec = make_spec(variant, config, task, train)
-    train_config = dataclasses.replace(preset.train, seed=seed)
-    torch.manual_seed(seed)  # the performer's initial weights
+    spec = make_spec(config.variant, config.policy, task, train)
+    torch.manual_seed(config.seed)  # the performer's initial weights
     performer = Performer(spec, device)
     cache = home() / "features"
     if not (out / "performer" / "done").exists():
@@ -128,25 +118,24 @@ def train_run(
                 vtables = FeatureTables(performer.featurizer, valid, cache, progress)
             barrier(world)
         state = train_performer(
-            performer, train_config, train, tables, valid, vtables, out / "performer", progress
+            performer, config.train, train, tables, valid, vtables, out / "performer", progress
         )
         if rank == 0:
             atomic_write_json(out / "performer" / "history.json", state.__dict__)
             atomic_write_text(out / "performer" / "done", "")
         barrier(world)
     if rank != 0:
-        return info
-    performer = load_performer(out, variant, device)
+        return config
+    performer = load_performer(out, config.variant, device)
     if not (out / "questioner.pt").exists():
-        _train_questioner(performer, task, data, train, preset, seed, out, progress)
-    return info
+        _train_questioner(performer, task, data, train, config.questioner, out, progress)
+    return config
 
 
-def _train_questioner(performer, task, data, train, preset, seed, out, progress) -> None:
+def _train_questioner(performer, task, data, train, qconfig, out, progress) -> None:
     spec = performer.spec
-    qconfig = dataclasses.replace(preset.questioner, seed=seed)
     frame_dim = sum(performer.featurizer.frame_dims(spec.frame_shape).values())
-    torch.manual_seed(seed + 1)  # the Questioner's initial weights, whatever came before
+    torch.manual_seed(qconfig.seed + 1)  # the Questioner's initial weights, whatever came before
     net = QuestionerNet(len(spec.vocab), frame_dim, len(spec.objects), qconfig)
     first = performer.featurizer.frames(np.stack([d.frames[0] for d in train]))
     frames = torch.cat([torch.from_numpy(first[r]) for r in spec.config.image], 1)
@@ -168,7 +157,7 @@ def _train_questioner(performer, task, data, train, preset, seed, out, progress)
     payload = {
         "spec": spec.to_dict(),
         "net": net.state_dict(),
-        "config": dataclasses.asdict(qconfig),
+        "config": to_data(qconfig),
     }
     payload["history"] = {"pretrain": pre, "rl": history}
     checkpoint.save(out / "questioner.pt", payload, kind="questioner", variant=spec.variant)
@@ -193,9 +182,7 @@ def load_questioner(out: str | Path, performer: Performer, name: str):
     if name != "learned":
         raise ValueError(f"unknown questioner {name!r}; valid: {', '.join(QUESTIONERS)}")
     saved = checkpoint.load(Path(out) / "questioner.pt", kind="questioner", variant=spec.variant)
-    from policies.config import QuestionerConfig
-
-    qconfig = QuestionerConfig(**saved["config"])
+    qconfig = from_data(QuestionerConfig, saved["config"])
     frame_dim = sum(performer.featurizer.frame_dims(spec.frame_shape).values())
     net = QuestionerNet(len(spec.vocab), frame_dim, len(spec.objects), qconfig)
     net.load_state_dict(saved["net"])
@@ -213,18 +200,18 @@ def eval_run(
 ) -> dict[str, Any]:
     """Online evaluation of a trained run on a split; writes eval/<split>-<questioner>.json."""
     out = Path(out)
-    info = read_run(out)
+    config = read_run(out)
     if not (out / "performer" / "done").exists() or not (out / "questioner.pt").exists():
         raise RunFolderError(f"{out}: training has not finished; run dialmat train on it first")
-    task = create_task(info["task"])
-    performer = load_performer(out, info["variant"])
+    task = create_task(config.task.name)
+    performer = load_performer(out, config.variant)
     asker = load_questioner(out, performer, questioner)
-    eps = _split(task, Path(info["data"]), split).episodes()
+    eps = _split(task, Path(config.data), split).episodes()
     eps = eps if episodes is None else eps[:episodes]
-    venv = VectorEnv(task.make_env, envs or info["eval_envs"])
+    venv = VectorEnv(task.make_env, envs or config.eval.envs)
     outcomes = evaluate(performer, venv, eps, asker, progress)
     result = {
-        "run": info,
+        "run": {"format": FORMAT, "config": to_data(config)},
         "split": split,
         "questioner": questioner,
         "summary": summarize(outcomes),
@@ -238,8 +225,6 @@ def evaluate(
     performer, venv, episodes: Sequence, questioner, progress=False
 ) -> list[EpisodeOutcome]:
     """Episodes online, `venv.num_envs` at a time, as `EpisodeOutcome`s in episode order."""
-    from policies.online import run_episodes
-
     records = run_episodes(
         performer,
         venv,
@@ -262,49 +247,50 @@ def evaluate(
     ]
 
 
-def read_run(out: Path) -> dict[str, Any]:
-    path = out / "run.json"
+def read_run(out: Path) -> RunConfig:
+    """The config a run folder's run.json records (refused when it is of another format)."""
+    path = Path(out) / "run.json"
     if not path.is_file():
         raise RunFolderError(f"{out}: not a run folder (no run.json); train one with dialmat train")
-    import json
-
     info = json.loads(path.read_text())
     if info.get("format") != FORMAT:
         raise RunFolderError(
             f"{path}: run format {info.get('format')!r}, this dialmat reads {FORMAT}; retrain"
         )
-    return info
+    try:
+        return from_data(RunConfig, info["config"])
+    except ConfigError as exc:
+        raise RunFolderError(f"{path}: {exc}") from None
 
 
-def _claim(out: Path, info: dict[str, Any]) -> None:
+def _claim(out: Path, config: RunConfig) -> None:
     """Write run.json, or check that the one there describes this same run."""
     path = out / "run.json"
     if path.exists():
         existing = read_run(out)
-        mine = {k: v for k, v in info.items() if k != "versions"}
-        theirs = {k: v for k, v in existing.items() if k != "versions"}
-        if _json(mine) != _json(theirs):
-            diff = sorted(
-                k for k in set(mine) | set(theirs) if _json(mine.get(k)) != _json(theirs.get(k))
-            )
+        if existing != config:
+            mine, theirs = to_data(config), to_data(existing)
+            diff = sorted(_differences(mine, theirs))
             raise RunFolderError(
                 f"{out} holds another run (differs in: {', '.join(diff)}); pass another --out"
             )
         return
-    atomic_write_json(path, {**info, "versions": versions()})
+    atomic_write_json(path, {"format": FORMAT, "config": to_data(config), "versions": versions()})
 
 
-def _json(x: Any) -> str:
-    import json
-
-    return json.dumps(x, sort_keys=True, default=str)
+def _differences(a: Any, b: Any, path: str = "") -> list[str]:
+    """The dotted paths where two JSON trees differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for key in sorted(set(a) | set(b)):
+            out += _differences(a.get(key), b.get(key), f"{path}.{key}" if path else key)
+        return out
+    return [] if a == b else [path]
 
 
 def _split(task: Task, data: Path, split: str):
     result = task.load(data, split)
     if result.errors:
-        import warnings
-
         warnings.warn(result.report(), stacklevel=2)
     if not result.trajectories:
         raise RunFolderError(f"{data}: split {split!r} has no trajectories")

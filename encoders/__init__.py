@@ -7,7 +7,6 @@
 """
 
 from encoders.base import MODALITIES, Encoder, Features
-from encoders.hookspecs import hookimpl, hookspec
 from encoders.create import (
     DEFAULT_PLUGINS,
     ENCODERS,
@@ -19,6 +18,7 @@ from encoders.create import (
     encoder_infos,
     list_encoders,
 )
+from encoders.hookspecs import hookimpl, hookspec
 from encoders.plugins import load_plugins, plugin_errors, plugin_manager
 from encoders.registry import Entry, RegistrationError, Registry, UnknownNameError
 from encoders.weights import WeightsNotFoundError

@@ -5,14 +5,15 @@ This package never sees a task: demonstrations come in as `Demo`s and environmen
 (see `policies.online`), so the built-in task, DialFRED or a user's own feed it alike.
 
 >>> import policies
->>> policies.make_config("dialmat-mat-action").mat_sites
+>>> policies.make_config("dialmat-mat-action").mat.sites
 ('act',)
 >>> "baseline" in [v.name for v in policies.variant_infos()]
 True
 """
 
-from policies.config import PolicyConfig, QuestionerConfig, TrainConfig
+from policies.config import MatConfig, PolicyConfig, QuestionerConfig, TrainConfig
 from policies.data import Demo, Vocab, qa_statement
+from policies.hookspecs import hookimpl
 from policies.maper import MAPer
 from policies.online import EpisodeRecord, run_episodes
 from policies.policy import Performer, PolicySpec
@@ -27,6 +28,7 @@ __all__ = [
     "EpisodeRecord",
     "LearnedQuestioner",
     "MAPer",
+    "MatConfig",
     "NeverAsk",
     "Performer",
     "PolicyConfig",
@@ -35,6 +37,7 @@ __all__ = [
     "QuestionerNet",
     "TrainConfig",
     "Vocab",
+    "hookimpl",
     "make_config",
     "qa_statement",
     "run_episodes",

@@ -1,10 +1,11 @@
 """Demos -> one padded batch of `Inputs` and targets.
 
 >>> import numpy as np
->>> from policies.config import PolicyConfig
+>>> from policies.config import TINY_ENCODERS, PolicyConfig
 >>> from policies.data import Demo, Vocab
 >>> from policies.features import Featurizer
->>> fz = Featurizer(PolicyConfig(text=("words",), image=("resnet",)), Vocab.build(["go"]))
+>>> config = PolicyConfig(text=("words",), image=("resnet",), **TINY_ENCODERS)
+>>> fz = Featurizer(config, Vocab.build(["go"]))
 >>> demos = [Demo("a", "go", (), np.zeros((2, 56, 56, 3), np.uint8), (0, 1), (-1, 0))]
 >>> inputs, actions, objects = collate(demos, [()], fz.text, [fz.frames(d.frames) for d in demos],
 ...                                    num_actions=3, num_objects=2)

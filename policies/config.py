@@ -18,7 +18,7 @@ laptop and with the real ones on a GPU.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 from mat import PerturbationConfig
@@ -60,8 +60,9 @@ class MatConfig:
     perturbs each modality separately. A key that is not a field here but is one of every
     site's (`{"eps": 0.3}`) is set on all four (see `policies.overrides`).
 
-    >>> MatConfig(sites=("act",)).on()
-    {'act': PerturbationConfig(eps=1.0, step_size=1.0, lr=1.0, betas=(0.9, 0.999), eps_div=1e-08, granularity='sample', init_std=0.0)}
+    >>> mat = MatConfig(sites=("act",), act=PerturbationConfig(eps=0.5))
+    >>> {site: cfg.eps for site, cfg in mat.on().items()}
+    {'act': 0.5}
     """
 
     BROADCAST: ClassVar[tuple[str, ...]] = MAT_SITES

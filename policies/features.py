@@ -8,9 +8,9 @@ with live frames see one representation:
   the flattened grid/patch features after it.
 
 >>> import numpy as np
->>> from policies.config import PolicyConfig
+>>> from policies.config import TINY_ENCODERS, PolicyConfig
 >>> from policies.data import Vocab
->>> fz = Featurizer(PolicyConfig(), Vocab.build(["go to the ball"]))
+>>> fz = Featurizer(PolicyConfig(**TINY_ENCODERS), Vocab.build(["go to the ball"]))
 >>> fz.frames(np.zeros((3, 56, 56, 3), np.uint8))["resnet"].shape  # pooled 64 + 7 x 7 x 64
 (3, 3200)
 """

@@ -9,8 +9,8 @@ depends on the language, the answers, frames <= t and actions < t only. Heads re
 tokens: the action type, and the manipulated object where the task has objects.
 
 >>> import torch
->>> model = MAPer(PolicyConfig(text=("words",), image=("resnet",)), {"words": 0}, {"resnet": 6},
-...               num_actions=4, num_objects=2, vocab_size=10)
+>>> config = PolicyConfig(text=("words",), image=("resnet",), d_model=16, heads=2, words_dim=8)
+>>> model = MAPer(config, {"words": 0}, {"resnet": 6}, num_actions=4, num_objects=2, vocab_size=10)
 >>> inputs = Inputs(text={"words": (torch.tensor([[2, 3]]), torch.tensor([[True, True]]), None)},
 ...                 answers={"words": (torch.tensor([[1]]), torch.tensor([[True]]), None)},
 ...                 answer_mask=torch.tensor([[False]]), frames={"resnet": torch.randn(1, 3, 6)},

@@ -43,7 +43,11 @@ def apply(config: Any, overrides: Mapping[str, Any], path: str = "") -> Any:
     for key, value in _nest(overrides, path).items():
         where = _join(path, key)
         if key not in hints:
-            targets = [f for f in getattr(config, "BROADCAST", ()) if key in _hints(type(getattr(config, f)))]
+            targets = [
+                f
+                for f in getattr(config, "BROADCAST", ())
+                if key in _hints(type(getattr(config, f)))
+            ]
             if not targets:
                 raise ConfigError(_unknown(where, key, hints))
             for target in targets:  # a field of every site: set it on each of them
@@ -59,6 +63,26 @@ def apply(config: Any, overrides: Mapping[str, Any], path: str = "") -> Any:
         return dataclasses.replace(config, **changes)
     except (ValueError, TypeError) as exc:
         raise ConfigError(f"{path or type(config).__name__}: {exc}") from None
+
+
+def check_keys(cls: type, overrides: Mapping[str, Any], path: str = "") -> None:
+    """Every key of `overrides` is a field of the `cls` tree and every value has its type.
+
+    What a table of overrides (a variant, a preset) can be checked for on its own, before it
+    is known what it will be applied over; the values together are checked by `apply`.
+    """
+    hints = _hints(cls)
+    for key, value in _nest(overrides, path).items():
+        where = _join(path, key)
+        if key not in hints:
+            broadcast = [_hints(cls)[f] for f in getattr(cls, "BROADCAST", ())]
+            if not broadcast or key not in _hints(broadcast[0]):
+                raise ConfigError(_unknown(where, key, hints))
+            coerce(value, _hints(broadcast[0])[key], where)
+        elif dataclasses.is_dataclass(hints[key]) and isinstance(value, Mapping):
+            check_keys(hints[key], value, where)
+        else:
+            coerce(value, hints[key], where)
 
 
 def from_data(cls: type, data: Any, path: str = "") -> Any:
@@ -141,7 +165,9 @@ def parse_assignments(pairs: Iterable[str]) -> dict[str, Any]:
     for pair in pairs:
         key, sep, text = pair.partition("=")
         if not sep or not key or any(not part for part in key.split(".")):
-            raise ConfigError(f"--set wants KEY=VALUE with a dotted KEY (train.epochs=4), got {pair!r}")
+            raise ConfigError(
+                f"--set wants KEY=VALUE with a dotted KEY (train.epochs=4), got {pair!r}"
+            )
         try:
             value = json.loads(text)
         except json.JSONDecodeError as exc:

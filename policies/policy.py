@@ -3,7 +3,9 @@
 The spec is everything needed to rebuild the model from a checkpoint; it is stored in every
 checkpoint as plain data.
 
->>> spec = PolicySpec("dialmat", PolicyConfig(), ("left", "right", "stop"), ("ball",),
+>>> from policies.config import TINY_ENCODERS
+>>> config = PolicyConfig(**TINY_ENCODERS, d_model=16, heads=2, ff=32)
+>>> spec = PolicySpec("dialmat", config, ("left", "right", "stop"), ("ball",),
 ...                   Vocab.build(["go to the ball"]), (56, 56, 3))
 >>> PolicySpec.from_dict(spec.to_dict()) == spec
 True
@@ -14,17 +16,16 @@ True
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
 import torch
 
-from mat import PerturbationConfig
 from policies.config import PolicyConfig
 from policies.data import Vocab
 from policies.features import Featurizer
 from policies.maper import MAPer
+from policies.overrides import from_data, to_data
 
 
 @dataclass(frozen=True)
@@ -40,7 +41,7 @@ class PolicySpec:
     def to_dict(self) -> dict[str, Any]:
         return {
             "variant": self.variant,
-            "config": dataclasses.asdict(self.config),
+            "config": to_data(self.config),
             "actions": list(self.actions),
             "objects": list(self.objects),
             "vocab": list(self.vocab.words),
@@ -50,15 +51,9 @@ class PolicySpec:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PolicySpec:
-        cfg = dict(data["config"])
-        cfg["mat"] = PerturbationConfig(**{**cfg["mat"], "betas": tuple(cfg["mat"]["betas"])})
-        for key in ("text", "image", "mat_sites"):
-            cfg[key] = tuple(cfg[key])
-        cfg["encoders"] = tuple(tuple(pair) for pair in cfg["encoders"])
-        cfg["encoder_options"] = tuple(tuple(t) for t in cfg.get("encoder_options", ()))
         return cls(
             data["variant"],
-            PolicyConfig(**cfg),
+            from_data(PolicyConfig, data["config"], "policy"),
             tuple(data["actions"]),
             tuple(data["objects"]),
             Vocab(tuple(data["vocab"])),

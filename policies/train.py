@@ -123,12 +123,12 @@ def train_performer(
     net = _ddp(model) if world > 1 else model
     sites = {
         name: mat.MomentPerturbation(
-            model.sites()[name], config=spec.config.mat, name=name, seed=config.seed * 10 + i
+            model.sites()[name], config=site, name=name, seed=config.seed * 10 + i
         )
-        for i, name in enumerate(spec.config.mat_sites)
+        for i, (name, site) in enumerate(spec.config.mat.on().items())
     }
     adversary = (
-        mat.AdversarialTrainer(sites, steps=spec.config.mat_steps, mode="ascent", model=net)
+        mat.AdversarialTrainer(sites, steps=spec.config.mat.steps, mode="ascent", model=net)
         if sites
         else None
     )

@@ -30,7 +30,7 @@ from typing import Any
 from encoders.registry import Entry, RegistrationError, Registry, UnknownNameError
 from policies.config import PolicyConfig
 from policies.hookspecs import hookimpl
-from policies.overrides import apply
+from policies.overrides import apply, check_keys
 
 VariantInfo = Entry  # .value is the overrides; .label and .paper as registered
 
@@ -80,6 +80,7 @@ BUILTIN = (  # name, overrides, Table 1 label, the paper's (SR, PWSR) or None, d
         "DialMAT: CLIP + DeBERTa text, CLIP + ResNet frames, MAT on all four inputs",
     ),
 )
+BUILTIN_VARIANTS = tuple(row[0] for row in BUILTIN)  # what an ablation runs by default
 
 
 class VariantRegistrationError(RegistrationError):
@@ -99,7 +100,7 @@ def register_policies(register):
 def _check(entry: Entry) -> None:
     entry.info.setdefault("label", entry.name)
     entry.info.setdefault("paper", None)
-    apply(PolicyConfig(), entry.value, "policy")  # every key and value, at registration
+    check_keys(PolicyConfig, entry.value, "policy")  # every key and type, at registration
 
 
 VARIANTS = Registry(

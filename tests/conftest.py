@@ -53,9 +53,6 @@ def dialgrid_env():
     return DialGridEnv()
 
 
-TINY_POLICY = {"d_model": 16, "heads": 2, "ff": 32, "layers": 1}
-
-
 @pytest.fixture(scope="session")
 def tiny_demos(tiny_dataset):
     """(task, train demos, pseudo_valid demos, pseudo_test episodes) of the tiny dataset."""
@@ -71,18 +68,19 @@ def tiny_demos(tiny_dataset):
 
 @pytest.fixture
 def make_performer(tiny_demos):
-    """make_performer(variant, seed=0, **policy overrides) -> (Performer, tables, val tables)."""
+    """make_performer(variant, seed=0, **policy overrides) -> (Performer, tables, val tables),
+    the policy of the tiny preset."""
     import torch
 
+    from benchmarks.config import resolve
     from benchmarks.policy_data import make_spec
     from policies.features import FeatureTables
     from policies.policy import Performer
-    from policies.variants import make_config
 
     task, train, valid, _ = tiny_demos
 
     def make(variant="dialmat", seed=0, **overrides):
-        config = make_config(variant, **{**TINY_POLICY, **overrides})
+        config = resolve("tiny", variant, seed, {"policy": overrides}).policy
         torch.manual_seed(seed)
         performer = Performer(make_spec(variant, config, task, train))
         tables = FeatureTables(performer.featurizer, train)

@@ -22,8 +22,9 @@ def home(tmp_path, monkeypatch):
     monkeypatch.setenv("DIALMAT_HOME", str(tmp_path / "home"))
 
 
-def _config(**kw):
-    base = dict(preset="tiny", variants=("baseline", "dialmat"), seeds=(0, 1), overrides=SMALL)
+def _config(data, **kw):
+    overrides = {**SMALL, "data": str(data)}
+    base = dict(preset="tiny", variants=("baseline", "dialmat"), seeds=(0, 1), overrides=overrides)
     return ablate.AblationConfig(**{**base, **kw})
 
 
@@ -42,7 +43,7 @@ def test_bootstrap_ci_matches_every_resample_enumerated():
 
 def test_ablation_writes_table_csv_json_and_resumes(tiny_dataset, tmp_path, home, capsys):
     out = tmp_path / "results"
-    results = ablate.ablate(_config(), out, jobs=2, data=tiny_dataset, progress=False)
+    results = ablate.ablate(_config(tiny_dataset), out, jobs=2, progress=False)
     assert [(r["variant"], r["seed"]) for r in results["runs"]] == [
         ("baseline", 0),
         ("baseline", 1),
@@ -70,7 +71,7 @@ def test_ablation_writes_table_csv_json_and_resumes(tiny_dataset, tmp_path, home
     lost = ablate.run_dir(out, "dialmat", 1)
     (lost / "eval" / "pseudo_test-learned.json").unlink()
     (out / "results.json").unlink()
-    again = ablate.ablate(_config(), out, jobs=1, data=tiny_dataset, progress=False)
+    again = ablate.ablate(_config(tiny_dataset), out, jobs=1, progress=False)
     assert kept.stat().st_mtime_ns == stamp
     assert again["runs"] == results["runs"]
 
@@ -83,20 +84,12 @@ def test_ablation_writes_table_csv_json_and_resumes(tiny_dataset, tmp_path, home
 
 def test_a_folder_of_another_ablation_is_refused(tiny_dataset, tmp_path, home):
     out = tmp_path / "results"
-    ablate.ablate(
-        _config(variants=("baseline",), seeds=(0,)), out, data=tiny_dataset, progress=False
-    )
+    ablate.ablate(_config(tiny_dataset, variants=("baseline",), seeds=(0,)), out, progress=False)
     with pytest.raises(ablate.AblationFolderError, match="differs in: seeds"):
-        ablate.ablate(
-            _config(variants=("baseline",), seeds=(0, 1)), out, data=tiny_dataset, progress=False
-        )
-    restarted = ablate.ablate(
-        _config(variants=("baseline",), seeds=(1,)),
-        out,
-        restart=True,
-        data=tiny_dataset,
-        progress=False,
-    )
+        config = _config(tiny_dataset, variants=("baseline",), seeds=(0, 1))
+        ablate.ablate(config, out, progress=False)
+    config = _config(tiny_dataset, variants=("baseline",), seeds=(1,))
+    restarted = ablate.ablate(config, out, restart=True, progress=False)
     assert [r["seed"] for r in restarted["runs"]] == [1]
     assert not ablate.run_dir(out, "baseline", 0).exists()
 
@@ -106,8 +99,11 @@ def test_bad_input_is_refused_before_any_work(tmp_path, home):
     cases = [
         (["--variants", "baseline,dialmatt"], "Did you mean: dialmat"),
         (["--preset", "huge"], "Unknown preset 'huge'"),
-        (["--set", "train.epochz=1"], "no field epochz"),
-        (["--set", "train.epochs=1.5"], "must be of type int"),
+        (["--set", "train.epochz=1"], "unknown config key 'train.epochz'. Did you mean: epochs"),
+        (["--set", "train.epochs=1.5"], "train.epochs must be int, got 1.5"),
+        (["--set", "policy.mat.txt.epz=1"], "'policy.mat.txt.epz'. Did you mean: eps"),
+        (["--set", 'policy.mat={"eps": 0.5'], "malformed JSON"),
+        (["--seeds", "0,x"], "--seeds wants comma-separated integers"),
         (["--questioner", "oracle"], "unknown questioner"),
         (["--seeds", "0,0"], "given twice"),
         (["--jobs", "0"], "--jobs must be >= 1"),
@@ -125,19 +121,16 @@ def test_bad_input_is_refused_before_any_work(tmp_path, home):
 
 
 def test_every_preset_is_a_valid_config():
-    from benchmarks.presets import PRESETS, run_preset
-    from policies.variants import make_config
+    from benchmarks.config import resolve
+    from benchmarks.presets import PRESETS
+    from policies.variants import BUILTIN_VARIANTS
 
-    for name in PRESETS:
-        preset = run_preset(name)
-        for variant in ablate.PAPER_VARIANTS:
-            make_config(variant, **preset.policy)  # raises on a bad field or value
-    paper = run_preset("paper")
-    assert (
-        paper.policy["d_model"] == 768
-        and ("clip-text", "arch", "ViT-L-14") in paper.policy["encoder_options"]
-    )
-    assert run_preset("standard").task_preset == "standard"
+    for name in PRESETS.names():
+        for variant in BUILTIN_VARIANTS:
+            resolve(name, variant)  # raises on a bad field or value
+    paper = resolve("paper", "dialmat").policy
+    assert paper.d_model == 768 and ("clip-text", "arch", "ViT-L-14") in paper.encoder_options
+    assert resolve("standard", "dialmat").task.preset == "standard"
 
 
 def test_ablate_help_has_examples(capsys):

@@ -14,7 +14,7 @@ import torch.nn.functional as F
 
 import mat
 from policies.batch import IGNORE, choose_answers, collate
-from policies.config import PolicyConfig
+from policies.config import TINY_ENCODERS, PolicyConfig
 from policies.data import Demo, Vocab
 from policies.features import FeatureTables, Featurizer
 from policies.maper import Inputs, MAPer
@@ -27,9 +27,17 @@ NUM_ACTIONS, NUM_OBJECTS, VOCAB = 5, 3, 20
 TEXT_DIMS = {"clip-text": 6, "deberta": 5}
 FRAME_DIMS = {"clip-image": 7, "resnet": 4}
 FRAME_GRIDS = {"clip-image": (3, 2), "resnet": (2, 2)}  # (cells, channels) at each vector's end
-TINY = dict(
-    d_model=16, heads=2, ff=32, layers=2, dropout=0.0, attention_dropout=0.0, input_dropout=0.0
+TINY = dict(  # grid_attention on: these tests exercise it (the paper's default is off)
+    d_model=16,
+    heads=2,
+    ff=32,
+    layers=2,
+    dropout=0.0,
+    attention_dropout=0.0,
+    input_dropout=0.0,
+    grid_attention=True,
 )
+
 KINDS = ("feature", "sequence", "words", "feature-pooled", "sequence-pooled", "words-pooled")
 # "-pooled": answers="pooled", one vector per QA statement instead of its tokens
 
@@ -618,7 +626,7 @@ def test_adversarial_step_keeps_padding_unperturbed(kind):
 
 @pytest.fixture(scope="module")
 def featurizer():
-    return Featurizer(PolicyConfig(), Vocab.build(["unused"]))
+    return Featurizer(PolicyConfig(**TINY_ENCODERS), Vocab.build(["unused"]))
 
 
 @pytest.fixture(scope="module")

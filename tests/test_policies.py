@@ -7,8 +7,7 @@ import pytest
 import torch
 
 from benchmarks.tasks.base import VectorEnv
-from encoders import hookimpl
-from policies import variants
+from policies import hookimpl, variants
 from policies.config import TrainConfig
 from policies.online import run_episodes
 from policies.questioner import AskAll, LearnedQuestioner, NeverAsk, QuestionerNet
@@ -42,10 +41,10 @@ def test_the_paper_rows_and_ablations_are_registered():
     ):
         assert name in names
     base = variants.make_config("baseline")
-    assert (base.text, base.image, base.mat_sites) == (("words",), ("resnet",), ())
+    assert (base.text, base.image, base.mat.sites) == (("words",), ("resnet",), ())
     clip = variants.make_config("dialmat-clip-text")
-    assert clip.text == ("clip-text",) and clip.mat_sites == ("txt", "ans", "img", "act")
-    assert variants.make_config("dialmat-mat-action").mat_sites == ("act",)
+    assert clip.text == ("clip-text",) and clip.mat.sites == ("txt", "ans", "img", "act")
+    assert variants.make_config("dialmat-mat-action").mat.sites == ("act",)
     assert variants.make_config("dialmat-no-mat").image == ("clip-image", "resnet")
 
 
@@ -86,11 +85,15 @@ def test_a_third_party_variant_registers_and_bad_overrides_are_named(register_pl
     class Plugin:
         @hookimpl
         def register_policies(self, register):
-            register("mine", {"mat_sites": ("img",), "d_model": 32}, description="ours")
+            register("mine", {"mat.sites": ("img",), "d_model": 32}, description="ours")
 
     register_plugin(Plugin(), "my-variants")
     info = variants.variant_info("mine")
-    assert info.plugin == "my-variants" and variants.make_config("mine").d_model == 32
+    assert info.plugin == "my-variants" and info.label == "mine" and info.paper is None
+    from benchmarks.config import resolve
+
+    config = resolve("tiny", "mine").policy  # over the preset's policy (tiny: 2 heads)
+    assert (config.mat.sites, config.d_model, config.mat.img.eps) == (("img",), 32, 1.0)
 
     class Broken:
         @hookimpl

@@ -13,7 +13,7 @@ import torch
 
 from benchmarks import run
 from benchmarks.cli import main
-from benchmarks.presets import run_preset
+from benchmarks.config import resolve
 
 NO_DROPOUT = ["--set", "policy.dropout=0.0", "--set", "policy.input_dropout=0.0"]
 NO_DROPOUT += ["--set", "policy.attention_dropout=0.0"]
@@ -126,7 +126,8 @@ def test_train_and_eval_through_the_cli(tiny_dataset, tmp_path, env, capsys):
     args = ["train", "--preset", "tiny", "--out", str(out), "--data", str(tiny_dataset)]
     assert main([*args, "--variant", "baseline", "--no-progress"]) == 0
     info = json.loads((out / "run.json").read_text())
-    assert info["variant"] == "baseline" and info["policy"]["text"] == ["words"]
+    assert info["config"]["variant"] == "baseline"
+    assert info["config"]["policy"]["text"] == ["words"]
     assert "torch" in info["versions"]
     for questioner in ("never", "all"):
         assert main(["eval", "--run", str(out), "--questioner", questioner, "--no-progress"]) == 0
@@ -144,12 +145,12 @@ def test_train_and_eval_through_the_cli(tiny_dataset, tmp_path, env, capsys):
 
 def test_a_run_folder_of_another_run_is_refused(tiny_dataset, tmp_path, env):
     out = tmp_path / "run"
-    preset = run_preset("tiny", {"train.epochs": 1, "questioner.rl_episodes": 4})
-    run.train_run("dialmat-no-mat", preset, 0, out, tiny_dataset, progress=False)
-    with pytest.raises(run.RunFolderError, match="differs in: .*variant"):
-        run.train_run("dialmat", preset, 0, out, tiny_dataset, progress=False)
-    with pytest.raises(run.RunFolderError, match="seed"):
-        run.train_run("dialmat-no-mat", preset, 1, out, tiny_dataset, progress=False)
+    short = {"train.epochs": 1, "questioner.rl_episodes": 4, "data": str(tiny_dataset)}
+    run.train_run(resolve("tiny", "dialmat-no-mat", 0, short), out, progress=False)
+    with pytest.raises(run.RunFolderError, match="differs in: .*policy.mat.sites.*variant"):
+        run.train_run(resolve("tiny", "dialmat", 0, short), out, progress=False)
+    with pytest.raises(run.RunFolderError, match="differs in: questioner.seed, seed, train.seed"):
+        run.train_run(resolve("tiny", "dialmat-no-mat", 1, short), out, progress=False)
     info = json.loads((out / "run.json").read_text())
     (out / "run.json").write_text(json.dumps({**info, "format": 0}))
     with pytest.raises(run.RunFolderError, match="run format 0"):
@@ -162,9 +163,10 @@ def test_bad_input_gets_a_clear_error(tiny_dataset, tmp_path, env, capsys):
     cases = [
         (["train", "--variant", "dialmatt", "--out", out, *data], "Did you mean: dialmat"),
         (["train", "--preset", "huge", "--out", out, *data], "Unknown preset 'huge'"),
-        (["train", "--out", out, "--set", "train.epoch=3", *data], "no field epoch"),
-        (["train", "--out", out, "--set", "train.epochs=three", *data], "must be of type int"),
-        (["train", "--out", out, "--set", "epochs=3", *data], "section.field"),
+        (["train", "--out", out, "--set", "train.epoch=3", *data], "Did you mean: epochs"),
+        (["train", "--out", out, "--set", "train.epochs=three", *data], "train.epochs must be int"),
+        (["train", "--out", out, "--set", "epochs=3", *data], "unknown config key 'epochs'"),
+        (["train", "--out", out, "--set", "train.seed=3", *data], "give it with --seed"),
         (["eval", "--run", str(tmp_path)], "not a run folder"),
         (["eval", "--run", out, "--questioner", "oracle"], "unknown questioner 'oracle'"),
     ]
@@ -177,8 +179,8 @@ def test_bad_input_gets_a_clear_error(tiny_dataset, tmp_path, env, capsys):
 
 def test_an_unknown_split_is_named(tiny_dataset, tmp_path, env):
     out = tmp_path / "run"
-    preset = run_preset("tiny", {"train.epochs": 1, "questioner.rl_episodes": 4})
-    run.train_run("dialmat-no-mat", preset, 0, out, tiny_dataset, progress=False)
+    short = {"train.epochs": 1, "questioner.rl_episodes": 4, "data": str(tiny_dataset)}
+    run.train_run(resolve("tiny", "dialmat-no-mat", 0, short), out, progress=False)
     with pytest.raises(SystemExit, match="pseudo_tset"):
         main(["eval", "--run", str(out), "--split", "pseudo_tset"])
 

@@ -5,8 +5,7 @@ import json
 import pytest
 
 from benchmarks.cli import main
-from benchmarks.tasks import Task, UnknownTaskError, create_task, task_infos
-from encoders import hookimpl
+from benchmarks.tasks import Task, UnknownTaskError, create_task, hookimpl, task_infos
 
 
 class EchoTask(Task):

@@ -15,6 +15,7 @@ from benchmarks.tasks.episodes import (
     SubgoalEpisode,
     Trajectory,
 )
+from benchmarks.tasks.hookspecs import hookimpl
 from benchmarks.tasks.registry import (
     TaskInfo,
     TaskRegistrationError,
@@ -44,6 +45,7 @@ __all__ = [
     "UnknownTaskError",
     "VectorEnv",
     "create_task",
+    "hookimpl",
     "load_split",
     "parse_trajectory",
     "read_trajectory",

@@ -11,22 +11,22 @@ Figures are medians over rounds.
 
 from __future__ import annotations
 
+import dataclasses
 import statistics
 import tempfile
 import time
 
 import torch
 
+from benchmarks.config import resolve
 from benchmarks.policy_data import demos_from_episodes, make_spec
 from benchmarks.tasks import create_task
 from benchmarks.tasks.base import VectorEnv
-from policies.config import TrainConfig
 from policies.features import FeatureTables
 from policies.online import run_episodes
 from policies.policy import Performer
 from policies.questioner import NeverAsk
 from policies.train import LiveSource, train_performer
-from policies.variants import make_config
 
 
 def run(
@@ -44,12 +44,15 @@ def run(
         train = demos_from_episodes(task.load(root, "train").episodes(), task)
         test = task.load(root, "pseudo_test").episodes()[:episodes]
         torch.manual_seed(0)
-        performer = Performer(make_spec(variant, make_config(variant), task, train))
+        quick = resolve("quick", variant)  # the quick preset's model and optimiser
+        performer = Performer(make_spec(variant, quick.policy, task, train))
         start = time.perf_counter()
         tables = FeatureTables(performer.featurizer, train)
         featurise_s = time.perf_counter() - start
         live = LiveSource(performer, train)
-        config = TrainConfig(epochs=1, batch_size=batch_size, checkpoint_every=10**9)
+        config = dataclasses.replace(
+            quick.train, epochs=1, batch_size=batch_size, checkpoint_every=10**9
+        )
         if batches * batch_size > len(train):  # stay inside one epoch: no validation pass
             raise ValueError(
                 f"perf policies: {batches} batches of {batch_size} need more than the "

@@ -10,7 +10,7 @@ import multiprocessing as mp
 import resource
 import statistics
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
@@ -39,7 +39,7 @@ class MatPerfConfig:
     seed: int = 0
 
 
-QUICK = MatPerfConfig(
+SMOKE = MatPerfConfig(  # `dialmat perf --quick`: a few seconds
     vocab=50, d_model=16, layers=1, heads=2, seq_len=8, batch=4, rounds=3, memory_steps=2, warmup=1
 )
 
@@ -248,11 +248,3 @@ def format_table(result: dict) -> str:
             f"{ci:>13} {target:>8} {met:>4} {mem:>8} {mem_ratio:>8}"
         )
     return "\n".join(lines)
-
-
-def config_from_args(
-    quick: bool, device: str, rounds: int | None, memory: bool, threads: int | None
-) -> MatPerfConfig:
-    cfg = QUICK if quick else MatPerfConfig()
-    cfg = replace(cfg, device=device, memory=memory, threads=threads)
-    return cfg if rounds is None else replace(cfg, rounds=rounds)

@@ -1,0 +1,49 @@
+"""The `dialmat` command line (also `python -m benchmarks`): one module per command.
+
+Each command module has `add_parser(sub)` and `run(args)`; `main` builds the parser from them
+and runs the chosen command through one error wrapper (`common.run_command`), so a user's
+mistake prints one line naming the command and the thing, not a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from benchmarks.cli import (
+    ablate,
+    data,
+    encoders,
+    evaluate,
+    perf,
+    policies,
+    report,
+    scripted,
+    tasks,
+    train,
+)
+from benchmarks.cli.common import EXAMPLES, run_command, version
+
+COMMANDS = (perf, encoders, tasks, data, scripted, policies, train, ablate, report, evaluate)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="dialmat",
+        description="DialMAT: moment-based adversarial training, its policy and its benchmarks.",
+        epilog=EXAMPLES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=f"dialmat {version()}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for command in COMMANDS:
+        command.add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 0
+    return run_command(args)

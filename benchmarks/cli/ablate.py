@@ -1,0 +1,82 @@
+"""`dialmat ablate`: the main job, every variant x seed trained and evaluated (Table 1)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+from benchmarks import ablate
+from benchmarks.cli.common import add_parser as add_command
+from benchmarks.cli.common import add_run_options, names, run_overrides
+from benchmarks.cli.report import print_results
+from policies.variants import BUILTIN_VARIANTS
+
+EXAMPLES = """\
+examples:
+  dialmat ablate --preset quick --out results/quick
+                      the seven variants x 3 seeds on the built-in task; the paper's table
+  dialmat ablate --preset quick --out results/q --variants dialmat,dialmat-no-mat --seeds 0,1
+                      a subset
+  dialmat ablate --preset quick --out results/q4 --set train.epochs=4 --jobs 2
+                      an override of every run, two runs at a time (default: one per core)
+  dialmat ablate --preset quick --out results/eps --split pseudo_valid --set policy.mat.eps=1.0
+                      every MAT site's radius (policy.mat.img.eps=1.0: one site's), tuned on
+                      pseudo_valid, never on pseudo_test
+  dialmat report results/quick      re-render the table, CSV and plot from results.json
+"""
+
+
+def add_parser(sub) -> None:
+    ab = add_command(
+        sub,
+        "ablate",
+        "the main job: every variant x seed trained and evaluated, the paper's Table 1",
+        EXAMPLES,
+    )
+    add_run_options(ab, "the results folder (resumed if it exists)")
+    ab.add_argument(
+        "--variants",
+        default=None,
+        help=f"comma-separated (default: the built-in {len(BUILTIN_VARIANTS)})",
+    )
+    ab.add_argument("--seeds", default=None, help="comma-separated (default: 0..N-1 of the preset)")
+    ab.add_argument(
+        "--jobs",
+        type=int,
+        default=None,
+        help="runs in parallel processes, one thread each (default: the machine's cores)",
+    )
+    ab.add_argument("--split", default="pseudo_test")
+    ab.add_argument("--questioner", default="learned", help="learned (default), never, all, ...")
+    ab.add_argument(
+        "--restart", action="store_true", help="start over in a folder of another config"
+    )
+    ab.add_argument(
+        "--results-format",
+        default="markdown",
+        choices=["markdown", "csv", "json"],
+        help="what to print when done (all are written)",
+    )
+    ab.add_argument("--no-progress", dest="progress", action="store_false")
+    ab.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.jobs is not None and args.jobs < 1:
+        raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
+    try:
+        seeds = tuple(int(s) for s in names(args.seeds)) if args.seeds else ()
+    except ValueError:
+        raise ValueError(f"--seeds wants comma-separated integers, got {args.seeds!r}") from None
+    config = ablate.AblationConfig(
+        args.preset,
+        tuple(names(args.variants)) if args.variants else BUILTIN_VARIANTS,
+        seeds,
+        run_overrides(args),
+        args.split,
+        args.questioner,
+    )
+    jobs = args.jobs or os.cpu_count() or 1
+    results = ablate.ablate(config, args.out, jobs, args.restart, args.progress)
+    print_results(results, args.results_format, args.out)
+    return 0

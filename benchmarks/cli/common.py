@@ -1,0 +1,111 @@
+"""What the commands share: the error wrapper, the examples, and the run options."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from importlib import metadata
+
+from encoders.registry import UnknownNameError
+
+EXAMPLES = """\
+examples:
+  dialmat perf                      every measurement: MAT, encoders, tasks, the policy
+  dialmat perf policies             training from the cache vs re-encoding; batched evaluation
+  dialmat perf mat                  time MAT's free and ascent modes against a clean step
+  dialmat perf mat --json perf.json also write the figures as JSON ('-' for stdout)
+  dialmat perf mat --device cuda    the same on a GPU (peak memory from the CUDA allocator)
+  dialmat encoders 'tiny-*'         list encoders, their modality, plugin and description
+  dialmat tasks                     list tasks, their presets and plugin
+  dialmat data --preset quick --out data/quick
+                                    generate the built-in dialgrid dataset (resumes if killed)
+  dialmat data --preset quick --out data/q2 --set ambiguity=0.8 --set seed=1
+                                    the same with overrides of the preset's config
+  dialmat scripted data/quick       score the expert, random and scripted agents on its splits
+  dialmat policies                  list the policy variants, their encoders and MAT sites
+  dialmat train --variant dialmat --preset quick --seed 0 --out runs/dialmat-0
+                                    train the performer (with MAT) and the Questioner
+  dialmat train --variant baseline --preset quick --out runs/b0 --set train.epochs=4
+                                    the same with an override of the preset's config
+  dialmat train --variant dialmat --out runs/d1 --set policy.mat.txt.eps=0.5
+                                    one MAT site's radius (policy.mat.eps=0.5: every site's)
+  dialmat eval --run runs/dialmat-0 --split pseudo_test
+                                    online evaluation, the oracle answering the Questioner
+  dialmat eval --run runs/dialmat-0 --split pseudo_test --questioner never
+                                    the same performer, never asking
+"""
+
+# A user's mistake (a name, a value, a file, a folder of another run): one line, no traceback.
+USER_ERRORS = (ValueError, UnknownNameError, FileNotFoundError, NotImplementedError)
+
+
+def version() -> str:
+    try:
+        return metadata.version("dialmat")
+    except metadata.PackageNotFoundError:  # running from a checkout that is not installed
+        return "unknown (not installed)"
+
+
+def run_command(args: argparse.Namespace) -> int:
+    """Run the parsed command; a user error exits with `dialmat COMMAND: message`."""
+    from benchmarks.ablate import RunFailedError
+
+    try:
+        return args.func(args)
+    except (*USER_ERRORS, RunFailedError) as exc:
+        message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
+        raise SystemExit(f"dialmat {args.command}: {message}") from None
+
+
+def add_parser(sub, name: str, help: str, examples: str = EXAMPLES) -> argparse.ArgumentParser:
+    """A subcommand with the examples as its epilog."""
+    return sub.add_parser(
+        name, help=help, epilog=examples, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+
+
+def add_run_options(parser: argparse.ArgumentParser, out_help: str) -> None:
+    """--preset, --out, --data, --task and --set, as train and ablate both take them."""
+    parser.add_argument(
+        "--preset", default="quick", help="quick (default), standard, paper or tiny"
+    )
+    parser.add_argument("--out", required=True, help=out_help)
+    parser.add_argument("--data", default=None, help="dataset folder (default: under DIALMAT_HOME)")
+    parser.add_argument("--task", default=None, help="the preset's task unless given")
+    add_overrides(
+        parser,
+        "KEY",
+        "a run-config field at any depth: train.epochs=4, policy.mat.txt.eps=0.3, "
+        "policy.mat.eps=0.3 (every MAT site), questioner.rl_batch=8",
+    )
+
+
+def add_overrides(parser: argparse.ArgumentParser, key: str, what: str) -> None:
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar=f"{key}=VALUE",
+        help=f"override {what} (repeatable; VALUE is JSON or a bare word)",
+    )
+
+
+def run_overrides(args: argparse.Namespace) -> dict:
+    """The run-config overrides of --set, --task and --data, as one nested mapping."""
+    from policies.overrides import merge, parse_assignments
+
+    extra: dict = {}
+    if args.task is not None:
+        extra["task"] = {"name": args.task}
+    if args.data is not None:
+        extra["data"] = str(args.data)
+    return merge(parse_assignments(args.overrides), extra)
+
+
+def names(text: str) -> list[str]:
+    return [t.strip() for t in text.split(",") if t.strip()]
+
+
+def warn(message: str) -> None:
+    print(f"warning: {message}", file=sys.stderr)

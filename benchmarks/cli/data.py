@@ -1,0 +1,55 @@
+"""`dialmat data`: generate a task's dataset (traj_data.json + frames), in parallel, resumable."""
+
+from __future__ import annotations
+
+import argparse
+
+from benchmarks.cli.common import add_overrides
+from benchmarks.cli.common import add_parser as add_command
+from benchmarks.tasks import create_task
+from policies.overrides import parse_assignments
+
+
+def add_parser(sub) -> None:
+    data = add_command(
+        sub, "data", "generate a task's dataset (traj_data.json + frames), in parallel, resumable"
+    )
+    data.add_argument("--task", default="dialgrid", help="a task that generates data")
+    data.add_argument("--preset", default="quick", help="quick (default), standard or tiny")
+    data.add_argument("--out", required=True, help="the dataset folder")
+    data.add_argument("--jobs", type=int, default=None, help="worker processes (default: cores)")
+    add_overrides(data, "KEY", "a config field, e.g. ambiguity=0.8, frame_size=112, seed=1")
+    data.add_argument(
+        "--overwrite", action="store_true", help="replace a dataset of another config"
+    )
+    data.add_argument("--no-progress", dest="progress", action="store_false")
+    data.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    task = create_task(args.task)
+    if not task.presets:
+        raise ValueError(f"task {args.task!r} does not generate data")
+    if args.preset not in task.presets:
+        raise ValueError(
+            f"task {args.task!r} has no preset {args.preset!r}; valid: " + ", ".join(task.presets)
+        )
+    if args.jobs is not None and args.jobs < 1:
+        raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
+    try:
+        manifest = task.generate(
+            args.preset,
+            args.out,
+            jobs=args.jobs,
+            progress=args.progress,
+            overwrite=args.overwrite,
+            **parse_assignments(args.overrides),
+        )
+    except TypeError as exc:  # a value of the wrong type for the task's config
+        raise ValueError(str(exc)) from None
+    for split, ids in manifest["splits"].items():
+        episodes = manifest["subgoal_episodes"].get(split)
+        extra = f", {episodes} subgoal episodes" if episodes is not None else ""
+        print(f"{split:<13} {len(ids):>5} trajectories{extra}")
+    print(f"wrote {args.out}")
+    return 0

@@ -1,0 +1,26 @@
+"""`dialmat encoders`: the registered encoders (builds none)."""
+
+from __future__ import annotations
+
+import argparse
+
+import encoders
+from benchmarks.cli.common import warn
+
+
+def add_parser(sub) -> None:
+    enc = sub.add_parser("encoders", help="list the registered encoders (builds none)")
+    enc.add_argument("pattern", nargs="?", default=None, help="fnmatch filter, e.g. 'tiny-*'")
+    enc.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    rows = encoders.encoder_infos(args.pattern)
+    width = max([len(info.name) for info in rows] + [4])
+    print(f"{'name':<{width}}  {'modality':<8}  {'plugin':<18}  description")
+    for info in rows:
+        plugin = info.plugin + (f" ({info.distribution})" if info.distribution else "")
+        print(f"{info.name:<{width}}  {info.modality:<8}  {plugin:<18}  {info.description}")
+    for error in encoders.plugin_errors():
+        warn(error)
+    return 0

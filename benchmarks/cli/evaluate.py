@@ -1,0 +1,50 @@
+"""`dialmat eval`: a trained run evaluated online on a split, the oracle answering."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from benchmarks import run as runs
+from benchmarks.cli.common import add_parser as add_command
+from encoders.atomic import atomic_write_json
+
+
+def add_parser(sub) -> None:
+    ev = add_command(sub, "eval", "evaluate a trained run online on a split")
+    ev.add_argument("--run", required=True, help="a run folder made by dialmat train")
+    ev.add_argument(
+        "--split", default="pseudo_test", help="pseudo_test (default), pseudo_valid, ..."
+    )
+    ev.add_argument(
+        "--questioner", default="learned", help="learned (default), never, all or appearance"
+    )
+    ev.add_argument("--episodes", type=int, default=None, help="only the first N episodes")
+    ev.add_argument("--envs", type=int, default=None, help="episodes stepped together")
+    ev.add_argument("--json", metavar="PATH", help="also write the result there ('-': stdout)")
+    ev.add_argument("--no-progress", dest="progress", action="store_false")
+    ev.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.questioner not in runs.QUESTIONERS:
+        raise ValueError(
+            f"unknown questioner {args.questioner!r}; valid: " + ", ".join(runs.QUESTIONERS)
+        )
+    result = runs.eval_run(
+        args.run, args.split, args.questioner, args.episodes, args.envs, args.progress
+    )
+    s = result["summary"]
+    if args.json == "-":
+        print(json.dumps(result, indent=2))
+        return 0
+    variant = result["run"]["config"]["variant"]
+    print(
+        f"{variant} on {args.split} ({s['episodes']} episodes, questioner "
+        f"{args.questioner}): SR {s['sr']:.3f}  PWSR {s['pwsr']:.3f}  "
+        f"questions/episode {s['questions_per_episode']:.2f}  "
+        f"invalid {s['invalid_question_rate']:.2f}"
+    )
+    if args.json:
+        atomic_write_json(args.json, result)
+    return 0

@@ -1,0 +1,51 @@
+"""`dialmat perf`: the performance suite, measured ratios side by side in one run."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from benchmarks.cli.common import add_parser as add_command
+from encoders.atomic import atomic_write_json
+
+
+def add_parser(sub) -> None:
+    perf = add_command(sub, "perf", "performance suite: measured ratios, side by side in one run")
+    perf.add_argument(
+        "suite",
+        nargs="?",
+        default="all",
+        choices=["all", "mat", "encoders", "tasks", "policies"],
+        help="what to measure (default: all)",
+    )
+    perf.add_argument("--device", default="cpu", help="cpu (default) or cuda[:N]")
+    perf.add_argument(
+        "--rounds", type=int, default=None, help="timing rounds of the mat suite (default 40)"
+    )
+    perf.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's)")
+    perf.add_argument(
+        "--no-memory", dest="memory", action="store_false", help="skip the peak-memory runs"
+    )
+    perf.add_argument(
+        "--quick", action="store_true", help="small sizes, a few seconds (a smoke run)"
+    )
+    perf.add_argument(
+        "--json", metavar="PATH", help="also write the results as JSON; '-' for stdout"
+    )
+    perf.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from benchmarks.perf import run_suites
+
+    results, tables = run_suites(
+        args.suite, args.device, args.rounds, args.threads, args.memory, args.quick
+    )
+    if args.json == "-":
+        print(json.dumps(results, indent=2))
+        return 0
+    print("\n\n".join(tables))
+    if args.json:
+        atomic_write_json(args.json, results)
+        print(f"\nwrote {args.json}")
+    return 0

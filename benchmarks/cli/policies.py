@@ -1,0 +1,46 @@
+"""`dialmat policies`: the policy variants, their encoders and MAT sites (builds none)."""
+
+from __future__ import annotations
+
+import argparse
+
+from benchmarks.config import resolve
+from policies.config import MatConfig
+from policies.variants import variant_infos
+
+
+def add_parser(sub) -> None:
+    policies = sub.add_parser(
+        "policies", help="list the policy variants, their encoders and MAT sites (builds none)"
+    )
+    policies.add_argument("pattern", nargs="?", default=None, help="fnmatch filter")
+    policies.add_argument("--preset", default="quick", help="whose radii to show (default: quick)")
+    policies.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    rows = variant_infos(args.pattern)
+    width = max([len(info.name) for info in rows] + [4])
+    print(f"{'name':<{width}}  {'text':<20}  {'image':<20}  {'MAT sites':<34}  description")
+    for info in rows:
+        cfg = resolve(args.preset, info.name).policy
+        text, image = " + ".join(cfg.text), " + ".join(cfg.image)
+        sites = describe_sites(cfg.mat)
+        print(f"{info.name:<{width}}  {text:<20}  {image:<20}  {sites:<34}  {info.description}")
+    print(f"\n(MAT radius eps and step alpha per site under preset {args.preset!r})")
+    return 0
+
+
+def describe_sites(mat: MatConfig) -> str:
+    """ "txt, ans eps 0.3 step 0.3": the sites that are on, grouped by their radius and step.
+
+    >>> describe_sites(MatConfig(sites=("txt", "act")))
+    'txt, act eps 1 step 1'
+    >>> describe_sites(MatConfig(sites=()))
+    'none'
+    """
+    groups: dict[tuple[float, float], list[str]] = {}
+    for site, cfg in mat.on().items():
+        groups.setdefault((cfg.eps, cfg.step_size), []).append(site)
+    parts = [f"{', '.join(s)} eps {e:g} step {a:g}" for (e, a), s in groups.items()]
+    return "; ".join(parts) or "none"

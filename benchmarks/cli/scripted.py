@@ -1,0 +1,27 @@
+"""`dialmat scripted`: score dialgrid's expert, random and scripted agents on a dataset."""
+
+from __future__ import annotations
+
+import argparse
+
+from benchmarks import task_check
+from encoders.atomic import atomic_write_json
+
+
+def add_parser(sub) -> None:
+    scripted = sub.add_parser("scripted", help="score dialgrid's scripted agents on a dataset")
+    scripted.add_argument("root", help="a dialgrid dataset folder")
+    scripted.add_argument(
+        "--splits", default="train,valid_seen,valid_unseen,pseudo_valid,pseudo_test"
+    )
+    scripted.add_argument("--episodes", type=int, default=200, help="per split (default 200)")
+    scripted.add_argument("--json", metavar="PATH", help="also write the results as JSON")
+    scripted.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    results = task_check.run(args.root, args.splits.split(","), args.episodes)
+    print(task_check.format_table(results))
+    if args.json:
+        atomic_write_json(args.json, results)
+    return 0

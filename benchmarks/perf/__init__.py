@@ -1,0 +1,72 @@
+"""The performance suite: every figure a ratio of two things measured side by side in one run.
+
+`run_suites` runs the named suite (or all of them, then the summary table of every ratio); the
+suites are `mat` (MAT's step time and memory), `encoders` (the feature cache), `tasks` (dialgrid
+against the bare BabyAI bot) and `policies` (training from the cache, batched evaluation).
+`smoke=True` runs each at the small sizes of `SMOKE`: seconds, for tests.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+SUITES = ("mat", "encoders", "tasks", "policies")
+SMOKE: dict[str, dict[str, Any]] = {  # per suite: the arguments of a seconds-long run
+    "encoders": {"items": 64, "repeats": 1},
+    "tasks": {"per_level": 10, "rounds": 1},
+    "policies": {
+        "scale": 0.02,
+        "batches": 3,
+        "batch_size": 8,
+        "episodes": 4,
+        "envs": 4,
+        "rounds": 1,
+    },
+}
+
+
+def run_suites(
+    suite: str = "all",
+    device: str = "cpu",
+    rounds: int | None = None,
+    threads: int | None = None,
+    memory: bool = True,
+    smoke: bool = False,
+) -> tuple[dict[str, Any], list[str]]:
+    """(results, printable tables) of `suite` ("all" adds the summary of every ratio)."""
+    if suite != "all" and suite not in SUITES:
+        raise ValueError(f"unknown perf suite {suite!r}; valid: all, {', '.join(SUITES)}")
+    for name, value in (("rounds", rounds), ("threads", threads)):
+        if value is not None and value < 1:
+            raise ValueError(f"--{name} must be >= 1, got {value}")
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+    results: dict[str, Any] = {}
+    tables: list[str] = []
+    for name in SUITES if suite == "all" else (suite,):
+        module = _suite(name)
+        if name == "mat":
+            cfg = module.SMOKE if smoke else module.MatPerfConfig()
+            cfg = dataclasses.replace(cfg, device=device, memory=memory, threads=threads)
+            cfg = cfg if rounds is None else dataclasses.replace(cfg, rounds=rounds)
+            results[name] = module.run(cfg)
+        else:
+            results[name] = module.run(**(SMOKE[name] if smoke else {}))
+        tables.append(module.format_table(results[name]))
+    if suite == "all":
+        from benchmarks.perf.summary import format_summary, summary_rows
+
+        tables.append(format_summary(results))
+        results["summary"] = [
+            {"measurement": m, "ratio": r, "of": k} for m, r, k in summary_rows(results)
+        ]
+    return results, tables
+
+
+def _suite(name: str):
+    import importlib
+
+    return importlib.import_module(f"benchmarks.perf.{name}")
