@@ -49,13 +49,13 @@ class MomentPerturbation:
         self,
         module: nn.Module,
         *,
-        eps: float = 1.0,
-        step_size: float = 1.0,
-        lr: float = 1.0,
-        betas: tuple[float, float] = (0.9, 0.999),
-        eps_div: float = 1e-8,
-        granularity: str = "sample",
-        init_std: float = 0.0,
+        eps: float | None = None,
+        step_size: float | None = None,
+        lr: float | None = None,
+        betas: tuple[float, float] | None = None,
+        eps_div: float | None = None,
+        granularity: str | None = None,
+        init_std: float | None = None,
         seed: int = 0,
         name: str | None = None,
         config: PerturbationConfig | None = None,
@@ -65,7 +65,10 @@ class MomentPerturbation:
                 f"MomentPerturbation wraps an nn.Module (e.g. nn.Embedding, nn.Linear), "
                 f"got {type(module).__name__}"
             )
-        self.config = config or PerturbationConfig(
+        # The hyper-parameters come from `config` or from the keywords (unset ones take
+        # PerturbationConfig's defaults), never from both: a keyword beside a config would be
+        # silently ignored.
+        given = dict(
             eps=eps,
             step_size=step_size,
             lr=lr,
@@ -74,6 +77,13 @@ class MomentPerturbation:
             granularity=granularity,
             init_std=init_std,
         )
+        given = {k: v for k, v in given.items() if v is not None}
+        if config is not None and given:
+            raise TypeError(
+                f"MomentPerturbation: pass config= or the keyword arguments, not both "
+                f"(got config and {', '.join(given)})"
+            )
+        self.config = config or PerturbationConfig(**given)
         self.module = module
         self.name = name or type(module).__name__
         # Its own generator: switching MAT on never shifts the global RNG stream.

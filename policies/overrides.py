@@ -90,7 +90,7 @@ def from_data(cls: type, data: Any, path: str = "") -> Any:
 
     A key the class has no field for is an error, naming it; a missing one takes the default.
     """
-    return coerce(data, cls, path or cls.__name__)
+    return coerce(data, cls, path)
 
 
 def to_data(config: Any) -> Any:
@@ -123,7 +123,7 @@ def coerce(value: Any, hint: Any, path: str) -> Any:
         if isinstance(value, hint):
             return value
         if not isinstance(value, Mapping):
-            raise ConfigError(_wrong(path, hint.__name__ + " (a JSON object)", value))
+            raise ConfigError(_wrong(path or "config", hint.__name__ + " (a JSON object)", value))
         hints = _hints(hint)
         unknown = [k for k in value if k not in hints]
         if unknown:
@@ -132,7 +132,7 @@ def coerce(value: Any, hint: Any, path: str) -> Any:
         try:
             return hint(**fields)
         except (ValueError, TypeError) as exc:
-            raise ConfigError(f"{path}: {exc}") from None
+            raise ConfigError(f"{path or hint.__name__}: {exc}") from None
     if origin is tuple:
         if not isinstance(value, (list, tuple)):
             raise ConfigError(_wrong(path, _name(hint), value))

@@ -121,12 +121,7 @@ def train_performer(
     model = performer.model
     rank, world = rank_world()
     net = _ddp(model) if world > 1 else model
-    sites = {
-        name: mat.MomentPerturbation(
-            model.sites()[name], config=site, name=name, seed=config.seed * 10 + i
-        )
-        for i, (name, site) in enumerate(spec.config.mat.on().items())
-    }
+    sites = make_sites(model, spec, config.seed)
     adversary = (
         mat.AdversarialTrainer(sites, steps=spec.config.mat.steps, mode="ascent", model=net)
         if sites
@@ -285,6 +280,16 @@ def train_performer(
         for site in sites.values():  # the model is left as it came, without MAT's hooks
             site.remove()
     return state
+
+
+def make_sites(model, spec, seed: int) -> dict[str, mat.MomentPerturbation]:
+    """A MAT perturbation on each site the config turns on, with that site's own config."""
+    return {
+        name: mat.MomentPerturbation(
+            model.sites()[name], config=site, name=name, seed=seed * 10 + i
+        )
+        for i, (name, site) in enumerate(spec.config.mat.on().items())
+    }
 
 
 @torch.no_grad()

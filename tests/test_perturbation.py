@@ -209,3 +209,12 @@ def test_state_dict_round_trip_and_config_check():
     wrong = mat.MomentPerturbation(nn.Linear(3, 4), granularity="universal", eps=2.0)
     with pytest.raises(ValueError, match="different config.*differs in: eps, init_std"):
         wrong.load_state_dict(state)
+
+
+def test_a_config_and_keywords_together_are_refused():
+    emb = nn.Embedding(5, 3)
+    with pytest.raises(TypeError, match="config= or the keyword arguments, not both .*eps"):
+        mat.MomentPerturbation(emb, config=mat.PerturbationConfig(eps=0.3), eps=0.5)
+    pert = mat.MomentPerturbation(emb, step_size=0.25)  # unset keywords: the config's defaults
+    assert pert.config == mat.PerturbationConfig(step_size=0.25)
+    pert.remove()

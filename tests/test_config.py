@@ -1,0 +1,190 @@
+"""The run config: overrides at any depth reach the object that uses them, siblings untouched;
+errors name the dotted path; a run's config survives JSON; presets and variants are tables."""
+
+import dataclasses
+import json
+import re
+import shlex
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from benchmarks.cli import build_parser
+from benchmarks.cli.common import run_overrides
+from benchmarks.config import RunConfig, resolve
+from benchmarks.policy_data import make_spec
+from benchmarks.tasks import create_task
+from mat import PerturbationConfig
+from policies.config import MAT_SITES, MatConfig, PolicyConfig, TrainConfig
+from policies.data import Demo
+from policies.overrides import ConfigError, apply, check_keys, from_data, parse_assignments, to_data
+from policies.policy import Performer
+from policies.train import make_sites
+
+README = Path(__file__).resolve().parent.parent / "README.md"
+
+
+def cli_config(*argv, command="train"):
+    """The config `dialmat train` resolves from these arguments: the CLI's own route."""
+    args = build_parser().parse_args([command, "--out", "unused", *argv])
+    return resolve(args.preset, getattr(args, "variant", "dialmat"), 0, run_overrides(args))
+
+
+def field(config, dotted):
+    for part in dotted.split("."):
+        config = getattr(config, part)
+    return config
+
+
+def mat_sites_of(config):
+    """The MomentPerturbations training builds for this config (the objects that use it)."""
+    task = create_task("dialgrid")
+    demo = Demo("t", "go to the ball", (), np.zeros((1, 56, 56, 3), np.uint8), (0,), (-1,))
+    performer = Performer(make_spec(config.variant, config.policy, task, [demo]))
+    sites = make_sites(performer.model, performer.spec, config.train.seed)
+    try:
+        return {name: site.config for name, site in sites.items()}
+    finally:
+        for site in sites.values():
+            site.remove()
+
+
+def test_the_step_size_survives_a_radius_override_at_every_depth():
+    """The regression: {"eps": 0.5} over the quick preset used to reset step_size to 1.0."""
+    quick = resolve("quick", "dialmat").policy.mat
+    assert {s.step_size for s in quick.on().values()} == {0.3}
+    for argv in (
+        ["--set", 'policy.mat={"eps": 0.5}'],  # depth 2, a JSON object merged in
+        ["--set", "policy.mat.eps=0.5"],  # depth 3 through the sites' broadcast
+        ["--set", 'policy={"mat": {"eps": 0.5}}'],  # depth 1
+    ):
+        sites = mat_sites_of(cli_config(*argv))
+        assert set(sites) == set(MAT_SITES)
+        for site in sites.values():
+            assert (site.eps, site.step_size, site.betas) == (0.5, 0.3, (0.9, 0.999)), argv
+
+
+def test_one_site_gets_its_own_radius_and_the_others_keep_theirs():
+    config = cli_config("--set", "policy.mat.txt.eps=0.7", "--set", "policy.mat.act.step_size=0.1")
+    sites = mat_sites_of(config)
+    assert (sites["txt"].eps, sites["txt"].step_size) == (0.7, 0.3)
+    assert (sites["act"].eps, sites["act"].step_size) == (0.3, 0.1)
+    assert (sites["ans"].eps, sites["img"].eps) == (0.3, 0.3)
+    only_act = mat_sites_of(
+        cli_config("--variant", "dialmat-mat-action", "--set", "policy.mat.txt.eps=2")
+    )
+    assert list(only_act) == ["act"] and only_act["act"].eps == 0.3  # txt is off there
+
+
+def test_training_fields_at_depth_two_keep_their_siblings():
+    quick = resolve("quick", "dialmat")
+    config = cli_config("--set", "train.epochs=4", "--set", "questioner.rl_batch=8")
+    assert dataclasses.replace(config.train, epochs=3) == quick.train
+    assert dataclasses.replace(config.questioner, rl_batch=16) == quick.questioner
+    assert config.policy == quick.policy and config.eval == quick.eval
+    listed = cli_config(
+        "--set", "train.milestones=[0.5, 0.9]", "--set", 'policy.text=["clip-text"]'
+    )
+    assert listed.train.milestones == (0.5, 0.9) and listed.policy.text == ("clip-text",)
+    task = cli_config("--task", "dialfred", "--data", "/some/folder")
+    assert (task.task.name, task.task.preset, task.data) == ("dialfred", "quick", "/some/folder")
+
+
+def _readme_overrides():
+    """Every `--set KEY=VALUE` the README shows, parsed as a shell would."""
+    text = README.read_text()
+    found = re.findall(r"--set\s+('[^']*'|\"[^\"]*\"|\S+?)(?=[\s`]|$)", text)
+    return sorted({shlex.split(token)[0] for token in found})
+
+
+@pytest.mark.parametrize("pair", _readme_overrides())
+def test_every_override_the_readme_documents_reaches_its_field(pair):
+    key, _, text = pair.partition("=")
+    value = json.loads(text) if text[:1] in '{["0123456789-' or text in ("true", "false") else text
+    config = cli_config("--set", pair)
+    expected = [(key, value)]
+    while any(isinstance(v, dict) for _, v in expected):  # a JSON object: each of its leaves
+        expected = [
+            (f"{k}.{sub}", v2) if isinstance(v, dict) else (k, v)
+            for k, v in expected
+            for sub, v2 in (v.items() if isinstance(v, dict) else [(None, None)])
+        ]
+    for dotted, want in expected:
+        head, _, leaf = dotted.rpartition(".")
+        if head == "policy.mat" and leaf not in [f.name for f in dataclasses.fields(MatConfig)]:
+            paths = [f"policy.mat.{site}.{leaf}" for site in MAT_SITES]  # every site
+        else:
+            paths = [dotted]
+        for path in paths:
+            got = field(config, path)
+            got = list(got) if isinstance(got, tuple) else got
+            assert got == want, (pair, path, got)
+    assert _readme_overrides(), "the README documents no --set"
+
+
+def test_errors_name_the_dotted_path_the_type_and_the_choices():
+    cases = [
+        ({"policy.mat.txt.epz": 1}, "unknown config key 'policy.mat.txt.epz'. Did you mean: eps?"),
+        ({"train.epoch": 3}, "unknown config key 'train.epoch'. Did you mean: epochs?"),
+        ({"trian.epochs": 3}, "Did you mean: train"),
+        ({"train.epochs": "three"}, "train.epochs must be int, got 'three' (str)"),
+        ({"train.lr": True}, "train.lr must be float, got True"),
+        ({"policy.mat.sites": "act"}, "policy.mat.sites must be tuple[str, ...]"),
+        ({"policy.mat.img.eps": -1}, "policy.mat.img: MAT config: eps must be a number > 0"),
+        ({"policy.heads": 5}, "policy: d_model must be a multiple of heads"),
+        ({"policy.mat.sites": ["txt", "hands"]}, "unknown MAT sites ['hands']"),
+    ]
+    for overrides, message in cases:
+        with pytest.raises(ConfigError) as err:
+            resolve("quick", "dialmat", 0, overrides)
+        assert message in str(err.value), (overrides, str(err.value))
+    with pytest.raises(ConfigError, match="malformed JSON"):
+        parse_assignments(['policy.mat={"eps": 0.5'])
+    with pytest.raises(ConfigError, match="KEY=VALUE"):
+        parse_assignments(["policy.mat.eps"])
+    assert parse_assignments(["policy.answers=pooled"]) == {"policy": {"answers": "pooled"}}
+
+
+def test_apply_merges_and_replaces_as_written():
+    # By hand: a mapping merges into a dataclass field, anything else replaces the value.
+    cfg = PolicyConfig(mat=MatConfig(txt=PerturbationConfig(eps=0.3, step_size=0.3)))
+    out = apply(cfg, {"mat": {"txt": {"eps": 0.5}, "steps": 3}, "d_model": 96})
+    assert (out.mat.txt.eps, out.mat.txt.step_size, out.mat.steps, out.d_model) == (0.5, 0.3, 3, 96)
+    assert out.mat.ans == cfg.mat.ans and out.heads == cfg.heads
+    replaced = apply(cfg, {"mat": MatConfig(sites=("img",))})
+    assert replaced.mat == MatConfig(sites=("img",))
+    check_keys(PolicyConfig, {"mat.eps": 0.1, "d_model": 32})  # no cross-field check here
+    with pytest.raises(ConfigError, match="'policy.mat.nope'"):
+        check_keys(PolicyConfig, {"mat.nope": 1}, "policy")
+
+
+def test_a_config_rebuilds_identically_from_its_json():
+    for preset in ("quick", "standard", "paper", "tiny"):
+        for variant in ("baseline", "dialmat-mat-action", "dialmat"):
+            config = resolve(preset, variant, 3, {"policy.mat.txt.eps": 0.25})
+            again = from_data(RunConfig, json.loads(json.dumps(to_data(config))))
+            assert again == config and again.policy.encoder_options == config.policy.encoder_options
+    with pytest.raises(ConfigError, match="unknown config key 'policy.colour'"):
+        from_data(RunConfig, {"variant": "x", "preset": "y", "policy": {"colour": 1}})
+
+
+def test_defaults_are_the_papers_and_presets_are_tables_over_them():
+    paper, quick = resolve("paper", "dialmat"), resolve("quick", "dialmat")
+    assert (paper.policy.d_model, paper.policy.heads, paper.policy.input_dropout) == (768, 12, 0.3)
+    assert (paper.train, paper.questioner.hidden) == (TrainConfig(seed=0), 512)
+    assert paper.policy.grid_attention is False  # the paper's plain [h_cimg; h_res]
+    assert {s.eps for s in paper.policy.mat.on().values()} == {1.0}  # the paper's unit step
+    assert quick.policy.encoder_for("resnet") == "tiny-resnet" and quick.train.epochs == 3
+    assert PolicyConfig().encoder_for("resnet") == "resnet"
+    from benchmarks.presets import preset_info
+
+    assert [preset_info(p).seeds for p in ("quick", "standard", "paper", "tiny")] == [3, 5, 3, 2]
+
+
+def test_fields_the_flags_own_are_not_overrides():
+    for key in ("train.seed", "seed", "variant", "questioner.seed"):
+        with pytest.raises(ConfigError, match="is not an override"):
+            resolve("quick", "dialmat", 0, {key: 1})
+    config = resolve("quick", "dialmat", 7)
+    assert config.seed == config.train.seed == config.questioner.seed == 7
