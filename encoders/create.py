@@ -30,8 +30,6 @@ def _check(entry: Entry) -> None:
     modality = entry.info.get("modality")
     if modality not in MODALITIES:
         raise ValueError(f"modality {modality!r}; valid: {', '.join(MODALITIES)}")
-    if not callable(entry.value):
-        raise TypeError(f"its factory must be callable, got {entry.value!r}")
 
 
 ENCODERS = Registry(
@@ -41,6 +39,7 @@ ENCODERS = Registry(
     "dialmat.encoders",
     DEFAULT_PLUGINS,
     check=_check,
+    factories=True,
     registration_error=EncoderRegistrationError,
     unknown_error=UnknownEncoderError,
 )

@@ -55,7 +55,11 @@ class Entry:
 
 
 class Registry:
-    """Names -> entries, filled by the plugins that implement `hook`."""
+    """Names -> entries, filled by the plugins that implement `hook`.
+
+    `factories=True`: each value must be callable (a factory that builds the thing); `check`
+    validates an entry further and raises ValueError or TypeError naming what is wrong.
+    """
 
     def __init__(
         self,
@@ -65,11 +69,12 @@ class Registry:
         group: str,
         defaults: tuple[str, ...] = (),
         check: Callable[[Entry], None] | None = None,
+        factories: bool = False,
         registration_error: type[RegistrationError] = RegistrationError,
         unknown_error: type[UnknownNameError] = UnknownNameError,
     ) -> None:
         self.kind, self.hook, self.hookspecs, self.group = kind, hook, hookspecs, group
-        self.defaults, self.check = defaults, check
+        self.defaults, self.check, self.factories = defaults, check, factories
         self.registration_error, self.unknown_error = registration_error, unknown_error
 
     def entries(self, pattern: str | None = None) -> list[Entry]:
@@ -99,9 +104,12 @@ class Registry:
                         f"{found[name].plugin!r} and by plugin {plugin!r}; rename one of them"
                     )
                 entry = Entry(name, value, description, plugin, dist, dict(info))
-                if self.check is not None:
+                if self.check is not None or self.factories:
                     try:
-                        self.check(entry)
+                        if self.factories and not callable(value):
+                            raise TypeError(f"its factory must be callable, got {value!r}")
+                        if self.check is not None:
+                            self.check(entry)
                     except (ValueError, TypeError, KeyError) as exc:
                         message = exc.args[0] if isinstance(exc, KeyError) else exc
                         raise self.registration_error(

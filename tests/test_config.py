@@ -95,7 +95,8 @@ def _readme_overrides():
     """Every `--set KEY=VALUE` the README shows, parsed as a shell would."""
     text = README.read_text()
     found = re.findall(r"--set\s+('[^']*'|\"[^\"]*\"|\S+?)(?=[\s`]|$)", text)
-    return sorted({shlex.split(token)[0] for token in found})
+    pairs = {shlex.split(token)[0] for token in found}
+    return sorted(p for p in pairs if re.match(r"[a-z_]+[.=]", p))  # not the KEY=VALUE prose
 
 
 @pytest.mark.parametrize("pair", _readme_overrides())
@@ -120,6 +121,10 @@ def test_every_override_the_readme_documents_reaches_its_field(pair):
             got = field(config, path)
             got = list(got) if isinstance(got, tuple) else got
             assert got == want, (pair, path, got)
+            site, _, leaf = path.removeprefix("policy.mat.").partition(".")
+            if path.startswith("policy.mat.") and site in config.policy.mat.sites:
+                # and the MomentPerturbation training builds for that site has it
+                assert getattr(mat_sites_of(config)[site], leaf) == want, (pair, path)
     assert _readme_overrides(), "the README documents no --set"
 
 

@@ -27,16 +27,10 @@ NUM_ACTIONS, NUM_OBJECTS, VOCAB = 5, 3, 20
 TEXT_DIMS = {"clip-text": 6, "deberta": 5}
 FRAME_DIMS = {"clip-image": 7, "resnet": 4}
 FRAME_GRIDS = {"clip-image": (3, 2), "resnet": (2, 2)}  # (cells, channels) at each vector's end
-TINY = dict(  # grid_attention on: these tests exercise it (the paper's default is off)
-    d_model=16,
-    heads=2,
-    ff=32,
-    layers=2,
-    dropout=0.0,
-    attention_dropout=0.0,
-    input_dropout=0.0,
-    grid_attention=True,
+TINY = dict(
+    d_model=16, heads=2, ff=32, layers=2, dropout=0.0, attention_dropout=0.0, input_dropout=0.0
 )
+TINY["grid_attention"] = True  # these tests exercise it (the paper's default is off)
 
 KINDS = ("feature", "sequence", "words", "feature-pooled", "sequence-pooled", "words-pooled")
 # "-pooled": answers="pooled", one vector per QA statement instead of its tokens

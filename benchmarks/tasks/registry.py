@@ -22,18 +22,13 @@ class UnknownTaskError(UnknownNameError):
     pass
 
 
-def _check(entry: Entry) -> None:
-    if not callable(entry.value):
-        raise TypeError(f"its factory must be callable, got {entry.value!r}")
-
-
 TASKS = Registry(
     "task",
     "register_tasks",
     "benchmarks.tasks.hookspecs",
     "dialmat.tasks",
     DEFAULT_PLUGINS,
-    check=_check,
+    factories=True,
     registration_error=TaskRegistrationError,
     unknown_error=UnknownTaskError,
 )
