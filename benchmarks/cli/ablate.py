@@ -5,11 +5,9 @@ from __future__ import annotations
 import argparse
 import os
 
-from benchmarks import ablate
 from benchmarks.cli.common import add_parser as add_command
 from benchmarks.cli.common import add_run_options, names, run_overrides
 from benchmarks.cli.report import print_results
-from policies.variants import BUILTIN_VARIANTS
 
 EXAMPLES = """\
 examples:
@@ -37,7 +35,7 @@ def add_parser(sub) -> None:
     ab.add_argument(
         "--variants",
         default=None,
-        help=f"comma-separated (default: the built-in {len(BUILTIN_VARIANTS)})",
+        help="comma-separated (default: the built-in seven, the paper's rows and two more)",
     )
     ab.add_argument("--seeds", default=None, help="comma-separated (default: 0..N-1 of the preset)")
     ab.add_argument(
@@ -62,6 +60,9 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from benchmarks import ablate
+    from policies.variants import BUILTIN_VARIANTS
+
     if args.jobs is not None and args.jobs < 1:
         raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
     try:

@@ -6,8 +6,6 @@ import argparse
 import sys
 from importlib import metadata
 
-from encoders.registry import UnknownNameError
-
 EXAMPLES = """\
 examples:
   dialmat perf                      every measurement: MAT, encoders, tasks, the policy
@@ -35,9 +33,6 @@ examples:
                                     the same performer, never asking
 """
 
-# A user's mistake (a name, a value, a file, a folder of another run): one line, no traceback.
-USER_ERRORS = (ValueError, UnknownNameError, FileNotFoundError, NotImplementedError)
-
 
 def version() -> str:
     try:
@@ -48,13 +43,21 @@ def version() -> str:
 
 def run_command(args: argparse.Namespace) -> int:
     """Run the parsed command; a user error exits with `dialmat COMMAND: message`."""
-    from benchmarks.ablate import RunFailedError
-
     try:
         return args.func(args)
-    except (*USER_ERRORS, RunFailedError) as exc:
+    except user_errors() as exc:
         message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         raise SystemExit(f"dialmat {args.command}: {message}") from None
+
+
+def user_errors() -> tuple[type[Exception], ...]:
+    """A user's mistake: a name, a value, a file, a folder of another run, a task that cannot
+    do it, a failed run of an ablation. One line, no traceback; anything else is a bug and
+    keeps its traceback. (Imported when an error is caught, so that --help stays fast.)"""
+    from benchmarks.ablate import RunFailedError
+    from encoders.registry import UnknownNameError
+
+    return (ValueError, UnknownNameError, FileNotFoundError, NotImplementedError, RunFailedError)
 
 
 def add_parser(sub, name: str, help: str, examples: str = EXAMPLES) -> argparse.ArgumentParser:

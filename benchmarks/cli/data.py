@@ -6,8 +6,6 @@ import argparse
 
 from benchmarks.cli.common import add_overrides
 from benchmarks.cli.common import add_parser as add_command
-from benchmarks.tasks import create_task
-from policies.overrides import parse_assignments
 
 
 def add_parser(sub) -> None:
@@ -27,6 +25,9 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from benchmarks.tasks import create_task
+    from policies.overrides import parse_assignments
+
     task = create_task(args.task)
     if not task.presets:
         raise ValueError(f"task {args.task!r} does not generate data")

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 
-import encoders
 from benchmarks.cli.common import warn
 
 
@@ -15,6 +14,8 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import encoders
+
     rows = encoders.encoder_infos(args.pattern)
     width = max([len(info.name) for info in rows] + [4])
     print(f"{'name':<{width}}  {'modality':<8}  {'plugin':<18}  description")

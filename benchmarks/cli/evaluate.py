@@ -5,9 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from benchmarks import run as runs
 from benchmarks.cli.common import add_parser as add_command
-from encoders.atomic import atomic_write_json
 
 
 def add_parser(sub) -> None:
@@ -27,6 +25,9 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from benchmarks import run as runs
+    from encoders.atomic import atomic_write_json
+
     if args.questioner not in runs.QUESTIONERS:
         raise ValueError(
             f"unknown questioner {args.questioner!r}; valid: " + ", ".join(runs.QUESTIONERS)

@@ -6,7 +6,6 @@ import argparse
 import json
 
 from benchmarks.cli.common import add_parser as add_command
-from encoders.atomic import atomic_write_json
 
 
 def add_parser(sub) -> None:
@@ -37,6 +36,7 @@ def add_parser(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from benchmarks.perf import run_suites
+    from encoders.atomic import atomic_write_json
 
     results, tables = run_suites(
         args.suite, args.device, args.rounds, args.threads, args.memory, args.quick

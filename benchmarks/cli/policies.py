@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
 
-from benchmarks.config import resolve
-from policies.config import MatConfig
-from policies.variants import variant_infos
+if TYPE_CHECKING:
+    from policies.config import MatConfig
 
 
 def add_parser(sub) -> None:
@@ -19,6 +19,9 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from benchmarks.config import resolve
+    from policies.variants import variant_infos
+
     rows = variant_infos(args.pattern)
     width = max([len(info.name) for info in rows] + [4])
     print(f"{'name':<{width}}  {'text':<20}  {'image':<20}  {'MAT sites':<34}  description")
@@ -34,6 +37,7 @@ def run(args: argparse.Namespace) -> int:
 def describe_sites(mat: MatConfig) -> str:
     """ "txt, ans eps 0.3 step 0.3": the sites that are on, grouped by their radius and step.
 
+    >>> from policies.config import MatConfig
     >>> describe_sites(MatConfig(sites=("txt", "act")))
     'txt, act eps 1 step 1'
     >>> describe_sites(MatConfig(sites=()))

@@ -7,8 +7,6 @@ import json
 import sys
 from pathlib import Path
 
-from benchmarks import report
-
 
 def add_parser(sub) -> None:
     rep = sub.add_parser("report", help="re-render an ablation's table and plot from results.json")
@@ -18,6 +16,8 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from benchmarks import report
+
     path = Path(args.results)
     path = path / "results.json" if path.is_dir() else path
     if not path.is_file():
@@ -34,6 +34,8 @@ def run(args: argparse.Namespace) -> int:
 
 def print_results(results: dict, fmt: str, out) -> None:
     """The finished table as markdown (what results.md holds), CSV or JSON."""
+    from benchmarks import report
+
     if fmt == "json":
         summary = {k: v for k, v in results.items() if k != "runs"}
         print(json.dumps(summary | {"table": report.table_rows(results)}, indent=2))

@@ -4,9 +4,6 @@ from __future__ import annotations
 
 import argparse
 
-from benchmarks import task_check
-from encoders.atomic import atomic_write_json
-
 
 def add_parser(sub) -> None:
     scripted = sub.add_parser("scripted", help="score dialgrid's scripted agents on a dataset")
@@ -20,6 +17,9 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from benchmarks import task_check
+    from encoders.atomic import atomic_write_json
+
     results = task_check.run(args.root, args.splits.split(","), args.episodes)
     print(task_check.format_table(results))
     if args.json:

@@ -4,9 +4,6 @@ from __future__ import annotations
 
 import argparse
 
-from benchmarks.tasks import task_infos
-from benchmarks.tasks.registry import task_presets
-
 
 def add_parser(sub) -> None:
     tasks = sub.add_parser(
@@ -16,6 +13,9 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from benchmarks.tasks import task_infos
+    from benchmarks.tasks.registry import task_presets
+
     print(f"{'name':<10}  {'presets':<22}  {'plugin':<28}  description")
     for info in task_infos():
         presets = ", ".join(task_presets(info)) or "-"

@@ -5,11 +5,8 @@ from __future__ import annotations
 import argparse
 import os
 
-from benchmarks import run as runs
 from benchmarks.cli.common import add_parser as add_command
 from benchmarks.cli.common import add_run_options, run_overrides
-from benchmarks.config import resolve
-from policies.distributed import distributed
 
 
 def add_parser(sub) -> None:
@@ -29,6 +26,10 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from benchmarks import run as runs
+    from benchmarks.config import resolve
+    from policies.distributed import distributed
+
     config = resolve(args.preset, args.variant, args.seed, run_overrides(args))
     with distributed(args.device) as device:
         runs.train_run(config, args.out, args.progress, device)
