@@ -11,8 +11,10 @@ import time
 import numpy as np
 import pytest
 
-from benchmarks import ablate, report
+from benchmarks import ablate, report, run
 from benchmarks.cli import main
+from benchmarks.config import RunConfig
+from policies.overrides import from_data
 
 SMALL = {"train.epochs": 1, "questioner.rl_episodes": 4}
 
@@ -51,6 +53,14 @@ def test_ablation_writes_table_csv_json_and_resumes(tiny_dataset, tmp_path, home
         ("dialmat", 1),
     ]
     assert all(r["summary"]["episodes"] == len(r["episodes"]) > 0 for r in results["runs"])
+    # Each worker (a spawned process) ran exactly the config the parent resolved: its run.json
+    # rebuilds it, and results.json records it.
+    resolved = _config(tiny_dataset).runs()
+    for entry in results["runs"]:
+        key = (entry["variant"], entry["seed"])
+        assert run.read_run(ablate.run_dir(out, *key)) == resolved[key]
+        assert from_data(RunConfig, entry["config"]) == resolved[key]
+    assert [v["label"] for v in results["variants"]] == ["Baseline", "DialMAT"]
     assert results["git_commit"] and results["versions"]["torch"]
     rows = report.table_rows(results)
     assert [r["variant"] for r in rows] == ["baseline", "dialmat"]  # the paper's order

@@ -128,6 +128,8 @@ def test_train_and_eval_through_the_cli(tiny_dataset, tmp_path, env, capsys):
     info = json.loads((out / "run.json").read_text())
     assert info["config"]["variant"] == "baseline"
     assert info["config"]["policy"]["text"] == ["words"]
+    # run.json rebuilds the very config the command resolved from its arguments
+    assert run.read_run(out) == resolve("tiny", "baseline", 0, {"data": str(tiny_dataset)})
     assert "torch" in info["versions"]
     for questioner in ("never", "all"):
         assert main(["eval", "--run", str(out), "--questioner", questioner, "--no-progress"]) == 0

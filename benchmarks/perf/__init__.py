@@ -12,18 +12,14 @@ import dataclasses
 from typing import Any
 
 SUITES = ("mat", "encoders", "tasks", "policies")
-SMOKE: dict[str, dict[str, Any]] = {  # per suite: the arguments of a seconds-long run
-    "encoders": {"items": 64, "repeats": 1},
-    "tasks": {"per_level": 10, "rounds": 1},
-    "policies": {
-        "scale": 0.02,
-        "batches": 3,
-        "batch_size": 8,
-        "episodes": 4,
-        "envs": 4,
-        "rounds": 1,
-    },
+# Per suite, the arguments of a seconds-long smoke run (`dialmat perf --quick`).
+SMOKE: dict[str, dict[str, Any]] = {
+    "mat": dict(vocab=50, d_model=16, layers=1, heads=2, seq_len=8, batch=4, rounds=3),
+    "encoders": dict(items=64, repeats=1),
+    "tasks": dict(per_level=10, rounds=1),
+    "policies": dict(scale=0.02, batches=3, batch_size=8, episodes=4, envs=4, rounds=1),
 }
+SMOKE["mat"].update(memory_steps=2, warmup=1)
 
 
 def run_suites(
@@ -49,7 +45,7 @@ def run_suites(
     for name in SUITES if suite == "all" else (suite,):
         module = _suite(name)
         if name == "mat":
-            cfg = module.SMOKE if smoke else module.MatPerfConfig()
+            cfg = module.MatPerfConfig(**(SMOKE[name] if smoke else {}))
             cfg = dataclasses.replace(cfg, device=device, memory=memory, threads=threads)
             cfg = cfg if rounds is None else dataclasses.replace(cfg, rounds=rounds)
             results[name] = module.run(cfg)

@@ -39,10 +39,6 @@ class MatPerfConfig:
     seed: int = 0
 
 
-SMOKE = MatPerfConfig(  # `dialmat perf --quick`: a few seconds
-    vocab=50, d_model=16, layers=1, heads=2, seq_len=8, batch=4, rounds=3, memory_steps=2, warmup=1
-)
-
 # (name, passes, target ratio over a clean step); the targets are the issue's.
 MODES = (
     ("clean", 1, None),
