@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import sys
@@ -248,6 +247,7 @@ def _policies(args: argparse.Namespace) -> int:
 def _train(args: argparse.Namespace) -> int:
     from benchmarks import run
     from benchmarks.presets import run_preset
+    from policies.distributed import distributed
     from policies.variants import UnknownVariantError
 
     try:
@@ -256,7 +256,7 @@ def _train(args: argparse.Namespace) -> int:
             import dataclasses
 
             preset = dataclasses.replace(preset, task=args.task)
-        with _distributed(args.device) as device:
+        with distributed(args.device) as device:
             info = run.train_run(
                 args.variant, preset, args.seed, args.out, args.data, args.progress, device
             )
@@ -269,31 +269,6 @@ def _train(args: argparse.Namespace) -> int:
     if os.environ.get("RANK", "0") == "0":  # under torchrun, one line for the run
         print(f"trained {info['variant']} (seed {info['seed']}) in {args.out}")
     return 0
-
-
-@contextlib.contextmanager
-def _distributed(device: str):
-    """Under torchrun (WORLD_SIZE > 1): a process group, gloo on CPU and NCCL on GPUs."""
-    import os
-
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        yield device
-        return
-    import torch
-    import torch.distributed as dist
-
-    if device.startswith("cuda"):
-        local = int(os.environ.get("LOCAL_RANK", "0"))
-        torch.cuda.set_device(local)
-        device, backend = f"cuda:{local}", "nccl"
-    else:
-        backend = "gloo"
-    dist.init_process_group(backend)
-    try:
-        yield device
-    finally:
-        dist.destroy_process_group()
 
 
 def _ablate(args: argparse.Namespace) -> int:

@@ -31,12 +31,13 @@ from benchmarks.tasks import create_task
 from benchmarks.tasks.base import Task, VectorEnv
 from encoders.atomic import atomic_write_json, atomic_write_text
 from policies import checkpoint
+from policies.distributed import barrier, rank_world
 from policies.features import FeatureTables
 from policies.policy import Performer, PolicySpec
 from policies.questioner import AskAll, AskAppearance, LearnedQuestioner, NeverAsk, QuestionerNet
 from policies.questioner import pretrain as pretrain_questioner
 from policies.rl import train_rl
-from policies.train import barrier, rank_world, train_performer
+from policies.train import train_performer
 from policies.variants import make_config, variant_info
 
 FORMAT = 1  # of run.json; a folder of another format is refused

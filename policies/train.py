@@ -24,7 +24,7 @@ from typing import Any, Protocol
 
 import numpy as np
 import torch
-import torch.distributed as dist
+from torch import nn
 from tqdm import tqdm
 
 import mat
@@ -32,8 +32,9 @@ from policies import checkpoint
 from policies.batch import choose_answers, collate
 from policies.config import TrainConfig
 from policies.data import Demo
-from policies.maper import Inputs, TextFeatures, imitation_loss
-from policies.policy import Performer
+from policies.distributed import all_ranks, barrier, gather, global_sum, rank_world, wrap_ddp
+from policies.maper import Inputs, MAPer, TextFeatures, imitation_loss
+from policies.policy import Performer, PolicySpec
 
 
 class FeatureSource(Protocol):
@@ -116,136 +117,30 @@ def train_performer(
     `out/best.pt` (the selected weights); an existing `last.pt` is resumed. `max_batches` stops
     early (for throughput measurements), without selecting.
     """
-    out = Path(out)
-    spec = performer.spec
-    model = performer.model
-    rank, world = rank_world()
-    net = _ddp(model) if world > 1 else model
-    sites = {
-        name: mat.MomentPerturbation(
-            model.sites()[name], config=spec.config.mat, name=name, seed=config.seed * 10 + i
-        )
-        for i, name in enumerate(spec.config.mat_sites)
-    }
-    adversary = (
-        mat.AdversarialTrainer(sites, steps=spec.config.mat_steps, mode="ascent", model=net)
-        if sites
-        else None
-    )
-    params = [p for p in model.parameters() if p.requires_grad]
-    optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
-    per_epoch = math.ceil(len(demos) / config.batch_size)
-    total = per_epoch * config.epochs
-    milestones = sorted({max(1, int(f * total)) for f in config.milestones})
-    schedule = torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones, gamma=config.gamma)
-    state = TrainState()
-    last = out / "last.pt"
-    if last.exists():
-        saved = checkpoint.load(last, kind="performer-train", variant=spec.variant)
-        _check_same_run(saved, spec, config, last)
-        model.load_state_dict(saved["model"])
-        optimizer.load_state_dict(saved["optimizer"])
-        schedule.load_state_dict(saved["schedule"])
-        for name, site in sites.items():
-            site.load_state_dict(saved["mat"][name])
-        rngs = saved["rng"]
-        if len(rngs) != world:
-            raise checkpoint.CheckpointError(
-                f"{last}: saved by {len(rngs)} processes, resumed by {world}; resume with "
-                f"the same number (the dropout streams are per process)"
-            )
-        torch.set_rng_state(rngs[rank])
-        state = TrainState(**saved["state"])
-
-    def save_last() -> None:
-        rngs = _gather(torch.get_rng_state(), world)  # every rank's dropout stream
-        if rank == 0:
-            payload = {
-                "spec": spec.to_dict(),
-                "train_config": dataclasses.asdict(config),
-                "model": model.state_dict(),
-                "optimizer": optimizer.state_dict(),
-                "schedule": schedule.state_dict(),
-                "mat": {name: site.state_dict() for name, site in sites.items()},
-                "rng": rngs,
-                "state": state.__dict__,
-            }
-            checkpoint.save(last, payload, kind="performer-train", variant=spec.variant)
-        barrier(world)
-
+    trainer = _Trainer(performer, config, len(demos), Path(out))
+    trainer.resume()
+    state = trainer.state
     bar = tqdm(
-        total=total,
+        total=trainer.total,
         initial=state.step,
-        desc=f"training {spec.variant}",
+        desc=f"training {performer.spec.variant}",
         unit="batch",
-        disable=not progress or rank != 0,
+        disable=not progress or trainer.rank != 0,
         dynamic_ncols=True,
     )
     done_batches = 0
     started = time.perf_counter()
     samples = 0
+    size = config.batch_size
     try:
         while state.epoch < config.epochs:
             order = torch.randperm(len(demos), generator=_generator(config.seed, state.epoch, -1))
-            model.train()
-            losses, norms = state.epoch_losses, state.epoch_norms
-            while state.batch < per_epoch:
+            performer.model.train()
+            while state.batch < trainer.per_epoch:
                 if max_batches is not None and done_batches >= max_batches:
                     return state
-                rows = order[
-                    state.batch * config.batch_size : (state.batch + 1) * config.batch_size
-                ]
-                rows = rows.tolist()
-                gen = _generator(config.seed, state.epoch, state.batch)
-                answers = choose_answers([demos[i] for i in rows], config.answer_rate, gen)
-                batch_counts = counts([demos[i] for i in rows])
-                mine = list(range(rank, len(rows), world))  # this rank's share of the global batch
-                # A rank with no share (a last batch smaller than the world) still joins the
-                # all-reduce, with one sample weighted zero.
-                weight = 1.0 if mine else 0.0
-                mine = mine or [0]
-                inputs, actions, objects = make_batch(
-                    demos, source, [rows[j] for j in mine], [answers[j] for j in mine], performer
-                )
-                inputs = inputs.to(performer.device)
-                actions, objects = actions.to(performer.device), objects.to(performer.device)
-
-                closure = functools.partial(
-                    _loss, net, inputs, actions, objects, batch_counts, config, weight
-                )
-
-                if adversary is not None:
-                    masks = {k: v for k, v in model.site_masks(inputs).items() if k in sites}
-                    stats = adversary.step(closure, masks=masks)
-                    loss_value = stats.clean_loss
-                else:
-                    loss = closure()
-                    loss.backward()
-                    loss_value = float(loss.detach())
-                if _all_finite(loss_value, params, world):
-                    norms.append(float(torch.nn.utils.clip_grad_norm_(params, config.grad_clip)))
-                    optimizer.step()
-                    losses.append(_global_sum(loss_value, world))
-                else:
-                    state.skipped.append({"epoch": state.epoch, "batch": state.batch})
-                    warnings.warn(
-                        f"training {spec.variant}: non-finite loss or gradient at epoch "
-                        f"{state.epoch} batch {state.batch}; skipped that update "
-                        f"({len(state.skipped)} skipped so far)",
-                        stacklevel=2,
-                    )
-                    if len(state.skipped) > max(10, total // 10):
-                        raise NonFiniteLossError(
-                            f"training {spec.variant}: {len(state.skipped)} of {state.step + 1} "
-                            f"updates had a non-finite loss or gradient; lower the lr or check "
-                            f"the data (last at epoch {state.epoch}, batch {state.batch})"
-                        )
-                optimizer.zero_grad(set_to_none=True)
-                with warnings.catch_warnings():  # the schedule counts batches, skipped ones too
-                    warnings.filterwarnings("ignore", "Detected call of `lr_scheduler")
-                    schedule.step()
-                state.batch += 1
-                state.step += 1
+                rows = order[state.batch * size : (state.batch + 1) * size].tolist()
+                loss_value = trainer.step(demos, source, rows)
                 done_batches += 1
                 samples += len(rows)
                 rate = samples / max(time.perf_counter() - started, 1e-9)
@@ -254,37 +149,200 @@ def train_performer(
                     epoch=state.epoch, loss=f"{loss_value:.3f}", samples_s=f"{rate:.0f}"
                 )
                 if state.step % config.checkpoint_every == 0:
-                    save_last()
-            val = validation_loss(performer, val_demos, val_source, config)
-            state.history.append(
-                {
-                    "epoch": state.epoch,
-                    "train_loss": float(np.mean(losses)) if losses else float("nan"),
-                    "grad_norm": float(np.mean(norms))
-                    if norms
-                    else float("nan"),  # before clipping
-                    "val_loss": val,
-                    "lr": optimizer.param_groups[0]["lr"],
-                }
-            )
-            if state.best is None or val < state.best["val_loss"]:
-                state.best = {"epoch": state.epoch, "val_loss": val}
-                if rank == 0:
-                    checkpoint.save(
-                        out / "best.pt",
-                        {"spec": spec.to_dict(), "model": model.state_dict(), "best": state.best},
-                        kind="performer",
-                        variant=spec.variant,
-                    )
-            state.epoch += 1
-            state.batch = 0
-            state.epoch_losses, state.epoch_norms = [], []
-            save_last()
+                    trainer.save_last()
+            trainer.end_epoch(val_demos, val_source)
     finally:
         bar.close()
-        for site in sites.values():  # the model is left as it came, without MAT's hooks
-            site.remove()
+        trainer.close()
     return state
+
+
+def make_mat(
+    model: MAPer, spec: PolicySpec, seed: int, net: nn.Module | None = None
+) -> tuple[dict[str, mat.MomentPerturbation], mat.AdversarialTrainer | None]:
+    """The MAT sites of `spec` on `model`, and the adversary that steps them (None: no sites).
+
+    `net` is the module the adversary runs (for its batch-norm statistics and DDP's `no_sync`):
+    `model` by default, or its DDP wrapper. Each site has a seed of its own, derived from `seed`.
+
+    >>> from policies.config import PolicyConfig
+    >>> from policies.data import Vocab
+    >>> spec = PolicySpec("v", PolicyConfig(mat_sites=("txt", "act")), ("left", "stop"), (),
+    ...                   Vocab.build(["go"]), (56, 56, 3))
+    >>> model = Performer(spec).model
+    >>> sites, adversary = make_mat(model, spec, seed=0)
+    >>> sorted(sites), type(adversary).__name__
+    (['act', 'txt'], 'AdversarialTrainer')
+    >>> for site in sites.values():
+    ...     site.remove()
+    """
+    sites = {
+        name: mat.MomentPerturbation(
+            model.sites()[name], config=spec.config.mat, name=name, seed=seed * 10 + i
+        )
+        for i, name in enumerate(spec.config.mat_sites)
+    }
+    net = model if net is None else net
+    adversary = (
+        mat.AdversarialTrainer(sites, steps=spec.config.mat_steps, mode="ascent", model=net)
+        if sites
+        else None
+    )
+    return sites, adversary
+
+
+class _Trainer:
+    """What one training run holds (model, its DDP wrapper, MAT, optimizer, schedule, counters)
+    and the parts of `train_performer` that change it: resume, a step, an epoch's end."""
+
+    def __init__(self, performer: Performer, config: TrainConfig, num_demos: int, out: Path):
+        self.performer, self.config, self.out = performer, config, out
+        self.spec, self.model = performer.spec, performer.model
+        self.rank, self.world = rank_world()
+        self.net = wrap_ddp(self.model) if self.world > 1 else self.model
+        self.sites, self.adversary = make_mat(self.model, self.spec, config.seed, self.net)
+        self.params = [p for p in self.model.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.AdamW(
+            self.params, lr=config.lr, weight_decay=config.weight_decay
+        )
+        self.per_epoch = math.ceil(num_demos / config.batch_size)
+        self.total = self.per_epoch * config.epochs
+        milestones = sorted({max(1, int(f * self.total)) for f in config.milestones})
+        self.schedule = torch.optim.lr_scheduler.MultiStepLR(
+            self.optimizer, milestones, gamma=config.gamma
+        )
+        self.state = TrainState()
+        self.last = out / "last.pt"
+
+    def resume(self) -> None:
+        """Carry on from `last.pt` when there is one (of this same run, saved by as many ranks)."""
+        if not self.last.exists():
+            return
+        saved = checkpoint.load(self.last, kind="performer-train", variant=self.spec.variant)
+        _check_same_run(saved, self.spec, self.config, self.last)
+        self.model.load_state_dict(saved["model"])
+        self.optimizer.load_state_dict(saved["optimizer"])
+        self.schedule.load_state_dict(saved["schedule"])
+        for name, site in self.sites.items():
+            site.load_state_dict(saved["mat"][name])
+        rngs = saved["rng"]
+        if len(rngs) != self.world:
+            raise checkpoint.CheckpointError(
+                f"{self.last}: saved by {len(rngs)} processes, resumed by {self.world}; resume "
+                f"with the same number (the dropout streams are per process)"
+            )
+        torch.set_rng_state(rngs[self.rank])
+        self.state = TrainState(**saved["state"])
+
+    def step(self, demos: Sequence[Demo], source: FeatureSource, rows: list[int]) -> float:
+        """One update from the global batch `rows` (this rank computes its share); the batch's
+        clean loss on this rank. A non-finite loss or gradient skips the update, not the batch."""
+        config, state = self.config, self.state
+        inputs, actions, objects, batch_counts, weight = self._share(demos, source, rows)
+        closure = functools.partial(
+            _loss, self.net, inputs, actions, objects, batch_counts, config, weight
+        )
+        if self.adversary is not None:
+            masks = {k: v for k, v in self.model.site_masks(inputs).items() if k in self.sites}
+            loss_value = self.adversary.step(closure, masks=masks).clean_loss
+        else:
+            loss = closure()
+            loss.backward()
+            loss_value = float(loss.detach())
+        if _all_finite(loss_value, self.params, self.world):
+            norm = torch.nn.utils.clip_grad_norm_(self.params, config.grad_clip)
+            state.epoch_norms.append(float(norm))
+            self.optimizer.step()
+            state.epoch_losses.append(global_sum(loss_value, self.world))
+        else:
+            state.skipped.append({"epoch": state.epoch, "batch": state.batch})
+            warnings.warn(
+                f"training {self.spec.variant}: non-finite loss or gradient at epoch "
+                f"{state.epoch} batch {state.batch}; skipped that update "
+                f"({len(state.skipped)} skipped so far)",
+                stacklevel=3,  # train_performer's caller
+            )
+            if len(state.skipped) > max(10, self.total // 10):
+                raise NonFiniteLossError(
+                    f"training {self.spec.variant}: {len(state.skipped)} of {state.step + 1} "
+                    f"updates had a non-finite loss or gradient; lower the lr or check "
+                    f"the data (last at epoch {state.epoch}, batch {state.batch})"
+                )
+        self.optimizer.zero_grad(set_to_none=True)
+        with warnings.catch_warnings():  # the schedule counts batches, skipped ones too
+            warnings.filterwarnings("ignore", "Detected call of `lr_scheduler")
+            self.schedule.step()
+        state.batch += 1
+        state.step += 1
+        return loss_value
+
+    def _share(self, demos, source, rows):
+        """This rank's share of the global batch `rows` on the device, the global batch's
+        counts, and the loss's weight."""
+        config, state = self.config, self.state
+        gen = _generator(config.seed, state.epoch, state.batch)
+        answers = choose_answers([demos[i] for i in rows], config.answer_rate, gen)
+        batch_counts = counts([demos[i] for i in rows])
+        mine = list(range(self.rank, len(rows), self.world))  # every world-th sample
+        # A rank with no share (a last batch smaller than the world) still joins the
+        # all-reduce, with one sample weighted zero.
+        weight = 1.0 if mine else 0.0
+        mine = mine or [0]
+        inputs, actions, objects = make_batch(
+            demos, source, [rows[j] for j in mine], [answers[j] for j in mine], self.performer
+        )
+        device = self.performer.device
+        return inputs.to(device), actions.to(device), objects.to(device), batch_counts, weight
+
+    def end_epoch(self, val_demos: Sequence[Demo], val_source: FeatureSource) -> None:
+        """The epoch's history row (with its validation loss), `best.pt` when that loss is the
+        lowest so far, then `last.pt` at the start of the next epoch."""
+        state = self.state
+        losses, norms = state.epoch_losses, state.epoch_norms
+        val = validation_loss(self.performer, val_demos, val_source, self.config)
+        state.history.append(
+            {
+                "epoch": state.epoch,
+                "train_loss": float(np.mean(losses)) if losses else float("nan"),
+                "grad_norm": float(np.mean(norms)) if norms else float("nan"),  # before clipping
+                "val_loss": val,
+                "lr": self.optimizer.param_groups[0]["lr"],
+            }
+        )
+        if state.best is None or val < state.best["val_loss"]:
+            state.best = {"epoch": state.epoch, "val_loss": val}
+            if self.rank == 0:
+                payload = {"spec": self.spec.to_dict(), "model": self.model.state_dict()}
+                payload["best"] = state.best
+                checkpoint.save(
+                    self.out / "best.pt", payload, kind="performer", variant=self.spec.variant
+                )
+        state.epoch += 1
+        state.batch = 0
+        state.epoch_losses, state.epoch_norms = [], []
+        self.save_last()
+
+    def save_last(self) -> None:
+        """`last.pt`: everything `resume` needs to go on as if never stopped (rank 0 writes)."""
+        rngs = gather(torch.get_rng_state(), self.world)  # every rank's dropout stream
+        if self.rank == 0:
+            payload = {
+                "spec": self.spec.to_dict(),
+                "train_config": dataclasses.asdict(self.config),
+                "model": self.model.state_dict(),
+                "optimizer": self.optimizer.state_dict(),
+                "schedule": self.schedule.state_dict(),
+                "mat": {name: site.state_dict() for name, site in self.sites.items()},
+                "rng": rngs,
+                "state": self.state.__dict__,
+            }
+            checkpoint.save(self.last, payload, kind="performer-train", variant=self.spec.variant)
+        barrier(self.world)
+
+    def close(self) -> None:
+        """Leave the model as it came, without MAT's hooks."""
+        for site in self.sites.values():
+            site.remove()
 
 
 @torch.no_grad()
@@ -330,57 +388,11 @@ def _generator(seed: int, epoch: int, batch: int) -> torch.Generator:
     return torch.Generator().manual_seed(((seed * 1_000_003 + epoch) * 1_000_003 + batch) % 2**63)
 
 
-def rank_world() -> tuple[int, int]:
-    """(rank, world size) under torch.distributed, (0, 1) without it."""
-    if dist.is_available() and dist.is_initialized():
-        return dist.get_rank(), dist.get_world_size()
-    return 0, 1
-
-
-def _ddp(model: torch.nn.Module) -> torch.nn.Module:
-    from torch.nn.parallel import DistributedDataParallel
-
-    net = DistributedDataParallel(model)
-
-    def sum_hook(_state, bucket):  # no annotations: DDP checks them against its own types
-        # Sum, not DDP's mean: each rank's loss is already divided by the global batch's counts.
-        fut = dist.all_reduce(bucket.buffer(), async_op=True).get_future()
-        return fut.then(lambda f: f.value()[0])
-
-    net.register_comm_hook(None, sum_hook)
-    return net
-
-
 def _all_finite(loss: float, params: list[torch.Tensor], world: int) -> bool:
     ok = math.isfinite(loss) and all(
         p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params
     )
-    if world > 1:  # every rank skips, or none does
-        flag = torch.tensor([1.0 if ok else 0.0])
-        dist.all_reduce(flag, op=dist.ReduceOp.MIN)
-        ok = bool(flag.item())
-    return ok
-
-
-def _gather(obj: Any, world: int) -> list[Any]:
-    if world == 1:
-        return [obj]
-    out: list[Any] = [None] * world
-    dist.all_gather_object(out, obj)
-    return out
-
-
-def _global_sum(value: float, world: int) -> float:
-    if world == 1:
-        return value
-    t = torch.tensor([value], dtype=torch.float64)
-    dist.all_reduce(t)
-    return float(t.item())
-
-
-def barrier(world: int) -> None:
-    if world > 1:
-        dist.barrier()
+    return all_ranks(ok, world)  # every rank skips, or none does
 
 
 def _check_same_run(saved: dict, spec, config: TrainConfig, path: Path) -> None:
