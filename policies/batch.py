@@ -20,7 +20,8 @@ import numpy as np
 import torch
 
 from policies.data import Demo
-from policies.maper import Inputs, TextFeatures
+from policies.features import TextFeatures
+from policies.maper import Inputs
 
 IGNORE = -100  # F.cross_entropy's ignore_index
 

@@ -28,6 +28,7 @@ from encoders.cache import FeatureCache, data_fingerprint
 from policies.config import WORDS, PolicyConfig
 from policies.data import Demo, Vocab
 
+# One role's text features: (tokens, mask, pooled), or (ids, mask, None) for `words` (above)
 TextFeatures = tuple[torch.Tensor, torch.Tensor, "torch.Tensor | None"]
 
 

@@ -30,9 +30,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from policies.config import WORDS, PolicyConfig
+from policies.features import TextFeatures
 from policies.transformer import NEVER, Transformer
-
-TextFeatures = tuple[torch.Tensor, torch.Tensor, "torch.Tensor | None"]
 
 
 @dataclass
@@ -79,14 +78,6 @@ class TextInput(nn.Module):
             self.projs = nn.ModuleDict({r: nn.Linear(dims[r], d) for r in self.roles})
 
     def forward(self, feats: dict[str, TextFeatures]) -> tuple[torch.Tensor, torch.Tensor]:
-        return self._tokens(feats)
-
-    def mask(self, feats: dict[str, TextFeatures]) -> torch.Tensor:
-        if self.words is not None or self.join == "feature" or len(self.roles) == 1:
-            return feats[self.roles[-1]][1]
-        return torch.cat([feats[r][1] for r in self.roles], 1)
-
-    def _tokens(self, feats: dict[str, TextFeatures]) -> tuple[torch.Tensor, torch.Tensor]:
         if self.words is not None:
             ids, mask, _ = feats[WORDS]
             return self.proj(self.words(ids)), mask
@@ -99,6 +90,11 @@ class TextInput(nn.Module):
             return self.proj(torch.cat([*parts, tokens], -1)), mask
         hs = [self.projs[r](feats[r][0]) for r in self.roles]
         return torch.cat(hs, 1), self.mask(feats)
+
+    def mask(self, feats: dict[str, TextFeatures]) -> torch.Tensor:
+        if self.words is not None or self.join == "feature" or len(self.roles) == 1:
+            return feats[self.roles[-1]][1]
+        return torch.cat([feats[r][1] for r in self.roles], 1)
 
 
 class PooledAnswerInput(nn.Module):

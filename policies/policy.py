@@ -18,8 +18,6 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
-import torch
-
 from mat import PerturbationConfig
 from policies.config import PolicyConfig
 from policies.data import Vocab
@@ -82,6 +80,3 @@ class Performer:
             vocab_size=len(spec.vocab),
             frame_grids=self.featurizer.frame_grids(spec.frame_shape),
         ).to(device)
-
-    def state_dict(self) -> dict[str, torch.Tensor]:
-        return self.model.state_dict()

@@ -33,7 +33,8 @@ from policies.batch import choose_answers, collate
 from policies.config import TrainConfig
 from policies.data import Demo
 from policies.distributed import all_ranks, barrier, gather, global_sum, rank_world, wrap_ddp
-from policies.maper import Inputs, MAPer, TextFeatures, imitation_loss
+from policies.features import TextFeatures
+from policies.maper import Inputs, MAPer, imitation_loss
 from policies.policy import Performer, PolicySpec
 
 
