@@ -3,9 +3,10 @@
 Both give the same thing for the same input, so training from the cache and evaluating online
 with live frames see one representation:
 - text, per role: `(tokens (N, L, D), mask (N, L), pooled (N, D))`, or for the `words` role
-  `(ids (N, L), mask (N, L), None)`;
+  `(ids (N, L), mask (N, L), None)`, as tensors on the encoders' device;
 - frames, per role: one vector per frame (N, F): the pooled feature, and with `image_grid`
-  the flattened grid/patch features after it.
+  the flattened grid/patch features after it; as host numpy arrays (what the cache holds), or
+  as tensors on the encoders' device from `Featurizer.frame_features`.
 
 >>> import numpy as np
 >>> from policies.config import PolicyConfig
@@ -36,7 +37,7 @@ class Featurizer:
     """The frozen encoders of a config's roles, run on raw strings and frames."""
 
     def __init__(self, config: PolicyConfig, vocab: Vocab, device: str = "cpu") -> None:
-        self.config, self.vocab = config, vocab
+        self.config, self.vocab, self.device = config, vocab, device
         self.encoders: dict[str, encoders.Encoder] = {}
         for role in (*config.text, *config.image):
             if role == WORDS:
@@ -72,29 +73,36 @@ class Featurizer:
 
     @torch.no_grad()
     def text(self, strings: Sequence[str]) -> dict[str, TextFeatures]:
+        """Per text role, the features of `strings`, on this featurizer's device."""
         out: dict[str, TextFeatures] = {}
         for role in self.config.text:
             if role == WORDS:
-                out[role] = _pad_ids([self.vocab.encode(s) for s in strings])
+                out[role] = _pad_ids([self.vocab.encode(s) for s in strings], self.device)
             else:
                 f = self.encoders[role].encode(list(strings))
-                out[role] = (f.tokens.float().cpu(), f.mask.cpu(), f.pooled.float().cpu())
+                out[role] = (f.tokens.float(), f.mask, f.pooled.float())
         return out
 
     @torch.no_grad()
-    def frames(self, frames: np.ndarray) -> dict[str, np.ndarray]:
+    def frame_features(self, frames: np.ndarray) -> dict[str, torch.Tensor]:
+        """Per image role, one vector per frame (N, F), on this featurizer's device."""
         batch = torch.from_numpy(np.ascontiguousarray(frames))
         return {
             r: _frame_vectors(self.encoders[r].encode(batch), self.config.image_grid)
             for r in self.config.image
         }
 
+    def frames(self, frames: np.ndarray) -> dict[str, np.ndarray]:
+        """`frame_features` on the host, as numpy: what the cache and `collate` take."""
+        return {r: v.cpu().numpy() for r, v in self.frame_features(frames).items()}
+
 
 class FeatureTables:
     """Every text and frame of a set of demos, featurised once (through the feature cache).
 
     `text(strings)` and `frames(i)` look up what `Featurizer.text` / `Featurizer.frames` would
-    compute for the strings / for demo i's frames.
+    compute for the strings / for demo i's frames. Text read from the cache stays on the host
+    (a whole split's tokens may not fit a GPU); a batch's `Inputs.to(device)` moves its rows.
     """
 
     def __init__(
@@ -142,12 +150,13 @@ class FeatureTables:
         rows = torch.tensor([self.row[s] for s in strings], dtype=torch.long)
         out = {}
         for role, (tokens, mask, pooled) in self._text.items():
-            m = mask[rows]
+            here = rows.to(mask.device)  # a table made here is on the featurizer's device
+            m = mask[here]
             length = max(int(m.sum(1).max()), 1)  # trim the padding no string here needs
             out[role] = (
-                tokens[rows, :length],
+                tokens[here, :length],
                 m[:, :length],
-                None if pooled is None else pooled[rows],
+                None if pooled is None else pooled[here],
             )
         return out
 
@@ -156,16 +165,17 @@ class FeatureTables:
         return {role: table[a:b] for role, table in self._frames.items()}
 
 
-def _frame_vectors(features: encoders.Features, grid: bool) -> np.ndarray:
-    parts = [features.pooled.float().cpu().numpy()]
+def _frame_vectors(features: encoders.Features, grid: bool) -> torch.Tensor:
+    parts = [features.pooled.float()]
     if grid and features.tokens is not None:
-        parts.append(features.tokens.float().cpu().reshape(len(features.pooled), -1).numpy())
-    return np.concatenate(parts, axis=1)
+        parts.append(features.tokens.float().reshape(len(features.pooled), -1))
+    return torch.cat(parts, 1)
 
 
-def _pad_ids(ids: list[list[int]]) -> TextFeatures:
+def _pad_ids(ids: list[list[int]], device: str) -> TextFeatures:
     length = max(len(x) for x in ids)
     out = torch.zeros(len(ids), length, dtype=torch.long)
     for i, x in enumerate(ids):
         out[i, : len(x)] = torch.tensor(x)
+    out = out.to(device)  # filled row by row on the host, then moved at once
     return out, out != 0, None

@@ -112,7 +112,7 @@ def _run_chunk(
     caches = None
     t = 0
     while live:
-        feats = {r: torch.from_numpy(v) for r, v in featurizer.frames(frames[live]).items()}
+        feats = featurizer.frame_features(frames[live])  # on the model's device, kept there
         vectors = torch.cat([feats[r] for r in spec.config.image], 1)
         live_texts = [texts[i] for i in live]
         questions = questioner.questions(live_texts, vectors, t, live)
