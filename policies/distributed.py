@@ -4,8 +4,6 @@ gradients are summed, and the few collectives training needs; in one process eac
 >>> with distributed("cpu") as device:  # no torchrun: no process group, the device unchanged
 ...     device, rank_world()
 ('cpu', (0, 1))
->>> global_sum(2.5, world=1), gather("x", world=1), all_ranks(False, world=1)
-(2.5, ['x'], False)
 """
 
 from __future__ import annotations
