@@ -19,8 +19,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-import torch
-
 from policies.config import PolicyConfig
 from policies.data import Vocab
 from policies.features import Featurizer
@@ -77,6 +75,3 @@ class Performer:
             vocab_size=len(spec.vocab),
             frame_grids=self.featurizer.frame_grids(spec.frame_shape),
         ).to(device)
-
-    def state_dict(self) -> dict[str, torch.Tensor]:
-        return self.model.state_dict()

@@ -20,7 +20,7 @@ from policies.config import MAT_SITES, MatConfig, PolicyConfig, TrainConfig
 from policies.data import Demo
 from policies.overrides import ConfigError, apply, check_keys, from_data, parse_assignments, to_data
 from policies.policy import Performer
-from policies.train import make_sites
+from policies.train import make_mat
 
 README = Path(__file__).resolve().parent.parent / "README.md"
 
@@ -42,7 +42,7 @@ def mat_sites_of(config):
     task = create_task("dialgrid")
     demo = Demo("t", "go to the ball", (), np.zeros((1, 56, 56, 3), np.uint8), (0,), (-1,))
     performer = Performer(make_spec(config.variant, config.policy, task, [demo]))
-    sites = make_sites(performer.model, performer.spec, config.train.seed)
+    sites, _ = make_mat(performer.model, performer.spec, config.train.seed)
     try:
         return {name: site.config for name, site in sites.items()}
     finally:
