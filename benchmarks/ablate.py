@@ -24,15 +24,14 @@ from typing import Any
 from tqdm import tqdm
 
 from benchmarks import report, run
-from benchmarks.config import RunConfig, home, resolve
+from benchmarks.config import RunConfig, home, preset_info, resolve
 from benchmarks.policy_data import demos_from_episodes
-from benchmarks.presets import preset_info
 from benchmarks.tasks import TaskUnsupportedError, create_task
 from encoders.atomic import atomic_write_json
 from policies.data import Vocab, all_texts
 from policies.features import FeatureTables, Featurizer
-from policies.overrides import merge, to_data
-from policies.variants import BUILTIN_VARIANTS, variant_infos
+from policies.overrides import differences, merge, to_data
+from policies.variants import BUILTIN_VARIANTS
 
 SHARED_SPLITS = ("train", "pseudo_valid")  # the splits whose features every run reads
 
@@ -204,11 +203,7 @@ def collect(
             result = json.loads(path.read_text())
             entry.update(summary=result["summary"], episodes=result["episodes"])
         entries.append(entry)
-    table = [
-        {"name": e.name, "label": e.label, "paper": e.paper}
-        for e in variant_infos()
-        if e.name in config.variants
-    ]
+    table = report.variant_rows(config.variants)
     results = {
         "format": 2,
         "config": config.to_dict(),
@@ -233,7 +228,7 @@ def _claim(out: Path, config: AblationConfig, restart: bool) -> None:
         theirs = json.loads(path.read_text())
         if theirs != mine:
             if not restart:
-                diff = sorted(k for k in mine if mine[k] != theirs.get(k))
+                diff = differences(mine, theirs)
                 raise AblationFolderError(
                     f"{out} holds an ablation of another config (differs in: "
                     f"{', '.join(diff)}); pass --restart to start over there, or another --out"

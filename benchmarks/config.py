@@ -26,9 +26,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from benchmarks.presets import preset_info
+from encoders.registry import Entry, RegistrationError, Registry, UnknownNameError
 from policies.config import PolicyConfig, QuestionerConfig, TrainConfig
-from policies.overrides import ConfigError, apply, merge
+from policies.overrides import ConfigError, apply, check_keys, merge
 from policies.variants import make_config
 
 
@@ -66,9 +66,51 @@ class RunConfig:
     eval: EvalConfig = EvalConfig()
 
 
-# Fields resolve's own arguments set (the CLI's --variant, --preset, --seed): not overrides.
-FIXED = {"variant": "variant", "preset": "preset", "seed": "seed", "train.seed": "seed"}
-FIXED["questioner.seed"] = "seed"
+SEED_FLAG = "--seed (ablate: --seeds)"
+FIXED = {  # fields that resolve's own arguments set -> the flags that give them
+    "variant": "--variant (ablate: --variants)",
+    "preset": "--preset",
+    "seed": SEED_FLAG,
+    "train.seed": SEED_FLAG,
+    "questioner.seed": SEED_FLAG,
+}
+
+
+class PresetRegistrationError(RegistrationError):
+    """A plugin registered a preset wrongly (a name taken, an unknown config field)."""
+
+
+class UnknownPresetError(UnknownNameError):
+    pass
+
+
+def _check_preset(entry: Entry) -> None:
+    seeds = entry.seeds
+    if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
+        raise ValueError(f"seeds must be an int >= 1, got {seeds!r}")
+    check_keys(RunConfig, entry.value)  # every key and type, at registration
+
+
+PRESETS = Registry(
+    "preset",
+    hook="register_presets",
+    hookspecs="benchmarks.hookspecs",
+    group="dialmat.presets",
+    defaults=("benchmarks.presets",),
+    check=_check_preset,
+    info={"seeds": 3},  # how many seeds an ablation runs by default
+    registration_error=PresetRegistrationError,
+    unknown_error=UnknownPresetError,
+)
+
+
+def preset_info(name: str) -> Entry:
+    """The registration of a preset: `.value` its overrides, `.seeds`, `.description`.
+
+    >>> preset_info("quick").seeds, preset_info("quick").value["train"]["epochs"]
+    (3, 3)
+    """
+    return PRESETS.get(name)
 
 
 def resolve(
@@ -84,7 +126,7 @@ def resolve(
     overrides = dict(overrides or {})
     for key, flag in FIXED.items():
         if _has(overrides, key):
-            raise ConfigError(f"{key} is not an override: give it with --{flag}")
+            raise ConfigError(f"{key} is not an override: give it with {flag}")
     config = apply(config, overrides)
     config = dataclasses.replace(
         config,

@@ -1,21 +1,19 @@
-"""Run presets: named tables of overrides over `RunConfig`'s defaults (which are the paper's).
+"""The built-in run presets: named tables of overrides over `RunConfig`'s defaults (the paper's).
 
 A preset says which task data, encoders, sizes and training lengths every variant of a run
 shares, and how many seeds an ablation runs by default. The built-ins are registered through
-the `register_presets` hook (entry-point group `dialmat.presets`), the door a third party uses.
+the `register_presets` hook (entry-point group `dialmat.presets`), the door a third party uses;
+`benchmarks.config.PRESETS` is their registry.
 
->>> preset_info("quick").seeds
-3
->>> preset_info("quick").value["train"]["epochs"]
-3
+>>> BUILTIN["quick"][0]["train"]["epochs"], BUILTIN["quick"][1]
+(3, 3)
 """
 
 from __future__ import annotations
 
 from benchmarks.hookspecs import hookimpl
-from encoders.registry import Entry, RegistrationError, Registry, UnknownNameError
 from policies.config import PAPER_ARCHS, TINY_ENCODERS
-from policies.overrides import check_keys, merge
+from policies.overrides import merge
 
 # The CPU scale the small presets share: tiny frozen encoders and a width-64 model, trained at
 # a higher lr than E.T.'s width-768 one wants, and a small Questioner.
@@ -112,41 +110,7 @@ BUILTIN = {  # name -> (overrides, seeds of an ablation, description)
 }
 
 
-class PresetRegistrationError(RegistrationError):
-    """A plugin registered a preset wrongly (a name taken, an unknown config field)."""
-
-
-class UnknownPresetError(UnknownNameError):
-    pass
-
-
 @hookimpl
 def register_presets(register):
     for name, (overrides, seeds, description) in BUILTIN.items():
         register(name, overrides, description=description, seeds=seeds)
-
-
-def _check(entry: Entry) -> None:
-    from benchmarks.config import RunConfig
-
-    seeds = entry.info.setdefault("seeds", 3)
-    if not isinstance(seeds, int) or seeds < 1:
-        raise ValueError(f"seeds must be an int >= 1, got {seeds!r}")
-    check_keys(RunConfig, entry.value)  # every key and type, at registration
-
-
-PRESETS = Registry(
-    "preset",
-    "register_presets",
-    "benchmarks.hookspecs",
-    "dialmat.presets",
-    ("benchmarks.presets",),
-    check=_check,
-    registration_error=PresetRegistrationError,
-    unknown_error=UnknownPresetError,
-)
-
-
-def preset_info(name: str) -> Entry:
-    """The registration of a preset: `.value` its overrides, `.seeds`, `.description`."""
-    return PRESETS.get(name)

@@ -42,7 +42,7 @@ def table_rows(results: dict[str, Any]) -> list[dict[str, Any]]:
     each metric's mean and CI; the label and the paper's numbers come from results.json."""
     runs = results["runs"]
     rows = []
-    for variant in results["variants"]:
+    for variant in _variants(results):
         name = variant["name"]
         done = [r for r in runs if r["variant"] == name and r.get("summary")]
         if not done:
@@ -56,6 +56,25 @@ def table_rows(results: dict[str, Any]) -> list[dict[str, Any]]:
         row["paper"] = tuple(variant["paper"]) if variant["paper"] else None
         rows.append(row)
     return rows
+
+
+def _variants(results: dict[str, Any]) -> list[dict[str, Any]]:
+    """Each variant's name, label and paper numbers, in the table's order. A results.json of
+    format 1 (before they were recorded) takes them from the variants registered now."""
+    if "variants" in results:
+        return results["variants"]
+    return variant_rows(results["config"]["variants"])
+
+
+def variant_rows(names: Sequence[str]) -> list[dict[str, Any]]:
+    """Name, Table 1 label and the paper's numbers of each variant in `names`, in the order
+    the variants registered (the table's); a name no plugin registers now keeps its name."""
+    from policies.variants import variant_infos
+
+    known = [e for e in variant_infos() if e.name in names]
+    rows = [{"name": e.name, "label": e.label or e.name, "paper": e.paper} for e in known]
+    seen = {e.name for e in known}
+    return rows + [{"name": n, "label": n, "paper": None} for n in names if n not in seen]
 
 
 def format_table(results: dict[str, Any]) -> str:

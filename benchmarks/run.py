@@ -36,7 +36,7 @@ from policies.data import Vocab
 from policies.distributed import barrier, rank_world
 from policies.features import FeatureTables, Featurizer
 from policies.online import run_episodes
-from policies.overrides import ConfigError, from_data, to_data
+from policies.overrides import ConfigError, differences, from_data, to_data
 from policies.policy import Performer, PolicySpec
 from policies.questioner import AskAll, AskAppearance, LearnedQuestioner, NeverAsk, QuestionerNet
 from policies.questioner import pretrain as pretrain_questioner
@@ -269,23 +269,12 @@ def _claim(out: Path, config: RunConfig) -> None:
     if path.exists():
         existing = read_run(out)
         if existing != config:
-            mine, theirs = to_data(config), to_data(existing)
-            diff = sorted(_differences(mine, theirs))
+            diff = differences(to_data(config), to_data(existing))
             raise RunFolderError(
                 f"{out} holds another run (differs in: {', '.join(diff)}); pass another --out"
             )
         return
     atomic_write_json(path, {"format": FORMAT, "config": to_data(config), "versions": versions()})
-
-
-def _differences(a: Any, b: Any, path: str = "") -> list[str]:
-    """The dotted paths where two JSON trees differ."""
-    if isinstance(a, dict) and isinstance(b, dict):
-        out = []
-        for key in sorted(set(a) | set(b)):
-            out += _differences(a.get(key), b.get(key), f"{path}.{key}" if path else key)
-        return out
-    return [] if a == b else [path]
 
 
 def _split(task: Task, data: Path, split: str):

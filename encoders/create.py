@@ -26,6 +26,11 @@ class UnknownEncoderError(UnknownNameError):
     pass
 
 
+class EncoderOptionError(TypeError, ValueError):
+    """An option the encoder's factory does not take (a TypeError, as an unexpected keyword
+    is, and a ValueError: a wrong value of the user's config, reported in one line)."""
+
+
 def _check(entry: Entry) -> None:
     modality = entry.info.get("modality")
     if modality not in MODALITIES:
@@ -34,10 +39,10 @@ def _check(entry: Entry) -> None:
 
 ENCODERS = Registry(
     "encoder",
-    "register_encoders",
-    "encoders.hookspecs",
-    "dialmat.encoders",
-    DEFAULT_PLUGINS,
+    hook="register_encoders",
+    hookspecs="encoders.hookspecs",
+    group="dialmat.encoders",
+    defaults=DEFAULT_PLUGINS,
     check=_check,
     factories=True,
     registration_error=EncoderRegistrationError,
@@ -78,7 +83,7 @@ def create_encoder(name: str, pretrained: bool | str = False, **overrides: Any) 
         options = sorted(k for k in params if k != "pretrained")
         unknown = sorted(set(overrides) - set(options))
         if unknown:
-            raise TypeError(
+            raise EncoderOptionError(
                 f"encoder {name!r} has no option {', '.join(map(repr, unknown))}; "
                 f"its options: {', '.join(options) or 'none'}"
             )

@@ -57,24 +57,29 @@ class Entry:
 class Registry:
     """Names -> entries, filled by the plugins that implement `hook`.
 
-    `factories=True`: each value must be callable (a factory that builds the thing); `check`
-    validates an entry further and raises ValueError or TypeError naming what is wrong.
+    `defaults` are the built-in plugins (module names). `factories=True`: each value must be
+    callable (a factory that builds the thing); `info` gives the optional registration keywords
+    and their defaults; `check` validates an entry further and raises ValueError or TypeError
+    naming what is wrong.
     """
 
     def __init__(
         self,
         kind: str,
+        *,
         hook: str,
         hookspecs: str,
         group: str,
         defaults: tuple[str, ...] = (),
         check: Callable[[Entry], None] | None = None,
         factories: bool = False,
+        info: Mapping[str, Any] | None = None,
         registration_error: type[RegistrationError] = RegistrationError,
         unknown_error: type[UnknownNameError] = UnknownNameError,
     ) -> None:
         self.kind, self.hook, self.hookspecs, self.group = kind, hook, hookspecs, group
         self.defaults, self.check, self.factories = defaults, check, factories
+        self.info = dict(info or {})
         self.registration_error, self.unknown_error = registration_error, unknown_error
 
     def entries(self, pattern: str | None = None) -> list[Entry]:
@@ -103,7 +108,7 @@ class Registry:
                         f"{self.kind} {name!r} is registered twice: by plugin "
                         f"{found[name].plugin!r} and by plugin {plugin!r}; rename one of them"
                     )
-                entry = Entry(name, value, description, plugin, dist, dict(info))
+                entry = Entry(name, value, description, plugin, dist, {**self.info, **info})
                 if self.check is not None or self.factories:
                     try:
                         if self.factories and not callable(value):

@@ -29,7 +29,9 @@ class MomentPerturbation:
     Adam-style moments with bias correction by the number of updates, then a step of length
     `step_size` (alpha) along D_t / ||D_t||_F and a projection onto the ball of radius `eps`.
     Because the step is normalised, `lr` (the paper's eta) cancels; it is kept so the maths
-    reads like the paper.
+    reads like the paper. The hyper-parameters are `PerturbationConfig`'s (defaults: eps 1.0,
+    step_size 1.0, lr 1.0, betas (0.9, 0.999), eps_div 1e-8, granularity "sample", init_std
+    0): pass them as keywords or as one `config=`, not both.
 
     Usually an `AdversarialTrainer` drives it. By hand, one ascent step on a fresh batch is:
 

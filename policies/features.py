@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -179,3 +180,26 @@ def _pad_ids(ids: list[list[int]], device: str) -> TextFeatures:
         out[i, : len(x)] = torch.tensor(x)
     out = out.to(device)  # filled row by row on the host, then moved at once
     return out, out != 0, None
+
+
+class FeatureSource(Protocol):
+    """Where a training batch's features come from: `FeatureTables` (the cache) or
+    `LiveSource`."""
+
+    def text(self, strings: Sequence[str]) -> dict[str, TextFeatures]: ...
+
+    def frames(self, i: int) -> dict[str, np.ndarray]: ...
+
+
+class LiveSource:
+    """Re-encodes text and frames with the frozen encoders at every batch (the reference code's
+    way; here for the throughput comparison and for data too large to cache)."""
+
+    def __init__(self, featurizer: Featurizer, demos: Sequence[Demo]) -> None:
+        self.featurizer, self.demos = featurizer, demos
+
+    def text(self, strings: Sequence[str]) -> dict[str, TextFeatures]:
+        return self.featurizer.text(strings)
+
+    def frames(self, i: int) -> dict[str, np.ndarray]:
+        return self.featurizer.frames(self.demos[i].frames)

@@ -35,28 +35,34 @@ class ConfigError(ValueError):
 
 
 def apply(config: Any, overrides: Mapping[str, Any], path: str = "") -> Any:
-    """`config` (a dataclass instance) with the nested, possibly dotted, `overrides` merged in."""
+    """`config` (a dataclass instance) with the nested, possibly dotted, `overrides` merged in.
+
+    A key for every site (`BROADCAST`) is applied before the sites' own keys, so a site's own
+    value wins whatever the order they were written in.
+    """
     if not overrides:
         return config
     hints = _hints(type(config))
     changes: dict[str, Any] = {}
-    for key, value in _nest(overrides, path).items():
+    items = sorted(_nest(overrides, path).items(), key=lambda kv: kv[0] in hints)
+    for key, value in items:
         where = _join(path, key)
         if key not in hints:
-            targets = [
-                f
-                for f in getattr(config, "BROADCAST", ())
-                if key in _hints(type(getattr(config, f)))
-            ]
+            targets = _broadcast_targets(type(config), key)
             if not targets:
-                raise ConfigError(_unknown(where, key, hints))
-            for target in targets:  # a field of every site: set it on each of them
-                current = changes.get(target, getattr(config, target))
-                changes[target] = apply(current, {key: value}, _join(path, target))
+                raise ConfigError(_unknown(where, key, _valid_keys(type(config))))
+            try:
+                for target in targets:  # a field of every site: set it on each of them
+                    current = changes.get(target, getattr(config, target))
+                    changes[target] = apply(current, {key: value}, _join(path, target))
+            except ConfigError as exc:
+                raise ConfigError(f"{where} (every site): {exc}") from None
             continue
         current = changes.get(key, getattr(config, key))
         if dataclasses.is_dataclass(current) and isinstance(value, Mapping):
             changes[key] = apply(current, value, where)
+        elif _row_keys(hints[key]) and isinstance(value, Mapping):
+            changes[key] = _merge_rows(current, value, hints[key], where)
         else:
             changes[key] = coerce(value, hints[key], where)
     try:
@@ -75,14 +81,30 @@ def check_keys(cls: type, overrides: Mapping[str, Any], path: str = "") -> None:
     for key, value in _nest(overrides, path).items():
         where = _join(path, key)
         if key not in hints:
-            broadcast = [_hints(cls)[f] for f in getattr(cls, "BROADCAST", ())]
-            if not broadcast or key not in _hints(broadcast[0]):
-                raise ConfigError(_unknown(where, key, hints))
-            coerce(value, _hints(broadcast[0])[key], where)
+            targets = _broadcast_targets(cls, key)
+            if not targets:
+                raise ConfigError(_unknown(where, key, _valid_keys(cls)))
+            check_keys(hints[targets[0]], {key: value}, path)
         elif dataclasses.is_dataclass(hints[key]) and isinstance(value, Mapping):
             check_keys(hints[key], value, where)
+        elif _row_keys(hints[key]) and isinstance(value, Mapping):
+            _merge_rows((), value, hints[key], where)
         else:
             coerce(value, hints[key], where)
+
+
+def differences(a: Any, b: Any, path: str = "") -> list[str]:
+    """The dotted paths where two JSON trees (`to_data` of two configs) differ.
+
+    >>> differences({"train": {"epochs": 3, "lr": 0.1}}, {"train": {"epochs": 4, "lr": 0.1}})
+    ['train.epochs']
+    """
+    if isinstance(a, Mapping) and isinstance(b, Mapping):
+        out = []
+        for key in sorted(set(a) | set(b)):
+            out += differences(a.get(key), b.get(key), _join(path, key))
+        return out
+    return [] if a == b else [path]
 
 
 def from_data(cls: type, data: Any, path: str = "") -> Any:
@@ -213,6 +235,52 @@ def _merge_into(out: dict[str, Any], new: Mapping[str, Any]) -> None:
             _merge_into(out[key], value)
         else:
             out[key] = value
+
+
+def _broadcast_targets(cls: type, key: str) -> list[str]:
+    """The fields of `cls` that a key it does not have falls through to (see `BROADCAST`)."""
+    hints = _hints(cls)
+    return [f for f in getattr(cls, "BROADCAST", ()) if key in _hints(hints[f])]
+
+
+def _valid_keys(cls: type) -> list[str]:
+    """Its fields, and the keys of every site where it broadcasts."""
+    hints = _hints(cls)
+    extra = [k for f in getattr(cls, "BROADCAST", ())[:1] for k in _hints(hints[f])]
+    return [*hints, *extra]
+
+
+def _row_keys(hint: Any) -> int:
+    """How many leading items key each row of a `tuple[tuple[key, ..., value], ...]` field
+    (`encoders`: role -> name; `encoder_options`: role -> option -> value); 0 for others."""
+    args = typing.get_args(hint)
+    if typing.get_origin(hint) is not tuple or len(args) != 2 or args[1] is not Ellipsis:
+        return 0
+    inner = typing.get_args(args[0])
+    if typing.get_origin(args[0]) is not tuple or len(inner) < 2 or Ellipsis in inner:
+        return 0
+    return len(inner) - 1
+
+
+def _merge_rows(rows: tuple, value: Mapping[str, Any], hint: Any, path: str) -> tuple:
+    """Keyed rows with a nested mapping merged in: a row whose keys match takes the new value,
+    others are kept, new ones are appended (`{"resnet": {"output_stride": 16}}`)."""
+    keys = _row_keys(hint)
+    table = {tuple(row[:keys]): row[keys] for row in rows}
+
+    def leaves(node: Any, depth: int, where: str):
+        if depth == keys:
+            yield (), node
+            return
+        if not isinstance(node, Mapping):
+            raise ConfigError(_wrong(where, f"{keys - depth} more level(s) of keys", node))
+        for key, child in node.items():
+            for rest, leaf in leaves(child, depth + 1, _join(where, str(key))):
+                yield (key, *rest), leaf
+
+    for key, leaf in leaves(value, 0, path):
+        table[key] = leaf
+    return coerce([[*key, leaf] for key, leaf in table.items()], hint, path)
 
 
 def _hints(cls: type) -> dict[str, Any]:

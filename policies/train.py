@@ -12,7 +12,6 @@ are summed over ranks (a DDP comm hook), so the update equals the single-process
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 import time
@@ -20,7 +19,6 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -33,31 +31,10 @@ from policies.batch import choose_answers, collate
 from policies.config import TrainConfig
 from policies.data import Demo
 from policies.distributed import all_ranks, barrier, gather, global_sum, rank_world, wrap_ddp
-from policies.features import TextFeatures
+from policies.features import FeatureSource
 from policies.maper import Inputs, MAPer, imitation_loss
+from policies.overrides import differences, to_data
 from policies.policy import Performer, PolicySpec
-
-
-class FeatureSource(Protocol):
-    """Where a batch's features come from: `FeatureTables` (the cache) or `LiveSource`."""
-
-    def text(self, strings: Sequence[str]) -> dict[str, TextFeatures]: ...
-
-    def frames(self, i: int) -> dict[str, np.ndarray]: ...
-
-
-class LiveSource:
-    """Re-encodes text and frames with the frozen encoders at every batch (the reference code's
-    way; here for the throughput comparison and for data too large to cache)."""
-
-    def __init__(self, performer: Performer, demos: Sequence[Demo]) -> None:
-        self.featurizer, self.demos = performer.featurizer, demos
-
-    def text(self, strings: Sequence[str]) -> dict[str, TextFeatures]:
-        return self.featurizer.text(strings)
-
-    def frames(self, i: int) -> dict[str, np.ndarray]:
-        return self.featurizer.frames(self.demos[i].frames)
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -332,7 +309,7 @@ class _Trainer:
         if self.rank == 0:
             payload = {
                 "spec": self.spec.to_dict(),
-                "train_config": dataclasses.asdict(self.config),
+                "train_config": to_data(self.config),
                 "model": self.model.state_dict(),
                 "optimizer": self.optimizer.state_dict(),
                 "schedule": self.schedule.state_dict(),
@@ -400,18 +377,11 @@ def _all_finite(loss: float, params: list[torch.Tensor], world: int) -> bool:
 
 
 def _check_same_run(saved: dict, spec, config: TrainConfig, path: Path) -> None:
-    mine = {"spec": spec.to_dict(), "train_config": dataclasses.asdict(config)}
-    theirs = {"spec": saved.get("spec"), "train_config": saved.get("train_config")}
-    if _normal(mine) != _normal(theirs):
+    mine = to_data({"spec": spec.to_dict(), "train_config": config})
+    theirs = to_data({"spec": saved.get("spec"), "train_config": saved.get("train_config")})
+    if mine != theirs:
         raise checkpoint.CheckpointError(
-            f"{path}: this run folder holds a run with another config; pass another --out, "
-            f"or the same options as before"
+            f"{path}: this run folder holds a run with another config (differs in: "
+            f"{', '.join(differences(mine, theirs))}); pass another --out, or the same options "
+            "as before"
         )
-
-
-def _normal(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {k: _normal(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_normal(v) for v in x]
-    return x

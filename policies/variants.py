@@ -98,18 +98,24 @@ def register_policies(register):
 
 
 def _check(entry: Entry) -> None:
-    entry.info.setdefault("label", entry.name)
-    entry.info.setdefault("paper", None)
+    paper = entry.paper
+    if paper is not None and not (
+        isinstance(paper, tuple) and len(paper) == 2 and all(isinstance(x, float) for x in paper)
+    ):
+        raise ValueError(f"paper must be None or the paper's (SR, PWSR) floats, got {paper!r}")
+    if entry.label is not None and not isinstance(entry.label, str):
+        raise ValueError(f"label must be a string, got {entry.label!r}")
     check_keys(PolicyConfig, entry.value, "policy")  # every key and type, at registration
 
 
 VARIANTS = Registry(
     "policy variant",
-    "register_policies",
-    "policies.hookspecs",
-    "dialmat.policies",
-    ("policies.variants",),
+    hook="register_policies",
+    hookspecs="policies.hookspecs",
+    group="dialmat.policies",
+    defaults=("policies.variants",),
     check=_check,
+    info={"label": None, "paper": None},  # the Table 1 label (None: the name) and numbers
     registration_error=VariantRegistrationError,
     unknown_error=UnknownVariantError,
 )

@@ -131,8 +131,7 @@ def test_bad_input_is_refused_before_any_work(tmp_path, home):
 
 
 def test_every_preset_is_a_valid_config():
-    from benchmarks.config import resolve
-    from benchmarks.presets import PRESETS
+    from benchmarks.config import PRESETS, resolve
     from policies.variants import BUILTIN_VARIANTS
 
     for name in PRESETS.names():

@@ -182,7 +182,7 @@ def test_defaults_are_the_papers_and_presets_are_tables_over_them():
     assert {s.eps for s in paper.policy.mat.on().values()} == {1.0}  # the paper's unit step
     assert quick.policy.encoder_for("resnet") == "tiny-resnet" and quick.train.epochs == 3
     assert PolicyConfig().encoder_for("resnet") == "resnet"
-    from benchmarks.presets import preset_info
+    from benchmarks.config import preset_info
 
     assert [preset_info(p).seeds for p in ("quick", "standard", "paper", "tiny")] == [3, 5, 3, 2]
 

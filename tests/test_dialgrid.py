@@ -211,3 +211,12 @@ def test_generating_a_finished_dataset_again_writes_nothing(tiny_dataset):
     again = create_task("dialgrid").generate("tiny", tiny_dataset, jobs=1, progress=False)
     assert (manifest.stat().st_mtime_ns, manifest.read_text()) == before
     assert again["complete"] is True
+
+
+def test_the_listed_presets_are_the_configs_ones():
+    """`dialmat tasks` lists DialGridTask.presets without building the task: they must be the
+    names dialgrid.config generates."""
+    from benchmarks.tasks.dialgrid import DialGridTask
+    from benchmarks.tasks.dialgrid.config import PRESETS
+
+    assert DialGridTask.presets == tuple(PRESETS)

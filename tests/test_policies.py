@@ -89,7 +89,7 @@ def test_a_third_party_variant_registers_and_bad_overrides_are_named(register_pl
 
     register_plugin(Plugin(), "my-variants")
     info = variants.variant_info("mine")
-    assert info.plugin == "my-variants" and info.label == "mine" and info.paper is None
+    assert info.plugin == "my-variants" and info.label is None and info.paper is None
     from benchmarks.config import resolve
 
     config = resolve("tiny", "mine").policy  # over the preset's policy (tiny: 2 heads)

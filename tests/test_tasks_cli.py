@@ -41,7 +41,7 @@ def test_unknown_task_suggests_names():
 def test_data_command_rejects_bad_input(tmp_path):
     with pytest.raises(SystemExit, match="no preset 'huge'; valid: quick, standard, tiny"):
         main(["data", "--preset", "huge", "--out", str(tmp_path)])
-    with pytest.raises(SystemExit, match="unknown dialgrid option 'colour'"):
+    with pytest.raises(SystemExit, match="'dialgrid.colour'. Valid keys there: ambiguity"):
         main(["data", "--preset", "tiny", "--out", str(tmp_path), "--set", "colour=1"])
     with pytest.raises(SystemExit, match="KEY=VALUE"):
         main(["data", "--preset", "tiny", "--out", str(tmp_path), "--set", "seed"])

@@ -23,10 +23,10 @@ def run(args: argparse.Namespace) -> int:
     from policies.variants import variant_infos
 
     rows = variant_infos(args.pattern)
+    configs = [resolve(args.preset, info.name).policy for info in rows]  # errors before output
     width = max([len(info.name) for info in rows] + [4])
     print(f"{'name':<{width}}  {'text':<20}  {'image':<20}  {'MAT sites':<34}  description")
-    for info in rows:
-        cfg = resolve(args.preset, info.name).policy
+    for info, cfg in zip(rows, configs):
         text, image = " + ".join(cfg.text), " + ".join(cfg.image)
         sites = describe_sites(cfg.mat)
         print(f"{info.name:<{width}}  {text:<20}  {image:<20}  {sites:<34}  {info.description}")
@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def describe_sites(mat: MatConfig) -> str:
-    """ "txt, ans eps 0.3 step 0.3": the sites that are on, grouped by their radius and step.
+    """The sites that are on, grouped by their radius and step ("txt, ans eps 0.3 step 0.3").
 
     >>> from policies.config import MatConfig
     >>> describe_sites(MatConfig(sites=("txt", "act")))

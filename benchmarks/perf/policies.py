@@ -22,11 +22,11 @@ from benchmarks.config import resolve
 from benchmarks.policy_data import demos_from_episodes, make_spec
 from benchmarks.tasks import create_task
 from benchmarks.tasks.base import VectorEnv
-from policies.features import FeatureTables
+from policies.features import FeatureTables, LiveSource
 from policies.online import run_episodes
 from policies.policy import Performer
 from policies.questioner import NeverAsk
-from policies.train import LiveSource, train_performer
+from policies.train import train_performer
 
 
 def run(
@@ -49,7 +49,7 @@ def run(
         start = time.perf_counter()
         tables = FeatureTables(performer.featurizer, train)
         featurise_s = time.perf_counter() - start
-        live = LiveSource(performer, train)
+        live = LiveSource(performer.featurizer, train)
         config = dataclasses.replace(
             quick.train, epochs=1, batch_size=batch_size, checkpoint_every=10**9
         )

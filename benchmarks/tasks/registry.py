@@ -24,10 +24,10 @@ class UnknownTaskError(UnknownNameError):
 
 TASKS = Registry(
     "task",
-    "register_tasks",
-    "benchmarks.tasks.hookspecs",
-    "dialmat.tasks",
-    DEFAULT_PLUGINS,
+    hook="register_tasks",
+    hookspecs="benchmarks.tasks.hookspecs",
+    group="dialmat.tasks",
+    defaults=DEFAULT_PLUGINS,
     factories=True,
     registration_error=TaskRegistrationError,
     unknown_error=UnknownTaskError,

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from benchmarks.tasks.dialgrid.world import Level
+from policies.overrides import apply
 
 
 def _single_room(name: str, room_size: int, dists: int, actions: tuple, instrs: tuple) -> Level:
@@ -140,11 +141,8 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 def preset(name: str, **overrides: Any) -> DialGridConfig:
-    """The preset's config with `overrides` applied (fields of DialGridConfig)."""
+    """The preset's config with `overrides` applied (fields of DialGridConfig, typed and
+    checked by name as a run config's are)."""
     if name not in PRESETS:
         raise ValueError(f"unknown dialgrid preset {name!r}; valid: {', '.join(PRESETS)}")
-    fields = {f.name for f in dataclasses.fields(DialGridConfig)}
-    bad = sorted(set(overrides) - fields)
-    if bad:
-        raise ValueError(f"unknown dialgrid option {bad[0]!r}; valid: {', '.join(sorted(fields))}")
-    return DialGridConfig(**{**PRESETS[name], **overrides})
+    return apply(DialGridConfig(**PRESETS[name]), overrides, "dialgrid")
