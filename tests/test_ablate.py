@@ -92,6 +92,29 @@ def test_ablation_writes_table_csv_json_and_resumes(tiny_dataset, tmp_path, home
     assert (out / "results.md").exists()
 
 
+def test_workers_run_the_config_the_parent_resolved(tiny_dataset, tmp_path, home, register_plugin):
+    """The preset is registered in this process only (no entry point), so a spawned worker that
+    resolved a preset again would fail with "Unknown preset": it runs the config it is handed."""
+    import benchmarks
+    from benchmarks.presets import BUILTIN
+    from policies.overrides import merge
+
+    class HereOnly:
+        @benchmarks.hookimpl
+        def register_presets(self, register):
+            register("tiny-here", merge(BUILTIN["tiny"][0], SMALL), description="", seeds=1)
+
+    register_plugin(HereOnly(), "here-only")
+    config = ablate.AblationConfig(
+        "tiny-here", ("dialmat-no-mat",), (), {"data": str(tiny_dataset)}
+    )
+    results = ablate.ablate(config, tmp_path / "results", progress=False)
+    (entry,) = results["runs"]
+    assert entry["summary"]["episodes"] > 0 and config.seeds == (0,)
+    folder = ablate.run_dir(tmp_path / "results", "dialmat-no-mat", 0)
+    assert run.read_run(folder) == config.runs()[("dialmat-no-mat", 0)]
+
+
 def test_a_folder_of_another_ablation_is_refused(tiny_dataset, tmp_path, home):
     out = tmp_path / "results"
     ablate.ablate(_config(tiny_dataset, variants=("baseline",), seeds=(0,)), out, progress=False)

@@ -17,3 +17,21 @@ def test_readme_example_runs():
     assert set(stats.delta_norm) == {"txt", "act"}
     assert len(stats.losses) == 3 and stats.clean_loss == stats.losses[0]
     assert stats.delta_norm["act"] <= 0.5 + 1e-6  # its own eps
+
+
+def test_the_layout_section_matches_the_tree():
+    """Every path the README's Layout names exists, and every package folder is named there."""
+    root = README.parent
+    block = re.search(r"## Layout\n\n```\n(.*?)```", README.read_text(), re.S).group(1)
+    named = set(re.findall(r"^([a-z_/]+/)", block, re.M))
+    files = set(re.findall(r"\b([a-z_]+\.py)\b", block))
+    for folder in named:
+        assert (root / folder).is_dir(), folder
+    packages = {
+        str(p.parent.relative_to(root)) + "/"
+        for p in root.glob("*/**/__init__.py")
+        if ".venv" not in p.parts and "dialgrid" not in p.parts
+    }
+    assert packages <= named, packages - named
+    for name in files:
+        assert list(root.glob(f"*/**/{name}")) or (root / name).exists(), name
