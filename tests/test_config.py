@@ -18,7 +18,15 @@ from benchmarks.tasks import create_task
 from mat import PerturbationConfig
 from policies.config import MAT_SITES, MatConfig, PolicyConfig, TrainConfig
 from policies.data import Demo
-from policies.overrides import ConfigError, apply, check_keys, from_data, parse_assignments, to_data
+from policies.overrides import (
+    ConfigError,
+    apply,
+    check_keys,
+    differences,
+    from_data,
+    parse_assignments,
+    to_data,
+)
 from policies.policy import Performer
 from policies.train import make_mat
 
@@ -32,8 +40,14 @@ def cli_config(*argv, command="train"):
 
 
 def field(config, dotted):
-    for part in dotted.split("."):
-        config = getattr(config, part)
+    """The value at a dotted path; inside a keyed table (encoders, encoder_options) the rest
+    of the path is the row's keys."""
+    parts = dotted.split(".")
+    while parts:
+        if isinstance(config, tuple) and config and isinstance(config[0], tuple):
+            (value,) = [row[-1] for row in config if list(row[:-1]) == parts]
+            return value
+        config = getattr(config, parts.pop(0))
     return config
 
 
@@ -111,12 +125,14 @@ def test_every_override_the_readme_documents_reaches_its_field(pair):
             for k, v in expected
             for sub, v2 in (v.items() if isinstance(v, dict) else [(None, None)])
         ]
+    changed = []
     for dotted, want in expected:
         head, _, leaf = dotted.rpartition(".")
         if head == "policy.mat" and leaf not in [f.name for f in dataclasses.fields(MatConfig)]:
             paths = [f"policy.mat.{site}.{leaf}" for site in MAT_SITES]  # every site
         else:
             paths = [dotted]
+        changed += paths
         for path in paths:
             got = field(config, path)
             got = list(got) if isinstance(got, tuple) else got
@@ -125,7 +141,17 @@ def test_every_override_the_readme_documents_reaches_its_field(pair):
             if path.startswith("policy.mat.") and site in config.policy.mat.sites:
                 # and the MomentPerturbation training builds for that site has it
                 assert getattr(mat_sites_of(config)[site], leaf) == want, (pair, path)
-    assert _readme_overrides(), "the README documents no --set"
+    # and nothing else moved: every other field is the preset's
+    quick = resolve("quick", "dialmat")
+    for moved in differences(to_data(config), to_data(quick)):
+        table = field(config, moved)
+        if isinstance(table, tuple) and table and isinstance(table[0], tuple):  # keyed rows
+            rows = {".".join([moved, *row[:-1]]): row[-1] for row in table}
+            before = {".".join([moved, *row[:-1]]): row[-1] for row in field(quick, moved)}
+            moved_rows = {k for k in rows.keys() | before.keys() if rows.get(k) != before.get(k)}
+            assert moved_rows <= set(changed), (pair, moved_rows)
+        else:
+            assert moved in changed, (pair, moved)
 
 
 def test_errors_name_the_dotted_path_the_type_and_the_choices():
@@ -193,3 +219,29 @@ def test_fields_the_flags_own_are_not_overrides():
             resolve("quick", "dialmat", 0, {key: 1})
     config = resolve("quick", "dialmat", 7)
     assert config.seed == config.train.seed == config.questioner.seed == 7
+
+
+def test_keyed_rows_merge_by_role_and_option():
+    """`encoders` (role -> encoder) and `encoder_options` (role -> option -> value) are tables:
+    a mapping merges into them row by row; a list replaces them whole."""
+    quick = resolve("quick", "dialmat").policy
+    merged = cli_config("--set", "policy.encoder_options.clip-text.seed=3").policy
+    assert merged.encoder_options == (("resnet", "output_stride", 8), ("clip-text", "seed", 3))
+    changed = cli_config("--set", "policy.encoder_options.resnet.output_stride=16").policy
+    assert changed.options_for("resnet") == {"output_stride": 16}
+    swapped = cli_config("--set", "policy.encoders.resnet=resnet").policy
+    assert swapped.encoder_for("resnet") == "resnet"
+    assert swapped.encoder_for("deberta") == quick.encoder_for("deberta") == "tiny-deberta"
+    whole = cli_config("--set", 'policy.encoder_options=[["resnet", "seed", 1]]').policy
+    assert whole.encoder_options == (("resnet", "seed", 1),)
+    with pytest.raises(ConfigError, match="policy.encoder_options.resnet must be 1 more level"):
+        cli_config("--set", "policy.encoder_options.resnet=3")
+
+
+def test_a_sites_own_value_wins_over_the_all_sites_value_in_any_order():
+    for argv in (
+        ["--set", "policy.mat.txt.eps=0.5", "--set", "policy.mat.eps=0.4"],
+        ["--set", "policy.mat.eps=0.4", "--set", "policy.mat.txt.eps=0.5"],
+    ):
+        mat = cli_config(*argv).policy.mat
+        assert (mat.txt.eps, mat.ans.eps, mat.img.eps, mat.act.eps) == (0.5, 0.4, 0.4, 0.4), argv
