@@ -91,16 +91,16 @@ def _check_preset(entry: Entry) -> None:
     check_keys(RunConfig, entry.value)  # every key and type, at registration
 
 
+ERRORS = (PresetRegistrationError, UnknownPresetError)
+SEEDS = {"seeds": 3}  # the optional `seeds=` of a registration: an ablation's default seeds
 PRESETS = Registry(
     "preset",
-    hook="register_presets",
-    hookspecs="benchmarks.hookspecs",
-    group="dialmat.presets",
-    defaults=("benchmarks.presets",),
+    "presets",
+    "benchmarks.hookspecs",
+    ("benchmarks.presets",),
     check=_check_preset,
-    info={"seeds": 3},  # how many seeds an ablation runs by default
-    registration_error=PresetRegistrationError,
-    unknown_error=UnknownPresetError,
+    info=SEEDS,
+    errors=ERRORS,
 )
 
 

@@ -11,7 +11,13 @@ import inspect
 from typing import Any
 
 from encoders.base import MODALITIES, Encoder
-from encoders.registry import Entry, RegistrationError, Registry, UnknownNameError
+from encoders.registry import (
+    Entry,
+    RegistrationError,
+    Registry,
+    UnknownNameError,
+    require_callable,
+)
 
 DEFAULT_PLUGINS = ("encoders.clip", "encoders.deberta", "encoders.resnet")
 
@@ -35,18 +41,12 @@ def _check(entry: Entry) -> None:
     modality = entry.info.get("modality")
     if modality not in MODALITIES:
         raise ValueError(f"modality {modality!r}; valid: {', '.join(MODALITIES)}")
+    require_callable(entry)
 
 
+ERRORS = (EncoderRegistrationError, UnknownEncoderError)
 ENCODERS = Registry(
-    "encoder",
-    hook="register_encoders",
-    hookspecs="encoders.hookspecs",
-    group="dialmat.encoders",
-    defaults=DEFAULT_PLUGINS,
-    check=_check,
-    factories=True,
-    registration_error=EncoderRegistrationError,
-    unknown_error=UnknownEncoderError,
+    "encoder", "encoders", "encoders.hookspecs", DEFAULT_PLUGINS, check=_check, errors=ERRORS
 )
 
 

@@ -57,30 +57,33 @@ class Entry:
 class Registry:
     """Names -> entries, filled by the plugins that implement `hook`.
 
-    `defaults` are the built-in plugins (module names). `factories=True`: each value must be
-    callable (a factory that builds the thing); `info` gives the optional registration keywords
-    and their defaults; `check` validates an entry further and raises ValueError or TypeError
-    naming what is wrong.
+    Plugins implement `register_<plural>(register)` (its spec in the module `hookspecs`) and
+    third parties declare them in the entry-point group `dialmat.<plural>`; `defaults` are the
+    built-in plugins (module names). `errors`: the registry's own (registration, unknown name)
+    error classes. `info` gives the optional registration keywords and their defaults; `check`
+    validates each entry and raises ValueError or TypeError naming what is wrong
+    (`require_callable` for registries of factories).
     """
 
     def __init__(
         self,
         kind: str,
-        *,
-        hook: str,
+        plural: str,
         hookspecs: str,
-        group: str,
         defaults: tuple[str, ...] = (),
+        *,
         check: Callable[[Entry], None] | None = None,
-        factories: bool = False,
         info: Mapping[str, Any] | None = None,
-        registration_error: type[RegistrationError] = RegistrationError,
-        unknown_error: type[UnknownNameError] = UnknownNameError,
+        errors: tuple[type[RegistrationError], type[UnknownNameError]] = (
+            RegistrationError,
+            UnknownNameError,
+        ),
     ) -> None:
-        self.kind, self.hook, self.hookspecs, self.group = kind, hook, hookspecs, group
-        self.defaults, self.check, self.factories = defaults, check, factories
-        self.info = dict(info or {})
-        self.registration_error, self.unknown_error = registration_error, unknown_error
+        self.kind, self.hookspecs, self.defaults = kind, hookspecs, defaults
+        # One convention for every kind: hook register_<plural>, entry points dialmat.<plural>.
+        self.hook, self.group = f"register_{plural}", f"dialmat.{plural}"
+        self.check, self.info = check, dict(info or {})
+        self.registration_error, self.unknown_error = errors
 
     def entries(self, pattern: str | None = None) -> list[Entry]:
         """The entries whose names match the fnmatch `pattern`, in registration order."""
@@ -109,12 +112,9 @@ class Registry:
                         f"{found[name].plugin!r} and by plugin {plugin!r}; rename one of them"
                     )
                 entry = Entry(name, value, description, plugin, dist, {**self.info, **info})
-                if self.check is not None or self.factories:
+                if self.check is not None:
                     try:
-                        if self.factories and not callable(value):
-                            raise TypeError(f"its factory must be callable, got {value!r}")
-                        if self.check is not None:
-                            self.check(entry)
+                        self.check(entry)
                     except (ValueError, TypeError, KeyError) as exc:
                         message = exc.args[0] if isinstance(exc, KeyError) else exc
                         raise self.registration_error(
@@ -126,6 +126,12 @@ class Registry:
 
         plugins.call_register_hook(self.hook, make_register, self.registration_error)
         return found
+
+
+def require_callable(entry: Entry) -> None:
+    """The check of a registry of factories: the value must build the thing when called."""
+    if not callable(entry.value):
+        raise TypeError(f"its factory must be callable, got {entry.value!r}")
 
 
 def unknown_name(kind: str, name: str, names) -> str:

@@ -108,16 +108,16 @@ def _check(entry: Entry) -> None:
     check_keys(PolicyConfig, entry.value, "policy")  # every key and type, at registration
 
 
+ERRORS = (VariantRegistrationError, UnknownVariantError)
+TABLE_ROW = {"label": None, "paper": None}  # optional: the Table 1 label (None: the name), numbers
 VARIANTS = Registry(
     "policy variant",
-    hook="register_policies",
-    hookspecs="policies.hookspecs",
-    group="dialmat.policies",
-    defaults=("policies.variants",),
+    "policies",
+    "policies.hookspecs",
+    ("policies.variants",),
     check=_check,
-    info={"label": None, "paper": None},  # the Table 1 label (None: the name) and numbers
-    registration_error=VariantRegistrationError,
-    unknown_error=UnknownVariantError,
+    info=TABLE_ROW,
+    errors=ERRORS,
 )
 
 

@@ -7,7 +7,13 @@ distribution's `dialmat.tasks` entry point, the same way.
 from __future__ import annotations
 
 from benchmarks.tasks.base import Task
-from encoders.registry import Entry, RegistrationError, Registry, UnknownNameError
+from encoders.registry import (
+    Entry,
+    RegistrationError,
+    Registry,
+    UnknownNameError,
+    require_callable,
+)
 
 DEFAULT_PLUGINS = ("benchmarks.tasks.dialgrid", "benchmarks.tasks.dialfred")
 
@@ -22,15 +28,14 @@ class UnknownTaskError(UnknownNameError):
     pass
 
 
+ERRORS = (TaskRegistrationError, UnknownTaskError)
 TASKS = Registry(
     "task",
-    hook="register_tasks",
-    hookspecs="benchmarks.tasks.hookspecs",
-    group="dialmat.tasks",
-    defaults=DEFAULT_PLUGINS,
-    factories=True,
-    registration_error=TaskRegistrationError,
-    unknown_error=UnknownTaskError,
+    "tasks",
+    "benchmarks.tasks.hookspecs",
+    DEFAULT_PLUGINS,
+    check=require_callable,
+    errors=ERRORS,
 )
 
 
