@@ -91,16 +91,14 @@ def _check_preset(entry: Entry) -> None:
     check_keys(RunConfig, entry.value)  # every key and type, at registration
 
 
-ERRORS = (PresetRegistrationError, UnknownPresetError)
-SEEDS = {"seeds": 3}  # the optional `seeds=` of a registration: an ablation's default seeds
 PRESETS = Registry(
     "preset",
     "presets",
     "benchmarks.hookspecs",
     ("benchmarks.presets",),
     check=_check_preset,
-    info=SEEDS,
-    errors=ERRORS,
+    info={"seeds": 3},  # optional: how many seeds an ablation runs by default
+    errors=(PresetRegistrationError, UnknownPresetError),
 )
 
 

@@ -44,15 +44,19 @@ def _check(entry: Entry) -> None:
     require_callable(entry)
 
 
-ERRORS = (EncoderRegistrationError, UnknownEncoderError)
 ENCODERS = Registry(
-    "encoder", "encoders", "encoders.hookspecs", DEFAULT_PLUGINS, check=_check, errors=ERRORS
+    "encoder",
+    "encoders",
+    "encoders.hookspecs",
+    DEFAULT_PLUGINS,
+    check=_check,
+    errors=(EncoderRegistrationError, UnknownEncoderError),
 )
 
 
 def encoder_infos(pattern: str | None = None) -> list[Entry]:
     """The registrations whose names match the fnmatch `pattern`, sorted by name."""
-    return sorted(ENCODERS.entries(pattern), key=lambda e: e.name)
+    return ENCODERS.by_name(pattern)
 
 
 def list_encoders(pattern: str | None = None) -> list[str]:

@@ -90,9 +90,13 @@ class Registry:
         found = self._collect()
         return [e for n, e in found.items() if pattern is None or fnmatch.fnmatchcase(n, pattern)]
 
+    def by_name(self, pattern: str | None = None) -> list[Entry]:
+        """The entries whose names match `pattern`, sorted by name (as listings show them)."""
+        return sorted(self.entries(pattern), key=lambda e: e.name)
+
     def names(self, pattern: str | None = None) -> list[str]:
         """Registered names, sorted."""
-        return sorted(e.name for e in self.entries(pattern))
+        return [e.name for e in self.by_name(pattern)]
 
     def get(self, name: str) -> Entry:
         found = self._collect()

@@ -108,16 +108,14 @@ def _check(entry: Entry) -> None:
     check_keys(PolicyConfig, entry.value, "policy")  # every key and type, at registration
 
 
-ERRORS = (VariantRegistrationError, UnknownVariantError)
-TABLE_ROW = {"label": None, "paper": None}  # optional: the Table 1 label (None: the name), numbers
 VARIANTS = Registry(
     "policy variant",
     "policies",
     "policies.hookspecs",
     ("policies.variants",),
     check=_check,
-    info=TABLE_ROW,
-    errors=ERRORS,
+    info={"label": None, "paper": None},  # optional: the Table 1 row (None: the name), numbers
+    errors=(VariantRegistrationError, UnknownVariantError),
 )
 
 

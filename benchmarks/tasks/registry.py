@@ -28,20 +28,19 @@ class UnknownTaskError(UnknownNameError):
     pass
 
 
-ERRORS = (TaskRegistrationError, UnknownTaskError)
 TASKS = Registry(
     "task",
     "tasks",
     "benchmarks.tasks.hookspecs",
     DEFAULT_PLUGINS,
     check=require_callable,
-    errors=ERRORS,
+    errors=(TaskRegistrationError, UnknownTaskError),
 )
 
 
 def task_infos(pattern: str | None = None) -> list[Entry]:
     """Registrations whose names match the fnmatch `pattern`, sorted by name."""
-    return sorted(TASKS.entries(pattern), key=lambda e: e.name)
+    return TASKS.by_name(pattern)
 
 
 def task_presets(entry: Entry) -> tuple[str, ...]:
