@@ -109,6 +109,20 @@ BUILTIN = {  # name -> (overrides, seeds of an ablation, description)
     ),
 }
 
+# quick with a real pretrained text encoder on a machine with no hub access: all-MiniLM-L6-v2,
+# with the `pretrained` extra's weights, plays the DeBERTa role; everything else is quick's.
+MINILM = {
+    "encoders": tuple(
+        (role, "minilm" if role == "deberta" else name) for role, name in TINY_ENCODERS["encoders"]
+    ),
+    "encoder_options": (*TINY_ENCODERS["encoder_options"], ("deberta", "pretrained", True)),
+}
+BUILTIN["quick-pretrained"] = (
+    merge(BUILTIN["quick"][0], {"policy": MINILM}),
+    3,
+    "quick with all-MiniLM-L6-v2's pretrained weights as the second text encoder",
+)
+
 
 @hookimpl
 def register_presets(register):

@@ -19,7 +19,7 @@ from encoders.registry import (
     require_callable,
 )
 
-DEFAULT_PLUGINS = ("encoders.clip", "encoders.deberta", "encoders.resnet")
+DEFAULT_PLUGINS = ("encoders.clip", "encoders.deberta", "encoders.minilm", "encoders.resnet")
 
 EncoderInfo = Entry  # .value is the factory; .modality the one it was registered with
 

@@ -1,4 +1,7 @@
-"""Featurisation throughput of each tiny encoder, and reading cached features instead.
+"""Featurisation throughput of each tiny encoder and of MiniLM, and reading cached features.
+
+MiniLM (all-MiniLM-L6-v2, 22.7M parameters) runs with its real weights when the `pretrained`
+extra is installed, and with random weights of the same size otherwise (the same speed).
 
 Both on the same inputs in one run: the encoder over every item in batches, then the same
 features read back from the feature cache (opened, checked and fully read into memory).
@@ -36,9 +39,11 @@ def frames(n: int, size: int = 56) -> torch.Tensor:
 def run(items: int = 512, batch_size: int = 64, repeats: int = 3, progress: bool = True) -> dict:
     inputs = {"text": sentences(items), "image": frames(items)}
     rows = []
-    names = encoders.list_encoders("tiny-*")
+    names = [*encoders.list_encoders("tiny-*"), "minilm"]
     for name in tqdm(names, desc="perf encoders", unit="encoder", disable=not progress):
-        enc = encoders.create_encoder(name)
+        enc = encoders.create_encoder(name, pretrained=name == "minilm" and _has_minilm())
+        if name == "minilm":
+            name = "minilm" if enc.weights != "random" else "minilm (random)"
         data = inputs[enc.modality]
         encode_s, read_s = [], []
         for _ in range(repeats):
@@ -76,6 +81,14 @@ def run(items: int = 512, batch_size: int = 64, repeats: int = 3, progress: bool
         "threads": torch.get_num_threads(),
         "rows": rows,
     }
+
+
+def _has_minilm() -> bool:
+    import importlib.util
+
+    from encoders.minilm import PACKAGE
+
+    return importlib.util.find_spec(PACKAGE) is not None
 
 
 def format_table(result: dict) -> str:

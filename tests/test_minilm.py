@@ -1,0 +1,60 @@
+"""The MiniLM encoder: the user's loading path from a folder, the missing extra named, and the
+real packaged weights behaving like the real model (paraphrases closer than unrelated pairs)."""
+
+import importlib.util
+
+import pytest
+import torch
+
+import encoders
+from encoders import minilm
+
+HAS_EXTRA = importlib.util.find_spec(minilm.PACKAGE) is not None
+SENTENCES = ["go to the red ball", "pick up the blue key", "walk towards the red ball"]
+
+
+def test_a_saved_folder_loads_through_the_users_route(tmp_path):
+    source = encoders.create_encoder("minilm", seed=3)  # random weights, the real shape
+    source.model.save_pretrained(tmp_path)
+    source.tokenizer.save_pretrained(tmp_path)
+    loaded = encoders.create_encoder("minilm", pretrained=str(tmp_path))
+    a, b = loaded.encode(SENTENCES), source.encode(SENTENCES)
+    assert torch.equal(a.mask, b.mask) and a.tokens.shape[-1] == 384
+    torch.testing.assert_close(a.tokens, b.tokens, rtol=0, atol=0)
+    torch.testing.assert_close(a.pooled, b.pooled, rtol=0, atol=0)
+    # the sentence vector is the L2-normalised mean over real tokens, computed by hand here
+    mask = b.mask.unsqueeze(-1).float()
+    mean = (b.tokens * mask).sum(1) / mask.sum(1)
+    torch.testing.assert_close(b.pooled, mean / mean.norm(dim=-1, keepdim=True))
+    other = encoders.create_encoder("minilm", seed=4)
+    assert other.fingerprint != source.fingerprint  # the fingerprint follows the weights
+
+
+def test_without_the_extra_pretrained_names_it(monkeypatch):
+    monkeypatch.setattr(minilm, "PACKAGE", "no_such_minilm_package")
+    with pytest.raises(encoders.WeightsNotFoundError, match=r"dialmat\[pretrained\]"):
+        encoders.create_encoder("minilm", pretrained=True)
+    assert encoders.create_encoder("minilm").weights == "random"  # random weights still build
+
+
+@pytest.mark.skipif(not HAS_EXTRA, reason="the 'pretrained' extra is not installed")
+def test_the_packaged_weights_load_whole_and_rank_paraphrases_first():
+    from safetensors.torch import load_file
+
+    enc = encoders.create_encoder("minilm", pretrained=True)
+    saved = load_file(str(minilm.packaged_folder() / "model.safetensors"))
+    model_keys = set(enc.model.state_dict())
+    assert {k for k in saved if k != "embeddings.position_ids"} <= model_keys  # every key used
+    for key in model_keys & set(saved):
+        assert torch.equal(enc.model.state_dict()[key], saved[key]), key
+    pairs = [  # (a, paraphrase of a, unrelated to a)
+        ("A man is playing a guitar.", "Someone plays the guitar.", "The stock fell today."),
+        ("Pick up the blue key.", "Grab the blue key.", "It will rain tomorrow in Paris."),
+        ("Go to the red ball.", "Walk over to the red ball.", "My cat sleeps all afternoon."),
+        ("Open the yellow door.", "Please open the door that is yellow.", "Bananas are cheap."),
+    ]
+    cos = []
+    for a, close, far in pairs:
+        v = enc.encode([a, close, far]).pooled
+        cos.append((float(v[0] @ v[1]), float(v[0] @ v[2])))
+    assert min(c for c, _ in cos) > max(f for _, f in cos) + 0.2, cos
