@@ -55,7 +55,8 @@ def test_data_then_scripted(tmp_path, capsys):
     assert (
         main(["data", "--preset", "tiny", "--out", str(out), "--jobs", "1", "--no-progress"]) == 0
     )
-    assert "pseudo_test" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "pseudo_test" in printed and "| unseen instruction tokens |" in printed
     manifest = json.loads((out / "dataset.json").read_text())
     assert manifest["complete"] and len(manifest["splits"]["train"]) == 12
     assert (

@@ -26,6 +26,7 @@ def add_parser(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from benchmarks.tasks import create_task
+    from benchmarks.tasks.shift import format_stats, shift_stats
     from policies.overrides import parse_assignments
 
     task = create_task(args.task)
@@ -52,5 +53,6 @@ def run(args: argparse.Namespace) -> int:
         episodes = manifest["subgoal_episodes"].get(split)
         extra = f", {episodes} subgoal episodes" if episodes is not None else ""
         print(f"{split:<13} {len(ids):>5} trajectories{extra}")
-    print(f"wrote {args.out}")
+    print(f"wrote {args.out}\n")
+    print(format_stats(shift_stats(task, args.out, ("valid_seen", "pseudo_valid", "pseudo_test"))))
     return 0
