@@ -40,10 +40,13 @@ def test_perf_mat_reports_every_mode(tmp_path):
     assert rows["ascent K=3"]["target"] == pytest.approx(3.15)
 
 
-def test_perf_encoders_reports_every_tiny_encoder():
+def test_perf_encoders_reports_every_tiny_encoder_and_minilm():
     result = json.loads(dialmat("perf", "encoders", "--quick", "--json", "-").stdout)["encoders"]
     rows = {r["encoder"]: r for r in result["rows"]}
-    assert set(rows) == {"tiny-clip-image", "tiny-clip-text", "tiny-deberta", "tiny-resnet"}
+    minilm = {"minilm", "minilm (random)"} & set(rows)  # real weights when the extra is there
+    assert len(minilm) == 1 and rows[minilm.pop()]["unit"] == "sentences/s"
+    tiny = {"tiny-clip-image", "tiny-clip-text", "tiny-deberta", "tiny-resnet"}
+    assert set(rows) - {"minilm", "minilm (random)"} == tiny
     for r in rows.values():
         assert r["encode_per_s"] > 0 and r["cached_per_s"] > 0
         assert r["speedup"] == pytest.approx(r["cached_per_s"] / r["encode_per_s"])
@@ -68,7 +71,7 @@ def test_perf_all_prints_one_table_of_every_ratio():
     assert summary["dialgrid generation over the bare bot"] == r["tasks"]["generate_over_bot"]
     assert summary["training from the cache over re-encoding"] == r["policies"]["cached_over_live"]
     assert summary["batched evaluation over one at a time"] == r["policies"]["batched_over_single"]
-    assert sum("cache read over encoding" in m for m in summary) == 4  # the tiny encoders
+    assert sum("cache read over encoding" in m for m in summary) == 5  # the tiny ones, MiniLM
 
 
 def test_encoders_command_lists_modality_and_plugin():
