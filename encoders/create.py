@@ -50,6 +50,7 @@ ENCODERS = Registry(
     "encoders.hookspecs",
     DEFAULT_PLUGINS,
     check=_check,
+    info={"modality": None},  # required: "text" or "image" (checked)
     errors=(EncoderRegistrationError, UnknownEncoderError),
 )
 

@@ -60,7 +60,8 @@ class Registry:
     Plugins implement `register_<plural>(register)` (its spec in the module `hookspecs`) and
     third parties declare them in the entry-point group `dialmat.<plural>`; `defaults` are the
     built-in plugins (module names). `errors`: the registry's own (registration, unknown name)
-    error classes. `info` gives the optional registration keywords and their defaults; `check`
+    error classes. `info` gives the other registration keywords and their defaults (any other
+    keyword is refused); `check`
     validates each entry and raises ValueError or TypeError naming what is wrong
     (`require_callable` for registries of factories).
     """
@@ -114,6 +115,12 @@ class Registry:
                     raise self.registration_error(
                         f"{self.kind} {name!r} is registered twice: by plugin "
                         f"{found[name].plugin!r} and by plugin {plugin!r}; rename one of them"
+                    )
+                unknown = sorted(set(info) - set(self.info))
+                if unknown:
+                    raise self.registration_error(
+                        f"plugin {plugin!r} registers {self.kind} {name!r} with unknown keyword "
+                        f"{', '.join(unknown)}; valid: description, {', '.join(self.info)}"
                     )
                 entry = Entry(name, value, description, plugin, dist, {**self.info, **info})
                 if self.check is not None:

@@ -144,3 +144,25 @@ def test_environment_switches_restrict_autoload(installed):
     assert "demo-bow" not in off["names"] and "tiny-resnet" in off["names"] and not off["errors"]
     only = list_in_subprocess(installed, DIALMAT_LOAD_PLUGINS="demo")
     assert "demo-bow" in only["names"] and not only["errors"]  # 'broken' was not even imported
+
+
+def test_a_registration_keyword_the_registry_does_not_take_is_named(register_plugin):
+    class Typo:
+        @encoders.hookimpl
+        def register_encoders(self, register):
+            register("typo", lambda pretrained=False: None, modality="text", modalty="text")
+
+    register_plugin(Typo(), "typo-plugin")
+    with pytest.raises(encoders.EncoderRegistrationError, match="unknown keyword modalty; valid"):
+        encoders.list_encoders()
+
+
+def test_an_encoder_without_a_modality_is_refused(register_plugin):
+    class NoModality:
+        @encoders.hookimpl
+        def register_encoders(self, register):
+            register("nomod", lambda pretrained=False: None)
+
+    register_plugin(NoModality(), "nomod-plugin")
+    with pytest.raises(encoders.EncoderRegistrationError, match="'nomod' wrongly: modality None"):
+        encoders.list_encoders()
