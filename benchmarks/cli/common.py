@@ -70,7 +70,9 @@ def add_parser(sub, name: str, help: str, examples: str = EXAMPLES) -> argparse.
 def add_run_options(parser: argparse.ArgumentParser, out_help: str) -> None:
     """--preset, --out, --data, --task and --set, as train and ablate both take them."""
     parser.add_argument(
-        "--preset", default="quick", help="quick (default), standard, paper or tiny"
+        "--preset",
+        default="quick",
+        help="quick (default), quick-pretrained, standard, paper or tiny (benchmarks/presets.py)",
     )
     parser.add_argument("--out", required=True, help=out_help)
     parser.add_argument("--data", default=None, help="dataset folder (default: under DIALMAT_HOME)")
