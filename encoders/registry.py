@@ -120,7 +120,7 @@ class Registry:
                 if unknown:
                     raise self.registration_error(
                         f"plugin {plugin!r} registers {self.kind} {name!r} with unknown keyword "
-                        f"{', '.join(unknown)}; valid: description, {', '.join(self.info)}"
+                        f"{', '.join(unknown)}; valid: {', '.join(['description', *self.info])}"
                     )
                 entry = Entry(name, value, description, plugin, dist, {**self.info, **info})
                 if self.check is not None:

@@ -1,5 +1,6 @@
 """The `dialmat` command line, run as a user runs it: in a subprocess."""
 
+import importlib.util
 import json
 import subprocess
 import sys
@@ -8,6 +9,7 @@ from importlib import metadata
 import pytest
 
 from encoders.atomic import atomic_write_text
+from encoders.minilm import PACKAGE
 
 
 def dialmat(*args, check=True):
@@ -43,8 +45,8 @@ def test_perf_mat_reports_every_mode(tmp_path):
 def test_perf_encoders_reports_every_tiny_encoder_and_minilm():
     result = json.loads(dialmat("perf", "encoders", "--quick", "--json", "-").stdout)["encoders"]
     rows = {r["encoder"]: r for r in result["rows"]}
-    minilm = {"minilm", "minilm (random)"} & set(rows)  # real weights when the extra is there
-    assert len(minilm) == 1 and rows[minilm.pop()]["unit"] == "sentences/s"
+    real = importlib.util.find_spec(PACKAGE) is not None  # the extra installed: real weights
+    assert rows["minilm" if real else "minilm (random)"]["unit"] == "sentences/s"
     tiny = {"tiny-clip-image", "tiny-clip-text", "tiny-deberta", "tiny-resnet"}
     assert set(rows) - {"minilm", "minilm (random)"} == tiny
     for r in rows.values():

@@ -2,6 +2,8 @@
 real packaged weights behaving like the real model (paraphrases closer than unrelated pairs)."""
 
 import importlib.util
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -58,3 +60,63 @@ def test_the_packaged_weights_load_whole_and_rank_paraphrases_first():
         v = enc.encode([a, close, far]).pooled
         cos.append((float(v[0] @ v[1]), float(v[0] @ v[2])))
     assert min(c for c, _ in cos) > max(f for _, f in cos) + 0.2, cos
+
+
+@pytest.mark.skipif(not HAS_EXTRA, reason="the 'pretrained' extra is not installed")
+def test_the_sentence_vectors_are_sentence_transformers_own():
+    """Second route: sentence-transformers (which the extra brings) on the same folder, a long
+    input included (both cut it at the model's 256 tokens)."""
+    st = pytest.importorskip("sentence_transformers")
+    reference = st.SentenceTransformer(str(minilm.packaged_folder()), device="cpu")
+    texts = ["Go to the red ball.", "then pick up the blue key " * 60, "Open the door."]
+    ours = encoders.create_encoder("minilm", pretrained=True).encode(texts).pooled
+    torch.testing.assert_close(ours, torch.from_numpy(reference.encode(texts)), atol=1e-5, rtol=0)
+
+
+def test_a_folder_that_is_not_whole_bert_is_refused(tmp_path):
+    deberta = encoders.create_encoder("tiny-deberta")
+    deberta.model.save_pretrained(tmp_path / "deberta")
+    deberta.tokenizer.save_pretrained(tmp_path / "deberta")
+    with pytest.raises(encoders.WeightsNotFoundError, match="'deberta-v2' model, not BERT"):
+        encoders.create_encoder("minilm", pretrained=str(tmp_path / "deberta"))
+    from safetensors.torch import load_file, save_file
+
+    bert = encoders.create_encoder("minilm")
+    folder = tmp_path / "bert"
+    bert.model.save_pretrained(folder)
+    bert.tokenizer.save_pretrained(folder)
+    weights = load_file(str(folder / "model.safetensors"))
+    del weights["encoder.layer.5.output.dense.weight"]  # one weight short: it would stay random
+    save_file(weights, str(folder / "model.safetensors"))
+    with pytest.raises(encoders.WeightsNotFoundError, match="encoder.layer.5.output.dense.weight"):
+        encoders.create_encoder("minilm", pretrained=str(folder))
+
+
+def test_without_the_extra_installed(tmp_path):
+    """In a fresh interpreter where the extra's package cannot be found (as if not installed):
+    random minilm builds, the pretrained one and the quick-pretrained preset stop at once
+    naming the extra, and perf times the random weights under their own name."""
+    code = f"""
+import sys
+sys.modules[{minilm.PACKAGE!r}] = None  # importlib then finds no such package
+import encoders
+from benchmarks import run
+from benchmarks.config import resolve
+from benchmarks.perf import encoders as perf
+assert encoders.create_encoder("minilm").weights == "random"
+for attempt in (
+    lambda: encoders.create_encoder("minilm", pretrained=True),
+    lambda: run.check_weights([resolve("quick-pretrained", "dialmat")]),
+):
+    try:
+        attempt()
+    except encoders.WeightsNotFoundError as exc:
+        assert "dialmat[pretrained]" in str(exc), exc
+    else:
+        raise AssertionError("no error without the extra")
+rows = perf.run(items=8, batch_size=8, repeats=1, progress=False)["rows"]
+assert [r["encoder"] for r in rows if "minilm" in r["encoder"]] == ["minilm (random)"], rows
+print("ok")
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0 and proc.stdout.strip().endswith("ok"), proc.stderr

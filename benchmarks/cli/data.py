@@ -25,7 +25,7 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from benchmarks.tasks import create_task
+    from benchmarks.tasks import SPLITS, create_task
     from benchmarks.tasks.shift import format_stats, shift_stats
     from policies.overrides import parse_assignments
 
@@ -54,5 +54,7 @@ def run(args: argparse.Namespace) -> int:
         extra = f", {episodes} subgoal episodes" if episodes is not None else ""
         print(f"{split:<13} {len(ids):>5} trajectories{extra}")
     print(f"wrote {args.out}\n")
-    print(format_stats(shift_stats(task, args.out, ("valid_seen", "pseudo_valid", "pseudo_test"))))
+    order = {split: i for i, split in enumerate(SPLITS)}  # the usual order, then any others
+    others = sorted((s for s in manifest["splits"] if s != "train"), key=lambda s: order.get(s, 99))
+    print(format_stats(shift_stats(task, args.out, others)))
     return 0

@@ -1,7 +1,9 @@
 """Featurisation throughput of each tiny encoder and of MiniLM, and reading cached features.
 
 MiniLM (all-MiniLM-L6-v2, 22.7M parameters) runs with its real weights when the `pretrained`
-extra is installed, and with random weights of the same size otherwise (the same speed).
+extra is installed, and otherwise as "minilm (random)": random weights of the same layers with
+a corpus tokenizer's small vocabulary (11M parameters; the layers, not the embedding lookup,
+take the time).
 
 Both on the same inputs in one run: the encoder over every item in batches, then the same
 features read back from the feature cache (opened, checked and fully read into memory).

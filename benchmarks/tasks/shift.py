@@ -3,15 +3,17 @@
 Three numbers per split against train, from the files alone:
 - the share of the split's instruction tokens (occurrences) whose word never occurs in a
   train instruction, and the same for the oracle's answers;
-- the total-variation distance between the splits' colour histograms (16 bins per RGB
-  channel over every frame, averaged over the channels): 0 for the same colours, 1 for
-  disjoint ones.
+- the total-variation distance between the splits' joint colour histograms (8 levels per RGB
+  channel, 512 colours, over every pixel of every frame): 0 for the same colour mix, 1 when
+  no colour of one occurs in the other.
+An empty split gives NaN (printed "n/a"), never a 0 that would read as "no shift".
 
 >>> unseen_share(["go to the ball"], ["go to the red ball", "grab it"])  # red, grab, it: 3 of 7
 0.42857142857142855
 >>> import numpy as np
->>> black, white = np.zeros((1, 2, 2, 3), np.uint8), np.full((1, 2, 2, 3), 255, np.uint8)
->>> histogram_distance(colour_histogram([black]), colour_histogram([white]))
+>>> black, red = np.zeros((1, 2, 2, 3), np.uint8), np.zeros((1, 2, 2, 3), np.uint8)
+>>> red[..., 0] = 255
+>>> histogram_distance(colour_histogram([black]), colour_histogram([red]))
 1.0
 """
 
@@ -25,7 +27,7 @@ from typing import Any
 import numpy as np
 
 WORD = re.compile(r"[a-z]+")
-BINS = 16
+LEVELS = 8  # per channel: 256 / 8 = 32 values each, so small rendering noise stays in a bin
 
 
 def words(text: str) -> list[str]:
@@ -37,22 +39,26 @@ def unseen_share(train: Iterable[str], other: Iterable[str]) -> float:
     """Share of `other`'s word occurrences whose word never occurs in `train`."""
     known = {w for text in train for w in words(text)}
     tokens = [w for text in other for w in words(text)]
-    return sum(w not in known for w in tokens) / len(tokens) if tokens else 0.0
+    return sum(w not in known for w in tokens) / len(tokens) if tokens else float("nan")
 
 
 def colour_histogram(frames: Iterable[np.ndarray]) -> np.ndarray:
-    """(3, BINS) normalised histogram of the RGB values of every frame given."""
-    counts = np.zeros((3, BINS), np.int64)
+    """(LEVELS**3,) normalised histogram of the colours of every pixel of uint8 RGB frames."""
+    counts = np.zeros(LEVELS**3, np.int64)
     for block in frames:
-        pixels = np.asarray(block).reshape(-1, 3) // (256 // BINS)
-        for c in range(3):
-            counts[c] += np.bincount(pixels[:, c], minlength=BINS)
-    return counts / np.maximum(counts.sum(1, keepdims=True), 1)
+        block = np.asarray(block)
+        if block.dtype != np.uint8 or block.shape[-1] != 3:
+            raise ValueError(f"frames must be uint8 (..., 3), got {block.dtype} {block.shape}")
+        level = (block.reshape(-1, 3).astype(np.int64) * LEVELS) >> 8  # 0..LEVELS-1
+        index = (level[:, 0] * LEVELS + level[:, 1]) * LEVELS + level[:, 2]
+        counts += np.bincount(index, minlength=LEVELS**3)
+    total = counts.sum()
+    return counts / total if total else np.full(LEVELS**3, np.nan)
 
 
 def histogram_distance(a: np.ndarray, b: np.ndarray) -> float:
-    """Total variation between two (3, BINS) histograms, averaged over the channels."""
-    return float(0.5 * np.abs(a - b).sum(1).mean())
+    """Total variation between two normalised histograms: half the L1 distance."""
+    return float(0.5 * np.abs(a - b).sum())
 
 
 def shift_stats(task: Any, root: str | Path, splits: Sequence[str]) -> dict[str, dict]:
@@ -89,7 +95,11 @@ def format_stats(stats: dict[str, dict]) -> str:
     ]
     for split, s in stats.items():
         lines.append(
-            f"| {split} | {s['episodes']} | {s['unseen_instruction_tokens']:.3f} | "
-            f"{s['unseen_answer_tokens']:.3f} | {s['colour_distance']:.4f} |"
+            f"| {split} | {s['episodes']} | {_cell(s['unseen_instruction_tokens'], 3)} | "
+            f"{_cell(s['unseen_answer_tokens'], 3)} | {_cell(s['colour_distance'], 4)} |"
         )
     return "\n".join(lines)
+
+
+def _cell(value: float, digits: int) -> str:
+    return "n/a" if value != value else f"{value:.{digits}f}"  # NaN: an empty split
