@@ -121,7 +121,7 @@ def resolve(
     table = preset_info(preset).value
     config = apply(RunConfig(variant, preset), table)
     config = dataclasses.replace(config, policy=make_config(variant, config.policy))
-    overrides = dict(overrides or {})
+    overrides = merge(overrides or {})
     for key, flag in FIXED.items():
         if _has(overrides, key):
             raise ConfigError(f"{key} is not an override: give it with {flag}")
@@ -147,8 +147,8 @@ def default_data(task: TaskConfig) -> Path:
 
 
 def _has(overrides: Mapping[str, Any], dotted: str) -> bool:
-    """Whether the nested or dotted `overrides` set the field at `dotted`."""
-    node: Any = merge(overrides)
+    """Whether the nested `overrides` set the field at `dotted`."""
+    node: Any = overrides
     for part in dotted.split("."):
         if not isinstance(node, Mapping) or part not in node:
             return False

@@ -151,20 +151,33 @@ class DebertaEncoder(Encoder):
         self.freeze()
 
     def preprocessing(self) -> dict[str, Any]:
-        vocab = sorted(self.tokenizer.get_vocab().items())
-        digest = hashlib.sha256(repr(vocab).encode()).hexdigest()
-        return {"tokenizer": type(self.tokenizer).__name__, "vocab_sha256": digest}
+        return {"tokenizer": type(self.tokenizer).__name__, "vocab_sha256": vocab_digest(self)}
 
     @torch.no_grad()
     def encode(self, batch: list[str]) -> Features:
-        device = next(self.parameters()).device
-        enc = self.tokenizer(list(batch), padding=True, truncation=True, return_tensors="pt")
-        enc = {k: v.to(device) for k, v in enc.items() if k in ("input_ids", "attention_mask")}
-        tokens = self.model(**enc).last_hidden_state
-        mask = enc["attention_mask"].bool()
-        weights = mask.unsqueeze(-1).to(tokens.dtype)
-        pooled = (tokens * weights).sum(dim=1) / weights.sum(dim=1).clamp_min(1)
-        return Features(pooled=pooled, tokens=tokens, mask=mask)
+        tokens, mask, mean = encode_tokens(self, batch)
+        return Features(pooled=mean, tokens=tokens, mask=mask)
+
+
+def vocab_digest(encoder: Encoder) -> str:
+    """sha256 of a text encoder's whole vocabulary (token -> id), for its fingerprint."""
+    vocab = sorted(encoder.tokenizer.get_vocab().items())
+    return hashlib.sha256(repr(vocab).encode()).hexdigest()
+
+
+def encode_tokens(encoder: Encoder, batch: list[str], max_length: int | None = None):
+    """(tokens (B, L, H), mask (B, L), masked mean (B, H)) of a transformers text encoder's
+    `model` and `tokenizer` on `batch`, cut at `max_length` tokens (None: the tokenizer's)."""
+    device = next(encoder.parameters()).device
+    enc = encoder.tokenizer(
+        list(batch), padding=True, truncation=True, max_length=max_length, return_tensors="pt"
+    )
+    enc = {k: v.to(device) for k, v in enc.items() if k in ("input_ids", "attention_mask")}
+    tokens = encoder.model(**enc).last_hidden_state
+    mask = enc["attention_mask"].bool()
+    weights = mask.unsqueeze(-1).to(tokens.dtype)
+    mean = (tokens * weights).sum(dim=1) / weights.sum(dim=1).clamp_min(1)
+    return tokens, mask, mean
 
 
 _HUB_NAMES = {

@@ -13,7 +13,6 @@ random weights and a tokenizer built from a corpus, as DeBERTa's offline one is.
 
 from __future__ import annotations
 
-import hashlib
 import importlib.util
 import json
 from pathlib import Path
@@ -23,7 +22,7 @@ import torch
 import torch.nn.functional as F
 
 from encoders.base import Encoder, Features
-from encoders.deberta import DEFAULT_CORPUS, train_tokenizer
+from encoders.deberta import DEFAULT_CORPUS, encode_tokens, train_tokenizer, vocab_digest
 from encoders.hookspecs import hookimpl
 from encoders.weights import WeightsNotFoundError, wants_weights
 
@@ -96,30 +95,16 @@ class MiniLMEncoder(Encoder):
         self.freeze()
 
     def preprocessing(self) -> dict[str, Any]:
-        vocab = sorted(self.tokenizer.get_vocab().items())
-        digest = hashlib.sha256(repr(vocab).encode()).hexdigest()
         return {
             "tokenizer": type(self.tokenizer).__name__,
-            "vocab_sha256": digest,
+            "vocab_sha256": vocab_digest(self),
             "max_tokens": self.max_tokens,
             "pool": "mean-l2",
         }
 
     @torch.no_grad()
     def encode(self, batch: list[str]) -> Features:
-        device = next(self.parameters()).device
-        enc = self.tokenizer(
-            list(batch),
-            padding=True,
-            truncation=True,
-            max_length=self.max_tokens,
-            return_tensors="pt",
-        )
-        enc = {k: v.to(device) for k, v in enc.items() if k in ("input_ids", "attention_mask")}
-        tokens = self.model(**enc).last_hidden_state
-        mask = enc["attention_mask"].bool()
-        weights = mask.unsqueeze(-1).to(tokens.dtype)
-        mean = (tokens * weights).sum(dim=1) / weights.sum(dim=1).clamp_min(1)
+        tokens, mask, mean = encode_tokens(self, batch, self.max_tokens)
         return Features(pooled=F.normalize(mean, dim=-1), tokens=tokens, mask=mask)
 
 

@@ -149,9 +149,10 @@ class FeatureTables:
 
     def text(self, strings: Sequence[str]) -> dict[str, TextFeatures]:
         rows = torch.tensor([self.row[s] for s in strings], dtype=torch.long)
+        on = {}  # the rows, once per device the tables are on (a table made here: the model's)
         out = {}
         for role, (tokens, mask, pooled) in self._text.items():
-            here = rows.to(mask.device)  # a table made here is on the featurizer's device
+            here = on.setdefault(mask.device, rows.to(mask.device))
             m = mask[here]
             length = max(int(m.sum(1).max()), 1)  # trim the padding no string here needs
             out[role] = (

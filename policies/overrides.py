@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import json
 import types
 import typing
@@ -163,10 +164,6 @@ def coerce(value: Any, hint: Any, path: str) -> Any:
         if args and len(args) != len(value):
             raise ConfigError(_wrong(path, _name(hint), value))
         return tuple(coerce(v, a, f"{path}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
-    if origin is dict or hint is dict:
-        if not isinstance(value, Mapping):
-            raise ConfigError(_wrong(path, "a JSON object", value))
-        return dict(value)
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(_wrong(path, "float", value))
@@ -283,6 +280,7 @@ def _merge_rows(rows: tuple, value: Mapping[str, Any], hint: Any, path: str) -> 
     return coerce([[*key, leaf] for key, leaf in table.items()], hint, path)
 
 
+@functools.cache  # a class's annotations do not change; resolving them is the slow part
 def _hints(cls: type) -> dict[str, Any]:
     names = {f.name for f in dataclasses.fields(cls)}
     return {k: v for k, v in typing.get_type_hints(cls).items() if k in names}

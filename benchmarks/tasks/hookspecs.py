@@ -3,10 +3,9 @@
 A plugin marks its implementation with this package's `hookimpl`.
 """
 
-from pluggy import HookimplMarker, HookspecMarker
-
-hookspec = HookspecMarker("dialmat")
-hookimpl = HookimplMarker("dialmat")
+# dialmat's one pair of markers (project "dialmat"), exported here for this package's plugins
+from encoders.hookspecs import hookimpl as hookimpl
+from encoders.hookspecs import hookspec
 
 
 @hookspec
