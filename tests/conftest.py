@@ -46,6 +46,17 @@ def tiny_dataset(tmp_path_factory):
     return root
 
 
+@pytest.fixture(scope="session")
+def tiny_template_dataset(tmp_path_factory):
+    """The tiny preset in the first dialgrid's single templates and plain frames."""
+    from benchmarks.tasks.dialgrid.config import preset
+    from benchmarks.tasks.dialgrid.generate import generate
+
+    root = tmp_path_factory.mktemp("dialgrid-tiny-template")
+    generate(preset("tiny", language="template", looks="plain"), root, jobs=1, progress=False)
+    return root
+
+
 @pytest.fixture
 def dialgrid_env():
     from benchmarks.tasks.dialgrid.env import DialGridEnv

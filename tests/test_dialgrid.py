@@ -36,7 +36,9 @@ def test_expert_scores_one_and_random_scores_low(tiny_dataset, dialgrid_env, spl
 
 
 def test_asking_for_appearance_resolves_ambiguity(tmp_path):
-    cfg = preset("tiny", ambiguity=1.0, splits=(SplitSpec("train", ("GoToLocal",), 40, 0),))
+    # no typos: a misspelt noun is one the agent cannot read, so it would not ask about it
+    train = (SplitSpec("train", ("GoToLocal",), 40, 0),)
+    cfg = preset("tiny", ambiguity=1.0, typos=0.0, splits=train)
     generate(cfg, tmp_path, jobs=1, progress=False)
     env = DialGridEnv()
     vague = [e for e in load_split(tmp_path, "train").episodes() if e.subgoal.ambiguous]

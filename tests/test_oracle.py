@@ -77,10 +77,11 @@ def _bin_from_tangents(ahead, right):
     return "to your rear right" if right > 0 else "to your rear left"
 
 
-def test_live_answers_are_true_of_the_simulator(tiny_dataset, dialgrid_env):
+def test_live_answers_are_true_of_the_simulator(tiny_template_dataset, dialgrid_env):
+    """DialFRED's templates, word for word (the grammar's phrasings: test_grammar.py)."""
     checked = 0
     for split in ("train", "valid_unseen"):
-        for episode in load_split(tiny_dataset, split).episodes():
+        for episode in load_split(tiny_template_dataset, split).episodes():
             env = dialgrid_env
             env.reset(episode)
             agent = RandomAgent(seed=3)

@@ -1,12 +1,16 @@
 """How far a dataset's unseen split is from its training split: words and pixels, measured.
 
-Three numbers per split against train, from the files alone:
+Per split, from the files alone:
 - the share of the split's instruction tokens (occurrences) whose word never occurs in a
   train instruction, and the same for the oracle's answers;
 - the total-variation distance between the splits' joint colour histograms (8 levels per RGB
-  channel, 512 colours, over every pixel of every frame): 0 for the same colour mix, 1 when
-  no colour of one occurs in the other.
-An empty split gives NaN (printed "n/a"), never a 0 that would read as "no shift".
+  channel, 512 colours, over every pixel of every frame) and train's: 0 for the same colour mix,
+  1 when no colour of one occurs in the other;
+- where the data record their draws (dialgrid's grammar and looks), the share of wording draws
+  (the episodes' instructions and their trajectories' speakers) that came from a held-out form,
+  and the share of trajectories shown in a held-out floor tint or colour cast.
+An empty split, or data that do not record draws, gives NaN (printed "n/a"), never a 0 that
+would read as "no shift".
 
 >>> unseen_share(["go to the ball"], ["go to the red ball", "grab it"])  # red, grab, it: 3 of 7
 0.42857142857142855
@@ -74,8 +78,29 @@ def shift_stats(task: Any, root: str | Path, splits: Sequence[str]) -> dict[str,
             "unseen_instruction_tokens": unseen_share(texts["train"][0], texts[split][0]),
             "unseen_answer_tokens": unseen_share(texts["train"][1], texts[split][1]),
             "colour_distance": histogram_distance(hists["train"], hists[split]),
+            **held_out_shares(loaded[split]),
         }
     return out
+
+
+def held_out_shares(result: Any) -> dict[str, float]:
+    """Held-out wording draws over all wording draws, and trajectories in a held-out look."""
+    held = drawn = looks = held_looks = 0
+    for traj in result.trajectories:
+        scene, used = traj.scene, {e.index for e in traj.episodes()}
+        groups = [g for k, g in enumerate(scene.get("instruction_forms", ())) if k in used]
+        if "speaker_forms" in scene:
+            groups.append(scene["speaker_forms"])
+        held += sum(len(g["held_out"]) for g in groups)
+        drawn += sum(g["drawn"] for g in groups)
+        if "look_forms" in scene:
+            looks += 1
+            held_looks += bool(scene["look_forms"]["held_out"])
+    nan = float("nan")
+    return {
+        "held_out_forms": held / drawn if drawn else nan,
+        "held_out_looks": held_looks / looks if looks else nan,
+    }
 
 
 def _texts(result: Any) -> tuple[list[str], list[str]]:
@@ -88,15 +113,19 @@ def _texts(result: Any) -> tuple[list[str], list[str]]:
 def format_stats(stats: dict[str, dict]) -> str:
     """The shift as a table, one split per row."""
     lines = [
-        "shift against train: unseen words (share of token occurrences) and colour distance",
+        "shift against train: unseen words (share of token occurrences), colour distance, and the"
+        " share of wording draws and of looks that were held out",
         "",
-        "| split | episodes | unseen instruction tokens | unseen answer tokens | colour TV |",
-        "| --- | --- | --- | --- | --- |",
+        "| split | episodes | unseen instruction tokens | unseen answer tokens | colour TV "
+        "| held-out forms | held-out looks |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for split, s in stats.items():
         lines.append(
             f"| {split} | {s['episodes']} | {_cell(s['unseen_instruction_tokens'], 3)} | "
-            f"{_cell(s['unseen_answer_tokens'], 3)} | {_cell(s['colour_distance'], 4)} |"
+            f"{_cell(s['unseen_answer_tokens'], 3)} | {_cell(s['colour_distance'], 4)} | "
+            f"{_cell(s.get('held_out_forms', float('nan')), 3)} | "
+            f"{_cell(s.get('held_out_looks', float('nan')), 3)} |"
         )
     return "\n".join(lines)
 

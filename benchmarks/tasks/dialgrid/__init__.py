@@ -1,8 +1,10 @@
 """dialgrid: the built-in DialFRED-style task on BabyAI levels (minigrid), registered as a plugin.
 
 >>> task = DialGridTask()
->>> task.actions[:3], task.presets
-(('RotateLeft_90', 'RotateRight_90', 'MoveAhead_25'), ('quick', 'standard', 'tiny'))
+>>> task.actions[:3]
+('RotateLeft_90', 'RotateRight_90', 'MoveAhead_25')
+>>> task.presets
+('quick', 'quick-template', 'standard', 'tiny')
 """
 
 from __future__ import annotations
@@ -17,7 +19,12 @@ from benchmarks.tasks.hookspecs import hookimpl
 class DialGridTask(Task):
     name = "dialgrid"
     description = "DialFRED-style subgoal episodes with an oracle, on BabyAI levels (built in)"
-    presets = ("quick", "standard", "tiny")  # dialgrid.config.PRESETS' names (a test checks)
+    presets = (
+        "quick",
+        "quick-template",
+        "standard",
+        "tiny",
+    )  # dialgrid.config.PRESETS' names (a test checks)
 
     def __init__(self) -> None:
         from benchmarks.tasks.dialgrid.world import ACTIONS, OBJECTS

@@ -5,6 +5,11 @@ configurations (other room sizes and distractor counts) and its own seeds, and i
 pseudo_valid and pseudo_test by layout. Seeds start at different bases per split, and the
 generator also drops any seed whose layout already occurred anywhere in the dataset.
 
+Language and looks shift too (`language.py`, `look.py`): each split has a `held_out` rate, the
+chance that a wording or appearance draw comes from the held-out forms; 0 for train and
+valid_seen, `UNSEEN_HELD_OUT` for valid_unseen. `language="template"` and `looks="plain"` give
+the single-template, as-rendered data of the first dialgrid (no draws, the same files).
+
 >>> cfg = preset("quick")
 >>> [s.name for s in cfg.splits], cfg.frame_size
 (['train', 'valid_seen', 'valid_unseen'], 56)
@@ -61,12 +66,24 @@ LEVELS = {
 }
 
 
+LANGUAGES = ("grammar", "template")
+LOOKS = ("varied", "plain")
+UNSEEN_HELD_OUT = 0.5  # valid_unseen: half of its wording and look draws are held-out forms
+
+
 @dataclass(frozen=True)
 class SplitSpec:
     name: str
     levels: tuple[str, ...]
     per_level: int  # trajectories per level configuration
     seed_base: int  # seeds count up from here, so splits never share a seed
+    held_out: float = 0.0  # chance that a wording or look draw comes from the held-out forms
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.held_out <= 1.0:
+            raise ValueError(
+                f"split {self.name!r}: held_out must be in [0, 1], got {self.held_out}"
+            )
 
 
 @dataclass(frozen=True)
@@ -78,8 +95,19 @@ class DialGridConfig:
     max_fails: int = 10  # actions that change nothing, as ALFRED's API failures
     seed: int = 0  # offsets every split's seeds: another seed, another dataset
     scale: float = 1.0  # multiplies every split's size (at least 1 trajectory per level)
+    language: str = "grammar"  # or "template": one fixed sentence per subgoal type and answer
+    noise: float = 0.15  # rate of each politeness, filler and connective wrapper (grammar)
+    typos: float = 0.02  # per word of 4+ letters: two inner letters swapped (grammar)
+    looks: str = "varied"  # or "plain": frames as minigrid renders them
 
     def __post_init__(self) -> None:
+        if self.language not in LANGUAGES:
+            raise ValueError(f"language must be one of {LANGUAGES}, got {self.language!r}")
+        if self.looks not in LOOKS:
+            raise ValueError(f"looks must be one of {LOOKS}, got {self.looks!r}")
+        for name in ("noise", "typos"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if self.frame_size < 7 or self.frame_size % 7:
             raise ValueError(f"frame_size must be a positive multiple of 7, got {self.frame_size}")
         if not 0.0 <= self.ambiguity <= 1.0:
@@ -96,6 +124,9 @@ class DialGridConfig:
                     + ", ".join(LEVELS)
                 )
 
+    def split(self, name: str) -> SplitSpec:
+        return next(s for s in self.splits if s.name == name)
+
     def per_level(self, split: SplitSpec) -> int:
         return max(1, round(split.per_level * self.scale))
 
@@ -108,10 +139,7 @@ class DialGridConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> DialGridConfig:
-        splits = tuple(
-            SplitSpec(s["name"], tuple(s["levels"]), s["per_level"], s["seed_base"])
-            for s in data["splits"]
-        )
+        splits = tuple(SplitSpec(**{**s, "levels": tuple(s["levels"])}) for s in data["splits"])
         return cls(**{**data, "splits": splits})
 
 
@@ -126,13 +154,20 @@ def _splits(seen: tuple, unseen: tuple, train: int, valid_seen: int, valid_unsee
     return (
         SplitSpec("train", seen, train, 0),
         SplitSpec("valid_seen", seen, valid_seen, 1_000_000),
-        SplitSpec("valid_unseen", unseen, valid_unseen, 2_000_000),
+        SplitSpec("valid_unseen", unseen, valid_unseen, 2_000_000, UNSEEN_HELD_OUT),
     )
 
 
 PRESETS: dict[str, dict[str, Any]] = {
     # ~2,600 trajectories in single rooms: about 25 s on 2 cores
     "quick": dict(splits=_splits(QUICK_SEEN, QUICK_UNSEEN, 500, 50, 100), max_steps=100),
+    # the same levels and seeds in the first dialgrid's single templates and plain frames
+    "quick-template": dict(
+        splits=_splits(QUICK_SEEN, QUICK_UNSEEN, 500, 50, 100),
+        max_steps=100,
+        language="template",
+        looks="plain",
+    ),
     # multi-room levels with doors, locks and long missions
     "standard": dict(splits=_splits(STANDARD_SEEN, STANDARD_UNSEEN, 2000, 100, 200), max_steps=600),
     # a few trajectories, for tests and smoke runs

@@ -25,6 +25,8 @@ import numpy as np
 
 from benchmarks.tasks.base import StepResult, SubgoalEnv
 from benchmarks.tasks.dialgrid import oracle, world
+from benchmarks.tasks.dialgrid.language import TEMPLATE, Speaker
+from benchmarks.tasks.dialgrid.look import Look
 from benchmarks.tasks.dialgrid.world import ACTION_INDEX, ACTIONS, STOP, Level
 from benchmarks.tasks.episodes import QUESTION_TYPES, SubgoalEpisode
 
@@ -77,13 +79,17 @@ class DialGridEnv(SubgoalEnv):
         for a in episode.trajectory.prefix_actions(k):
             env.step(ACTION_INDEX[a.action])
         self.targets = [objects[oid] for oid in ids]
+        # the trajectory's own phrasing and look; data without them has DialFRED's and minigrid's
+        spoken = scene.get("speaker")
+        self.speaker = TEMPLATE if spoken is None else Speaker.from_dict(spoken)
+        self.look = Look.from_dict(scene.get("look"))
         self.verb, self.goal = verb, tuple(goal)
         self.tile = int(scene.get("frame_size", 56)) // 7
         self.max_steps = self.limits[0] or int(scene.get("max_steps", 100))
         self.max_fails = self.limits[1] or int(scene.get("max_fails", 10))
         self.episode, self.done = episode, False
         self.steps = self.fails = self.questions = self.invalid_questions = 0
-        return world.frame(env, self.tile)
+        return world.frame(env, self.tile, self.look)
 
     def step(self, action: int) -> StepResult:
         if self.done:
@@ -106,7 +112,12 @@ class DialGridEnv(SubgoalEnv):
             or self.fails >= self.max_fails
         )
         return StepResult(
-            world.frame(env, self.tile), self.done, success, failed, self.steps, self.fails
+            world.frame(env, self.tile, self.look),
+            self.done,
+            success,
+            failed,
+            self.steps,
+            self.fails,
         )
 
     def ask(self, qtype: str, noun: str | None = None) -> str | None:
@@ -116,7 +127,7 @@ class DialGridEnv(SubgoalEnv):
         self.questions += 1
         env = self.world
         if qtype == "direction":
-            return oracle.direction_answer(world.pose(env), self.goal)
+            return oracle.direction_answer(world.pose(env), self.goal, self.speaker)
         target = next((t for t in self.targets if t.type == noun), None)
         if qtype not in QUESTION_TYPES or target is None:
             self.invalid_questions += 1
@@ -125,10 +136,12 @@ class DialGridEnv(SubgoalEnv):
             state = None
             if target.type == "door":
                 state = "locked" if target.is_locked else "open" if target.is_open else "closed"
-            return oracle.appearance_answer(target.type, target.color, state)
+            return oracle.appearance_answer(target.type, target.color, state, self.speaker)
         pos = world.position(env, target)
         room = world.room_phrase(env, pos) if pos is not None else None
-        return oracle.location_answer(world.pose(env), target.type, target.color, pos, room)
+        return oracle.location_answer(
+            world.pose(env), target.type, target.color, pos, room, self.speaker
+        )
 
 
 def _no_observation() -> None:

@@ -1,4 +1,7 @@
-"""The oracle's answers, in DialFRED's templates, as pure functions of poses and objects.
+"""The oracle's answers as pure functions of poses and objects, in a speaker's phrasing.
+
+The geometry is here; the words are the `Speaker`'s (`language.py`): DialFRED's templates by
+default, a trajectory's own drawn phrasing when it has one.
 
 Poses are (x, y, dir) with BabyAI's dir: 0 east (+x), 1 south (+y), 2 west, 3 north.
 Bearings are DialFRED's: the angle from the agent's heading, clockwise, binned at 22.5 + 45k
@@ -15,19 +18,10 @@ from __future__ import annotations
 
 import math
 
-BINS = (
-    "in front of you",
-    "to your front right",
-    "to your right",
-    "to your rear right",
-    "behind you",
-    "to your rear left",
-    "to your left",
-    "to your front left",
-)
+from benchmarks.tasks.dialgrid.language import TEMPLATE, Speaker
+
+BINS = TEMPLATE.bearings  # DialFRED's eight bearing words, clockwise from ahead
 DIR_VECS = ((1, 0), (0, 1), (-1, 0), (0, -1))
-STAY = "You don't need to move."
-TURNS = ("go straight ahead", "turn right", "turn around", "turn left")
 
 
 def egocentric(agent: tuple[int, int, int], pos: tuple[int, int]) -> tuple[int, int]:
@@ -43,9 +37,14 @@ def clockwise_angle(ahead: int, right: int) -> float:
     return math.degrees(math.atan2(right, ahead)) % 360.0
 
 
-def bearing(agent: tuple[int, int, int], pos: tuple[int, int]) -> str:
+def bearing_index(agent: tuple[int, int, int], pos: tuple[int, int]) -> int:
+    """Which of the eight bearings (0 ahead, clockwise) `pos` lies at."""
     ahead, right = egocentric(agent, pos)
-    return BINS[int(((clockwise_angle(ahead, right) + 22.5) % 360.0) // 45.0)]
+    return int(((clockwise_angle(ahead, right) + 22.5) % 360.0) // 45.0)
+
+
+def bearing(agent: tuple[int, int, int], pos: tuple[int, int]) -> str:
+    return BINS[bearing_index(agent, pos)]
 
 
 def location_answer(
@@ -54,26 +53,26 @@ def location_answer(
     color: str,
     pos: tuple[int, int] | None,
     room: str | None = None,
+    speaker: Speaker = TEMPLATE,
 ) -> str:
     """'The red ball is to your front left, 3 steps away.' (+ ', in the top left room')."""
     if pos is None:
-        return f"You are holding the {color} {obj_type}."
+        return speaker.location_answer(obj_type, color, None, 0, room)
     ahead, right = egocentric(agent, pos)
     steps = abs(ahead) + abs(right)  # grid steps, ignoring walls, as DialFRED's is straight-line
-    where = (
-        f"The {color} {obj_type} is {bearing(agent, pos)}, {steps} step{'s' * (steps != 1)} away"
-    )
-    return where + (f", in {room}." if room else ".")
+    return speaker.location_answer(obj_type, color, bearing_index(agent, pos), steps, room)
 
 
-def appearance_answer(obj_type: str, color: str, door_state: str | None = None) -> str:
+def appearance_answer(
+    obj_type: str, color: str, door_state: str | None = None, speaker: Speaker = TEMPLATE
+) -> str:
     """'The ball is red.'; a door also says whether it is locked, closed or open."""
-    if door_state is not None:
-        return f"The {obj_type} is {color} and {door_state}."
-    return f"The {obj_type} is {color}."
+    return speaker.appearance_answer(obj_type, color, door_state)
 
 
-def direction_answer(agent: tuple[int, int, int], goal: tuple[int, int, int]) -> str:
+def direction_answer(
+    agent: tuple[int, int, int], goal: tuple[int, int, int], speaker: Speaker = TEMPLATE
+) -> str:
     """Which way to the expert's pose at the end of the subgoal.
 
     At the goal cell the answer is about the heading ("don't need to move" when it matches);
@@ -82,8 +81,8 @@ def direction_answer(agent: tuple[int, int, int], goal: tuple[int, int, int]) ->
     """
     if agent[:2] == goal[:2]:
         turn = (goal[2] - agent[2]) % 4
-        return STAY if turn == 0 else f"You should {TURNS[turn]}."
+        return speaker.direction_answer(None if turn == 0 else turn)
     angle = clockwise_angle(*egocentric(agent, goal[:2]))
     if angle < 45 or angle >= 315:
-        return f"You should {TURNS[0]}."
-    return f"You should {TURNS[1 if angle < 135 else 2 if angle < 225 else 3]}."
+        return speaker.direction_answer(0)
+    return speaker.direction_answer(1 if angle < 135 else 2 if angle < 225 else 3)

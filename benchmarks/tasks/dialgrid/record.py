@@ -5,9 +5,14 @@ the first step where its state check holds for one of the objects its descriptio
 reset; that object becomes *the* target, and its episode's success is the check on it alone. A
 subgoal already satisfied when reached gets no actions and no episode (as DialFRED skips NoOp).
 
-The oracle's answers stored with the data are those at the subgoal's start. The instruction
-shown drops colour and location words, at rate `ambiguity`, when the grid holds other objects of
-the target's type. "Necessary question" labels, for Questioner pretraining:
+The oracle's answers stored with the data are those at the subgoal's start, in the trajectory's
+speaker's phrasing (stored with it, for the online oracle). The instruction shown drops colour
+and location words, at rate `ambiguity`, when the grid holds other objects of the target's type;
+its wording is drawn from the grammar (`language.py`) and every frame is shown in the
+trajectory's look (`look.py`), each at the split's held-out rate. The draws use their own random
+streams, so the template-language, plain-look data are those of the first dialgrid, byte for byte.
+
+"Necessary question" labels, for Questioner pretraining:
 
 - ("appearance", noun) when the shown words match more than one object in the grid;
 - ("location", noun) when the target is out of the agent's view at the subgoal's start.
@@ -22,8 +27,10 @@ from typing import Any
 import numpy as np
 from minigrid.utils.baby_ai_bot import BabyAIBot
 
-from benchmarks.tasks.dialgrid import oracle, world
+from benchmarks.tasks.dialgrid import language, oracle, world
 from benchmarks.tasks.dialgrid.config import DialGridConfig
+from benchmarks.tasks.dialgrid.language import Draw, Speaker
+from benchmarks.tasks.dialgrid.look import PLAIN, draw_look
 from benchmarks.tasks.dialgrid.world import Level
 
 HIGH_VERBS = {  # our verbs in DialFRED's high_pddl (a list of ALFRED verbs per merged subgoal)
@@ -32,12 +39,7 @@ HIGH_VERBS = {  # our verbs in DialFRED's high_pddl (a list of ALFRED verbs per 
     "open": ["OpenObject"],
     "putnext": ["PickupObject", "PutObject"],
 }
-LOC_WORDS = {
-    "left": "on your left",
-    "right": "on your right",
-    "front": "in front of you",
-    "behind": "behind you",
-}
+LANGUAGE_STREAM, LOOK_STREAM = 1, 2  # random streams apart from the ambiguity draws (0)
 
 
 class Rejected(Exception):
@@ -55,11 +57,18 @@ def record(env, level: Level, seed: int, split: str, cfg: DialGridConfig):
     locs = [[d.loc for d in world.leaf_descs(leaf)] for leaf in tree]
     layout, mission = world.layout_hash(env), env.mission
     n = len(tree)
+    key = [cfg.seed, seed, zlib.crc32(level.name.encode())]
+    held_out = cfg.split(split).held_out
+    words = Draw(np.random.default_rng([*key, LANGUAGE_STREAM]), held_out)
+    speaker = language.speaker(words) if cfg.language == "grammar" else language.TEMPLATE
+    speaker_forms = words.take()
+    looks = Draw(np.random.default_rng([*key, LOOK_STREAM]), held_out)
+    look = draw_look(looks) if cfg.looks == "varied" else PLAIN
 
     targets: list[list | None] = [None] * n
     snapshots: dict[int, dict] = {}
     end_pose: dict[int, tuple] = {}
-    frames = [world.frame(env, cfg.tile_size)]
+    frames = [world.frame(env, cfg.tile_size, look)]
     low_actions: list[dict] = []
     bot = BabyAIBot(env)  # must be built right after reset
     k = _advance(env, verbs, candidates, targets, 0, snapshots, end_pose, objects)
@@ -72,37 +81,41 @@ def record(env, level: Level, seed: int, split: str, cfg: DialGridConfig):
             raise Rejected(f"the bot failed: {type(exc).__name__}: {exc}") from exc
         low_actions.append(_low_action(env, action, k, ids))
         env.step(action)
-        frames.append(world.frame(env, cfg.tile_size))
+        frames.append(world.frame(env, cfg.tile_size, look))
         k = _advance(env, verbs, candidates, targets, k, snapshots, end_pose, objects)
     lengths = np.bincount([a["high_idx"] for a in low_actions], minlength=n)
     if not lengths.any():
         raise Rejected("every subgoal was satisfied at reset")
 
-    rng = np.random.default_rng([cfg.seed, seed, zlib.crc32(level.name.encode())])
-    shown, full, ambiguous, qa, necessary, target_ids = [], [], [], [], [], []
+    rng = np.random.default_rng(key)
+    shown, full, ambiguous, qa, necessary, target_ids, forms = [], [], [], [], [], [], []
     for k in range(n):
         draw = rng.random()  # one draw per subgoal, used or not, so the stream stays aligned
         objs = targets[k]
         target_ids.append([ids[id(o)] for o in objs])
         snap = snapshots.get(k)
+        described = [(o.type, o.color, loc) for o, loc in zip(objs, locs[k])]
+        full.append(language.template_instruction(verbs[k], described))
         if snap is None:  # satisfied when reached: no episode, but keep the subgoal's text
-            words = [_describe(o, loc, False) for o, loc in zip(objs, locs[k])]
-            shown.append(_sentence(verbs[k], words))
-            full.append(shown[-1])
             ambiguous.append(False)
             qa.append({})
             necessary.append([])
-            continue
-        crowded = [_distractors(snap, ids[id(o)], o.type) > 0 for o in objs]
-        vague = any(crowded) and draw < cfg.ambiguity
-        words = [_describe(o, loc, vague and c) for o, loc, c in zip(objs, locs[k], crowded)]
-        shown.append(_sentence(verbs[k], words))
-        full.append(
-            _sentence(verbs[k], [_describe(o, loc, False) for o, loc in zip(objs, locs[k])])
-        )
-        ambiguous.append(vague)
-        qa.append(_answers(snap, objs, ids, end_pose[k]))
-        necessary.append(_necessary(snap, objs, ids, vague, crowded))
+        else:
+            crowded = [_distractors(snap, ids[id(o)], o.type) > 0 for o in objs]
+            vague = any(crowded) and draw < cfg.ambiguity
+            if vague:  # the crowded objects lose their colour and location words
+                described = [
+                    (t, None, None) if c else (t, col, loc)
+                    for (t, col, loc), c in zip(described, crowded)
+                ]
+            ambiguous.append(vague)
+            qa.append(_answers(snap, objs, ids, end_pose[k], speaker))
+            necessary.append(_necessary(snap, objs, ids, vague, crowded))
+        if cfg.language == "grammar":
+            shown.append(language.instruction(verbs[k], described, k, words, cfg.noise, cfg.typos))
+            forms.append(words.take())
+        else:
+            shown.append(language.template_instruction(verbs[k], described))
 
     task_id = f"{level.name}-{seed:07d}"
     qa_suffix = [_qa_text(entry) for entry in qa]
@@ -156,6 +169,12 @@ def record(env, level: Level, seed: int, split: str, cfg: DialGridConfig):
             "end_pose": [list(end_pose[k]) if k in end_pose else None for k in range(n)],
         },
     }
+    if cfg.language == "grammar":  # what the online oracle says, and how much was held out
+        traj["dialgrid"].update(
+            speaker=speaker.to_dict(), speaker_forms=speaker_forms, instruction_forms=forms
+        )
+    if cfg.looks == "varied":
+        traj["dialgrid"].update(look=look.to_dict(), look_forms=looks.take())
     return traj, np.stack(frames)
 
 
@@ -212,31 +231,19 @@ def _distractors(snap: dict, target_id: str, obj_type: str) -> int:
     return sum(1 for oid, o in snap["objects"].items() if o[0] == obj_type and oid != target_id)
 
 
-def _describe(obj, loc: str | None, vague: bool) -> str:
-    if vague:
-        return obj.type
-    return f"{obj.color} {obj.type}" + (f" {LOC_WORDS[loc]}" if loc else "")
-
-
-def _sentence(verb: str, words: list[str]) -> str:
-    if verb == "putnext":
-        return f"put the {words[0]} next to the {words[1]}"
-    return {"goto": "go to", "pickup": "pick up", "open": "open"}[verb] + f" the {words[0]}"
-
-
-def _answers(snap: dict, objs: list, ids: dict, goal: tuple) -> dict:
+def _answers(snap: dict, objs: list, ids: dict, goal: tuple, speaker: Speaker) -> dict:
     location, appearance = {}, {}
     for obj in objs:
         oid = ids[id(obj)]
         kind, color, pos, _, state, room = snap["objects"][oid]
         if kind in location:  # put-next on two of a type: the answer is about the moved one
             continue
-        location[kind] = oracle.location_answer(snap["pose"], kind, color, pos, room)
-        appearance[kind] = oracle.appearance_answer(kind, color, state)
+        location[kind] = oracle.location_answer(snap["pose"], kind, color, pos, room, speaker)
+        appearance[kind] = oracle.appearance_answer(kind, color, state, speaker)
     return {
         "location": location,
         "appearance": appearance,
-        "direction": oracle.direction_answer(snap["pose"], goal),
+        "direction": oracle.direction_answer(snap["pose"], goal, speaker),
     }
 
 

@@ -9,13 +9,12 @@ The gap between them on ambiguous instructions is the value of asking.
 
 from __future__ import annotations
 
-import re
 from collections import deque
 
 import numpy as np
-from minigrid.core.constants import COLOR_NAMES
 
 from benchmarks.tasks.dialgrid import world
+from benchmarks.tasks.dialgrid.language import colour_named, mentions
 from benchmarks.tasks.dialgrid.oracle import DIR_VECS
 from benchmarks.tasks.dialgrid.world import (
     ACTION_INDEX,
@@ -28,8 +27,6 @@ from benchmarks.tasks.dialgrid.world import (
     TOGGLE,
 )
 from benchmarks.tasks.episodes import SubgoalEpisode
-
-DESC = re.compile(r"the (?:(" + "|".join(COLOR_NAMES) + r") )?(ball|box|key|door)")
 
 
 class ExpertAgent:
@@ -66,14 +63,13 @@ class NearestAgent:
 
     def reset(self, env, episode: SubgoalEpisode) -> None:
         u = env.world
-        words = DESC.findall(episode.subgoal.instruction)
+        words = mentions(episode.subgoal.instruction)
         colors = {}
         if self.ask:
             for _, kind in words:
-                answer = env.ask("appearance", kind) or ""
-                found = [c for c in COLOR_NAMES if f" is {c}" in answer]
+                found = colour_named(env.ask("appearance", kind) or "")
                 if found:
-                    colors[kind] = found[0]
+                    colors[kind] = found
         chosen = []
         for color, kind in words:
             color = color or colors.get(kind)

@@ -27,6 +27,8 @@ from minigrid.envs.babyai.core.verifier import (
     PutNextInstr,
 )
 
+from benchmarks.tasks.dialgrid.look import PLAIN, Look
+
 # BabyAI's action ints under ALFRED-style names (drop puts the held object down, as PutObject;
 # toggle opens a door or a box, as OpenObject; done is the agent's <<stop>>).
 ACTIONS = (
@@ -144,9 +146,9 @@ def state_before(env) -> tuple:
     return tuple(env.agent_pos), env.carrying, front, getattr(front, "is_open", None)
 
 
-def frame(env, tile_size: int):
-    """The egocentric RGB view, uint8 (7 * tile, 7 * tile, 3)."""
-    return env.get_frame(highlight=False, tile_size=tile_size, agent_pov=True)
+def frame(env, tile_size: int, look: Look = PLAIN):
+    """The egocentric RGB view, uint8 (7 * tile, 7 * tile, 3), in the trajectory's look."""
+    return look.apply(env.get_frame(highlight=False, tile_size=tile_size, agent_pov=True))
 
 
 def pose(env) -> tuple[int, int, int]:
