@@ -41,7 +41,7 @@ from policies.policy import Performer, PolicySpec
 from policies.questioner import AskAll, AskAppearance, LearnedQuestioner, NeverAsk, QuestionerNet
 from policies.questioner import pretrain as pretrain_questioner
 from policies.rl import train_rl
-from policies.train import train_performer
+from policies.train import train_performer, validation_loss
 
 FORMAT = 2  # of run.json; a folder of another format is refused
 QUESTIONERS = ("learned", "never", "all", "appearance")
@@ -197,8 +197,10 @@ def eval_run(
     episodes: int | None = None,
     envs: int | None = None,
     progress: bool = True,
+    loss: bool = False,
 ) -> dict[str, Any]:
-    """Online evaluation of a trained run on a split; writes eval/<split>-<questioner>.json."""
+    """Online evaluation of a trained run on a split; writes eval/<split>-<questioner>.json.
+    With `loss`, the summary also has the split's teacher-forced loss (`split_loss`)."""
     out = Path(out)
     config = read_run(out)
     if not (out / "performer" / "done").exists() or not (out / "questioner.pt").exists():
@@ -217,8 +219,25 @@ def eval_run(
         "summary": summarize(outcomes),
         "episodes": [o.to_dict() for o in outcomes],
     }
+    if loss:
+        result["summary"]["loss"] = split_loss(out, split, progress)
     atomic_write_json(out / "eval" / f"{split}-{questioner}.json", result)
     return result
+
+
+def split_loss(out: str | Path, split: str, progress: bool = False) -> float:
+    """A trained run's teacher-forced loss on a split's expert demos: the loss its checkpoint
+    was chosen by (on pseudo_valid), measured on any split, in eval mode, answers as in
+    training's validation."""
+    out = Path(out)
+    config = read_run(out)
+    if not (out / "performer" / "done").exists():
+        raise RunFolderError(f"{out}: the performer has not finished training")
+    task = create_task(config.task.name)
+    performer = load_performer(out, config.variant)
+    demos = demos_from_episodes(_split(task, Path(config.data), split).episodes(), task)
+    tables = FeatureTables(performer.featurizer, demos, home() / "features", progress)
+    return validation_loss(performer, demos, tables, config.train)
 
 
 def evaluate(

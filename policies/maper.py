@@ -278,10 +278,14 @@ class MAPer(nn.Module):
             ans, _ = self.ans_in(inputs.answers)  # (B * A, L_ans, d)
             ans = ans.reshape(b, -1, ans.shape[-1])  # an episode's answers one after the other
         ans_mask = self._answer_token_mask(inputs).reshape(b, -1)
+        # A token's position is its place among its sample's real tokens of that segment. Each
+        # text role (in a sequence join) and each token answer is padded to the batch's longest,
+        # so counting padding would move a sample's later roles and answers with the company it
+        # keeps in a batch (or a DDP shard).
         x = torch.cat(
             [
-                self._embed(txt, torch.arange(txt.shape[1]), 0),
-                self._embed(ans, torch.arange(ans.shape[1]), 1),
+                self._embed(txt, _real_positions(txt_mask), 0),
+                self._embed(ans, _real_positions(ans_mask), 1),
             ],
             1,
         )
@@ -398,3 +402,8 @@ def _sinusoid(length: int, d: int) -> torch.Tensor:
     pe = torch.zeros(length, d)
     pe[:, 0::2], pe[:, 1::2] = torch.sin(position * freq), torch.cos(position * freq)
     return pe
+
+
+def _real_positions(mask: torch.Tensor) -> torch.Tensor:
+    """(B, S) position of each token among its row's real ones (padding takes the last's)."""
+    return (mask.long().cumsum(1) - 1).clamp_min(0)

@@ -12,7 +12,7 @@ import pytest
 
 from benchmarks.tasks.dataset import load_split
 from benchmarks.tasks.dialgrid import language, world
-from benchmarks.tasks.dialgrid.config import DialGridConfig, SplitSpec, preset
+from benchmarks.tasks.dialgrid.config import UNSEEN_HELD_OUT, DialGridConfig, SplitSpec, preset
 from benchmarks.tasks.dialgrid.language import Draw, Forms, Speaker
 from benchmarks.tasks.dialgrid.look import FLOORS, GAINS, Look
 from benchmarks.tasks.shift import shift_stats
@@ -70,15 +70,15 @@ def test_recorded_draws_and_looks_follow_the_split(tiny_dataset):
                 assert (look.floor, look.gain) in seen_looks
         if split in SEEN_SPLITS:
             assert held == 0 and drawn > 0
-        else:  # every draw is held out with chance 1/2: well inside 0.35..0.65 over 100+ draws
-            assert drawn > 100 and 0.35 < held / drawn < 0.65
+        else:  # each draw is held out with chance UNSEEN_HELD_OUT: within 0.15 over 100+ draws
+            assert drawn > 100 and abs(held / drawn - UNSEEN_HELD_OUT) < 0.15
 
 
 def test_shift_stats_count_the_held_out_forms(tiny_dataset):
     stats = shift_stats(_task(), tiny_dataset, ["valid_seen", "valid_unseen"])
     assert stats["valid_seen"]["held_out_forms"] == 0.0
     assert stats["valid_seen"]["held_out_looks"] == 0.0
-    assert 0.3 < stats["valid_unseen"]["held_out_forms"] < 0.7
+    assert abs(stats["valid_unseen"]["held_out_forms"] - UNSEEN_HELD_OUT) < 0.15
     assert stats["valid_unseen"]["unseen_instruction_tokens"] > 0.05
     assert stats["valid_unseen"]["colour_distance"] > stats["valid_seen"]["colour_distance"]
 
@@ -208,5 +208,5 @@ def test_config_rejects_bad_language_and_rates():
         DialGridConfig(splits=splits, noise=1.5)
     with pytest.raises(ValueError, match="'train': held_out must be in"):
         SplitSpec("train", ("GoToLocal",), 1, 0, held_out=-0.1)
-    assert preset("quick").split("valid_unseen").held_out == 0.5
+    assert preset("quick").split("valid_unseen").held_out == UNSEEN_HELD_OUT == 0.8
     assert preset("quick").split("train").held_out == 0.0

@@ -232,6 +232,49 @@ def test_padding_is_invisible_and_language_is_seen_from_step_0(kind):
         assert torch.equal(a[0], act[0])
 
 
+def _alone(inputs: Inputs, i: int) -> Inputs:
+    """Sample i as a batch of its own: its rows only, every padding cut to its own lengths."""
+    slots = inputs.answer_mask.shape[1]
+    used = int(inputs.answer_mask[i].sum())  # the real slots come first
+    n = int(inputs.frame_mask[i].sum())
+
+    def trim(feats: dict, rows: list[int]) -> dict:
+        out = {}
+        for role, (x, mask, pooled) in feats.items():
+            width = int(mask[rows].sum(1).max())
+            out[role] = (
+                x[rows, :width],
+                mask[rows, :width],
+                None if pooled is None else pooled[rows],
+            )
+        return out
+
+    return Inputs(
+        text=trim(inputs.text, [i]),
+        answers=trim(inputs.answers, list(range(i * slots, i * slots + max(used, 1)))),
+        answer_mask=inputs.answer_mask[i : i + 1, : max(used, 1)],
+        frames={r: f[i : i + 1, :n] for r, f in inputs.frames.items()},
+        frame_mask=inputs.frame_mask[i : i + 1, :n],
+        prev_actions=inputs.prev_actions[i : i + 1, :n],
+        prev_objects=inputs.prev_objects[i : i + 1, :n],
+    )
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_a_sample_gets_the_same_outputs_alone_as_in_a_batch(kind):
+    """What a sample is padded to depends on the batch (or the DDP shard) it lands in; its
+    outputs must not: token answers are padded per slot, and a later answer's positions must not
+    move with that padding."""
+    model = tiny_model(kind).eval()
+    inputs = random_inputs(model.config)
+    with torch.no_grad():
+        act, obj = model(inputs)
+        for i, n in enumerate(LENGTHS):
+            a, o = model(_alone(inputs, i))
+            assert torch.allclose(a[0], act[i, :n], atol=1e-5), i
+            assert torch.allclose(o[0], obj[i, :n], atol=1e-5), i
+
+
 def test_feature_join_uses_every_text_encoder():
     """[h_ctxt; h_deb]: the earlier encoder enters through its sentence vector."""
     model = tiny_model("feature").eval()

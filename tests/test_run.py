@@ -139,6 +139,16 @@ def test_train_and_eval_through_the_cli(tiny_dataset, tmp_path, env, capsys):
     assert asked["summary"]["questions_per_episode"] >= 1
     assert len(never["episodes"]) == never["summary"]["episodes"] > 0
     assert "SR" in capsys.readouterr().out
+    # --loss: the kept checkpoint is the one with the lowest pseudo_valid loss, so measuring
+    # that loss again gives the history's minimum; another split gives its own
+    history = json.loads((out / "performer" / "history.json").read_text())["history"]
+    best = min(row["val_loss"] for row in history)
+    valid = ["eval", "--run", str(out), "--split", "pseudo_valid", "--questioner", "never"]
+    assert main([*valid, "--loss", "--no-progress"]) == 0
+    assert f"loss {best:.4f}" in capsys.readouterr().out
+    saved = json.loads((out / "eval" / "pseudo_valid-never.json").read_text())
+    assert saved["summary"]["loss"] == pytest.approx(best, rel=1e-5)
+    assert run.split_loss(out, "valid_seen") != pytest.approx(best, rel=1e-3)
     # Trained already: a rerun with the same arguments does nothing and changes nothing.
     before = (out / "questioner.pt").stat().st_mtime_ns
     assert main([*args, "--variant", "baseline", "--no-progress"]) == 0

@@ -39,7 +39,9 @@ def test_unknown_task_suggests_names():
 
 
 def test_data_command_rejects_bad_input(tmp_path):
-    with pytest.raises(SystemExit, match="no preset 'huge'; valid: quick, quick-template, standard, tiny"):
+    with pytest.raises(
+        SystemExit, match="no preset 'huge'; valid: quick, quick-template, standard, tiny"
+    ):
         main(["data", "--preset", "huge", "--out", str(tmp_path)])
     with pytest.raises(SystemExit, match="'dialgrid.colour'. Valid keys there: ambiguity"):
         main(["data", "--preset", "tiny", "--out", str(tmp_path), "--set", "colour=1"])

@@ -13,7 +13,9 @@ def add_parser(sub) -> None:
         sub, "data", "generate a task's dataset (traj_data.json + frames), in parallel, resumable"
     )
     data.add_argument("--task", default="dialgrid", help="a task that generates data")
-    data.add_argument("--preset", default="quick", help="quick (default), standard or tiny")
+    data.add_argument(
+        "--preset", default="quick", help="quick (default), quick-template, standard or tiny"
+    )
     data.add_argument("--out", required=True, help="the dataset folder")
     data.add_argument("--jobs", type=int, default=None, help="worker processes (default: cores)")
     add_overrides(data, "KEY", "a config field, e.g. ambiguity=0.8, frame_size=112, seed=1")

@@ -19,6 +19,9 @@ def add_parser(sub) -> None:
     )
     ev.add_argument("--episodes", type=int, default=None, help="only the first N episodes")
     ev.add_argument("--envs", type=int, default=None, help="episodes stepped together")
+    ev.add_argument(
+        "--loss", action="store_true", help="also the teacher-forced loss on the split's demos"
+    )
     ev.add_argument("--json", metavar="PATH", help="also write the result there ('-': stdout)")
     ev.add_argument("--no-progress", dest="progress", action="store_false")
     ev.set_defaults(func=run)
@@ -33,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
             f"unknown questioner {args.questioner!r}; valid: " + ", ".join(runs.QUESTIONERS)
         )
     result = runs.eval_run(
-        args.run, args.split, args.questioner, args.episodes, args.envs, args.progress
+        args.run, args.split, args.questioner, args.episodes, args.envs, args.progress, args.loss
     )
     s = result["summary"]
     if args.json == "-":
@@ -45,6 +48,7 @@ def run(args: argparse.Namespace) -> int:
         f"{args.questioner}): SR {s['sr']:.3f}  PWSR {s['pwsr']:.3f}  "
         f"questions/episode {s['questions_per_episode']:.2f}  "
         f"invalid {s['invalid_question_rate']:.2f}"
+        + (f"  loss {s['loss']:.4f}" if args.loss else "")
     )
     if args.json:
         atomic_write_json(args.json, result)

@@ -2,7 +2,7 @@
 
 >>> from benchmarks.tasks import create_task
 >>> create_task("dialgrid").presets
-('quick', 'standard', 'tiny')
+('quick', 'quick-template', 'standard', 'tiny')
 """
 
 from benchmarks.tasks.base import StepResult, SubgoalEnv, Task, TaskUnsupportedError, VectorEnv

@@ -68,7 +68,10 @@ LEVELS = {
 
 LANGUAGES = ("grammar", "template")
 LOOKS = ("varied", "plain")
-UNSEEN_HELD_OUT = 0.5  # valid_unseen: half of its wording and look draws are held-out forms
+# valid_unseen: the chance that each wording and look draw is a held-out form. At 0.5, a
+# converged dialmat-no-mat's pseudo_valid SR fell from 0.439 (templates) to 0.364 but stayed
+# level with valid_seen's (the unseen rooms are smaller, so easier): 0.8 makes it clearly harder.
+UNSEEN_HELD_OUT = 0.8
 
 
 @dataclass(frozen=True)

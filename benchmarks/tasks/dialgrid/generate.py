@@ -34,7 +34,7 @@ from benchmarks.tasks.dialgrid.record import Rejected, record
 from benchmarks.tasks.frames import save_frames
 from encoders.atomic import atomic_write_json
 
-FORMAT = 2  # bump when the files change meaning; older datasets are then refused
+FORMAT = 3  # bump when the files change meaning, so older datasets are refused (3: grammar)
 
 
 class DatasetMismatchError(ValueError):

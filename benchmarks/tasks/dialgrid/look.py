@@ -28,11 +28,11 @@ from benchmarks.tasks.dialgrid.language import Draw, Forms
 
 FLOORS = Forms(
     ((0, 0, 0), (28, 28, 28), (0, 0, 40)),  # BabyAI's black, dark grey, navy
-    ((48, 32, 0), (0, 40, 24)),  # brown, dark green
+    ((64, 40, 0), (0, 56, 32)),  # brown, green
 )
 GAINS = Forms(
     ((1.0, 1.0, 1.0), (0.85, 0.85, 0.85)),  # as rendered, a little darker
-    ((1.2, 1.0, 0.75), (0.75, 1.0, 1.2)),  # a warm cast, a cool cast
+    ((1.3, 1.0, 0.7), (0.7, 1.0, 1.3)),  # a warm cast, a cool cast
 )
 
 
