@@ -210,3 +210,26 @@ def test_config_rejects_bad_language_and_rates():
         SplitSpec("train", ("GoToLocal",), 1, 0, held_out=-0.1)
     assert preset("quick").split("valid_unseen").held_out == UNSEEN_HELD_OUT == 0.8
     assert preset("quick").split("train").held_out == 0.0
+
+
+def test_a_scripted_agent_that_cannot_read_a_noun_stops(tiny_dataset, dialgrid_env):
+    """A typing slip can make one of put-next's two nouns unreadable: the agent that picks its
+    targets from the words stops at once instead of failing."""
+    import dataclasses
+
+    from benchmarks.tasks.dialgrid.scripted import NearestAgent
+    from benchmarks.tasks.episodes import SubgoalEpisode
+    from benchmarks.tasks.rollout import rollout
+
+    episode = next(
+        e
+        for s in ("train", "valid_seen", "valid_unseen")
+        for e in load_split(tiny_dataset, s).episodes()
+        if e.trajectory.scene["verbs"][e.index] == "putnext"
+    )
+    misspelt = dataclasses.replace(episode.subgoal, instruction="put the blal next to the key")
+    subgoals = list(episode.trajectory.subgoals)
+    subgoals[episode.index] = misspelt
+    traj = dataclasses.replace(episode.trajectory, subgoals=tuple(subgoals))
+    outcome = rollout(dialgrid_env, SubgoalEpisode(traj, episode.index), NearestAgent())
+    assert outcome.steps == 1 and not outcome.success

@@ -87,7 +87,8 @@ class NearestAgent:
 
     def act(self, env, frame) -> int:
         u = env.world
-        if not self.objects or any(o is None for o in self.objects):
+        wanted = 2 if self.verb == "putnext" else 1  # a misspelt noun is one it cannot read
+        if len(self.objects) < wanted or any(o is None for o in self.objects):
             return STOP
         target = self.objects[0]
         if self.verb == "goto":
