@@ -208,8 +208,8 @@ def eval_run(
     task = create_task(config.task.name)
     performer = load_performer(out, config.variant)
     asker = load_questioner(out, performer, questioner)
-    eps = _split(task, Path(config.data), split).episodes()
-    eps = eps if episodes is None else eps[:episodes]
+    every = _split(task, Path(config.data), split).episodes()
+    eps = every if episodes is None else every[:episodes]
     venv = VectorEnv(task.make_env, envs or config.eval.envs)
     outcomes = evaluate(performer, venv, eps, asker, progress)
     result = {
@@ -219,8 +219,8 @@ def eval_run(
         "summary": summarize(outcomes),
         "episodes": [o.to_dict() for o in outcomes],
     }
-    if loss:
-        result["summary"]["loss"] = split_loss(out, split, progress)
+    if loss:  # over the whole split, with the performer already loaded
+        result["summary"]["loss"] = _demo_loss(performer, task, every, config, progress)
     atomic_write_json(out / "eval" / f"{split}-{questioner}.json", result)
     return result
 
@@ -235,7 +235,12 @@ def split_loss(out: str | Path, split: str, progress: bool = False) -> float:
         raise RunFolderError(f"{out}: the performer has not finished training")
     task = create_task(config.task.name)
     performer = load_performer(out, config.variant)
-    demos = demos_from_episodes(_split(task, Path(config.data), split).episodes(), task)
+    episodes = _split(task, Path(config.data), split).episodes()
+    return _demo_loss(performer, task, episodes, config, progress)
+
+
+def _demo_loss(performer, task, episodes: Sequence, config: RunConfig, progress: bool) -> float:
+    demos = demos_from_episodes(episodes, task)
     tables = FeatureTables(performer.featurizer, demos, home() / "features", progress)
     return validation_loss(performer, demos, tables, config.train)
 

@@ -3,18 +3,19 @@ oracle speaking as the recorded one did."""
 
 import hashlib
 import json
-import math
 import re
 from importlib import metadata
 
 import numpy as np
 import pytest
+from test_oracle import _bin_from_tangents, _second_route  # the same second route
 
 from benchmarks.tasks.dataset import load_split
 from benchmarks.tasks.dialgrid import language, world
 from benchmarks.tasks.dialgrid.config import UNSEEN_HELD_OUT, DialGridConfig, SplitSpec, preset
 from benchmarks.tasks.dialgrid.language import Draw, Forms, Speaker
 from benchmarks.tasks.dialgrid.look import FLOORS, GAINS, Look
+from benchmarks.tasks.dialgrid.oracle import BINS
 from benchmarks.tasks.shift import shift_stats
 
 SEEN_SPLITS = ("train", "valid_seen")
@@ -102,20 +103,6 @@ def test_the_online_oracle_says_what_was_recorded(tiny_dataset, dialgrid_env):
     assert compared > 50
 
 
-def _bin(ahead: int, right: int) -> int:
-    """The eight 45-degree sectors, clockwise from ahead, by tangents (no atan2)."""
-    t = math.tan(math.radians(22.5))
-    if abs(right) <= t * ahead and ahead > 0:
-        return 0
-    if abs(right) <= t * -ahead and ahead < 0:
-        return 4
-    if abs(ahead) < t * abs(right):
-        return 2 if right > 0 else 6
-    if ahead > 0:
-        return 1 if right > 0 else 7
-    return 3 if right > 0 else 5
-
-
 def test_live_grammar_answers_are_true_of_the_simulator(tiny_dataset, dialgrid_env):
     """Along random walks, each answer is the speaker's phrasing of facts computed a second way
     (minigrid's own view projection), and its words name the object's true colour."""
@@ -136,11 +123,11 @@ def test_live_grammar_answers_are_true_of_the_simulator(tiny_dataset, dialgrid_e
                 pos = world.position(u, first)
                 if pos is None:
                     continue
-                vx, vy = u.get_view_coords(*pos)
-                ahead, right = (u.agent_view_size - 1) - vy, vx - u.agent_view_size // 2
+                ahead, right = _second_route(u, pos)
+                where = BINS.index(_bin_from_tangents(ahead, right))
                 room = world.room_phrase(u, pos)
                 expected = env.speaker.location_answer(
-                    first.type, first.color, _bin(ahead, right), abs(ahead) + abs(right), room
+                    first.type, first.color, where, abs(ahead) + abs(right), room
                 )
                 assert env.ask("location", target.type) == expected
                 checked += 1
