@@ -31,7 +31,6 @@ from encoders.atomic import atomic_write_json
 from policies.data import Vocab, all_texts
 from policies.features import FeatureTables, Featurizer
 from policies.overrides import differences, merge, to_data
-from policies.variants import BUILTIN_VARIANTS
 
 SHARED_SPLITS = ("train", "pseudo_valid")  # the splits whose features every run reads
 
@@ -48,12 +47,13 @@ class RunFailedError(RuntimeError):
 class AblationConfig:
     """What an ablation is: every variant x seed of one preset, with the same overrides.
 
-    `seeds=()` takes the preset's number of seeds (0..N-1); `runs()` resolves every run's
+    `variants=()` takes the preset's variants and `seeds=()` its number of seeds (0..N-1), as
+    registered (`preset_info`); `runs()` resolves every run's
     `RunConfig` once, here, and those configs are what the workers receive.
     """
 
     preset: str = "quick"
-    variants: tuple[str, ...] = BUILTIN_VARIANTS
+    variants: tuple[str, ...] = ()
     seeds: tuple[int, ...] = ()
     overrides: dict[str, Any] = field(default_factory=dict)  # --set key=value, nested
     split: str = "pseudo_test"
@@ -61,9 +61,11 @@ class AblationConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "overrides", merge(self.overrides))
+        info = preset_info(self.preset)  # an unknown preset fails here
+        if not self.variants:
+            object.__setattr__(self, "variants", tuple(info.variants))
         if not self.seeds:
-            count = preset_info(self.preset).seeds  # an unknown preset fails here
-            object.__setattr__(self, "seeds", tuple(range(count)))
+            object.__setattr__(self, "seeds", tuple(range(info.seeds)))
 
     def runs(self) -> dict[tuple[str, int], RunConfig]:
         """(variant, seed) -> that run's config, resolved once."""
@@ -98,6 +100,9 @@ class AblationConfig:
         return to_data(self)
 
 
+PRELOAD = ("benchmarks.run", "open_clip", "transformers", "timm", "minigrid")
+
+
 def run_dir(out: Path, variant: str, seed: int) -> Path:
     return out / "runs" / f"{variant}-s{seed}"
 
@@ -126,9 +131,12 @@ def ablate(
     )
     results = collect(config, out, runs)
     if todo:
-        ctx = get_context("spawn")  # fresh interpreters: no torch state shared with the parent
-        # A fresh process per run, too: a worker reused for run after run grew to 2 GB and ran
-        # its later evaluations 2x slower than a fresh process did, on the same episodes.
+        # A fresh process per run: a worker reused for run after run grew to 2 GB and ran its
+        # later evaluations 2x slower than a fresh process did, on the same episodes. Each is
+        # forked from a server that has imported the libraries and done nothing else (no torch
+        # threads, no state of the parent's): a spawned worker spent ~8 s of each run importing.
+        ctx = get_context("forkserver")
+        ctx.set_forkserver_preload(list(PRELOAD))
         with ProcessPoolExecutor(jobs, mp_context=ctx, max_tasks_per_child=1) as pool:
             futures = {
                 pool.submit(

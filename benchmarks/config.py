@@ -29,7 +29,7 @@ from typing import Any
 from encoders.registry import Entry, RegistrationError, Registry, UnknownNameError
 from policies.config import PolicyConfig, QuestionerConfig, TrainConfig
 from policies.overrides import ConfigError, apply, check_keys, merge
-from policies.variants import make_config
+from policies.variants import BUILTIN_VARIANTS, make_config
 
 
 @dataclass(frozen=True)
@@ -88,6 +88,13 @@ def _check_preset(entry: Entry) -> None:
     seeds = entry.seeds
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise ValueError(f"seeds must be an int >= 1, got {seeds!r}")
+    variants = entry.variants
+    if (
+        not isinstance(variants, tuple)
+        or not variants
+        or not all(isinstance(v, str) for v in variants)
+    ):
+        raise ValueError(f"variants must be a non-empty tuple of names, got {variants!r}")
     check_keys(RunConfig, entry.value)  # every key and type, at registration
 
 
@@ -97,13 +104,15 @@ PRESETS = Registry(
     "benchmarks.hookspecs",
     ("benchmarks.presets",),
     check=_check_preset,
-    info={"seeds": 3},  # optional: how many seeds an ablation runs by default
+    # optional: how many seeds, and which variants, an ablation runs by default
+    info={"seeds": 3, "variants": BUILTIN_VARIANTS},
     errors=(PresetRegistrationError, UnknownPresetError),
 )
 
 
 def preset_info(name: str) -> Entry:
-    """The registration of a preset: `.value` its overrides, `.seeds`, `.description`.
+    """The registration of a preset: `.value` its overrides, `.seeds`, `.variants` (an
+    ablation's defaults), `.description`.
 
     >>> preset_info("quick").seeds, preset_info("quick").value["train"]["epochs"]
     (3, 3)

@@ -1,7 +1,8 @@
 """The built-in run presets: named tables of overrides over `RunConfig`'s defaults (the paper's).
 
 A preset says which task data, encoders, sizes and training lengths every variant of a run
-shares, and how many seeds an ablation runs by default. The built-ins are registered through
+shares, and how many seeds and which variants an ablation runs by default (every built-in
+variant unless it says). The built-ins are registered through
 the `register_presets` hook (entry-point group `dialmat.presets`), the door a third party uses;
 `benchmarks.config.PRESETS` is their registry.
 
@@ -14,6 +15,7 @@ from __future__ import annotations
 from benchmarks.hookspecs import hookimpl
 from policies.config import PAPER_ARCHS, TINY_ENCODERS
 from policies.overrides import merge
+from policies.variants import PAPER_VARIANTS
 
 # The CPU scale the small presets share: tiny frozen encoders and a width-64 model, trained at
 # a higher lr than E.T.'s width-768 one wants, and a small Questioner.
@@ -37,7 +39,7 @@ SMALL = {
     "questioner": {"embed": 32, "hidden": 64, "pretrain_epochs": 6, "rl_episodes": 256},
 }
 
-BUILTIN = {  # name -> (overrides, seeds of an ablation, description)
+BUILTIN = {  # name -> (overrides, seeds of an ablation, description[, variants of an ablation])
     "quick": (
         merge(
             SMALL,
@@ -61,6 +63,9 @@ BUILTIN = {  # name -> (overrides, seeds of an ablation, description)
         ),
         3,
         "the embedded default: tiny encoders, single-room BabyAI levels, CPU minutes",
+        # The paper's Table 1 rows; MAT on text or image alone are two more variants that
+        # `--variants` adds (7 x 3 runs do not fit 15 minutes on a slow day of this machine).
+        PAPER_VARIANTS,
     ),
     "standard": (
         merge(
@@ -121,10 +126,12 @@ BUILTIN["quick-pretrained"] = (
     merge(BUILTIN["quick"][0], {"policy": MINILM}),
     3,
     "quick with all-MiniLM-L6-v2's pretrained weights as the second text encoder",
+    PAPER_VARIANTS,
 )
 
 
 @hookimpl
 def register_presets(register):
-    for name, (overrides, seeds, description) in BUILTIN.items():
-        register(name, overrides, description=description, seeds=seeds)
+    for name, (overrides, seeds, description, *variants) in BUILTIN.items():
+        more = {"variants": variants[0]} if variants else {}
+        register(name, overrides, description=description, seeds=seeds, **more)

@@ -80,7 +80,8 @@ BUILTIN = (  # name, overrides, Table 1 label, the paper's (SR, PWSR) or None, d
         "DialMAT: CLIP + DeBERTa text, CLIP + ResNet frames, MAT on all four inputs",
     ),
 )
-BUILTIN_VARIANTS = tuple(row[0] for row in BUILTIN)  # what an ablation runs by default
+BUILTIN_VARIANTS = tuple(row[0] for row in BUILTIN)
+PAPER_VARIANTS = tuple(row[0] for row in BUILTIN if row[3] is not None)  # Table 1's five rows
 
 
 class VariantRegistrationError(RegistrationError):

@@ -165,6 +165,31 @@ def test_every_preset_is_a_valid_config():
     assert resolve("standard", "dialmat").task.preset == "standard"
 
 
+def test_an_ablation_runs_its_presets_variants_unless_told(register_plugin):
+    """quick runs the paper's five Table 1 rows; a preset that says nothing runs every built-in;
+    --variants all runs every registered one; a preset's variants are checked at registration."""
+    import benchmarks
+    from benchmarks.cli.ablate import _variants
+    from benchmarks.config import PresetRegistrationError, preset_info
+    from policies.variants import BUILTIN_VARIANTS
+
+    table1 = ("baseline", "dialmat-no-mat", "dialmat-clip-text", "dialmat-mat-action", "dialmat")
+    assert ablate.AblationConfig().variants == table1 == preset_info("quick").variants
+    assert ablate.AblationConfig("tiny").variants == BUILTIN_VARIANTS
+    assert set(table1) < set(BUILTIN_VARIANTS) and len(BUILTIN_VARIANTS) == 7
+    assert ablate.AblationConfig("quick", ("dialmat",)).variants == ("dialmat",)
+    assert _variants("all") == BUILTIN_VARIANTS and _variants(None) == ()
+
+    class NoVariants:
+        @benchmarks.hookimpl
+        def register_presets(self, register):
+            register("empty", {}, description="", variants=())
+
+    register_plugin(NoVariants(), "no-variants")
+    with pytest.raises(PresetRegistrationError, match="variants must be a non-empty tuple"):
+        preset_info("empty")
+
+
 def test_ablate_help_has_examples(capsys):
     with pytest.raises(SystemExit):
         main(["ablate", "--help"])

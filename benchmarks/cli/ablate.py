@@ -12,7 +12,9 @@ from benchmarks.cli.report import print_results
 EXAMPLES = """\
 examples:
   dialmat ablate --preset quick --out results/quick
-                      the seven variants x 3 seeds on the built-in task; the paper's table
+                      the paper's five Table 1 variants x 3 seeds on the built-in task
+  dialmat ablate --preset quick --out results/q7 --variants all
+                      every registered variant (the built-ins add MAT on text or image alone)
   dialmat ablate --preset quick --out results/q --variants dialmat,dialmat-no-mat --seeds 0,1
                       a subset
   dialmat ablate --preset quick --out results/q4 --set train.epochs=4 --jobs 2
@@ -35,7 +37,8 @@ def add_parser(sub) -> None:
     ab.add_argument(
         "--variants",
         default=None,
-        help="comma-separated (default: the built-in seven, the paper's rows and two more)",
+        help="comma-separated, or 'all' (default: the preset's; quick: the paper's five Table 1 "
+        "rows)",
     )
     ab.add_argument("--seeds", default=None, help="comma-separated (default: 0..N-1 of the preset)")
     ab.add_argument(
@@ -61,7 +64,6 @@ def add_parser(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from benchmarks import ablate
-    from policies.variants import BUILTIN_VARIANTS
 
     if args.jobs is not None and args.jobs < 1:
         raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
@@ -71,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--seeds wants comma-separated integers, got {args.seeds!r}") from None
     config = ablate.AblationConfig(
         args.preset,
-        tuple(names(args.variants)) if args.variants else BUILTIN_VARIANTS,
+        _variants(args.variants),
         seeds,
         run_overrides(args),
         args.split,
@@ -81,3 +83,12 @@ def run(args: argparse.Namespace) -> int:
     results = ablate.ablate(config, args.out, jobs, args.restart, args.progress)
     print_results(results, args.results_format, args.out)
     return 0
+
+
+def _variants(arg: str | None) -> tuple[str, ...]:
+    """--variants: () for the preset's, every registered one (in registration order) for all."""
+    from policies.variants import VARIANTS
+
+    if arg == "all":
+        return tuple(entry.name for entry in VARIANTS.entries())
+    return tuple(names(arg)) if arg else ()
