@@ -222,3 +222,32 @@ def test_the_listed_presets_are_the_configs_ones():
     from benchmarks.tasks.dialgrid.config import PRESETS
 
     assert DialGridTask.presets == tuple(PRESETS)
+
+
+def test_frames_are_minigrids_pov_render_in_the_look_pixel_for_pixel():
+    """`world.frame` draws each tile once per look and puts cached tiles together; the frame it
+    gives must be minigrid's own POV render with the look drawn over it, in every level, for
+    every look (seen and held out), as the agent moves, carries and opens things."""
+    from benchmarks.tasks.dialgrid import world
+    from benchmarks.tasks.dialgrid.config import LEVELS
+    from benchmarks.tasks.dialgrid.look import FLOORS, GAINS, PLAIN, Look
+
+    looks = [PLAIN] + [
+        Look(f, g) for f in (*FLOORS.seen, *FLOORS.held_out) for g in (GAINS.seen + GAINS.held_out)
+    ]
+    rng = np.random.default_rng(0)
+    frames = carried = 0
+    for level in LEVELS.values():
+        env = level.make()
+        world.quiet_reset(env, 0)
+        for step in range(30):
+            look = looks[step % len(looks)]
+            expected = look.apply(env.get_frame(highlight=False, tile_size=8, agent_pov=True))
+            np.testing.assert_array_equal(world.frame(env, 8, look), expected)
+            frames, carried = frames + 1, carried + (env.carrying is not None)
+            # mostly forward, so that the agent reaches things to pick up and open
+            action = int(rng.choice([LEFT, RIGHT, FORWARD, FORWARD, PICKUP, TOGGLE]))
+            _, _, term, trunc, _ = env.step(action)
+            if term or trunc:
+                world.quiet_reset(env, step + 1)
+    assert frames == 30 * len(LEVELS) and carried > 0  # the carried object's cell was drawn

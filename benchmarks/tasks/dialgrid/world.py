@@ -16,6 +16,8 @@ from typing import Any
 
 import gymnasium as gym
 import minigrid  # noqa: F401  (registers the BabyAI-* ids)
+import numpy as np
+from minigrid.core.grid import Grid
 from minigrid.envs.babyai.core.levelgen import LevelGen
 from minigrid.envs.babyai.core.verifier import (
     AfterInstr,
@@ -146,9 +148,38 @@ def state_before(env) -> tuple:
     return tuple(env.agent_pos), env.carrying, front, getattr(front, "is_open", None)
 
 
-def frame(env, tile_size: int, look: Look = PLAIN):
-    """The egocentric RGB view, uint8 (7 * tile, 7 * tile, 3), in the trajectory's look."""
-    return look.apply(env.get_frame(highlight=False, tile_size=tile_size, agent_pov=True))
+def frame(env, tile_size: int, look: Look = PLAIN) -> np.ndarray:
+    """The egocentric RGB view, uint8 (7 * tile, 7 * tile, 3), in the trajectory's look.
+
+    Pixel for pixel `look.apply(env.get_frame(highlight=False, tile_size=tile_size,
+    agent_pov=True))` (tested), at half its cost: minigrid's POV render compares every cell's
+    position with the agent's through `np.array_equal` and draws the look over the whole frame,
+    while a tile, as minigrid's own tile cache assumes, depends only on the cell's encoding, the
+    agent's triangle and the visibility highlight, and a look acts on each pixel alone. So each
+    tile is drawn once, in its look, and a frame is 49 cached tiles put side by side.
+    """
+    grid, visible = env.gen_obs_grid()  # minigrid's view: the slice, rotation and occlusion
+    size = env.agent_view_size
+    agent = (size // 2, size - 1)  # where the POV render puts the agent, facing up
+    out = np.empty((grid.height * tile_size, grid.width * tile_size, 3), np.uint8)
+    for j in range(grid.height):
+        for i in range(grid.width):
+            cell = grid.get(i, j)
+            here, lit = (i, j) == agent, bool(visible[i, j])
+            key = (look, tile_size, cell.encode() if cell else None, here, lit)
+            tile = _TILES.get(key)
+            if tile is None:
+                drawn = Grid.render_tile(cell, 3 if here else None, lit, tile_size)
+                # minigrid's tiles are float means of the supersampled pixels; its frame
+                # truncates them to uint8 as it copies them in, and so does this
+                tile = _TILES[key] = look.apply(drawn.astype(np.uint8))
+            out[j * tile_size : (j + 1) * tile_size, i * tile_size : (i + 1) * tile_size] = tile
+    return out
+
+
+# (look, tile size, cell encoding, agent's cell, highlighted) -> the tile in that look: a few
+# hundred entries at most (object kinds x colours x states x looks), as minigrid's own cache.
+_TILES: dict[tuple, np.ndarray] = {}
 
 
 def pose(env) -> tuple[int, int, int]:
