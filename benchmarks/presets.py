@@ -45,8 +45,9 @@ BUILTIN = {  # name -> (overrides, seeds of an ablation, description[, variants 
             SMALL,
             {
                 "task": {"name": "dialgrid", "preset": "quick"},
-                # Within 15 minutes for 7 variants x 3 seeds on 2 cores, even when the machine
-                # runs 20-30% slow: one pooled vector per answer (the answers' tokens cost 3x),
+                # Made to fit 15 minutes on 2 cores (7 variants x 3 seeds took 14.1 minutes;
+                # the five Table 1 rows take 16.6 on a day the machine runs 2x slow, README):
+                # one pooled vector per answer (the answers' tokens cost 3x),
                 # no dropout on the attention weights (on CPU that alone draws a
                 # (B, heads, S, S) mask per layer), 3 epochs, 3 of Questioner pretraining and
                 # 32 RL episodes (two updates). MAT's radius 0.3 at every site was chosen on
