@@ -15,6 +15,7 @@ import os
 import platform
 import shutil
 import subprocess
+from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from multiprocessing import get_context
@@ -23,7 +24,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from benchmarks import report, run
+from benchmarks import paired, report, run
 from benchmarks.config import RunConfig, home, preset_info, resolve
 from benchmarks.policy_data import demos_from_episodes
 from benchmarks.tasks import TaskUnsupportedError, create_task
@@ -113,8 +114,10 @@ def ablate(
     jobs: int = 1,
     restart: bool = False,
     progress: bool = True,
+    references: Sequence[str] = paired.REFERENCES,
 ) -> dict[str, Any]:
-    """Run (or finish) the ablation in `out`; returns the results (also in results.json)."""
+    """Run (or finish) the ablation in `out`; returns the results (also in results.json), with
+    every variant's paired differences against each of `references` that it ran."""
     runs = config.check()
     out = Path(out)
     _claim(out, config, restart)
@@ -159,6 +162,7 @@ def ablate(
                 results = collect(config, out, runs)
                 bar.update(1)
     bar.close()
+    results = collect(config, out, runs, references)
     report.render(results, out)
     return results
 
@@ -199,10 +203,15 @@ def _eval_file(config: AblationConfig, folder: Path) -> Path:
 
 
 def collect(
-    config: AblationConfig, out: Path, runs: dict[tuple[str, int], RunConfig]
+    config: AblationConfig,
+    out: Path,
+    runs: dict[tuple[str, int], RunConfig],
+    references: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """results.json from what has finished: per run its config, metrics and every episode's
-    outcome; per variant its Table 1 label and the paper's numbers, in the table's order."""
+    outcome; per variant its Table 1 label and the paper's numbers, in the table's order; and,
+    given `references`, the paired comparisons (seconds of bootstrap: the final collect only,
+    so that the parent does not take a core from the runs)."""
     entries = []
     for (variant, seed), run_config in runs.items():
         path = _eval_file(config, run_dir(out, variant, seed))
@@ -225,6 +234,8 @@ def collect(
             "cpus": os.cpu_count(),
         },
     }
+    if references is not None:
+        results["comparisons"] = paired.compare(results, references)
     atomic_write_json(out / "results.json", results)
     return results
 

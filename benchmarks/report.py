@@ -1,8 +1,10 @@
 """Results are data first: `results.json` -> the paper's Table 1 layout, CSV, markdown, a plot.
 
 Everything here reads the results alone, so `dialmat report RESULTS` re-renders a finished (or
-half-finished) ablation without the runs. Confidence intervals are 95% percentile bootstraps
-over seeds (rliable's way: resample the seeds of a variant, take the mean).
+half-finished) ablation without the runs. An arm's SR and PWSR intervals are 95% two-level
+bootstraps (seeds, then episodes within each seed; `benchmarks.paired`), and the second table
+holds the paired differences between arms. `bootstrap_ci` (seeds alone, rliable's way) is kept
+for metrics without per-episode values (questions per episode is shown as a mean).
 
 >>> bootstrap_ci([0.3, 0.4, 0.5], resamples=2000, seed=0)  # 3 seeds: each extreme has mass 1/27
 (0.3, 0.5)
@@ -18,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks import paired
 from encoders.atomic import atomic_open, atomic_write_text
 
 METRICS = ("sr", "pwsr", "questions_per_episode")
@@ -51,11 +54,29 @@ def table_rows(results: dict[str, Any]) -> list[dict[str, Any]]:
         for m in METRICS:
             values = [r["summary"][m] for r in sorted(done, key=lambda r: r["seed"])]
             row[m] = float(np.mean(values))
-            row[f"{m}_ci"] = bootstrap_ci(values)
+            row[f"{m}_ci"] = _arm_ci(results, name, m, values)
             row[f"{m}_values"] = values
         row["paper"] = tuple(variant["paper"]) if variant["paper"] else None
         rows.append(row)
     return rows
+
+
+def _arm_ci(results, variant: str, metric: str, values: list[float]) -> tuple[float, float]:
+    """Two-level bootstrap where every run kept its episodes; the seeds' bootstrap otherwise."""
+    runs = [r for r in results["runs"] if r["variant"] == variant and r.get("summary")]
+    if metric in paired.METRICS and all(r.get("episodes") for r in runs):
+        try:
+            return paired.interval(paired.arm_matrix(results, variant, metric))
+        except paired.UnpairedError:
+            pass  # seeds evaluated on different episodes: they are not one matrix
+    return bootstrap_ci(values)
+
+
+def comparisons(results: dict[str, Any]) -> list[dict[str, Any]]:
+    """The paired differences results.json holds, or computed now (an older results.json)."""
+    if "comparisons" in results:
+        return results["comparisons"]
+    return paired.compare(results)
 
 
 def _variants(results: dict[str, Any]) -> list[dict[str, Any]]:
@@ -81,8 +102,8 @@ def format_table(results: dict[str, Any]) -> str:
     """The table as printed and as written to results.md."""
     cfg = results["config"]
     lines = [
-        f"{cfg['split']} of preset {cfg['preset']!r}: mean over seeds [95% bootstrap CI]; "
-        f"questioner {cfg['questioner']}",
+        f"{cfg['split']} of preset {cfg['preset']!r}: mean over seeds [95% two-level bootstrap "
+        f"CI: seeds, then episodes]; questioner {cfg['questioner']}",
         "",
         "| method | seeds | SR | PWSR | questions / episode | paper SR / PWSR |",
         "| --- | --- | --- | --- | --- | --- |",
@@ -97,6 +118,10 @@ def format_table(results: dict[str, Any]) -> str:
             f"| {row['label']} (`{row['variant']}`) | {row['seeds']} | {cells[0]} | {cells[1]} "
             f"| {row['questions_per_episode']:.2f} | {paper} |"
         )
+    pairs = comparisons(results)
+    if pairs:
+        labels = {v["name"]: v["label"] for v in _variants(results)}
+        lines += ["", paired.format_comparisons(pairs, labels)]
     return "\n".join(lines)
 
 
@@ -119,6 +144,18 @@ def write_csv(results: dict[str, Any], path: str | Path) -> None:
     atomic_write_text(path, buffer.getvalue())
 
 
+def write_comparisons_csv(results: dict[str, Any], path: str | Path) -> None:
+    """One row per paired comparison (the keys of results.json's "comparisons")."""
+    keys = ["variant", "reference", "metric", "delta", "ci_low", "ci_high", "p_value", "mde"]
+    keys += ["seeds", "episodes"]
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=keys, lineterminator="\n")
+    writer.writeheader()
+    for row in comparisons(results):
+        writer.writerow({k: row[k] for k in keys})
+    atomic_write_text(path, buffer.getvalue())
+
+
 def plot(results: dict[str, Any], path: str | Path) -> bool:
     """Bars of SR and PWSR per variant with their CIs, as a PNG; False without matplotlib."""
     try:
@@ -129,7 +166,11 @@ def plot(results: dict[str, Any], path: str | Path) -> bool:
     except ImportError:
         return False
     rows = table_rows(results)
-    fig, axes = plt.subplots(1, 2, figsize=(10, 0.5 * len(rows) + 1.8), sharey=True)
+    diffs = [c for c in comparisons(results) if c["metric"] == "sr"]
+    height = 0.5 * max(len(rows), len(diffs)) + 1.8
+    fig = plt.figure(figsize=(15 if diffs else 10, height))
+    first = fig.add_subplot(1, 3 if diffs else 2, 1)
+    axes = [first, fig.add_subplot(1, 3 if diffs else 2, 2, sharey=first)]
     y = np.arange(len(rows))
     for ax, metric, title in zip(axes, ("sr", "pwsr"), ("SR", "PWSR")):
         values = [r[metric] for r in rows]
@@ -143,7 +184,12 @@ def plot(results: dict[str, Any], path: str | Path) -> bool:
         ax.grid(axis="x", alpha=0.3)
     axes[0].set_yticks(y, [r["label"] for r in rows])
     axes[0].invert_yaxis()
-    fig.suptitle(f"dialmat ablation, preset {results['config']['preset']!r} (95% bootstrap CI)")
+    plt.setp(axes[1].get_yticklabels(), visible=False)
+    if diffs:
+        _plot_differences(fig.add_subplot(1, 3, 3), diffs, results)
+    fig.suptitle(
+        f"dialmat ablation, preset {results['config']['preset']!r} (95% two-level bootstrap CI)"
+    )
     fig.tight_layout()
     with atomic_open(path, "wb") as f:
         fig.savefig(f, format="png", dpi=120)
@@ -151,12 +197,29 @@ def plot(results: dict[str, Any], path: str | Path) -> bool:
     return True
 
 
+def _plot_differences(ax, diffs: list[dict[str, Any]], results: dict[str, Any]) -> None:
+    """Paired SR differences with their intervals, and the zero line they are read against."""
+    labels = {v["name"]: v["label"] for v in _variants(results)}
+    y = np.arange(len(diffs))
+    delta = np.array([c["delta"] for c in diffs])
+    lo = delta - np.array([c["ci_low"] for c in diffs])
+    hi = np.array([c["ci_high"] for c in diffs]) - delta
+    ax.errorbar(delta, y, xerr=[lo, hi], fmt="o", color="#c44e52", capsize=3)
+    ax.axvline(0.0, color="k", lw=1)
+    ax.set_yticks(y, [f"{labels[c['variant']]} - {labels[c['reference']]}" for c in diffs])
+    ax.invert_yaxis()
+    ax.set_title("SR difference, paired")
+    ax.locator_params(axis="x", nbins=5)
+    ax.grid(axis="x", alpha=0.3)
+
+
 def render(results: dict[str, Any], out: str | Path) -> list[Path]:
     """results.md, results.csv and results.png next to results.json; the paths written."""
     out = Path(out)
     written = [atomic_write_text(out / "results.md", format_table(results) + "\n")]
     write_csv(results, out / "results.csv")
-    written.append(out / "results.csv")
+    write_comparisons_csv(results, out / "comparisons.csv")
+    written += [out / "results.csv", out / "comparisons.csv"]
     if plot(results, out / "results.png"):
         written.append(out / "results.png")
     return written

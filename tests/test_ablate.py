@@ -53,7 +53,7 @@ def test_ablation_writes_table_csv_json_and_resumes(tiny_dataset, tmp_path, home
         ("dialmat", 1),
     ]
     assert all(r["summary"]["episodes"] == len(r["episodes"]) > 0 for r in results["runs"])
-    # Each worker (a spawned process) ran exactly the config the parent resolved: its run.json
+    # Each worker (a forked process) ran exactly the config the parent resolved: its run.json
     # rebuilds it, and results.json records it.
     resolved = _config(tiny_dataset).runs()
     for entry in results["runs"]:
@@ -70,6 +70,16 @@ def test_ablation_writes_table_csv_json_and_resumes(tiny_dataset, tmp_path, home
     csv_lines = (out / "results.csv").read_text().splitlines()
     assert csv_lines[0].startswith("variant,seed,episodes,sr,pwsr") and len(csv_lines) == 5
     assert "| Baseline (`baseline`) | 2 |" in (out / "results.md").read_text()
+    # the paired differences: DialMAT against the baseline (no w/o MAT ran), SR and PWSR
+    pairs = results["comparisons"]
+    assert [(c["variant"], c["reference"], c["metric"]) for c in pairs] == [
+        ("dialmat", "baseline", "sr"),
+        ("dialmat", "baseline", "pwsr"),
+    ]
+    sr = {r["variant"]: r["sr"] for r in rows}
+    assert pairs[0]["delta"] == pytest.approx(sr["dialmat"] - sr["baseline"])  # same episodes
+    assert "| DialMAT | Baseline | SR |" in (out / "results.md").read_text()
+    assert len((out / "comparisons.csv").read_text().splitlines()) == 3
     png = out / "results.png"
     if png.exists():
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

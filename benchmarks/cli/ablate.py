@@ -47,6 +47,12 @@ def add_parser(sub) -> None:
         default=None,
         help="runs in parallel processes, one thread each (default: the machine's cores)",
     )
+    ab.add_argument(
+        "--compare-to",
+        default=None,
+        help="comma-separated references of the paired differences (default: "
+        "dialmat-no-mat,baseline, those the ablation runs)",
+    )
     ab.add_argument("--split", default="pseudo_test")
     ab.add_argument("--questioner", default="learned", help="learned (default), never, all, ...")
     ab.add_argument(
@@ -63,7 +69,7 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from benchmarks import ablate
+    from benchmarks import ablate, paired
 
     if args.jobs is not None and args.jobs < 1:
         raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
@@ -80,7 +86,8 @@ def run(args: argparse.Namespace) -> int:
         args.questioner,
     )
     jobs = args.jobs or os.cpu_count() or 1
-    results = ablate.ablate(config, args.out, jobs, args.restart, args.progress)
+    references = tuple(names(args.compare_to)) if args.compare_to else paired.REFERENCES
+    results = ablate.ablate(config, args.out, jobs, args.restart, args.progress, references)
     print_results(results, args.results_format, args.out)
     return 0
 

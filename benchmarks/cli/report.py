@@ -12,6 +12,12 @@ def add_parser(sub) -> None:
     rep = sub.add_parser("report", help="re-render an ablation's table and plot from results.json")
     rep.add_argument("results", help="the results folder (or its results.json)")
     rep.add_argument("--results-format", default="markdown", choices=["markdown", "csv", "json"])
+    rep.add_argument(
+        "--compare-to",
+        default=None,
+        help="comma-separated references of the paired differences, computed again (default: "
+        "those results.json holds)",
+    )
     rep.set_defaults(func=run)
 
 
@@ -24,6 +30,11 @@ def run(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"{path} does not exist; run dialmat ablate first")
     try:
         results = json.loads(path.read_text())
+        if args.compare_to:
+            from benchmarks import paired
+            from benchmarks.cli.common import names
+
+            results["comparisons"] = paired.compare(results, tuple(names(args.compare_to)))
         written = report.render(results, path.parent)
     except (ValueError, KeyError, TypeError) as exc:
         raise ValueError(f"{path} is not an ablation's results ({exc!r})") from None
@@ -38,7 +49,8 @@ def print_results(results: dict, fmt: str, out) -> None:
 
     if fmt == "json":
         summary = {k: v for k, v in results.items() if k != "runs"}
-        print(json.dumps(summary | {"table": report.table_rows(results)}, indent=2))
+        table = {"table": report.table_rows(results), "comparisons": report.comparisons(results)}
+        print(json.dumps(summary | table, indent=2))
     elif fmt == "csv":
         print((Path(out) / "results.csv").read_text(), end="")
     else:

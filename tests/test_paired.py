@@ -1,0 +1,120 @@
+"""Paired comparisons: the two-level bootstrap against an exact enumeration, what pairing buys,
+and the comparisons an ablation's results give, with numbers worked out by hand."""
+
+import itertools
+
+import numpy as np
+import pytest
+
+from benchmarks import paired, report
+
+
+def _exact_two_level(d: np.ndarray) -> np.ndarray:
+    """Every equally likely outcome of the two-level bootstrap of a small (seeds, episodes)
+    array: the seeds drawn, then each drawn seed's episodes drawn on their own."""
+    s, e = d.shape
+    draws = list(itertools.product(range(e), repeat=e))  # one slot's episode draws
+    means = []
+    for seeds in itertools.product(range(s), repeat=s):
+        for slots in itertools.product(draws, repeat=s):
+            means.append(np.mean([d[seed, list(eps)] for seed, eps in zip(seeds, slots)]))
+    return np.array(means)
+
+
+def test_the_two_level_bootstrap_matches_its_exact_enumeration():
+    d = np.array([[1.0, 0.0], [0.5, -1.0]])  # 2 seeds x 2 episodes: 4 x 4 x 4 = 64 outcomes
+    exact = _exact_two_level(d)
+    assert len(exact) == 64
+    # by hand: a seed's resampled mean is its mean +- half its spread with prob 1/4 each way,
+    # so the exact P(mean <= 0) and the spread follow from the 64 outcomes above
+    p_exact, sd_exact = float(np.mean(exact <= 0)), float(exact.std())
+    n = 200_000
+    means = paired.two_level_means(d, n, seed=1)
+    assert abs(means.mean() - d.mean()) < 4 * sd_exact / np.sqrt(n)
+    assert abs(float(np.mean(means <= 0)) - p_exact) < 4 * np.sqrt(p_exact * (1 - p_exact) / n)
+    assert abs(means.std() - sd_exact) < 0.01 * sd_exact
+    # the interval's ends are outcomes of the enumeration's distribution at 2.5% and 97.5%
+    lo, hi = paired.interval(d, n, seed=1)
+    assert np.quantile(exact, 0.02) <= lo <= np.quantile(exact, 0.03)
+    assert np.quantile(exact, 0.97) <= hi <= np.quantile(exact, 0.98)
+
+
+def _results(arms: dict[str, np.ndarray], steps: dict[str, np.ndarray] | None = None) -> dict:
+    """A results.json of arms given as (seeds, episodes) success arrays."""
+    runs = []
+    for name, success in arms.items():
+        for seed, row in enumerate(success):
+            taken = steps[name][seed] if steps else np.full(len(row), 4)
+            episodes = [
+                {"key": f"t{k}:0", "success": bool(v), "steps": int(n), "expert_steps": 2}
+                for k, (v, n) in enumerate(zip(row, taken))
+            ]
+            runs.append(
+                {"variant": name, "seed": seed, "summary": {"sr": row.mean()}, "episodes": episodes}
+            )
+    return {"runs": runs, "variants": [{"name": n, "label": n, "paper": None} for n in arms]}
+
+
+def test_pairing_shrinks_the_interval_when_arms_share_their_episodes():
+    """Two arms that agree on most episodes (shared difficulty): the paired interval of their
+    difference is far narrower than what resampling each arm on its own gives."""
+    rng = np.random.default_rng(0)
+    easy = rng.random((3, 400)) < 0.4  # which episodes are solvable, per seed
+    ref = easy.astype(float)
+    var = ref.copy()
+    var[:, :20] = 1.0  # the variant also solves 20 more episodes of each seed
+    results = _results({"ref": ref, "var": var})
+    (sr,) = [c for c in paired.compare(results, ("ref",)) if c["metric"] == "sr"]
+    assert sr["delta"] == pytest.approx((var - ref).mean())
+    unpaired = paired.two_level_means(var, seed=1) - paired.two_level_means(ref, seed=2)
+    width_unpaired = np.subtract(*np.percentile(unpaired, [97.5, 2.5]))
+    assert sr["ci_high"] - sr["ci_low"] < 0.5 * width_unpaired
+    assert sr["ci_low"] > 0 and sr["p_value"] < 0.001
+
+
+def test_comparisons_by_hand():
+    """SR and PWSR differences worked out by hand; the MDE is 2.49 standard errors; two
+    references are compared once; unpaired episodes are refused, naming the seed."""
+    a = np.array([[1, 1, 0, 0], [1, 0, 0, 0]], float)
+    b = np.array([[1, 0, 0, 0], [1, 0, 0, 0]], float)
+    c = np.array([[0, 0, 0, 0], [0, 0, 0, 1]], float)
+    steps = {n: np.array([[2, 4, 2, 2], [8, 2, 2, 2]]) for n in "abc"}
+    results = _results({"a": a, "b": b, "c": c}, steps)
+    rows = paired.compare(results, ("b", "c"))
+    found = {(r["variant"], r["reference"], r["metric"]): r for r in rows}
+    # a - b differs on episode 1 of seed 0 only: SR +1/8 overall; PWSR +min(1, 2/4)/8 = +1/16
+    assert found["a", "b", "sr"]["delta"] == pytest.approx(1 / 8)
+    assert found["a", "b", "pwsr"]["delta"] == pytest.approx(1 / 16)
+    # b - c: seed 0 +1/4 (b's success on episode 0, 2 steps), seed 1 (1/4 * 2/8 - 1/4) / 1
+    assert found["b", "c", "pwsr"]["delta"] == pytest.approx((1 / 4 + (2 / 8 - 1) / 4) / 2)
+    assert ("c", "b", "sr") not in found and ("b", "b", "sr") not in found
+    assert {r["variant"] for r in rows if r["reference"] == "c"} == {"a", "b"}
+    r = found["a", "b", "sr"]
+    assert (r["seeds"], r["episodes"]) == (2, 4) and 0 < r["p_value"] <= 1
+    d = paired.paired_matrix(results, "a", "b", "sr")
+    assert r["mde"] == pytest.approx(2.4864748 * paired.two_level_means(d).std())
+    assert set(r) == {
+        "variant", "reference", "metric", "delta", "ci_low", "ci_high", "p_value", "mde",
+        "seeds", "episodes",
+    }  # fmt: skip
+    results["runs"][0]["episodes"][0]["key"] = "other:0"
+    with pytest.raises(paired.UnpairedError, match="seed 0: a and b were evaluated on different"):
+        paired.compare(results, ("b",))
+
+
+def test_the_report_prints_the_paired_table_and_warns_of_low_power(tmp_path):
+    rng = np.random.default_rng(1)
+    ref = (rng.random((2, 60)) < 0.3).astype(float)
+    var = np.maximum(ref, rng.random((2, 60)) < 0.1)
+    results = _results({"dialmat-no-mat": ref, "dialmat": var})
+    for run in results["runs"]:
+        run["summary"] |= {"pwsr": 0.1, "questions_per_episode": 1.0}
+    results["config"] = {"split": "pseudo_test", "preset": "tiny", "questioner": "never"}
+    text = report.format_table(results)
+    assert "| dialmat | dialmat-no-mat | SR |" in text and "Too little power" in text
+    report.write_comparisons_csv(results, tmp_path / "c.csv")
+    lines = (tmp_path / "c.csv").read_text().splitlines()
+    assert lines[0].startswith("variant,reference,metric,delta") and len(lines) == 3
+    # an arm's interval is the two-level one of its episodes, wider than its 2 seeds' range
+    (row,) = [r for r in report.table_rows(results) if r["variant"] == "dialmat"]
+    assert row["sr_ci"] == paired.interval(paired.arm_matrix(results, "dialmat", "sr"))
