@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 GRANULARITIES = ("sample", "token", "universal")
+RADII = ("absolute", "relative")
 
 
 @dataclass(frozen=True)
@@ -28,6 +29,10 @@ class PerturbationConfig:
     # across batches (the reference DialMAT code)
     init_std: float = 0.0  # >0: a fresh delta starts at N(0, init_std^2), drawn from the site's own
     # generator and projected into the ball; 0 starts at zero (the paper, HLSM-MAT, DialMAT)
+    radius: str = "absolute"  # "absolute": eps and step_size are lengths (the paper); "relative":
+    # fractions of the norm of the site's clean output, per group (sample, position; for
+    # "universal" the mean norm of a position), so a model cannot outgrow the perturbation by
+    # scaling its embeddings up
 
     def __post_init__(self) -> None:
         for field in ("eps", "step_size", "lr", "eps_div"):
@@ -41,6 +46,10 @@ class PerturbationConfig:
             )
         if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
             raise ValueError(f"MAT config: betas must be two numbers in [0, 1), got {self.betas!r}")
+        if self.radius not in RADII:
+            raise ValueError(
+                f"MAT config: unknown radius {self.radius!r}; valid: {', '.join(RADII)}"
+            )
         if not self.init_std >= 0:
             raise ValueError(f"MAT config: init_std must be >= 0, got {self.init_std!r}")
         object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))

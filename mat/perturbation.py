@@ -11,7 +11,7 @@ import torch.distributed as dist
 from torch import nn
 
 from mat.config import PerturbationConfig
-from mat.update import group_dims, mean_group_norm, moment_update_, project_
+from mat.update import group_dims, group_norm, mean_group_norm, moment_update_, project_
 
 
 class MomentPerturbation:
@@ -31,7 +31,10 @@ class MomentPerturbation:
     Because the step is normalised, `lr` (the paper's eta) cancels; it is kept so the maths
     reads like the paper. The hyper-parameters are `PerturbationConfig`'s (defaults: eps 1.0,
     step_size 1.0, lr 1.0, betas (0.9, 0.999), eps_div 1e-8, granularity "sample", init_std
-    0): pass them as keywords or as one `config=`, not both.
+    0, radius "absolute"): pass them as keywords or as one `config=`, not both. With
+    `radius="relative"`, eps and step_size are fractions of the norm of the module's clean
+    output per group (a sample's, a position's), so the model cannot escape the perturbation by
+    scaling its embeddings up.
 
     Usually an `AdversarialTrainer` drives it. By hand, one ascent step on a fresh batch is:
 
@@ -58,6 +61,7 @@ class MomentPerturbation:
         eps_div: float | None = None,
         granularity: str | None = None,
         init_std: float | None = None,
+        radius: str | None = None,
         seed: int = 0,
         name: str | None = None,
         config: PerturbationConfig | None = None,
@@ -78,6 +82,7 @@ class MomentPerturbation:
             eps_div=eps_div,
             granularity=granularity,
             init_std=init_std,
+            radius=radius,
         )
         given = {k: v for k, v in given.items() if v is not None}
         if config is not None and given:
@@ -98,6 +103,7 @@ class MomentPerturbation:
         self._armed = False
         self._clean = False  # armed, but adds zeros: the clean pass that still yields a gradient
         self._leaf: torch.Tensor | None = None  # what the hook added; its .grad drives update()
+        self._scale: torch.Tensor | None = None  # r per group of the last pass (relative radius)
         self._mask: torch.Tensor | None = None
         self._handle = module.register_forward_hook(self._hook)
 
@@ -160,7 +166,7 @@ class MomentPerturbation:
             self.skipped += 1
             return False
         self.t += 1
-        moment_update_(self.delta, self.m, self.v, grad, self.t, self.config)
+        moment_update_(self.delta, self.m, self.v, grad, self.t, self.config, self._scale)
         return True
 
     def norm(self) -> float:
@@ -191,6 +197,7 @@ class MomentPerturbation:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore what `state_dict()` returned; the config must match this site's."""
         saved = dict(state.get("config", {}))
+        saved.setdefault("radius", "absolute")  # saved before there was a choice
         if "betas" in saved:
             saved["betas"] = tuple(saved["betas"])
         mine = self.config.to_dict()
@@ -219,6 +226,8 @@ class MomentPerturbation:
         if not (self._armed and module.training):
             return None  # an exact no-op
         y, rebuild = self._split(output)
+        if self.config.radius == "relative":
+            self._scale = self._scale_of(y)
         leaf = self._leaf_for(y)
         added = leaf if self._mask is None else leaf * self._mask_for(y)
         return rebuild(y + added.to(y.dtype))
@@ -287,13 +296,26 @@ class MomentPerturbation:
             delta = delta.to(y.device)
             if self._mask is not None and not self.config.persistent:
                 delta = delta * self._mask_for(y).float()
-            project_(delta, self.config.eps, group_dims(self.config.granularity, delta.ndim))
+            eps = self.config.eps if self._scale is None else self._scale * self.config.eps
+            project_(delta, eps, group_dims(self.config.granularity, delta.ndim))
         else:
             delta = torch.zeros(shape, dtype=torch.float32, device=y.device)
         self.delta = delta
         self.m = torch.zeros_like(delta)
         self.v = torch.zeros_like(delta)
         self.t = 0
+
+    def _scale_of(self, y: torch.Tensor) -> torch.Tensor:
+        """r: the clean output's norm per group, padding left out, detached (relative radius)."""
+        x = y.detach().float()
+        if self._mask is not None:
+            x = x * self._mask_for(y)
+        tiny = torch.finfo(torch.float32).tiny  # an all-zero group gets no room to move
+        if not self.config.persistent:
+            return group_norm(x, group_dims(self.config.granularity, x.ndim)).clamp_min(tiny)
+        norms = torch.linalg.vector_norm(x, dim=-1)  # one per position
+        real = norms.numel() if self._mask is None else self._mask.float().sum()
+        return (norms.sum() / real).clamp_min(tiny)
 
     def _mask_for(self, y: torch.Tensor) -> torch.Tensor:
         """The mask with trailing singleton axes, checked against the output's leading axes."""

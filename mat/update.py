@@ -11,6 +11,10 @@ For one site, with g the gradient of the loss E with respect to delta and t the 
 
 The norms are per group: per sample (all axes but the first) for "sample", per position (the
 last axis) for "token", over the whole tensor for "universal".
+
+With `radius="relative"`, alpha and eps of a group are multiplied by r, the norm of the site's
+clean output y over the same group (a sample's ||y_b||_F, a position's ||y_bl||; for
+"universal", the mean ||y_bl|| over positions), detached: alpha r and eps r.
 """
 
 from __future__ import annotations
@@ -46,8 +50,9 @@ def mean_group_norm(x: torch.Tensor, granularity: str) -> float:
     return float(group_norm(x.detach().float(), dims).mean())
 
 
-def project_(delta: torch.Tensor, eps: float, dims: tuple[int, ...]) -> torch.Tensor:
-    """Project each group of delta onto the eps-ball, in place: times min(1, eps / norm)."""
+def project_(delta: torch.Tensor, eps: float | torch.Tensor, dims: tuple[int, ...]) -> torch.Tensor:
+    """Project each group of delta onto the eps-ball, in place: times min(1, eps / norm); eps
+    is one radius or one per group (broadcastable to delta)."""
     norm = group_norm(delta, dims)
     tiny = torch.finfo(delta.dtype).tiny  # a zero group stays zero instead of 0/0
     return delta.mul_((eps / norm.clamp_min(tiny)).clamp(max=1.0))
@@ -61,8 +66,10 @@ def moment_update_(
     grad: torch.Tensor,
     t: int,
     config: PerturbationConfig,
+    scale: torch.Tensor | None = None,
 ) -> None:
     """One MAT step, in place on delta, m and v. `t` is the 1-based count of this update.
+    `scale` (r per group, broadcastable to delta) multiplies alpha and eps: the relative radius.
 
     m and v keep their raw (uncorrected) values; the bias-corrected ones are temporaries, so the
     correction never compounds from one step to the next (HLSM-MAT overwrote them).
@@ -82,5 +89,9 @@ def moment_update_(
     # The step has length alpha whatever eta is: eta only scales D_t, and the norm divides it out.
     tiny = torch.finfo(direction.dtype).tiny
     direction.div_(group_norm(direction, dims).clamp_min(tiny))
-    delta.add_(direction, alpha=config.step_size)
-    project_(delta, config.eps, dims)
+    if scale is None:
+        delta.add_(direction, alpha=config.step_size)
+        project_(delta, config.eps, dims)
+    else:
+        delta.add_(direction.mul_(scale * config.step_size))
+        project_(delta, scale * config.eps, dims)

@@ -123,3 +123,69 @@ def test_padding_gets_no_perturbation_and_no_share_of_the_norm():
     # Two real positions share the unit step, then the ball: each is (0.25, 0.25) * 0.5 / 0.5.
     assert pert.delta.norm().item() == pytest.approx(0.5, abs=1e-6)
     assert pert.delta[0, :2].flatten().tolist() == pytest.approx([0.25] * 4, abs=1e-6)
+
+
+def run_site_on(x, grads, granularity="sample", mask=None, **kwargs):
+    """`run_site` with a chosen clean output x (the relative radius reads its norm)."""
+    module = Linear()
+    pert = mat.MomentPerturbation(module, granularity=granularity, **kwargs)
+    pert.set_mask(mask)
+    deltas = []
+    for g in grads:
+        with pert.armed():
+            (module(x) * g).sum().backward()
+        assert pert.update()
+        deltas.append(pert.delta.clone())
+    return deltas
+
+
+def test_a_relative_radius_is_the_reference_with_eps_and_step_times_the_output_norm():
+    """Per sample: the plain-Python route with alpha and eps multiplied by ||y_b||_F."""
+    gen = torch.Generator().manual_seed(4)
+    x = torch.randn(2, 3, 4, generator=gen) * torch.tensor([0.5, 20.0])[:, None, None]
+    grads = torch.randn(4, 2, 3, 4, generator=gen)
+    deltas = run_site_on(x, grads, eps=0.2, step_size=0.05, radius="relative")
+    for b in range(2):
+        r = float(x[b].norm())
+        flat = [g[b].flatten().tolist() for g in grads]
+        expected = reference_steps(flat, eps=0.2 * r, step_size=0.05 * r)
+        for t in range(4):
+            assert deltas[t][b].flatten().tolist() == pytest.approx(expected[t][0], rel=1e-4)
+    assert float(deltas[-1][1].norm() / x[1].norm()) <= 0.2 + 1e-6  # within 20% of ||y_b||
+
+
+def test_a_relative_radius_per_token_and_universal():
+    gen = torch.Generator().manual_seed(5)
+    x = torch.randn(2, 3, 4, generator=gen) * torch.arange(1.0, 4.0)[None, :, None]
+    grads = torch.randn(3, 2, 3, 4, generator=gen)
+    token = run_site_on(x, grads, granularity="token", eps=0.3, step_size=0.1, radius="relative")
+    for b in range(2):
+        for pos in range(3):
+            r = float(x[b, pos].norm())
+            flat = [g[b, pos].tolist() for g in grads]
+            expected = reference_steps(flat, eps=0.3 * r, step_size=0.1 * r)
+            assert token[-1][b, pos].tolist() == pytest.approx(expected[-1][0], rel=1e-4)
+    # universal: one (4,) delta; r is the mean norm of a position, padding left out
+    mask = torch.tensor([[1, 1, 1], [1, 0, 0]])
+    uni = run_site_on(
+        x, grads, granularity="universal", mask=mask, eps=0.3, step_size=0.1, radius="relative"
+    )
+    r = float(x.norm(dim=-1)[mask.bool()].mean())
+    summed = [(g * mask[:, :, None]).sum(dim=(0, 1)).tolist() for g in grads]
+    expected = reference_steps(summed, eps=0.3 * r, step_size=0.1 * r)
+    assert uni[-1].tolist() == pytest.approx(expected[-1][0], rel=1e-4)
+
+
+def test_a_model_cannot_outgrow_a_relative_radius():
+    """Scaling the embeddings by 10 scales a relative delta by 10 (the same perturbation, in
+    proportion); an absolute delta stays as it was, so it shrinks to a tenth in proportion."""
+    gen = torch.Generator().manual_seed(6)
+    x = torch.randn(2, 5, 3, generator=gen)
+    grads = torch.randn(3, 2, 5, 3, generator=gen)
+    small = run_site_on(x, grads, eps=0.5, step_size=0.2, radius="relative")[-1]
+    big = run_site_on(10 * x, grads, eps=0.5, step_size=0.2, radius="relative")[-1]
+    torch.testing.assert_close(big, 10 * small, rtol=1e-5, atol=1e-6)
+    plain = run_site_on(x, grads, eps=0.5, step_size=0.2)[-1]
+    torch.testing.assert_close(run_site_on(10 * x, grads, eps=0.5, step_size=0.2)[-1], plain)
+    with pytest.raises(ValueError, match="unknown radius 'proportional'; valid: absolute"):
+        mat.PerturbationConfig(radius="proportional")
