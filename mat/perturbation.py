@@ -159,14 +159,19 @@ class MomentPerturbation:
         grad = leaf.grad.detach().float()
         if grad_scale != 1.0:
             grad = grad / grad_scale
+        scale = self._scale
         if sync and self.config.persistent and dist.is_available() and dist.is_initialized():
             dist.all_reduce(grad)
             grad /= dist.get_world_size()
+            if scale is not None:  # every rank's shared delta moves within the same ball
+                scale = scale.clone()
+                dist.all_reduce(scale)
+                scale /= dist.get_world_size()
         if not bool(torch.isfinite(grad).all()):
             self.skipped += 1
             return False
         self.t += 1
-        moment_update_(self.delta, self.m, self.v, grad, self.t, self.config, self._scale)
+        moment_update_(self.delta, self.m, self.v, grad, self.t, self.config, scale)
         return True
 
     def norm(self) -> float:
