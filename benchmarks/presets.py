@@ -56,7 +56,9 @@ BUILTIN = {  # name -> (overrides, seeds of an ablation, description[, variants 
                 "policy": {
                     "answers": "pooled",
                     "attention_dropout": 0.0,
-                    "mat": {"eps": 0.3, "step_size": 0.3},
+                    # K=2 (one MAT update a batch, what its table was measured with): K=3
+                    # costs 1.5x a MAT run's training, which the 15 minutes do not have
+                    "mat": {"eps": 0.3, "step_size": 0.3, "steps": 2},
                 },
                 "train": {"epochs": 3},
                 "questioner": {"pretrain_epochs": 3, "rl_episodes": 32, "rl_batch": 16},

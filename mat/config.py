@@ -6,6 +6,7 @@ from dataclasses import asdict, dataclass
 
 GRANULARITIES = ("sample", "token", "universal")
 RADII = ("absolute", "relative")
+DIRECTIONS = ("moment", "random")
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,9 @@ class PerturbationConfig:
     # fractions of the norm of the site's clean output, per group (sample, position; for
     # "universal" the mean norm of a position), so a model cannot outgrow the perturbation by
     # scaling its embeddings up
+    direction: str = "moment"  # "moment": the paper's update; "random": a control that takes the
+    # moment update's delta and keeps only its norm, per group, along a random Gaussian direction
+    # (the site's generator), so it asks whether the adversarial direction or any noise helps
 
     def __post_init__(self) -> None:
         for field in ("eps", "step_size", "lr", "eps_div"):
@@ -49,6 +53,10 @@ class PerturbationConfig:
         if self.radius not in RADII:
             raise ValueError(
                 f"MAT config: unknown radius {self.radius!r}; valid: {', '.join(RADII)}"
+            )
+        if self.direction not in DIRECTIONS:
+            raise ValueError(
+                f"MAT config: unknown direction {self.direction!r}; valid: {', '.join(DIRECTIONS)}"
             )
         if not self.init_std >= 0:
             raise ValueError(f"MAT config: init_std must be >= 0, got {self.init_std!r}")

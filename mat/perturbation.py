@@ -31,7 +31,8 @@ class MomentPerturbation:
     Because the step is normalised, `lr` (the paper's eta) cancels; it is kept so the maths
     reads like the paper. The hyper-parameters are `PerturbationConfig`'s (defaults: eps 1.0,
     step_size 1.0, lr 1.0, betas (0.9, 0.999), eps_div 1e-8, granularity "sample", init_std
-    0, radius "absolute"): pass them as keywords or as one `config=`, not both. With
+    0, radius "absolute", direction "moment"): pass them as keywords or as one `config=`, not
+    both. `direction="random"` is a control: the same norms, random directions. With
     `radius="relative"`, eps and step_size are fractions of the norm of the module's clean
     output per group (a sample's, a position's), so the model cannot escape the perturbation by
     scaling its embeddings up.
@@ -62,6 +63,7 @@ class MomentPerturbation:
         granularity: str | None = None,
         init_std: float | None = None,
         radius: str | None = None,
+        direction: str | None = None,
         seed: int = 0,
         name: str | None = None,
         config: PerturbationConfig | None = None,
@@ -83,6 +85,7 @@ class MomentPerturbation:
             granularity=granularity,
             init_std=init_std,
             radius=radius,
+            direction=direction,
         )
         given = {k: v for k, v in given.items() if v is not None}
         if config is not None and given:
@@ -172,7 +175,20 @@ class MomentPerturbation:
             return False
         self.t += 1
         moment_update_(self.delta, self.m, self.v, grad, self.t, self.config, scale)
+        if self.config.direction == "random":
+            self._randomise_direction()
         return True
+
+    def _randomise_direction(self) -> None:
+        """The control: delta's norm per group kept, its direction drawn at random (on the CPU
+        from this site's generator, so the same seed gives the same draws on any device)."""
+        dims = group_dims(self.config.granularity, self.delta.ndim)
+        noise = torch.randn(self.delta.shape, generator=self.generator).to(self.delta.device)
+        if self._mask is not None and not self.config.persistent:
+            noise = noise * self._mask_for(self.delta)  # padding stays unperturbed
+        tiny = torch.finfo(noise.dtype).tiny
+        length = group_norm(self.delta, dims)
+        self.delta.copy_(noise.div_(group_norm(noise, dims).clamp_min(tiny)).mul_(length))
 
     def norm(self) -> float:
         """Mean norm of delta's groups (per sample, position, or whole); 0 before any forward."""
@@ -203,6 +219,7 @@ class MomentPerturbation:
         """Restore what `state_dict()` returned; the config must match this site's."""
         saved = dict(state.get("config", {}))
         saved.setdefault("radius", "absolute")  # saved before there was a choice
+        saved.setdefault("direction", "moment")
         if "betas" in saved:
             saved["betas"] = tuple(saved["betas"])
         mine = self.config.to_dict()

@@ -68,7 +68,9 @@ class MatConfig:
     BROADCAST: ClassVar[tuple[str, ...]] = MAT_SITES
 
     sites: tuple[str, ...] = MAT_SITES  # the sites that get a delta; () is no MAT
-    steps: int = 2  # AdversarialTrainer ascent passes: one clean pass + steps-1 perturbed
+    steps: int = 3  # AdversarialTrainer ascent passes: one clean pass + steps-1 perturbed. 3 is
+    # two MAT updates, the fewest at which the moments act: after one (t=1), m_hat = g and
+    # v_hat = g^2, so the step is sign(g) normalised whatever the betas (dialmat-fgm is that)
     txt: PerturbationConfig = PerturbationConfig()
     ans: PerturbationConfig = PerturbationConfig()
     img: PerturbationConfig = PerturbationConfig()

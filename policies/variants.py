@@ -1,9 +1,10 @@
 """Named variants of the policy: each a documented table of overrides over `PolicyConfig`.
 
-The built-ins are the paper's Table 1 rows plus two more MAT ablations; they are registered
-through the same `register_policies` hook a third party uses (entry-point group
+The built-ins are the paper's Table 1 rows plus two more MAT ablations and two controls; they
+are registered through the same `register_policies` hook a third party uses (entry-point group
 `dialmat.policies`). A registration carries the variant's Table 1 label and, where the paper
-has the row, its SR and PWSR; the built-ins register in the table's order.
+has the row, its SR and PWSR; the built-ins register in the table's order. (dialmat-fgm sets
+K=2, so under a preset that already runs K=2, such as quick, it is DialMAT itself.)
 
 | variant | text | image | MAT sites |
 | --- | --- | --- | --- |
@@ -14,6 +15,8 @@ has the row, its SR and PWSR; the built-ins register in the table's order.
 | `dialmat-mat-text` | CLIP text + DeBERTa | CLIP image + ResNet | txt, ans |
 | `dialmat-mat-image` | CLIP text + DeBERTa | CLIP image + ResNet | img |
 | `dialmat` | CLIP text + DeBERTa | CLIP image + ResNet | txt, ans, img, act |
+| `dialmat-random` | as dialmat | as dialmat | all four, random directions (a control) |
+| `dialmat-fgm` | as dialmat | as dialmat | all four, K=2: one update (a control) |
 
 >>> make_config("dialmat-mat-action").mat.sites
 ('act',)
@@ -78,6 +81,21 @@ BUILTIN = (  # name, overrides, Table 1 label, the paper's (SR, PWSR) or None, d
         "DialMAT",
         (0.39, 0.23),
         "DialMAT: CLIP + DeBERTa text, CLIP + ResNet frames, MAT on all four inputs",
+    ),
+    (
+        "dialmat-random",
+        {"mat": {"direction": "random"}},
+        "random direction (control)",
+        None,
+        "DialMAT's sites, radii and passes, each delta turned to a random direction of the same "
+        "norm: is it the adversarial direction that helps, or any noise?",
+    ),
+    (
+        "dialmat-fgm",
+        {"mat": {"steps": 2}},
+        "one step, K=2 (control)",
+        None,
+        "DialMAT with one MAT update per batch (sign(g), normalised): is it the moments?",
     ),
 )
 BUILTIN_VARIANTS = tuple(row[0] for row in BUILTIN)

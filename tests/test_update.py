@@ -189,3 +189,23 @@ def test_a_model_cannot_outgrow_a_relative_radius():
     torch.testing.assert_close(run_site_on(10 * x, grads, eps=0.5, step_size=0.2)[-1], plain)
     with pytest.raises(ValueError, match="unknown radius 'proportional'; valid: absolute"):
         mat.PerturbationConfig(radius="proportional")
+
+
+def test_the_random_direction_control_keeps_the_norms_and_nothing_else():
+    """direction="random": per sample, delta has the moment update's norm after every update,
+    a direction unrelated to the gradient's, no perturbation on padding, the same draws for the
+    same seed."""
+    gen = torch.Generator().manual_seed(7)
+    x = torch.randn(3, 4, 6, generator=gen)
+    grads = torch.randn(3, 3, 4, 6, generator=gen)
+    mask = torch.tensor([[1, 1, 1, 1], [1, 1, 0, 0], [1, 1, 1, 0]])
+    kw = dict(eps=0.4, step_size=0.3, mask=mask)
+    moment = run_site_on(x, grads, **kw)
+    random = run_site_on(x, grads, direction="random", seed=3, **kw)
+    again = run_site_on(x, grads, direction="random", seed=3, **kw)
+    for m, r, a in zip(moment, random, again):
+        torch.testing.assert_close(r.flatten(1).norm(dim=1), m.flatten(1).norm(dim=1))
+        torch.testing.assert_close(r, a)
+    cosine = torch.nn.functional.cosine_similarity(moment[-1].flatten(1), random[-1].flatten(1))
+    assert cosine.abs().max() < 0.6  # 24 (or fewer) dimensions: the moment one is not found
+    assert random[-1][1, 2:].abs().sum() == 0 and random[-1][2, 3].abs().sum() == 0

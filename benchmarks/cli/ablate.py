@@ -13,8 +13,8 @@ EXAMPLES = """\
 examples:
   dialmat ablate --preset quick --out results/quick
                       the paper's five Table 1 variants x 3 seeds on the built-in task
-  dialmat ablate --preset quick --out results/q7 --variants all
-                      every registered variant (the built-ins add MAT on text or image alone)
+  dialmat ablate --preset quick --out results/q9 --variants all
+                      every registered variant (built-ins: MAT on text or image alone, controls)
   dialmat ablate --preset quick --out results/q --variants dialmat,dialmat-no-mat --seeds 0,1
                       a subset
   dialmat ablate --preset quick --out results/q4 --set train.epochs=4 --jobs 2
