@@ -32,7 +32,7 @@ from benchmarks.tasks.base import Task, VectorEnv
 from encoders.atomic import atomic_write_json, atomic_write_text
 from policies import checkpoint
 from policies.config import QuestionerConfig
-from policies.data import Vocab
+from policies.data import Vocab, cap_demos
 from policies.distributed import barrier, rank_world
 from policies.features import FeatureTables, Featurizer
 from policies.online import run_episodes
@@ -105,6 +105,7 @@ def train_run(
     if rank != 0:
         _claim(out, config)  # checks what rank 0 wrote
     train = demos_from_episodes(_split(task, data, "train").episodes(), task)
+    train = cap_demos(train, config.train.max_demos)
     valid = demos_from_episodes(_split(task, data, "pseudo_valid").episodes(), task)
     spec = make_spec(config.variant, config.policy, task, train)
     torch.manual_seed(config.seed)  # the performer's initial weights

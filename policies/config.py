@@ -158,6 +158,7 @@ class TrainConfig:
     # the performer learns both to use answers and to act without them (DialFRED trains on
     # one copy of each subgoal per QA combination)
     object_weight: float = 1.0  # weight of the object cross-entropy on interaction steps
+    max_demos: int = 0  # train on at most this many demos (0: all), the same for every run
     select_by: str = "val_loss"  # model selection on pseudo_valid: "val_loss" (teacher-forced)
     checkpoint_every: int = 50  # optimizer steps between resumable checkpoints
     seed: int = 0
@@ -169,6 +170,7 @@ class TrainConfig:
         _check(all(0 < m < 1 for m in self.milestones), "milestones are fractions in (0, 1)")
         _check(self.select_by == "val_loss", f"select_by: only 'val_loss', got {self.select_by!r}")
         _check(self.checkpoint_every >= 1, "checkpoint_every must be >= 1")
+        _check(self.max_demos >= 0, f"max_demos must be >= 0 (0: all), got {self.max_demos}")
 
 
 @dataclass(frozen=True)

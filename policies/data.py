@@ -99,6 +99,34 @@ class Vocab:
         return cached
 
 
+def cap_demos(demos: Sequence[Demo], limit: int) -> list[Demo]:
+    """At most `limit` of `demos`, the same ones for every run whatever its seed (a fixed shuffle
+    of the demos, independent of their order, cut at `limit`), kept in their order; 0 keeps all.
+
+    A smaller training set is what opens a gap between fit and generalisation, and arms compared
+    on the same seeds should also train on the same demos.
+
+    >>> frame = np.zeros((1, 1, 1, 3), np.uint8)
+    >>> d = [Demo(str(i), "go", (), frame, (0,), (-1,)) for i in range(5)]
+    >>> [x.key for x in cap_demos(d, 3)] == [x.key for x in cap_demos(list(reversed(d)), 3)][::-1]
+    True
+    """
+    if limit < 0:
+        raise ValueError(f"a demo cap must be >= 0 (0: no cap), got {limit}")
+    if not limit or limit >= len(demos):
+        return list(demos)
+    # rank by a hash of the key, so the choice does not depend on how the demos were listed
+    ranked = sorted(range(len(demos)), key=lambda i: (_stable_hash(demos[i].key), demos[i].key))
+    chosen = set(ranked[:limit])
+    return [d for i, d in enumerate(demos) if i in chosen]
+
+
+def _stable_hash(text: str) -> int:
+    import hashlib
+
+    return int.from_bytes(hashlib.blake2b(text.encode(), digest_size=8).digest(), "big")
+
+
 def all_texts(demos: Sequence[Demo]) -> list[str]:
     """Every distinct instruction and QA statement, in a stable order."""
     return sorted({d.instruction for d in demos} | {a for d in demos for a in d.answers})

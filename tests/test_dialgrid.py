@@ -251,3 +251,31 @@ def test_frames_are_minigrids_pov_render_in_the_look_pixel_for_pixel():
             if term or trunc:
                 world.quiet_reset(env, step + 1)
     assert frames == 30 * len(LEVELS) and carried > 0  # the carried object's cell was drawn
+
+
+def test_unseen_scale_adds_unseen_trajectories_and_keeps_the_rest(tmp_path, tiny_dataset):
+    """unseen_scale=2: valid_unseen doubles, its first trajectories and the other splits are
+    the tiny dataset's own, file for file; a dataset whose manifest predates the field (so
+    lacks it) is still the same dataset."""
+    out = tmp_path / "more"
+    generate(preset("tiny", unseen_scale=2.0), out, jobs=1, progress=False)
+
+    def files(root, split):
+        return {p.relative_to(root / split): p.read_bytes() for p in (root / split).rglob("*.json")}
+
+    for split in ("train", "valid_seen"):
+        assert files(out, split) == files(tiny_dataset, split)
+    small, big = files(tiny_dataset, "valid_unseen"), files(out, "valid_unseen")
+    assert len(big) == 2 * len(small) and all(big[k] == v for k, v in small.items())
+    import shutil
+
+    before = tmp_path / "before"
+    shutil.copytree(tiny_dataset, before)
+    manifest = json.loads((before / "dataset.json").read_text())
+    del manifest["config"]["unseen_scale"]  # as written before the field existed
+    (before / "dataset.json").write_text(json.dumps(manifest))
+    stamp = (before / "dataset.json").stat().st_mtime_ns
+    generate(preset("tiny"), before, jobs=1, progress=False)  # no mismatch error
+    assert (before / "dataset.json").stat().st_mtime_ns == stamp  # finished: nothing rewritten
+    with pytest.raises(ValueError, match="unseen_scale must be > 0"):
+        preset("tiny", unseen_scale=0.0)

@@ -203,3 +203,26 @@ def test_policies_lists_every_variant(capsys):
     for name in ("baseline", "dialmat-no-mat", "dialmat-clip-text", "dialmat-mat-action"):
         assert name in out
     assert "words" in out and "txt, ans, img, act" in out
+
+
+def test_a_demo_cap_trains_every_run_on_the_same_few_demos(tiny_dataset, tmp_path, env):
+    """train.max_demos=5: each epoch is ceil(5 / batch) updates; two seeds (and two arms)
+    pick the same demos, whatever order they are listed in."""
+    from benchmarks.policy_data import demos_from_episodes
+    from benchmarks.tasks import create_task
+    from policies.data import cap_demos
+
+    task = create_task("dialgrid")
+    every = demos_from_episodes(task.load(tiny_dataset, "train").episodes(), task)
+    assert len(every) > 5
+    chosen = [d.key for d in cap_demos(every, 5)]
+    assert chosen == [d.key for d in cap_demos(every[::-1], 5)][::-1] and len(chosen) == 5
+    short = {"data": str(tiny_dataset), "train.max_demos": 5, "questioner.rl_episodes": 4}
+    for seed in (0, 1):
+        out = tmp_path / f"capped-{seed}"
+        config = run.train_run(resolve("tiny", "dialmat-no-mat", seed, short), out, progress=False)
+        history = json.loads((out / "performer" / "history.json").read_text())
+        per_epoch = -(-5 // config.train.batch_size)
+        assert history["step"] == per_epoch * config.train.epochs
+    with pytest.raises(ValueError, match="max_demos must be >= 0"):
+        resolve("tiny", "dialmat", 0, {"train.max_demos": -1})

@@ -26,7 +26,11 @@ def test_a_plugin_adds_a_task(register_plugin, capsys):
     assert [i.plugin for i in task_infos("echo")] == ["echo-plugin"]
     assert main(["tasks"]) == 0
     out = capsys.readouterr().out
-    assert "echo" in out and "echo-plugin" in out and "quick, quick-template, standard, tiny" in out
+    assert (
+        "echo" in out
+        and "echo-plugin" in out
+        and "quick, quick-template, quick-large-unseen, standard, tiny" in out
+    )
     with pytest.raises(SystemExit, match="does not generate data"):
         main(["data", "--task", "echo", "--out", "x"])
 
@@ -40,7 +44,8 @@ def test_unknown_task_suggests_names():
 
 def test_data_command_rejects_bad_input(tmp_path):
     with pytest.raises(
-        SystemExit, match="no preset 'huge'; valid: quick, quick-template, standard, tiny"
+        SystemExit,
+        match="no preset 'huge'; valid: quick, quick-template, quick-large-unseen, standard, tiny",
     ):
         main(["data", "--preset", "huge", "--out", str(tmp_path)])
     with pytest.raises(SystemExit, match="'dialgrid.colour'. Valid keys there: ambiguity"):

@@ -14,7 +14,9 @@ def add_parser(sub) -> None:
     )
     data.add_argument("--task", default="dialgrid", help="a task that generates data")
     data.add_argument(
-        "--preset", default="quick", help="quick (default), quick-template, standard or tiny"
+        "--preset",
+        default="quick",
+        help="quick (default), quick-template, quick-large-unseen, standard or tiny",
     )
     data.add_argument("--out", required=True, help="the dataset folder")
     data.add_argument("--jobs", type=int, default=None, help="worker processes (default: cores)")

@@ -2,7 +2,7 @@
 
 >>> from benchmarks.tasks import create_task
 >>> create_task("dialgrid").presets
-('quick', 'quick-template', 'standard', 'tiny')
+('quick', 'quick-template', 'quick-large-unseen', 'standard', 'tiny')
 """
 
 from benchmarks.tasks.base import StepResult, SubgoalEnv, Task, TaskUnsupportedError, VectorEnv

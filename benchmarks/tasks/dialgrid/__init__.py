@@ -4,7 +4,7 @@
 >>> task.actions[:3]
 ('RotateLeft_90', 'RotateRight_90', 'MoveAhead_25')
 >>> task.presets
-('quick', 'quick-template', 'standard', 'tiny')
+('quick', 'quick-template', 'quick-large-unseen', 'standard', 'tiny')
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ class DialGridTask(Task):
     presets = (
         "quick",
         "quick-template",
+        "quick-large-unseen",
         "standard",
         "tiny",
     )  # dialgrid.config.PRESETS' names (a test checks)

@@ -98,6 +98,8 @@ class DialGridConfig:
     max_fails: int = 10  # actions that change nothing, as ALFRED's API failures
     seed: int = 0  # offsets every split's seeds: another seed, another dataset
     scale: float = 1.0  # multiplies every split's size (at least 1 trajectory per level)
+    unseen_scale: float = 1.0  # multiplies valid_unseen's size again: more pseudo_valid and
+    # pseudo_test episodes (the first ones stay the same: seeds count up), the same training data
     language: str = "grammar"  # or "template": one fixed sentence per subgoal type and answer
     noise: float = 0.15  # rate of each politeness, filler and connective wrapper (grammar)
     typos: float = 0.02  # per word of 4+ letters: two inner letters swapped (grammar)
@@ -115,8 +117,10 @@ class DialGridConfig:
             raise ValueError(f"frame_size must be a positive multiple of 7, got {self.frame_size}")
         if not 0.0 <= self.ambiguity <= 1.0:
             raise ValueError(f"ambiguity must be in [0, 1], got {self.ambiguity}")
-        if self.scale <= 0:
-            raise ValueError(f"scale must be > 0, got {self.scale}")
+        if self.scale <= 0 or self.unseen_scale <= 0:
+            raise ValueError(
+                f"scale and unseen_scale must be > 0, got {self.scale} and {self.unseen_scale}"
+            )
         if self.max_steps < 1 or self.max_fails < 1:
             raise ValueError("max_steps and max_fails must be >= 1")
         for split in self.splits:
@@ -131,7 +135,8 @@ class DialGridConfig:
         return next(s for s in self.splits if s.name == name)
 
     def per_level(self, split: SplitSpec) -> int:
-        return max(1, round(split.per_level * self.scale))
+        scale = self.scale * (self.unseen_scale if split.name == "valid_unseen" else 1.0)
+        return max(1, round(split.per_level * scale))
 
     @property
     def tile_size(self) -> int:
@@ -170,6 +175,11 @@ PRESETS: dict[str, dict[str, Any]] = {
         max_steps=100,
         language="template",
         looks="plain",
+    ),
+    # quick with twice the unseen trajectories: ~550 subgoal episodes in pseudo_test, enough to
+    # see a +0.03 difference in SR (the decisive test's data)
+    "quick-large-unseen": dict(
+        splits=_splits(QUICK_SEEN, QUICK_UNSEEN, 500, 50, 100), max_steps=100, unseen_scale=2.0
     ),
     # multi-room levels with doors, locks and long missions
     "standard": dict(splits=_splits(STANDARD_SEEN, STANDARD_UNSEEN, 2000, 100, 200), max_steps=600),

@@ -137,9 +137,19 @@ def _finished(cfg: DialGridConfig, out: Path) -> dict | None:
         old = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
+    return old if _same(old, cfg) and old.get("complete") else None
+
+
+def _same(old: dict, cfg: DialGridConfig) -> bool:
+    """Whether a manifest is of this config, minigrid and format. Configs compare as configs: a
+    field added since (at its default) leaves a dataset made before it the same dataset."""
     header = _header(cfg)
-    same = {k: old.get(k) for k in header} == header
-    return old if same and old.get("complete") else None
+    if any(old.get(k) != header[k] for k in header if k != "config"):
+        return False
+    try:
+        return DialGridConfig.from_dict(old.get("config") or {}) == cfg
+    except (TypeError, KeyError, ValueError):
+        return False
 
 
 def _start(cfg: DialGridConfig, out: Path, overwrite: bool) -> dict:
@@ -147,7 +157,7 @@ def _start(cfg: DialGridConfig, out: Path, overwrite: bool) -> dict:
     path = out / MANIFEST
     if path.exists():
         old = json.loads(path.read_text())
-        same = {k: old.get(k) for k in header} == header
+        same = _same(old, cfg)
         if not same and not overwrite:
             raise DatasetMismatchError(
                 f"{out} holds a dialgrid dataset of another config (or minigrid version, or format)"
