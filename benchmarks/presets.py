@@ -82,6 +82,7 @@ BUILTIN = {  # name -> (overrides, seeds of an ablation, description[, variants 
         ),
         5,
         "multi-room BabyAI levels, more data, a wider model: hours on CPU",
+        PAPER_VARIANTS,
     ),
     "paper": (
         {
@@ -100,6 +101,7 @@ BUILTIN = {  # name -> (overrides, seeds of an ablation, description[, variants 
         },
         3,
         "CLIP ViT-L/14, DeBERTa-v3-base, ResNet-50 from local weights, E.T. sizes; GPU",
+        PAPER_VARIANTS,
     ),
     "tiny": (
         merge(

@@ -79,6 +79,10 @@ def comparisons(results: dict[str, Any]) -> list[dict[str, Any]]:
     return paired.compare(results)
 
 
+def _labels(results: dict[str, Any]) -> dict[str, str]:
+    return {v["name"]: v["label"] for v in _variants(results)}
+
+
 def _variants(results: dict[str, Any]) -> list[dict[str, Any]]:
     """Each variant's name, label and paper numbers, in the table's order. A results.json of
     format 1 (before they were recorded) takes them from the variants registered now."""
@@ -120,8 +124,7 @@ def format_table(results: dict[str, Any]) -> str:
         )
     pairs = comparisons(results)
     if pairs:
-        labels = {v["name"]: v["label"] for v in _variants(results)}
-        lines += ["", paired.format_comparisons(pairs, labels)]
+        lines += ["", paired.format_comparisons(pairs, _labels(results))]
     return "\n".join(lines)
 
 
@@ -199,14 +202,15 @@ def plot(results: dict[str, Any], path: str | Path) -> bool:
 
 def _plot_differences(ax, diffs: list[dict[str, Any]], results: dict[str, Any]) -> None:
     """Paired SR differences with their intervals, and the zero line they are read against."""
-    labels = {v["name"]: v["label"] for v in _variants(results)}
+    labels = _labels(results)
     y = np.arange(len(diffs))
     delta = np.array([c["delta"] for c in diffs])
     lo = delta - np.array([c["ci_low"] for c in diffs])
     hi = np.array([c["ci_high"] for c in diffs]) - delta
     ax.errorbar(delta, y, xerr=[lo, hi], fmt="o", color="#c44e52", capsize=3)
     ax.axvline(0.0, color="k", lw=1)
-    ax.set_yticks(y, [f"{labels[c['variant']]} - {labels[c['reference']]}" for c in diffs])
+    names = [f"{labels.get(c['variant'], c['variant'])} - " for c in diffs]
+    ax.set_yticks(y, [n + labels.get(c["reference"], c["reference"]) for n, c in zip(names, diffs)])
     ax.invert_yaxis()
     ax.set_title("SR difference, paired")
     ax.locator_params(axis="x", nbins=5)
@@ -214,7 +218,8 @@ def _plot_differences(ax, diffs: list[dict[str, Any]], results: dict[str, Any]) 
 
 
 def render(results: dict[str, Any], out: str | Path) -> list[Path]:
-    """results.md, results.csv and results.png next to results.json; the paths written."""
+    """results.md, results.csv, comparisons.csv and results.png next to results.json; the paths
+    written."""
     out = Path(out)
     written = [atomic_write_text(out / "results.md", format_table(results) + "\n")]
     write_csv(results, out / "results.csv")

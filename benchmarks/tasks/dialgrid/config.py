@@ -176,10 +176,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         language="template",
         looks="plain",
     ),
-    # quick with twice the unseen trajectories: ~550 subgoal episodes in pseudo_test, enough to
-    # see a +0.03 difference in SR (the decisive test's data)
+    # quick with 2.1x the unseen trajectories: ~565 subgoal episodes in pseudo_test (2x gave
+    # 540), for a test that must see a +0.03 difference in SR
     "quick-large-unseen": dict(
-        splits=_splits(QUICK_SEEN, QUICK_UNSEEN, 500, 50, 100), max_steps=100, unseen_scale=2.0
+        splits=_splits(QUICK_SEEN, QUICK_UNSEEN, 500, 50, 100), max_steps=100, unseen_scale=2.1
     ),
     # multi-room levels with doors, locks and long missions
     "standard": dict(splits=_splits(STANDARD_SEEN, STANDARD_UNSEEN, 2000, 100, 200), max_steps=600),
