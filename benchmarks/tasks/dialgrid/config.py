@@ -176,7 +176,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         language="template",
         looks="plain",
     ),
-    # quick with 2.1x the unseen trajectories: ~565 subgoal episodes in pseudo_test (2x gave
+    # quick with 2.1x the unseen trajectories: 569 subgoal episodes in pseudo_test (2x gave
     # 540), for a test that must see a +0.03 difference in SR
     "quick-large-unseen": dict(
         splits=_splits(QUICK_SEEN, QUICK_UNSEEN, 500, 50, 100), max_steps=100, unseen_scale=2.1
