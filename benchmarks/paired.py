@@ -24,6 +24,7 @@ A per-arm interval is the same bootstrap of one arm's per-episode values.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -114,7 +115,8 @@ def compare(
     seed: int = 0,
 ) -> list[dict[str, Any]]:
     """Every finished variant against every finished reference, per metric. Two references are
-    compared once, the earlier one against the later (w/o MAT - baseline, not its mirror)."""
+    compared once, the earlier one against the later (w/o MAT - baseline, not its mirror). A
+    pair not evaluated on the same episodes is left out with a warning that names it."""
     names = [v["name"] for v in results.get("variants", [])] or sorted(
         {r["variant"] for r in results["runs"]}
     )
@@ -125,7 +127,11 @@ def compare(
         later = set(references[i:])  # itself, and the references it is compared against
         for variant in [n for n in done if n not in later]:
             for metric in metrics:
-                d = paired_matrix(results, variant, reference, metric)
+                try:
+                    d = paired_matrix(results, variant, reference, metric)
+                except UnpairedError as exc:  # the rest of the report still stands
+                    warnings.warn(f"not compared: {exc}", stacklevel=2)
+                    continue
                 if d.size == 0:
                     continue  # no seed both have finished
                 means = two_level_means(d, resamples, seed)

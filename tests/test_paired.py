@@ -99,7 +99,10 @@ def test_comparisons_by_hand():
     }  # fmt: skip
     results["runs"][0]["episodes"][0]["key"] = "other:0"
     with pytest.raises(paired.UnpairedError, match="seed 0: a and b were evaluated on different"):
-        paired.compare(results, ("b",))
+        paired.paired_matrix(results, "a", "b", "sr")
+    with pytest.warns(UserWarning, match="not compared: seed 0: a and b"):
+        left = paired.compare(results, ("b",))
+    assert {(r["variant"], r["reference"]) for r in left} == {("c", "b")}
 
 
 def test_the_report_prints_the_paired_table_and_warns_of_low_power(tmp_path):
