@@ -219,8 +219,10 @@ def _plot_differences(ax, diffs: list[dict[str, Any]], results: dict[str, Any]) 
 
 def render(results: dict[str, Any], out: str | Path) -> list[Path]:
     """results.md, results.csv, comparisons.csv and results.png next to results.json; the paths
-    written."""
+    written. Comparisons an older results.json lacks are computed once and kept in `results`."""
     out = Path(out)
+    if "comparisons" not in results:  # an older results.json: bootstrap once, not per output
+        results["comparisons"] = paired.compare(results)
     written = [atomic_write_text(out / "results.md", format_table(results) + "\n")]
     write_csv(results, out / "results.csv")
     write_comparisons_csv(results, out / "comparisons.csv")

@@ -14,6 +14,7 @@ source of demonstrations (the built-in task, DialFRED, a user's own) trains the 
 
 from __future__ import annotations
 
+import hashlib
 import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -122,8 +123,6 @@ def cap_demos(demos: Sequence[Demo], limit: int) -> list[Demo]:
 
 
 def _stable_hash(text: str) -> int:
-    import hashlib
-
     return int.from_bytes(hashlib.blake2b(text.encode(), digest_size=8).digest(), "big")
 
 

@@ -162,24 +162,25 @@ def frame(env, tile_size: int, look: Look = PLAIN) -> np.ndarray:
     size = env.agent_view_size
     agent = (size // 2, size - 1)  # where the POV render puts the agent, facing up
     out = np.empty((grid.height * tile_size, grid.width * tile_size, 3), np.uint8)
+    tiles = _TILES.setdefault((look, tile_size), {})  # hashed once a frame, not once a cell
     for j in range(grid.height):
         for i in range(grid.width):
             cell = grid.get(i, j)
             here, lit = (i, j) == agent, bool(visible[i, j])
-            key = (look, tile_size, cell.encode() if cell else None, here, lit)
-            tile = _TILES.get(key)
+            key = (cell.encode() if cell else None, here, lit)
+            tile = tiles.get(key)
             if tile is None:
                 drawn = Grid.render_tile(cell, 3 if here else None, lit, tile_size)
                 # minigrid's tiles are float means of the supersampled pixels; its frame
                 # truncates them to uint8 as it copies them in, and so does this
-                tile = _TILES[key] = look.apply(drawn.astype(np.uint8))
+                tile = tiles[key] = look.apply(drawn.astype(np.uint8))
             out[j * tile_size : (j + 1) * tile_size, i * tile_size : (i + 1) * tile_size] = tile
     return out
 
 
-# (look, tile size, cell encoding, agent's cell, highlighted) -> the tile in that look: a few
-# hundred entries at most (object kinds x colours x states x looks), as minigrid's own cache.
-_TILES: dict[tuple, np.ndarray] = {}
+# (look, tile size) -> (cell encoding, agent's cell, highlighted) -> the tile in that look: a
+# few hundred tiles at most (object kinds x colours x states x looks), as minigrid's own cache.
+_TILES: dict[tuple, dict[tuple, np.ndarray]] = {}
 
 
 def pose(env) -> tuple[int, int, int]:
