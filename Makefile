@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 
 .PHONY: demo test lint clean
 
-# The main job: the quick ablation (7 variants x 3 seeds, the paper's Table 1 layout).
+# The main job: the quick ablation (the paper's five Table 1 rows x 3 seeds).
 demo: $(VENV)/.installed
 	$(BIN)/dialmat ablate --preset quick --out results/quick
 

@@ -5,11 +5,15 @@ The environment is any vector environment with `num_envs`, `reset(episodes) -> f
 and `ask(i, qtype, noun) -> answer or None` (None: an invalid question); the benchmarks'
 `VectorEnv` is one. Episodes go `num_envs` at a time; every tick, one featurisation of the
 frames and one forward of the performer serve all of them. The performer runs incrementally
-(`MAPer.extend`): only when an answer changes the language is the history run again.
+(`MAPer.extend`): only when an answer changes the language is the history run again. Nothing is
+encoded twice in an episode chunk: a frame its episode showed before (a failed action, a turn
+back) keeps the features it had, and each distinct instruction or answer is encoded once, its
+token features trimmed of padding and padded again as each batch needs.
 """
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -18,6 +22,7 @@ import torch
 from tqdm import tqdm
 
 from policies.data import QUESTION_TYPES, qa_statement
+from policies.features import Featurizer, TextFeatures
 from policies.maper import Inputs
 from policies.policy import Performer
 
@@ -109,10 +114,12 @@ def _run_chunk(
     prev_o = torch.full((m,), n_objects, dtype=torch.long)
     failed = torch.zeros(m, dtype=torch.bool)  # the previous action changed nothing
     history: list[tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]] = []
+    memo = TextMemo(featurizer)
+    seen: list[dict[bytes, int]] = [{} for _ in range(m)]  # a frame's digest -> its first tick
     caches = None
     t = 0
     while live:
-        feats = featurizer.frame_features(frames[live])  # on the model's device, kept there
+        feats = _frame_features(featurizer, frames[live], live, seen, history)  # on its device
         vectors = torch.cat([feats[r] for r in spec.config.image], 1)
         live_texts = [texts[i] for i in live]
         questions = questioner.questions(live_texts, vectors, t, live)
@@ -130,11 +137,11 @@ def _run_chunk(
         history.append((feats, prev_a, prev_o))
         if caches is None or changed:  # the language changed: run the whole history again
             answers = [[latest[i][q] for q in QUESTION_TYPES if q in latest[i]] for i in live]
-            full = _inputs(featurizer, live_texts, answers, history).to(performer.device)
+            full = _inputs(memo, live_texts, answers, history).to(performer.device)
             caches = model.begin(full)
             logits, obj_logits = model.extend(caches, full, 0)
         else:
-            step = _inputs(featurizer, live_texts, None, history[-1:])
+            step = _inputs(memo, live_texts, None, history[-1:])
             logits, obj_logits = model.step(caches, step.to(performer.device), t)
             logits = logits[:, None]
             obj_logits = None if obj_logits is None else obj_logits[:, None]
@@ -181,7 +188,65 @@ def _select_rows(caches: list[dict], rows: torch.Tensor) -> list[dict]:
     ]
 
 
-def _inputs(featurizer, texts, answers, steps) -> Inputs:
+def _frame_features(featurizer: Featurizer, view, live, seen, history) -> dict[str, torch.Tensor]:
+    """The live episodes' frame features: a frame its episode showed before (`seen[i]`: digest
+    -> tick) is copied from the history, row for row with `live`; the rest are encoded."""
+    keys = [hashlib.blake2b(v.tobytes(), digest_size=16).digest() for v in view]
+    ticks = [seen[i].get(k) for i, k in zip(live, keys)]
+    new = [row for row, tick in enumerate(ticks) if tick is None]
+    for row in new:
+        seen[live[row]][keys[row]] = len(history)  # the tick these features are appended at
+    if len(new) == len(view):
+        return featurizer.frame_features(view)
+    out = {r: v.new_empty(v.shape) for r, v in history[-1][0].items()}
+    for row, tick in enumerate(ticks):
+        if tick is not None:
+            for r, v in history[tick][0].items():
+                out[r][row] = v[row]
+    if new:
+        rows = torch.tensor(new)
+        for r, v in featurizer.frame_features(view[new]).items():
+            out[r][rows.to(v.device)] = v
+    return out
+
+
+class TextMemo:
+    """`Featurizer.text`, each distinct string encoded once: its features are kept trimmed of
+    padding and padded again, with zeros under a False mask, to the longest string a call asks.
+
+    >>> from policies.config import TINY_ENCODERS, PolicyConfig
+    >>> from policies.data import Vocab
+    >>> memo = TextMemo(Featurizer(PolicyConfig(**TINY_ENCODERS), Vocab.build(["go"])))
+    >>> tokens, mask, pooled = memo.text(["go", "go to the red ball"])["clip-text"]
+    >>> mask.sum(1).tolist(), len(memo.rows)
+    ([3, 7], 2)
+    """
+
+    def __init__(self, featurizer: Featurizer) -> None:
+        self.featurizer = featurizer
+        self.rows: dict[str, dict[str, tuple[torch.Tensor, torch.Tensor | None]]] = {}
+
+    def text(self, strings: Sequence[str]) -> dict[str, TextFeatures]:
+        new = sorted(set(strings) - self.rows.keys())  # sorted: the same batch, run to run
+        if new:
+            encoded = self.featurizer.text(new)
+            for k, s in enumerate(new):
+                self.rows[s] = {
+                    role: (tokens[k, : int(mask[k].sum())], None if pooled is None else pooled[k])
+                    for role, (tokens, mask, pooled) in encoded.items()
+                }
+        out = {}
+        for role in self.featurizer.config.text:
+            parts = [self.rows[s][role] for s in strings]
+            tokens = torch.nn.utils.rnn.pad_sequence([t for t, _ in parts], batch_first=True)
+            lengths = torch.tensor([len(t) for t, _ in parts], device=tokens.device)
+            mask = torch.arange(tokens.shape[1], device=tokens.device) < lengths[:, None]
+            pooled = None if parts[0][1] is None else torch.stack([p for _, p in parts])
+            out[role] = (tokens, mask, pooled)
+        return out
+
+
+def _inputs(memo: TextMemo, texts, answers, steps) -> Inputs:
     """Inputs of the live episodes: the language (unless `answers` is None: not needed) and
     the given steps."""
     frames = {r: torch.stack([s[0][r] for s in steps], 1) for r in steps[0][0]}
@@ -189,7 +254,7 @@ def _inputs(featurizer, texts, answers, steps) -> Inputs:
     if answers is not None:
         slots = max(1, max(len(a) for a in answers))
         flat = [a[j] if j < len(a) else "" for a in answers for j in range(slots)]
-        text, answer_feats = featurizer.text(texts), featurizer.text(flat)
+        text, answer_feats = memo.text(texts), memo.text(flat)
         mask = torch.tensor([[j < len(a) for j in range(slots)] for a in answers])
     else:
         text, answer_feats, mask = {}, {}, torch.zeros(m, 1, dtype=torch.bool)

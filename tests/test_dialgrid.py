@@ -21,7 +21,15 @@ from benchmarks.tasks.dialgrid.scripted import (
     NearestAgent,
     RandomAgent,
 )
-from benchmarks.tasks.dialgrid.world import ACTION_INDEX, FORWARD, LEFT, PICKUP, RIGHT, TOGGLE
+from benchmarks.tasks.dialgrid.world import (
+    ACTION_INDEX,
+    DROP,
+    FORWARD,
+    LEFT,
+    PICKUP,
+    RIGHT,
+    TOGGLE,
+)
 from benchmarks.tasks.rollout import rollout, rollout_many
 
 
@@ -160,6 +168,32 @@ def test_failures_count_actions_that_change_nothing(tiny_dataset):
                 break
             env.step(RIGHT)
     assert walls >= 1
+
+
+def test_every_step_returns_the_frame_of_the_world_as_it_is(tiny_dataset):
+    """The env draws each view of an episode once (a revisited pose with nothing picked up,
+    dropped or toggled since shows the same view); every frame it returns must still be the
+    view drawn afresh from the world, over random play that fails, turns back, carries and
+    opens things, and one the caller can change without changing the next."""
+    from benchmarks.tasks.dialgrid import world
+
+    rng = np.random.default_rng(0)
+    env = DialGridEnv(max_steps=40, max_fails=40)
+    steps = failed = carried = drawn = 0
+    for episode in load_split(tiny_dataset, "valid_unseen").episodes():  # looks, not just plain
+        frame = env.reset(episode)
+        while True:
+            np.testing.assert_array_equal(frame, world.frame(env.world, env.tile, env.look))
+            frame[:] = 0  # the caller's copy
+            if env.done:
+                break
+            action = rng.choice([LEFT, RIGHT, FORWARD, FORWARD, PICKUP, DROP, TOGGLE])
+            result = env.step(int(action))
+            frame, steps, failed = result.frame, steps + 1, failed + result.failed
+            carried += env.world.carrying is not None
+        drawn += len(env._views)
+    assert steps > 100 and failed > steps // 4 and carried > 0
+    assert drawn < steps // 2  # most frames were views seen before
 
 
 def test_stop_ends_the_episode(tiny_dataset, dialgrid_env):

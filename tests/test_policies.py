@@ -1,4 +1,5 @@
-"""The variant registry, training (determinism, NaN handling) and batched online episodes."""
+"""The variant registry, training (determinism, NaN handling) and batched online episodes,
+with what they encode once and reuse."""
 
 import dataclasses
 
@@ -9,7 +10,7 @@ import torch
 from benchmarks.tasks.base import VectorEnv
 from policies import hookimpl, variants
 from policies.config import TrainConfig
-from policies.online import run_episodes
+from policies.online import TextMemo, _frame_features, run_episodes
 from policies.questioner import AskAll, LearnedQuestioner, NeverAsk, QuestionerNet
 from policies.train import NonFiniteLossError, train_performer
 
@@ -251,3 +252,45 @@ def test_pooled_answers_train_and_are_read_online(make_performer, tiny_demos, tm
     texts = [e.subgoal.instruction for e in test[:2]]
     records = run_episodes(performer, venv, test[:2], texts, AskAll(task.objects))
     assert all(len(r.asked) >= 1 for r in records)
+
+
+@pytest.mark.parametrize("variant", ["dialmat", "baseline"])  # encoders' tokens; word ids
+def test_the_text_memo_gives_what_the_featurizer_gives(variant, make_performer):
+    performer, _, _ = make_performer(variant)
+    featurizer = performer.featurizer
+    memo = TextMemo(featurizer)
+    calls = [
+        ["go to the red ball", "open the door"],
+        ["open the door", "", "pick up the purple key, please"],  # one known, two new
+        ["go to the red ball", "go to the red ball"],  # all known, a shorter batch
+    ]
+    for strings in calls:
+        got, want = memo.text(strings), featurizer.text(strings)
+        assert got.keys() == want.keys() == set(performer.spec.config.text)
+        for role, (tokens, mask, pooled) in want.items():
+            g_tokens, g_mask, g_pooled = got[role]
+            assert torch.equal(g_mask, mask)  # trimmed to the longest string asked, as live
+            torch.testing.assert_close(g_tokens[mask], tokens[mask], atol=1e-5, rtol=0)
+            assert not g_tokens[~mask].any()  # zeros under the padding
+            if pooled is None:
+                assert g_pooled is None
+            else:
+                torch.testing.assert_close(g_pooled, pooled, atol=1e-5, rtol=0)
+    assert len(memo.rows) == 4  # each distinct string encoded once
+
+
+def test_a_frame_its_episode_showed_before_keeps_its_features(make_performer):
+    performer, _, _ = make_performer("dialmat")
+    featurizer = performer.featurizer
+    a, b, c, d = np.random.default_rng(0).integers(0, 256, (4, 56, 56, 3), dtype=np.uint8)
+    seen, history, live = [{}, {}, {}], [], [0, 1, 2]
+    first = _frame_features(featurizer, np.stack([a, b, c]), live, seen, history)
+    history.append((first, None, None))
+    # episode 0 shows a again (a failed action), 1 a new frame, 2 one only episode 1 showed
+    view = np.stack([a, d, b])
+    feats = _frame_features(featurizer, view, live, seen, history)
+    want = featurizer.frame_features(view)
+    for role, vectors in want.items():
+        torch.testing.assert_close(feats[role], vectors, atol=1e-5, rtol=0)
+        assert torch.equal(feats[role][0], first[role][0])  # copied, not encoded again
+    assert [len(s) for s in seen] == [1, 2, 2]  # another episode's frame is its own new one

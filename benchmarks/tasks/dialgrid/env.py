@@ -27,8 +27,10 @@ from benchmarks.tasks.base import StepResult, SubgoalEnv
 from benchmarks.tasks.dialgrid import oracle, world
 from benchmarks.tasks.dialgrid.language import TEMPLATE, Speaker
 from benchmarks.tasks.dialgrid.look import Look
-from benchmarks.tasks.dialgrid.world import ACTION_INDEX, ACTIONS, STOP, Level
+from benchmarks.tasks.dialgrid.world import ACTION_INDEX, ACTIONS, DROP, PICKUP, STOP, TOGGLE, Level
 from benchmarks.tasks.episodes import QUESTION_TYPES, SubgoalEpisode
+
+CHANGES = (PICKUP, DROP, TOGGLE)  # the actions that can change the grid or what is carried
 
 __all__ = ["ACTION_INDEX", "DialGridEnv"]
 
@@ -48,6 +50,11 @@ class DialGridEnv(SubgoalEnv):
         self.limits = max_steps, max_fails
         self._envs: dict[str, object] = {}  # one minigrid env per level configuration
         self.world = None  # the minigrid env of the current episode (scripted agents read it)
+        # This episode's views by (agent position, direction, changes made so far): a view
+        # depends on nothing else, and only a pickup, drop or toggle that did not fail changes
+        # the grid or what the agent carries, so a revisited view is not drawn again (tested).
+        self._views: dict[tuple, np.ndarray] = {}
+        self._changes = 0
         self.episode: SubgoalEpisode | None = None
         self.done = True
 
@@ -89,7 +96,8 @@ class DialGridEnv(SubgoalEnv):
         self.max_fails = self.limits[1] or int(scene.get("max_fails", 10))
         self.episode, self.done = episode, False
         self.steps = self.fails = self.questions = self.invalid_questions = 0
-        return world.frame(env, self.tile, self.look)
+        self._views, self._changes = {}, 0
+        return self._view()
 
     def step(self, action: int) -> StepResult:
         if self.done:
@@ -104,6 +112,7 @@ class DialGridEnv(SubgoalEnv):
             env.step(action)
             failed = world.step_failed(env, action, before)
             self.fails += failed
+            self._changes += not failed and action in CHANGES
         success = world.satisfied(env, self.verb, self.targets)
         self.done = (
             success
@@ -112,13 +121,21 @@ class DialGridEnv(SubgoalEnv):
             or self.fails >= self.max_fails
         )
         return StepResult(
-            world.frame(env, self.tile, self.look),
+            self._view(),
             self.done,
             success,
             failed,
             self.steps,
             self.fails,
         )
+
+    def _view(self) -> np.ndarray:
+        """The frame now, drawn once per view of the episode; a copy the caller may change."""
+        env = self.world
+        key = (tuple(env.agent_pos), env.agent_dir, self._changes)
+        if key not in self._views:
+            self._views[key] = world.frame(env, self.tile, self.look)
+        return self._views[key].copy()
 
     def ask(self, qtype: str, noun: str | None = None) -> str | None:
         """Location, appearance (of a noun of this subgoal) or direction; None if invalid."""
