@@ -29,7 +29,7 @@ from benchmarks.config import RunConfig, home, preset_info, resolve
 from benchmarks.policy_data import demos_from_episodes
 from benchmarks.tasks import TaskUnsupportedError, create_task
 from encoders.atomic import atomic_write_json
-from policies.data import Vocab, all_texts
+from policies.data import Vocab, all_texts, cap_demos
 from policies.features import FeatureTables, Featurizer
 from policies.overrides import differences, merge, to_data
 
@@ -184,17 +184,19 @@ def _shared_stages(configs, progress: bool) -> None:
     data = Path(first.data)
     if task.presets:
         task.generate(first.task.preset, data, progress=progress)
-    # The same tables train_run builds (one per split), so every run's lookups are cache hits.
-    splits = [demos_from_episodes(task.load(data, s).episodes(), task) for s in SHARED_SPLITS]
-    vocab = Vocab.build(all_texts(splits[0]))
+    # The same tables train_run builds (one per split, train as capped), so every run's lookups
+    # are cache hits.
+    splits = {s: demos_from_episodes(task.load(data, s).episodes(), task) for s in SHARED_SPLITS}
+    vocab = Vocab.build(all_texts(splits["train"]))
     seen = set()
     for config in configs:
-        cfg = config.policy
-        key = (cfg.text, cfg.image, cfg.encoders, cfg.encoder_options, cfg.image_grid)
+        cfg, cap = config.policy, config.train.max_demos
+        key = (cfg.text, cfg.image, cfg.encoders, cfg.encoder_options, cfg.image_grid, cap)
         if key not in seen:
             seen.add(key)
             featurizer = Featurizer(cfg, vocab)
-            for demos in splits:
+            for split, demos in splits.items():
+                demos = cap_demos(demos, cap) if split == "train" else demos
                 FeatureTables(featurizer, demos, home() / "features", progress)
 
 

@@ -45,11 +45,12 @@ BUILTIN = {  # name -> (overrides, seeds of an ablation, description[, variants 
             SMALL,
             {
                 "task": {"name": "dialgrid", "preset": "quick"},
-                # Made to fit 15 minutes on 2 cores (7 variants x 3 seeds took 14.1 minutes;
-                # the five Table 1 rows take 16.6 on a day the machine runs 2x slow, README):
+                # Made to fit 15 minutes on 2 cores, on a day the machine runs 2x slow too (the
+                # five Table 1 rows on all 2714 training demos took 16.3 minutes then, README):
                 # one pooled vector per answer (the answers' tokens cost 3x),
                 # no dropout on the attention weights (on CPU that alone draws a
-                # (B, heads, S, S) mask per layer), 3 epochs, 3 of Questioner pretraining and
+                # (B, heads, S, S) mask per layer), 3 epochs on 2000 of the training demos,
+                # 3 of Questioner pretraining and
                 # 32 RL episodes (two updates). MAT's radius 0.3 at every site was chosen on
                 # pseudo_valid, at 4 epochs (SR 0.342, against 0.336 at 1.0, 0.314 at 3.0 and
                 # 0.336 without MAT; 3 seeds each, within noise of each other).
@@ -60,7 +61,7 @@ BUILTIN = {  # name -> (overrides, seeds of an ablation, description[, variants 
                     # costs 1.5x a MAT run's training, which the 15 minutes do not have
                     "mat": {"eps": 0.3, "step_size": 0.3, "steps": 2},
                 },
-                "train": {"epochs": 3},
+                "train": {"epochs": 3, "max_demos": 2000},
                 "questioner": {"pretrain_epochs": 3, "rl_episodes": 32, "rl_batch": 16},
             },
         ),

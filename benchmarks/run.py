@@ -21,7 +21,6 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from benchmarks.config import RunConfig, home
@@ -138,7 +137,8 @@ def _train_questioner(performer, task, data, train, qconfig, out, progress) -> N
     frame_dim = sum(performer.featurizer.frame_dims(spec.frame_shape).values())
     torch.manual_seed(qconfig.seed + 1)  # the Questioner's initial weights, whatever came before
     net = QuestionerNet(len(spec.vocab), frame_dim, len(spec.objects), qconfig)
-    first = performer.featurizer.frames(np.stack([d.frames[0] for d in train]))
+    # each demo's first frame, from the feature cache the performer was trained from
+    first = FeatureTables(performer.featurizer, train, home() / "features").first_frames()
     frames = torch.cat([torch.from_numpy(first[r]) for r in spec.config.image], 1)
     pre = pretrain_questioner(net, spec.vocab, train, frames, qconfig)
     rl_episodes = _split(task, data, "valid_seen").episodes()  # as in the paper: RL on valid_seen

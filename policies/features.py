@@ -166,6 +166,10 @@ class FeatureTables:
         a, b = self.offsets[i], self.offsets[i + 1]
         return {role: table[a:b] for role, table in self._frames.items()}
 
+    def first_frames(self) -> dict[str, np.ndarray]:
+        """Every demo's first frame's vectors, (demos, F) per role: what the Questioner reads."""
+        return {role: table[self.offsets[:-1]] for role, table in self._frames.items()}
+
 
 def _frame_vectors(features: encoders.Features, grid: bool) -> torch.Tensor:
     parts = [features.pooled.float()]

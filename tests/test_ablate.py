@@ -240,3 +240,27 @@ def test_a_killed_ablation_resumes_to_the_table_of_an_uninterrupted_one(tiny_dat
     assert again.stdout == printed.stdout  # the same table
     a, b = (json.loads((d / "results.json").read_text()) for d in (whole, killed))
     assert a["runs"] == b["runs"] and len(a["runs"]) == 4
+
+
+def test_the_shared_stage_caches_what_a_capped_run_reads(tiny_dataset, tmp_path, home):
+    """With train.max_demos, the features the ablation computes once are those of the capped
+    training set, so a run's own tables read the cache and encode nothing."""
+    from benchmarks.config import home as dialmat_home
+    from benchmarks.policy_data import demos_from_episodes
+    from benchmarks.tasks import create_task
+    from policies.data import Vocab, all_texts, cap_demos
+    from policies.features import FeatureTables, Featurizer
+
+    config = _config(tiny_dataset, overrides={**SMALL, "train.max_demos": 5})
+    configs = list(config.runs().values())
+    ablate._shared_stages(configs, progress=False)
+    cache = dialmat_home() / "features"
+    written = sorted(cache.rglob("*"))
+    task = create_task("dialgrid")
+    train = demos_from_episodes(task.load(tiny_dataset, "train").episodes(), task)
+    capped = cap_demos(train, 5)
+    assert 5 == len(capped) < len(train)
+    for cfg in configs:
+        featurizer = Featurizer(cfg.policy, Vocab.build(all_texts(capped)))
+        FeatureTables(featurizer, capped, cache)
+    assert sorted(cache.rglob("*")) == written  # every table was a cache hit

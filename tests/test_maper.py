@@ -712,5 +712,8 @@ def test_feature_tables_match_live_features(featurizer, frame_demos, cached, tmp
             for role in config.image:
                 assert table[role].shape == live[role].shape == (len(d.frames), live[role].shape[1])
                 np.testing.assert_allclose(table[role], live[role], atol=1e-5, rtol=0)
+        first = featurizer.frames(np.stack([d.frames[0] for d in frame_demos]))
+        for role, vectors in tables.first_frames().items():  # what the Questioner reads
+            np.testing.assert_allclose(vectors, first[role], atol=1e-5, rtol=0)
     if cached:
         assert any(tmp_path.iterdir())  # the cache was written
