@@ -72,6 +72,26 @@ def _arm_ci(results, variant: str, metric: str, values: list[float]) -> tuple[fl
     return bootstrap_ci(values)
 
 
+def merge(results: dict[str, Any], other: dict[str, Any], name: str) -> dict[str, Any]:
+    """`results` with `other`'s arms added: another ablation on the same split with the same
+    questioner, of other variants (a sweep's points share one reference arm this way). Pairing
+    then checks that the seeds' episodes are the same ones."""
+    for key in ("split", "questioner"):
+        mine, theirs = results["config"][key], other["config"][key]
+        if mine != theirs:
+            raise ValueError(f"{name}: {key} {theirs!r}, but these results are of {mine!r}")
+    both = set(results["config"]["variants"]) & set(other["config"]["variants"])
+    if both:
+        raise ValueError(f"{name}: variants {sorted(both)} are in both; merge other variants")
+    merged = dict(results)
+    merged["config"] = dict(results["config"])
+    merged["config"]["variants"] = [*results["config"]["variants"], *other["config"]["variants"]]
+    merged["variants"] = [*_variants(results), *_variants(other)]
+    merged["runs"] = [*results["runs"], *other["runs"]]
+    merged.pop("comparisons", None)  # of the arms before the merge
+    return merged
+
+
 def comparisons(results: dict[str, Any]) -> list[dict[str, Any]]:
     """The paired differences results.json holds, or computed now (an older results.json)."""
     if "comparisons" in results:

@@ -264,3 +264,30 @@ def test_the_shared_stage_caches_what_a_capped_run_reads(tiny_dataset, tmp_path,
         featurizer = Featurizer(cfg.policy, Vocab.build(all_texts(capped)))
         FeatureTables(featurizer, capped, cache)
     assert sorted(cache.rglob("*")) == written  # every table was a cache hit
+
+
+def test_report_with_another_ablations_arms_pairs_them(tiny_dataset, tmp_path, home, capsys):
+    """A sweep's points share one reference arm: `report A --with B` pairs A's arms with B's as
+    if one ablation had run them all, and refuses what cannot be merged."""
+    both = tmp_path / "both"
+    combined = ablate.ablate(_config(tiny_dataset, seeds=(0,)), both, jobs=2, progress=False)
+    for variant in ("baseline", "dialmat"):  # each arm as an ablation of its own
+        part = json.loads((both / "results.json").read_text())
+        part["config"]["variants"] = [variant]
+        part["variants"] = [v for v in part["variants"] if v["name"] == variant]
+        part["runs"] = [r for r in part["runs"] if r["variant"] == variant]
+        del part["comparisons"]
+        (tmp_path / variant).mkdir()
+        (tmp_path / variant / "results.json").write_text(json.dumps(part))
+    dialmat, baseline = str(tmp_path / "dialmat"), str(tmp_path / "baseline")
+    assert main(["report", dialmat, "--with", baseline, "--results-format", "json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["comparisons"] == combined["comparisons"] != []
+    assert "| DialMAT | Baseline | SR |" in (tmp_path / "dialmat" / "results.md").read_text()
+    with pytest.raises(SystemExit, match=r"dialmat: variants \['dialmat'\] are in both"):
+        main(["report", dialmat, "--with", dialmat])
+    other = json.loads((tmp_path / "baseline" / "results.json").read_text())
+    other["config"]["split"] = "pseudo_valid"
+    (tmp_path / "baseline" / "results.json").write_text(json.dumps(other))
+    with pytest.raises(SystemExit, match="baseline: split 'pseudo_valid', but these results are"):
+        main(["report", dialmat, "--with", baseline])

@@ -1,4 +1,5 @@
-"""`dialmat report`: an ablation's table, CSV and plot again, from its results.json alone."""
+"""`dialmat report`: an ablation's table, CSV and plot again, from its results.json alone (and
+with `--with`, other ablations' arms beside its own)."""
 
 from __future__ import annotations
 
@@ -18,6 +19,15 @@ def add_parser(sub) -> None:
         help="comma-separated references of the paired differences, computed again (default: "
         "those results.json holds)",
     )
+    rep.add_argument(
+        "--with",
+        dest="others",
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="add another ablation's arms (same split, seeds and episodes; other variants), "
+        "e.g. one w/o MAT run once for every point of a sweep; repeatable",
+    )
     rep.set_defaults(func=run)
 
 
@@ -28,19 +38,29 @@ def run(args: argparse.Namespace) -> int:
     path = path / "results.json" if path.is_dir() else path
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist; run dialmat ablate first")
+    results = json.loads(path.read_text())
+    for other in args.others:  # its own errors name the folder and what differs
+        results = report.merge(results, _read(Path(other)), other)
     try:
-        results = json.loads(path.read_text())
-        if args.compare_to:
+        if args.compare_to or args.others:
             from benchmarks import paired
             from benchmarks.cli.common import names
 
-            results["comparisons"] = paired.compare(results, tuple(names(args.compare_to)))
+            refs = tuple(names(args.compare_to)) if args.compare_to else paired.REFERENCES
+            results["comparisons"] = paired.compare(results, refs)
         written = report.render(results, path.parent)
     except (ValueError, KeyError, TypeError) as exc:
         raise ValueError(f"{path} is not an ablation's results ({exc!r})") from None
     print_results(results, args.results_format, path.parent)
     print("wrote " + ", ".join(str(p) for p in written), file=sys.stderr)
     return 0
+
+
+def _read(path: Path) -> dict:
+    path = path / "results.json" if path.is_dir() else path
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist; run dialmat ablate first")
+    return json.loads(path.read_text())
 
 
 def print_results(results: dict, fmt: str, out) -> None:
