@@ -136,6 +136,28 @@ BUILTIN["quick-pretrained"] = (
 )
 
 
+# The decisive test of MAT (README, "The decisive test"): the shifted data with 2.1x the unseen
+# episodes (pseudo_test 569), 600 training demos (a gap between fit and generalisation to
+# regularise), all-MiniLM-L6-v2 in the DeBERTa role, 20 epochs with the checkpoint chosen on
+# pseudo_valid loss, 10 seeds, and MAT with a radius relative to each site's output norm, which
+# a model cannot escape by scaling its embeddings. Radius 0.003 and K=3 were chosen on
+# pseudo_valid only (seeds 0-3, paired with w/o MAT, SR difference): 0.001 +0.032, 0.003 +0.039,
+# 0.01 +0.005 at K=3; K=2 at radius 0.003 for 30 epochs (the same wall time) +0.028 (README).
+BUILTIN["decisive"] = (
+    merge(
+        BUILTIN["quick-pretrained"][0],
+        {
+            "task": {"preset": "quick-large-unseen"},
+            "policy": {"mat": {"radius": "relative", "eps": 0.003, "step_size": 0.003, "steps": 3}},
+            "train": {"epochs": 20, "max_demos": 600},
+        },
+    ),
+    10,
+    "MAT's decisive test: shifted data, 600 demos, MiniLM, 10 seeds, 2 controls; ~2 h on 2 cores",
+    ("baseline", "dialmat-no-mat", "dialmat", "dialmat-random", "dialmat-fgm", "dialmat-mat-text"),
+)
+
+
 @hookimpl
 def register_presets(register):
     for name, (overrides, seeds, description, *variants) in BUILTIN.items():

@@ -111,7 +111,10 @@ class MiniLMEncoder(Encoder):
 def _load_folder(folder: Path):
     """BertModel and tokenizer from `folder`; every weight must load (no silent random rows)."""
     from transformers import AutoConfig, AutoTokenizer, BertModel
+    from transformers.utils import logging as hf_logging
 
+    bar = hf_logging.is_progress_bar_enabled()
+    hf_logging.disable_progress_bar()  # its "Loading weights" bar, once per run of an ablation
     try:
         model_type = AutoConfig.from_pretrained(str(folder), local_files_only=True).model_type
         if model_type != "bert":
@@ -125,6 +128,9 @@ def _load_folder(folder: Path):
             f"MiniLM folder {str(folder)!r} cannot be loaded: it needs a BERT config.json, "
             f"model.safetensors and a tokenizer ({exc})"
         ) from exc
+    finally:
+        if bar:  # as the caller had it
+            hf_logging.enable_progress_bar()
     problems = {
         kind: sorted(k for k in keys if k != "embeddings.position_ids")  # a buffer, not a weight
         for kind, keys in info.items()

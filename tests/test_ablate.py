@@ -283,7 +283,9 @@ def test_report_with_another_ablations_arms_pairs_them(tiny_dataset, tmp_path, h
     assert main(["report", dialmat, "--with", baseline, "--results-format", "json"]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed["comparisons"] == combined["comparisons"] != []
-    assert "| DialMAT | Baseline | SR |" in (tmp_path / "dialmat" / "results.md").read_text()
+    table = (tmp_path / "dialmat" / "results.md").read_text()
+    assert "| DialMAT | Baseline | SR |" in table
+    assert table.index("| Baseline (") < table.index("| DialMAT (")  # the paper's order
     with pytest.raises(SystemExit, match=r"dialmat: variants \['dialmat'\] are in both"):
         main(["report", dialmat, "--with", dialmat])
     other = json.loads((tmp_path / "baseline" / "results.json").read_text())
