@@ -150,6 +150,8 @@ def test_every_override_the_readme_documents_reaches_its_field(pair):
             before = {".".join([moved, *row[:-1]]): row[-1] for row in field(quick, moved)}
             moved_rows = {k for k in rows.keys() | before.keys() if rows.get(k) != before.get(k)}
             assert moved_rows <= set(changed), (pair, moved_rows)
+        elif moved == "data":  # the default data folder follows the task's preset
+            assert any(c.startswith("task.") for c in changed), (pair, moved)
         else:
             assert moved in changed, (pair, moved)
 
