@@ -86,18 +86,11 @@ def merge(results: dict[str, Any], other: dict[str, Any], name: str) -> dict[str
     merged = dict(results)
     merged["config"] = dict(results["config"])
     merged["config"]["variants"] = [*results["config"]["variants"], *other["config"]["variants"]]
-    rows, order = [*_variants(results), *_variants(other)], _registry_order()
-    merged["variants"] = sorted(rows, key=lambda row: order.get(row["name"], len(order)))
+    rows = {row["name"]: row for row in [*_variants(results), *_variants(other)]}
+    merged["variants"] = [rows[row["name"]] for row in variant_rows(list(rows))]  # table order
     merged["runs"] = [*results["runs"], *other["runs"]]
     merged.pop("comparisons", None)  # of the arms before the merge
     return merged
-
-
-def _registry_order() -> dict[str, int]:
-    """Each registered variant's place in the table (the paper's order, then the others')."""
-    from policies.variants import variant_infos
-
-    return {e.name: i for i, e in enumerate(variant_infos())}
 
 
 def comparisons(results: dict[str, Any]) -> list[dict[str, Any]]:

@@ -34,13 +34,9 @@ def add_parser(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     from benchmarks import report
 
-    path = Path(args.results)
-    path = path / "results.json" if path.is_dir() else path
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} does not exist; run dialmat ablate first")
-    results = json.loads(path.read_text())
+    path, results = _read(Path(args.results))
     for other in args.others:  # its own errors name the folder and what differs
-        results = report.merge(results, _read(Path(other)), other)
+        results = report.merge(results, _read(Path(other))[1], other)
     try:
         if args.compare_to or args.others:
             from benchmarks import paired
@@ -56,11 +52,15 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _read(path: Path) -> dict:
+def _read(path: Path) -> tuple[Path, dict]:
+    """An ablation folder's (or file's) results.json: its path and contents."""
     path = path / "results.json" if path.is_dir() else path
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist; run dialmat ablate first")
-    return json.loads(path.read_text())
+    try:
+        return path, json.loads(path.read_text())
+    except ValueError as exc:  # not JSON at all
+        raise ValueError(f"{path} is not an ablation's results ({exc!r})") from None
 
 
 def print_results(results: dict, fmt: str, out) -> None:
