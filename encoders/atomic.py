@@ -1,4 +1,10 @@
-"""Atomic file writes: every file this project writes is written through these."""
+"""Atomic file writes: every file this project writes is written through these.
+
+`tempfile` makes its files 0600 and its folders 0700 (private, as a temporary file should be);
+a file renamed into place keeps that mode, which would leave results unreadable by teammates.
+So what these write gets the mode a plain `open` or `mkdir` would give: 0666 or 0777 less the
+user's umask.
+"""
 
 from __future__ import annotations
 
@@ -26,6 +32,7 @@ def atomic_open(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, 0o666 & ~umask())
         with os.fdopen(fd, mode) as f:
             yield f
             f.flush()
@@ -34,6 +41,27 @@ def atomic_open(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def temp_dir(parent: str | os.PathLike, prefix: str) -> Path:
+    """A new folder in `parent` to fill and then rename into place, with the umask's mode.
+
+    >>> import tempfile
+    >>> old = os.umask(0o022)
+    >>> oct(temp_dir(tempfile.mkdtemp(), ".tmp-").stat().st_mode & 0o777)
+    '0o755'
+    >>> _ = os.umask(old)
+    """
+    folder = Path(tempfile.mkdtemp(dir=parent, prefix=prefix))
+    folder.chmod(0o777 & ~umask())
+    return folder
+
+
+def umask() -> int:
+    """The process's umask (reading it means setting it: set it straight back)."""
+    mask = os.umask(0o077)
+    os.umask(mask)
+    return mask
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:

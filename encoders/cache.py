@@ -12,7 +12,6 @@ import hashlib
 import json
 import os
 import shutil
-import tempfile
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -22,6 +21,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from encoders.atomic import temp_dir
 from encoders.base import Encoder
 
 ARRAYS = ("pooled", "tokens", "mask")
@@ -123,7 +123,7 @@ class FeatureCache:
 
     def _write(self, path: Path, arrays: dict, encoder: Encoder, data_fp: str, count: int) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=".tmp-"))
+        tmp = temp_dir(path.parent, ".tmp-")
         try:
             files = {}
             for key, arr in arrays.items():

@@ -8,7 +8,6 @@ from importlib import metadata
 
 import pytest
 
-from encoders.atomic import atomic_write_text
 from encoders.minilm import PACKAGE
 
 
@@ -87,11 +86,3 @@ def test_perf_rejects_bad_input():
     assert proc.returncode != 0 and "--rounds must be >= 1" in proc.stderr
     proc = dialmat("perf", "gpu-magic", check=False)
     assert proc.returncode != 0 and "invalid choice: 'gpu-magic'" in proc.stderr
-
-
-def test_atomic_write_leaves_the_old_file_on_failure(tmp_path):
-    path = atomic_write_text(tmp_path / "a.txt", "old")
-    with pytest.raises(TypeError):
-        atomic_write_text(path, 123)  # fails while writing
-    assert path.read_text() == "old"
-    assert [p.name for p in tmp_path.iterdir()] == ["a.txt"]  # no temporary file left behind

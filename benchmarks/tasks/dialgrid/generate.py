@@ -23,7 +23,6 @@ import json
 import multiprocessing
 import os
 import shutil
-import tempfile
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -32,7 +31,7 @@ from benchmarks.tasks.dataset import MANIFEST, PSEUDO_SPLITS
 from benchmarks.tasks.dialgrid.config import LEVELS, DialGridConfig
 from benchmarks.tasks.dialgrid.record import Rejected, record
 from benchmarks.tasks.frames import save_frames
-from encoders.atomic import atomic_write_json
+from encoders.atomic import atomic_write_json, temp_dir
 
 FORMAT = 3  # bump when the files change meaning, so older datasets are refused (3: grammar)
 
@@ -245,7 +244,7 @@ def _work(job: Job) -> Outcome:
         _mark_rejected(out, job.split, task_id, str(exc), None)
         return Outcome(job, task_id, None, reason=str(exc))
     folder.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{task_id}."))
+    tmp = temp_dir(folder.parent, f".{task_id}.")
     try:
         (tmp / "traj_data.json").write_text(json.dumps(traj, indent=1) + "\n")
         save_frames(tmp / "frames.npz", frames)
