@@ -26,6 +26,7 @@ from tqdm import tqdm
 
 from benchmarks import paired, report, run
 from benchmarks.config import RunConfig, home, preset_info, resolve
+from benchmarks.lock import folder_lock
 from benchmarks.policy_data import demos_from_episodes
 from benchmarks.tasks import TaskUnsupportedError, create_task
 from encoders.atomic import atomic_write_json
@@ -120,6 +121,11 @@ def ablate(
     every variant's paired differences against each of `references` that it ran."""
     runs = config.check()
     out = Path(out)
+    with folder_lock(out):  # a second ablate (even --restart) is refused while this one runs
+        return _ablate(config, out, runs, jobs, restart, progress, references)
+
+
+def _ablate(config, out, runs, jobs, restart, progress, references) -> dict[str, Any]:
     _claim(out, config, restart)
     _shared_stages(runs.values(), progress)
     todo = [key for key in runs if not _eval_file(config, run_dir(out, *key)).exists()]

@@ -134,23 +134,25 @@ def compare(
                     continue
                 if d.size == 0:
                     continue  # no seed both have finished
-                means = two_level_means(d, resamples, seed)
-                lo, hi = np.percentile(means, [2.5, 97.5])
-                rows.append(
-                    {
-                        "variant": variant,
-                        "reference": reference,
-                        "metric": metric,
-                        "delta": float(d.mean()),
-                        "ci_low": float(lo),
-                        "ci_high": float(hi),
-                        "p_value": float((1 + np.sum(means <= 0)) / (1 + resamples)),
-                        "mde": float((Z_ALPHA + Z_POWER) * means.std()),
-                        "seeds": int(d.shape[0]),
-                        "episodes": int(d.shape[1]),
-                    }
-                )
+                row = {"variant": variant, "reference": reference, "metric": metric}
+                rows.append(row | {"delta": float(d.mean()), **_inference(d, resamples, seed)})
     return rows
+
+
+def _inference(d: np.ndarray, resamples: int, seed: int) -> dict[str, Any]:
+    """Interval, p-value and MDE of a (seeds, episodes) difference; None for each with one
+    seed, where resampling the episodes alone would ignore the seed-to-seed variance."""
+    out: dict[str, Any] = {"seeds": int(d.shape[0]), "episodes": int(d.shape[1])}
+    if d.shape[0] < 2:
+        return out | dict.fromkeys(("ci_low", "ci_high", "p_value", "mde"))
+    means = two_level_means(d, resamples, seed)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return out | {
+        "ci_low": float(lo),
+        "ci_high": float(hi),
+        "p_value": float((1 + np.sum(means <= 0)) / (1 + resamples)),
+        "mde": float((Z_ALPHA + Z_POWER) * means.std()),
+    }
 
 
 def format_comparisons(rows: Sequence[dict[str, Any]], labels: dict[str, str]) -> str:
@@ -164,13 +166,19 @@ def format_comparisons(rows: Sequence[dict[str, Any]], labels: dict[str, str]) -
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
+        if r["ci_low"] is None:
+            stats = f"{r['delta']:+.3f} (1 seed: no CI) | - | -"
+        else:
+            stats = (
+                f"{r['delta']:+.3f} [{r['ci_low']:+.3f}, {r['ci_high']:+.3f}] | "
+                f"{r['p_value']:.3f} | {r['mde']:.3f}"
+            )
         lines.append(
             f"| {labels.get(r['variant'], r['variant'])} | "
             f"{labels.get(r['reference'], r['reference'])} | {r['metric'].upper()} | "
-            f"{r['delta']:+.3f} [{r['ci_low']:+.3f}, {r['ci_high']:+.3f}] | {r['p_value']:.3f} "
-            f"| {r['mde']:.3f} | {r['seeds']} x {r['episodes']} |"
+            f"{stats} | {r['seeds']} x {r['episodes']} |"
         )
-    weak = [r for r in rows if r["mde"] > MDE_TARGET]
+    weak = [r for r in rows if r["mde"] is not None and r["mde"] > MDE_TARGET]
     if weak:
         worst = max(r["mde"] for r in weak)
         lines += [

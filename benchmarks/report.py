@@ -41,20 +41,24 @@ def bootstrap_ci(
 
 
 def table_rows(results: dict[str, Any]) -> list[dict[str, Any]]:
-    """Per variant, in the table's order (the variants' registration order): seeds done, and
-    each metric's mean and CI; the label and the paper's numbers come from results.json."""
+    """Per variant, in the table's order (the variants' registration order): its runs finished
+    (`seeds`) of those planned (`planned`), and each metric's mean and CI; the label and the
+    paper's numbers come from results.json. A variant with no finished run keeps its row, with
+    None for every metric; one finished seed has None for its intervals (there is no spread to
+    estimate: an interval of the episodes alone would pass one seed's luck off as certainty)."""
     runs = results["runs"]
     rows = []
     for variant in _variants(results):
         name = variant["name"]
-        done = [r for r in runs if r["variant"] == name and r.get("summary")]
-        if not done:
-            continue
+        planned = [r for r in runs if r["variant"] == name]
+        done = sorted((r for r in planned if r.get("summary")), key=lambda r: r["seed"])
         row = {"variant": name, "label": variant["label"], "seeds": len(done)}
+        row["planned"] = len(planned)
+        row["missing"] = sorted(r["seed"] for r in planned if not r.get("summary"))
         for m in METRICS:
-            values = [r["summary"][m] for r in sorted(done, key=lambda r: r["seed"])]
-            row[m] = float(np.mean(values))
-            row[f"{m}_ci"] = _arm_ci(results, name, m, values)
+            values = [r["summary"][m] for r in done]
+            row[m] = float(np.mean(values)) if values else None
+            row[f"{m}_ci"] = _arm_ci(results, name, m, values) if len(values) > 1 else None
             row[f"{m}_values"] = values
         row["paper"] = tuple(variant["paper"]) if variant["paper"] else None
         rows.append(row)
@@ -133,20 +137,40 @@ def format_table(results: dict[str, Any]) -> str:
         "| method | seeds | SR | PWSR | questions / episode | paper SR / PWSR |",
         "| --- | --- | --- | --- | --- | --- |",
     ]
-    for row in table_rows(results):
-        cells = [
-            f"{row[m]:.3f} [{row[m + '_ci'][0]:.3f}, {row[m + '_ci'][1]:.3f}]"
-            for m in ("sr", "pwsr")
-        ]
+    rows = table_rows(results)
+    for row in rows:
+        cells = [_cell(row, m) for m in ("sr", "pwsr")]
         paper = "{:.2f} / {:.2f}".format(*row["paper"]) if row["paper"] else "-"
+        seeds = f"{row['seeds']}" + (f" of {row['planned']}" if row["missing"] else "")
+        questions = "-" if row["seeds"] == 0 else f"{row['questions_per_episode']:.2f}"
         lines.append(
-            f"| {row['label']} (`{row['variant']}`) | {row['seeds']} | {cells[0]} | {cells[1]} "
-            f"| {row['questions_per_episode']:.2f} | {paper} |"
+            f"| {row['label']} (`{row['variant']}`) | {seeds} | {cells[0]} | {cells[1]} "
+            f"| {questions} | {paper} |"
         )
+    missing = [
+        f"{r['variant']} seed {', '.join(map(str, r['missing']))}" for r in rows if r["missing"]
+    ]
+    if missing:
+        count = sum(len(r["missing"]) for r in rows)
+        planned = sum(r["planned"] for r in rows)
+        lines += [
+            "",
+            f"Partial: {count} of {planned} runs have not finished ({'; '.join(missing)}); "
+            "their rows hold the seeds that have.",
+        ]
     pairs = comparisons(results)
     if pairs:
         lines += ["", paired.format_comparisons(pairs, _labels(results))]
     return "\n".join(lines)
+
+
+def _cell(row: dict[str, Any], metric: str) -> str:
+    if row["seeds"] == 0:
+        return "not run"
+    if row[metric + "_ci"] is None:
+        return f"{row[metric]:.3f} (1 seed: no CI)"
+    lo, hi = row[metric + "_ci"]
+    return f"{row[metric]:.3f} [{lo:.3f}, {hi:.3f}]"
 
 
 def write_csv(results: dict[str, Any], path: str | Path) -> None:
@@ -190,23 +214,26 @@ def plot(results: dict[str, Any], path: str | Path) -> bool:
     except ImportError:
         return False
     rows = table_rows(results)
-    diffs = [c for c in comparisons(results) if c["metric"] == "sr"]
+    diffs = [c for c in comparisons(results) if c["metric"] == "sr" and c["ci_low"] is not None]
     height = 0.5 * max(len(rows), len(diffs)) + 1.8
     fig = plt.figure(figsize=(15 if diffs else 10, height))
     first = fig.add_subplot(1, 3 if diffs else 2, 1)
     axes = [first, fig.add_subplot(1, 3 if diffs else 2, 2, sharey=first)]
     y = np.arange(len(rows))
     for ax, metric, title in zip(axes, ("sr", "pwsr"), ("SR", "PWSR")):
-        values = [r[metric] for r in rows]
-        lo = [r[metric] - r[metric + "_ci"][0] for r in rows]
-        hi = [r[metric + "_ci"][1] - r[metric] for r in rows]
+        values = [r[metric] or 0.0 for r in rows]
+        ci = [r[metric + "_ci"] or (v, v) for r, v in zip(rows, values)]  # none: no error bar
+        lo = [v - c[0] for v, c in zip(values, ci)]
+        hi = [c[1] - v for v, c in zip(values, ci)]
         ax.barh(y, values, xerr=[lo, hi], color="#4c72b0", capsize=3)
         for i, r in enumerate(rows):  # every seed's value, so 3 seeds are not read as many
             ax.plot(r[metric + "_values"], [i] * len(r[metric + "_values"]), "k.", ms=4)
+            if r["seeds"] == 0:
+                ax.text(0.01, i, "not run", va="center", color="#c44e52")
         ax.set_title(f"{title} on {results['config']['split']}")
         ax.set_xlim(0, 1)
         ax.grid(axis="x", alpha=0.3)
-    axes[0].set_yticks(y, [r["label"] for r in rows])
+    axes[0].set_yticks(y, [_plot_label(r) for r in rows])
     axes[0].invert_yaxis()
     plt.setp(axes[1].get_yticklabels(), visible=False)
     if diffs:
@@ -219,6 +246,14 @@ def plot(results: dict[str, Any], path: str | Path) -> bool:
         fig.savefig(f, format="png", dpi=120)
     plt.close(fig)
     return True
+
+
+def _plot_label(row: dict[str, Any]) -> str:
+    """The row's label, and its seeds when some have not finished or only one has (the reader
+    should not take one seed's bar for an estimate)."""
+    if row["missing"]:
+        return f"{row['label']} ({row['seeds']} of {row['planned']} seeds)"
+    return row["label"] + (" (1 seed)" if row["seeds"] == 1 else "")
 
 
 def _plot_differences(ax, diffs: list[dict[str, Any]], results: dict[str, Any]) -> None:

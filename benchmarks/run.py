@@ -13,6 +13,7 @@ version is refused.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import platform
 import warnings
@@ -24,6 +25,7 @@ from typing import Any
 import torch
 
 from benchmarks.config import RunConfig, home
+from benchmarks.lock import folder_lock
 from benchmarks.metrics import EpisodeOutcome, summarize
 from benchmarks.policy_data import demos_from_episodes, make_spec
 from benchmarks.tasks import create_task
@@ -96,6 +98,12 @@ def train_run(
     rank, world = rank_world()
     task = create_task(config.task.name)
     check_data(config, task)
+    # rank 0 writes the folder (the other ranks only read it), so it alone holds the lock
+    with folder_lock(out) if rank == 0 else contextlib.nullcontext():
+        return _train_run(config, out, data, task, rank, world, progress, device)
+
+
+def _train_run(config, out, data, task, rank, world, progress, device) -> RunConfig:
     if rank == 0:
         _claim(out, config)
         if task.presets:

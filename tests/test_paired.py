@@ -121,3 +121,34 @@ def test_the_report_prints_the_paired_table_and_warns_of_low_power(tmp_path):
     # an arm's interval is the two-level one of its episodes, wider than its 2 seeds' range
     (row,) = [r for r in report.table_rows(results) if r["variant"] == "dialmat"]
     assert row["sr_ci"] == paired.interval(paired.arm_matrix(results, "dialmat", "sr"))
+
+
+def test_a_partial_ablation_marks_what_is_missing_and_one_seed_has_no_interval(tmp_path):
+    """Three arms planned with 3 seeds: `ref` finished, `one` finished a single seed, `none`
+    nothing. No row is dropped, the unfinished runs are named, and one seed gives no interval
+    (neither its arm nor its differences): with one seed the seed variance is unknown."""
+    rng = np.random.default_rng(2)
+    ref = (rng.random((3, 40)) < 0.5).astype(float)
+    results = _results({"ref": ref, "one": ref[:1], "none": ref[:0]})
+    rest = ("plw_sr", "questions_per_episode", "invalid_question_rate", "mean_fails")
+    for run in results["runs"]:  # PWSR as its episodes give it: 4 steps where 2 would do
+        run["summary"] |= dict.fromkeys(rest, 0.1) | {"episodes": 40}
+        run["summary"]["pwsr"] = run["summary"]["sr"] / 2
+    results["runs"] += [{"variant": "one", "seed": s} for s in (1, 2)]
+    results["runs"] += [{"variant": "none", "seed": s} for s in (0, 1, 2)]
+    results["config"] = {"split": "pseudo_test", "preset": "tiny", "questioner": "never"}
+    rows = {r["variant"]: r for r in report.table_rows(results)}
+    assert list(rows) == ["ref", "one", "none"]
+    assert (rows["one"]["seeds"], rows["one"]["planned"], rows["one"]["missing"]) == (1, 3, [1, 2])
+    assert rows["one"]["sr"] == ref[0].mean() and rows["one"]["sr_ci"] is None
+    assert rows["none"]["sr"] is None and rows["ref"]["sr_ci"] is not None
+    results["comparisons"] = paired.compare(results, ("ref",))
+    (one,) = [c for c in results["comparisons"] if c["metric"] == "sr"]
+    assert one["variant"] == "one" and one["delta"] == 0.0 and one["ci_low"] is None
+    text = report.format_table(results)
+    assert f"| one (`one`) | 1 of 3 | {ref[0].mean():.3f} (1 seed: no CI) |" in text
+    assert "| none (`none`) | 0 of 3 | not run | not run | - | - |" in text
+    assert "Partial: 5 of 9 runs have not finished (one seed 1, 2; none seed 0, 1, 2)" in text
+    assert "| one | ref | SR | +0.000 (1 seed: no CI) | - | - | 1 x 40 |" in text
+    written = report.render(results, tmp_path)  # the CSVs and the plot take the gaps too
+    assert (tmp_path / "results.md").read_text() == text + "\n" and len(written) >= 3

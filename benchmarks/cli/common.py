@@ -55,9 +55,17 @@ def user_errors() -> tuple[type[Exception], ...]:
     do it, a failed run of an ablation. One line, no traceback; anything else is a bug and
     keeps its traceback. (Imported when an error is caught, so that --help stays fast.)"""
     from benchmarks.ablate import RunFailedError
+    from benchmarks.lock import FolderLockedError
     from encoders.registry import UnknownNameError
 
-    return (ValueError, UnknownNameError, FileNotFoundError, NotImplementedError, RunFailedError)
+    return (
+        ValueError,
+        UnknownNameError,
+        FileNotFoundError,
+        NotImplementedError,
+        RunFailedError,
+        FolderLockedError,
+    )
 
 
 def add_parser(sub, name: str, help: str, examples: str = EXAMPLES) -> argparse.ArgumentParser:

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
 
+from benchmarks.lock import LOCK_FILE, folder_lock
 from benchmarks.tasks.dataset import MANIFEST, PSEUDO_SPLITS
 from benchmarks.tasks.dialgrid.config import LEVELS, DialGridConfig
 from benchmarks.tasks.dialgrid.record import Rejected, record
@@ -67,6 +68,14 @@ def generate(
     out = Path(out)
     done = _finished(cfg, out)
     if done is not None:  # nothing to do, and nothing rewritten: concurrent readers are safe
+        return done
+    with folder_lock(out):  # a second writer is refused; readers of a finished one never wait
+        return _generate(cfg, out, jobs, progress, overwrite)
+
+
+def _generate(cfg: DialGridConfig, out: Path, jobs, progress: bool, overwrite: bool) -> dict:
+    done = _finished(cfg, out)  # again, under the lock: a writer may have finished meanwhile
+    if done is not None:
         return done
     header = _start(cfg, out, overwrite)
     jobs = max(1, jobs or os.cpu_count() or 1)
@@ -165,7 +174,7 @@ def _start(cfg: DialGridConfig, out: Path, overwrite: bool) -> dict:
         if not same:
             for split in {s.name for s in cfg.splits} | set(old.get("splits", {})):
                 shutil.rmtree(out / split, ignore_errors=True)
-    elif out.exists() and any(out.iterdir()) and not overwrite:
+    elif any(p.name != LOCK_FILE for p in out.iterdir()) and not overwrite:  # ours: the lock
         raise DatasetMismatchError(
             f"{out} is not empty and holds no {MANIFEST}; choose another folder"
         )
