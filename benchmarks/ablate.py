@@ -31,6 +31,7 @@ from benchmarks.policy_data import demos_from_episodes
 from benchmarks.tasks import TaskUnsupportedError, create_task
 from encoders.atomic import atomic_write_json
 from policies.data import Vocab, all_texts, cap_demos
+from policies.distributed import check_device
 from policies.features import FeatureTables, Featurizer
 from policies.overrides import differences, merge, to_data
 
@@ -95,6 +96,7 @@ class AblationConfig:
         except TaskUnsupportedError as exc:
             raise ValueError(f"the ablation evaluates online, and {exc}") from None
         run.check_data(first, task)
+        run.check_split(first, self.split)  # a misspelt split fails now, not after training
         run.check_weights(runs.values())
         return runs
 
@@ -116,16 +118,20 @@ def ablate(
     restart: bool = False,
     progress: bool = True,
     references: Sequence[str] = paired.REFERENCES,
+    device: str = "cpu",
 ) -> dict[str, Any]:
     """Run (or finish) the ablation in `out`; returns the results (also in results.json), with
-    every variant's paired differences against each of `references` that it ran."""
+    every variant's paired differences against each of `references` that it ran. Every run
+    trains and evaluates on `device`."""
     runs = config.check()
     out = Path(out)
+    check_device(device)
+    run.check_out(out)
     with folder_lock(out):  # a second ablate (even --restart) is refused while this one runs
-        return _ablate(config, out, runs, jobs, restart, progress, references)
+        return _ablate(config, out, runs, jobs, restart, progress, references, device)
 
 
-def _ablate(config, out, runs, jobs, restart, progress, references) -> dict[str, Any]:
+def _ablate(config, out, runs, jobs, restart, progress, references, device) -> dict[str, Any]:
     _claim(out, config, restart)
     _shared_stages(runs.values(), progress)
     todo = [key for key in runs if not _eval_file(config, run_dir(out, *key)).exists()]
@@ -149,7 +155,12 @@ def _ablate(config, out, runs, jobs, restart, progress, references) -> dict[str,
         with ProcessPoolExecutor(jobs, mp_context=ctx, max_tasks_per_child=1) as pool:
             futures = {
                 pool.submit(
-                    run_one, runs[key], str(run_dir(out, *key)), config.split, config.questioner
+                    run_one,
+                    runs[key],
+                    str(run_dir(out, *key)),
+                    config.split,
+                    config.questioner,
+                    device,
                 ): key
                 for key in todo
             }
@@ -173,13 +184,15 @@ def _ablate(config, out, runs, jobs, restart, progress, references) -> dict[str,
     return results
 
 
-def run_one(config: RunConfig, folder: str, split: str, questioner: str) -> None:
+def run_one(
+    config: RunConfig, folder: str, split: str, questioner: str, device: str = "cpu"
+) -> None:
     """One run in a worker process: train (resuming), then evaluate; the config as resolved."""
     import torch
 
     torch.set_num_threads(1)  # runs are the parallelism; threads would fight over the cores
-    run.train_run(config, folder, progress=False)
-    run.eval_run(folder, split, questioner, progress=False)
+    run.train_run(config, folder, progress=False, device=device)
+    run.eval_run(folder, split, questioner, progress=False, device=device)
 
 
 def _shared_stages(configs, progress: bool) -> None:
@@ -188,8 +201,7 @@ def _shared_stages(configs, progress: bool) -> None:
     first = configs[0]
     task = create_task(first.task.name)
     data = Path(first.data)
-    if task.presets:
-        task.generate(first.task.preset, data, progress=progress)
+    run.prepare_data(first, task, progress)
     # The same tables train_run builds (one per split, train as capped), so every run's lookups
     # are cache hits.
     splits = {s: demos_from_episodes(task.load(data, s).episodes(), task) for s in SHARED_SPLITS}
@@ -207,7 +219,7 @@ def _shared_stages(configs, progress: bool) -> None:
 
 
 def _eval_file(config: AblationConfig, folder: Path) -> Path:
-    return folder / "eval" / f"{config.split}-{config.questioner}.json"
+    return run.eval_file(folder, config.split, config.questioner)
 
 
 def collect(

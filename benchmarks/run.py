@@ -14,8 +14,10 @@ version is refused.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import platform
+import shutil
 import warnings
 from collections.abc import Iterable, Sequence
 from importlib import metadata
@@ -24,17 +26,18 @@ from typing import Any
 
 import torch
 
-from benchmarks.config import RunConfig, home
-from benchmarks.lock import folder_lock
+from benchmarks.config import RunConfig, default_data, home
+from benchmarks.lock import LOCK_FILE, folder_lock
 from benchmarks.metrics import EpisodeOutcome, summarize
 from benchmarks.policy_data import demos_from_episodes, make_spec
 from benchmarks.tasks import create_task
 from benchmarks.tasks.base import Task, VectorEnv
+from benchmarks.tasks.dataset import UnknownSplitError, read_manifest, split_names
 from encoders.atomic import atomic_write_json, atomic_write_text
 from policies import checkpoint
 from policies.config import QuestionerConfig
 from policies.data import Vocab, cap_demos
-from policies.distributed import barrier, rank_world
+from policies.distributed import barrier, check_device, rank_world
 from policies.features import FeatureTables, Featurizer
 from policies.online import run_episodes
 from policies.overrides import ConfigError, differences, from_data, to_data
@@ -77,37 +80,75 @@ def check_weights(configs: Iterable[RunConfig]) -> None:
 
 
 def check_data(config: RunConfig, task: Task) -> None:
-    """A task that generates no data needs its data folder there (`--data`)."""
-    if not task.presets and not Path(config.data).is_dir():
+    """The run's dataset is usable, before anything is written. The preset's own folder (no
+    `--data`) is generated when missing; a folder the user named must hold a dataset, finished
+    (one made by `dialmat data --set ...` is used as it is: its manifest says what it is)."""
+    data = Path(config.data)
+    if generates(config, task):
+        return
+    if not data.is_dir():
+        made = f"; make one with dialmat data --out {data}" if task.presets else ""
         raise RunFolderError(
-            f"task {config.task.name!r} generates no data and {config.data} is not a folder: "
-            "pass its data with --data"
+            f"--data {data} is not a folder of task {config.task.name!r}'s data: pass the folder "
+            f"that holds it{made}, or omit --data to use the preset's dataset"
+        )
+    manifest = read_manifest(data)
+    if manifest is not None and not manifest.get("complete"):
+        raise RunFolderError(
+            f"--data {data}: its generation did not finish; run the dialmat data command that "
+            "made it again to complete it"
         )
 
 
+def check_split(config: RunConfig, split: str) -> None:
+    """An evaluation split the run's dataset has (or, not generated yet, will have)."""
+    names = split_names(config.data)
+    if split not in names:
+        raise UnknownSplitError(f"unknown split {split!r}; valid: {', '.join(names)}")
+
+
+def generates(config: RunConfig, task: Task) -> bool:
+    """Whether the run's data is the preset's, in its default folder, generated when missing
+    (a folder named with --data is the user's, read as it is)."""
+    return bool(task.presets) and Path(config.data) == default_data(config.task)
+
+
+def prepare_data(config: RunConfig, task: Task, progress: bool) -> None:
+    """Generate the preset's dataset (resuming; nothing to do when it is complete)."""
+    if generates(config, task):
+        task.generate(config.task.preset, config.data, progress=progress)
+
+
 def train_run(
-    config: RunConfig, out: str | Path, progress: bool = True, device: str = "cpu"
+    config: RunConfig,
+    out: str | Path,
+    progress: bool = True,
+    device: str = "cpu",
+    restart: bool = False,
 ) -> RunConfig:
     """Train the performer and the Questioner of one run (resuming a killed one); run.json.
+    A folder of another run is refused, or with `restart` emptied and started over.
 
     Under torchrun, every rank trains the performer (DDP) and rank 0 alone then trains the
     Questioner; rank 0 makes the data and the feature cache first, the others then read them.
     """
-    check_weights([config])  # missing pretrained weights fail here, before any work
+    # every check before the first write: a failed start leaves nothing behind
+    check_device(device)
+    check_weights([config])  # missing pretrained weights fail here, naming where they looked
     out, data = Path(out), Path(config.data)
     rank, world = rank_world()
     task = create_task(config.task.name)
     check_data(config, task)
+    check_out(out)
     # rank 0 writes the folder (the other ranks only read it), so it alone holds the lock
     with folder_lock(out) if rank == 0 else contextlib.nullcontext():
-        return _train_run(config, out, data, task, rank, world, progress, device)
+        return _train_run(config, out, data, task, rank, world, progress, device, restart)
 
 
-def _train_run(config, out, data, task, rank, world, progress, device) -> RunConfig:
+def _train_run(config, out, data, task, rank, world, progress, device, restart) -> RunConfig:
     if rank == 0:
-        _claim(out, config)
-        if task.presets:
-            task.generate(config.task.preset, data, progress=progress)  # resumes; no-op if done
+        _claim(out, config, restart)
+        prepare_data(config, task, progress)  # resumes; nothing to do when complete
     barrier(world)
     if rank != 0:
         _claim(out, config)  # checks what rank 0 wrote
@@ -199,6 +240,12 @@ def load_questioner(out: str | Path, performer: Performer, name: str):
     return LearnedQuestioner(net, spec.vocab, spec.objects, qconfig.ask_every)
 
 
+def eval_file(out: str | Path, split: str, questioner: str, episodes: int | None = None) -> Path:
+    """Where an evaluation's result lives; one of the first N episodes has a file of its own."""
+    part = "" if episodes is None else f"-first{episodes}"
+    return Path(out) / "eval" / f"{split}-{questioner}{part}.json"
+
+
 def eval_run(
     out: str | Path,
     split: str,
@@ -207,17 +254,39 @@ def eval_run(
     envs: int | None = None,
     progress: bool = True,
     loss: bool = False,
+    device: str = "cpu",
+    data: str | Path | None = None,
+    restart: bool = False,
 ) -> dict[str, Any]:
-    """Online evaluation of a trained run on a split; writes eval/<split>-<questioner>.json.
-    With `loss`, the summary also has the split's teacher-forced loss (`split_loss`)."""
+    """Online evaluation of a trained run on a split; writes `eval_file(...)`. An evaluation
+    done before is read back, not repeated, unless `restart`. With `loss`, the summary also has
+    the split's teacher-forced loss (`split_loss`). `data`: where the run's dataset is now, if
+    it moved since training."""
+    if questioner not in QUESTIONERS:
+        raise ValueError(f"unknown questioner {questioner!r}; valid: {', '.join(QUESTIONERS)}")
+    if episodes is not None and episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {episodes}")
+    check_device(device)
     out = Path(out)
     config = read_run(out)
     if not (out / "performer" / "done").exists() or not (out / "questioner.pt").exists():
         raise RunFolderError(f"{out}: training has not finished; run dialmat train on it first")
+    data = Path(data) if data is not None else Path(config.data)
+    if not data.is_dir():
+        raise RunFolderError(
+            f"{out} was trained on data in {config.data}, which is not there now; pass "
+            "--data where it is"
+        )
+    check_split(dataclasses.replace(config, data=str(data)), split)
+    path = eval_file(out, split, questioner, episodes)
+    if path.is_file() and not restart:
+        done = _read_json(path)
+        if not loss or "loss" in done["summary"]:
+            return done
     task = create_task(config.task.name)
-    performer = load_performer(out, config.variant)
+    performer = load_performer(out, config.variant, device)
     asker = load_questioner(out, performer, questioner)
-    every = _split(task, Path(config.data), split).episodes()
+    every = _split(task, data, split).episodes()
     eps = every if episodes is None else every[:episodes]
     venv = VectorEnv(task.make_env, envs or config.eval.envs)
     outcomes = evaluate(performer, venv, eps, asker, progress)
@@ -230,7 +299,7 @@ def eval_run(
     }
     if loss:  # over the whole split, with the performer already loaded
         result["summary"]["loss"] = _demo_loss(performer, task, every, config, progress)
-    atomic_write_json(out / "eval" / f"{split}-{questioner}.json", result)
+    atomic_write_json(path, result)
     return result
 
 
@@ -285,7 +354,7 @@ def read_run(out: Path) -> RunConfig:
     path = Path(out) / "run.json"
     if not path.is_file():
         raise RunFolderError(f"{out}: not a run folder (no run.json); train one with dialmat train")
-    info = json.loads(path.read_text())
+    info = _read_json(path)
     if info.get("format") != FORMAT:
         raise RunFolderError(
             f"{path}: run format {info.get('format')!r}, this dialmat reads {FORMAT}; retrain"
@@ -296,17 +365,44 @@ def read_run(out: Path) -> RunConfig:
         raise RunFolderError(f"{path}: {exc}") from None
 
 
-def _claim(out: Path, config: RunConfig) -> None:
-    """Write run.json, or check that the one there describes this same run."""
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except ValueError as exc:  # truncated or edited by hand
+        raise RunFolderError(f"{path} is not valid JSON ({exc}); remove it or --restart") from None
+
+
+def check_out(out: Path) -> None:
+    """An output folder that can be one: not a file, nor under one."""
+    for folder in (out, *out.parents):
+        if folder.exists():
+            if not folder.is_dir():
+                raise NotADirectoryError(f"--out {out}: {folder} is a file, not a folder")
+            return
+
+
+def _claim(out: Path, config: RunConfig, restart: bool = False) -> None:
+    """Write run.json, or check that the one there describes this same run (with `restart`, a
+    folder of another run is emptied, the lock aside, and this one starts there)."""
     path = out / "run.json"
     if path.exists():
-        existing = read_run(out)
-        if existing != config:
+        try:
+            existing = read_run(out)
+        except RunFolderError:
+            if not restart:
+                raise
+            existing = None
+        if existing == config:
+            return
+        if not restart:
             diff = differences(to_data(config), to_data(existing))
             raise RunFolderError(
-                f"{out} holds another run (differs in: {', '.join(diff)}); pass another --out"
+                f"{out} holds another run (differs in: {', '.join(diff)}); pass --restart to "
+                "start over there, or another --out"
             )
-        return
+        for child in out.iterdir():
+            if child.name != LOCK_FILE:
+                shutil.rmtree(child) if child.is_dir() else child.unlink()
     atomic_write_json(path, {"format": FORMAT, "config": to_data(config), "versions": versions()})
 
 

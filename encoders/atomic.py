@@ -1,4 +1,5 @@
-"""Atomic file writes: every file this project writes is written through these.
+"""Atomic file writes (every file this project writes is written through these), and the
+checksum that verifies a written file.
 
 `tempfile` makes its files 0600 and its folders 0700 (private, as a temporary file should be);
 a file renamed into place keeps that mode, which would leave results unreadable by teammates.
@@ -9,6 +10,7 @@ user's umask.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import tempfile
@@ -38,6 +40,11 @@ def atomic_open(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as exc:
+        Path(tmp).unlink(missing_ok=True)
+        if exc.filename is None:  # a write through the file object names no file: name ours
+            raise OSError(exc.errno, exc.strerror, str(path)) from exc
+        raise
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
@@ -55,6 +62,15 @@ def temp_dir(parent: str | os.PathLike, prefix: str) -> Path:
     folder = Path(tempfile.mkdtemp(dir=parent, prefix=prefix))
     folder.chmod(0o777 & ~umask())
     return folder
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """The hex sha256 of a file's bytes, read in 1 MiB chunks: what a written file is checked by."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def umask() -> int:

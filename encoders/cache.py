@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from encoders.atomic import temp_dir
+from encoders.atomic import sha256_file, temp_dir
 from encoders.base import Encoder
 
 ARRAYS = ("pooled", "tokens", "mask")
@@ -51,14 +51,6 @@ def data_fingerprint(items: Sequence[str] | torch.Tensor | np.ndarray) -> str:
         for s in items:
             h.update(s.encode())
             h.update(b"\0")
-    return h.hexdigest()
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
     return h.hexdigest()
 
 
@@ -117,7 +109,7 @@ class FeatureCache:
             file = path / name
             if not file.is_file() or file.stat().st_size != info["bytes"]:
                 return f"{name} is missing or truncated"
-            if self.verify and _sha256(file) != info["sha256"]:
+            if self.verify and sha256_file(file) != info["sha256"]:
                 return f"{name} is corrupted (checksum mismatch)"
         return None
 
@@ -129,7 +121,7 @@ class FeatureCache:
             for key, arr in arrays.items():
                 file = tmp / f"{key}.npy"
                 np.save(file, arr)
-                files[file.name] = {"bytes": file.stat().st_size, "sha256": _sha256(file)}
+                files[file.name] = {"bytes": file.stat().st_size, "sha256": sha256_file(file)}
             meta = {
                 "encoder": encoder.fingerprint,
                 "data": data_fp,

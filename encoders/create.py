@@ -84,12 +84,20 @@ def create_encoder(name: str, pretrained: bool | str = False, **overrides: Any) 
     factory = encoder_info(name).value
     overrides = {k: v for k, v in overrides.items() if v is not None}
     params = inspect.signature(factory).parameters
-    if not any(p.kind is p.VAR_KEYWORD for p in params.values()):
-        options = sorted(k for k in params if k != "pretrained")
-        unknown = sorted(set(overrides) - set(options))
-        if unknown:
-            raise EncoderOptionError(
-                f"encoder {name!r} has no option {', '.join(map(repr, unknown))}; "
-                f"its options: {', '.join(options) or 'none'}"
-            )
-    return factory(pretrained=pretrained, **overrides)
+    if any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        return factory(pretrained=pretrained, **overrides)
+    options = sorted(k for k in params if k != "pretrained")
+    unknown = sorted(set(overrides) - set(options))
+    if unknown:
+        raise EncoderOptionError(
+            f"encoder {name!r} has no option {', '.join(map(repr, unknown))}; "
+            f"its options: {', '.join(options) or 'none'}"
+        )
+    if "pretrained" in params:
+        return factory(pretrained=pretrained, **overrides)
+    if pretrained:  # a factory without the parameter builds random (or built-in) weights only
+        raise EncoderOptionError(
+            f"encoder {name!r} loads no pretrained weights (its factory has no `pretrained` "
+            f"parameter); got pretrained={pretrained!r}"
+        )
+    return factory(**overrides)

@@ -23,15 +23,26 @@ Closure = Callable[[], "torch.Tensor | tuple[torch.Tensor, torch.Tensor]"]
 
 @dataclass(frozen=True)
 class StepStats:
-    """What one `AdversarialTrainer.step` did."""
+    """What one `AdversarialTrainer.step` did (floats are detached Python numbers)."""
 
-    clean_loss: float | None  # pass 0's task loss (ascent mode); None in free mode
-    adv_loss: float  # mean task loss of the perturbed passes
-    losses: tuple[float, ...]  # every pass's task loss, in order
-    kl: float | None  # mean consistency term over the perturbed passes, when it is on
-    delta_norm: dict[str, float]  # per site: mean group norm of the delta of the last pass
-    skipped: dict[str, int]  # per site: updates skipped in this step (non-finite gradient)
-    passes: int  # forward/backward passes run
+    clean_loss: float | None
+    """Pass 0's task loss, with a zero delta (ascent mode); None in free mode, which has no
+    clean pass."""
+    adv_loss: float
+    """The mean task loss of the perturbed passes (1..K-1 in ascent mode; the one pass in free
+    mode)."""
+    losses: tuple[float, ...]
+    """Every pass's task loss, in order: `losses[0] == clean_loss` in ascent mode."""
+    kl: float | None
+    """The mean symmetric-KL consistency term over the perturbed passes; None when `kl_weight`
+    is 0."""
+    delta_norm: dict[str, float]
+    """Per site: the mean group norm of the delta the last pass used (at most the site's radius,
+    `eps`; a fraction of the clean output's norm with a relative radius)."""
+    skipped: dict[str, int]
+    """Per site: updates skipped in this step because the delta's gradient was not finite."""
+    passes: int
+    """Forward and backward passes run (K in ascent mode, 1 in free mode)."""
 
 
 class AdversarialTrainer:
@@ -57,9 +68,10 @@ class AdversarialTrainer:
     perturbed pass (default 0: the paper has no such term; HLSM-MAT used 1.5). `scaler` is a
     `torch.amp.GradScaler`: losses are scaled for backward and delta gradients unscaled; a
     non-finite gradient skips that site's update and is counted. `model` is used for two things:
-    under DDP its first K-1 passes run in `no_sync()`, so K passes cost one all-reduce; and with
-    `freeze_bn=True` (default) the batch-norm running statistics are restored after each extra
-    pass, so they move once per batch as in clean training. Each site takes its key as its
+    under DDP its first K-1 passes run in `no_sync()`, so K passes cost one all-reduce; and
+    `freeze_bn` (default: on when `model` is given) restores its batch-norm running statistics
+    after each extra pass, so they move once per batch as in clean training. `freeze_bn=True`
+    without `model` is an error: there would be nothing to freeze. Each site takes its key as its
     `name` (used in error messages); a site name or module given twice is an error.
 
     >>> model = nn.Sequential(nn.Embedding(10, 8), nn.Flatten(), nn.Linear(24, 2))
@@ -83,9 +95,15 @@ class AdversarialTrainer:
         kl_weight: float = 0.0,
         scaler: Any = None,
         model: nn.Module | None = None,
-        freeze_bn: bool = True,
+        freeze_bn: bool | None = None,
     ) -> None:
         self.sites = _named_sites(sites)
+        if freeze_bn and model is None:
+            raise ValueError(
+                "AdversarialTrainer: freeze_bn=True needs model=, the module whose batch-norm "
+                "statistics the extra passes must not move"
+            )
+        freeze_bn = model is not None if freeze_bn is None else freeze_bn
         if mode not in MODES:
             raise ValueError(
                 f"AdversarialTrainer: unknown mode {mode!r}; valid: {', '.join(MODES)}"

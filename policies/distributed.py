@@ -18,6 +18,38 @@ import torch.distributed as dist
 from torch import nn
 
 
+def check_device(device: str) -> str:
+    """`device` if this machine has it, else a ValueError that says what it can use.
+
+    >>> check_device("cpu")
+    'cpu'
+    >>> check_device("gpu")
+    Traceback (most recent call last):
+    ...
+    ValueError: unknown device 'gpu'; valid: cpu, cuda or cuda:N (a GPU's index)
+    """
+    try:
+        kind = torch.device(device).type
+    except RuntimeError:
+        raise ValueError(
+            f"unknown device {device!r}; valid: cpu, cuda or cuda:N (a GPU's index)"
+        ) from None
+    if kind not in ("cpu", "cuda"):
+        raise ValueError(f"device {device!r} is not supported here; valid: cpu, cuda or cuda:N")
+    if kind == "cuda" and not torch.cuda.is_available():
+        raise ValueError(
+            f"--device {device}: torch {torch.__version__} sees no CUDA device on this machine; "
+            "use --device cpu"
+        )
+    index = torch.device(device).index
+    if kind == "cuda" and index is not None and index >= torch.cuda.device_count():
+        raise ValueError(
+            f"--device {device}: this machine has {torch.cuda.device_count()} CUDA device(s), "
+            f"cuda:0 to cuda:{torch.cuda.device_count() - 1}"
+        )
+    return device
+
+
 @contextlib.contextmanager
 def distributed(device: str) -> Iterator[str]:
     """Under torchrun (WORLD_SIZE > 1): a process group for the block, gloo on CPU and NCCL on

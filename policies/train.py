@@ -36,9 +36,12 @@ from policies.maper import Inputs, MAPer, imitation_loss
 from policies.overrides import differences, to_data
 from policies.policy import Performer, PolicySpec
 
+MAX_SKIPPED = 0.1  # of the updates: more skipped for a non-finite loss or gradient fails the run
+
 
 class NonFiniteLossError(FloatingPointError):
-    """Training produced no finite update for too long: the run is stopped, not continued."""
+    """Training skipped more than `MAX_SKIPPED` of its updates (a non-finite loss or gradient):
+    the run is stopped, not saved as trained."""
 
 
 @dataclass
@@ -129,6 +132,8 @@ def train_performer(
                 if state.step % config.checkpoint_every == 0:
                     trainer.save_last()
             trainer.end_epoch(val_demos, val_source)
+        if len(state.skipped) > MAX_SKIPPED * state.step:  # also when resumed at the end
+            trainer.fail(state.step)
     finally:
         bar.close()
         trainer.close()
@@ -235,20 +240,10 @@ class _Trainer:
             state.epoch_norms.append(float(norm))
             self.optimizer.step()
             state.epoch_losses.append(global_sum(loss_value, self.world))
-        else:
+        else:  # counted in the epoch's history row; too many fail the run
             state.skipped.append({"epoch": state.epoch, "batch": state.batch})
-            warnings.warn(
-                f"training {self.spec.variant}: non-finite loss or gradient at epoch "
-                f"{state.epoch} batch {state.batch}; skipped that update "
-                f"({len(state.skipped)} skipped so far)",
-                stacklevel=3,  # train_performer's caller
-            )
-            if len(state.skipped) > max(10, self.total // 10):
-                raise NonFiniteLossError(
-                    f"training {self.spec.variant}: {len(state.skipped)} of {state.step + 1} "
-                    f"updates had a non-finite loss or gradient; lower the lr or check "
-                    f"the data (last at epoch {state.epoch}, batch {state.batch})"
-                )
+            if len(state.skipped) > max(10, MAX_SKIPPED * self.total):  # no need to go on
+                self.fail(state.step + 1)
         self.optimizer.zero_grad(set_to_none=True)
         with warnings.catch_warnings():  # the schedule counts batches, skipped ones too
             warnings.filterwarnings("ignore", "Detected call of `lr_scheduler")
@@ -275,6 +270,16 @@ class _Trainer:
         device = self.performer.device
         return inputs.to(device), actions.to(device), objects.to(device), batch_counts, weight
 
+    def fail(self, updates: int) -> None:
+        state = self.state
+        last = state.skipped[-1]
+        raise NonFiniteLossError(
+            f"training {self.spec.variant}: {len(state.skipped)} of {updates} updates had a "
+            f"non-finite loss or gradient (more than {MAX_SKIPPED:.0%}; the last at epoch "
+            f"{last['epoch']}, batch {last['batch']}); lower train.lr or check the data, and "
+            "start over with --restart"
+        )
+
     def end_epoch(self, val_demos: Sequence[Demo], val_source: FeatureSource) -> None:
         """The epoch's history row (with its validation loss), `best.pt` when that loss is the
         lowest so far, then `last.pt` at the start of the next epoch."""
@@ -288,6 +293,7 @@ class _Trainer:
                 "grad_norm": float(np.mean(norms)) if norms else float("nan"),  # before clipping
                 "val_loss": val,
                 "lr": self.optimizer.param_groups[0]["lr"],
+                "skipped": sum(row["epoch"] == state.epoch for row in state.skipped),
             }
         )
         if state.best is None or val < state.best["val_loss"]:

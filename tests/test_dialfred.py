@@ -84,15 +84,30 @@ def _dialfred(task_id):
 
 
 def _challenge():
+    """A DialFRED challenge test file as released (`testset/NNNN.json`): `scene` and
+    `turk_annotations` alone, no `task_id`, no plan."""
     return {
-        "scene": {"floor_plan": "FloorPlan9"},
-        "task_id": "test_0",
+        "scene": {
+            "color_to_object_type": {"(12, 34, 56)": {"objectType": "Tomato"}},
+            "dirty_and_empty": False,
+            "floor_plan": "FloorPlan9",
+            "init_action": {"action": "TeleportFull", "x": 1.0, "y": 0.9, "z": -1.5},
+            "object_poses": [{"objectName": "Tomato_1", "position": {"x": 0, "y": 1, "z": 0}}],
+            "object_toggles": [],
+            "random_seed": 1234,
+            "scene_num": 9,
+        },
         "turk_annotations": {
             "anns": [
                 {"task_desc": "Chill a tomato.", "high_descs": ["Take the tomato. ", "Cool it. "]}
             ]
         },
     }
+
+
+def _alfred_test(task_id):
+    """ALFRED's tests_seen / tests_unseen traj_data.json: a task_id, the scene, the language."""
+    return {k: v for k, v in _alfred(task_id, "FloorPlan10").items() if k != "plan"}
 
 
 def _write(path, data):
@@ -115,7 +130,8 @@ def root(tmp_path):
             trial / "raw_images" / f"{i:09d}.jpg"
         )
     _write(tmp_path / "train" / "aug" / "trial_B" / "traj_data.json", _dialfred("trial_B"))
-    _write(tmp_path / "tests_unseen" / "0.json", _challenge())
+    _write(tmp_path / "testset" / "0007.json", _challenge())
+    _write(tmp_path / "tests_unseen" / "t" / "trial_T" / "traj_data.json", _alfred_test("trial_T"))
     return tmp_path
 
 
@@ -147,13 +163,21 @@ def test_dialfred_augmented_shape(root):
     assert t.subgoals[1].answer("appearance", "sink") is None  # never asked: no stored answer
 
 
-def test_challenge_test_shape(root):
-    result = load_split(root, "tests_unseen")
+def test_challenge_test_files_load_named_by_their_stem(root):
+    result = load_split(root, "testset")
+    assert not result.errors, result.report()
     (t,) = result.trajectories
-    assert t.source == "dialfred-test" and not t.low_actions
-    assert [e.key for e in t.episodes()] == ["test_0:0", "test_0:1"]
+    assert (t.task_id, t.source, t.goal) == ("0007", "dialfred-test", "Chill a tomato.")
+    assert not t.low_actions and t.scene["scene_num"] == 9
+    assert [e.key for e in t.episodes()] == ["0007:0", "0007:1"]
+    assert [e.subgoal.instruction for e in t.episodes()] == ["Take the tomato.", "Cool it."]
     with pytest.raises(FileNotFoundError, match="has no frames"):
         t.frames()
+
+
+def test_alfred_test_files_are_alfred_not_dialfred(root):
+    (t,) = load_split(root, "tests_unseen").trajectories
+    assert (t.task_id, t.source) == ("trial_T", "alfred-test") and not t.low_actions
 
 
 BROKEN = {
@@ -177,13 +201,36 @@ BROKEN = {
         "images[0].low_idx",
         "must be int",
     ),
+    "scene_not_object.json": (lambda d: {**d, "scene": "FloorPlan7"}, "scene", "must be dict"),
+    "action_not_string.json": (
+        lambda d: _with_action(d, 7),
+        "plan.high_pddl[0].discrete_action.action",
+        "must be str or list, got int",
+    ),
+    "verb_not_string.json": (
+        lambda d: _with_action(d, ["GotoLocation", None]),
+        "plan.high_pddl[0].discrete_action.action[1]",
+        "must be str, got NoneType",
+    ),
+    "no_task_id.json": (
+        lambda d: {k: v for k, v in d.items() if k != "task_id"},
+        "task_id",
+        "is missing",
+    ),
 }
+
+
+def _with_action(data, action):
+    """`data` with its first subgoal's high-level action replaced."""
+    high = [dict(h) for h in data["plan"]["high_pddl"]]
+    high[0] = {**high[0], "discrete_action": {"action": action, "args": ["table"]}}
+    return {**data, "plan": {**data["plan"], "high_pddl": high}}
 
 
 @pytest.mark.parametrize("name", sorted(BROKEN))
 def test_bad_file_names_file_and_field(tmp_path, name):
     make, field, problem = BROKEN[name]
-    path = tmp_path / name
+    path = tmp_path / name.removesuffix(".json") / "traj_data.json"  # as ALFRED names them
     _write(path, make(_alfred("x")))
     with pytest.raises(TrajFormatError, match=problem) as info:
         read_trajectory(path)

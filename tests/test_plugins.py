@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -166,3 +167,69 @@ def test_an_encoder_without_a_modality_is_refused(register_plugin):
     register_plugin(NoModality(), "nomod-plugin")
     with pytest.raises(encoders.EncoderRegistrationError, match="'nomod' wrongly: modality None"):
         encoders.list_encoders()
+
+
+def readme_plugin_files() -> dict[str, str]:
+    """The README's plugin example: each block after a `<!-- plugin-example: FILE -->` mark."""
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    found = re.findall(r"<!-- plugin-example: (\S+) -->\n```\w+\n(.*?)```", text, re.S)
+    return dict(found)
+
+
+def test_the_readme_plugin_example_installs_lists_and_encodes(tmp_path):
+    """The example as a user takes it: its two files written as they stand in the README, the
+    distribution pip-installed (into a target on PYTHONPATH), then `dialmat encoders` and
+    `create_encoder` in a fresh process."""
+    files = readme_plugin_files()
+    assert sorted(files) == ["my_encoders.py", "pyproject.toml"]
+    dist = tmp_path / "my-encoders"
+    dist.mkdir()
+    for name, text in files.items():
+        (dist / name).write_text(text)
+    site = tmp_path / "site"
+    subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
+         "--target", str(site), str(dist)],
+        check=True, capture_output=True, timeout=300,
+    )  # fmt: skip
+    environ = {k: v for k, v in os.environ.items() if not k.startswith("DIALMAT_")}
+    environ["PYTHONPATH"] = str(site)
+    listed = subprocess.run(
+        [sys.executable, "-m", "benchmarks", "encoders", "char-*"],
+        capture_output=True, text=True, env=environ, timeout=300,
+    )  # fmt: skip
+    assert listed.returncode == 0, listed.stderr
+    assert "char-codes" in listed.stdout and "character codes, embedded" in listed.stdout
+    code = (
+        "import json, encoders, torch\n"
+        "enc = encoders.create_encoder('char-codes', dim=4)\n"
+        "f = enc.encode(['ab', 'abc'])\n"
+        "again = encoders.create_encoder('char-codes', dim=4)\n"
+        "print(json.dumps({'shape': list(f.tokens.shape), 'mask': f.mask.tolist(),"
+        " 'pooled': f.pooled[0].tolist(), 'a': enc.table.weight[97].tolist(),"
+        " 'b': enc.table.weight[98].tolist(), 'same': enc.fingerprint == again.fingerprint,"
+        " 'dist': encoders.encoder_info('char-codes').distribution}))"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=environ, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr
+    got = json.loads(proc.stdout)
+    assert got["shape"] == [2, 3, 4] and got["mask"] == [[True, True, False], [True] * 3]
+    # the pooled vector of "ab" is the mean of the rows of 'a' (97) and 'b' (98), by hand
+    assert got["pooled"] == pytest.approx([(x + y) / 2 for x, y in zip(got["a"], got["b"])])
+    assert got["same"] and got["dist"] == "my-encoders"
+
+
+def test_a_factory_without_pretrained_builds_random_and_refuses_weights(register_plugin):
+    class Plain:
+        @encoders.hookimpl
+        def register_encoders(self, register):
+            register("plain", lambda dim=2: Doubler(), modality="text")
+
+    register_plugin(Plain(), "plain-plugin")
+    assert encoders.create_encoder("plain").encode(["ab"]).pooled.tolist() == [[2.0, 4.0]]
+    with pytest.raises(encoders.EncoderOptionError, match="loads no pretrained weights"):
+        encoders.create_encoder("plain", pretrained="weights.pt")
+    with pytest.raises(encoders.EncoderOptionError, match="its options: dim"):
+        encoders.create_encoder("plain", width=3)

@@ -2,6 +2,7 @@
 with what they encode once and reuse."""
 
 import dataclasses
+import warnings
 
 import numpy as np
 import pytest
@@ -12,7 +13,7 @@ from policies import hookimpl, variants
 from policies.config import TrainConfig
 from policies.online import TextMemo, _frame_features, run_episodes
 from policies.questioner import AskAll, LearnedQuestioner, NeverAsk, QuestionerNet
-from policies.train import NonFiniteLossError, train_performer
+from policies.train import NonFiniteLossError, _generator, train_performer
 
 ONE_EPOCH = TrainConfig(epochs=1, batch_size=4, checkpoint_every=1000)
 
@@ -146,11 +147,14 @@ class PoisonedTables:
 def test_a_nan_batch_is_skipped_and_recorded(make_performer, tiny_demos, tmp_path):
     _, train, valid, _ = tiny_demos
     performer, tables, vtables = make_performer("dialmat-no-mat")
-    config = dataclasses.replace(ONE_EPOCH, batch_size=len(train))  # one batch per epoch
+    size = len(train) // 10  # ten batches or more: one skipped is within MAX_SKIPPED
+    config = dataclasses.replace(ONE_EPOCH, batch_size=size)
     poisoned = PoisonedTables(tables, {0})
-    with pytest.warns(UserWarning, match="non-finite"):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a skip is counted, not printed
         state = train_performer(performer, config, train, poisoned, valid, vtables, tmp_path, False)
-    assert state.skipped == [{"epoch": 0, "batch": 0}]
+    assert state.step >= 10 and len(state.skipped) == 1 and state.skipped[0]["epoch"] == 0
+    assert state.history[0]["skipped"] == 1
     assert all(torch.isfinite(p).all() for p in performer.model.parameters())
 
 
@@ -159,8 +163,23 @@ def test_nan_everywhere_stops_training_with_a_clear_error(make_performer, tiny_d
     performer, tables, vtables = make_performer("dialmat-no-mat")
     poisoned = PoisonedTables(tables, range(len(train)))
     config = dataclasses.replace(ONE_EPOCH, epochs=20)
-    with pytest.warns(UserWarning), pytest.raises(NonFiniteLossError, match="non-finite"):
+    with pytest.raises(NonFiniteLossError, match="non-finite"):
         train_performer(performer, config, train, poisoned, valid, vtables, tmp_path, False)
+
+
+def test_a_short_run_that_skips_too_much_fails_and_fails_again_when_resumed(
+    make_performer, tiny_demos, tmp_path
+):
+    """4 updates, 3 skipped: fewer than the 10 that stop a run early, but 75% > MAX_SKIPPED,
+    so the run fails at its end instead of passing for trained; its resume fails the same."""
+    _, train, valid, _ = tiny_demos
+    performer, tables, vtables = make_performer("dialmat-no-mat")
+    config = dataclasses.replace(ONE_EPOCH, batch_size=-(-len(train) // 4))
+    order = torch.randperm(len(train), generator=_generator(config.seed, 0, -1)).tolist()
+    poisoned = PoisonedTables(tables, order[config.batch_size :])  # every batch but the first
+    for _ in range(2):
+        with pytest.raises(NonFiniteLossError, match=r"3 of 4 updates .*more than 10%"):
+            train_performer(performer, config, train, poisoned, valid, vtables, tmp_path, False)
 
 
 def _records(performer, task, episodes, questioner, envs):

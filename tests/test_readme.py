@@ -17,6 +17,8 @@ def test_readme_example_runs():
     assert set(stats.delta_norm) == {"txt", "act"}
     assert len(stats.losses) == 3 and stats.clean_loss == stats.losses[0]
     assert stats.delta_norm["act"] <= 0.5 + 1e-6  # its own eps
+    seen = scope["seen"]  # the closure's view of the delta, pass by pass
+    assert len(seen) == 3 and seen[0] == 0.0 and all(0 < n <= 1.0 + 1e-6 for n in seen[1:])
 
 
 def test_the_layout_section_matches_the_tree():

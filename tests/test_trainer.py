@@ -158,6 +158,9 @@ def test_batchnorm_running_stats_move_once_per_batch():
         closure_for(unfrozen, data)
     )
     assert int(unfrozen.norm.num_batches_tracked) == 3
+    # asked to freeze with no model to freeze: an error, not a silent no-op
+    with pytest.raises(ValueError, match="freeze_bn=True needs model="):
+        mat.AdversarialTrainer(sites(make(batchnorm=True), eps=1.0), steps=3, freeze_bn=True)
 
 
 def test_grad_scaler_gradients_are_unscaled_and_non_finite_ones_skipped():

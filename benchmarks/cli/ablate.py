@@ -53,6 +53,9 @@ def add_parser(sub) -> None:
         help="comma-separated references of the paired differences (default: "
         "dialmat-no-mat,baseline, those the ablation runs)",
     )
+    ab.add_argument(
+        "--device", default="cpu", help="cpu (default) or cuda: where the runs train and evaluate"
+    )
     ab.add_argument("--split", default="pseudo_test")
     ab.add_argument("--questioner", default="learned", help="learned (default), never, all, ...")
     ab.add_argument(
@@ -87,7 +90,9 @@ def run(args: argparse.Namespace) -> int:
     )
     jobs = args.jobs or os.cpu_count() or 1
     references = tuple(names(args.compare_to)) if args.compare_to else paired.REFERENCES
-    results = ablate.ablate(config, args.out, jobs, args.restart, args.progress, references)
+    results = ablate.ablate(
+        config, args.out, jobs, args.restart, args.progress, references, args.device
+    )
     print_results(results, args.results_format, args.out)
     return 0
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import sys
 from importlib import metadata
 
@@ -48,15 +49,34 @@ def run_command(args: argparse.Namespace) -> int:
     except user_errors() as exc:
         message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         raise SystemExit(f"dialmat {args.command}: {message}") from None
+    except OSError as exc:
+        if exc.errno not in DISK_ERRORS:
+            raise
+        where = exc.filename or "a file"
+        raise SystemExit(
+            f"dialmat {args.command}: {where}: {exc.strerror} ({errno.errorcode[exc.errno]}); "
+            f"{DISK_ERRORS[exc.errno]}"
+        ) from None
+
+
+DISK_ERRORS = {  # what a user does about a disk that refuses a write
+    errno.ENOSPC: "free some space, or write elsewhere (--out, DIALMAT_HOME)",
+    errno.EDQUOT: "free some of your quota, or write elsewhere (--out, DIALMAT_HOME)",
+    errno.EFBIG: "a file outgrew the limit on file size (ulimit -f); raise it",
+    errno.EROFS: "that filesystem is read-only; write elsewhere (--out, DIALMAT_HOME)",
+    errno.EACCES: "you may not use that file; fix its permissions, or write elsewhere (--out)",
+}
 
 
 def user_errors() -> tuple[type[Exception], ...]:
-    """A user's mistake: a name, a value, a file, a folder of another run, a task that cannot
-    do it, a failed run of an ablation. One line, no traceback; anything else is a bug and
-    keeps its traceback. (Imported when an error is caught, so that --help stays fast.)"""
+    """A user's mistake: a name, a value, a file, a folder of another run or being written, a
+    task that cannot do it, training that diverged, a failed run of an ablation. One line, no
+    traceback; anything else is a bug and keeps its traceback. (Imported when an error is
+    caught, so that --help stays fast.)"""
     from benchmarks.ablate import RunFailedError
     from benchmarks.lock import FolderLockedError
     from encoders.registry import UnknownNameError
+    from policies.train import NonFiniteLossError
 
     return (
         ValueError,
@@ -65,6 +85,8 @@ def user_errors() -> tuple[type[Exception], ...]:
         NotImplementedError,
         RunFailedError,
         FolderLockedError,
+        NonFiniteLossError,
+        NotADirectoryError,
     )
 
 

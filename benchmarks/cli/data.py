@@ -22,7 +22,11 @@ def add_parser(sub) -> None:
     data.add_argument("--jobs", type=int, default=None, help="worker processes (default: cores)")
     add_overrides(data, "KEY", "a config field, e.g. ambiguity=0.8, frame_size=112, seed=1")
     data.add_argument(
-        "--overwrite", action="store_true", help="replace a dataset of another config"
+        "--restart",
+        "--overwrite",
+        dest="restart",
+        action="store_true",
+        help="replace a dataset of another config there (--overwrite: the same)",
     )
     data.add_argument("--no-progress", dest="progress", action="store_false")
     data.set_defaults(func=run)
@@ -48,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
             args.out,
             jobs=args.jobs,
             progress=args.progress,
-            overwrite=args.overwrite,
+            overwrite=args.restart,
+            verify=True,  # a finished dataset's files against the manifest's checksums
             **parse_assignments(args.overrides),
         )
     except TypeError as exc:  # a value of the wrong type for the task's config
@@ -57,7 +62,10 @@ def run(args: argparse.Namespace) -> int:
         episodes = manifest["subgoal_episodes"].get(split)
         extra = f", {episodes} subgoal episodes" if episodes is not None else ""
         print(f"{split:<13} {len(ids):>5} trajectories{extra}")
-    print(f"wrote {args.out}\n")
+    for rel, problem in manifest.get("repaired", {}).items():
+        print(f"repaired {rel} (it was {problem}): generated again, as recorded")
+    checked = f", its {len(manifest['files'])} files checked" if "files" in manifest else ""
+    print(f"wrote {args.out}{checked}\n")
     order = {split: i for i, split in enumerate(SPLITS)}  # the usual order, then any others
     others = sorted((s for s in manifest["splits"] if s != "train"), key=lambda s: order.get(s, 99))
     print(format_stats(shift_stats(task, args.out, others)))

@@ -22,6 +22,13 @@ def add_parser(sub) -> None:
     ev.add_argument(
         "--loss", action="store_true", help="also the teacher-forced loss on the split's demos"
     )
+    ev.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+    ev.add_argument(
+        "--data", default=None, help="where the run's dataset is now, if it moved since training"
+    )
+    ev.add_argument(
+        "--restart", action="store_true", help="evaluate again, even if this evaluation was done"
+    )
     ev.add_argument("--json", metavar="PATH", help="also write the result there ('-': stdout)")
     ev.add_argument("--no-progress", dest="progress", action="store_false")
     ev.set_defaults(func=run)
@@ -31,12 +38,17 @@ def run(args: argparse.Namespace) -> int:
     from benchmarks import run as runs
     from encoders.atomic import atomic_write_json
 
-    if args.questioner not in runs.QUESTIONERS:
-        raise ValueError(
-            f"unknown questioner {args.questioner!r}; valid: " + ", ".join(runs.QUESTIONERS)
-        )
     result = runs.eval_run(
-        args.run, args.split, args.questioner, args.episodes, args.envs, args.progress, args.loss
+        args.run,
+        args.split,
+        args.questioner,
+        args.episodes,
+        args.envs,
+        args.progress,
+        args.loss,
+        args.device,
+        args.data,
+        args.restart,
     )
     s = result["summary"]
     if args.json == "-":

@@ -18,6 +18,7 @@ from pathlib import Path
 
 from benchmarks.tasks.episodes import SubgoalEpisode, Trajectory
 from benchmarks.tasks.traj import TrajFormatError, read_trajectory
+from encoders.atomic import sha256_file
 
 SPLITS = ("train", "valid_seen", "valid_unseen", "pseudo_valid", "pseudo_test")
 PSEUDO_SPLITS = ("pseudo_valid", "pseudo_test")  # both halves of valid_unseen
@@ -57,6 +58,39 @@ def read_manifest(root: str | Path) -> dict | None:
         raise ValueError(f"{path}: not valid JSON ({exc}); regenerate the dataset") from exc
 
 
+def file_records(root: str | Path, names: dict[str, list[str]], files: tuple[str, ...]) -> dict:
+    """`{"split/task_id/file": {"bytes", "sha256"}}` of the files of every trajectory in
+    `names` (split -> task ids), as a manifest records them."""
+    root = Path(root)
+    records = {}
+    for split, ids in names.items():
+        for task_id in ids:
+            for name in files:
+                path = root / split / task_id / name
+                records[f"{split}/{task_id}/{name}"] = {
+                    "bytes": path.stat().st_size,
+                    "sha256": sha256_file(path),
+                }
+    return records
+
+
+def damaged_files(root: str | Path, manifest: dict) -> dict[str, str]:
+    """Each file the manifest records that is missing, of another size or checksum: its path
+    (relative to `root`) -> what is wrong. A manifest without records (an older dialmat's)
+    has nothing to check."""
+    root = Path(root)
+    damaged = {}
+    for rel, record in manifest.get("files", {}).items():
+        path = root / rel
+        if not path.is_file():
+            damaged[rel] = "missing"
+        elif path.stat().st_size != record["bytes"]:
+            damaged[rel] = f"{path.stat().st_size} bytes, {record['bytes']} recorded (truncated?)"
+        elif sha256_file(path) != record["sha256"]:
+            damaged[rel] = "checksum differs from the recorded one (corrupted)"
+    return damaged
+
+
 def layout_key(traj: Trajectory) -> str:
     """What "the same layout" means: our generator's layout hash, ALFRED's floor plan."""
     for key in ("layout", "floor_plan", "scene_num"):
@@ -67,6 +101,25 @@ def layout_key(traj: Trajectory) -> str:
 
 def pseudo_half(key: str) -> str:
     return PSEUDO_SPLITS[zlib.crc32(key.encode()) % 2]
+
+
+def split_names(root: str | Path, manifest: dict | None = None) -> list[str]:
+    """The splits of a dataset folder: its manifest's (else the five of the paper's protocol),
+    then any other split folder in it. A folder that does not exist (yet) has the five.
+
+    >>> import tempfile
+    >>> root = Path(tempfile.mkdtemp())
+    >>> (root / "tests_unseen").mkdir()
+    >>> split_names(root)
+    ['train', 'valid_seen', 'valid_unseen', 'pseudo_valid', 'pseudo_test', 'tests_unseen']
+    """
+    root = Path(root)
+    manifest = manifest if manifest is not None else read_manifest(root)
+    names = list(manifest["splits"]) if manifest else list(SPLITS)
+    if root.is_dir():
+        folders = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name[0] != ".")
+        names += [name for name in folders if name not in names]
+    return names
 
 
 def load_split(root: str | Path, split: str, annotation: int = 0) -> LoadResult:
@@ -86,8 +139,8 @@ def load_split(root: str | Path, split: str, annotation: int = 0) -> LoadResult:
             f"{root}: its generation did not finish; run the same `dialmat data` command again "
             "to complete it (finished trajectories are kept)"
         )
-    known = list(manifest["splits"]) if manifest else list(SPLITS)
-    if split not in known and not (root / split).is_dir():
+    known = split_names(root, manifest)
+    if split not in known:
         raise UnknownSplitError(f"unknown split {split!r}; valid: {', '.join(known)}")
     folder = root / ("valid_unseen" if split in PSEUDO_SPLITS else split)
     if not folder.is_dir():
@@ -116,7 +169,7 @@ def load_split(root: str | Path, split: str, annotation: int = 0) -> LoadResult:
                 TrajFormatError(
                     folder / name / "traj_data.json",
                     "<file>",
-                    f"listed in {MANIFEST} but missing; regenerate to restore it",
+                    f"listed in {MANIFEST} but missing; run dialmat data on {root} to restore it",
                 )
             )
     return result

@@ -63,7 +63,7 @@ class Trajectory:
 
     task_id: str
     split: str
-    source: str  # "dialgrid", "alfred", "dialfred" or "dialfred-test"
+    source: str  # "dialgrid", "alfred", "dialfred", "alfred-test" or "dialfred-test"
     goal: str  # the task description (turk_annotations task_desc)
     subgoals: tuple[Subgoal, ...]
     low_actions: tuple[LowAction, ...] = ()  # empty for DialFRED challenge test files

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import zipfile
+import zlib
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -25,10 +27,16 @@ def load_frames(where: Path | None, image_names: Sequence[str], owner: str) -> n
             "traj_data.json"
         )
     if where.suffix == ".npz":
-        with np.load(where) as data:
-            if FRAMES_KEY not in data:
-                raise ValueError(f"{where}: no array named {FRAMES_KEY!r}")
-            frames = data[FRAMES_KEY]
+        try:
+            with np.load(where) as data:
+                if FRAMES_KEY not in data:
+                    raise ValueError(f"{where}: no array named {FRAMES_KEY!r}")
+                frames = data[FRAMES_KEY]
+        except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:  # truncated, damaged
+            raise ValueError(
+                f"{where}: the frames of trajectory {owner} cannot be read ({exc}); a dataset "
+                "made by dialmat data is repaired by running that command again"
+            ) from None
         if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
             raise ValueError(
                 f"{where}: frames must be uint8 (N, H, W, 3), got {frames.dtype} {frames.shape}"

@@ -5,14 +5,17 @@
 - DialFRED's augmented files: the same, with `high_pddl[k].discrete_action.action` a list of verbs
   and the QA appended to `anns[t>0].high_descs` as ` <<loc>> obj <<ans>> text` (and <<app>>,
   <<dir>>). Our generator writes this shape, with the QA also stored structured in `qa`.
-- DialFRED challenge test files: only `scene` and `turk_annotations`.
+- Test files without a plan: DialFRED's challenge test set (`NNNN.json`, only `scene` and
+  `turk_annotations`, the file's stem its id) and ALFRED's `tests_seen` / `tests_unseen`
+  (`traj_data.json` with a `task_id`).
 
 Any schema break raises `TrajFormatError` naming the file and the field.
 
->>> t = parse_trajectory({"task_id": "x", "turk_annotations": {"anns": [
-...     {"task_desc": "Tidy up.", "high_descs": ["Go to the sink. ", "Pick up the mug. "]}]}})
->>> t.source, [s.instruction for s in t.subgoals]
-('dialfred-test', ['Go to the sink.', 'Pick up the mug.'])
+>>> t = parse_trajectory({"turk_annotations": {"anns": [
+...     {"task_desc": "Tidy up.", "high_descs": ["Go to the sink. ", "Pick up the mug. "]}]}},
+...     path=Path("testset/0042.json"))
+>>> t.task_id, t.source, [s.instruction for s in t.subgoals]
+('0042', 'dialfred-test', ['Go to the sink.', 'Pick up the mug.'])
 """
 
 from __future__ import annotations
@@ -65,7 +68,10 @@ def parse_trajectory(
     field = _Fields(path)
     if not isinstance(data, dict):
         raise field.error("<root>", f"must be an object, got {type(data).__name__}")
-    task_id = field.get(data, "task_id", str)
+    if "task_id" in data or path is None or path.name == "traj_data.json":
+        task_id = field.get(data, "task_id", str)
+    else:  # a DialFRED challenge test file: named by its task's number, with no id inside
+        task_id = path.stem
     anns = field.get(field.get(data, "turk_annotations", dict), "anns", list, "turk_annotations.")
     if not anns:
         raise field.error("turk_annotations.anns", "is empty")
@@ -73,17 +79,20 @@ def parse_trajectory(
         raise field.error("turk_annotations.anns", f"has no annotation {annotation}")
     ann = field.check(anns[annotation], dict, f"turk_annotations.anns[{annotation}]")
     descs = _strings(field, ann, "high_descs", f"turk_annotations.anns[{annotation}].")
-    goal = ann.get("task_desc", "")
+    goal = field.check(
+        ann.get("task_desc", ""), str, f"turk_annotations.anns[{annotation}].task_desc"
+    )
     qa = _appended_qa(field, anns, len(descs))
     shown = [QA_MARK.split(d, maxsplit=1)[0].strip() for d in descs]
-    scene = data.get("scene", {})
+    scene = field.check(data.get("scene", {}), dict, "scene")
     if "dialgrid" in data:
         scene = {**scene, **field.check(data["dialgrid"], dict, "dialgrid")}
     if "plan" not in data:
         subgoals = tuple(
             Subgoal(k, text, (), (), answers=tuple(qa.get(k, ()))) for k, text in enumerate(shown)
         )
-        return Trajectory(task_id, split, "dialfred-test", goal, subgoals, path=path, scene=scene)
+        source = "alfred-test" if "task_id" in data else "dialfred-test"
+        return Trajectory(task_id, split, source, goal, subgoals, path=path, scene=scene)
 
     plan = field.get(data, "plan", dict)
     high = field.get(plan, "high_pddl", list, "plan.")
@@ -121,7 +130,8 @@ def parse_trajectory(
         if not 0 <= low_idx <= len(low_actions):
             raise field.error(f"images[{i}].low_idx", f"{low_idx} is not an action index")
         image_actions.append(low_idx)
-        image_names.append(str(img.get("image_name", f"{i:09d}.png")))
+        name = img.get("image_name", f"{i:09d}.png")
+        image_names.append(field.check(name, str, f"images[{i}].image_name"))
     source = (
         "dialgrid" if "dialgrid" in data else ("dialfred" if qa or _is_dialfred(high) else "alfred")
     )
@@ -149,12 +159,14 @@ class _Fields:
     def error(self, name: str, problem: str) -> TrajFormatError:
         return TrajFormatError(self.path, name, problem)
 
-    def check(self, value: Any, kind: type, name: str) -> Any:
+    def check(self, value: Any, kind: type | tuple[type, ...], name: str) -> Any:
         if kind is int and isinstance(value, bool) or not isinstance(value, kind):
-            raise self.error(name, f"must be {kind.__name__}, got {type(value).__name__}")
+            kinds = kind if isinstance(kind, tuple) else (kind,)
+            wanted = " or ".join(k.__name__ for k in kinds)
+            raise self.error(name, f"must be {wanted}, got {type(value).__name__}")
         return value
 
-    def get(self, obj: dict, key: str, kind: type, prefix: str = "") -> Any:
+    def get(self, obj: dict, key: str, kind: type | tuple[type, ...], prefix: str = "") -> Any:
         if key not in obj:
             raise self.error(prefix + key, "is missing")
         return self.check(obj[key], kind, prefix + key)
@@ -175,6 +187,8 @@ def _verb(field: _Fields, entry: Any, k: int) -> tuple[tuple[str, ...], tuple[st
     if isinstance(verbs, str):  # ALFRED: one verb and its args
         args = field.check(action.get("args", []), list, name + ".args")
         return (verbs,), tuple(str(a) for a in args)
+    for i, verb in enumerate(verbs):
+        field.check(verb, str, f"{name}.action[{i}]")
     params = field.check(action.get("parameter", []), list, name + ".parameter")  # DialFRED
     nouns = []
     for i, p in enumerate(params):
@@ -258,5 +272,8 @@ def _necessary(field: _Fields, labels: Any, k: int) -> tuple[tuple[str, str | No
             raise field.error(
                 f"necessary[{k}][{i}].type", f"{qtype!r} is not one of {QUESTION_TYPES}"
             )
-        out.append((qtype, item.get("noun")))
+        noun = item.get("noun")
+        if noun is not None:
+            field.check(noun, str, f"necessary[{k}][{i}].noun")
+        out.append((qtype, noun))
     return tuple(out)

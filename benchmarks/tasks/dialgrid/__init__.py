@@ -44,12 +44,15 @@ class DialGridTask(Task):
         jobs: int | None = None,
         progress: bool = True,
         overwrite: bool = False,
+        verify: bool = False,
         **overrides: Any,
     ) -> dict:
-        """Generate (or finish generating) the preset's dataset in `out`; returns the manifest."""
+        """Generate (or finish generating) the preset's dataset in `out`; returns the manifest.
+        `verify` checks a finished one's files and regenerates the damaged ones."""
         from benchmarks.tasks.dialgrid.generate import generate
 
-        return generate(self.config(preset, **overrides), out, jobs, progress, overwrite)
+        cfg = self.config(preset, **overrides)
+        return generate(cfg, out, jobs, progress, overwrite, verify)
 
     def make_env(self, max_steps: int | None = None, max_fails: int | None = None, **options: Any):
         from benchmarks.tasks.dialgrid.env import DialGridEnv

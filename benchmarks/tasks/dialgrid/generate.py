@@ -28,13 +28,16 @@ from importlib import metadata
 from pathlib import Path
 
 from benchmarks.lock import LOCK_FILE, folder_lock
-from benchmarks.tasks.dataset import MANIFEST, PSEUDO_SPLITS
+from benchmarks.tasks.dataset import MANIFEST, PSEUDO_SPLITS, damaged_files, file_records
 from benchmarks.tasks.dialgrid.config import LEVELS, DialGridConfig
 from benchmarks.tasks.dialgrid.record import Rejected, record
 from benchmarks.tasks.frames import save_frames
 from encoders.atomic import atomic_write_json, temp_dir
 
 FORMAT = 3  # bump when the files change meaning, so older datasets are refused (3: grammar)
+
+
+FILES = ("traj_data.json", "frames.npz")  # of each trajectory, checksummed in the manifest
 
 
 class DatasetMismatchError(ValueError):
@@ -63,13 +66,20 @@ def generate(
     jobs: int | None = None,
     progress: bool = True,
     overwrite: bool = False,
+    verify: bool = False,
 ) -> dict:
-    """Write the dataset of `cfg` to `out` (resuming what is there); returns the manifest."""
+    """Write the dataset of `cfg` to `out` (resuming what is there); returns the manifest.
+
+    With `verify`, a finished dataset's files are checked against the sizes and checksums its
+    manifest records, and a damaged trajectory is generated again, to the same bytes; the
+    manifest returned then lists them under `"repaired"` (path -> what was wrong)."""
     out = Path(out)
     done = _finished(cfg, out)
-    if done is not None:  # nothing to do, and nothing rewritten: concurrent readers are safe
-        return done
+    if done is not None and not (verify and damaged_files(out, done)):
+        return done  # nothing to do, and nothing rewritten: concurrent readers are safe
     with folder_lock(out):  # a second writer is refused; readers of a finished one never wait
+        if done is not None:
+            return {**done, "repaired": _repair(cfg, out, done)}
         return _generate(cfg, out, jobs, progress, overwrite)
 
 
@@ -125,8 +135,32 @@ def _generate(cfg: DialGridConfig, out: Path, jobs, progress: bool, overwrite: b
         if bar is not None:
             bar.close()
     manifest = {**header, "complete": True, **_splits(cfg, accepted)}
+    made = {s.name: manifest["splits"][s.name] for s in cfg.splits}  # not the pseudo halves
+    manifest["files"] = file_records(out, made, FILES)
     atomic_write_json(out / MANIFEST, manifest)
     return manifest
+
+
+def _repair(cfg: DialGridConfig, out: Path, manifest: dict) -> dict[str, str]:
+    """Generate each damaged trajectory again (its folder names its level and seed), and check
+    that it comes back as the manifest recorded it; what was wrong, per file."""
+    damaged = damaged_files(out, manifest)
+    folders = sorted({rel.rsplit("/", 1)[0] for rel in damaged})
+    _init(cfg.to_dict(), str(out))
+    for folder in folders:
+        split, task_id = folder.split("/")
+        level, seed = task_id.rsplit("-", 1)
+        shutil.rmtree(out / folder, ignore_errors=True)
+        _work(Job(split, level, int(seed)))
+    still = damaged_files(out, manifest)
+    if still:
+        rel, problem = next(iter(still.items()))
+        raise DatasetMismatchError(
+            f"{out / rel}: generated again, it is still {problem}: this dialmat or minigrid "
+            "makes other data than the one that made the dataset; replace it with dialmat "
+            "data --restart"
+        )
+    return damaged
 
 
 def _header(cfg: DialGridConfig) -> dict:
@@ -169,7 +203,8 @@ def _start(cfg: DialGridConfig, out: Path, overwrite: bool) -> dict:
         if not same and not overwrite:
             raise DatasetMismatchError(
                 f"{out} holds a dialgrid dataset of another config (or minigrid version, or format)"
-                "; pass overwrite=True (--overwrite) to replace it, or choose another folder"
+                "; replace it with dialmat data --restart (overwrite=True), or choose another "
+                "folder"
             )
         if not same:
             for split in {s.name for s in cfg.splits} | set(old.get("splits", {})):
