@@ -15,21 +15,22 @@ import os
 import platform
 import shutil
 import subprocess
+import time
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-from tqdm import tqdm
-
 from benchmarks import paired, report, run
 from benchmarks.config import RunConfig, home, preset_info, resolve
+from benchmarks.console import STAGES, run_line, say, stage
 from benchmarks.lock import folder_lock
 from benchmarks.policy_data import demos_from_episodes
 from benchmarks.tasks import TaskUnsupportedError, create_task
 from encoders.atomic import atomic_write_json
+from encoders.progress import progress_bar
 from policies.data import Vocab, all_texts, cap_demos
 from policies.distributed import check_device
 from policies.features import FeatureTables, Featurizer
@@ -133,77 +134,120 @@ def ablate(
 
 def _ablate(config, out, runs, jobs, restart, progress, references, device) -> dict[str, Any]:
     _claim(out, config, restart)
-    _shared_stages(runs.values(), progress)
+    first = next(iter(runs.values()))
+    task = create_task(first.task.name)
+    with stage("data", f"{first.task.name} {first.task.preset} in {first.data}", progress):
+        run.prepare_data(first, task, progress)
+    with stage("features", "every encoder's, of train and pseudo_valid, cached", progress):
+        _features(task, runs.values(), progress)
     todo = [key for key in runs if not _eval_file(config, run_dir(out, *key)).exists()]
     # The longest first (MAT's extra passes), so that the last runs to finish are short ones.
     todo.sort(key=lambda key: not runs[key].policy.mat.sites)
-    bar = tqdm(
-        total=len(runs),
-        initial=len(runs) - len(todo),
-        desc="ablation runs",
-        unit="run",
+    detail = (
+        f"{len(config.variants)} variants x {len(config.seeds)} seeds, {len(todo)} to run, "
+        f"{min(jobs, max(len(todo), 1))} at a time"
+    )
+    with stage("runs", detail, progress):
+        if todo:
+            _run_all(config, out, runs, todo, jobs, progress, device)
+    with stage("report", "paired comparisons, table, CSV and plot", progress):
+        results = collect(config, out, runs, references)
+        report.render(results, out)
+    return results
+
+
+def _run_all(config, out, runs, todo, jobs, progress, device) -> None:
+    """The runs in `todo`, `jobs` at a time, each in a fresh process; a line per finished run,
+    and a bar counting the stages (performer, Questioner, evaluation) of those in flight."""
+    bar = progress_bar(
+        total=len(STAGES) * len(runs),
+        initial=len(STAGES) * (len(runs) - len(todo)),
+        desc="ablation stages",
+        unit="stage",
         disable=not progress,
     )
-    results = collect(config, out, runs)
-    if todo:
-        # A fresh process per run: a worker reused for run after run grew to 2 GB and ran its
-        # later evaluations 2x slower than a fresh process did, on the same episodes. Each is
-        # forked from a server that has imported the libraries and done nothing else (no torch
-        # threads, no state of the parent's): a spawned worker spent ~8 s of each run importing.
-        ctx = get_context("forkserver")
-        ctx.set_forkserver_preload(list(PRELOAD))
-        with ProcessPoolExecutor(jobs, mp_context=ctx, max_tasks_per_child=1) as pool:
-            futures = {
-                pool.submit(
-                    run_one,
-                    runs[key],
-                    str(run_dir(out, *key)),
-                    config.split,
-                    config.questioner,
-                    device,
-                ): key
-                for key in todo
-            }
-            for future in as_completed(futures):
+    # A fresh process per run: a worker reused for run after run grew to 2 GB and ran its
+    # later evaluations 2x slower than a fresh process did, on the same episodes. Each is
+    # forked from a server that has imported the libraries and done nothing else (no torch
+    # threads, no state of the parent's): a spawned worker spent ~8 s of each run importing.
+    ctx = get_context("forkserver")
+    ctx.set_forkserver_preload(list(PRELOAD))
+    with (
+        ctx.Manager() as manager,
+        ProcessPoolExecutor(jobs, mp_context=ctx, max_tasks_per_child=1) as pool,
+    ):
+        events = manager.Queue() if progress else None  # (run folder, stage) as each ends
+        futures = {
+            pool.submit(
+                run_one,
+                runs[key],
+                str(run_dir(out, *key)),
+                config.split,
+                config.questioner,
+                device,
+                events,
+            ): key
+            for key in todo
+        }
+        pending = set(futures)
+        while pending:
+            done, pending = wait(pending, timeout=1.0, return_when=FIRST_COMPLETED)
+            _drain(events, bar)
+            for future in done:
+                variant, seed = futures[future]
                 try:
-                    future.result()
+                    seconds = future.result()
                 except Exception as exc:  # stop at once, naming the run; finished runs stay
                     for other in futures:
                         other.cancel()
-                    variant, seed = futures[future]
                     raise RunFailedError(
                         f"run {variant} seed {seed} failed ({type(exc).__name__}: {exc}); its "
                         f"folder is {run_dir(out, variant, seed)}. Finished runs are kept: the "
                         f"same command resumes"
                     ) from exc
-                results = collect(config, out, runs)
-                bar.update(1)
+                entry = _entry(config, out, variant, seed, runs[(variant, seed)])
+                say(run_line(variant, seed, entry["summary"], seconds), progress)
+                collect(config, out, runs)
     bar.close()
-    results = collect(config, out, runs, references)
-    report.render(results, out)
-    return results
+
+
+def _drain(events, bar) -> None:
+    """Count the stages the workers have reported since the last look."""
+    while events is not None and not events.empty():
+        events.get()
+        bar.update(1)
 
 
 def run_one(
-    config: RunConfig, folder: str, split: str, questioner: str, device: str = "cpu"
-) -> None:
-    """One run in a worker process: train (resuming), then evaluate; the config as resolved."""
+    config: RunConfig,
+    folder: str,
+    split: str,
+    questioner: str,
+    device: str = "cpu",
+    events: Any = None,
+) -> float:
+    """One run in a worker process: train (resuming), then evaluate; the config as resolved.
+    Each stage as it ends goes to `events` (a queue), if given; returns the seconds taken."""
     import torch
 
+    start = time.perf_counter()
     torch.set_num_threads(1)  # runs are the parallelism; threads would fight over the cores
-    run.train_run(config, folder, progress=False, device=device)
+
+    def done(name: str) -> None:
+        if events is not None:
+            events.put((folder, name))
+
+    run.train_run(config, folder, progress=False, device=device, on_stage=done)
     run.eval_run(folder, split, questioner, progress=False, device=device)
+    done("eval")
+    return time.perf_counter() - start
 
 
-def _shared_stages(configs, progress: bool) -> None:
-    """The dataset and the feature cache, once for every run."""
-    configs = list(configs)
-    first = configs[0]
-    task = create_task(first.task.name)
+def _features(task, configs, progress: bool) -> None:
+    """The feature cache of every encoder the runs use, of the splits every run reads: the same
+    tables train_run builds (train as capped), so that every run's lookups are cache hits."""
+    first = next(iter(configs))
     data = Path(first.data)
-    run.prepare_data(first, task, progress)
-    # The same tables train_run builds (one per split, train as capped), so every run's lookups
-    # are cache hits.
     splits = {s: demos_from_episodes(task.load(data, s).episodes(), task) for s in SHARED_SPLITS}
     vocab = Vocab.build(all_texts(splits["train"]))
     seen = set()
@@ -215,7 +259,7 @@ def _shared_stages(configs, progress: bool) -> None:
             featurizer = Featurizer(cfg, vocab)
             for split, demos in splits.items():
                 demos = cap_demos(demos, cap) if split == "train" else demos
-                FeatureTables(featurizer, demos, home() / "features", progress)
+                FeatureTables(featurizer, demos, home() / "features", progress, split)
 
 
 def _eval_file(config: AblationConfig, folder: Path) -> Path:
@@ -232,14 +276,7 @@ def collect(
     outcome; per variant its Table 1 label and the paper's numbers, in the table's order; and,
     given `references`, the paired comparisons (seconds of bootstrap: the final collect only,
     so that the parent does not take a core from the runs)."""
-    entries = []
-    for (variant, seed), run_config in runs.items():
-        path = _eval_file(config, run_dir(out, variant, seed))
-        entry: dict[str, Any] = {"variant": variant, "seed": seed, "config": to_data(run_config)}
-        if path.exists():
-            result = json.loads(path.read_text())
-            entry.update(summary=result["summary"], episodes=result["episodes"])
-        entries.append(entry)
+    entries = [_entry(config, out, v, s, run_config) for (v, s), run_config in runs.items()]
     table = report.variant_rows(config.variants)
     results = {
         "format": 2,
@@ -258,6 +295,16 @@ def collect(
         results["comparisons"] = paired.compare(results, references)
     atomic_write_json(out / "results.json", results)
     return results
+
+
+def _entry(config: AblationConfig, out: Path, variant: str, seed: int, run_config) -> dict:
+    """A run's entry of results.json: its config, and its summary and episodes when done."""
+    path = _eval_file(config, run_dir(out, variant, seed))
+    entry: dict[str, Any] = {"variant": variant, "seed": seed, "config": to_data(run_config)}
+    if path.exists():
+        result = json.loads(path.read_text())
+        entry.update(summary=result["summary"], episodes=result["episodes"])
+    return entry
 
 
 def _claim(out: Path, config: AblationConfig, restart: bool) -> None:

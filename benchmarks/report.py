@@ -205,7 +205,13 @@ def write_comparisons_csv(results: dict[str, Any], path: str | Path) -> None:
 
 
 def plot(results: dict[str, Any], path: str | Path) -> bool:
-    """Bars of SR and PWSR per variant with their CIs, as a PNG; False without matplotlib."""
+    """SR and PWSR per variant as interval estimates, as a PNG; False without matplotlib.
+
+    rliable's practice: each arm's mean (a tick) with its 95% interval (a band) and every
+    seed's value (dots) on an axis zoomed to the data, not bars from zero; the baseline's mean
+    as a dashed line and the paper's number as a red diamond; a note when fewer than
+    `FEW_SEEDS` seeds make the interval little more than the seeds' range. A third panel
+    holds the paired SR differences against a zero line."""
     try:
         import matplotlib
 
@@ -215,37 +221,71 @@ def plot(results: dict[str, Any], path: str | Path) -> bool:
         return False
     rows = table_rows(results)
     diffs = [c for c in comparisons(results) if c["metric"] == "sr" and c["ci_low"] is not None]
-    height = 0.5 * max(len(rows), len(diffs)) + 1.8
+    height = 0.5 * max(len(rows), len(diffs)) + 2.2
     fig = plt.figure(figsize=(15 if diffs else 10, height))
     first = fig.add_subplot(1, 3 if diffs else 2, 1)
     axes = [first, fig.add_subplot(1, 3 if diffs else 2, 2, sharey=first)]
-    y = np.arange(len(rows))
-    for ax, metric, title in zip(axes, ("sr", "pwsr"), ("SR", "PWSR")):
-        values = [r[metric] or 0.0 for r in rows]
-        ci = [r[metric + "_ci"] or (v, v) for r, v in zip(rows, values)]  # none: no error bar
-        lo = [v - c[0] for v, c in zip(values, ci)]
-        hi = [c[1] - v for v, c in zip(values, ci)]
-        ax.barh(y, values, xerr=[lo, hi], color="#4c72b0", capsize=3)
-        for i, r in enumerate(rows):  # every seed's value, so 3 seeds are not read as many
-            ax.plot(r[metric + "_values"], [i] * len(r[metric + "_values"]), "k.", ms=4)
-            if r["seeds"] == 0:
-                ax.text(0.01, i, "not run", va="center", color="#c44e52")
-        ax.set_title(f"{title} on {results['config']['split']}")
-        ax.set_xlim(0, 1)
-        ax.grid(axis="x", alpha=0.3)
-    axes[0].set_yticks(y, [_plot_label(r) for r in rows])
+    for ax, metric, index in zip(axes, ("sr", "pwsr"), (0, 1)):
+        _plot_arms(ax, rows, metric, index)
+        ax.set_title(f"{metric.upper()} on {results['config']['split']}")
+    axes[0].set_yticks(np.arange(len(rows)), [_plot_label(r) for r in rows])
     axes[0].invert_yaxis()
     plt.setp(axes[1].get_yticklabels(), visible=False)
+    handles, labels = axes[1].get_legend_handles_labels()
+    if handles:  # below the panels, where it hides no point
+        fig.legend(handles, labels, loc="lower left", ncol=2, fontsize=8, frameon=False)
     if diffs:
         _plot_differences(fig.add_subplot(1, 3, 3), diffs, results)
     fig.suptitle(
-        f"dialmat ablation, preset {results['config']['preset']!r} (95% two-level bootstrap CI)"
+        f"dialmat ablation, preset {results['config']['preset']!r}: mean, 95% two-level "
+        "bootstrap CI, seeds as dots"
     )
-    fig.tight_layout()
+    seeds = [r["seeds"] for r in rows if r["seeds"]]
+    if seeds and min(seeds) < FEW_SEEDS:
+        fig.text(
+            0.5, 0.01,
+            f"{min(seeds)} seeds: with fewer than {FEW_SEEDS} the interval is little more than "
+            "the seeds' range; run more seeds before reading a difference into it",
+            ha="center", fontsize=9, color="#c44e52",
+        )  # fmt: skip
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
     with atomic_open(path, "wb") as f:
         fig.savefig(f, format="png", dpi=120)
     plt.close(fig)
     return True
+
+
+FEW_SEEDS = 5  # below it, a plot says its intervals are little more than the seeds' range
+
+
+def _plot_arms(ax, rows: list[dict[str, Any]], metric: str, index: int) -> None:
+    """One metric's panel: interval bands, mean ticks, seed dots, the paper's value and the
+    baseline's line, on an axis zoomed to what is drawn."""
+    drawn: list[float] = []
+    for i, r in enumerate(rows):
+        if r["seeds"] == 0:
+            ax.text(0.5, i, "not run", va="center", ha="center", color="#c44e52",
+                    transform=ax.get_yaxis_transform())  # fmt: skip
+            continue
+        if r[metric + "_ci"] is not None:
+            lo, hi = r[metric + "_ci"]
+            ax.plot([lo, hi], [i, i], color="#4c72b0", lw=7, alpha=0.45, solid_capstyle="butt")
+            drawn += [lo, hi]
+        ax.plot([r[metric]], [i], "|", color="#1f3f77", ms=16, mew=2.5)
+        ax.plot(r[metric + "_values"], [i] * len(r[metric + "_values"]), "k.", ms=4)
+        drawn += [r[metric], *r[metric + "_values"]]
+        if r["paper"]:
+            label = "paper" if not any(p.get_label() == "paper" for p in ax.lines) else None
+            ax.plot([r["paper"][index]], [i], "D", color="#c44e52", ms=5, label=label)
+            drawn.append(r["paper"][index])
+    base = [r for r in rows if r["variant"] == "baseline" and r["seeds"]]
+    if base:
+        ax.axvline(base[0][metric], color="0.4", ls="--", lw=1, label="baseline mean")
+    if drawn:
+        span = max(drawn) - min(drawn)
+        pad = max(0.1 * span, 0.01)
+        ax.set_xlim(max(0.0, min(drawn) - pad), min(1.0, max(drawn) + pad))
+    ax.grid(axis="x", alpha=0.3)
 
 
 def _plot_label(row: dict[str, Any]) -> str:

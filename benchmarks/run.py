@@ -19,7 +19,7 @@ import json
 import platform
 import shutil
 import warnings
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -125,9 +125,11 @@ def train_run(
     progress: bool = True,
     device: str = "cpu",
     restart: bool = False,
+    on_stage: Callable[[str], None] | None = None,
 ) -> RunConfig:
     """Train the performer and the Questioner of one run (resuming a killed one); run.json.
     A folder of another run is refused, or with `restart` emptied and started over.
+    `on_stage("performer")`, then `on_stage("questioner")`, as each is done (or found done).
 
     Under torchrun, every rank trains the performer (DDP) and rank 0 alone then trains the
     Questioner; rank 0 makes the data and the feature cache first, the others then read them.
@@ -142,10 +144,11 @@ def train_run(
     check_out(out)
     # rank 0 writes the folder (the other ranks only read it), so it alone holds the lock
     with folder_lock(out) if rank == 0 else contextlib.nullcontext():
-        return _train_run(config, out, data, task, rank, world, progress, device, restart)
+        stages = on_stage or (lambda name: None)
+        return _train_run(config, out, data, task, rank, world, progress, device, restart, stages)
 
 
-def _train_run(config, out, data, task, rank, world, progress, device, restart) -> RunConfig:
+def _train_run(config, out, data, task, rank, world, progress, device, restart, on_stage):
     if rank == 0:
         _claim(out, config, restart)
         prepare_data(config, task, progress)  # resumes; nothing to do when complete
@@ -163,8 +166,9 @@ def _train_run(config, out, data, task, rank, world, progress, device, restart) 
         tables = vtables = None
         for turn in (0, 1):  # rank 0 fills the cache, then the others read it
             if (rank == 0) == (turn == 0):
-                tables = FeatureTables(performer.featurizer, train, cache, progress)
-                vtables = FeatureTables(performer.featurizer, valid, cache, progress)
+                featurizer = performer.featurizer
+                tables = FeatureTables(featurizer, train, cache, progress, "train")
+                vtables = FeatureTables(featurizer, valid, cache, progress, "pseudo_valid")
             barrier(world)
         state = train_performer(
             performer, config.train, train, tables, valid, vtables, out / "performer", progress
@@ -175,9 +179,11 @@ def _train_run(config, out, data, task, rank, world, progress, device, restart) 
         barrier(world)
     if rank != 0:
         return config
+    on_stage("performer")
     performer = load_performer(out, config.variant, device)
     if not (out / "questioner.pt").exists():
         _train_questioner(performer, task, data, train, config.questioner, out, progress)
+    on_stage("questioner")
     return config
 
 
@@ -189,7 +195,7 @@ def _train_questioner(performer, task, data, train, qconfig, out, progress) -> N
     # each demo's first frame, from the feature cache the performer was trained from
     first = FeatureTables(performer.featurizer, train, home() / "features").first_frames()
     frames = torch.cat([torch.from_numpy(first[r]) for r in spec.config.image], 1)
-    pre = pretrain_questioner(net, spec.vocab, train, frames, qconfig)
+    pre = pretrain_questioner(net, spec.vocab, train, frames, qconfig, progress=progress)
     rl_episodes = _split(task, data, "valid_seen").episodes()  # as in the paper: RL on valid_seen
     venv = VectorEnv(task.make_env, qconfig.rl_batch)
     history = train_rl(
@@ -298,7 +304,7 @@ def eval_run(
         "episodes": [o.to_dict() for o in outcomes],
     }
     if loss:  # over the whole split, with the performer already loaded
-        result["summary"]["loss"] = _demo_loss(performer, task, every, config, progress)
+        result["summary"]["loss"] = _demo_loss(performer, task, every, config, progress, split)
     atomic_write_json(path, result)
     return result
 
@@ -314,12 +320,12 @@ def split_loss(out: str | Path, split: str, progress: bool = False) -> float:
     task = create_task(config.task.name)
     performer = load_performer(out, config.variant)
     episodes = _split(task, Path(config.data), split).episodes()
-    return _demo_loss(performer, task, episodes, config, progress)
+    return _demo_loss(performer, task, episodes, config, progress, split)
 
 
-def _demo_loss(performer, task, episodes: Sequence, config: RunConfig, progress: bool) -> float:
+def _demo_loss(performer, task, episodes: Sequence, config: RunConfig, progress, split) -> float:
     demos = demos_from_episodes(episodes, task)
-    tables = FeatureTables(performer.featurizer, demos, home() / "features", progress)
+    tables = FeatureTables(performer.featurizer, demos, home() / "features", progress, split)
     return validation_loss(performer, demos, tables, config.train)
 
 

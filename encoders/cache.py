@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from encoders.atomic import sha256_file, temp_dir
 from encoders.base import Encoder
+from encoders.progress import progress_bar
 
 ARRAYS = ("pooled", "tokens", "mask")
 
@@ -80,8 +80,10 @@ class FeatureCache:
         data_fp: str | None = None,
         batch_size: int = 64,
         progress: bool = True,
+        label: str = "",
     ) -> CachedFeatures:
-        """The cached features of `items`, computing and storing them on a miss."""
+        """The cached features of `items`, computing and storing them on a miss (`label` says
+        what they are in the progress bar, e.g. "train frames")."""
         data_fp = data_fp or data_fingerprint(items)
         path = self.entry(encoder, data_fp)
         if path.exists():
@@ -92,7 +94,7 @@ class FeatureCache:
                 f"feature cache entry {path} is unusable ({problem}); rebuilding", stacklevel=2
             )
             shutil.rmtree(path, ignore_errors=True)
-        arrays = _compute(encoder, items, batch_size, progress)
+        arrays = _compute(encoder, items, batch_size, progress, label)
         self._write(path, arrays, encoder, data_fp, len(items))
         return self._open(path, hit=False)
 
@@ -146,10 +148,12 @@ class FeatureCache:
         return CachedFeatures(load("pooled"), load("tokens"), load("mask"), path, hit)
 
 
-def _compute(encoder: Encoder, items, batch_size: int, progress: bool) -> dict[str, np.ndarray]:
+def _compute(encoder: Encoder, items, batch_size: int, progress: bool, label: str = ""):
     pooled, tokens, masks = [], [], []
     starts = range(0, len(items), batch_size)
-    bar = tqdm(starts, desc=f"featurising with {encoder.name}", unit="batch", disable=not progress)
+    what = f"{label} " if label else ""
+    desc = f"featurising {what}with {encoder.name}"
+    bar = progress_bar(starts, desc=desc, unit="batch", disable=not progress)
     for start in bar:
         out = encoder.encode(items[start : start + batch_size])
         pooled.append(out.pooled.float().cpu().numpy())

@@ -104,6 +104,7 @@ class FeatureTables:
     `text(strings)` and `frames(i)` look up what `Featurizer.text` / `Featurizer.frames` would
     compute for the strings / for demo i's frames. Text read from the cache stays on the host
     (a whole split's tokens may not fit a GPU); a batch's `Inputs.to(device)` moves its rows.
+    `split` names the demos in the progress bars.
     """
 
     def __init__(
@@ -112,6 +113,7 @@ class FeatureTables:
         demos: Sequence[Demo],
         cache_dir: str | Path | None = None,
         progress: bool = False,
+        split: str = "",
     ) -> None:
         self.featurizer = featurizer
         config = featurizer.config
@@ -127,7 +129,8 @@ class FeatureTables:
             if role == WORDS or cache is None:
                 self._text[role] = featurizer.text(self.strings)[role]
                 continue
-            c = cache.features(featurizer.encoders[role], self.strings, progress=progress)
+            enc, label = featurizer.encoders[role], f"{split} texts".strip()
+            c = cache.features(enc, self.strings, progress=progress, label=label)
             self._text[role] = (
                 torch.from_numpy(np.array(c.tokens, np.float32)),
                 torch.from_numpy(np.array(c.mask, bool)),
@@ -141,7 +144,8 @@ class FeatureTables:
                 self._frames[role] = featurizer.frames(all_frames)[role]
                 continue
             fp = data_fingerprint(all_frames)
-            c = cache.features(enc, torch.from_numpy(all_frames), fp, 256, progress)
+            label = f"{split} frames".strip()
+            c = cache.features(enc, torch.from_numpy(all_frames), fp, 256, progress, label)
             parts = [np.asarray(c.pooled, np.float32)]
             if config.image_grid and c.tokens is not None:
                 parts.append(np.asarray(c.tokens, np.float32).reshape(len(all_frames), -1))

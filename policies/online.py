@@ -19,8 +19,8 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import torch
-from tqdm import tqdm
 
+from encoders.progress import progress_bar
 from policies.data import QUESTION_TYPES, qa_statement
 from policies.features import Featurizer, TextFeatures
 from policies.maper import Inputs
@@ -73,7 +73,7 @@ def run_episodes(
     was = model.training
     model.eval()
     records: list[EpisodeRecord] = []
-    bar = tqdm(total=len(episodes), desc="episodes", unit="ep", disable=not progress)
+    bar = progress_bar(total=len(episodes), desc="episodes", unit="ep", disable=not progress)
     for start in range(0, len(episodes), venv.num_envs):
         chunk = range(start, min(start + venv.num_envs, len(episodes)))
         records += _run_chunk(

@@ -23,6 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from encoders.progress import progress_bar
 from policies.config import QuestionerConfig
 from policies.data import CHOICES, Demo, Vocab, words
 
@@ -216,6 +217,7 @@ def pretrain(
     frames: torch.Tensor,
     config: QuestionerConfig,
     batch_size: int = 64,
+    progress: bool = False,
 ) -> list[float]:
     """Supervised: the necessary-question label of each demo (`Demo.question`), at its first
     frame (`frames`, (N, F)). Returns the mean loss of each epoch."""
@@ -226,7 +228,13 @@ def pretrain(
     noun = torch.tensor([max(d.question[1], 0) for d in demos])
     net.train()
     history = []
-    for _ in range(config.pretrain_epochs):
+    epochs = progress_bar(
+        range(config.pretrain_epochs),
+        desc="questioner pretraining",
+        unit="epoch",
+        disable=not progress,
+    )
+    for _ in epochs:
         order = torch.randperm(len(demos), generator=generator)
         total = 0.0
         for start in range(0, len(demos), batch_size):
@@ -238,4 +246,5 @@ def pretrain(
             optimizer.step()
             total += float(loss.detach()) * len(rows)
         history.append(total / len(demos))
+        epochs.set_postfix(loss=f"{history[-1]:.3f}", refresh=False)
     return history

@@ -15,8 +15,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tqdm import tqdm
 
+from encoders.progress import progress_bar
 from policies import checkpoint
 from policies.config import QuestionerConfig
 from policies.data import Vocab
@@ -87,7 +87,13 @@ def train_rl(
         net.load_state_dict(saved["net"])
         optimizer.load_state_dict(saved["optimizer"])
         history = saved["history"]
-    bar = tqdm(total=batches, initial=len(history), desc="questioner RL", disable=not progress)
+    bar = progress_bar(
+        total=batches,
+        initial=len(history),
+        desc="questioner RL",
+        unit="batch",
+        disable=not progress,
+    )
     net.train()
     for b in range(len(history), batches):
         n = min(config.rl_batch, config.rl_episodes - b * config.rl_batch)
@@ -115,7 +121,9 @@ def train_rl(
             }
             checkpoint.save(path, payload, kind="questioner-rl", variant=variant)
         bar.update(1)
-        bar.set_postfix(sr=f"{stats['success_rate']:.2f}", critic=f"{stats['critic_loss']:.3f}")
+        bar.set_postfix(
+            sr=f"{stats['success_rate']:.2f}", critic=f"{stats['critic_loss']:.3f}", refresh=False
+        )
     bar.close()
     return history
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import functools
 import math
+import sys
 import time
 import warnings
 from collections.abc import Sequence
@@ -23,9 +24,9 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
-from tqdm import tqdm
 
 import mat
+from encoders.progress import progress_bar
 from policies import checkpoint
 from policies.batch import choose_answers, collate
 from policies.config import TrainConfig
@@ -101,13 +102,13 @@ def train_performer(
     trainer = _Trainer(performer, config, len(demos), Path(out))
     trainer.resume()
     state = trainer.state
-    bar = tqdm(
+    shown = progress and trainer.rank == 0
+    bar = progress_bar(
         total=trainer.total,
         initial=state.step,
         desc=f"training {performer.spec.variant}",
         unit="batch",
-        disable=not progress or trainer.rank != 0,
-        dynamic_ncols=True,
+        disable=not shown,
     )
     done_batches = 0
     started = time.perf_counter()
@@ -115,6 +116,7 @@ def train_performer(
     size = config.batch_size
     try:
         while state.epoch < config.epochs:
+            epoch_start = time.perf_counter()
             order = torch.randperm(len(demos), generator=_generator(config.seed, state.epoch, -1))
             performer.model.train()
             while state.batch < trainer.per_epoch:
@@ -126,18 +128,33 @@ def train_performer(
                 samples += len(rows)
                 rate = samples / max(time.perf_counter() - started, 1e-9)
                 bar.update(1)
-                bar.set_postfix(
-                    epoch=state.epoch, loss=f"{loss_value:.3f}", samples_s=f"{rate:.0f}"
+                bar.set_postfix(  # shown with the next redraw, not a redraw of its own
+                    epoch=state.epoch,
+                    loss=f"{loss_value:.3f}",
+                    samples_s=f"{rate:.0f}",
+                    refresh=False,
                 )
                 if state.step % config.checkpoint_every == 0:
                     trainer.save_last()
             trainer.end_epoch(val_demos, val_source)
+            if shown:  # one line per epoch, above the bar
+                bar.write(_epoch_line(state, time.perf_counter() - epoch_start), sys.stderr)
         if len(state.skipped) > MAX_SKIPPED * state.step:  # also when resumed at the end
             trainer.fail(state.step)
     finally:
         bar.close()
         trainer.close()
     return state
+
+
+def _epoch_line(state: TrainState, seconds: float) -> str:
+    row = state.history[-1]
+    best = " (best so far)" if state.best and state.best["epoch"] == row["epoch"] else ""
+    skipped = f"  skipped {row['skipped']}" if row.get("skipped") else ""
+    return (
+        f"epoch {row['epoch']}: train loss {row['train_loss']:.4f}  val loss "
+        f"{row['val_loss']:.4f}  lr {row['lr']:.2e}  {seconds:.1f} s{skipped}{best}"
+    )
 
 
 def make_mat(

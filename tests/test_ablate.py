@@ -251,9 +251,10 @@ def test_the_shared_stage_caches_what_a_capped_run_reads(tiny_dataset, tmp_path,
     from policies.data import Vocab, all_texts, cap_demos
     from policies.features import FeatureTables, Featurizer
 
-    config = _config(tiny_dataset, overrides={**SMALL, "train.max_demos": 5})
+    overrides = {**SMALL, "train.max_demos": 5, "data": str(tiny_dataset)}
+    config = _config(tiny_dataset, overrides=overrides)
     configs = list(config.runs().values())
-    ablate._shared_stages(configs, progress=False)
+    ablate._features(create_task("dialgrid"), configs, progress=False)
     cache = dialmat_home() / "features"
     written = sorted(cache.rglob("*"))
     task = create_task("dialgrid")

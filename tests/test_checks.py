@@ -188,3 +188,11 @@ def test_a_full_or_read_only_disk_is_named_as_such(tiny_dataset, tmp_path, env, 
     subprocess.run(["mount", "-o", "remount,ro", str(small_disk)], check=True)
     read_only = dialmat(*train, "--out", small_disk / "run2", env=env)
     refused(read_only, "train", "Read-only file system (EROFS)", "write elsewhere")
+
+
+def test_report_on_a_file_that_is_not_results_is_named(tmp_path, env):
+    for text in ("not json at all", '{"some": "other json"}'):
+        path = tmp_path / "results.json"
+        path.write_text(text)
+        refused(dialmat("report", path, env=env), "report", f"{path} is not an ablation's results")
+    refused(dialmat("report", tmp_path / "none", env=env), "report", "run dialmat ablate first")

@@ -1,5 +1,6 @@
 """The `dialmat` command line, run as a user runs it: in a subprocess."""
 
+import argparse
 import importlib.util
 import json
 import subprocess
@@ -86,3 +87,20 @@ def test_perf_rejects_bad_input():
     assert proc.returncode != 0 and "--rounds must be >= 1" in proc.stderr
     proc = dialmat("perf", "gpu-magic", check=False)
     assert proc.returncode != 0 and "invalid choice: 'gpu-magic'" in proc.stderr
+
+
+def test_every_command_has_its_own_help_examples_and_option_help():
+    from benchmarks.cli import build_parser
+
+    parser = build_parser()
+    (sub,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    assert len(sub.choices) == 10
+    for name, command in sub.choices.items():
+        text = command.format_help()
+        assert command.description and "examples:" in text, name
+        examples = [line for line in text.split("examples:")[1].splitlines() if line.strip()]
+        runs = [line.split()[:2] for line in examples if not line.startswith(" " * 6)]
+        assert runs and runs[0] == ["dialmat", name], (name, runs)  # its own, first
+        assert all(r[0] in ("dialmat", "torchrun") for r in runs), (name, runs)
+        for action in command._actions:
+            assert action.help, (name, action.dest)  # every option says what it does

@@ -152,3 +152,33 @@ def test_a_partial_ablation_marks_what_is_missing_and_one_seed_has_no_interval(t
     assert "| one | ref | SR | +0.000 (1 seed: no CI) | - | - | 1 x 40 |" in text
     written = report.render(results, tmp_path)  # the CSVs and the plot take the gaps too
     assert (tmp_path / "results.md").read_text() == text + "\n" and len(written) >= 3
+
+
+def test_the_plot_zooms_to_the_data_and_marks_baseline_paper_and_few_seeds(tmp_path):
+    pytest.importorskip("matplotlib")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rng = np.random.default_rng(3)
+    base = (rng.random((3, 200)) < 0.3).astype(float)
+    results = _results({"baseline": base, "dialmat": np.maximum(base, rng.random((3, 200)) < 0.1)})
+    for run in results["runs"]:
+        run["summary"] |= {"pwsr": run["summary"]["sr"] / 2, "questions_per_episode": 1.0}
+    results["variants"] = report.variant_rows(["baseline", "dialmat"])
+    rows = report.table_rows(results)
+    ax = plt.figure().add_subplot()
+    report._plot_arms(ax, rows, "sr", 0)
+    lo, hi = ax.get_xlim()
+    drawn = [v for r in rows for v in (*r["sr_ci"], *r["sr_values"], r["paper"][0])]
+    assert 0 < lo < min(drawn) and max(drawn) < hi < 1  # zoomed in, everything inside
+    assert [line.get_xdata()[0] for line in ax.lines if line.get_label() == "baseline mean"] == [
+        rows[0]["sr"]
+    ]
+    diamonds = [line for line in ax.lines if line.get_marker() == "D"]
+    assert [float(d.get_xdata()[0]) for d in diamonds] == [0.31, 0.39]  # the paper's SR
+    plt.close("all")
+    results["config"] = {"split": "pseudo_test", "preset": "quick", "questioner": "learned"}
+    assert report.plot(results, tmp_path / "p.png")
+    assert (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG"

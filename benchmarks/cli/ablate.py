@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
+from pathlib import Path
 
 from benchmarks.cli.common import add_parser as add_command
-from benchmarks.cli.common import add_run_options, names, run_overrides
+from benchmarks.cli.common import add_progress, add_run_options, names, run_overrides
 from benchmarks.cli.report import print_results
 
 EXAMPLES = """\
@@ -56,8 +58,14 @@ def add_parser(sub) -> None:
     ab.add_argument(
         "--device", default="cpu", help="cpu (default) or cuda: where the runs train and evaluate"
     )
-    ab.add_argument("--split", default="pseudo_test")
-    ab.add_argument("--questioner", default="learned", help="learned (default), never, all, ...")
+    ab.add_argument(
+        "--split",
+        default="pseudo_test",
+        help="where every run is evaluated (default pseudo_test; choose on pseudo_valid)",
+    )
+    ab.add_argument(
+        "--questioner", default="learned", help="learned (default), never, all or appearance"
+    )
     ab.add_argument(
         "--restart", action="store_true", help="start over in a folder of another config"
     )
@@ -67,7 +75,7 @@ def add_parser(sub) -> None:
         choices=["markdown", "csv", "json"],
         help="what to print when done (all are written)",
     )
-    ab.add_argument("--no-progress", dest="progress", action="store_false")
+    add_progress(ab)
     ab.set_defaults(func=run)
 
 
@@ -94,6 +102,11 @@ def run(args: argparse.Namespace) -> int:
         config, args.out, jobs, args.restart, args.progress, references, args.device
     )
     print_results(results, args.results_format, args.out)
+    if args.progress:  # after the table: where everything is
+        out = Path(args.out)
+        files = ("results.json", "results.md", "results.csv", "comparisons.csv", "results.png")
+        written = ", ".join(str(out / f) for f in files if (out / f).exists())
+        print(f"wrote {written}; each run's own files under {out / 'runs'}", file=sys.stderr)
     return 0
 
 

@@ -90,10 +90,24 @@ def user_errors() -> tuple[type[Exception], ...]:
     )
 
 
-def add_parser(sub, name: str, help: str, examples: str = EXAMPLES) -> argparse.ArgumentParser:
-    """A subcommand with the examples as its epilog."""
+def add_parser(sub, name: str, help: str, examples: str) -> argparse.ArgumentParser:
+    """A subcommand: `help` is its line in `dialmat --help` and its own description, and its
+    examples are the epilog of `dialmat NAME --help`."""
     return sub.add_parser(
-        name, help=help, epilog=examples, formatter_class=argparse.RawDescriptionHelpFormatter
+        name,
+        help=help,
+        description=help[0].upper() + help[1:] + ".",
+        epilog=examples,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+
+
+def add_progress(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--no-progress",
+        dest="progress",
+        action="store_false",
+        help="no progress bars or stage lines (the results are still printed)",
     )
 
 

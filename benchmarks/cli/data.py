@@ -4,13 +4,25 @@ from __future__ import annotations
 
 import argparse
 
-from benchmarks.cli.common import add_overrides
+from benchmarks.cli.common import add_overrides, add_progress
 from benchmarks.cli.common import add_parser as add_command
 
 
 def add_parser(sub) -> None:
     data = add_command(
-        sub, "data", "generate a task's dataset (traj_data.json + frames), in parallel, resumable"
+        sub,
+        "data",
+        "generate a task's dataset (traj_data.json + frames), in parallel, resumable",
+        """\
+examples:
+  dialmat data --preset quick --out data/quick
+                                    the built-in dialgrid dataset (resumes if killed)
+  dialmat data --preset quick --out data/q2 --set ambiguity=0.8 --set seed=1
+                                    with overrides of the preset's config
+  dialmat data --preset quick --out data/quick
+                                    again on a finished one: its files checked against the
+                                    manifest's checksums, damaged ones generated again
+""",
     )
     data.add_argument("--task", default="dialgrid", help="a task that generates data")
     data.add_argument(
@@ -28,7 +40,7 @@ def add_parser(sub) -> None:
         action="store_true",
         help="replace a dataset of another config there (--overwrite: the same)",
     )
-    data.add_argument("--no-progress", dest="progress", action="store_false")
+    add_progress(data)
     data.set_defaults(func=run)
 
 

@@ -4,11 +4,21 @@ from __future__ import annotations
 
 import argparse
 
+from benchmarks.cli.common import add_parser as add_command
 from benchmarks.cli.common import warn
 
 
 def add_parser(sub) -> None:
-    enc = sub.add_parser("encoders", help="list the registered encoders (builds none)")
+    enc = add_command(
+        sub,
+        "encoders",
+        "list the registered encoders (builds none)",
+        """\
+examples:
+  dialmat encoders                  every encoder: name, modality, plugin, description
+  dialmat encoders 'tiny-*'         those whose name matches
+""",
+    )
     enc.add_argument("pattern", nargs="?", default=None, help="fnmatch filter, e.g. 'tiny-*'")
     enc.set_defaults(func=run)
 

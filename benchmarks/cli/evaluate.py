@@ -6,10 +6,26 @@ import argparse
 import json
 
 from benchmarks.cli.common import add_parser as add_command
+from benchmarks.cli.common import add_progress
 
 
 def add_parser(sub) -> None:
-    ev = add_command(sub, "eval", "evaluate a trained run online on a split")
+    ev = add_command(
+        sub,
+        "eval",
+        "evaluate a trained run online on a split",
+        """\
+examples:
+  dialmat eval --run runs/dialmat-0 --split pseudo_test
+                                    online, the oracle answering the learned Questioner
+  dialmat eval --run runs/dialmat-0 --questioner never
+                                    the same performer, never asking
+  dialmat eval --run runs/dialmat-0 --split pseudo_valid --loss
+                                    also the teacher-forced loss it was selected by
+  dialmat eval --run runs/dialmat-0 --data /new/place/of/the/data --restart
+                                    evaluate again, its dataset moved since training
+""",
+    )
     ev.add_argument("--run", required=True, help="a run folder made by dialmat train")
     ev.add_argument(
         "--split", default="pseudo_test", help="pseudo_test (default), pseudo_valid, ..."
@@ -30,7 +46,7 @@ def add_parser(sub) -> None:
         "--restart", action="store_true", help="evaluate again, even if this evaluation was done"
     )
     ev.add_argument("--json", metavar="PATH", help="also write the result there ('-': stdout)")
-    ev.add_argument("--no-progress", dest="progress", action="store_false")
+    add_progress(ev)
     ev.set_defaults(func=run)
 
 

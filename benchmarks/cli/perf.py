@@ -9,7 +9,19 @@ from benchmarks.cli.common import add_parser as add_command
 
 
 def add_parser(sub) -> None:
-    perf = add_command(sub, "perf", "performance suite: measured ratios, side by side in one run")
+    perf = add_command(
+        sub,
+        "perf",
+        "performance suite: measured ratios, side by side in one run",
+        """\
+examples:
+  dialmat perf                      every measurement: MAT, encoders, tasks, the policy
+  dialmat perf mat                  MAT's free and ascent modes against a clean step
+  dialmat perf policies             training from the cache vs re-encoding; batched evaluation
+  dialmat perf mat --json perf.json also write the figures as JSON ('-' for stdout)
+  dialmat perf mat --device cuda    the same on a GPU (peak memory from the CUDA allocator)
+""",
+    )
     perf.add_argument(
         "suite",
         nargs="?",

@@ -5,13 +5,24 @@ from __future__ import annotations
 import argparse
 from typing import TYPE_CHECKING
 
+from benchmarks.cli.common import add_parser as add_command
+
 if TYPE_CHECKING:
     from policies.config import MatConfig
 
 
 def add_parser(sub) -> None:
-    policies = sub.add_parser(
-        "policies", help="list the policy variants, their encoders and MAT sites (builds none)"
+    policies = add_command(
+        sub,
+        "policies",
+        "list the policy variants, their encoders and MAT sites (builds none)",
+        """\
+examples:
+  dialmat policies                  every variant, with the quick preset's MAT radii
+  dialmat policies 'dialmat-*'      the ablations of DialMAT
+  dialmat policies --preset decisive
+                                    the radii the decisive preset trains with
+""",
     )
     policies.add_argument("pattern", nargs="?", default=None, help="fnmatch filter")
     policies.add_argument("--preset", default="quick", help="whose radii to show (default: quick)")

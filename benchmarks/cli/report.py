@@ -8,11 +8,32 @@ import json
 import sys
 from pathlib import Path
 
+from benchmarks.cli.common import add_parser as add_command
+
 
 def add_parser(sub) -> None:
-    rep = sub.add_parser("report", help="re-render an ablation's table and plot from results.json")
+    rep = add_command(
+        sub,
+        "report",
+        "re-render an ablation's table and plot from results.json",
+        """\
+examples:
+  dialmat report results/quick      the tables again, and results.md, the CSVs and the plot
+  dialmat report results/quick --results-format json
+                                    the tables as JSON on stdout
+  dialmat report results/sweep-a --with results/no-mat
+                                    a sweep point's arms beside one w/o MAT arm, paired
+  dialmat report results/quick --compare-to baseline
+                                    the paired differences against the baseline alone
+""",
+    )
     rep.add_argument("results", help="the results folder (or its results.json)")
-    rep.add_argument("--results-format", default="markdown", choices=["markdown", "csv", "json"])
+    rep.add_argument(
+        "--results-format",
+        default="markdown",
+        choices=["markdown", "csv", "json"],
+        help="what to print (default markdown); every format is written",
+    )
     rep.add_argument(
         "--compare-to",
         default=None,

@@ -4,10 +4,18 @@ from __future__ import annotations
 
 import argparse
 
+from benchmarks.cli.common import add_parser as add_command
+
 
 def add_parser(sub) -> None:
-    tasks = sub.add_parser(
-        "tasks", help="list the registered tasks and their data presets (builds no task)"
+    tasks = add_command(
+        sub,
+        "tasks",
+        "list the registered tasks and their data presets (builds no task)",
+        """\
+examples:
+  dialmat tasks                     name, presets, plugin and description of every task
+""",
     )
     tasks.set_defaults(func=run)
 

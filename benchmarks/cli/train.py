@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
+from pathlib import Path
 
 from benchmarks.cli.common import add_parser as add_command
-from benchmarks.cli.common import add_run_options, run_overrides
+from benchmarks.cli.common import add_progress, add_run_options, run_overrides
 
 
 def add_parser(sub) -> None:
@@ -14,17 +16,30 @@ def add_parser(sub) -> None:
         sub,
         "train",
         "train one run: performer (imitation, with MAT) then Questioner (supervised + RL)",
+        """\
+examples:
+  dialmat train --variant dialmat --preset quick --seed 0 --out runs/dialmat-0
+                                    the performer (with MAT), then the Questioner
+  dialmat train --variant baseline --out runs/b0 --set train.epochs=4
+                                    with an override of the preset's config
+  dialmat train --variant dialmat --out runs/d1 --set policy.mat.txt.eps=0.5
+                                    one MAT site's radius (policy.mat.eps: every site's)
+  dialmat train --variant dialmat --out runs/d1 --set train.lr=3e-4 --restart
+                                    start over in a folder of another run
+  torchrun --nproc-per-node 2 -m benchmarks train --variant dialmat --out runs/ddp
+                                    data-parallel over two processes (same numbers as one)
+""",
     )
     train.add_argument("--variant", default="dialmat", help="see dialmat policies")
     add_run_options(train, "the run folder (resumed if it exists)")
-    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--seed", type=int, default=0, help="the run's seed (default 0)")
     train.add_argument(
         "--device", default="cpu", help="cpu (default) or cuda; under torchrun cuda:LOCAL_RANK"
     )
     train.add_argument(
         "--restart", action="store_true", help="start over in a folder of another run"
     )
-    train.add_argument("--no-progress", dest="progress", action="store_false")
+    add_progress(train)
     train.set_defaults(func=run)
 
 
@@ -35,8 +50,22 @@ def run(args: argparse.Namespace) -> int:
 
     config = resolve(args.preset, args.variant, args.seed, run_overrides(args))
     check_device(args.device)  # before torchrun's process group would try to use it
+    out = Path(args.out)
+    done = (out / "questioner.pt").is_file() and not args.restart
     with distributed(args.device) as device:
-        runs.train_run(config, args.out, args.progress, device, args.restart)
+        runs.train_run(config, out, args.progress, device, args.restart)
     if os.environ.get("RANK", "0") == "0":  # under torchrun, one line for the run
-        print(f"trained {config.variant} (seed {config.seed}) in {args.out}")
+        print(_summary(config, out, done))
     return 0
+
+
+def _summary(config, out: Path, done_before: bool) -> str:
+    """Where the run saved what it trained, and its best epoch by pseudo_valid loss."""
+    state = json.loads((out / "performer" / "history.json").read_text())
+    best, epochs = state["best"], len(state["history"])
+    what = "already trained" if done_before else "trained"
+    return (
+        f"{what}: {config.variant} (seed {config.seed}), best epoch {best['epoch']} of {epochs} "
+        f"(pseudo_valid loss {best['val_loss']:.4f}); saved {out / 'performer' / 'best.pt'} "
+        f"and {out / 'questioner.pt'}"
+    )

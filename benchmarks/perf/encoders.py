@@ -17,10 +17,10 @@ import time
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 import encoders
 from encoders.cache import FeatureCache
+from encoders.progress import progress_bar
 
 WORDS = ("red", "green", "blue", "purple", "yellow", "grey")
 OBJECTS = ("ball", "box", "key", "door")
@@ -42,7 +42,7 @@ def run(items: int = 512, batch_size: int = 64, repeats: int = 3, progress: bool
     inputs = {"text": sentences(items), "image": frames(items)}
     rows = []
     names = [*encoders.list_encoders("tiny-*"), "minilm"]
-    for name in tqdm(names, desc="perf encoders", unit="encoder", disable=not progress):
+    for name in progress_bar(names, desc="perf encoders", unit="encoder", disable=not progress):
         enc = encoders.create_encoder(name, pretrained=name == "minilm" and _has_minilm())
         if name == "minilm":
             name = "minilm" if enc.weights != "random" else "minilm (random)"

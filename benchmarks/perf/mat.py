@@ -16,9 +16,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
-from tqdm import tqdm
 
 import mat
+from encoders.progress import progress_bar
 
 
 @dataclass(frozen=True)
@@ -147,7 +147,7 @@ def run(cfg: MatPerfConfig = MatPerfConfig(), progress: bool = True) -> dict:
             runner.step()
     times: dict[str, list[float]] = {name: [] for name in runners}
     names = list(runners)
-    for r in tqdm(range(cfg.rounds), desc="perf mat", unit="round", disable=not progress):
+    for r in progress_bar(range(cfg.rounds), desc="perf mat", unit="round", disable=not progress):
         # Rotate who goes first, so no mode always runs on a cold or a warm cache.
         for name in names[r % len(names) :] + names[: r % len(names)]:
             runner = runners[name]

@@ -309,6 +309,6 @@ def _outcome(job: Job, traj: dict) -> Outcome:
 def _bar(total: int, progress: bool):
     if not progress:
         return None
-    from tqdm import tqdm
+    from encoders.progress import progress_bar
 
-    return tqdm(total=total, desc="dialgrid trajectories", unit="traj", dynamic_ncols=True)
+    return progress_bar(total=total, desc="dialgrid trajectories", unit="traj")

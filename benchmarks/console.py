@@ -1,0 +1,49 @@
+"""What a long command tells the person watching it, on stderr (stdout keeps the results, so
+that `--results-format json > results.json` holds JSON alone): a header per stage with its
+time, and a line per finished run.
+
+>>> duration(75.4), duration(3725)
+('1:15', '1:02:05')
+"""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+import time
+from collections.abc import Iterator
+from typing import Any
+
+STAGES = ("performer", "questioner", "eval")  # what each run of an ablation reports as done
+
+
+def say(text: str, show: bool = True) -> None:
+    """One line on stderr (above any progress bar)."""
+    if show:
+        from tqdm import tqdm
+
+        tqdm.write(text, file=sys.stderr)
+
+
+@contextlib.contextmanager
+def stage(name: str, detail: str, show: bool = True) -> Iterator[None]:
+    """`== name: detail` when the stage starts, `   name: done in M:SS` when it ends."""
+    say(f"== {name}: {detail}", show)
+    start = time.perf_counter()
+    yield
+    say(f"   {name}: done in {duration(time.perf_counter() - start)}", show)
+
+
+def duration(seconds: float) -> str:
+    """M:SS, or H:MM:SS from an hour."""
+    minutes, secs = divmod(int(round(seconds)), 60)
+    hours, minutes = divmod(minutes, 60)
+    return f"{hours}:{minutes:02d}:{secs:02d}" if hours else f"{minutes}:{secs:02d}"
+
+
+def run_line(variant: str, seed: int, summary: dict[str, Any], seconds: float) -> str:
+    """A finished run: its arm, its seed, its SR and PWSR, and how long it took."""
+    return (
+        f"   {variant} seed {seed}: SR {summary['sr']:.3f}  PWSR {summary['pwsr']:.3f}  "
+        f"({duration(seconds)})"
+    )

@@ -1,0 +1,83 @@
+"""What a person watching sees: stage headers with times, a line per finished run or epoch,
+plain lines (no carriage returns) when stderr is not a terminal, and where things were saved."""
+
+import json
+import os
+import re
+import subprocess
+import sys
+
+import pytest
+
+from encoders.progress import INTERVAL
+
+SMALL = ["--set", "train.epochs=2", "--set", "questioner.rl_episodes=4"]
+
+
+@pytest.fixture
+def env(tmp_path):
+    return dict(os.environ, DIALMAT_HOME=str(tmp_path / "home"), OMP_NUM_THREADS="1")
+
+
+def dialmat(*args, env):
+    return subprocess.run(
+        [sys.executable, "-m", "benchmarks", *map(str, args)],
+        capture_output=True, text=True, timeout=600, env=env,
+    )  # fmt: skip
+
+
+def test_an_ablation_tells_its_stages_runs_and_files(tiny_dataset, tmp_path, env):
+    out = tmp_path / "results"
+    proc = dialmat(
+        "ablate", "--preset", "tiny", "--out", out, "--data", tiny_dataset,
+        "--variants", "baseline,dialmat", "--seeds", "0", "--jobs", "2", *SMALL, env=env,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    err = proc.stderr
+    assert "\r" not in err  # stderr is a pipe: lines, not redraws
+    headers = re.findall(r"^== (\w+): ", err, re.M)
+    assert headers == ["data", "features", "runs", "report"]
+    assert len(re.findall(r"^   \w+: done in \d+:\d\d$", err, re.M)) == 4
+    assert "2 variants x 1 seeds, 2 to run, 2 at a time" in err
+    results = json.loads((out / "results.json").read_text())
+    for run in results["runs"]:  # one line per run, with the numbers results.json holds
+        s = run["summary"]
+        line = f"   {run['variant']} seed 0: SR {s['sr']:.3f}  PWSR {s['pwsr']:.3f}  ("
+        assert line in err, line
+    bars = re.findall(r"^ablation stages: .*?(\d+)/(\d+)", err, re.M)
+    assert bars and bars[-1] == ("6", "6")  # 3 stages x 2 runs, all counted
+    assert err.rstrip().splitlines()[-1].startswith(f"wrote {out / 'results.json'}, ")
+    assert re.search(r"featurising (train|pseudo_valid) (texts|frames) with tiny-", err)
+    assert "| Baseline (`baseline`) |" in proc.stdout  # the table stays on stdout
+    assert "== " not in proc.stdout
+
+
+def test_train_prints_each_epoch_and_where_it_saved(tiny_dataset, tmp_path, env):
+    out = tmp_path / "run"
+    train = ["train", "--preset", "tiny", "--variant", "baseline", "--out", out,
+             "--data", tiny_dataset, *SMALL]  # fmt: skip
+    proc = dialmat(*train, env=env)
+    assert proc.returncode == 0, proc.stderr
+    line = r"^epoch (\d): train loss \d+\.\d{4}  val loss (\d+\.\d{4})  lr \S+  \d+\.\d s"
+    epochs = re.findall(line, proc.stderr, re.M)
+    history = json.loads((out / "performer" / "history.json").read_text())
+    assert [int(e) for e, _ in epochs] == [0, 1]
+    assert [v for _, v in epochs] == [f"{row['val_loss']:.4f}" for row in history["history"]]
+    best = history["best"]
+    assert proc.stdout.startswith(f"trained: baseline (seed 0), best epoch {best['epoch']} of 2")
+    assert str(out / "performer" / "best.pt") in proc.stdout
+    assert "questioner pretraining" in proc.stderr and "\r" not in proc.stderr
+    again = dialmat(*train, env=env)
+    assert again.stdout.startswith("already trained: baseline (seed 0)")
+
+
+def test_plain_progress_lines_are_spaced(tmp_path):
+    """Off a terminal a bar writes a line at most every INTERVAL seconds, and its last."""
+    code = (
+        "import time\nfrom encoders.progress import progress_bar\n"
+        "for _ in progress_bar(range(50), desc='work'):\n    time.sleep(0.01)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    lines = proc.stderr.splitlines()
+    assert INTERVAL >= 5 and 1 <= len(lines) <= 2, lines  # 0.5 s of work: the first and last
+    assert lines[-1].startswith("work: 100%") and "50/50" in lines[-1]
