@@ -222,7 +222,8 @@ def plot(results: dict[str, Any], path: str | Path) -> bool:
     rows = table_rows(results)
     diffs = [c for c in comparisons(results) if c["metric"] == "sr" and c["ci_low"] is not None]
     height = 0.5 * max(len(rows), len(diffs)) + 2.2
-    fig = plt.figure(figsize=(15 if diffs else 10, height))
+    # constrained: each panel gets the room its own labels need (the differences' are long)
+    fig = plt.figure(figsize=(16 if diffs else 10, height), layout="constrained")
     first = fig.add_subplot(1, 3 if diffs else 2, 1)
     axes = [first, fig.add_subplot(1, 3 if diffs else 2, 2, sharey=first)]
     for ax, metric, index in zip(axes, ("sr", "pwsr"), (0, 1)):
@@ -233,7 +234,7 @@ def plot(results: dict[str, Any], path: str | Path) -> bool:
     plt.setp(axes[1].get_yticklabels(), visible=False)
     handles, labels = axes[1].get_legend_handles_labels()
     if handles:  # below the panels, where it hides no point
-        fig.legend(handles, labels, loc="lower left", ncol=2, fontsize=8, frameon=False)
+        fig.legend(handles, labels, loc="outside lower left", ncol=2, fontsize=8, frameon=False)
     if diffs:
         _plot_differences(fig.add_subplot(1, 3, 3), diffs, results)
     fig.suptitle(
@@ -242,13 +243,11 @@ def plot(results: dict[str, Any], path: str | Path) -> bool:
     )
     seeds = [r["seeds"] for r in rows if r["seeds"]]
     if seeds and min(seeds) < FEW_SEEDS:
-        fig.text(
-            0.5, 0.01,
+        fig.supxlabel(
             f"{min(seeds)} seeds: with fewer than {FEW_SEEDS} the interval is little more than "
             "the seeds' range; run more seeds before reading a difference into it",
-            ha="center", fontsize=9, color="#c44e52",
+            fontsize=9, color="#c44e52",
         )  # fmt: skip
-    fig.tight_layout(rect=(0, 0.04, 1, 1))
     with atomic_open(path, "wb") as f:
         fig.savefig(f, format="png", dpi=120)
     plt.close(fig)
