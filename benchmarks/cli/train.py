@@ -26,7 +26,7 @@ examples:
                                     one MAT site's radius (policy.mat.eps: every site's)
   dialmat train --variant dialmat --out runs/d1 --set train.lr=3e-4 --restart
                                     start over in a folder of another run
-  torchrun --nproc-per-node 2 -m benchmarks train --variant dialmat --out runs/ddp
+  torchrun --nproc_per_node 2 -m benchmarks train --variant dialmat --out runs/ddp
                                     data-parallel over two processes (same numbers as one)
 """,
     )
