@@ -10,6 +10,7 @@ ablation rerun with the same arguments skips finished runs and resumes the other
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import platform
@@ -172,11 +173,12 @@ def _run_all(config, out, runs, todo, jobs, progress, device) -> None:
     # threads, no state of the parent's): a spawned worker spent ~8 s of each run importing.
     ctx = get_context("forkserver")
     ctx.set_forkserver_preload(list(PRELOAD))
+    # a Manager's queue carries (run folder, stage) as each ends; only a bar needs it
     with (
-        ctx.Manager() as manager,
+        ctx.Manager() if progress else contextlib.nullcontext() as manager,
         ProcessPoolExecutor(jobs, mp_context=ctx, max_tasks_per_child=1) as pool,
     ):
-        events = manager.Queue() if progress else None  # (run folder, stage) as each ends
+        events = manager.Queue() if progress else None
         futures = {
             pool.submit(
                 run_one,
@@ -205,9 +207,11 @@ def _run_all(config, out, runs, todo, jobs, progress, device) -> None:
                         f"folder is {run_dir(out, variant, seed)}. Finished runs are kept: the "
                         f"same command resumes"
                     ) from exc
-                entry = _entry(config, out, variant, seed, runs[(variant, seed)])
+                results = collect(config, out, runs)  # reads the run's eval file, once
+                entry = next(
+                    r for r in results["runs"] if (r["variant"], r["seed"]) == (variant, seed)
+                )
                 say(run_line(variant, seed, entry["summary"], seconds), progress)
-                collect(config, out, runs)
     bar.close()
 
 
@@ -276,7 +280,14 @@ def collect(
     outcome; per variant its Table 1 label and the paper's numbers, in the table's order; and,
     given `references`, the paired comparisons (seconds of bootstrap: the final collect only,
     so that the parent does not take a core from the runs)."""
-    entries = [_entry(config, out, v, s, run_config) for (v, s), run_config in runs.items()]
+    entries = []
+    for (variant, seed), run_config in runs.items():
+        path = _eval_file(config, run_dir(out, variant, seed))
+        entry: dict[str, Any] = {"variant": variant, "seed": seed, "config": to_data(run_config)}
+        if path.exists():
+            result = json.loads(path.read_text())
+            entry.update(summary=result["summary"], episodes=result["episodes"])
+        entries.append(entry)
     table = report.variant_rows(config.variants)
     results = {
         "format": 2,
@@ -295,16 +306,6 @@ def collect(
         results["comparisons"] = paired.compare(results, references)
     atomic_write_json(out / "results.json", results)
     return results
-
-
-def _entry(config: AblationConfig, out: Path, variant: str, seed: int, run_config) -> dict:
-    """A run's entry of results.json: its config, and its summary and episodes when done."""
-    path = _eval_file(config, run_dir(out, variant, seed))
-    entry: dict[str, Any] = {"variant": variant, "seed": seed, "config": to_data(run_config)}
-    if path.exists():
-        result = json.loads(path.read_text())
-        entry.update(summary=result["summary"], episodes=result["episodes"])
-    return entry
 
 
 def _claim(out: Path, config: AblationConfig, restart: bool) -> None:

@@ -32,7 +32,7 @@ from benchmarks.metrics import EpisodeOutcome, summarize
 from benchmarks.policy_data import demos_from_episodes, make_spec
 from benchmarks.tasks import create_task
 from benchmarks.tasks.base import Task, VectorEnv
-from benchmarks.tasks.dataset import UnknownSplitError, read_manifest, split_names
+from benchmarks.tasks.dataset import read_manifest, require_split
 from encoders.atomic import atomic_write_json, atomic_write_text
 from policies import checkpoint
 from policies.config import QuestionerConfig
@@ -102,9 +102,7 @@ def check_data(config: RunConfig, task: Task) -> None:
 
 def check_split(config: RunConfig, split: str) -> None:
     """An evaluation split the run's dataset has (or, not generated yet, will have)."""
-    names = split_names(config.data)
-    if split not in names:
-        raise UnknownSplitError(f"unknown split {split!r}; valid: {', '.join(names)}")
+    require_split(config.data, split)
 
 
 def generates(config: RunConfig, task: Task) -> bool:

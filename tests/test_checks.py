@@ -6,21 +6,11 @@ import json
 import os
 import shutil
 import subprocess
-import sys
 
 import pytest
+from clirun import dialmat
 
 SMALL = ["--set", "train.epochs=1", "--set", "questioner.rl_episodes=4", "--no-progress"]
-
-
-def dialmat(*args, env):
-    return subprocess.run(
-        [sys.executable, "-m", "benchmarks", *map(str, args)],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        env=env,
-    )
 
 
 def refused(proc, command: str, *words: str) -> None:

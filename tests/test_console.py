@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import pytest
+from clirun import dialmat
 
 from encoders.progress import INTERVAL
 
@@ -17,13 +18,6 @@ SMALL = ["--set", "train.epochs=2", "--set", "questioner.rl_episodes=4"]
 @pytest.fixture
 def env(tmp_path):
     return dict(os.environ, DIALMAT_HOME=str(tmp_path / "home"), OMP_NUM_THREADS="1")
-
-
-def dialmat(*args, env):
-    return subprocess.run(
-        [sys.executable, "-m", "benchmarks", *map(str, args)],
-        capture_output=True, text=True, timeout=600, env=env,
-    )  # fmt: skip
 
 
 def test_an_ablation_tells_its_stages_runs_and_files(tiny_dataset, tmp_path, env):

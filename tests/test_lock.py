@@ -9,6 +9,7 @@ import sys
 import time
 
 import pytest
+from clirun import dialmat
 
 from benchmarks.lock import LOCK_FILE, FolderLockedError, folder_lock
 
@@ -20,16 +21,6 @@ with folder_lock(sys.argv[1], "dialmat holder --out x"):
     print("held", flush=True)
     time.sleep(600)
 """
-
-
-def dialmat(*args, env=None):
-    return subprocess.run(
-        [sys.executable, "-m", "benchmarks", *args],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        env=env,
-    )
 
 
 @pytest.fixture

@@ -122,6 +122,13 @@ def split_names(root: str | Path, manifest: dict | None = None) -> list[str]:
     return names
 
 
+def require_split(root: str | Path, split: str, manifest: dict | None = None) -> None:
+    """An `UnknownSplitError` listing the valid names unless `split` is one of `split_names`."""
+    known = split_names(root, manifest)
+    if split not in known:
+        raise UnknownSplitError(f"unknown split {split!r}; valid: {', '.join(known)}")
+
+
 def load_split(root: str | Path, split: str, annotation: int = 0) -> LoadResult:
     """Every trajectory of `split` under `root`, bad files reported in `.errors`.
 
@@ -139,9 +146,7 @@ def load_split(root: str | Path, split: str, annotation: int = 0) -> LoadResult:
             f"{root}: its generation did not finish; run the same `dialmat data` command again "
             "to complete it (finished trajectories are kept)"
         )
-    known = split_names(root, manifest)
-    if split not in known:
-        raise UnknownSplitError(f"unknown split {split!r}; valid: {', '.join(known)}")
+    require_split(root, split, manifest)
     folder = root / ("valid_unseen" if split in PSEUDO_SPLITS else split)
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: no such split folder under {root}")
