@@ -1,28 +1,61 @@
-"""MAT: moment-based adversarial training for any embedding layer of any PyTorch model.
+"""Embedding-space adversarial training for any module of any PyTorch model.
 
-Depends on torch alone.
+MAT (the paper's moment-based method) and its siblings (FreeLB, PGD, FGM, SMART, R3F, NEFTune,
+and a random-direction control) share one hook API (`Perturbation`) and one trainer. Depends on
+torch alone.
 
 >>> import torch, mat
 >>> emb = torch.nn.Embedding(100, 16)
 >>> pert = mat.MomentPerturbation(emb, eps=1.0)
 >>> trainer = mat.AdversarialTrainer({"tokens": pert}, steps=3, mode="ascent")
+>>> other = mat.create_perturbation("freelb", torch.nn.Embedding(100, 16), adv_lr=0.1)
 """
 
 from mat.batchnorm import frozen_batchnorm_stats
 from mat.config import GRANULARITIES, PerturbationConfig
 from mat.consistency import symmetric_kl
-from mat.perturbation import MomentPerturbation
+from mat.freelb import FreeLB, FreeLBConfig
+from mat.moment import MomentPerturbation
+from mat.neftune import NEFTune, NEFTuneConfig
+from mat.perturbation import SCHEDULES, Perturbation
+from mat.pgd import FGM, PGD, FGMConfig, PGDConfig
+from mat.r3f import R3F, R3FConfig
+from mat.registry import (
+    create_perturbation,
+    get_method,
+    list_perturbations,
+    register_perturbation,
+)
+from mat.smart import SMART, SMARTConfig
 from mat.trainer import MODES, AdversarialTrainer, StepStats
 from mat.update import moment_update_
 
 __all__ = [
+    "FGM",
     "GRANULARITIES",
     "MODES",
+    "PGD",
+    "R3F",
+    "SCHEDULES",
+    "SMART",
     "AdversarialTrainer",
+    "FGMConfig",
+    "FreeLB",
+    "FreeLBConfig",
     "MomentPerturbation",
+    "NEFTune",
+    "NEFTuneConfig",
+    "PGDConfig",
+    "Perturbation",
     "PerturbationConfig",
+    "R3FConfig",
+    "SMARTConfig",
     "StepStats",
+    "create_perturbation",
     "frozen_batchnorm_stats",
+    "get_method",
+    "list_perturbations",
     "moment_update_",
+    "register_perturbation",
     "symmetric_kl",
 ]

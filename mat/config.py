@@ -69,3 +69,22 @@ class PerturbationConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def check_choice(method: str, field: str, value: object, valid: tuple[str, ...]) -> None:
+    """A config field that must be one of `valid`: an error naming the method and the field."""
+    if value not in valid:
+        raise ValueError(f"{method} config: unknown {field} {value!r}; valid: {', '.join(valid)}")
+
+
+def check_number(
+    method: str, field: str, value: object, minimum: float = 0.0, strict: bool = True
+) -> None:
+    """A config field that must be a number above (or, not strict, at least) `minimum`."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    ok = ok and (value > minimum if strict else value >= minimum)
+    if not ok:
+        sign = ">" if strict else ">="
+        raise ValueError(
+            f"{method} config: {field} must be a number {sign} {minimum}, got {value!r}"
+        )

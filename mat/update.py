@@ -95,3 +95,29 @@ def moment_update_(
     else:
         delta.add_(direction.mul_(scale * config.step_size))
         project_(delta, scale * config.eps, dims)
+
+
+@torch.no_grad()
+def normalised_step_(
+    delta: torch.Tensor,
+    grad: torch.Tensor,
+    step: float | torch.Tensor,
+    norm: str,
+    dims: tuple[int, ...],
+    guard: float = 1e-8,
+) -> torch.Tensor:
+    """delta += step * g / ||g|| per group, in place: the L2 norm (`norm="l2"`), the largest
+    absolute entry (`"linf"`, FreeLB's Linf step), or the sign of g (`"sign"`, PGD's Linf step).
+    `guard` bounds the norm from below (FreeLB's clamp at 1e-8), so a zero gradient stays put.
+
+    >>> d = torch.zeros(1, 2)
+    >>> normalised_step_(d, torch.tensor([[3.0, 4.0]]), 0.5, "l2", (1,)).tolist()
+    [[0.30000001192092896, 0.4000000059604645]]
+    """
+    if norm == "sign":
+        return delta.add_(grad.sign().mul_(step))
+    if norm == "l2":
+        size = group_norm(grad, dims)
+    else:
+        size = grad.abs().amax(dim=dims, keepdim=True) if dims else grad.abs()
+    return delta.add_(grad / size.clamp_min(guard) * step)

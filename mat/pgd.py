@@ -1,0 +1,84 @@
+"""PGD and FGM on embeddings: signed or L2-normalised ascent steps, projected onto an eps-ball.
+
+Anchor: the FGM/PGD idiom of NLP competitions (e.g. KKenny0/sohu2021 `advesarial.py`:
+`FGM.attack(epsilon=1.)`, `PGD(epsilon=1., alpha=0.3)`, K=3). Those perturb the embedding
+*weight table* with one norm over the whole table; here the perturbation is on the module's
+output with a norm per sample (or position), and the parameter gradients are averaged over the
+passes like FreeLB's (the idiom keeps the clean gradient and adds the last pass's).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from mat.config import RADII, check_choice, check_number
+from mat.perturbation import Perturbation
+from mat.update import group_dims, normalised_step_, project_
+
+
+@dataclass(frozen=True)
+class PGDConfig:
+    """PGD's hyper-parameters (defaults: the idiom's epsilon 1.0, alpha 0.3, L2).
+
+    >>> PGDConfig().step_size, FGMConfig().step_size
+    (0.3, 1.0)
+    """
+
+    eps: float = 1.0  # radius of the ball (l2: per group; linf: per entry)
+    step_size: float = 0.3  # alpha: l2, alpha * g / ||g||; linf, alpha * sign(g)
+    norm: str = "l2"  # "l2" (L2-normalised steps) or "linf" (signed steps, clamped)
+    granularity: str = "sample"  # "sample" or "token"
+    radius: str = "absolute"  # "relative" (l2 only): eps and step_size times the clean norm r
+
+    def __post_init__(self) -> None:
+        check_number("PGD", "eps", self.eps)
+        check_number("PGD", "step_size", self.step_size)
+        check_choice("PGD", "norm", self.norm, ("l2", "linf"))
+        check_choice("PGD", "granularity", self.granularity, ("sample", "token"))
+        check_choice("PGD", "radius", self.radius, RADII)
+        if self.radius == "relative" and self.norm != "l2":
+            raise ValueError("PGD config: radius 'relative' needs norm 'l2' (a norm r scales)")
+
+
+@dataclass(frozen=True)
+class FGMConfig(PGDConfig):
+    """FGM: one step of length eps (the idiom's r = epsilon * g / ||g||), K = 2 passes."""
+
+    step_size: float = 1.0
+
+
+class PGD(Perturbation):
+    """Projected gradient ascent on a module's output, from zero.
+
+    >>> emb = torch.nn.Embedding(10, 4)
+    >>> pert = PGD(emb, eps=0.2, step_size=0.5, norm="linf")
+    >>> with pert.armed():
+    ...     emb(torch.tensor([[1]])).sum().backward()
+    >>> pert.update(), pert.delta.abs().max().item()  # a 0.5 signed step, clamped to 0.2
+    (True, 0.20000000298023224)
+    >>> pert.remove()
+    """
+
+    method = "pgd"
+    config_class = PGDConfig
+
+    def _step(self, grad: torch.Tensor, scale: torch.Tensor | None) -> None:
+        cfg = self.config
+        dims = group_dims(cfg.granularity, self.delta.ndim)
+        if cfg.norm == "linf":
+            normalised_step_(self.delta, grad, cfg.step_size, "sign", dims)
+            self.delta.clamp_(-cfg.eps, cfg.eps)
+            return
+        step = cfg.step_size if scale is None else cfg.step_size * scale
+        normalised_step_(self.delta, grad, step, "l2", dims)
+        project_(self.delta, cfg.eps if scale is None else cfg.eps * scale, dims)
+
+
+class FGM(PGD):
+    """FGM: PGD with one step (K = 2 passes: clean, then perturbed) of length eps."""
+
+    method = "fgm"
+    config_class = FGMConfig
+    default_steps = 2

@@ -1,0 +1,128 @@
+"""Perturbation methods by name: `create_perturbation("freelb", module, adv_lr=0.1)`.
+
+The built-ins are registered here; `register_perturbation` adds one in-process. Third-party
+methods come from pluggy plugins in the entry-point group `dialmat.perturbations`, through the
+same plugin manager as encoders (`encoders.perturbations`): that layer hands mat a *source* of
+extra names when it is imported (any dialmat package but `mat` imports it), so `mat` itself
+needs torch alone.
+
+>>> list_perturbations()[:4]
+['fgm', 'freelb', 'moment', 'neftune']
+>>> pert = create_perturbation("pgd", nn.Linear(3, 3), eps=0.1)
+>>> type(pert).__name__, pert.config.eps
+('PGD', 0.1)
+>>> pert.remove()
+"""
+
+from __future__ import annotations
+
+import difflib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from torch import nn
+
+from mat.freelb import FreeLB
+from mat.moment import MomentPerturbation
+from mat.neftune import NEFTune
+from mat.perturbation import Perturbation
+from mat.pgd import FGM, PGD
+from mat.r3f import R3F
+from mat.smart import SMART
+
+
+class UnknownPerturbation(KeyError):
+    """A method name nothing registered."""
+
+    def __str__(self) -> str:  # KeyError would quote the whole message
+        return str(self.args[0])
+
+
+@dataclass(frozen=True)
+class Method:
+    """One registered method: a factory `(module, *, seed, name, **config) -> Perturbation`."""
+
+    name: str
+    factory: Callable[..., Perturbation]
+    description: str = ""
+    source: str = "mat"  # "mat" for the built-ins, else the plugin that registered it
+
+
+def _random(module: nn.Module, **config: Any) -> MomentPerturbation:
+    if "direction" in config:
+        raise TypeError("perturbation 'random' sets direction='random' itself; leave it out")
+    return MomentPerturbation(module, direction="random", **config)
+
+
+_BUILTINS = {
+    m.name: m
+    for m in (
+        Method("moment", MomentPerturbation, "MAT: moment-based adversarial steps (the paper)"),
+        Method("freelb", FreeLB, "FreeLB: K ascent passes from a random start (Zhu et al. 2020)"),
+        Method("pgd", PGD, "PGD: signed or L2-normalised projected ascent"),
+        Method("fgm", FGM, "FGM: one L2-normalised step of length eps (K=2)"),
+        Method("smart", SMART, "SMART/ALUM: one step on the KL to the clean logits (Jiang 2020)"),
+        Method("r3f", R3F, "R3F: noise and a symmetric KL to the clean logits (Aghajanyan 2021)"),
+        Method("neftune", NEFTune, "NEFTune: uniform noise alpha/sqrt(L*d) (Jain et al. 2024)"),
+        Method("random", _random, "MAT's norms along random directions (a control)"),
+    )
+}
+_registered: dict[str, Method] = {}
+_sources: list[Callable[[], Mapping[str, Method]]] = []
+
+
+def register_perturbation(
+    name: str, factory: Callable[..., Perturbation], *, description: str = ""
+) -> None:
+    """Add a method under `name`, for this process (plugins use the entry-point group)."""
+    if not callable(factory):
+        raise TypeError(f"perturbation {name!r}: factory must be callable, got {factory!r}")
+    if name in _methods():
+        raise ValueError(f"perturbation {name!r} is registered already; pick another name")
+    _registered[name] = Method(name, factory, description, source="register_perturbation")
+
+
+def add_source(source: Callable[[], Mapping[str, Method]]) -> None:
+    """Let `source()` add methods (the plugin layer does, once); it is asked on each lookup."""
+    if source not in _sources:
+        _sources.append(source)
+
+
+def list_perturbations() -> list[str]:
+    """Every method's name, sorted: the built-ins, registered ones and plugins'."""
+    return sorted(_methods())
+
+
+def get_method(name: str) -> Method:
+    """The registration of `name`; an unknown one names close matches and every method."""
+    methods = _methods()
+    if name not in methods:
+        close = difflib.get_close_matches(name, list(methods), n=3)
+        hint = f" (did you mean {', '.join(repr(c) for c in close)}?)" if close else ""
+        raise UnknownPerturbation(
+            f"unknown perturbation {name!r}{hint}; registered: {', '.join(sorted(methods))}"
+        )
+    return methods[name]
+
+
+def create_perturbation(
+    name: str, module: nn.Module, *, seed: int = 0, site: str | None = None, **config: Any
+) -> Perturbation:
+    """A `name` perturbation on `module`'s output; `config` is the method's options, `site`
+    the name errors and the trainer use, `seed` its own generator's."""
+    pert = get_method(name).factory(module, seed=seed, name=site, **config)
+    if not isinstance(pert, Perturbation):
+        raise TypeError(
+            f"perturbation {name!r}: its factory returned {type(pert).__name__}, "
+            f"not a mat.Perturbation"
+        )
+    return pert
+
+
+def _methods() -> dict[str, Method]:
+    found = {**_BUILTINS, **_registered}
+    for source in _sources:
+        for name, method in source().items():
+            found.setdefault(name, method)  # the plugin layer reports clashes itself
+    return found
