@@ -20,6 +20,7 @@ from encoders.create import (
     list_encoders,
 )
 from encoders.hookspecs import hookimpl, hookspec
+from encoders.perturbations import PERTURBATIONS
 from encoders.plugins import load_plugins, plugin_errors, plugin_manager
 from encoders.registry import Entry, RegistrationError, Registry, UnknownNameError
 from encoders.weights import WeightsNotFoundError
@@ -29,6 +30,7 @@ __all__ = [
     "ENCODERS",
     "Entry",
     "MODALITIES",
+    "PERTURBATIONS",
     "RegistrationError",
     "Registry",
     "UnknownNameError",

@@ -55,7 +55,7 @@ def _random(module: nn.Module, **config: Any) -> MomentPerturbation:
     return MomentPerturbation(module, direction="random", **config)
 
 
-_BUILTINS = {
+BUILTINS = {
     m.name: m
     for m in (
         Method("moment", MomentPerturbation, "MAT: moment-based adversarial steps (the paper)"),
@@ -121,7 +121,7 @@ def create_perturbation(
 
 
 def _methods() -> dict[str, Method]:
-    found = {**_BUILTINS, **_registered}
+    found = {**BUILTINS, **_registered}
     for source in _sources:
         for name, method in source().items():
             found.setdefault(name, method)  # the plugin layer reports clashes itself

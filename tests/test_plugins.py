@@ -11,6 +11,7 @@ import pytest
 import torch
 
 import encoders
+import mat
 
 DIST = Path(__file__).parent / "plugin_dist"
 
@@ -233,3 +234,74 @@ def test_a_factory_without_pretrained_builds_random_and_refuses_weights(register
         encoders.create_encoder("plain", pretrained="weights.pt")
     with pytest.raises(encoders.EncoderOptionError, match="its options: dim"):
         encoders.create_encoder("plain", width=3)
+
+
+# -- perturbation methods from plugins --------------------------------------------------------
+
+
+class HalfStep(mat.PGD):
+    method = "half-step"
+
+
+class PerturbationPlugin:
+    @encoders.hookimpl
+    def register_perturbations(self, register):
+        register("half-step", HalfStep, description="PGD under another name")
+
+
+def test_a_plugin_perturbation_is_created_by_name_through_mat(register_plugin):
+    assert "half-step" not in mat.list_perturbations()
+    register_plugin(PerturbationPlugin(), "half-plugin")
+    assert "half-step" in mat.list_perturbations()
+    pert = mat.create_perturbation("half-step", torch.nn.Embedding(5, 4), eps=0.2, site="tok")
+    assert isinstance(pert, HalfStep) and pert.config.eps == 0.2 and pert.name == "tok"
+    assert mat.get_method("half-step").source == "half-plugin"
+
+
+def test_a_plugin_taking_a_built_in_name_is_refused_by_name(register_plugin):
+    class Squatter:
+        @encoders.hookimpl
+        def register_perturbations(self, register):
+            register("freelb", HalfStep)
+
+    register_plugin(Squatter(), "squatter")
+    with pytest.raises(encoders.RegistrationError, match="'squatter'.*'freelb' is a built-in"):
+        mat.list_perturbations()
+
+
+def test_a_broken_perturbation_plugin_is_reported_and_the_others_load(register_plugin):
+    class Broken:
+        @encoders.hookimpl
+        def register_perturbations(self, register):
+            raise RuntimeError("no luck")
+
+    register_plugin(PerturbationPlugin(), "half-plugin")
+    register_plugin(Broken(), "broken-perturbations")
+    with pytest.warns(UserWarning, match="'broken-perturbations' failed in register_pert"):
+        names = mat.list_perturbations()
+    assert "half-step" in names and "moment" in names
+    assert any("no luck" in e for e in encoders.plugin_errors())
+
+
+def test_an_entry_point_perturbation_is_discovered_and_trains(installed):
+    code = (
+        "import json, warnings, torch, encoders, mat\n"
+        "warnings.simplefilter('ignore')\n"
+        "emb = torch.nn.Embedding(5, 4)\n"
+        "pert = mat.create_perturbation('demo-sign', emb, step=0.25)\n"
+        "with pert.armed():\n"
+        "    emb(torch.tensor([[1, 2]])).sum().backward()\n"
+        "pert.update()\n"
+        "print(json.dumps({'names': mat.list_perturbations(),"
+        " 'source': mat.get_method('demo-sign').source,"
+        " 'delta': pert.delta.abs().unique().tolist()}))"
+    )
+    environ = {k: v for k, v in os.environ.items() if not k.startswith("DIALMAT_")}
+    environ.update(PYTHONPATH=str(installed))
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=environ, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr
+    got = json.loads(proc.stdout)
+    assert "demo-sign" in got["names"] and "smart" in got["names"]
+    assert got["source"] == "demo" and got["delta"] == [0.25]

@@ -36,3 +36,31 @@ def register_encoders(register):
         modality="text",
         description="hashed bag of words (example plugin)",
     )
+
+
+# -- a third-party perturbation method ---------------------------------------------------------
+
+import dataclasses  # noqa: E402
+
+import mat  # noqa: E402
+
+
+@dataclasses.dataclass(frozen=True)
+class SignStepConfig:
+    step: float = 0.1  # every step adds step * sign(g), unbounded
+    granularity: str = "sample"
+
+
+class SignStep(mat.Perturbation):
+    """Signed ascent steps of a fixed size (a toy method, as a user would write one)."""
+
+    method = "demo-sign"
+    config_class = SignStepConfig
+
+    def _step(self, grad, scale):
+        self.delta.add_(grad.sign() * self.config.step)
+
+
+@encoders.hookimpl
+def register_perturbations(register):
+    register("demo-sign", SignStep, description="signed steps of a fixed size (example plugin)")

@@ -1,0 +1,52 @@
+"""Perturbation methods from plugins: the pluggy layer over `mat`'s registry.
+
+`mat` needs torch alone, so it cannot read entry points through pluggy itself. This module adds
+the registry of perturbation methods to the one plugin manager (hook `register_perturbations`,
+entry-point group `dialmat.perturbations`) and hands `mat.registry` a source of the names plugins
+register, so `mat.create_perturbation` and `mat.list_perturbations` see them once `encoders` is
+imported (every dialmat package but `mat` imports it). A plugin module implements:
+
+    import mat, encoders
+
+    @encoders.hookimpl
+    def register_perturbations(register):
+        register("my-method", MyPerturbation, description="...")
+
+where `MyPerturbation(module, *, seed, name, **config)` returns a `mat.Perturbation`. A name
+that a built-in has, or that two plugins take, is refused naming the plugin; a plugin that fails
+to import or to register is reported (`encoders.plugin_errors()`) and the others still load.
+
+>>> PERTURBATIONS.hook, PERTURBATIONS.group
+('register_perturbations', 'dialmat.perturbations')
+"""
+
+from __future__ import annotations
+
+from encoders.hookspecs import hookspec
+from encoders.registry import Entry, Registry, require_callable
+from mat import registry as mat_registry
+
+
+@hookspec
+def register_perturbations(register):
+    """Call register(name, factory, description=...) for each perturbation method; factory is
+    called as factory(module, seed=..., name=..., **config) and returns a mat.Perturbation."""
+
+
+def _check(entry: Entry) -> None:
+    require_callable(entry)
+    if entry.name in mat_registry.BUILTINS:
+        raise ValueError(f"{entry.name!r} is a built-in method of mat; pick another name")
+
+
+PERTURBATIONS = Registry("perturbation", "perturbations", "encoders.perturbations", check=_check)
+
+
+def _plugin_methods() -> dict[str, mat_registry.Method]:
+    return {
+        e.name: mat_registry.Method(e.name, e.value, e.description, source=e.plugin)
+        for e in PERTURBATIONS.entries()
+    }
+
+
+mat_registry.add_source(_plugin_methods)
