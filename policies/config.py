@@ -18,10 +18,21 @@ laptop and with the real ones on a GPU.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-from mat import PerturbationConfig
+import encoders.perturbations  # noqa: F401  (plugins' methods for mat's registry)
+from mat import (
+    FGMConfig,
+    FreeLBConfig,
+    NEFTuneConfig,
+    PerturbationConfig,
+    PGDConfig,
+    R3FConfig,
+    SMARTConfig,
+    get_method,
+)
 
 WORDS = "words"  # the baseline's text "encoder": trainable word embeddings, as in E.T.
 MAT_SITES = ("txt", "ans", "img", "act")  # h_txt, h_ans, h_img, h_act of the paper
@@ -52,39 +63,83 @@ def _check(ok: bool, message: str) -> None:
         raise ValueError(message)
 
 
+# The built-in methods other than MAT, each with one config for every site (MatConfig's field of
+# the method's name); "moment" and "random" use the per-site PerturbationConfigs.
+METHOD_CONFIGS = ("freelb", "pgd", "fgm", "smart", "r3f", "neftune")
+
+
 @dataclass(frozen=True)
 class MatConfig:
-    """MAT in MAPer: which inputs get a delta, the ascent passes, and each site's own config.
+    """The adversarial method in MAPer: which inputs get a delta, the method, and its configs.
 
-    Each site (txt, ans, img, act) has its own delta, moments, radius and step, as the paper
-    perturbs each modality separately. A key that is not a field here but is one of every
-    site's (`{"eps": 0.3}`) is set on all four (see `policies.overrides`).
+    With `method` "moment" (MAT, the paper) each site (txt, ans, img, act) has its own delta,
+    moments, radius and step, as the paper perturbs each modality separately; a key that is not
+    a field here but is one of every site's (`{"eps": 0.3}`) is set on all four (see
+    `policies.overrides`). "random" is MAT's control: the same per-site configs, random
+    directions. The other built-in methods (`mat.list_perturbations()`) take their one config
+    for every site from the field of their name (`freelb`, `smart`, ...); a plugin's method
+    takes `options`, keyword pairs for `mat.create_perturbation`.
 
     >>> mat = MatConfig(sites=("act",), act=PerturbationConfig(eps=0.5))
     >>> {site: cfg.eps for site, cfg in mat.on().items()}
     {'act': 0.5}
+    >>> MatConfig(method="freelb").site_config("txt").adv_lr
+    0.04
     """
 
     BROADCAST: ClassVar[tuple[str, ...]] = MAT_SITES
 
     sites: tuple[str, ...] = MAT_SITES  # the sites that get a delta; () is no MAT
-    steps: int = 3  # AdversarialTrainer ascent passes: one clean pass + steps-1 perturbed. 3 is
-    # two MAT updates, the fewest at which the moments act: after one (t=1), m_hat = g and
-    # v_hat = g^2, so the step is sign(g) normalised whatever the betas (dialmat-fgm is that)
+    method: str = "moment"  # a registered perturbation method (mat.list_perturbations())
+    steps: int = 3  # passes of the ascent methods (moment, random, freelb, pgd, fgm): one clean
+    # pass + steps-1 perturbed. 3 is two MAT updates, the fewest at which the moments act: after
+    # one (t=1), m_hat = g and v_hat = g^2, so the step is sign(g) normalised whatever the betas
+    # (dialmat-fgm is that). smart, r3f and neftune run their own schedules and do not read it
     txt: PerturbationConfig = PerturbationConfig()
     ans: PerturbationConfig = PerturbationConfig()
     img: PerturbationConfig = PerturbationConfig()
     act: PerturbationConfig = PerturbationConfig()
+    freelb: FreeLBConfig = FreeLBConfig()
+    pgd: PGDConfig = PGDConfig()
+    fgm: FGMConfig = FGMConfig()
+    smart: SMARTConfig = SMARTConfig()
+    r3f: R3FConfig = R3FConfig()
+    neftune: NEFTuneConfig = NEFTuneConfig()
+    options: tuple[tuple[str, Any], ...] = ()  # a plugin method's options, for every site
 
     def __post_init__(self) -> None:
         unknown = [s for s in self.sites if s not in MAT_SITES]
         _check(not unknown, f"unknown MAT sites {unknown}; valid: {', '.join(MAT_SITES)}")
         _check(len(set(self.sites)) == len(self.sites), f"a MAT site is named twice: {self.sites}")
         _check(self.steps >= 2, "mat.steps counts the clean pass too: it must be >= 2")
+        builtin = self.method in ("moment", "random", *METHOD_CONFIGS)
+        _check(
+            not (builtin and self.options),
+            f"mat.options are a plugin method's; {self.method!r} is built in: set "
+            + (
+                "the sites' configs (mat.txt, ...)"
+                if self.method in ("moment", "random")
+                else f"mat.{self.method}"
+            ),
+        )
+        if self.sites and not builtin:
+            try:
+                get_method(self.method)
+            except KeyError as exc:  # did-you-mean and every method, as a config error
+                raise ValueError(f"mat.method: {exc}") from None
 
     def on(self) -> dict[str, PerturbationConfig]:
-        """The perturbation config of every site that is on, in `sites` order."""
+        """The MAT (per-site) config of every site that is on, in `sites` order."""
         return {site: getattr(self, site) for site in self.sites}
+
+    def site_config(self, site: str) -> Any:
+        """The config `method` gets at `site`: its own for MAT, the method's shared one else,
+        None for a plugin's (which takes `options`)."""
+        if self.method == "moment":
+            return getattr(self, site)
+        if self.method == "random":
+            return dataclasses.replace(getattr(self, site), direction="random")
+        return getattr(self, self.method) if self.method in METHOD_CONFIGS else None
 
 
 @dataclass(frozen=True)

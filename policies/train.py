@@ -159,13 +159,15 @@ def _epoch_line(state: TrainState, seconds: float) -> str:
 
 def make_mat(
     model: MAPer, spec: PolicySpec, seed: int, net: nn.Module | None = None
-) -> tuple[dict[str, mat.MomentPerturbation], mat.AdversarialTrainer | None]:
-    """The MAT sites of `spec` on `model`, and the adversary that steps them (None: no sites).
+) -> tuple[dict[str, mat.Perturbation], mat.AdversarialTrainer | None]:
+    """The perturbation sites of `spec` on `model`, and the adversary that steps them (None: no
+    sites).
 
-    Each site that `spec.config.mat` turns on gets its own perturbation with that site's own
-    config (`mat.txt`, `mat.act`, ...) and a seed of its own, derived from `seed`. `net` is the
-    module the adversary runs (for its batch-norm statistics and DDP's `no_sync`): `model` by
-    default, or its DDP wrapper.
+    Each site that `spec.config.mat` turns on gets its own perturbation of the config's
+    `method`, with that method's config for the site (`mat.txt`, ... for MAT; `mat.freelb`, ...
+    for the others; `mat.options` for a plugin's) and a seed of its own, derived from `seed`.
+    `net` is the module the adversary runs (for its batch-norm statistics and DDP's
+    `no_sync`): `model` by default, or its DDP wrapper.
 
     >>> from policies.config import TINY_ENCODERS, PolicyConfig
     >>> from policies.data import Vocab
@@ -180,18 +182,26 @@ def make_mat(
     >>> for site in sites.values():
     ...     site.remove()
     """
+    cfg = spec.config.mat
     modules, sites = model.sites(), {}
-    for i, (name, site) in enumerate(spec.config.mat.on().items()):
-        sites[name] = mat.MomentPerturbation(
-            modules[name], config=site, name=name, seed=seed * 10 + i
+    for i, name in enumerate(cfg.sites):
+        site_config = cfg.site_config(name)
+        options = {"config": site_config} if site_config is not None else dict(cfg.options)
+        method = "moment" if cfg.method == "random" else cfg.method  # random: its config says so
+        sites[name] = mat.create_perturbation(
+            method, modules[name], seed=seed * 10 + i, site=name, **options
         )
+    if not sites:
+        return sites, None
     net = model if net is None else net
-    adversary = (
-        mat.AdversarialTrainer(sites, steps=spec.config.mat.steps, mode="ascent", model=net)
-        if sites
-        else None
-    )
-    return sites, adversary
+    ascent = next(iter(sites.values())).schedule == "ascent"
+    steps, mode = (cfg.steps, "ascent") if ascent else (None, None)
+    return sites, mat.AdversarialTrainer(sites, steps=steps, mode=mode, model=net)
+
+
+def needs_logits(adversary: mat.AdversarialTrainer | None) -> bool:
+    """Whether the adversary's method compares with the clean prediction (SMART, R3F)."""
+    return adversary is not None and adversary.schedule in ("smart", "r3f")
 
 
 class _Trainer:
@@ -246,8 +256,12 @@ class _Trainer:
             _loss, self.net, inputs, actions, objects, batch_counts, config, weight
         )
         if self.adversary is not None:
+            if needs_logits(self.adversary):
+                closure = functools.partial(closure, with_logits=True)
             masks = {k: v for k, v in self.model.site_masks(inputs).items() if k in self.sites}
-            loss_value = self.adversary.step(closure, masks=masks).clean_loss
+            stats = self.adversary.step(closure, masks=masks)
+            # NEFTune and FreeLB have no clean pass: their loss is that of the perturbed ones.
+            loss_value = stats.adv_loss if stats.clean_loss is None else stats.clean_loss
         else:
             loss = closure()
             loss.backward()
@@ -381,10 +395,12 @@ def validation_loss(
     return total
 
 
-def _loss(net, inputs, actions, objects, batch_counts, config, weight=1.0):
+def _loss(net, inputs, actions, objects, batch_counts, config, weight=1.0, with_logits=False):
     logits, obj_logits = net(inputs)  # through a DDP wrapper when there is one, for its hooks
     loss = imitation_loss(logits, obj_logits, actions, objects, batch_counts, config.object_weight)
-    return loss * weight if weight != 1.0 else loss
+    loss = loss * weight if weight != 1.0 else loss
+    # SMART's and R3F's KL term compares the action predictions of the real (unpadded) steps.
+    return (loss, logits[actions != -100]) if with_logits else loss
 
 
 def _generator(seed: int, epoch: int, batch: int) -> torch.Generator:

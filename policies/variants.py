@@ -17,6 +17,7 @@ K=2, so under a preset that already runs K=2, such as quick, it is DialMAT itsel
 | `dialmat` | CLIP text + DeBERTa | CLIP image + ResNet | txt, ans, img, act |
 | `dialmat-random` | as dialmat | as dialmat | all four, random directions (a control) |
 | `dialmat-fgm` | as dialmat | as dialmat | all four, K=2: one update (a control) |
+| `dialmat-freelb`, `-smart`, `-r3f`, `-neftune` | as dialmat | as dialmat | all four, that method |
 
 >>> make_config("dialmat-mat-action").mat.sites
 ('act',)
@@ -96,6 +97,34 @@ BUILTIN = (  # name, overrides, Table 1 label, the paper's (SR, PWSR) or None, d
         "one step, K=2 (control)",
         None,
         "DialMAT with one MAT update per batch (sign(g), normalised): is it the moments?",
+    ),
+    (
+        "dialmat-freelb",
+        {"mat": {"method": "freelb"}},
+        "FreeLB",
+        None,
+        "DialMAT's sites with FreeLB instead of MAT (mat.freelb; K = mat.steps passes)",
+    ),
+    (
+        "dialmat-smart",
+        {"mat": {"method": "smart"}},
+        "SMART",
+        None,
+        "DialMAT's sites with SMART's smoothness term instead of MAT (mat.smart)",
+    ),
+    (
+        "dialmat-r3f",
+        {"mat": {"method": "r3f"}},
+        "R3F",
+        None,
+        "DialMAT's sites with R3F's noise and KL term instead of MAT (mat.r3f)",
+    ),
+    (
+        "dialmat-neftune",
+        {"mat": {"method": "neftune"}},
+        "NEFTune",
+        None,
+        "DialMAT's sites with NEFTune's noise instead of MAT (mat.neftune; no extra pass)",
     ),
 )
 BUILTIN_VARIANTS = tuple(row[0] for row in BUILTIN)

@@ -167,6 +167,9 @@ def test_errors_name_the_dotted_path_the_type_and_the_choices():
         ({"policy.mat.img.eps": -1}, "policy.mat.img: MAT config: eps must be a number > 0"),
         ({"policy.heads": 5}, "policy: d_model must be a multiple of heads"),
         ({"policy.mat.sites": ["txt", "hands"]}, "unknown MAT sites ['hands']"),
+        ({"policy.mat.method": "freelbb"}, "unknown perturbation 'freelbb' (did you mean 'freelb'"),
+        ({"policy.mat.freelb.norm": "l3"}, "FreeLB config: unknown norm 'l3'; valid: l2, linf"),
+        ({"policy.mat.options.adv_lr": 0.1}, "mat.options are a plugin method's; 'moment'"),
     ]
     for overrides, message in cases:
         with pytest.raises(ConfigError) as err:
@@ -192,9 +195,18 @@ def test_apply_merges_and_replaces_as_written():
         check_keys(PolicyConfig, {"mat.nope": 1}, "policy")
 
 
+def test_a_method_and_its_config_are_set_from_the_command_line():
+    overrides = parse_assignments(["policy.mat.method=freelb", "policy.mat.freelb.adv_lr=0.01"])
+    config = resolve("quick", "dialmat", 0, overrides).policy.mat
+    assert config.method == "freelb" and config.site_config("txt").adv_lr == 0.01
+    assert resolve("quick", "dialmat-smart", 0, {}).policy.mat.site_config("act").norm_p == "inf"
+    random = resolve("quick", "dialmat-random", 0, {}).policy.mat
+    assert random.method == "moment" and random.site_config("img").direction == "random"
+
+
 def test_a_config_rebuilds_identically_from_its_json():
     for preset in ("quick", "standard", "paper", "tiny"):
-        for variant in ("baseline", "dialmat-mat-action", "dialmat"):
+        for variant in ("baseline", "dialmat-mat-action", "dialmat", "dialmat-smart"):
             config = resolve(preset, variant, 3, {"policy.mat.txt.eps": 0.25})
             again = from_data(RunConfig, json.loads(json.dumps(to_data(config))))
             assert again == config and again.policy.encoder_options == config.policy.encoder_options

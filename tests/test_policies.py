@@ -66,11 +66,14 @@ def test_every_variant_builds_trains_and_acts(name, make_performer, tiny_demos, 
     assert record.steps >= 1 and record.asked == []
 
 
-def test_mat_sites_make_the_training_step_differ(make_performer, tiny_demos, tmp_path):
-    # Same seed, same batch: with MAT on, the update is not the clean one.
+@pytest.mark.parametrize(
+    "variant", ["dialmat", "dialmat-freelb", "dialmat-smart", "dialmat-r3f", "dialmat-neftune"]
+)
+def test_mat_sites_make_the_training_step_differ(variant, make_performer, tiny_demos, tmp_path):
+    # Same seed, same batch: with a method on, the update is not the clean one.
     _, train, valid, _ = tiny_demos
     runs = {}
-    for name in ("dialmat", "dialmat-no-mat"):
+    for name in (variant, "dialmat-no-mat"):
         performer, tables, vtables = make_performer(
             name, dropout=0.0, attention_dropout=0.0, input_dropout=0.0
         )
@@ -78,9 +81,7 @@ def test_mat_sites_make_the_training_step_differ(make_performer, tiny_demos, tmp
             performer, ONE_EPOCH, train, tables, valid, vtables, tmp_path / name, False, 1
         )
         runs[name] = performer.model.state_dict()
-    assert any(
-        not torch.equal(runs["dialmat"][k], runs["dialmat-no-mat"][k]) for k in runs["dialmat"]
-    )
+    assert any(not torch.equal(runs[variant][k], runs["dialmat-no-mat"][k]) for k in runs[variant])
 
 
 def test_a_third_party_variant_registers_and_bad_overrides_are_named(register_plugin):
