@@ -143,18 +143,57 @@ BUILTIN["quick-pretrained"] = (
 # a model cannot escape by scaling its embeddings. Radius 0.003 and K=3 were chosen on
 # pseudo_valid only (seeds 0-3, paired with w/o MAT, SR difference): 0.001 +0.032, 0.003 +0.039,
 # 0.01 +0.005 at K=3; K=2 at radius 0.003 for 30 epochs (the same wall time) +0.028 (README).
+# The other methods get the same budget, not a tuned one: a perturbation of norm 0.003 r per
+# sample (r the clean output's norm), their other settings at their anchors' defaults. FreeLB:
+# steps and ball 0.003 r, its start U(-1, 1) * m / sqrt(L d) with m = 0.003 sqrt(3) (its
+# expected norm 0.003 r); SMART: normalised to 0.003 r per sample in L2; R3F and NEFTune:
+# uniform noise whose expected norm is 0.003 r (bound 0.003 sqrt(3) x the group's RMS).
+MATCHED = 0.003 * 3**0.5  # a uniform draw's bound whose expected norm is 0.003 r
 BUILTIN["decisive"] = (
     merge(
         BUILTIN["quick-pretrained"][0],
         {
             "task": {"preset": "quick-large-unseen"},
-            "policy": {"mat": {"radius": "relative", "eps": 0.003, "step_size": 0.003, "steps": 3}},
+            "policy": {
+                "mat": {
+                    "radius": "relative",
+                    "eps": 0.003,
+                    "step_size": 0.003,
+                    "steps": 3,
+                    "freelb": {
+                        "radius": "relative",
+                        "adv_lr": 0.003,
+                        "max_norm": 0.003,
+                        "init_mag": MATCHED,
+                    },
+                    "smart": {
+                        "radius": "relative",
+                        "eps": 0.003,
+                        "norm_p": "l2",
+                        "granularity": "sample",
+                    },
+                    "r3f": {"radius": "relative", "eps": MATCHED},
+                    "neftune": {"radius": "relative", "alpha": MATCHED},
+                }
+            },
             "train": {"epochs": 20, "max_demos": 600},
         },
     ),
     10,
-    "MAT's decisive test: shifted data, 600 demos, MiniLM, 10 seeds, 2 controls; ~2 h on 2 cores",
-    ("baseline", "dialmat-no-mat", "dialmat", "dialmat-random", "dialmat-fgm", "dialmat-mat-text"),
+    "MAT's decisive test: shifted data, 600 demos, MiniLM, 10 seeds, 2 controls, 4 other "
+    "methods; ~2.5 h on 2 cores",
+    (
+        "baseline",
+        "dialmat-no-mat",
+        "dialmat",
+        "dialmat-random",
+        "dialmat-fgm",
+        "dialmat-mat-text",
+        "dialmat-freelb",
+        "dialmat-smart",
+        "dialmat-r3f",
+        "dialmat-neftune",
+    ),
 )
 
 
