@@ -37,3 +37,14 @@ def test_the_layout_section_matches_the_tree():
     assert packages <= named, packages - named
     for name in files:
         assert list(root.glob(f"*/**/{name}")) or (root / name).exists(), name
+
+
+def test_the_other_methods_example_runs(capsys):
+    text = README.read_text()
+    section = text.split("## The other methods", 1)[1]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    exec(compile(code, str(README), "exec"), {})
+    lines = capsys.readouterr().out.splitlines()
+    assert "'freelb'" in lines[0] and "'neftune'" in lines[0]
+    passes = {line.split()[0]: int(line.split()[1]) for line in lines[1:]}
+    assert passes == {"freelb": 3, "smart": 3, "r3f": 2, "neftune": 1}  # the table's forwards
