@@ -114,3 +114,84 @@ def test_ddp_matches_one_process_on_the_whole_batch(tmp_path):
 def _gloo_available():
     if not dist.is_available() or not dist.is_gloo_available():
         pytest.skip("torch.distributed with gloo is not available in this build")
+
+
+# -- the other methods' schedules under DDP ---------------------------------------------------
+
+METHODS = {  # FreeLB and PGD from zero are deterministic: they can match one process exactly
+    "freelb": {"init_mag": 0.0, "adv_lr": 0.2, "max_norm": 0.5},
+    "pgd": {"eps": 0.5, "step_size": 0.2},
+    "smart": {},
+    "r3f": {"eps": 0.1},
+    "neftune": {"alpha": 1.0},
+}
+
+
+def method_step(name, model, inner, tokens, labels, ddp_model=None):
+    pert = mat.create_perturbation(name, inner.tok, seed=1, **METHODS[name])
+    trainer = mat.AdversarialTrainer({"txt": pert}, model=ddp_model)
+
+    def closure():
+        logits = model(tokens).mean(dim=1)
+        return F.cross_entropy(logits, labels), logits
+
+    for _ in range(2):  # a second step: a reducer left expecting gradients would fail here
+        for p in inner.parameters():
+            p.grad = None
+        trainer.step(closure)
+    pert.remove()
+    return [p.grad.clone() for p in inner.parameters()]
+
+
+def method_worker(rank, store, out):
+    dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=WORLD)
+    torch.manual_seed(0)
+    inner = Model()
+    model = DDP(inner)
+    calls = []
+
+    def counting(state, bucket):
+        calls.append(1)
+        return allreduce_hook(state, bucket)
+
+    model.register_comm_hook(dist.group.WORLD, counting)
+    tokens, labels = data()
+    share = slice(rank * BATCH // WORLD, (rank + 1) * BATCH // WORLD)
+    loss_of(model, tokens[share], labels[share]).backward()  # one synced backward's buckets
+    results = {"buckets": len(calls)}
+    for name in METHODS:
+        calls.clear()
+        grads = method_step(name, model, inner, tokens[share], labels[share], ddp_model=model)
+        results[name] = {"grads": grads, "calls": len(calls)}
+    torch.save(results, out)
+    dist.destroy_process_group()
+
+
+@pytest.mark.slow
+def test_every_schedule_syncs_once_per_step_under_ddp(tmp_path):
+    ctx = mp.get_context("spawn")
+    outs = [tmp_path / f"rank{r}.pt" for r in range(WORLD)]
+    procs = [
+        ctx.Process(target=method_worker, args=(r, tmp_path / "store", outs[r]))
+        for r in range(WORLD)
+    ]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(timeout=180)
+    assert all(p.exitcode == 0 for p in procs), [p.exitcode for p in procs]
+    ranks = [torch.load(o) for o in outs]
+    torch.manual_seed(0)
+    single = Model()
+    tokens, labels = data()
+    calls = {name: ranks[0][name]["calls"] for name in METHODS}
+    # Every method, whatever its passes: one synced backward per step, 2 steps.
+    assert calls == {name: 2 * ranks[0]["buckets"] for name in METHODS}, calls
+    for name in METHODS:
+        # Both ranks hold the same, all-reduced gradients.
+        for a, b in zip(ranks[0][name]["grads"], ranks[1][name]["grads"]):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+        if name in ("freelb", "pgd"):  # and they are one process's on the whole batch
+            want = method_step(name, single, single, tokens, labels)
+            for got, expected in zip(ranks[0][name]["grads"], want):
+                torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-7)
