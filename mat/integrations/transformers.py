@@ -1,0 +1,409 @@
+"""Any `mat` method inside the Hugging Face `Trainer`, on the model's input embeddings.
+
+What a user writes (model, `TrainingArguments` and data as for a plain `Trainer`):
+
+    from mat.integrations.transformers import AdversarialHFTrainer
+
+    trainer = AdversarialHFTrainer(model=model, args=args, train_dataset=train_dataset,
+                                   perturbation="freelb", perturbation_config={"adv_lr": 0.1})
+    trainer.train()
+
+`perturbation` is a registered method's name (`mat.list_perturbations()`: moment, freelb, pgd,
+fgm, smart, r3f, neftune, random, plugins'), its options in `perturbation_config`; or a
+`mat.Perturbation` made already, e.g. by `attach`. `AdversarialTrainer`'s options (steps, mode,
+clean_weight, kl_weight, freeze_bn) go in `adversarial_config`. Each `training_step` runs the
+method's whole schedule on its micro-batch, the attention mask as the padding mask; the
+optimizer step, clipping, scheduler, logging and checkpoints stay the Trainer's. Evaluation and
+prediction run in eval mode, where the hook is an exact no-op.
+
+How it meets the Trainer's machinery:
+- Gradient accumulation: every pass's loss is divided as the installed Trainer's own
+  `training_step` divides its loss: by the micro-batches of the window, unless the loss is
+  normalised over the window already (`loss_is_scaled_for_ga`, or a model that takes
+  `num_items_in_batch`). The delta's gradient is that of the divided loss, so a window of two
+  batches of b moves parameters and per-sample deltas as one batch of 2b would. Caveat, the
+  Trainer's as much as ours (transformers issue 47688): a head that accepts `**kwargs` but
+  ignores `num_items_in_batch` (e.g. `BertForSequenceClassification` in transformers 5) gets
+  its loss left undivided, so k accumulated batches give k times the gradient; set
+  `trainer.model_accepts_loss_kwargs = False` after construction to have it divided.
+- AMP: the accelerator's `GradScaler` is `AdversarialTrainer`'s `scaler`: each pass's loss is
+  scaled for its backward, delta gradients are unscaled before a step, and an overflow skips
+  that update (and the optimizer's step, as the scaler always does). Autocast is accelerate's.
+- DDP: the step's trainer gets the wrapped model, so every backward of a step but the last runs
+  in `no_sync()` (the Trainer already wraps a window's earlier micro-batches in it).
+- Refused, with the reason: DeepSpeed and Megatron-LM (their engines own backward), DataParallel
+  (replicas in threads would share one delta), LOMO optimizers (a fused backward), and
+  `TrainingArguments.neftune_noise_alpha` alongside (use `perturbation="neftune"`).
+
+Training logs gain `adv_loss` (the mean perturbed-pass task loss) and `delta_norm/<site>`.
+Checkpoints hold the model, not the sites' state: a universal delta starts afresh on resume
+(save `trainer.perturbation.state_dict()` yourself to carry it over).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import torch
+from torch import nn
+from transformers import Trainer
+
+from mat.perturbation import Perturbation
+from mat.registry import create_perturbation
+from mat.trainer import AdversarialTrainer, StepStats
+
+DEFAULT_SITE = "input_embeddings"  # the site name `attach` and the trainer use by default
+ADVERSARIAL_OPTIONS = ("steps", "mode", "clean_weight", "kl_weight", "freeze_bn")
+
+
+def unwrap(model: nn.Module) -> nn.Module:
+    """The model inside its training wrappers, however nested: DDP, DataParallel, FSDP and
+    DeepSpeed (`.module`), `torch.compile` (`._orig_mod`) and PEFT (`get_base_model()`).
+
+    >>> inner = nn.Linear(2, 2)
+    >>> unwrap(nn.DataParallel(nn.DataParallel(inner))) is inner
+    True
+    """
+    seen = [model]
+    while True:
+        if isinstance(getattr(model, "_orig_mod", None), nn.Module):
+            model = model._orig_mod
+        elif callable(getattr(model, "get_base_model", None)):  # a PEFT model
+            model = model.get_base_model()
+        elif _is_wrapper(model):
+            model = model.module
+        else:
+            return model
+        if any(model is m for m in seen):  # a wrapper that returns itself: nothing more inside
+            return model
+        seen.append(model)
+
+
+def _is_wrapper(model: nn.Module) -> bool:
+    # A model may hold a submodule called `module`: only a class without input embeddings of
+    # its own (DDP, DataParallel, FSDP, a DeepSpeed engine) counts as a wrapper.
+    inner = getattr(model, "module", None)
+    return isinstance(inner, nn.Module) and not hasattr(type(model), "get_input_embeddings")
+
+
+def input_embeddings(model: nn.Module) -> nn.Module:
+    """`get_input_embeddings()` of the model inside `model`'s wrappers; an error naming the
+    model's type when it has none.
+
+    >>> input_embeddings(nn.Linear(2, 2))
+    Traceback (most recent call last):
+    ...
+    TypeError: Linear has no get_input_embeddings(); ...
+    """
+    inner = unwrap(model)
+    what = type(inner).__name__
+    if inner is not model:
+        what += f" (inside {type(model).__name__})"
+    hint = (
+        "attach works on a transformers PreTrainedModel (or a wrapper of one); to perturb "
+        "another module use mat.create_perturbation(method, module)"
+    )
+    get = getattr(inner, "get_input_embeddings", None)
+    if not callable(get):
+        raise TypeError(f"{what} has no get_input_embeddings(); {hint}")
+    try:
+        embeddings = get()
+    except NotImplementedError as err:
+        raise TypeError(f"{what} has no input embeddings ({err}); {hint}") from err
+    if not isinstance(embeddings, nn.Module):
+        raise TypeError(
+            f"{what}.get_input_embeddings() returned {type(embeddings).__name__}, not a module; "
+            f"{hint}"
+        )
+    return embeddings
+
+
+def attach(
+    model: nn.Module,
+    method: str = "moment",
+    *,
+    seed: int = 0,
+    site: str = DEFAULT_SITE,
+    **config: Any,
+) -> Perturbation:
+    """A `method` perturbation (any registered name) on `model`'s input embeddings, `config`
+    its options. Wrappers (DDP, accelerate, torch.compile, PEFT) are looked through; the model
+    is untouched but for the hook (`.remove()` takes it off).
+
+    >>> from transformers import BertConfig, BertModel
+    >>> tiny = BertConfig(vocab_size=20, hidden_size=8, num_hidden_layers=1,
+    ...                   num_attention_heads=1, intermediate_size=8)
+    >>> model = BertModel(tiny)
+    >>> pert = attach(model, "pgd", eps=0.1)
+    >>> pert.module is model.embeddings.word_embeddings, pert.name, pert.config.eps
+    (True, 'input_embeddings', 0.1)
+    >>> pert.remove()
+    """
+    return create_perturbation(method, input_embeddings(model), seed=seed, site=site, **config)
+
+
+class AdversarialHFTrainer(Trainer):
+    """A `transformers.Trainer` whose training step runs an adversarial method's passes.
+
+    Takes the Trainer's arguments, and: `perturbation` (a method's name, default "moment", the
+    paper's MAT; or a `mat.Perturbation`, or a mapping of site names to them, already attached
+    to this model), `perturbation_config` (the named method's options), `adversarial_config`
+    (`AdversarialTrainer`'s: steps, mode, clean_weight, kl_weight, freeze_bn) and
+    `perturbation_seed` (the site's own generator; default `args.seed`). `sites` maps site names
+    to perturbations; `last_stats` is the `StepStats` of the latest micro-batch.
+
+    The loss a step returns (and the Trainer logs as `loss`) is the clean pass's, the number a
+    plain Trainer logs for that batch; methods without a clean pass (NEFTune, FreeLB's random
+    start) return the perturbed passes' mean.
+
+        trainer = AdversarialHFTrainer(model=model, args=args, train_dataset=data,
+                                       perturbation="smart", perturbation_config={"weight": 10})
+        trainer.train()
+        trainer.last_stats.kl, trainer.sites["input_embeddings"].norm()
+    """
+
+    def __init__(
+        self,
+        *args: Any,
+        perturbation: str | Perturbation | Mapping[str, Perturbation] = "moment",
+        perturbation_config: Mapping[str, Any] | None = None,
+        adversarial_config: Mapping[str, Any] | None = None,
+        perturbation_seed: int | None = None,
+        **kwargs: Any,
+    ) -> None:
+        self.last_stats: StepStats | None = None
+        self._since_log: list[tuple[float, dict[str, float]]] = []
+        super().__init__(*args, **kwargs)
+        self._refuse_unsupported()
+        self.adversarial_config = _check_options(adversarial_config)
+        self.perturbation_seed = self.args.seed if perturbation_seed is None else perturbation_seed
+        if isinstance(perturbation, str):
+            self._method: str | None = perturbation
+            self._method_config = dict(perturbation_config or {})
+            self.sites: dict[str, Perturbation] = {}
+        else:
+            if perturbation_config:
+                raise TypeError(
+                    "AdversarialHFTrainer: perturbation_config configures a method given by "
+                    "name; this perturbation is made already (set its options when creating it)"
+                )
+            self._method, self._method_config = None, {}
+            self.sites = _named(perturbation)
+        self._model: nn.Module | None = None  # the unwrapped model the sites were checked on
+        self._embeddings: nn.Module | None = None
+        self._follow(self.model)
+        # Check steps, mode and the weights now, with the library's own messages, rather than
+        # at the first training step.
+        AdversarialTrainer(self.sites, model=self.model, **self.adversarial_config)
+
+    @property
+    def perturbation(self) -> Perturbation:
+        """The one site's perturbation (an error when there are several: use `sites`)."""
+        if len(self.sites) != 1:
+            raise AttributeError(
+                f"AdversarialHFTrainer has {len(self.sites)} sites ({', '.join(self.sites)}); "
+                f"use trainer.sites[name]"
+            )
+        return next(iter(self.sites.values()))
+
+    def training_step(
+        self,
+        model: nn.Module,
+        inputs: dict[str, torch.Tensor | Any],
+        num_items_in_batch: torch.Tensor | int | None = None,
+    ) -> torch.Tensor:
+        """All the method's forwards and backwards on one micro-batch; returns the detached
+        loss, divided for gradient accumulation as the Trainer divides its own."""
+        self._follow(model)
+        prepare = getattr(self, "_prepare_context_parallel_inputs", None)  # recent Trainers
+        cp_context, inputs = prepare(model, inputs) if prepare else (contextlib.nullcontext, inputs)
+        with cp_context():
+            model.train()
+            if callable(getattr(self.optimizer, "train", None)):  # schedule-free optimizers
+                self.optimizer.train()
+            inputs = self._prepare_inputs(inputs)
+            self._check_inputs(inputs)
+            divisor = self._ga_divisor(num_items_in_batch)
+            # Built per step: the wrapped model (DDP) and the scaler exist once train() has
+            # prepared them, and the trainer itself holds no state between steps.
+            adversarial = AdversarialTrainer(
+                self.sites,
+                model=model,
+                scaler=getattr(self.accelerator, "scaler", None),
+                **self.adversarial_config,
+            )
+            needs_logits = adversarial.schedule in ("smart", "r3f") or adversarial.kl_weight > 0
+            closure = self._closure(model, inputs, num_items_in_batch, divisor, needs_logits)
+            stats = adversarial.step(closure, masks=self._masks(inputs))
+        self.last_stats = stats
+        self._since_log.append((stats.adv_loss * divisor, stats.delta_norm))
+        loss = stats.clean_loss if stats.clean_loss is not None else stats.adv_loss
+        return torch.tensor(loss, device=self.args.device)
+
+    def log(self, logs: dict[str, float], *args: Any, **kwargs: Any) -> None:
+        """The Trainer's log, with `adv_loss` and `delta_norm/<site>` (means over the
+        micro-batches since the last log) beside a training log's `loss`."""
+        if "loss" in logs and self._since_log:
+            n = len(self._since_log)
+            logs = {**logs, "adv_loss": sum(a for a, _ in self._since_log) / n}
+            for name in self._since_log[-1][1]:
+                norms = [norm.get(name, 0.0) for _, norm in self._since_log]
+                logs[f"delta_norm/{name}"] = sum(norms) / n
+            self._since_log = []
+        super().log(logs, *args, **kwargs)
+
+    # -- pieces -----------------------------------------------------------------------------
+
+    def _closure(
+        self,
+        model: nn.Module,
+        inputs: Mapping[str, Any],
+        num_items_in_batch: torch.Tensor | int | None,
+        divisor: int,
+        needs_logits: bool,
+    ) -> Callable[[], Any]:
+        extra = {} if num_items_in_batch is None else {"num_items_in_batch": num_items_in_batch}
+
+        def closure() -> Any:
+            with self.compute_loss_context_manager():
+                # A fresh dict each pass: compute_loss pops "labels" when it smooths them.
+                loss, outputs = self.compute_loss(model, dict(inputs), return_outputs=True, **extra)
+            if divisor != 1:
+                loss = loss / divisor
+            logits = _logits(outputs)
+            if logits is None:
+                if needs_logits:
+                    raise TypeError(
+                        f"AdversarialHFTrainer: {type(outputs).__name__} output has no logits; "
+                        f"SMART, R3F and kl_weight > 0 compare perturbed with clean logits"
+                    )
+                return loss
+            return loss, logits
+
+        return closure
+
+    def _ga_divisor(self, num_items_in_batch: torch.Tensor | int | None) -> int:
+        """What the Trainer's own training_step divides the loss by: the window's micro-batches,
+        or 1 when the loss is normalised over the window already."""
+        scaled = getattr(self, "loss_is_scaled_for_ga", None)  # a Trainer attribute, set or not
+        if scaled is None:
+            counted = getattr(self, "model_accepts_loss_kwargs", False)
+            counted = counted and num_items_in_batch is not None  # the model divides by the count
+            own_loss = getattr(self, "compute_loss_func", None) is not None
+            scaled = counted or own_loss
+        if scaled:
+            return 1
+        return int(
+            getattr(self, "current_gradient_accumulation_steps", None)
+            or self.args.gradient_accumulation_steps
+        )
+
+    def _masks(self, inputs: Mapping[str, Any]) -> dict[str, torch.Tensor] | None:
+        # The attention mask fits the embeddings' leading axes (B, L) when it is input_ids'
+        # shape; a site elsewhere in the model gets no mask.
+        mask, ids = inputs.get("attention_mask"), inputs.get("input_ids")
+        if not (isinstance(mask, torch.Tensor) and isinstance(ids, torch.Tensor)):
+            return None
+        if mask.shape != ids.shape:
+            return None
+        return {n: mask for n, p in self.sites.items() if p.module is self._embeddings}
+
+    def _check_inputs(self, inputs: Mapping[str, Any]) -> None:
+        on_embeddings = [n for n, p in self.sites.items() if p.module is self._embeddings]
+        if on_embeddings and inputs.get("input_ids") is None and "inputs_embeds" in inputs:
+            raise ValueError(
+                f"AdversarialHFTrainer: the batch passes inputs_embeds, so the input embeddings "
+                f"never run and site(s) {on_embeddings} would perturb nothing; pass input_ids, "
+                f"or attach the site to another module"
+            )
+
+    def _follow(self, model: nn.Module) -> None:
+        """Keep the sites on the model being trained: a method given by name is attached (again,
+        when model_init made a new model); a given Perturbation must be inside the model."""
+        inner = unwrap(model)
+        if inner is self._model:
+            return
+        try:
+            self._embeddings = input_embeddings(inner)
+        except TypeError:
+            if self._method is not None:
+                raise
+            self._embeddings = None  # a plain nn.Module with the user's own sites
+        if self._method is not None:
+            for pert in self.sites.values():
+                pert.remove()
+            pert = attach(inner, self._method, seed=self.perturbation_seed, **self._method_config)
+            self.sites = {pert.name: pert}
+        else:
+            modules = {id(m) for m in inner.modules()}
+            outside = [n for n, p in self.sites.items() if id(p.module) not in modules]
+            if outside:
+                raise ValueError(
+                    f"AdversarialHFTrainer: site(s) {outside} perturb modules that are not part "
+                    f"of the {type(inner).__name__} being trained; attach them to this model "
+                    f"(with model_init, pass the method's name instead)"
+                )
+        self._model = inner
+
+    def _refuse_unsupported(self) -> None:
+        backend = getattr(self.accelerator, "distributed_type", None)
+        if backend in ("DEEPSPEED", "MEGATRON_LM"):  # DistributedType is a str enum
+            raise ValueError(
+                f"AdversarialHFTrainer: {backend} runs backward in its engine, and "
+                f"AdversarialTrainer calls backward itself; use DDP or FSDP"
+            )
+        if self.args.n_gpu > 1:
+            raise ValueError(
+                f"AdversarialHFTrainer: {self.args.n_gpu} GPUs in one process means "
+                f"DataParallel, whose replicas would share one delta across threads; launch "
+                f"with torchrun (DDP), or make one GPU visible"
+            )
+        if self.args.optim in ("lomo", "adalomo"):
+            raise ValueError(
+                f"AdversarialHFTrainer: optim={self.args.optim!r} fuses backward and the update; "
+                f"pick an optimizer that steps after backward (e.g. adamw_torch)"
+            )
+        if getattr(self.args, "neftune_noise_alpha", None) is not None:
+            raise ValueError(
+                "AdversarialHFTrainer: TrainingArguments.neftune_noise_alpha adds the Trainer's "
+                "own NEFTune hook on top; use perturbation='neftune', "
+                "perturbation_config={'alpha': ...} instead"
+            )
+
+
+def _check_options(options: Mapping[str, Any] | None) -> dict[str, Any]:
+    options = dict(options or {})
+    unknown = sorted(set(options) - set(ADVERSARIAL_OPTIONS))
+    if unknown:
+        taken = [k for k in unknown if k in ("model", "scaler")]
+        why = f" ({', '.join(taken)}: set by the trainer)" if taken else ""
+        raise TypeError(
+            f"AdversarialHFTrainer: unknown adversarial_config option(s) "
+            f"{', '.join(unknown)}{why}; valid: {', '.join(ADVERSARIAL_OPTIONS)}"
+        )
+    return options
+
+
+def _named(sites: Perturbation | Mapping[str, Perturbation]) -> dict[str, Perturbation]:
+    if isinstance(sites, Perturbation):
+        return {sites.name: sites}
+    if isinstance(sites, Mapping) and sites:
+        return dict(sites)
+    raise TypeError(
+        f"AdversarialHFTrainer: perturbation must be a method's name, a mat.Perturbation or a "
+        f"mapping of site names to them, got {type(sites).__name__}"
+    )
+
+
+def _logits(outputs: Any) -> torch.Tensor | None:
+    """The logits in a model's output: a ModelOutput's or dict's "logits", a tuple's second
+    element (the first is the loss), or the tensor itself."""
+    if isinstance(outputs, Mapping):  # ModelOutput is an OrderedDict
+        logits = outputs.get("logits")
+    elif isinstance(outputs, (tuple, list)):
+        logits = outputs[1] if len(outputs) > 1 else None
+    else:
+        logits = outputs
+    return logits if isinstance(logits, torch.Tensor) else None
