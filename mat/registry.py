@@ -48,11 +48,25 @@ class Method:
     description: str = ""
     source: str = "mat"  # "mat" for the built-ins, else the plugin that registered it
 
+    @property
+    def schedule(self) -> str:
+        """The trainer schedule of a class factory's perturbations ("?" for other factories)."""
+        return getattr(self.factory, "schedule", "?")
 
-def _random(module: nn.Module, **config: Any) -> MomentPerturbation:
-    if "direction" in config:
-        raise TypeError("perturbation 'random' sets direction='random' itself; leave it out")
-    return MomentPerturbation(module, direction="random", **config)
+
+class RandomDirection(MomentPerturbation):
+    """MAT's control: the moment update's norms along random directions (`direction="random"`).
+
+    >>> RandomDirection(nn.Linear(2, 2)).config.direction
+    'random'
+    """
+
+    method = "random"
+
+    def __init__(self, module: nn.Module, **config: Any) -> None:
+        if "direction" in config:
+            raise TypeError("perturbation 'random' sets direction='random' itself; leave it out")
+        super().__init__(module, direction="random", **config)
 
 
 BUILTINS = {
@@ -65,7 +79,7 @@ BUILTINS = {
         Method("smart", SMART, "SMART/ALUM: one step on the KL to the clean logits (Jiang 2020)"),
         Method("r3f", R3F, "R3F: noise and a symmetric KL to the clean logits (Aghajanyan 2021)"),
         Method("neftune", NEFTune, "NEFTune: uniform noise alpha/sqrt(L*d) (Jain et al. 2024)"),
-        Method("random", _random, "MAT's norms along random directions (a control)"),
+        Method("random", RandomDirection, "MAT's norms along random directions (a control)"),
     )
 }
 _registered: dict[str, Method] = {}

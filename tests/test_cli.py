@@ -3,6 +3,7 @@
 import argparse
 import importlib.util
 import json
+import re
 import subprocess
 import sys
 from importlib import metadata
@@ -76,6 +77,14 @@ def test_perf_all_prints_one_table_of_every_ratio():
     assert sum("cache read over encoding" in m for m in summary) == 5  # the tiny ones, MiniLM
 
 
+def test_perturbations_command_lists_every_method_and_its_options():
+    out = dialmat("perturbations").stdout
+    for name, schedule in (("freelb", "ascent"), ("smart", "smart"), ("neftune", "noise")):
+        assert re.search(rf"^{name}\s+{schedule}\s+mat\s", out, re.M), out
+    verbose = dialmat("perturbations", "r3f", "-v").stdout
+    assert "eps = 1e-05" in verbose and "weight = 1.0" in verbose and "freelb" not in verbose
+
+
 def test_encoders_command_lists_modality_and_plugin():
     out = dialmat("encoders", "tiny-*").stdout
     assert "tiny-deberta" in out and "encoders.deberta" in out
@@ -94,7 +103,7 @@ def test_every_command_has_its_own_help_examples_and_option_help():
 
     parser = build_parser()
     (sub,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
-    assert len(sub.choices) == 10
+    assert len(sub.choices) == 11
     for name, command in sub.choices.items():
         text = command.format_help()
         assert command.description and "examples:" in text, name

@@ -15,8 +15,6 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.data import Dataset
 
-pytest.importorskip("transformers")
-pytest.importorskip("accelerate")  # transformers.Trainer needs it
 
 from transformers import (  # noqa: E402
     BertConfig,

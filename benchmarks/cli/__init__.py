@@ -15,6 +15,7 @@ from benchmarks.cli import (
     encoders,
     evaluate,
     perf,
+    perturbations,
     policies,
     report,
     scripted,
@@ -23,7 +24,19 @@ from benchmarks.cli import (
 )
 from benchmarks.cli.common import EXAMPLES, run_command, version
 
-COMMANDS = (perf, encoders, tasks, data, scripted, policies, train, ablate, report, evaluate)
+COMMANDS = (
+    perf,
+    encoders,
+    perturbations,
+    tasks,
+    data,
+    scripted,
+    policies,
+    train,
+    ablate,
+    report,
+    evaluate,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
