@@ -57,7 +57,9 @@ def run(model, inner, tokens, labels, ddp_model=None):
     return ascent_grads, uni.delta.clone()
 
 
-def worker(rank, store, out):
+def start(rank, store):
+    """This rank's process group, model (seed 0), its DDP wrapper, a list the all-reduces of
+    its buckets append to, and its share of the batch."""
     dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=WORLD)
     torch.manual_seed(0)
     inner = Model()
@@ -71,7 +73,26 @@ def worker(rank, store, out):
     model.register_comm_hook(dist.group.WORLD, counting)
     tokens, labels = data()
     share = slice(rank * BATCH // WORLD, (rank + 1) * BATCH // WORLD)
-    tokens, labels = tokens[share], labels[share]
+    return inner, model, calls, tokens[share], labels[share]
+
+
+def spawn(worker, tmp_path):
+    """Run `worker(rank, store, out)` on WORLD processes; each rank's saved result."""
+    ctx = mp.get_context("spawn")
+    outs = [tmp_path / f"rank{r}.pt" for r in range(WORLD)]
+    procs = [
+        ctx.Process(target=worker, args=(r, tmp_path / "store", outs[r])) for r in range(WORLD)
+    ]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(timeout=180)
+    assert all(p.exitcode == 0 for p in procs), [p.exitcode for p in procs]
+    return [torch.load(o) for o in outs]
+
+
+def worker(rank, store, out):
+    inner, model, calls, tokens, labels = start(rank, store)
     loss_of(model, tokens, labels).backward()  # how many buckets one synced backward reduces
     buckets = len(calls)
     for p in inner.parameters():
@@ -83,17 +104,7 @@ def worker(rank, store, out):
 
 
 def test_ddp_matches_one_process_on_the_whole_batch(tmp_path):
-    ctx = mp.get_context("spawn")
-    outs = [tmp_path / f"rank{r}.pt" for r in range(WORLD)]
-    procs = [
-        ctx.Process(target=worker, args=(r, tmp_path / "store", outs[r])) for r in range(WORLD)
-    ]
-    for p in procs:
-        p.start()
-    for p in procs:
-        p.join(timeout=120)
-    assert all(p.exitcode == 0 for p in procs), [p.exitcode for p in procs]
-    results = [torch.load(o) for o in outs]
+    results = spawn(worker, tmp_path)
 
     torch.manual_seed(0)
     single = Model()
@@ -144,24 +155,12 @@ def method_step(name, model, inner, tokens, labels, ddp_model=None):
 
 
 def method_worker(rank, store, out):
-    dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=WORLD)
-    torch.manual_seed(0)
-    inner = Model()
-    model = DDP(inner)
-    calls = []
-
-    def counting(state, bucket):
-        calls.append(1)
-        return allreduce_hook(state, bucket)
-
-    model.register_comm_hook(dist.group.WORLD, counting)
-    tokens, labels = data()
-    share = slice(rank * BATCH // WORLD, (rank + 1) * BATCH // WORLD)
-    loss_of(model, tokens[share], labels[share]).backward()  # one synced backward's buckets
+    inner, model, calls, tokens, labels = start(rank, store)
+    loss_of(model, tokens, labels).backward()  # one synced backward's buckets
     results = {"buckets": len(calls)}
     for name in METHODS:
         calls.clear()
-        grads = method_step(name, model, inner, tokens[share], labels[share], ddp_model=model)
+        grads = method_step(name, model, inner, tokens, labels, ddp_model=model)
         results[name] = {"grads": grads, "calls": len(calls)}
     torch.save(results, out)
     dist.destroy_process_group()
@@ -169,18 +168,7 @@ def method_worker(rank, store, out):
 
 @pytest.mark.slow
 def test_every_schedule_syncs_once_per_step_under_ddp(tmp_path):
-    ctx = mp.get_context("spawn")
-    outs = [tmp_path / f"rank{r}.pt" for r in range(WORLD)]
-    procs = [
-        ctx.Process(target=method_worker, args=(r, tmp_path / "store", outs[r]))
-        for r in range(WORLD)
-    ]
-    for p in procs:
-        p.start()
-    for p in procs:
-        p.join(timeout=180)
-    assert all(p.exitcode == 0 for p in procs), [p.exitcode for p in procs]
-    ranks = [torch.load(o) for o in outs]
+    ranks = spawn(method_worker, tmp_path)
     torch.manual_seed(0)
     single = Model()
     tokens, labels = data()
