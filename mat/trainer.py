@@ -26,23 +26,27 @@ class StepStats:
     """What one `AdversarialTrainer.step` did (floats are detached Python numbers)."""
 
     clean_loss: float | None
-    """Pass 0's task loss, with a zero delta (ascent mode); None in free mode, which has no
-    clean pass."""
+    """The clean pass's task loss (ascent mode's pass 0, with a zero delta; SMART's and R3F's
+    first forward); None where there is no clean pass: free mode, NEFTune, and FreeLB (its pass
+    0 carries the random start)."""
     adv_loss: float
-    """The mean task loss of the perturbed passes (1..K-1 in ascent mode; the one pass in free
-    mode)."""
+    """The mean task loss of the perturbed passes (ascent: 1..K-1, or all K without a clean
+    pass; SMART: its probes and final pass; R3F: the noised pass; free mode, NEFTune: the one
+    pass)."""
     losses: tuple[float, ...]
-    """Every pass's task loss, in order: `losses[0] == clean_loss` in ascent mode."""
+    """Every forward's task loss, in order: `losses[0] == clean_loss` when there is one."""
     kl: float | None
-    """The mean symmetric-KL consistency term over the perturbed passes; None when `kl_weight`
-    is 0."""
+    """The mean symmetric-KL term over the perturbed passes that had one (`kl_weight` > 0;
+    SMART's and R3F's final term, unweighted); None when there was none."""
     delta_norm: dict[str, float]
-    """Per site: the mean group norm of the delta the last pass used (at most the site's radius,
-    `eps`; a fraction of the clean output's norm with a relative radius)."""
+    """Per site: the mean group norm of what the last pass added (MAT: at most the site's
+    radius `eps`, or that fraction of the clean output's norm with a relative radius)."""
     skipped: dict[str, int]
     """Per site: updates skipped in this step because the delta's gradient was not finite."""
     passes: int
-    """Forward and backward passes run (K in ascent mode, 1 in free mode)."""
+    """Forwards run (ascent: K; free mode and NEFTune: 1; SMART: 2 + its ascent steps; R3F:
+    2). Backwards: the same in ascent and free mode, 1 for R3F and NEFTune, and for SMART one
+    plus a delta-only gradient per probe."""
 
 
 class AdversarialTrainer:
