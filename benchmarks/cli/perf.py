@@ -15,8 +15,9 @@ def add_parser(sub) -> None:
         "performance suite: measured ratios, side by side in one run",
         """\
 examples:
-  dialmat perf                      every measurement: MAT, encoders, tasks, the policy
-  dialmat perf mat                  MAT's free and ascent modes against a clean step
+  dialmat perf                      every measurement: MAT, encoders, the cache, tasks, the policy
+  dialmat perf mat                  every adversarial method's step against a clean step
+  dialmat perf cache                the feature cache against ViT-L/14, DeBERTa-v3-base, ResNet-50
   dialmat perf policies             training from the cache vs re-encoding; batched evaluation
   dialmat perf mat --json perf.json also write the figures as JSON ('-' for stdout)
   dialmat perf mat --device cuda    the same on a GPU (peak memory from the CUDA allocator)
@@ -26,7 +27,7 @@ examples:
         "suite",
         nargs="?",
         default="all",
-        choices=["all", "mat", "encoders", "tasks", "policies"],
+        choices=["all", "mat", "encoders", "cache", "tasks", "policies"],
         help="what to measure (default: all)",
     )
     perf.add_argument("--device", default="cpu", help="cpu (default) or cuda[:N]")

@@ -1,9 +1,12 @@
 """The performance suite: every figure a ratio of two things measured side by side in one run.
 
 `run_suites` runs the named suite (or all of them, then the summary table of every ratio); the
-suites are `mat` (MAT's step time and memory), `encoders` (the feature cache), `tasks` (dialgrid
-against the bare BabyAI bot) and `policies` (training from the cache, batched evaluation).
-`smoke=True` runs each at the small sizes of `SMOKE`: seconds, for tests.
+suites are `mat` (step time and memory of every adversarial method against a clean step),
+`encoders` (the tiny encoders and MiniLM, and their feature cache), `cache` (the feature cache
+at the paper's encoder sizes: ViT-L/14, DeBERTa-v3-base, ResNet-50, random weights), `tasks`
+(dialgrid against the bare BabyAI bot) and `policies` (training from the cache, batched
+evaluation). `smoke=True` runs each at the small sizes of `SMOKE`: seconds (the paper-sized
+encoders: half a minute), for tests.
 """
 
 from __future__ import annotations
@@ -11,11 +14,12 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-SUITES = ("mat", "encoders", "tasks", "policies")
+SUITES = ("mat", "encoders", "cache", "tasks", "policies")
 # Per suite, the arguments of a seconds-long smoke run (`dialmat perf --quick`).
 SMOKE: dict[str, dict[str, Any]] = {
     "mat": dict(vocab=50, d_model=16, layers=1, heads=2, seq_len=8, batch=4, rounds=3),
     "encoders": dict(items=64, repeats=1),
+    "cache": dict(frames=2, sentences=4, batch_size=2, reads=2),  # builds take most of it
     "tasks": dict(per_level=10, rounds=1),
     "policies": dict(scale=0.02, batches=3, batch_size=8, episodes=4, envs=4, rounds=1),
 }
@@ -49,6 +53,8 @@ def run_suites(
             cfg = dataclasses.replace(cfg, device=device, memory=memory, threads=threads)
             cfg = cfg if rounds is None else dataclasses.replace(cfg, rounds=rounds)
             results[name] = module.run(cfg)
+        elif name == "cache":
+            results[name] = module.run(module.CachePerfConfig(**(SMOKE[name] if smoke else {})))
         else:
             results[name] = module.run(**(SMOKE[name] if smoke else {}))
         tables.append(module.format_table(results[name]))

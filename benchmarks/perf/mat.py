@@ -1,16 +1,19 @@
-"""What MAT costs: step time and peak memory of free and ascent mode against a clean step.
+"""What each adversarial method costs: step time and peak memory against a clean step.
 
-All modes run in one process on identical copies of one small transformer, interleaved round by
-round so drifts in machine load hit every mode alike; each figure is a median over rounds.
+Every row runs in one process on an identical copy of one small transformer, interleaved round by
+round so drifts in machine load hit every row alike; each figure is a median over rounds. The
+rows are MAT's free mode and ascent K=2 and K=3 (with the issue's targets), then every other
+built-in method of `mat` on its own default schedule (`AdversarialTrainer({"tok": pert})`).
+Forward and backward passes are counted, not assumed: hooks on the transformer count one step.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
-import resource
 import statistics
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
@@ -39,13 +42,61 @@ class MatPerfConfig:
     seed: int = 0
 
 
-# (name, passes, target ratio over a clean step); the targets are the issue's.
-MODES = (
-    ("clean", 1, None),
-    ("free", 1, 1.10),
-    ("ascent K=2", 2, 1.05 * 2),
-    ("ascent K=3", 3, 1.05 * 3),
+@dataclass(frozen=True)
+class Mode:
+    """One row: a method on the embeddings' output and how the trainer runs it.
+
+    >>> Mode("fgm", "fgm", {"eps": 1.0}).trainer  # {}: the method's own schedule
+    {}
+    """
+
+    name: str  # the row's name ("mode" in the JSON; MAT's rows keep the names the README cites)
+    method: str | None = None  # a registered perturbation; None is a clean step
+    config: dict[str, Any] = field(default_factory=dict)  # the method's options
+    trainer: dict[str, Any] = field(default_factory=dict)  # AdversarialTrainer's steps and mode
+    target: float | None = None  # the issue's ceiling on the time ratio (MAT's modes only)
+
+
+MAT_ASCENT = {"eps": 1.0, "step_size": 0.5}
+MAT_MODES = (
+    Mode("clean"),
+    Mode(
+        "free",
+        "moment",
+        {"eps": 1.0, "step_size": 0.1, "granularity": "universal"},
+        {"mode": "free"},
+        1.10,
+    ),
+    Mode("ascent K=2", "moment", MAT_ASCENT, {"steps": 2, "mode": "ascent"}, 1.05 * 2),
+    Mode("ascent K=3", "moment", MAT_ASCENT, {"steps": 3, "mode": "ascent"}, 1.05 * 3),
 )
+# The other built-ins, in this order, at absolute radii near MAT's eps = 1 per sample (the
+# embeddings are N(0, 1), so a sample's norm is sqrt(L * d), about 90 at the full size). The cost
+# does not depend on them; sizes like these keep every step's losses and gradients finite.
+METHOD_CONFIGS: dict[str, dict[str, Any]] = {
+    "freelb": {"adv_lr": 0.5, "init_mag": 0.5, "max_norm": 1.0},
+    "pgd": {"eps": 1.0, "step_size": 0.5},
+    "fgm": {"eps": 1.0},  # one step of length eps
+    "random": {"eps": 1.0, "step_size": 0.5},  # MAT's norms, random directions
+    "smart": {"eps": 1.0, "norm_p": "l2", "granularity": "sample"},
+    "r3f": {"eps": 0.02},  # U(-0.02, 0.02) per entry: a sample's norm about 1 at 64 x 128
+    "neftune": {"alpha": 1.7},  # a sample's noise norm is about alpha / sqrt(3), so 1
+}
+
+
+def modes() -> tuple[Mode, ...]:
+    """The clean step and MAT's three modes, then every other built-in method (a new built-in
+    appears with its default config); plugins' methods are left out.
+
+    >>> [m.name for m in modes()][:5]
+    ['clean', 'free', 'ascent K=2', 'ascent K=3', 'freelb']
+    """
+    names = mat.list_perturbations()
+    builtin = [n for n in names if mat.get_method(n).source == "mat" and n != "moment"]
+    order = [n for n in METHOD_CONFIGS if n in builtin] + [
+        n for n in builtin if n not in METHOD_CONFIGS
+    ]
+    return MAT_MODES + tuple(Mode(n, n, METHOD_CONFIGS.get(n, {})) for n in order)
 
 
 class TinyTransformer(nn.Module):
@@ -63,9 +114,9 @@ class TinyTransformer(nn.Module):
 
 
 class Runner:
-    """One mode's model, optimizer and (for MAT modes) trainer; `step()` is one training step."""
+    """One mode's model, optimizer and (for a method) trainer; `step()` is one training step."""
 
-    def __init__(self, cfg: MatPerfConfig, mode: str, passes: int):
+    def __init__(self, cfg: MatPerfConfig, mode: Mode):
         torch.manual_seed(cfg.seed)
         self.model = TinyTransformer(cfg).to(cfg.device)
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=1e-3)
@@ -75,25 +126,57 @@ class Runner:
         )
         self.labels = torch.randint(0, cfg.classes, (cfg.batch,), generator=g).to(cfg.device)
         self.trainer = None
-        if mode == "free":
-            pert = mat.MomentPerturbation(
-                self.model.embed, eps=1.0, step_size=0.1, granularity="universal"
+        if mode.method is not None:
+            pert = mat.create_perturbation(
+                mode.method, self.model.embed, seed=cfg.seed, **mode.config
             )
-            self.trainer = mat.AdversarialTrainer({"tok": pert}, mode="free")
-        elif mode.startswith("ascent"):
-            pert = mat.MomentPerturbation(self.model.embed, eps=1.0, step_size=0.5)
-            self.trainer = mat.AdversarialTrainer({"tok": pert}, steps=passes, mode="ascent")
+            self.trainer = mat.AdversarialTrainer({"tok": pert}, **mode.trainer)
 
-    def loss(self) -> torch.Tensor:
-        return F.cross_entropy(self.model(self.tokens), self.labels)
+    def closure(self) -> tuple[torch.Tensor, torch.Tensor]:
+        # (loss, logits) for every method: SMART and R3F compare with the clean logits, the
+        # others ignore them.
+        logits = self.model(self.tokens)
+        return F.cross_entropy(logits, self.labels), logits
 
     def step(self) -> None:
         if self.trainer is None:
-            self.loss().backward()
+            self.closure()[0].backward()
         else:
-            self.trainer.step(self.loss)
+            self.trainer.step(self.closure)
         self.opt.step()
         self.opt.zero_grad(set_to_none=True)
+
+    def schedule(self) -> str:
+        """What the trainer runs, in words: "ascent K=3", "free", "smart, 1 probe", "r3f"."""
+        t = self.trainer
+        if t is None:
+            return "clean"
+        if t.schedule == "ascent":
+            return "free" if t.mode == "free" else f"ascent K={t.steps}"
+        if t.schedule == "smart":
+            return f"smart, {t.probes} probe{'s' if t.probes != 1 else ''}"
+        return t.schedule
+
+    def count_passes(self) -> tuple[int, int]:
+        """(forwards, backwards) through the transformer in one step, counted by hooks: a
+        backward is a gradient reaching its output, so SMART's probe (a gradient for delta
+        alone) counts, and one backward call through two forwards' graphs counts twice."""
+        counts = {"forward": 0, "backward": 0}
+
+        def backward_hook(grad: torch.Tensor) -> None:
+            counts["backward"] += 1
+
+        def forward_hook(module: nn.Module, args: Any, output: torch.Tensor) -> None:
+            counts["forward"] += 1
+            if output.requires_grad:
+                output.register_hook(backward_hook)
+
+        handle = self.model.encoder.register_forward_hook(forward_hook)
+        try:
+            self.step()
+        finally:
+            handle.remove()
+        return counts["forward"], counts["backward"]
 
 
 def _sync(device: str) -> None:
@@ -101,28 +184,37 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def _cpu_peak_mb(cfg: MatPerfConfig, mode: str, passes: int) -> float:
-    """Peak resident memory growth over the training steps, in a fresh process for this mode."""
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(1) as pool:
-        return pool.apply(_cpu_peak_worker, (cfg, mode, passes))
+def _cpu_peaks_mb(cfg: MatPerfConfig, all_modes: tuple[Mode, ...]) -> list[float]:
+    """Peak resident memory growth over each mode's steps, each in a fresh process, two at a
+    time (sharing the cores slows them but moves no one's peak)."""
+    # Each worker forks from a server that imported torch once and ran nothing (no thread pool
+    # yet, so forking is safe): eleven fresh processes cost one torch import, not eleven.
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload([__name__, "torch._dynamo"])  # optimizers import dynamo: 2 s
+    with ctx.Pool(2, maxtasksperchild=1) as pool:
+        return pool.starmap(_cpu_peak_worker, [(cfg, m) for m in all_modes], chunksize=1)
 
 
-def _rss_mb() -> float:
-    with open("/proc/self/statm") as f:
-        pages = int(f.read().split()[1])
-    return pages * resource.getpagesize() / 2**20
+def _status_mb(field: str) -> float:
+    """A /proc/self/status field (VmRSS, VmHWM: kB), in MB."""
+    with open("/proc/self/status") as f:
+        line = next(line for line in f if line.startswith(f"{field}:"))
+    return int(line.split()[1]) / 1024
 
 
-def _cpu_peak_worker(cfg: MatPerfConfig, mode: str, passes: int) -> float:
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    runner = Runner(cfg, mode, passes)
-    before = _rss_mb()
+def _cpu_peak_worker(cfg: MatPerfConfig, mode: Mode) -> float:
+    # One thread each (two workers run at once): threads change a step's time, not the
+    # tensors it holds, and spinning thread pools of two processes on two cores crawl.
+    torch.set_num_threads(1)
+    runner = Runner(cfg, mode)
+    # Reset the peak to the current size (Linux >= 4.0): what a forked process inherited from
+    # its parent is not this mode's.
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+    before = _status_mb("VmRSS")
     for _ in range(cfg.warmup + cfg.memory_steps):
         runner.step()
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
-    return max(peak - before, 0.0)
+    return max(_status_mb("VmHWM") - before, 0.0)
 
 
 def _cuda_peak_mb(runner: Runner, cfg: MatPerfConfig) -> float:
@@ -141,10 +233,12 @@ def run(cfg: MatPerfConfig = MatPerfConfig(), progress: bool = True) -> dict:
         raise RuntimeError(f"perf mat: device {cfg.device!r} asked for, but CUDA is not available")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    runners = {name: Runner(cfg, name, passes) for name, passes, _ in MODES}
+    all_modes = modes()
+    runners = {m.name: Runner(cfg, m) for m in all_modes}
     for runner in runners.values():
         for _ in range(cfg.warmup):
             runner.step()
+    passes = {name: runner.count_passes() for name, runner in runners.items()}
     times: dict[str, list[float]] = {name: [] for name in runners}
     names = list(runners)
     for r in progress_bar(range(cfg.rounds), desc="perf mat", unit="round", disable=not progress):
@@ -158,14 +252,14 @@ def run(cfg: MatPerfConfig = MatPerfConfig(), progress: bool = True) -> dict:
             times[name].append(time.perf_counter() - start)
     memory: dict[str, float | None] = {name: None for name in runners}
     if cfg.memory:
-        for name, passes, _ in MODES:
-            if cfg.device.startswith("cuda"):
-                memory[name] = _cuda_peak_mb(runners[name], cfg)
-            else:
-                memory[name] = _cpu_peak_mb(cfg, name, passes)
+        if cfg.device.startswith("cuda"):
+            memory = {name: _cuda_peak_mb(runners[name], cfg) for name in names}
+        else:
+            memory = dict(zip(names, _cpu_peaks_mb(cfg, all_modes)))
     rows = []
-    for name, passes, target in MODES:
-        # The ratio is the median of per-round ratios: a round times every mode within a second,
+    for mode in all_modes:
+        name = mode.name
+        # The ratio is the median of per-round ratios: a round times every mode within seconds,
         # so load that comes and goes on a shared machine cancels out of each pair.
         ratios = np.array(times[name]) / np.array(times["clean"])
         ratio = float(np.median(ratios))
@@ -174,12 +268,16 @@ def run(cfg: MatPerfConfig = MatPerfConfig(), progress: bool = True) -> dict:
         rows.append(
             {
                 "mode": name,
-                "passes": passes,
+                "method": mode.method,
+                "schedule": runners[name].schedule(),
+                "config": mode.config,
+                "forward": passes[name][0],
+                "backward": passes[name][1],
                 "ms_per_step": statistics.median(times[name]) * 1e3,
                 "ratio": ratio,
                 "ratio_ci95": [low, high],
-                "target": target,
-                "met": None if target is None else ratio <= target,
+                "target": mode.target,
+                "met": None if mode.target is None else ratio <= mode.target,
                 "peak_mb": mem,
                 "memory_ratio": None
                 if mem is None or not memory["clean"]
@@ -213,7 +311,7 @@ def _device_name(device: str) -> str:
 def format_table(result: dict) -> str:
     cfg = result["config"]
     memory_note = (
-        "peak memory: growth of peak RSS over the steps, one fresh process per mode"
+        "peak memory: growth of peak RSS over the steps, a fresh one-thread process per mode"
         if not cfg["device"].startswith("cuda")
         else "peak memory: max_memory_allocated above the resident model"
     )
@@ -222,14 +320,16 @@ def format_table(result: dict) -> str:
         f"batch {cfg['batch']} x {cfg['seq_len']} tokens"
     )
     header = (
-        f"{'mode':<12} {'passes':>6} {'ms/step':>9} {'x clean':>8} {'95% CI':>13} "
-        f"{'target':>8} {'met':>4} "
-        f"{'peak MB':>8} {'x clean':>8}"
+        f"{'method':<8} {'schedule':<14} {'fwd':>3} {'bwd':>3} {'ms/step':>9} {'x clean':>8} "
+        f"{'95% CI':>15} {'target':>7} {'met':>4} {'peak MB':>8} {'x clean':>8}"
     )
     lines: list[str] = [
-        f"MAT overhead: {model}, on {result['device']}, torch {result['torch']}",
+        f"Adversarial training overhead: {model}, on {result['device']}, torch {result['torch']}",
         f"x clean: median over {cfg['rounds']} rounds of per-round ratios (a round times one "
         f"step of every mode), with a bootstrap 95% CI; {memory_note}",
+        "fwd/bwd: passes through the transformer per step, counted; a bwd is a gradient "
+        "through it (SMART's probe: for delta alone; SMART's and R3F's one backward call "
+        "runs through two forwards)",
         "",
         header,
     ]
@@ -240,7 +340,8 @@ def format_table(result: dict) -> str:
         mem_ratio = "-" if r["memory_ratio"] is None else f"{r['memory_ratio']:.2f}"
         ci = "[{:.2f}, {:.2f}]".format(*r["ratio_ci95"])
         lines.append(
-            f"{r['mode']:<12} {r['passes']:>6} {r['ms_per_step']:>9.2f} {r['ratio']:>8.2f} "
-            f"{ci:>13} {target:>8} {met:>4} {mem:>8} {mem_ratio:>8}"
+            f"{r['method'] or '-':<8} {r['schedule']:<14} {r['forward']:>3} {r['backward']:>3} "
+            f"{r['ms_per_step']:>9.2f} {r['ratio']:>8.2f} {ci:>15} {target:>7} {met:>4} "
+            f"{mem:>8} {mem_ratio:>8}"
         )
     return "\n".join(lines)

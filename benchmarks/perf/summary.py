@@ -15,14 +15,21 @@ def summary_rows(results: dict[str, Any]) -> list[tuple[str, float, str]]:
     """(measurement, ratio, what the ratio is) for every suite present in `results`."""
     rows: list[tuple[str, float, str]] = []
     for r in results.get("mat", {}).get("rows", []):
-        if r["mode"] != "clean":
-            rows.append((f"MAT {r['mode']} step over a clean step", r["ratio"], "time"))
-            if r.get("memory_ratio") is not None:
-                rows.append(
-                    (f"MAT {r['mode']} peak memory over clean", r["memory_ratio"], "memory")
-                )
+        if r["mode"] == "clean":
+            continue
+        # MAT's rows keep the names the README cites; the others are their method's (its
+        # schedule is in the suite's table).
+        name = f"MAT {r['mode']}" if r["method"] == "moment" else r["method"]
+        rows.append((f"{name} step over a clean step", r["ratio"], "time"))
+        if r.get("memory_ratio") is not None:
+            rows.append((f"{name} peak memory over clean", r["memory_ratio"], "memory"))
     for r in results.get("encoders", {}).get("rows", []):
         rows.append((f"{r['encoder']}: cache read over encoding", r["speedup"], "speed"))
+    for r in results.get("cache", {}).get("rows", []):
+        if r["available"]:  # an unavailable one has no ratio; its suite's table says why
+            weights = "" if r["weights"] != "random" else " (random weights)"
+            measurement = f"{r['encoder']}{weights}: cached features over encoding"
+            rows.append((measurement, r["speedup"], "speed"))
     tasks = results.get("tasks")
     if tasks:
         rows.append(
