@@ -34,8 +34,9 @@ def test_perf_mat_reports_every_mode(tmp_path):
     assert "ascent K=3" in proc.stdout and "x clean" in proc.stdout
     result = json.loads(path.read_text())["mat"]
     rows = {r["mode"]: r for r in result["rows"]}
-    assert list(rows) == ["clean", "free", "ascent K=2", "ascent K=3"]
-    assert [r["passes"] for r in rows.values()] == [1, 1, 2, 3]
+    assert list(rows)[:4] == ["clean", "free", "ascent K=2", "ascent K=3"]
+    assert [r["forward"] for r in list(rows.values())[:4]] == [1, 1, 2, 3]
+    assert set(rows) >= {"freelb", "pgd", "fgm", "random", "smart", "r3f", "neftune"}
     assert rows["clean"]["ratio"] == pytest.approx(1.0)
     for r in rows.values():
         assert r["ms_per_step"] > 0 and r["peak_mb"] is not None
@@ -75,6 +76,7 @@ def test_perf_all_prints_one_table_of_every_ratio():
     assert summary["training from the cache over re-encoding"] == r["policies"]["cached_over_live"]
     assert summary["batched evaluation over one at a time"] == r["policies"]["batched_over_single"]
     assert sum("cache read over encoding" in m for m in summary) == 5  # the tiny ones, MiniLM
+    assert sum("(random weights): cached features over encoding" in m for m in summary) == 4
 
 
 def test_perturbations_command_lists_every_method_and_its_options():
