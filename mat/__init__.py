@@ -25,6 +25,7 @@ from mat.registry import (
     get_method,
     list_perturbations,
     register_perturbation,
+    unregister_perturbation,
 )
 from mat.smart import SMART, SMARTConfig
 from mat.trainer import MODES, AdversarialTrainer, StepStats
@@ -58,4 +59,5 @@ __all__ = [
     "moment_update_",
     "register_perturbation",
     "symmetric_kl",
+    "unregister_perturbation",
 ]

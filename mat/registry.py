@@ -97,6 +97,13 @@ def register_perturbation(
     _registered[name] = Method(name, factory, description, source="register_perturbation")
 
 
+def unregister_perturbation(name: str) -> None:
+    """Remove a method `register_perturbation` added (built-ins and plugins' stay)."""
+    if name not in _registered:
+        raise KeyError(f"perturbation {name!r} was not added by register_perturbation")
+    del _registered[name]
+
+
 def add_source(source: Callable[[], Mapping[str, Method]]) -> None:
     """Let `source()` add methods (the plugin layer does, once); it is asked on each lookup."""
     if source not in _sources:

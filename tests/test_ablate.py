@@ -186,7 +186,7 @@ def test_an_ablation_runs_its_presets_variants_unless_told(register_plugin):
     table1 = ("baseline", "dialmat-no-mat", "dialmat-clip-text", "dialmat-mat-action", "dialmat")
     assert ablate.AblationConfig().variants == table1 == preset_info("quick").variants
     assert ablate.AblationConfig("tiny").variants == BUILTIN_VARIANTS
-    assert set(table1) < set(BUILTIN_VARIANTS) and len(BUILTIN_VARIANTS) == 9
+    assert set(table1) < set(BUILTIN_VARIANTS) and len(BUILTIN_VARIANTS) == 13
     assert ablate.AblationConfig("quick", ("dialmat",)).variants == ("dialmat",)
     assert _variants("all") == BUILTIN_VARIANTS and _variants(None) == ()
 

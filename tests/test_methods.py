@@ -377,9 +377,15 @@ def test_register_perturbation_adds_a_method_for_this_process():
         method = "halving-test"
 
     mat.register_perturbation("halving-test", Halving, description="a test method")
-    pert = mat.create_perturbation("halving-test", Identity(), eps=0.2)
-    assert isinstance(pert, Halving) and "halving-test" in mat.list_perturbations()
-    assert mat.get_method("halving-test").source == "register_perturbation"
+    try:
+        pert = mat.create_perturbation("halving-test", Identity(), eps=0.2)
+        assert isinstance(pert, Halving) and "halving-test" in mat.list_perturbations()
+        assert mat.get_method("halving-test").source == "register_perturbation"
+    finally:
+        mat.unregister_perturbation("halving-test")
+    assert "halving-test" not in mat.list_perturbations()
+    with pytest.raises(KeyError, match="not added by register_perturbation"):
+        mat.unregister_perturbation("pgd")
 
 
 def test_trainer_refuses_mixed_schedules_and_misplaced_options():
@@ -401,8 +407,6 @@ def test_trainer_refuses_mixed_schedules_and_misplaced_options():
 
 def test_state_dict_round_trip_for_every_method():
     for name in mat.list_perturbations():
-        if name == "halving-test":
-            continue
         a = mat.create_perturbation(name, nn.Linear(4, 4), seed=3)
         b = mat.create_perturbation(name, nn.Linear(4, 4), seed=99)
         x = torch.zeros(2, 3, 4)
