@@ -91,10 +91,11 @@ class MatConfig:
 
     sites: tuple[str, ...] = MAT_SITES  # the sites that get a delta; () is no MAT
     method: str = "moment"  # a registered perturbation method (mat.list_perturbations())
-    steps: int = 3  # passes of the ascent methods (moment, random, freelb, pgd, fgm): one clean
-    # pass + steps-1 perturbed. 3 is two MAT updates, the fewest at which the moments act: after
-    # one (t=1), m_hat = g and v_hat = g^2, so the step is sign(g) normalised whatever the betas
-    # (dialmat-fgm is that). smart, r3f and neftune run their own schedules and do not read it
+    steps: int | None = None  # passes of the ascent methods (moment, random, freelb, pgd, fgm):
+    # one clean pass + steps-1 perturbed; None is the method's own (3; FGM's 2). 3 is two MAT
+    # updates, the fewest at which the moments act: after one (t=1), m_hat = g and
+    # v_hat = g^2, so the step is sign(g) normalised whatever the betas (dialmat-fgm is that).
+    # smart, r3f and neftune run their own schedules and do not read it
     txt: PerturbationConfig = PerturbationConfig()
     ans: PerturbationConfig = PerturbationConfig()
     img: PerturbationConfig = PerturbationConfig()
@@ -111,7 +112,10 @@ class MatConfig:
         unknown = [s for s in self.sites if s not in MAT_SITES]
         _check(not unknown, f"unknown MAT sites {unknown}; valid: {', '.join(MAT_SITES)}")
         _check(len(set(self.sites)) == len(self.sites), f"a MAT site is named twice: {self.sites}")
-        _check(self.steps >= 2, "mat.steps counts the clean pass too: it must be >= 2")
+        _check(
+            self.steps is None or self.steps >= 2,
+            "mat.steps counts the clean pass too: it must be >= 2 (or null: the method's own)",
+        )
         builtin = self.method in ("moment", "random", *METHOD_CONFIGS)
         _check(
             not (builtin and self.options),

@@ -195,7 +195,7 @@ def make_mat(
         return sites, None
     net = model if net is None else net
     ascent = next(iter(sites.values())).schedule == "ascent"
-    steps, mode = (cfg.steps, "ascent") if ascent else (None, None)
+    steps, mode = (cfg.steps, "ascent") if ascent else (None, None)  # None: the method's K
     return sites, mat.AdversarialTrainer(sites, steps=steps, mode=mode, model=net)
 
 

@@ -314,3 +314,23 @@ def test_a_frame_its_episode_showed_before_keeps_its_features(make_performer):
         torch.testing.assert_close(feats[role], vectors, atol=1e-5, rtol=0)
         assert torch.equal(feats[role][0], first[role][0])  # copied, not encoded again
     assert [len(s) for s in seen] == [1, 2, 2]  # another episode's frame is its own new one
+
+
+def test_each_method_gets_its_own_passes_unless_mat_steps_says(make_performer):
+    from policies.train import make_mat
+
+    expected = {"dialmat": 3, "dialmat-freelb": 3, "dialmat-fgm": 2}
+    for variant, steps in expected.items():
+        performer, _, _ = make_performer(variant)
+        sites, adversary = make_mat(performer.model, performer.spec, seed=0)
+        assert adversary.steps == steps, variant
+        for site in sites.values():
+            site.remove()
+    performer, _, _ = make_performer("dialmat", mat={"method": "fgm"})
+    sites, adversary = make_mat(performer.model, performer.spec, seed=0)
+    assert type(sites["txt"]).__name__ == "FGM" and adversary.steps == 2  # FGM's own K
+    for site in sites.values():
+        site.remove()
+    performer, _, _ = make_performer("dialmat-smart", mat={"smart": {"ascent_steps": 2}})
+    sites, adversary = make_mat(performer.model, performer.spec, seed=0)
+    assert adversary.schedule == "smart" and adversary.probes == 2 and adversary.steps is None
