@@ -14,9 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 from torch.utils.data import Dataset
-
-
-from transformers import (  # noqa: E402
+from transformers import (
     BertConfig,
     BertForSequenceClassification,
     PretrainedConfig,
@@ -25,13 +23,13 @@ from transformers import (  # noqa: E402
     TrainingArguments,
 )
 
-import mat  # noqa: E402
-from mat.integrations.transformers import (  # noqa: E402
+import mat
+from mat.integrations.transformers import (
     AdversarialHFTrainer,
     attach,
     input_embeddings,
 )
-from mat.registry import UnknownPerturbation  # noqa: E402
+from mat.registry import UnknownPerturbation
 
 PAD = 0
 # A test config per built-in: perturbations small next to BERT's embeddings (entries ~0.02),
