@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -103,15 +104,15 @@ def test_killed_generation_resumes_without_rewriting(tmp_path):
     ]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
-    while len(list(out.glob("train/*/traj_data.json"))) < 20 and time.time() < deadline:
+
+    def finished() -> list[Path]:  # a temporary .name.xxx folder is one still being written
+        return [p for p in out.glob("train/*/traj_data.json") if not p.parent.name.startswith(".")]
+
+    while len(finished()) < 20 and time.time() < deadline:
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    done = {  # finished folders; a temporary .name.xxx folder may hold the one being written
-        p.parent.name: os.stat(p).st_mtime_ns
-        for p in out.glob("train/*/traj_data.json")
-        if not p.parent.name.startswith(".")
-    }
+    done = {p.parent.name: os.stat(p).st_mtime_ns for p in finished()}
     assert 20 <= len(done) < 200
     assert not json.loads((out / "dataset.json").read_text())["complete"]
     with pytest.raises(ValueError, match="did not finish; run the same"):
