@@ -57,3 +57,8 @@ class NEFTune(Perturbation):
         noise = self._draw(y.shape, "uniform", y.device)
         self._leaf = noise.mul_(magnitude if self._scale is None else magnitude * self._scale)
         return self._leaf
+
+    def _step(self, grad: torch.Tensor, scale: torch.Tensor | None) -> None:
+        # Never reached: the noise is drawn afresh each forward and takes no gradient, so
+        # update() returns False before stepping. Nothing to ascend.
+        return None

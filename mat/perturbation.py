@@ -7,6 +7,7 @@ arming, padding masks, granularities, the relative radius, state and checkpoints
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import dataclasses
 from collections.abc import Callable, Iterator
@@ -25,7 +26,7 @@ from mat.update import group_dims, group_norm, mean_group_norm
 SCHEDULES = ("ascent", "smart", "r3f", "noise")
 
 
-class Perturbation:
+class Perturbation(abc.ABC):
     """Adds a perturbation delta to a module's output, through a forward hook.
 
     The module is any `nn.Module` whose output (or the first element of a tuple output) is a
@@ -199,10 +200,11 @@ class Perturbation:
             self._step(grad, scale)
         return True
 
+    @abc.abstractmethod
     def _step(self, grad: torch.Tensor, scale: torch.Tensor | None) -> None:
         """Move self.delta (in place) by the finite gradient `grad` of its t-th update; `scale`
-        is r per group with a relative radius, else None."""
-        raise NotImplementedError(f"{type(self).__name__} does not implement _step")
+        is r per group with a relative radius, else None. Every method defines it (a class
+        without it cannot be instantiated); noise-only methods never get a gradient here."""
 
     def norm(self) -> float:
         """Mean norm of delta's groups (per sample, position, or whole); 0 before any forward."""

@@ -61,3 +61,8 @@ class R3F(Perturbation):
         noise = self._draw(y.shape, cfg.noise, y.device)
         self._leaf = noise.mul_(cfg.eps * _rms(self._scale, noise, self.granularity))
         return self._leaf
+
+    def _step(self, grad: torch.Tensor, scale: torch.Tensor | None) -> None:
+        # Never reached: the noise is drawn afresh each forward and takes no gradient, so
+        # update() returns False before stepping. Nothing to ascend.
+        return None
