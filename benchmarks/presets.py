@@ -143,39 +143,18 @@ BUILTIN["quick-pretrained"] = (
 # a model cannot escape by scaling its embeddings. Radius 0.003 and K=3 were chosen on
 # pseudo_valid only (seeds 0-3, paired with w/o MAT, SR difference): 0.001 +0.032, 0.003 +0.039,
 # 0.01 +0.005 at K=3; K=2 at radius 0.003 for 30 epochs (the same wall time) +0.028 (README).
-# The other methods get the same budget, not a tuned one: a perturbation of norm 0.003 r per
-# sample (r the clean output's norm), their other settings at their anchors' defaults. FreeLB:
-# steps and ball 0.003 r, its start U(-1, 1) * m / sqrt(L d) with m = 0.003 sqrt(3) (its
-# expected norm 0.003 r); SMART: normalised to 0.003 r per sample in L2; R3F and NEFTune:
-# uniform noise whose expected norm is 0.003 r (bound 0.003 sqrt(3) x the group's RMS).
-MATCHED = 0.003 * 3**0.5  # a uniform draw's bound whose expected norm is 0.003 r
+# Every method gets the same budget, not a tuned one: `budget=0.003` with a relative radius,
+# what every built-in method maps onto its own parameters (mat's budget table), so that the
+# mean norm of what each hook adds is 0.003 r per sample (r the clean output's norm; SMART's is
+# per token, 0.003 of each token's norm, the same 0.003 r per sample in all); their other
+# settings at their anchors' defaults. For MAT the map is eps = step_size = 0.003, as before.
+BUDGET = {"mat": {"options": {"budget": 0.003, "radius": "relative"}, "steps": 3}}
 BUILTIN["decisive"] = (
     merge(
         BUILTIN["quick-pretrained"][0],
         {
             "task": {"preset": "quick-large-unseen"},
-            "policy": {
-                "mat": {
-                    "radius": "relative",
-                    "eps": 0.003,
-                    "step_size": 0.003,
-                    "steps": 3,
-                    "freelb": {
-                        "radius": "relative",
-                        "adv_lr": 0.003,
-                        "max_norm": 0.003,
-                        "init_mag": MATCHED,
-                    },
-                    "smart": {
-                        "radius": "relative",
-                        "eps": 0.003,
-                        "norm_p": "l2",
-                        "granularity": "sample",
-                    },
-                    "r3f": {"radius": "relative", "eps": MATCHED},
-                    "neftune": {"radius": "relative", "alpha": MATCHED},
-                }
-            },
+            "policy": BUDGET,
             "train": {"epochs": 20, "max_demos": 600},
         },
     ),

@@ -88,3 +88,12 @@ def check_number(
         raise ValueError(
             f"{method} config: {field} must be a number {sign} {minimum}, got {value!r}"
         )
+
+
+def l2_budget_only(method: str, options: dict, field: str = "norm") -> None:
+    """budget= is an L2 norm per group; a Linf ball (or an inf-norm step) has none to map."""
+    if options.get(field, "l2") != "l2":
+        raise ValueError(
+            f"{method}: budget= is an L2 norm per group, and {field}={options[field]!r} is "
+            f"not; set that norm's own sizes instead, or use {field}='l2'"
+        )

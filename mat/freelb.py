@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
-from mat.config import RADII, check_choice, check_number
+from mat.config import RADII, check_choice, check_number, l2_budget_only
 from mat.perturbation import Perturbation
 from mat.update import group_dims, normalised_step_, project_
 
@@ -65,17 +65,24 @@ class FreeLB(Perturbation):
     config_class = FreeLBConfig
     clean_start = False  # pass 0 uses the random start (a clean pass only when init_mag = 0)
 
+    @classmethod
+    def budget_options(cls, budget: float, options: dict) -> dict:
+        """The ball, the step, and a start whose expected norm is the budget: max_norm = adv_lr
+        = budget, init_mag = budget * sqrt(3) (a U(-1, 1) draw's RMS is 1 / sqrt(3))."""
+        l2_budget_only(cls.__name__, options)
+        return {"adv_lr": budget, "max_norm": budget, "init_mag": budget * 3**0.5}
+
     def _init_delta(self, y: torch.Tensor) -> torch.Tensor:
         cfg = self.config
-        shape = self._shape_for(y)
+        shape = self.shape_for(y)
         if cfg.init_mag == 0:
             return torch.zeros(shape, dtype=torch.float32, device=y.device)
-        delta = self._masked(self._draw(shape, "uniform", y.device))
+        delta = self.masked(self.draw(shape, "uniform", y.device))
         if cfg.norm == "linf":
             return delta.mul_(cfg.init_mag)
         # FreeLB divides by sqrt(L * d): the count of a group's real entries.
         dims = group_dims(cfg.granularity, delta.ndim)
-        ones = self._masked(torch.ones(shape, device=y.device))
+        ones = self.masked(torch.ones(shape, device=y.device))
         count = ones.sum(dim=dims, keepdim=True).clamp_min(1.0)
         magnitude = cfg.init_mag / count.sqrt()
         if self._scale is not None:

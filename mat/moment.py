@@ -79,6 +79,12 @@ class MomentPerturbation(Perturbation):
             direction=direction,
         )
 
+    @classmethod
+    def budget_options(cls, budget: float, options: dict) -> dict:
+        """The ball and the step: eps = step_size = budget (one step reaches the ball's edge,
+        as the paper's unit step does its unit ball)."""
+        return {"eps": budget, "step_size": budget}
+
     def _step(self, grad: torch.Tensor, scale: torch.Tensor | None) -> None:
         moment_update_(self.delta, self.m, self.v, grad, self.t, self.config, scale)
         if self.config.direction == "random":
@@ -88,7 +94,7 @@ class MomentPerturbation(Perturbation):
         """The control: delta's norm per group kept, its direction drawn at random (on the CPU
         from this site's generator, so the same seed gives the same draws on any device)."""
         dims = group_dims(self.config.granularity, self.delta.ndim)
-        noise = self._masked(self._draw(self.delta.shape, "normal", self.delta.device))
+        noise = self.masked(self.draw(self.delta.shape, "normal", self.delta.device))
         tiny = torch.finfo(noise.dtype).tiny
         length = group_norm(self.delta, dims)
         self.delta.copy_(noise.div_(group_norm(noise, dims).clamp_min(tiny)).mul_(length))
@@ -97,7 +103,7 @@ class MomentPerturbation(Perturbation):
         if not self.config.init_std > 0:
             return super()._init_delta(y)  # zeros: the paper, HLSM-MAT, DialMAT
         # N(0, init_std^2), projected into the ball.
-        delta = self._draw(self._shape_for(y), "normal", y.device) * self.config.init_std
+        delta = self.draw(self.shape_for(y), "normal", y.device) * self.config.init_std
         if self._mask is not None and not self.persistent:
             delta = delta * self._mask_for(y).float()
         eps = self.config.eps if self._scale is None else self._scale * self.config.eps

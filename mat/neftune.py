@@ -2,7 +2,8 @@
 
 Anchor: Hugging Face `transformers/integrations/neftune.py` (`neftune_post_forward_hook`):
 `U(-alpha / sqrt(L * d), alpha / sqrt(L * d))` added to the input embeddings while the module is
-in training mode, L * d the output's entries per sample (padding included, as there). No extra
+in training mode, L * d the output's entries per sample (padding included, as there; the noise
+itself is masked off padded positions). No extra
 pass: the "noise" schedule is one forward and one backward. The paper's alpha: 5, 10 or 15.
 """
 
@@ -15,6 +16,7 @@ import torch
 
 from mat.config import RADII, check_choice, check_number
 from mat.perturbation import Perturbation
+from mat.schedule import NOISE
 
 
 @dataclass(frozen=True)
@@ -48,13 +50,20 @@ class NEFTune(Perturbation):
 
     method = "neftune"
     config_class = NEFTuneConfig
-    schedule = "noise"
+    schedule = NOISE
     default_steps = None
+
+    @classmethod
+    def budget_options(cls, budget: float, options: dict) -> dict:
+        """alpha = budget * sqrt(3): U(-1, 1) * alpha / sqrt(L d) has norm alpha / sqrt(3) over
+        a sample's L d entries. L counts padded positions (as Hugging Face's hook does), so a
+        padded sample gets less: budget * sqrt(real / all entries)."""
+        return {"alpha": budget * 3**0.5}
 
     def _added(self, y: torch.Tensor) -> torch.Tensor:
         entries = math.prod(y.shape[1:]) if y.ndim > 1 else 1
         magnitude = self.config.alpha / math.sqrt(entries)
-        noise = self._draw(y.shape, "uniform", y.device)
+        noise = self.draw(y.shape, "uniform", y.device)
         self._leaf = noise.mul_(magnitude if self._scale is None else magnitude * self._scale)
         return self._leaf
 

@@ -1,7 +1,8 @@
 """Perturbation: the forward hook every method in `mat` shares (MAT, FreeLB, SMART, ...).
 
 A method is a subclass that says what its delta starts as (`_init_delta`), how one gradient
-moves it (`_step`), and which schedule `AdversarialTrainer` runs for it (`schedule`); the hook,
+moves it (`_step`), which schedule `AdversarialTrainer` runs for it (`schedule`, a
+`mat.Schedule`), and what `budget=` means for its parameters (`budget_options`); the hook,
 arming, padding masks, granularities, the relative radius, state and checkpoints live here.
 """
 
@@ -17,13 +18,9 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from mat.update import group_dims, group_norm, mean_group_norm
-
-# How AdversarialTrainer runs a method's passes (see mat.trainer):
-# "ascent": K passes, the delta updated between them, parameter gradients averaged (MAT, FreeLB,
-#   PGD); "smart": a clean pass, ascent probes on the KL term, a final regularised pass;
-#   "r3f": a clean and a noised forward, one backward; "noise": one noised pass (NEFTune).
-SCHEDULES = ("ascent", "smart", "r3f", "noise")
+from mat.config import check_number
+from mat.schedule import ASCENT, Schedule
+from mat.update import group_dims, group_norm
 
 
 class Perturbation(abc.ABC):
@@ -38,19 +35,26 @@ class Perturbation(abc.ABC):
     update count t live here, in float32, outside the model's parameters, buffers and optimizer.
 
     Subclasses set `method` (the registry name), `config_class` (a frozen dataclass of their
-    hyper-parameters), `schedule` (one of `SCHEDULES`), `clean_start` (an ascent's pass 0 adds
-    zeros, so its loss is the clean loss), `default_steps` (an ascent's passes when the trainer
-    is given none), `state_names` (extra float32 tensors shaped like delta, e.g. MAT's moments),
-    and implement `_step(grad, scale)`; `_init_delta(y)` defaults to zeros.
+    hyper-parameters), `schedule` (a `mat.Schedule`: `mat.ASCENT` by default, or one of their
+    own), `clean_start` (an ascent's pass 0 adds zeros, so its loss is the clean loss),
+    `default_steps` (an ascent's passes when the trainer is given none), `state_names` (extra
+    float32 tensors shaped like delta, e.g. MAT's moments), implement `_step(grad, scale)`, and
+    may override `_init_delta(y)` (zeros) and `budget_options(budget, options)`.
 
     Shared options of every config that has them: `granularity` ("sample": one group per
     sample, "token": per position, "universal": one vector kept across batches) and `radius`
-    ("absolute" lengths, or "relative": fractions of the clean output's norm per group).
+    ("absolute" lengths, or "relative": fractions of the clean output's norm r per group).
+
+    `budget=eps` (a keyword beside the method's own options) means the same for every built-in
+    method: the mean per-group norm of what the hook adds is eps (eps r with a relative
+    radius); at most eps for the ascent methods, whose ball it is. Each method maps it onto
+    its own parameters (`budget_options`; the table is in the README); an option given
+    explicitly overrides the map.
     """
 
     method: ClassVar[str] = ""
     config_class: ClassVar[type]
-    schedule: ClassVar[str] = "ascent"
+    schedule: ClassVar[Schedule] = ASCENT
     clean_start: ClassVar[bool] = True
     default_steps: ClassVar[int | None] = 3
     state_names: ClassVar[tuple[str, ...]] = ()
@@ -83,7 +87,7 @@ class Perturbation(abc.ABC):
                 f"{kind}: config must be a {self.config_class.__name__}, "
                 f"got {type(config).__name__}"
             )
-        self.config = config if config is not None else self._make_config(options)
+        self.config = config if config is not None else self.make_config(options)
         self.module = module
         self.name = name or type(module).__name__
         # Its own generator: switching a method on never shifts the global RNG stream.
@@ -96,19 +100,46 @@ class Perturbation(abc.ABC):
         self._armed = False
         self._clean = False  # armed, but adds zeros: the clean pass that still yields a gradient
         self._leaf: torch.Tensor | None = None  # what the hook added; its .grad drives update()
-        self._scale: torch.Tensor | None = None  # r per group of the last pass (relative radius)
+        self._r: torch.Tensor | None = None  # r per group of the last pass: the clean norm
+        self._scale: torch.Tensor | None = None  # r where the radius is relative, else None
         self._mask: torch.Tensor | None = None
+        self._pass_mask: torch.Tensor | None = None  # the mask as the last pass applied it
         self._handle = module.register_forward_hook(self._hook)
 
-    def _make_config(self, options: dict[str, Any]) -> Any:
-        valid = [f.name for f in dataclasses.fields(self.config_class)]
-        unknown = sorted(set(options) - set(valid))
+    @classmethod
+    def make_config(cls, options: dict[str, Any], base: Any = None) -> Any:
+        """The `config_class` instance for `options` (the method's fields, and `budget`) over
+        `base` (an instance; default: the class's defaults). `budget` is mapped first, so an
+        option given beside it wins; an unknown option names the valid ones.
+
+        >>> from mat.freelb import FreeLB
+        >>> FreeLB.make_config({"budget": 0.01, "adv_lr": 0.02}).max_norm
+        0.01
+        """
+        options = dict(options)
+        valid = [f.name for f in dataclasses.fields(cls.config_class)]
+        unknown = sorted(set(options) - {*valid, "budget"})
         if unknown:
             raise TypeError(
-                f"{type(self).__name__}: unknown option(s) {', '.join(unknown)}; "
-                f"valid: {', '.join(valid)}"
+                f"{cls.__name__}: unknown option(s) {', '.join(unknown)}; "
+                f"valid: {', '.join([*valid, 'budget'])}"
             )
-        return self.config_class(**options)
+        budget = options.pop("budget", None)
+        fields = dataclasses.asdict(base) if base is not None else {}
+        if budget is not None:
+            check_number(cls.__name__, "budget", budget)
+            fields.update(cls.budget_options(float(budget), options))
+        fields.update(options)
+        return cls.config_class(**fields)
+
+    @classmethod
+    def budget_options(cls, budget: float, options: dict[str, Any]) -> dict[str, Any]:
+        """The config fields `budget=` sets (the method's own map; `options` are the ones given
+        beside it, for methods whose map depends on them). A method without one refuses it."""
+        raise TypeError(
+            f"{cls.__name__}: takes no budget= (it defines no budget_options); "
+            f"set its own options instead"
+        )
 
     # -- what the config says -----------------------------------------------------------------
 
@@ -207,13 +238,41 @@ class Perturbation(abc.ABC):
         without it cannot be instantiated); noise-only methods never get a gradient here."""
 
     def norm(self) -> float:
-        """Mean norm of delta's groups (per sample, position, or whole); 0 before any forward."""
-        return 0.0 if self.delta is None else mean_group_norm(self.delta, self.granularity)
+        """Mean norm of delta's groups (per sample, position, or whole); 0 before any forward.
+        Padded positions carry no delta (the methods zero them) and count nothing."""
+        if self.delta is None:
+            return 0.0
+        return self._mean_norms(self.delta.detach().float(), None)[0]
 
     @property
     def pass_delta(self) -> torch.Tensor | None:
-        """What the hook added in the current pass (zeros in a clean pass); None before it ran."""
-        return None if self._leaf is None else self._leaf.detach()
+        """What the hook added in the current pass (zeros in a clean pass, nothing on padded
+        positions); None before it ran. A universal delta's is the vector added at every real
+        position."""
+        if self._leaf is None:
+            return None
+        added = self._leaf.detach()
+        if self._pass_mask is None or self.persistent:
+            return added
+        return added * self._pass_mask
+
+    def added_norms(self) -> tuple[float, float]:
+        """The current pass's realised size: the mean over groups (real ones: a padded position
+        is no group) of the norm of what the hook added, absolute and relative to r, the clean
+        output's norm over the same group. (0, 0) before a pass ran."""
+        added = self.pass_delta
+        if added is None:
+            return 0.0, 0.0
+        return self._mean_norms(added.float(), self._r)
+
+    def _mean_norms(self, x: torch.Tensor, r: torch.Tensor | None) -> tuple[float, float]:
+        norms = group_norm(x, group_dims(self.granularity, x.ndim))
+        relative = norms / r if r is not None else torch.zeros_like(norms)
+        weight = self._pass_mask
+        if self.granularity == "token" and weight is not None and weight.shape == norms.shape:
+            real = weight.sum().clamp_min(1.0)
+            return float((norms * weight).sum() / real), float((relative * weight).sum() / real)
+        return float(norms.mean()), float(relative.mean())
 
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue the exact same trajectory."""
@@ -262,16 +321,21 @@ class Perturbation(abc.ABC):
         if not (self._armed and module.training):
             return None  # an exact no-op
         y, rebuild = self._split(output)
-        if self.relative:
-            self._scale = self._scale_of(y)
+        self._r = self._scale_of(y)  # r of every pass: StepStats reports the size relative to it
+        self._scale = self._r if self.relative else None
+        self._pass_mask = None if self._mask is None else self._mask_for(y)
         leaf = self._added(y)
-        added = leaf if self._mask is None else leaf * self._mask_for(y)
-        return rebuild(y + added.to(y.dtype))
+        added = leaf if self._pass_mask is None else leaf * self._pass_mask
+        return rebuild(self._base(y) + added.to(y.dtype))
+
+    def _base(self, y: torch.Tensor) -> torch.Tensor:
+        """What delta is added to: the output itself (R3F may detach it, as fairseq does)."""
+        return y
 
     def _added(self, y: torch.Tensor) -> torch.Tensor:
         """The tensor added to y in this pass: a leaf whose gradient `update()` reads; later
         forwards before `update()` reuse it (noise-only methods draw afresh instead)."""
-        shape = self._shape_for(y)
+        shape = self.shape_for(y)
         if self._leaf is not None:
             if self._leaf.shape != shape:
                 raise ValueError(
@@ -304,9 +368,9 @@ class Perturbation(abc.ABC):
 
     def _init_delta(self, y: torch.Tensor) -> torch.Tensor:
         """A fresh delta for output y (float32 on y's device); zeros unless a method says."""
-        return torch.zeros(self._shape_for(y), dtype=torch.float32, device=y.device)
+        return torch.zeros(self.shape_for(y), dtype=torch.float32, device=y.device)
 
-    def _draw(self, shape: torch.Size, kind: str, device: torch.device) -> torch.Tensor:
+    def draw(self, shape: torch.Size, kind: str, device: torch.device) -> torch.Tensor:
         """Standard normal or U(-1, 1) noise, drawn on the CPU from this site's generator (the
         same seed gives the same draws on every device) and moved to `device`."""
         if kind == "normal":
@@ -343,7 +407,8 @@ class Perturbation(abc.ABC):
             )
         return y, rebuild
 
-    def _shape_for(self, y: torch.Tensor) -> torch.Size:
+    def shape_for(self, y: torch.Tensor) -> torch.Size:
+        """delta's shape for output y: y's own, or its feature axis for a universal delta."""
         return y.shape[-1:] if self.persistent else y.shape
 
     def _scale_of(self, y: torch.Tensor) -> torch.Tensor:
@@ -358,7 +423,7 @@ class Perturbation(abc.ABC):
         real = norms.numel() if self._mask is None else self._mask.float().sum()
         return (norms.sum() / real).clamp_min(tiny)
 
-    def _masked(self, x: torch.Tensor) -> torch.Tensor:
+    def masked(self, x: torch.Tensor) -> torch.Tensor:
         """x with padded positions zeroed (per-batch deltas only; a universal one has none)."""
         if self._mask is None or self.persistent:
             return x

@@ -10,10 +10,11 @@ passes like FreeLB's (the idiom keeps the clean gradient and adds the last pass'
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 
-from mat.config import RADII, check_choice, check_number
+from mat.config import RADII, check_choice, check_number, l2_budget_only
 from mat.perturbation import Perturbation
 from mat.update import group_dims, normalised_step_, project_
 
@@ -22,7 +23,7 @@ from mat.update import group_dims, normalised_step_, project_
 class PGDConfig:
     """PGD's hyper-parameters (defaults: the idiom's epsilon 1.0, alpha 0.3, L2).
 
-    >>> PGDConfig().step_size, FGMConfig().step_size
+    >>> PGDConfig().step_size, FGMConfig().step_size  # FGM's is its eps
     (0.3, 1.0)
     """
 
@@ -44,9 +45,20 @@ class PGDConfig:
 
 @dataclass(frozen=True)
 class FGMConfig(PGDConfig):
-    """FGM: one step of length eps (the idiom's r = epsilon * g / ||g||), K = 2 passes."""
+    """FGM: one step of length eps (the idiom's r = epsilon * g / ||g||), K = 2 passes.
 
-    step_size: float = 1.0
+    `step_size` is eps unless given (the idiom has no step of its own).
+
+    >>> FGMConfig(eps=2.0).step_size
+    2.0
+    """
+
+    step_size: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.step_size is None:
+            object.__setattr__(self, "step_size", self.eps)
+        super().__post_init__()
 
 
 class PGD(Perturbation):
@@ -63,6 +75,14 @@ class PGD(Perturbation):
 
     method = "pgd"
     config_class = PGDConfig
+    step_fraction: ClassVar[float] = 0.3  # step_size / eps under budget= (the idiom's 0.3 / 1)
+
+    @classmethod
+    def budget_options(cls, budget: float, options: dict) -> dict:
+        """The ball and the idiom's step: eps = budget, step_size = 0.3 budget (PGD; FGM's
+        one step is the budget itself)."""
+        l2_budget_only(cls.__name__, options)
+        return {"eps": budget, "step_size": cls.step_fraction * budget}
 
     def _step(self, grad: torch.Tensor, scale: torch.Tensor | None) -> None:
         cfg = self.config
@@ -82,3 +102,4 @@ class FGM(PGD):
     method = "fgm"
     config_class = FGMConfig
     default_steps = 2
+    step_fraction = 1.0

@@ -17,6 +17,7 @@ needs torch alone.
 from __future__ import annotations
 
 import difflib
+import importlib.metadata
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -30,6 +31,8 @@ from mat.perturbation import Perturbation
 from mat.pgd import FGM, PGD
 from mat.r3f import R3F
 from mat.smart import SMART
+
+ENTRY_POINT_GROUP = "dialmat.perturbations"  # where encoders.perturbations finds plugins
 
 
 class UnknownPerturbation(KeyError):
@@ -50,8 +53,8 @@ class Method:
 
     @property
     def schedule(self) -> str:
-        """The trainer schedule of a class factory's perturbations ("?" for other factories)."""
-        return getattr(self.factory, "schedule", "?")
+        """The name of a class factory's schedule ("?" for other factories)."""
+        return getattr(getattr(self.factory, "schedule", None), "name", "?")
 
 
 class RandomDirection(MomentPerturbation):
@@ -123,8 +126,27 @@ def get_method(name: str) -> Method:
         hint = f" (did you mean {', '.join(repr(c) for c in close)}?)" if close else ""
         raise UnknownPerturbation(
             f"unknown perturbation {name!r}{hint}; registered: {', '.join(sorted(methods))}"
+            + _unloaded_plugins()
         )
     return methods[name]
+
+
+def _unloaded_plugins() -> str:
+    """A hint when plugin distributions are installed but the layer that loads them is not
+    (mat needs torch alone, so it reads no entry points itself)."""
+    if _sources:
+        return ""
+    try:
+        found = importlib.metadata.entry_points(group=ENTRY_POINT_GROUP)
+    except Exception:  # a broken environment's metadata: no hint rather than a second error
+        return ""
+    dists = sorted({getattr(ep.dist, "name", None) or ep.value for ep in found})
+    if not dists:
+        return ""
+    return (
+        f". Installed plugin distributions ({', '.join(dists)}) register methods through "
+        f"dialmat's plugin layer, which mat alone does not load: `import encoders` first"
+    )
 
 
 def create_perturbation(

@@ -1,10 +1,11 @@
 """SMART / ALUM (Jiang et al., ACL 2020; Liu et al., 2020): smoothness against the clean logits.
 
-Anchor: namisan/mt-dnn `mt_dnn/perturbation.py` (`SmartPerturbation`). AdversarialTrainer's
-"smart" schedule: a clean pass (task loss, backpropagated; its logits detached), then
+Anchor: namisan/mt-dnn `mt_dnn/perturbation.py` (`SmartPerturbation`). Its schedule
+(`mat.SMART_SCHEDULE`): a clean pass (task loss, backpropagated; its logits detached), then
 `ascent_steps` probe passes that each take the gradient of the symmetric KL between perturbed
-and clean logits with respect to delta alone (`torch.autograd.grad`: no parameter gradients),
-and a final pass whose `weight` * symmetric KL is backpropagated.
+and clean logits, summed over rows as mt-dnn's `stable_kl(..., reduce=False)` is, with respect
+to delta alone (`torch.autograd.grad`: no parameter gradients), and a final pass whose
+`weight` * symmetric KL (averaged over rows) is backpropagated.
 
 One step is mt-dnn's: delta <- normalise(delta + step_size * g), the normalisation per token
 (or per sample) by the inf norm (default), L2 norm, or sign ("l1"), so delta ends with length
@@ -12,6 +13,11 @@ One step is mt-dnn's: delta <- normalise(delta + step_size * g), the normalisati
 term when the gradient is not finite; so does the trainer. Where mt-dnn's symmetric criterion
 also sends the backward KL's gradient through the clean logits, here the clean logits are
 detached (the perturbed prediction is pulled towards the clean one, as in `symmetric_kl`).
+
+With a relative radius every size is in units of the group's clean norm r: the start
+noise_var * r / sqrt(entries) per entry, the length eps * r, and the step step_size * r^2 * g.
+The step takes r^2 because the gradient scales as 1 / r: scale a model's embeddings by c (and
+its next layer by 1 / c) and SMART finds the same direction, c times as long.
 """
 
 from __future__ import annotations
@@ -20,8 +26,9 @@ from dataclasses import dataclass
 
 import torch
 
-from mat.config import RADII, check_choice, check_number
+from mat.config import RADII, check_choice, check_number, l2_budget_only
 from mat.perturbation import Perturbation
+from mat.schedule import SMART_SCHEDULE
 from mat.update import group_dims, group_norm
 
 NORM_PS = ("inf", "l2", "l1")
@@ -45,8 +52,8 @@ class SMARTConfig:
     ascent_steps: int = 1  # probe passes (mt-dnn's K; ALUM uses 1)
     weight: float = 1.0  # the regulariser's weight (mt-dnn's adv_alpha; ALUM pre-training: 10)
     guard: float = 1e-6  # added to the norm before dividing (mt-dnn's epsilon)
-    radius: str = "absolute"  # "relative": eps times the clean norm r of the group, and
-    # noise_var times the group's RMS (r / sqrt(entries))
+    radius: str = "absolute"  # "relative": eps times the clean norm r of the group, noise_var
+    # times the group's RMS (r / sqrt(entries)), and step_size times r^2
 
     def __post_init__(self) -> None:
         for field in ("noise_var", "step_size", "eps", "weight", "guard"):
@@ -74,16 +81,24 @@ class SMART(Perturbation):
 
     method = "smart"
     config_class = SMARTConfig
-    schedule = "smart"
+    schedule = SMART_SCHEDULE
     default_steps = None
 
+    @classmethod
+    def budget_options(cls, budget: float, options: dict) -> dict:
+        """The length delta is normalised to, in L2: eps = budget, norm_p = "l2". The step
+        keeps its size: only the direction of delta + step_size * g survives normalising."""
+        l2_budget_only(cls.__name__, options, "norm_p")
+        return {"eps": budget, "norm_p": "l2"}
+
     def _init_delta(self, y: torch.Tensor) -> torch.Tensor:
-        noise = self._masked(self._draw(self._shape_for(y), "normal", y.device))
+        noise = self.masked(self.draw(self.shape_for(y), "normal", y.device))
         return noise.mul_(self.config.noise_var * _rms(self._scale, noise, self.granularity))
 
     def _step(self, grad: torch.Tensor, scale: torch.Tensor | None) -> None:
         cfg = self.config
-        x = self.delta + grad * cfg.step_size
+        step = cfg.step_size if scale is None else cfg.step_size * scale.square()
+        x = self.delta + grad * step
         dims = group_dims(cfg.granularity, x.ndim)
         if cfg.norm_p == "l1":
             direction = x.sign()

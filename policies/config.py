@@ -23,16 +23,7 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import encoders.perturbations  # noqa: F401  (plugins' methods for mat's registry)
-from mat import (
-    FGMConfig,
-    FreeLBConfig,
-    NEFTuneConfig,
-    PerturbationConfig,
-    PGDConfig,
-    R3FConfig,
-    SMARTConfig,
-    get_method,
-)
+from mat import MomentPerturbation, Perturbation, PerturbationConfig, get_method
 
 WORDS = "words"  # the baseline's text "encoder": trainable word embeddings, as in E.T.
 MAT_SITES = ("txt", "ans", "img", "act")  # h_txt, h_ans, h_img, h_act of the paper
@@ -63,31 +54,35 @@ def _check(ok: bool, message: str) -> None:
         raise ValueError(message)
 
 
-# The built-in methods other than MAT, each with one config for every site (MatConfig's field of
-# the method's name); "moment" and "random" use the per-site PerturbationConfigs.
-METHOD_CONFIGS = ("freelb", "pgd", "fgm", "smart", "r3f", "neftune")
+# Fields MatConfig had before a method's options became one mapping: the error names the key
+# that replaced them.
+RENAMED = {
+    name: f"policy.mat.options (with policy.mat.method={name}), e.g. policy.mat.options.budget"
+    for name in ("freelb", "pgd", "fgm", "smart", "r3f", "neftune")
+}
 
 
 @dataclass(frozen=True)
 class MatConfig:
-    """The adversarial method in MAPer: which inputs get a delta, the method, and its configs.
+    """The adversarial method in MAPer: which inputs get a delta, the method, and its options.
 
-    With `method` "moment" (MAT, the paper) each site (txt, ans, img, act) has its own delta,
-    moments, radius and step, as the paper perturbs each modality separately; a key that is not
-    a field here but is one of every site's (`{"eps": 0.3}`) is set on all four (see
-    `policies.overrides`). "random" is MAT's control: the same per-site configs, random
-    directions. The other built-in methods (`mat.list_perturbations()`) take their one config
-    for every site from the field of their name (`freelb`, `smart`, ...); a plugin's method
-    takes `options`, keyword pairs for `mat.create_perturbation`.
+    `method` is any registered perturbation (`mat.list_perturbations()`, plugins' too) and
+    `options` its options for every site, checked against that method's config (its fields,
+    and `budget`, the one size every built-in method takes). With "moment" (MAT, the paper)
+    each site (txt, ans, img, act) also has its own config, as the paper perturbs each modality
+    separately, and `options` apply over all four; a key that is not a field here but is one of
+    every site's (`{"eps": 0.3}`) is set on all four (see `policies.overrides`). "random" is
+    MAT's control: the same per-site configs, random directions.
 
     >>> mat = MatConfig(sites=("act",), act=PerturbationConfig(eps=0.5))
     >>> {site: cfg.eps for site, cfg in mat.on().items()}
     {'act': 0.5}
-    >>> MatConfig(method="freelb").site_config("txt").adv_lr
-    0.04
+    >>> MatConfig(method="freelb", options=(("budget", 0.01),)).site_config("txt").max_norm
+    0.01
     """
 
     BROADCAST: ClassVar[tuple[str, ...]] = MAT_SITES
+    RENAMED: ClassVar[dict[str, str]] = RENAMED
 
     sites: tuple[str, ...] = MAT_SITES  # the sites that get a delta; () is no MAT
     method: str = "moment"  # a registered perturbation method (mat.list_perturbations())
@@ -100,13 +95,8 @@ class MatConfig:
     ans: PerturbationConfig = PerturbationConfig()
     img: PerturbationConfig = PerturbationConfig()
     act: PerturbationConfig = PerturbationConfig()
-    freelb: FreeLBConfig = FreeLBConfig()
-    pgd: PGDConfig = PGDConfig()
-    fgm: FGMConfig = FGMConfig()
-    smart: SMARTConfig = SMARTConfig()
-    r3f: R3FConfig = R3FConfig()
-    neftune: NEFTuneConfig = NEFTuneConfig()
-    options: tuple[tuple[str, Any], ...] = ()  # a plugin method's options, for every site
+    options: tuple[tuple[str, Any], ...] = ()  # the method's options for every site, e.g.
+    # (("budget", 0.003), ("radius", "relative")); over the per-site configs for MAT
 
     def __post_init__(self) -> None:
         unknown = [s for s in self.sites if s not in MAT_SITES]
@@ -116,34 +106,32 @@ class MatConfig:
             self.steps is None or self.steps >= 2,
             "mat.steps counts the clean pass too: it must be >= 2 (or null: the method's own)",
         )
-        builtin = self.method in ("moment", "random", *METHOD_CONFIGS)
-        _check(
-            not (builtin and self.options),
-            f"mat.options are a plugin method's; {self.method!r} is built in: set "
-            + (
-                "the sites' configs (mat.txt, ...)"
-                if self.method in ("moment", "random")
-                else f"mat.{self.method}"
-            ),
-        )
-        if self.sites and not builtin:
-            try:
-                get_method(self.method)
-            except KeyError as exc:  # did-you-mean and every method, as a config error
-                raise ValueError(f"mat.method: {exc}") from None
+        if self.sites:
+            for site in self.sites:  # a plugin's options get the checks a built-in's get
+                try:
+                    self.site_config(site)
+                except KeyError as exc:  # did-you-mean and every method, as a config error
+                    raise ValueError(f"mat.method: {exc}") from None
+                except (TypeError, ValueError) as exc:
+                    raise ValueError(f"mat.options ({self.method!r}): {exc}") from None
 
-    def on(self) -> dict[str, PerturbationConfig]:
-        """The MAT (per-site) config of every site that is on, in `sites` order."""
-        return {site: getattr(self, site) for site in self.sites}
+    def on(self) -> dict[str, Any]:
+        """The config every site that is on gets, in `sites` order (see `site_config`)."""
+        return {site: self.site_config(site) for site in self.sites}
 
     def site_config(self, site: str) -> Any:
-        """The config `method` gets at `site`: its own for MAT, the method's shared one else,
-        None for a plugin's (which takes `options`)."""
-        if self.method == "moment":
-            return getattr(self, site)
-        if self.method == "random":
-            return dataclasses.replace(getattr(self, site), direction="random")
-        return getattr(self, self.method) if self.method in METHOD_CONFIGS else None
+        """The config `method` gets at `site`, `options` applied: MAT's per-site one for
+        "moment" and "random", the method's `config_class` for others, or None for a plugin
+        whose factory is not a `mat.Perturbation` class (its options go in as keywords)."""
+        if self.method in ("moment", "random"):
+            base = getattr(self, site)
+            if self.method == "random":
+                base = dataclasses.replace(base, direction="random")
+            return MomentPerturbation.make_config(dict(self.options), base=base)
+        factory = get_method(self.method).factory
+        if isinstance(factory, type) and issubclass(factory, Perturbation):
+            return factory.make_config(dict(self.options))
+        return None
 
 
 @dataclass(frozen=True)

@@ -164,8 +164,9 @@ def make_mat(
     sites).
 
     Each site that `spec.config.mat` turns on gets its own perturbation of the config's
-    `method`, with that method's config for the site (`mat.txt`, ... for MAT; `mat.freelb`, ...
-    for the others; `mat.options` for a plugin's) and a seed of its own, derived from `seed`.
+    `method`, with that method's config for the site (`MatConfig.site_config`: `mat.options`
+    over `mat.txt`, ... for MAT) and a seed of its own, derived from `seed`. `mat.steps` goes
+    to a schedule that reads steps (the ascent methods'); the others run their own passes.
     `net` is the module the adversary runs (for its batch-norm statistics and DDP's
     `no_sync`): `model` by default, or its DDP wrapper.
 
@@ -194,14 +195,14 @@ def make_mat(
     if not sites:
         return sites, None
     net = model if net is None else net
-    ascent = next(iter(sites.values())).schedule == "ascent"
-    steps, mode = (cfg.steps, "ascent") if ascent else (None, None)  # None: the method's K
-    return sites, mat.AdversarialTrainer(sites, steps=steps, mode=mode, model=net)
+    schedule = type(next(iter(sites.values()))).schedule
+    steps = cfg.steps if "steps" in schedule.options else None  # None: the method's K
+    return sites, mat.AdversarialTrainer(sites, steps=steps, model=net)
 
 
 def needs_logits(adversary: mat.AdversarialTrainer | None) -> bool:
-    """Whether the adversary's method compares with the clean prediction (SMART, R3F)."""
-    return adversary is not None and adversary.schedule in ("smart", "r3f")
+    """Whether the adversary's schedule compares with the clean prediction (SMART, R3F)."""
+    return adversary is not None and adversary.needs_logits
 
 
 class _Trainer:

@@ -168,8 +168,22 @@ def test_errors_name_the_dotted_path_the_type_and_the_choices():
         ({"policy.heads": 5}, "policy: d_model must be a multiple of heads"),
         ({"policy.mat.sites": ["txt", "hands"]}, "unknown MAT sites ['hands']"),
         ({"policy.mat.method": "freelbb"}, "unknown perturbation 'freelbb' (did you mean 'freelb'"),
-        ({"policy.mat.freelb.norm": "l3"}, "FreeLB config: unknown norm 'l3'; valid: l2, linf"),
-        ({"policy.mat.options.adv_lr": 0.1}, "mat.options are a plugin method's; 'moment'"),
+        (
+            {"policy.mat.method": "freelb", "policy.mat.options.norm": "l3"},
+            "FreeLB config: unknown norm 'l3'; valid: l2, linf",
+        ),
+        (
+            {"policy.mat.options.adv_lr": 0.1},
+            "mat.options ('moment'): MomentPerturbation: unknown option(s) adv_lr; valid: eps",
+        ),
+        (
+            {"policy.mat.freelb.adv_lr": 0.1},
+            "'policy.mat.freelb' was replaced by policy.mat.options (with policy.mat.method=",
+        ),
+        (
+            {"policy.mat.options.budget": -1},
+            "MomentPerturbation config: budget must be a number > 0",
+        ),
     ]
     for overrides, message in cases:
         with pytest.raises(ConfigError) as err:
@@ -196,10 +210,17 @@ def test_apply_merges_and_replaces_as_written():
 
 
 def test_a_method_and_its_config_are_set_from_the_command_line():
-    overrides = parse_assignments(["policy.mat.method=freelb", "policy.mat.freelb.adv_lr=0.01"])
+    overrides = parse_assignments(["policy.mat.method=freelb", "policy.mat.options.adv_lr=0.01"])
     config = resolve("quick", "dialmat", 0, overrides).policy.mat
     assert config.method == "freelb" and config.site_config("txt").adv_lr == 0.01
     assert resolve("quick", "dialmat-smart", 0, {}).policy.mat.site_config("act").norm_p == "inf"
+    # budget= beside an option: the budget maps the rest, the option given wins.
+    overrides["policy"]["mat"]["options"]["budget"] = 0.05
+    config = resolve("quick", "dialmat", 0, overrides).policy.mat.site_config("img")
+    assert (config.adv_lr, config.max_norm, config.init_mag) == (0.01, 0.05, 0.05 * 3**0.5)
+    # For MAT the options apply over every site's own config.
+    moment = resolve("quick", "dialmat", 0, {"policy.mat.options.budget": 0.02}).policy.mat
+    assert {(c.eps, c.step_size) for c in moment.on().values()} == {(0.02, 0.02)}
     random = resolve("quick", "dialmat-random", 0, {}).policy.mat
     assert random.method == "moment" and random.site_config("img").direction == "random"
 

@@ -415,7 +415,7 @@ def test_model_init_gets_the_site_on_the_model_it_makes(tmp_path):
         (dict(adversarial_config={"scaler": None}), TypeError, "scaler: set by the trainer"),
         (dict(adversarial_config={"stepz": 3}), TypeError, "valid: steps, mode"),
         (dict(adversarial_config={"steps": 1}), ValueError, "steps >= 2"),
-        (dict(perturbation="smart", adversarial_config={"steps": 3}), ValueError, "own"),
+        (dict(perturbation="smart", adversarial_config={"steps": 3}), ValueError, "not an option"),
         (dict(perturbation_config={"eps": 2.0}, perturbation=None), TypeError, "made already"),
         (dict(args_extra={"neftune_noise_alpha": 5.0}), ValueError, "perturbation='neftune'"),
         (dict(perturbation=None), ValueError, "not part of the BertForSequenceClassification"),

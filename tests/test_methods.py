@@ -237,6 +237,12 @@ def by_hand(model, objective):
     return out
 
 
+def summed_symmetric_kl(logits, target):
+    """KL(p || q) + KL(q || p) summed over rows, written out (not mat.symmetric_kl)."""
+    p, q = F.log_softmax(logits, -1), F.log_softmax(target, -1)
+    return (p.exp() * (p - q) + q.exp() * (q - p)).sum()
+
+
 def test_smart_schedule_gradients_and_delta_by_hand():
     model = Classifier()
     pert = mat.SMART(model.emb, norm_p="l2", eps=0.5, weight=2.0, seed=4)
@@ -245,11 +251,12 @@ def test_smart_schedule_gradients_and_delta_by_hand():
     stats = trainer.step(counted(model, calls))
     got, used = param_grads(model), pert.delta.clone()
     assert len(calls) == 3 and stats.passes == 3  # clean, one probe, final
-    # The delta: the start, one step on the symmetric KL to the detached clean logits.
+    # The delta: the start, one step on the symmetric KL to the detached clean logits, summed
+    # over the batch's rows as mt-dnn's stable_kl(..., reduce=False) is.
     h = model.emb(DATA[0]).detach()
     clean = model.logits_from(h).detach()
     start = torch.as_tensor(normal(4, (4, 5, 8)) * 1e-5, dtype=torch.float32).requires_grad_()
-    (g,) = torch.autograd.grad(mat.symmetric_kl(model.logits_from(h + start), clean), start)
+    (g,) = torch.autograd.grad(summed_symmetric_kl(model.logits_from(h + start), clean), start)
     x = (start.detach() + 1e-3 * g).numpy()
     expected = 0.5 * x / (np.sqrt((x**2).sum(-1, keepdims=True)) + 1e-6)
     np.testing.assert_allclose(used.numpy(), expected, rtol=1e-4, atol=1e-8)
@@ -276,15 +283,27 @@ def test_r3f_schedule_sends_the_kl_through_both_predictions():
     assert len(calls) == 2 and stats.passes == 2
     noise = torch.as_tensor(uniform(9, (4, 5, 8)) * 0.1, dtype=torch.float32)
 
-    def objective():
+    def objective(detach):
         logits = model(DATA[0])
-        noised = model.logits_from(model.emb(DATA[0]) + noise)
+        h = model.emb(DATA[0])
+        noised = model.logits_from((h.detach() if detach else h) + noise)
         return F.cross_entropy(logits, LABELS) + 0.7 * mat.symmetric_kl(
             noised, logits, detach_target=False
         )
 
-    for a, b in zip(got, by_hand(model, objective)):
+    # fairseq's: the noised copy starts from the detached embeddings, so the KL reaches the
+    # embedding table only through the clean prediction.
+    for a, b in zip(got, by_hand(model, lambda: objective(detach=True))):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
+    emb_grad = got[0]
+    model.zero_grad()
+    pert.remove()
+    pert = mat.R3F(model.emb, eps=0.1, weight=0.7, seed=9, detach=False)
+    mat.AdversarialTrainer({"emb": pert}).step(counted(model, []))
+    kept = param_grads(model)
+    for a, b in zip(kept, by_hand(model, lambda: objective(detach=False))):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
+    assert not torch.allclose(kept[0], emb_grad)  # detach=False: the site's table learns more
 
 
 def test_neftune_schedule_is_one_noised_pass():
@@ -391,12 +410,14 @@ def test_register_perturbation_adds_a_method_for_this_process():
 def test_trainer_refuses_mixed_schedules_and_misplaced_options():
     model = Classifier()
     other = nn.Embedding(30, 8)
-    with pytest.raises(ValueError, match=r"differ in schedules: a \(smart: 'smart'\), b \(pgd"):
+    with pytest.raises(ValueError, match=r"differ in schedules: a \(smart: smart\), b \(pgd: asc"):
         mat.AdversarialTrainer({"a": mat.SMART(model.emb), "b": mat.PGD(other)})
-    with pytest.raises(ValueError, match="mode and steps are for ascent methods.*ascent_steps"):
+    with pytest.raises(ValueError, match="steps not an option of the 'smart' .*ascent_steps"):
         mat.AdversarialTrainer({"a": mat.SMART(model.emb)}, steps=3)
-    with pytest.raises(ValueError, match="kl_weight is for ascent methods"):
+    with pytest.raises(ValueError, match="kl_weight not an option of the 'r3f' schedule"):
         mat.AdversarialTrainer({"a": mat.R3F(other)}, kl_weight=1.0)
+    with pytest.raises(ValueError, match="clean_weight not an option of the 'noise' schedule"):
+        mat.AdversarialTrainer({"a": mat.NEFTune(other)}, clean_weight=2.0)
     with pytest.raises(ValueError, match="differ in default steps"):
         mat.AdversarialTrainer({"a": mat.FGM(model.emb), "b": mat.PGD(other)})
     with pytest.raises(ValueError, match="clean_weight weighs a clean pass 0"):
@@ -411,7 +432,9 @@ def test_state_dict_round_trip_for_every_method():
         b = mat.create_perturbation(name, nn.Linear(4, 4), seed=99)
         x = torch.zeros(2, 3, 4)
         with a.armed():
-            (a.module(x) * torch.as_tensor(GRADS[0])).sum().backward()
+            out = a.module(x)
+            if out.requires_grad:  # R3F's noised copy is detached: nothing to backpropagate
+                (out * torch.as_tensor(GRADS[0])).sum().backward()
         a.update()
         b.load_state_dict(a.state_dict())
         assert b.t == a.t and b.generator.get_state().equal(a.generator.get_state())

@@ -1,5 +1,6 @@
 """The plugin system: in-process plugins, real entry-point discovery, and the errors."""
 
+import importlib.util
 import json
 import os
 import re
@@ -9,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 import encoders
 import mat
@@ -305,3 +307,124 @@ def test_an_entry_point_perturbation_is_discovered_and_trains(installed):
     got = json.loads(proc.stdout)
     assert "demo-sign" in got["names"] and "smart" in got["names"]
     assert got["source"] == "demo" and got["delta"] == [0.25]
+
+
+# -- a plugin method with a schedule of its own (VAT) -----------------------------------------
+
+
+def load_vat():
+    """The example distribution's VAT module, imported from its file (as the plugin's own)."""
+    spec = importlib.util.spec_from_file_location("dialmat_demo_vat", DIST / "dialmat_demo_vat.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_a_plugin_schedule_runs_through_adversarial_trainer_as_vat_defines_it(register_plugin):
+    vat = load_vat()
+    register_plugin(vat, "vat-plugin")
+    torch.manual_seed(0)
+    emb, head = torch.nn.Embedding(20, 6), torch.nn.Linear(6 * 4, 3)
+    x, labels = torch.randint(0, 20, (5, 4)), torch.tensor([0, 1, 2, 0, 1])
+
+    def logits_of(h):
+        return head(h.flatten(1))
+
+    def closure():
+        logits = logits_of(emb(x))
+        return F.cross_entropy(logits, labels), logits
+
+    pert = mat.create_perturbation("demo-vat", emb, eps=0.3, xi=0.05, weight=2.0, seed=5)
+    trainer = mat.AdversarialTrainer({"tok": pert})
+    assert trainer.schedule.name == "vat" and trainer.needs_logits
+    stats = trainer.step(closure)
+    got = [p.grad.clone() for p in (*emb.parameters(), *head.parameters())]
+    assert stats.passes == 3 and stats.kl is not None  # clean, one power iteration, final
+
+    # By hand: d0 = xi * unit(N(0, 1)) from the site's seed (xi large enough for float32); one
+    # gradient of the summed KL(p_clean || p(h + d0)); delta = eps * unit(that gradient).
+    h = emb(x).detach()
+    log_clean = F.log_softmax(logits_of(h), -1).detach()
+    noise = torch.randn((5, 4, 6), generator=torch.Generator().manual_seed(5))
+    d0 = (0.05 * noise / noise.flatten(1).norm(dim=1)[:, None, None]).requires_grad_()
+    log_p = F.log_softmax(logits_of(h + d0), -1)
+    (g,) = torch.autograd.grad((log_clean.exp() * (log_clean - log_p)).sum(), d0)
+    delta = 0.3 * g / g.flatten(1).norm(dim=1)[:, None, None]
+    torch.testing.assert_close(pert.delta, delta, rtol=1e-4, atol=1e-6)
+    assert stats.delta_norm["tok"] == pytest.approx(0.3, rel=1e-5)
+
+    for p in (*emb.parameters(), *head.parameters()):
+        p.grad = None
+    clean_logits = logits_of(emb(x))
+    log_q = F.log_softmax(logits_of(emb(x) + delta), -1)
+    p_clean = F.softmax(clean_logits, -1).detach()
+    kl = (p_clean * (p_clean.log() - log_q)).sum() / 5
+    (F.cross_entropy(clean_logits, labels) + 2.0 * kl).backward()
+    want = [p.grad for p in (*emb.parameters(), *head.parameters())]
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+    with pytest.raises(ValueError, match="steps not an option of the 'vat' schedule"):
+        mat.AdversarialTrainer({"tok": pert}, steps=3)
+
+
+def run_installed(installed, code, timeout=600):
+    environ = {k: v for k, v in os.environ.items() if not k.startswith("DIALMAT_")}
+    environ.update(PYTHONPATH=str(installed))
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=environ, timeout=timeout
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def test_an_installed_plugin_schedule_trains_the_dialmat_policy(installed, tiny_dataset, tmp_path):
+    code = (
+        "import json, sys, torch\n"
+        "from benchmarks.cli import main\n"
+        f"rc = main(['train', '--variant', 'dialmat', '--preset', 'tiny', '--data', "
+        f"{str(tiny_dataset)!r}, '--out', {str(tmp_path / 'run')!r}, '--no-progress', "
+        "'--set', 'policy.mat.method=demo-vat', '--set', 'policy.mat.options.eps=0.05', "
+        "'--set', 'train.epochs=1', '--set', 'questioner.rl_episodes=4'])\n"
+        f"last = torch.load({str(tmp_path / 'run' / 'performer' / 'last.pt')!r}, "
+        "weights_only=False)\n"
+        "print(json.dumps({'rc': rc, 'mat': sorted(last.get('mat', {})),"
+        " 'eps': [s['config']['eps'] for s in last.get('mat', {}).values()]}))"
+    )
+    got = run_installed(installed, code)
+    assert got["rc"] == 0
+    assert got["mat"] == ["act", "ans", "img", "txt"] and set(got["eps"]) == {0.05}
+
+
+def test_an_installed_plugin_schedule_trains_through_the_hf_trainer(installed, tmp_path):
+    hint = (
+        "import mat\n"
+        "try:\n"
+        "    mat.create_perturbation('demo-vat', __import__('torch').nn.Linear(2, 2))\n"
+        "except KeyError as e:\n"
+        "    print(__import__('json').dumps(str(e)))\n"
+    )
+    message = run_installed(installed, hint)  # mat alone loads no plugins, and says how to
+    assert "(dialmat-demo-plugin)" in message and "`import encoders` first" in message
+    code = f"""
+import json, torch, warnings
+warnings.simplefilter("ignore")
+import encoders  # the plugin layer: mat alone reads no entry points
+from transformers import BertConfig, BertForSequenceClassification, TrainingArguments
+from mat.integrations.transformers import AdversarialHFTrainer
+torch.manual_seed(0)
+model = BertForSequenceClassification(BertConfig(vocab_size=50, hidden_size=16,
+    num_hidden_layers=1, num_attention_heads=2, intermediate_size=16, num_labels=2))
+ones = torch.ones(6, dtype=torch.long)
+data = [{{"input_ids": torch.randint(1, 50, (6,)), "attention_mask": ones,
+          "labels": torch.tensor(i % 2)}} for i in range(8)]
+args = TrainingArguments({str(tmp_path)!r}, max_steps=2, per_device_train_batch_size=4,
+    report_to=[], use_cpu=True, logging_steps=1, save_strategy="no")
+trainer = AdversarialHFTrainer(model=model, args=args, train_dataset=data,
+    perturbation="demo-vat", perturbation_config={{"eps": 0.1}})
+trainer.train()
+stats = trainer.last_stats
+print(json.dumps({{"passes": stats.passes, "kl": stats.kl is not None,
+    "norm": stats.delta_norm["input_embeddings"], "schedule": trainer.perturbation.schedule.name}}))
+"""
+    got = run_installed(installed, code)
+    assert got == {"passes": 3, "kl": True, "norm": pytest.approx(0.1, rel=1e-4), "schedule": "vat"}

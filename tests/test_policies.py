@@ -331,6 +331,7 @@ def test_each_method_gets_its_own_passes_unless_mat_steps_says(make_performer):
     assert type(sites["txt"]).__name__ == "FGM" and adversary.steps == 2  # FGM's own K
     for site in sites.values():
         site.remove()
-    performer, _, _ = make_performer("dialmat-smart", mat={"smart": {"ascent_steps": 2}})
+    performer, _, _ = make_performer("dialmat-smart", mat={"options": {"ascent_steps": 2}})
     sites, adversary = make_mat(performer.model, performer.spec, seed=0)
-    assert adversary.schedule == "smart" and adversary.probes == 2 and adversary.steps is None
+    assert adversary.schedule.name == "smart" and adversary.schedule.probes == 2
+    assert adversary.steps is None

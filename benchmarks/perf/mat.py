@@ -148,14 +148,7 @@ class Runner:
 
     def schedule(self) -> str:
         """What the trainer runs, in words: "ascent K=3", "free", "smart, 1 probe", "r3f"."""
-        t = self.trainer
-        if t is None:
-            return "clean"
-        if t.schedule == "ascent":
-            return "free" if t.mode == "free" else f"ascent K={t.steps}"
-        if t.schedule == "smart":
-            return f"smart, {t.probes} probe{'s' if t.probes != 1 else ''}"
-        return t.schedule
+        return "clean" if self.trainer is None else self.trainer.schedule.describe()
 
     def count_passes(self) -> tuple[int, int]:
         """(forwards, backwards) through the transformer in one step, counted by hooks: a

@@ -234,8 +234,9 @@ class AdversarialHFTrainer(Trainer):
                 scaler=getattr(self.accelerator, "scaler", None),
                 **self.adversarial_config,
             )
-            needs_logits = adversarial.schedule in ("smart", "r3f") or adversarial.kl_weight > 0
-            closure = self._closure(model, inputs, num_items_in_batch, divisor, needs_logits)
+            closure = self._closure(
+                model, inputs, num_items_in_batch, divisor, adversarial.needs_logits
+            )
             stats = adversarial.step(closure, masks=self._masks(inputs))
         self.last_stats = stats
         self._since_log.append((stats.adv_loss * divisor, stats.delta_norm))
@@ -277,7 +278,8 @@ class AdversarialHFTrainer(Trainer):
                 if needs_logits:
                     raise TypeError(
                         f"AdversarialHFTrainer: {type(outputs).__name__} output has no logits; "
-                        f"SMART, R3F and kl_weight > 0 compare perturbed with clean logits"
+                        f"this schedule compares perturbed with clean logits (SMART, R3F, "
+                        f"kl_weight > 0)"
                     )
                 return loss
             return loss, logits
