@@ -136,22 +136,29 @@ def test_fgm_is_one_step_of_length_eps_and_two_passes():
 # -- SMART ---------------------------------------------------------------------------------
 
 
+def unit(x, norm_p, axes, guard):
+    if norm_p == "inf":
+        return x / (np.abs(x).max(axis=axes, keepdims=True) + guard)
+    if norm_p == "l2":
+        return x / (np.sqrt((x**2).sum(axis=axes, keepdims=True)) + guard)
+    return np.sign(x)
+
+
+@pytest.mark.parametrize("raw_step", [False, True])
 @pytest.mark.parametrize("norm_p", ["inf", "l2", "l1"])
 @pytest.mark.parametrize("granularity", ["token", "sample"])
-def test_smart_step_is_mt_dnns(norm_p, granularity):
+def test_smart_step_normalises_the_gradient_or_is_mt_dnns_raw_sum(norm_p, granularity, raw_step):
     module = Identity()
-    pert = mat.SMART(module, norm_p=norm_p, granularity=granularity, eps=0.3, seed=5)
-    g = GRADS[0] * 1e-2  # small enough that the start noise still matters in the direction
+    pert = mat.SMART(
+        module, norm_p=norm_p, granularity=granularity, eps=0.3, seed=5, raw_step=raw_step
+    )
+    g = GRADS[0] * 1e-2  # small enough that the raw step leaves the start noise in the direction
     (got,) = feed(pert, module, [g])
-    x = normal(5, (2, 3, 4)) * 1e-5 + 1e-3 * g
     axes = (2,) if granularity == "token" else (1, 2)
-    if norm_p == "inf":
-        expected = x / (np.abs(x).max(axis=axes, keepdims=True) + 1e-6)
-    elif norm_p == "l2":
-        expected = x / (np.sqrt((x**2).sum(axis=axes, keepdims=True)) + 1e-6)
-    else:
-        expected = np.sign(x)
-    np.testing.assert_allclose(got, 0.3 * expected, rtol=1e-4, atol=1e-7)
+    # SMART's Algorithm 1 adds step_size * g / ||g||; mt-dnn adds step_size * g as it is.
+    step = g if raw_step else unit(g, norm_p, axes, 0.0)
+    x = normal(5, (2, 3, 4)) * 1e-5 + 1e-3 * step
+    np.testing.assert_allclose(got, 0.3 * unit(x, norm_p, axes, 1e-6), rtol=1e-4, atol=1e-7)
 
 
 # -- R3F and NEFTune: noise re-drawn every forward -----------------------------------------
@@ -251,13 +258,16 @@ def test_smart_schedule_gradients_and_delta_by_hand():
     stats = trainer.step(counted(model, calls))
     got, used = param_grads(model), pert.delta.clone()
     assert len(calls) == 3 and stats.passes == 3  # clean, one probe, final
-    # The delta: the start, one step on the symmetric KL to the detached clean logits, summed
-    # over the batch's rows as mt-dnn's stable_kl(..., reduce=False) is.
+    # The delta: the start, one normalised step on the symmetric KL to the detached clean
+    # logits (summed over the batch's rows as mt-dnn's stable_kl(..., reduce=False) is), the
+    # sum normalised to eps = 0.5 per token.
     h = model.emb(DATA[0]).detach()
     clean = model.logits_from(h).detach()
     start = torch.as_tensor(normal(4, (4, 5, 8)) * 1e-5, dtype=torch.float32).requires_grad_()
     (g,) = torch.autograd.grad(summed_symmetric_kl(model.logits_from(h + start), clean), start)
-    x = (start.detach() + 1e-3 * g).numpy()
+    g = g.double().numpy()
+    unit = g / np.sqrt((g**2).sum(-1, keepdims=True))  # SMART's Algorithm 1: g / ||g||, per token
+    x = start.detach().numpy() + 1e-3 * unit
     expected = 0.5 * x / (np.sqrt((x**2).sum(-1, keepdims=True)) + 1e-6)
     np.testing.assert_allclose(used.numpy(), expected, rtol=1e-4, atol=1e-8)
 
