@@ -23,7 +23,7 @@ class MomentPerturbation(Perturbation):
     reads like the paper. The hyper-parameters are `PerturbationConfig`'s (defaults: eps 1.0,
     step_size 1.0, lr 1.0, betas (0.9, 0.999), eps_div 1e-8, granularity "sample", init_std
     0, radius "absolute", direction "moment"): pass them as keywords or as one `config=`, not
-    both. `direction="random"` is a control: the same norms, random directions (the registry's
+    both. `budget=eps` sets eps and step_size both (see `budget_options`). `direction="random"` is a control: the same norms, random directions (the registry's
     `random`). With `radius="relative"`, eps and step_size are fractions of the norm of the
     module's clean output per group (a sample's, a position's), so the model cannot escape the
     perturbation by scaling its embeddings up.
@@ -59,6 +59,7 @@ class MomentPerturbation(Perturbation):
         init_std: float | None = None,
         radius: str | None = None,
         direction: str | None = None,
+        budget: float | None = None,
         seed: int = 0,
         name: str | None = None,
         config: PerturbationConfig | None = None,
@@ -77,6 +78,7 @@ class MomentPerturbation(Perturbation):
             init_std=init_std,
             radius=radius,
             direction=direction,
+            budget=budget,
         )
 
     @classmethod

@@ -450,3 +450,88 @@ def test_state_dict_round_trip_for_every_method():
         assert b.t == a.t and b.generator.get_state().equal(a.generator.get_state())
         if a.delta is not None:
             assert torch.equal(a.delta, b.delta)
+
+
+# -- the anchors' behaviour where we once drifted --------------------------------------------
+
+
+def test_fgm_moves_delta_by_eps_whatever_eps_is():
+    for eps in (0.5, 2.0, 7.0):
+        module = Identity()
+        (delta,) = feed(mat.create_perturbation("fgm", module, eps=eps), module, GRADS[:1])
+        assert np.sqrt((delta**2).sum(axis=(1, 2))) == pytest.approx([eps, eps], rel=1e-5)
+
+
+def test_what_the_hook_added_is_nothing_on_padded_positions_for_every_method():
+    mask = torch.tensor([[1, 1, 0], [1, 0, 0]], dtype=torch.bool)
+    for name in mat.list_perturbations():
+        module = Identity()
+        pert = mat.create_perturbation(name, module, seed=2)
+        pert.set_mask(mask)
+        x = torch.randn(2, 3, 4)
+        with pert.armed():
+            out = module(x)
+        assert torch.equal(out[~mask], x[~mask]), name  # padding untouched...
+        assert torch.count_nonzero(pert.pass_delta[~mask]) == 0, name  # ...and reported so
+        torch.testing.assert_close(pert.pass_delta, out.detach() - x)
+
+
+def fitted_classifier(seed=0):
+    """A sequence classifier trained until it is confident: the KL's curvature at the clean
+    point is then tiny, which is where an unnormalised probe step cannot move delta."""
+    torch.manual_seed(seed)
+    emb = nn.Embedding(100, 16)
+    head = nn.Sequential(nn.Flatten(), nn.Linear(10 * 16, 32), nn.Tanh(), nn.Linear(32, 2))
+    x = torch.randint(0, 100, (128, 10))
+    labels = (x == 7).any(1).long()
+    opt = torch.optim.Adam([*emb.parameters(), *head.parameters()], 1e-2)
+    for _ in range(100):
+        opt.zero_grad()
+        F.cross_entropy(head(emb(x)), labels).backward()
+        opt.step()
+    opt.zero_grad()
+    return emb, head, x, labels
+
+
+def smart_start_and_final(emb, head, x, labels, **config):
+    pert = mat.SMART(emb, seed=1, granularity="sample", norm_p="l2", **config)
+    starts = []
+    init = pert._init_delta
+    pert._init_delta = lambda y: (lambda d: starts.append(d.clone()) or d)(init(y))
+
+    def closure():
+        logits = head(emb(x))
+        return F.cross_entropy(logits, labels), logits
+
+    mat.AdversarialTrainer({"emb": pert}).step(closure)
+    pert.remove()
+    return starts[0].flatten(1), pert.delta.flatten(1)
+
+
+@pytest.mark.parametrize("radius", ["absolute", "relative"])
+def test_smarts_probe_moves_delta_away_from_its_random_start(radius):
+    emb, head, x, labels = fitted_classifier()
+    start, final = smart_start_and_final(emb, head, x, labels, eps=0.05, radius=radius)
+    assert F.cosine_similarity(start, final, dim=1).mean() < 0.5  # measured 0.14-0.27
+    # mt-dnn's raw step (delta + step_size * g) stays on the start, even at 10^4 its step.
+    start, final = smart_start_and_final(
+        emb, head, x, labels, eps=0.05, radius=radius, raw_step=True, step_size=10.0
+    )
+    assert F.cosine_similarity(start, final, dim=1).min() > 0.99
+
+
+def test_smarts_relative_probe_finds_the_same_direction_at_any_embedding_scale():
+    emb, head, x, labels = fitted_classifier()
+    # In float64: a confident sample's KL gradient at the 1e-5 start is below float32's
+    # resolution, and its direction would be rounding noise at either scale.
+    emb, head = emb.double(), head.double()
+    start, final = smart_start_and_final(emb, head, x, labels, eps=0.05, radius="relative")
+    with torch.no_grad():  # the same function of the input, its embeddings 10x as large
+        emb.weight.mul_(10.0)
+        head[1].weight.div_(10.0)
+    start10, final10 = smart_start_and_final(emb, head, x, labels, eps=0.05, radius="relative")
+    torch.testing.assert_close(start10, 10 * start, rtol=1e-4, atol=1e-9)
+    assert F.cosine_similarity(final10, final, dim=1).min() > 0.999  # the same direction,
+    # 10x as long (to 1%: mt-dnn's guard, 1e-6 added to the norm, is absolute; it shows where a
+    # saturated sample's gradient is exactly 0 and delta keeps its 1e-5 r start).
+    torch.testing.assert_close(final10.norm(dim=1), 10 * final.norm(dim=1), rtol=1e-2, atol=0)

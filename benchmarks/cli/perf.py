@@ -19,6 +19,7 @@ examples:
   dialmat perf mat                  every adversarial method's step against a clean step
   dialmat perf cache                the feature cache against ViT-L/14, DeBERTa-v3-base, ResNet-50
   dialmat perf policies             training from the cache vs re-encoding; batched evaluation
+  dialmat perf robust --threads 1   accuracy under embedding-space PGD each method buys (paired)
   dialmat perf mat --json perf.json also write the figures as JSON ('-' for stdout)
   dialmat perf mat --device cuda    the same on a GPU (peak memory from the CUDA allocator)
 """,
@@ -27,7 +28,7 @@ examples:
         "suite",
         nargs="?",
         default="all",
-        choices=["all", "mat", "encoders", "cache", "tasks", "policies"],
+        choices=["all", "mat", "encoders", "cache", "tasks", "policies", "robust"],
         help="what to measure (default: all)",
     )
     perf.add_argument("--device", default="cpu", help="cpu (default) or cuda[:N]")

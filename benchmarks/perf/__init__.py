@@ -4,9 +4,11 @@
 suites are `mat` (step time and memory of every adversarial method against a clean step),
 `encoders` (the tiny encoders and MiniLM, and their feature cache), `cache` (the feature cache
 at the paper's encoder sizes: ViT-L/14, DeBERTa-v3-base, ResNet-50, random weights), `tasks`
-(dialgrid against the bare BabyAI bot) and `policies` (training from the cache, batched
-evaluation). `smoke=True` runs each at the small sizes of `SMOKE`: seconds (the paper-sized
-encoders: half a minute), for tests.
+(dialgrid against the bare BabyAI bot), `policies` (training from the cache, batched
+evaluation) and `robust` (not a timing: the accuracy under embedding-space PGD each adversarial
+method buys a small classifier, paired against clean training and the random control).
+`smoke=True` runs each at the small sizes of `SMOKE`: seconds (the paper-sized encoders: half a
+minute), for tests.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-SUITES = ("mat", "encoders", "cache", "tasks", "policies")
+SUITES = ("mat", "encoders", "cache", "tasks", "policies", "robust")
 # Per suite, the arguments of a seconds-long smoke run (`dialmat perf --quick`).
 SMOKE: dict[str, dict[str, Any]] = {
     "mat": dict(vocab=50, d_model=16, layers=1, heads=2, seq_len=8, batch=4, rounds=3),
@@ -22,6 +24,7 @@ SMOKE: dict[str, dict[str, Any]] = {
     "cache": dict(frames=2, sentences=4, batch_size=2, reads=2),  # builds take most of it
     "tasks": dict(per_level=10, rounds=1),
     "policies": dict(scale=0.02, batches=3, batch_size=8, episodes=4, envs=4, rounds=1),
+    "robust": dict(seeds=2, train=128, val=64, test=64, steps=8, attack_steps=3, resamples=200),
 }
 SMOKE["mat"].update(memory_steps=2, warmup=1)
 
@@ -55,6 +58,9 @@ def run_suites(
             results[name] = module.run(cfg)
         elif name == "cache":
             results[name] = module.run(module.CachePerfConfig(**(SMOKE[name] if smoke else {})))
+        elif name == "robust":
+            cfg = module.RobustConfig(**(SMOKE[name] if smoke else {}))
+            results[name] = module.run(dataclasses.replace(cfg, device=device))
         else:
             results[name] = module.run(**(SMOKE[name] if smoke else {}))
         tables.append(module.format_table(results[name]))

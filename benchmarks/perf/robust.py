@@ -1,0 +1,353 @@
+"""What each adversarial method buys: accuracy under L2 PGD in embedding space, not a timing.
+
+A bag-of-tokens classifier (`nn.Embedding` -> a per-position MLP -> mean over positions ->
+logits) is trained from scratch on a synthetic task: `signal` of the `vocab` tokens carry a
+hidden N(0, 1) weight, the rest none, and a sequence's label is whether its weights sum above 0.
+Clean training fits it well, but the sum sits near 0 for many sequences and the filler tokens'
+embeddings swell r, the norm the relative ball is measured in, so a small relative delta flips
+them. Arms: clean training, and every method of `mat.METHODS` on its own schedule at
+`budget=eps, radius="relative"` (its defaults otherwise). Per seed s every arm gets the same
+data (train, validation, test: drawn from s), the same initial weights, the same batch order
+and the same number of Adam steps; each is then attacked on the test set by
+`mat.attack.robust_accuracy` (L2, relative radius, `attack_steps` steps, the attack's default
+step size, no random start) at 0, eps/2, eps and 2 eps.
+
+The budget rule (only clean training and the validation split enter it, so it favours no
+method and never sees the test set): eps is the smallest radius of `eps_grid` at which clean
+training's validation accuracy under the same attack, averaged over seeds, is at least `drop`
+below its clean validation accuracy (the largest radius if none is); `eps=` fixes it instead.
+
+Statistics: a paired difference, arm - reference, is taken test sample by test sample within a
+seed (both arms saw the same seed's data and init). Its estimate is the mean over seeds of each
+seed's mean difference; its 95% interval is the two-level percentile bootstrap of
+`benchmarks.paired` (seeds with replacement, then test samples with replacement within each),
+from a generator seeded by `bootstrap_seed`. References: clean training and the random control.
+
+>>> cfg = RobustConfig(seeds=2, steps=8)  # `dialmat perf robust --quick`: SMOKE["robust"]
+>>> ("clean", *cfg.methods)[:3]
+('clean', 'moment', 'freelb')
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+import mat
+from benchmarks.paired import two_level_means
+from encoders.progress import progress_bar
+
+METHODS = ("moment", "freelb", "pgd", "fgm", "smart", "r3f", "neftune", "random")
+REFERENCES = ("clean", "random")  # every arm is compared with these (random: the methods only)
+
+
+@dataclass(frozen=True)
+class RobustConfig:
+    seeds: int = 5  # paired seeds: seed s gives every arm the same data, init and batch order
+    vocab: int = 64
+    signal: int = 32  # tokens with a weight; the other vocab - signal are filler
+    seq_len: int = 16
+    d_model: int = 16
+    hidden: int = 32  # the per-position MLP's width
+    train: int = 2000  # training sequences per seed
+    val: int = 1000  # validation sequences per seed: the budget rule's, never the test's
+    test: int = 1000  # test sequences per seed: what the table reports
+    batch: int = 64
+    steps: int = 300  # Adam steps, the same for every arm
+    lr: float = 3e-3
+    eps: float | None = None  # the training radius (relative); None: chosen by the rule
+    eps_grid: tuple[float, ...] = (0.025, 0.05, 0.1, 0.2)  # where the rule looks
+    drop: float = 0.25  # the rule's visible effect: clean training loses this much accuracy
+    attack_steps: int = 20
+    methods: tuple[str, ...] = METHODS
+    resamples: int = 5000  # bootstrap resamples per interval
+    bootstrap_seed: int = 0
+    task_seed: int = 0  # the hidden token weights: one task, every seed draws its own samples
+    device: str = "cpu"
+
+
+class BagClassifier(nn.Module):
+    """Embeddings, a per-position MLP, the mean over positions, logits for 2 classes.
+
+    >>> BagClassifier(RobustConfig())(torch.zeros(3, 16, dtype=torch.long)).shape
+    torch.Size([3, 2])
+    """
+
+    def __init__(self, cfg: RobustConfig):
+        super().__init__()
+        self.emb = nn.Embedding(cfg.vocab, cfg.d_model)
+        self.mlp = nn.Sequential(nn.Linear(cfg.d_model, cfg.hidden), nn.ReLU())
+        self.head = nn.Linear(cfg.hidden, 2)
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        return self.head(self.mlp(self.emb(tokens)).mean(dim=1))
+
+
+def token_weights(cfg: RobustConfig) -> torch.Tensor:
+    """The task: N(0, 1) weights on `signal` tokens, 0 on the filler (random positions)."""
+    g = torch.Generator().manual_seed(cfg.task_seed)
+    weights = torch.zeros(cfg.vocab)
+    weights[torch.randperm(cfg.vocab, generator=g)[: cfg.signal]] = torch.randn(
+        cfg.signal, generator=g
+    )
+    return weights
+
+
+def sample(weights: torch.Tensor, n: int, seq_len: int, g: torch.Generator):
+    """(tokens (n, seq_len), labels (n,)): uniform tokens, label 1 where their weights sum > 0.
+
+    >>> w = torch.tensor([1.0, -1.0, 0.0])
+    >>> tokens, labels = sample(w, 4, 3, torch.Generator().manual_seed(0))
+    >>> bool((labels == (w[tokens].sum(1) > 0).long()).all())
+    True
+    """
+    tokens = torch.randint(0, len(weights), (n, seq_len), generator=g)
+    return tokens, (weights[tokens].sum(dim=1) > 0).long()
+
+
+def splits(cfg: RobustConfig, weights: torch.Tensor, seed: int) -> dict[str, tuple]:
+    """Seed `seed`'s train, validation and test sets (disjoint draws of one generator)."""
+    g = torch.Generator().manual_seed(seed)
+    return {
+        name: tuple(t.to(cfg.device) for t in sample(weights, n, cfg.seq_len, g))
+        for name, n in (("train", cfg.train), ("val", cfg.val), ("test", cfg.test))
+    }
+
+
+def train(cfg: RobustConfig, data: dict, seed: int, method: str | None, eps: float):
+    """One arm: a fresh model (init from `seed`), `cfg.steps` Adam steps over `seed`'s batch
+    order, clean (`method=None`) or through `AdversarialTrainer` with `method` at relative
+    `budget=eps`. Returns the model in eval mode (its hook removed) and the realised mean
+    relative norm of what the method added (None for clean training)."""
+    torch.manual_seed(seed)
+    model = BagClassifier(cfg).to(cfg.device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    pert = trainer = None
+    if method is not None:
+        pert = mat.create_perturbation(
+            method, model.emb, budget=eps, radius="relative", seed=seed
+        )
+        trainer = mat.AdversarialTrainer({"emb": pert})
+    tokens, labels = data["train"]
+    order = torch.Generator().manual_seed(seed)  # its own: every arm draws the same batches
+    perm, used, realised = torch.randperm(len(labels), generator=order), 0, []
+    for _ in range(cfg.steps):
+        if used + cfg.batch > len(perm):  # a new epoch
+            perm, used = torch.randperm(len(labels), generator=order), 0
+        idx = perm[used : used + cfg.batch].to(cfg.device)
+        used += cfg.batch
+        x, y = tokens[idx], labels[idx]
+
+        def closure() -> tuple[torch.Tensor, torch.Tensor]:
+            logits = model(x)  # SMART and R3F compare with the clean logits; others ignore them
+            return F.cross_entropy(logits, y), logits
+
+        if trainer is None:
+            closure()[0].backward()
+        else:
+            realised.append(trainer.step(closure).delta_norm_relative["emb"])
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+    if pert is not None:
+        pert.remove()
+    return model.eval(), (float(np.mean(realised)) if realised else None)
+
+
+def attack(cfg: RobustConfig, model: BagClassifier, split: tuple, radii) -> np.ndarray:
+    """(radii, samples) of 0/1: right at the clean point and after every PGD iterate."""
+    tokens, labels = split
+    result = mat.attack.robust_accuracy(
+        lambda: model(tokens),
+        labels,
+        {"emb": model.emb},
+        list(radii),
+        norm="l2",
+        radius="relative",
+        steps=cfg.attack_steps,
+    )
+    return np.stack([r.numpy().astype(float) for r in result.robust])
+
+
+def choose_eps(grid, clean_val: np.ndarray, drop: float) -> float:
+    """The rule: the smallest radius of `grid` whose mean (over seeds) accuracy under attack in
+    `clean_val` (seeds, 1 + radii: clean first) is at least `drop` below the clean one; the
+    largest radius if none is.
+
+    >>> choose_eps([0.1, 0.2, 0.4], np.array([[0.9, 0.8, 0.6, 0.2]]), drop=0.25)
+    0.2
+    """
+    mean = clean_val.mean(axis=0)
+    for radius, accuracy in zip(grid, mean[1:]):
+        if accuracy <= mean[0] - drop:
+            return float(radius)
+    return float(grid[-1])
+
+
+def paired(arm: np.ndarray, reference: np.ndarray, resamples: int, seed: int) -> dict:
+    """arm - reference on (seeds, samples) outcomes: each seed's mean difference, their mean,
+    and the two-level bootstrap's 95% interval (None with one seed, where resampling the
+    samples alone would ignore the seed-to-seed variance).
+
+    >>> out = paired(np.array([[1.0, 1.0], [1.0, 0.0]]), np.zeros((2, 2)), 1000, 0)
+    >>> out["per_seed"], out["difference"]
+    ([1.0, 0.5], 0.75)
+    """
+    d = arm - reference
+    out = {"per_seed": d.mean(axis=1).tolist(), "difference": float(d.mean())}
+    if d.shape[0] < 2:
+        return out | {"ci95": None, "above_zero": None}
+    low, high = np.percentile(two_level_means(d, resamples, seed), [2.5, 97.5])
+    return out | {"ci95": [float(low), float(high)], "above_zero": bool(low > 0)}
+
+
+def run(cfg: RobustConfig = RobustConfig(), progress: bool = True) -> dict:
+    """Train every arm on every seed, attack each on its seed's test set; JSON-ready."""
+    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+        raise RuntimeError(f"perf robust: device {cfg.device!r} asked for; CUDA is unavailable")
+    unknown = sorted(set(cfg.methods) - set(mat.list_perturbations()))
+    if unknown:
+        raise ValueError(
+            f"perf robust: unknown method(s) {', '.join(unknown)}; "
+            f"registered: {', '.join(mat.list_perturbations())}"
+        )
+    weights = token_weights(cfg)
+    seeds = list(range(cfg.seeds))
+    data = {s: splits(cfg, weights, s) for s in seeds}
+    arms = ("clean", *cfg.methods)
+    bar = progress_bar(
+        total=len(arms) * len(seeds), desc="perf robust", unit="model", disable=not progress
+    )
+    # Clean training first: it does not depend on eps, and the rule reads its validation curve.
+    models = {}
+    for s in seeds:
+        models["clean", s] = train(cfg, data[s], s, None, 0.0)
+        bar.update()
+    eps_val = np.stack(
+        [attack(cfg, models["clean", s][0], data[s]["val"], (0.0, *cfg.eps_grid)) for s in seeds]
+    ).mean(axis=2)
+    eps = cfg.eps if cfg.eps is not None else choose_eps(cfg.eps_grid, eps_val, cfg.drop)
+    radii = (0.0, eps / 2, eps, 2 * eps)
+    outcomes: dict[str, np.ndarray] = {}  # arm -> (seeds, radii, samples)
+    realised: dict[str, list] = {}
+    for arm in arms:
+        per_seed = []
+        for s in seeds:
+            if arm != "clean":
+                models[arm, s] = train(cfg, data[s], s, arm, eps)
+                bar.update()
+            per_seed.append(attack(cfg, models[arm, s][0], data[s]["test"], radii))
+        outcomes[arm] = np.stack(per_seed)
+        realised[arm] = [models[arm, s][1] for s in seeds]
+    bar.close()
+    rows = []
+    for arm in arms:
+        accuracy = outcomes[arm].mean(axis=2)  # (seeds, radii)
+        rows.append(
+            {
+                "arm": arm,
+                "accuracy": {"mean": accuracy.mean(axis=0).tolist(), "per_seed": accuracy.tolist()},
+                "realised_budget": realised[arm],
+            }
+        )
+    comparisons = [
+        {"arm": arm, "reference": ref, "radius": radius}
+        | paired(
+            outcomes[arm][:, i], outcomes[ref][:, i], cfg.resamples, cfg.bootstrap_seed
+        )
+        for ref in REFERENCES
+        if ref in outcomes
+        for arm in arms
+        if arm not in (ref, "clean")  # clean vs random would mirror random vs clean
+        for i, radius in enumerate(radii)
+    ]
+    return {
+        "suite": "robust",
+        "config": asdict(cfg),
+        "eps": eps,
+        "eps_rule": {
+            "grid": list(cfg.eps_grid),
+            "clean_val_accuracy": eps_val.mean(axis=0).tolist(),  # radius 0, then the grid
+            "chosen": cfg.eps is None,
+        },
+        "radii": list(radii),
+        "seeds": seeds,
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "rows": rows,
+        "comparisons": comparisons,
+    }
+
+
+def format_table(result: dict) -> str:
+    cfg, eps, radii = result["config"], result["eps"], result["radii"]
+    rule = result["eps_rule"]
+    how = (
+        f"chosen on validation: the smallest of {rule['grid']} where clean training loses "
+        f">= {cfg['drop']} accuracy under attack"
+        if rule["chosen"]
+        else "fixed by eps="
+    )
+    ladder = ", ".join(_radius_name(r, eps) for r in radii[1:])
+    lines = [
+        f"Robust accuracy (not a timing): {cfg['seq_len']}-token bag classifier, d="
+        f"{cfg['d_model']}, {cfg['steps']} Adam steps, {len(result['seeds'])} paired seeds, "
+        f"{cfg['test']} test sequences each",
+        f"eps = {eps:g} relative ({how}); attack: L2 PGD in embedding space, relative radius, "
+        f"{cfg['attack_steps']} steps, default step size, at {ladder}",
+        "budget: realised mean relative norm of what the method added during training",
+        "",
+        f"{'arm':<8} {'budget':>7} " + " ".join(f"{_radius_name(r, eps):>8}" for r in radii),
+    ]
+    for row in result["rows"]:
+        budget = row["realised_budget"]
+        shown = "-" if budget[0] is None else f"{float(np.mean(budget)):.3f}"
+        accs = " ".join(f"{a:>8.3f}" for a in row["accuracy"]["mean"])
+        lines.append(f"{row['arm']:<8} {shown:>7} {accs}")
+    lines += [
+        "",
+        "paired difference, arm - reference, accuracy at each radius: mean over seeds "
+        f"[95% two-level bootstrap over seeds and test samples, {cfg['resamples']} resamples]; "
+        "'>0' / '<0': the interval excludes 0",
+        "",
+        f"{'arm':<8} {'vs':<7} "
+        + " ".join(f"{_radius_name(r, eps):>24}" for r in radii)
+        + f"  {'CI > 0 at eps':>13}",
+    ]
+    at_eps = radii.index(eps)
+    for ref in REFERENCES:
+        arms = [c["arm"] for c in result["comparisons"] if c["reference"] == ref]
+        for arm in dict.fromkeys(arms):
+            cells = [
+                c
+                for c in result["comparisons"]
+                if c["reference"] == ref and c["arm"] == arm
+            ]
+            above = cells[at_eps]["above_zero"]
+            verdict = "-" if above is None else ("yes" if above else "no")
+            lines.append(
+                f"{arm:<8} {ref:<7} "
+                + " ".join(f"{_cell(c):>24}" for c in cells)
+                + f"  {verdict:>13}"
+            )
+        lines.append("")
+    return "\n".join(lines).rstrip()
+
+
+def _radius_name(radius: float, eps: float) -> str:
+    if radius == 0:
+        return "clean"
+    return {eps / 2: "eps/2", eps: "eps", 2 * eps: "2 eps"}.get(radius, f"{radius:g}")
+
+
+def _cell(c: dict) -> str:
+    if c["ci95"] is None:
+        return f"{c['difference']:+.3f}"
+    low, high = c["ci95"]
+    mark = ">0" if low > 0 else "<0" if high < 0 else "  "
+    return f"{c['difference']:+.3f} [{low:+.3f},{high:+.3f}]{mark}"
