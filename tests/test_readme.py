@@ -39,12 +39,23 @@ def test_the_layout_section_matches_the_tree():
         assert list(root.glob(f"*/**/{name}")) or (root / name).exists(), name
 
 
-def test_the_other_methods_example_runs(capsys):
+def test_the_other_methods_examples_run(capsys):
     text = README.read_text()
-    section = text.split("## The other methods", 1)[1]
-    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
-    exec(compile(code, str(README), "exec"), {})
+    section = text.split("## The other methods", 1)[1].split("\n### In a Hugging Face", 1)[0]
+    blocks = re.findall(r"```python\n(.*?)```", section, re.S)
+    scope: dict = {}
+    for code in blocks:  # in order, in one scope: the attack example uses the first's model
+        exec(compile(code, str(README), "exec"), scope)
     lines = capsys.readouterr().out.splitlines()
     assert "'freelb'" in lines[0] and "'neftune'" in lines[0]
-    passes = {line.split()[0]: int(line.split()[1]) for line in lines[1:]}
+    rows = {line.split()[0]: line.split()[1:] for line in lines[1:5]}
+    passes = {name: int(row[0]) for name, row in rows.items()}
     assert passes == {"freelb": 3, "smart": 3, "r3f": 2, "neftune": 1}  # the table's forwards
+    for name, row in rows.items():  # the budget, realised (FreeLB's ball: at most)
+        assert 0 < float(row[1]) <= 0.05 * 1.05 and (name == "freelb" or float(row[1]) > 0.047)
+    result = scope["result"]
+    with __import__("torch").no_grad():
+        clean = float(
+            (scope["model"](scope["tokens"]).argmax(-1) == scope["labels"]).float().mean()
+        )
+    assert result.accuracy[0] == clean and list(result.accuracy) == sorted(result.accuracy)[::-1]

@@ -46,16 +46,25 @@ def run(args: argparse.Namespace) -> int:
 
 
 def describe_sites(mat: MatConfig) -> str:
-    """The sites that are on, grouped by their radius and step ("txt, ans eps 0.3 step 0.3").
+    """The sites that are on: for MAT grouped by their radius and step ("txt, ans eps 0.3 step
+    0.3"), for another method its name and budget.
 
     >>> from policies.config import MatConfig
     >>> describe_sites(MatConfig(sites=("txt", "act")))
     'txt, act eps 1 step 1'
+    >>> describe_sites(MatConfig(method="freelb", options=(("budget", 0.01),)))
+    'txt, ans, img, act freelb budget 0.01'
     >>> describe_sites(MatConfig(sites=()))
     'none'
     """
+    if not mat.sites:
+        return "none"
+    if mat.method not in ("moment", "random"):
+        budget = dict(mat.options).get("budget")
+        return f"{', '.join(mat.sites)} {mat.method}" + (
+            "" if budget is None else f" budget {budget:g}"
+        )
     groups: dict[tuple[float, float], list[str]] = {}
     for site, cfg in mat.on().items():
         groups.setdefault((cfg.eps, cfg.step_size), []).append(site)
-    parts = [f"{', '.join(s)} eps {e:g} step {a:g}" for (e, a), s in groups.items()]
-    return "; ".join(parts) or "none"
+    return "; ".join(f"{', '.join(s)} eps {e:g} step {a:g}" for (e, a), s in groups.items())
