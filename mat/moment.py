@@ -23,10 +23,10 @@ class MomentPerturbation(Perturbation):
     reads like the paper. The hyper-parameters are `PerturbationConfig`'s (defaults: eps 1.0,
     step_size 1.0, lr 1.0, betas (0.9, 0.999), eps_div 1e-8, granularity "sample", init_std
     0, radius "absolute", direction "moment"): pass them as keywords or as one `config=`, not
-    both. `budget=eps` sets eps and step_size both (see `budget_options`). `direction="random"` is a control: the same norms, random directions (the registry's
-    `random`). With `radius="relative"`, eps and step_size are fractions of the norm of the
-    module's clean output per group (a sample's, a position's), so the model cannot escape the
-    perturbation by scaling its embeddings up.
+    both; `budget=eps` sets eps and step_size both. `direction="random"` is a control: the
+    same norms, random directions (the registry's `random`). With `radius="relative"`, eps and
+    step_size are fractions of the norm of the module's clean output per group (a sample's, a
+    position's), so the model cannot escape the perturbation by scaling its embeddings up.
 
     Usually an `AdversarialTrainer` drives it. By hand, one ascent step on a fresh batch is:
 

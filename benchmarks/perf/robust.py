@@ -292,23 +292,27 @@ def format_table(result: dict) -> str:
     rule = result["eps_rule"]
     names = [_radius_name(r, eps) for r in radii]
     threads = f"{result['threads']} thread" + ("s" if result["threads"] != 1 else "")
-    curve = ", ".join(
-        f"{r:g}: {a:.3f}" for r, a in zip([0.0, *rule["grid"]], rule["clean_val_accuracy"])
-    )
+    val = rule["clean_val_accuracy"]
+    curve = ", ".join(f"{r:g}: {a:.3f}" for r, a in zip(rule["grid"], val[1:]))
     how = (
-        f"the budget rule: the smallest radius where clean training loses >= {cfg['drop']} "
-        f"validation accuracy under attack; clean training's validation accuracy {curve}"
+        [
+            f"  by the budget rule: the smallest radius where clean training's validation "
+            f"accuracy under attack is >= {cfg['drop']:g} below",
+            f"  its clean {val[0]:.3f} (under attack: {curve})",
+        ]
         if rule["chosen"]
-        else "fixed by eps="
+        else ["  fixed by eps="]
     )
     lines = [
         f"Robust accuracy (not a timing): a {cfg['seq_len']}-token bag classifier, d="
-        f"{cfg['d_model']}, {cfg['steps']} Adam steps per arm, {len(result['seeds'])} paired "
-        f"seeds x {cfg['test']} test sequences, on {result['device']} ({threads}, "
-        f"{result['seconds']:.0f} s)",
-        f"eps = {eps:g} of the clean embedding's norm ({how})",
+        f"{cfg['d_model']}, {cfg['steps']} Adam steps per arm,",
+        f"{len(result['seeds'])} paired seeds x {cfg['test']} test sequences, on "
+        f"{result['device']} ({threads}, {result['seconds']:.0f} s)",
+        f"eps = {eps:g} of the clean embedding's norm (relative), the same for every method,",
+        *how,
         f"attack: L2 PGD on the embeddings, relative radius, {cfg['attack_steps']} steps of "
-        "2.5 radius / steps, no random start; robust = right at every iterate",
+        "2.5 radius / steps, no random start;",
+        "  robust = right at the clean point and at every iterate",
         "budget: the realised mean relative norm of what the method added in training",
         "",
         f"{'arm':<8} {'budget':>7} " + " ".join(f"{n:>7}" for n in names),
@@ -319,9 +323,10 @@ def format_table(result: dict) -> str:
         lines.append(f"{row['arm']:<8} {shown:>7} " + " ".join(f"{a:>7.3f}" for a in row["mean"]))
     lines += [
         "",
-        "paired difference in accuracy, arm - reference: the mean over seeds [95% two-level "
-        f"bootstrap over seeds and test samples, {cfg['resamples']} resamples]; >0 or <0: the "
-        "interval excludes 0",
+        "paired difference in accuracy, arm - reference, per seed on the same test sequences:",
+        "  the mean over seeds [95% two-level bootstrap: seeds, then test sequences within them, "
+        f"{cfg['resamples']} resamples];",
+        "  >0 or <0: the interval excludes 0",
         "",
         f"{'arm':<8} {'vs':<7} " + " ".join(f"{n:>24}" for n in names) + f" {'CI>0 at eps':>11}",
     ]
