@@ -296,23 +296,24 @@ def format_table(result: dict) -> str:
     curve = ", ".join(f"{r:g}: {a:.3f}" for r, a in zip(rule["grid"], val[1:]))
     how = (
         [
-            f"  by the budget rule: the smallest radius where clean training's validation "
-            f"accuracy under attack is >= {cfg['drop']:g} below",
-            f"  its clean {val[0]:.3f} (under attack: {curve})",
+            f"eps = {eps:g} of the clean embedding's norm, for every method; the budget rule: the "
+            "smallest radius",
+            f"  at which clean training's validation accuracy under attack is >= {cfg['drop']:g} "
+            f"below its clean {val[0]:.3f}",
+            f"  (attacked: {curve})",
         ]
         if rule["chosen"]
-        else ["  fixed by eps="]
+        else [f"eps = {eps:g} of the clean embedding's norm, for every method (fixed by eps=)"]
     )
     lines = [
         f"Robust accuracy (not a timing): a {cfg['seq_len']}-token bag classifier, d="
         f"{cfg['d_model']}, {cfg['steps']} Adam steps per arm,",
-        f"{len(result['seeds'])} paired seeds x {cfg['test']} test sequences, on "
+        f"  {len(result['seeds'])} paired seeds x {cfg['test']} test sequences, on "
         f"{result['device']} ({threads}, {result['seconds']:.0f} s)",
-        f"eps = {eps:g} of the clean embedding's norm (relative), the same for every method,",
         *how,
         f"attack: L2 PGD on the embeddings, relative radius, {cfg['attack_steps']} steps of "
-        "2.5 radius / steps, no random start;",
-        "  robust = right at the clean point and at every iterate",
+        "2.5 radius / steps, no random",
+        "  start; robust = right at the clean point and at every iterate",
         "budget: the realised mean relative norm of what the method added in training",
         "",
         f"{'arm':<8} {'budget':>7} " + " ".join(f"{n:>7}" for n in names),
@@ -323,8 +324,9 @@ def format_table(result: dict) -> str:
         lines.append(f"{row['arm']:<8} {shown:>7} " + " ".join(f"{a:>7.3f}" for a in row["mean"]))
     lines += [
         "",
-        "paired difference in accuracy, arm - reference, per seed on the same test sequences:",
-        "  the mean over seeds [95% two-level bootstrap: seeds, then test sequences within them, "
+        "paired difference in accuracy, arm - reference, sequence by sequence within a seed: the "
+        "mean over seeds",
+        "  [95% two-level bootstrap: seeds, then test sequences within each, "
         f"{cfg['resamples']} resamples];",
         "  >0 or <0: the interval excludes 0",
         "",
