@@ -34,6 +34,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from mat.config import RADII, check_choice, check_number
+from mat.perturbation import split_output
 from mat.update import group_dims, group_norm, normalised_step_, project_
 
 NORMS = ("l2", "linf")
@@ -244,7 +245,7 @@ class _Site:
                 f"site '{self.name}': {type(module).__name__} ran twice in one forward(); the "
                 f"attack adds one delta per site per forward: name a module that runs once"
             )
-        y, rebuild = _split(self.name, module, output)
+        y, rebuild = split_output(output, self.name, module, "the attack")
         if self.delta is None:
             self._record(y)
             return None  # the clean pass: the output is the bare module's
@@ -432,30 +433,3 @@ def _clean(forward: Callable[[], torch.Tensor], labels: torch.Tensor, loss: Loss
         counted = (labels != IGNORE_INDEX).cpu()
         robust = _correct(logits, labels).cpu() & counted
     return AttackResult(0.0, {}, robust, counted, clean_loss, clean_loss)
-
-
-def _split(name: str, module: nn.Module, output: Any) -> tuple[torch.Tensor, Callable]:
-    """The embedding inside a site's output, and how to put a changed one back."""
-    if isinstance(output, torch.Tensor):
-        y, rebuild = output, lambda new: new
-    elif isinstance(output, (tuple, list)) and output and isinstance(output[0], torch.Tensor):
-        y = output[0]
-        if hasattr(output, "_fields"):  # a namedtuple takes its fields positionally
-
-            def rebuild(new: torch.Tensor) -> Any:
-                return type(output)(new, *output[1:])
-        else:
-
-            def rebuild(new: torch.Tensor) -> Any:
-                return type(output)([new, *output[1:]])
-    else:
-        raise TypeError(
-            f"site '{name}': {type(module).__name__} returned {type(output).__name__}; the "
-            f"attack needs a float tensor, or a tuple whose first element is one"
-        )
-    if not y.is_floating_point():
-        raise TypeError(
-            f"site '{name}': {type(module).__name__} returned a {y.dtype} tensor; the attack "
-            f"perturbs floating-point embeddings (e.g. nn.Embedding's output, not token ids)"
-        )
-    return y, rebuild

@@ -320,7 +320,7 @@ class Perturbation(abc.ABC):
     def _hook(self, module: nn.Module, args: Any, output: Any) -> Any:
         if not (self._armed and module.training):
             return None  # an exact no-op
-        y, rebuild = self._split(output)
+        y, rebuild = split_output(output, self.name, self.module, type(self).__name__)
         self._r = self._scale_of(y)  # r of every pass: StepStats reports the size relative to it
         self._scale = self._r if self.relative else None
         self._pass_mask = None if self._mask is None else self._mask_for(y)
@@ -379,34 +379,6 @@ class Perturbation(abc.ABC):
             noise = torch.rand(shape, generator=self.generator).mul_(2.0).sub_(1.0)
         return noise.to(device)
 
-    def _split(self, output: Any) -> tuple[torch.Tensor, Callable[[torch.Tensor], Any]]:
-        """The embedding inside the output, and how to put a changed one back."""
-        if isinstance(output, torch.Tensor):
-            y, rebuild = output, lambda new: new
-        elif isinstance(output, (tuple, list)) and output and isinstance(output[0], torch.Tensor):
-            y = output[0]
-            if hasattr(output, "_fields"):  # a namedtuple takes its fields positionally
-
-                def rebuild(new: torch.Tensor) -> Any:
-                    return type(output)(new, *output[1:])
-            else:
-
-                def rebuild(new: torch.Tensor) -> Any:
-                    return type(output)([new, *output[1:]])
-        else:
-            raise TypeError(
-                f"site '{self.name}': {type(self.module).__name__} returned "
-                f"{type(output).__name__}; {type(self).__name__} needs a floating-point tensor, "
-                f"or a tuple whose first element is one (the output of nn.Embedding, nn.Linear)"
-            )
-        if not y.is_floating_point():
-            raise TypeError(
-                f"site '{self.name}': {type(self.module).__name__} returned a {y.dtype} "
-                f"tensor; {type(self).__name__} perturbs floating-point embeddings "
-                f"(float32, float16, bfloat16, ...)"
-            )
-        return y, rebuild
-
     def shape_for(self, y: torch.Tensor) -> torch.Size:
         """delta's shape for output y: y's own, or its feature axis for a universal delta."""
         return y.shape[-1:] if self.persistent else y.shape
@@ -441,3 +413,40 @@ class Perturbation(abc.ABC):
             )
         mask = mask.to(device=y.device, dtype=torch.float32)
         return mask.reshape(*mask.shape, *([1] * (y.ndim - mask.ndim)))
+
+
+def split_output(
+    output: Any, site: str, module: nn.Module, who: str
+) -> tuple[torch.Tensor, Callable[[torch.Tensor], Any]]:
+    """The embedding inside a site's output (the tensor, or a tuple's first element), and how
+    to put a changed one back; `who` (a method, "the attack") is named in the errors.
+
+    >>> y, rebuild = split_output((torch.ones(2), "extra"), "txt", nn.Identity(), "MAT")
+    >>> rebuild(y * 2)
+    (tensor([2., 2.]), 'extra')
+    """
+    if isinstance(output, torch.Tensor):
+        y, rebuild = output, lambda new: new
+    elif isinstance(output, (tuple, list)) and output and isinstance(output[0], torch.Tensor):
+        y = output[0]
+        if hasattr(output, "_fields"):  # a namedtuple takes its fields positionally
+
+            def rebuild(new: torch.Tensor) -> Any:
+                return type(output)(new, *output[1:])
+        else:
+
+            def rebuild(new: torch.Tensor) -> Any:
+                return type(output)([new, *output[1:]])
+    else:
+        raise TypeError(
+            f"site '{site}': {type(module).__name__} returned {type(output).__name__}; {who} "
+            f"needs a floating-point tensor, or a tuple whose first element is one (the output "
+            f"of nn.Embedding, nn.Linear)"
+        )
+    if not y.is_floating_point():
+        raise TypeError(
+            f"site '{site}': {type(module).__name__} returned a {y.dtype} tensor; {who} "
+            f"perturbs floating-point embeddings (float32, float16, bfloat16, ...), e.g. "
+            f"nn.Embedding's output, not token ids"
+        )
+    return y, rebuild

@@ -11,8 +11,9 @@ What a user writes (model, `TrainingArguments` and data as for a plain `Trainer`
 `perturbation` is a registered method's name (`mat.list_perturbations()`: moment, freelb, pgd,
 fgm, smart, r3f, neftune, random, and plugins' once `encoders` is imported), its options in
 `perturbation_config` (`budget=` among them); or a `mat.Perturbation` made already, e.g. by
-`attach`. The method's `mat.Schedule` decides the passes and whether the loss needs logits. `AdversarialTrainer`'s options (steps, mode,
-clean_weight, kl_weight, freeze_bn) go in `adversarial_config`. Each `training_step` runs the
+`attach`. The method's `mat.Schedule` decides the passes and whether the loss needs logits.
+`AdversarialTrainer`'s options (steps, mode, clean_weight, kl_weight, freeze_bn) go in
+`adversarial_config`. Each `training_step` runs the
 method's whole schedule on its micro-batch, the attention mask as the padding mask; the
 optimizer step, clipping, scheduler, logging and checkpoints stay the Trainer's. Evaluation and
 prediction run in eval mode, where the hook is an exact no-op.
