@@ -85,6 +85,7 @@ def test_perturbations_command_lists_every_method_and_its_options():
         assert re.search(rf"^{name}\s+{schedule}\s+mat\s", out, re.M), out
     verbose = dialmat("perturbations", "r3f", "-v").stdout
     assert "eps = 1e-05" in verbose and "weight = 1.0" in verbose and "freelb" not in verbose
+    assert "budget=1 sets: eps = 1, size = 'group'" in verbose  # R3F's budget map
 
 
 def test_encoders_command_lists_modality_and_plugin():

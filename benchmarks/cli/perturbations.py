@@ -40,6 +40,15 @@ def run(args: argparse.Namespace) -> int:
         if args.verbose and config is not None:
             for field in dataclasses.fields(config):
                 print(f"{'':<{width}}    {field.name} = {field.default!r}")
+            try:  # what budget=eps sets, with eps = 1 (a plugin may take no budget)
+                mapped = m.factory.budget_options(1.0, {})
+            except (AttributeError, TypeError, ValueError):
+                continue
+            shown = ", ".join(
+                f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v!r}"
+                for k, v in mapped.items()
+            )
+            print(f"{'':<{width}}    budget=1 sets: {shown}")
     for error in encoders.plugin_errors():
         warn(error)
     return 0
