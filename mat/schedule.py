@@ -78,6 +78,29 @@ class Schedule(abc.ABC):
       `frozen_bn` (extra passes leave batch-norm statistics alone). Parameter gradients are
       only ever added to, never zeroed; no `retain_graph`.
     - `describe()`: one line for tables ("ascent K=3").
+
+    A made-up schedule, two noised passes at half weight each, on NEFTune's noise:
+
+    >>> import torch, mat
+    >>> @dataclass(frozen=True)
+    ... class Twice(Schedule):
+    ...     name = "twice"
+    ...     def run(self, trainer, closure):
+    ...         done = Passes()
+    ...         for _ in range(2):
+    ...             for pert in trainer.sites.values():
+    ...                 pert.arm()
+    ...             loss, _ = trainer.forward(closure, need_logits=False)
+    ...             done.norms = trainer.norms()
+    ...             trainer.backward(loss, 0.5)
+    ...             done.losses.append(float(loss.detach()))
+    ...         return done
+    >>> class TwiceNoised(mat.NEFTune):
+    ...     schedule = Twice()
+    >>> emb = torch.nn.Embedding(5, 4)
+    >>> trainer = mat.AdversarialTrainer({"tok": TwiceNoised(emb, alpha=1.0)})
+    >>> trainer.step(lambda: emb(torch.tensor([[1, 2]])).sum()).passes
+    2
     """
 
     name: ClassVar[str] = ""
