@@ -147,8 +147,18 @@ BUILTIN["quick-pretrained"] = (
 # what every built-in method maps onto its own parameters (mat's budget table), so that the
 # mean norm of what each hook adds is 0.003 r per sample (r the clean output's norm; SMART's is
 # per token, 0.003 of each token's norm, the same 0.003 r per sample in all); their other
-# settings at their anchors' defaults. For MAT the map is eps = step_size = 0.003, as before.
-BUDGET = {"mat": {"options": {"budget": 0.003, "radius": "relative"}, "steps": 3}}
+# settings at their anchors' defaults. For MAT the map is eps = step_size = 0.003, as before;
+# its per-site configs say the same (quick's 0.3 would otherwise contradict the budget, which
+# MatConfig refuses rather than let one of them win silently).
+BUDGET = {
+    "mat": {
+        "options": {"budget": 0.003, "radius": "relative"},
+        "eps": 0.003,
+        "step_size": 0.003,
+        "radius": "relative",
+        "steps": 3,
+    }
+}
 BUILTIN["decisive"] = (
     merge(
         BUILTIN["quick-pretrained"][0],

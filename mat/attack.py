@@ -101,6 +101,7 @@ def pgd(
     masks: Mapping[str, torch.Tensor] | None = None,
     seed: int = 0,
     loss: Loss | None = None,
+    model: nn.Module | None = None,
 ) -> AttackResult:
     """Projected gradient ascent on the loss, over a delta added to each site's output.
 
@@ -108,6 +109,8 @@ def pgd(
     the logits' leading shape, class indices with -100 where a position does not count. Every
     site module must be in eval mode: the attack measures the model as deployed, and training
     mode would make it stochastic (dropout) and switch the library's own training hooks on.
+    The attack sees only the sites; pass `model=` to have every module of the model checked
+    too (a dropout above the sites left in training mode makes every number a random draw).
 
     From delta_0 (zero, or with `random_start` uniform in the ball, drawn on the CPU from a
     generator seeded by `seed`), `steps` iterates delta_t = Proj(delta_{t-1} + step_size * u),
@@ -143,6 +146,7 @@ def pgd(
         )
     step_size = 2.5 * eps / steps if step_size is None else step_size
     loss = cross_entropy if loss is None else loss
+    _check_eval(model)
     attacked = _make_sites(sites, masks, granularity, radius == "relative")
     generator = torch.Generator().manual_seed(seed)  # its own: the global RNG is never drawn
     handles = []
@@ -210,6 +214,7 @@ def robust_accuracy(
         raise ValueError(f"robust_accuracy: radii must be a non-empty list, got {radii!r}")
     for r in radii:
         check_number("robust_accuracy", "each radius", r, strict=False)
+    _check_eval(options.get("model"))
     results = []
     for r in radii:
         if r == 0:  # the clean point: no hook, nothing to attack
@@ -336,18 +341,32 @@ class _Site:
 
 
 def _check_options(eps, steps, step_size, norm, radius, granularity) -> None:
-    check_number("pgd", "eps", eps)
+    check_number("mat.attack", "eps", eps)
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-        raise ValueError(f"pgd config: steps must be an int >= 1, got {steps!r}")
+        raise ValueError(f"mat.attack config: steps must be an int >= 1, got {steps!r}")
     if step_size is not None:
-        check_number("pgd", "step_size", step_size)
-    check_choice("pgd", "norm", norm, NORMS)
-    check_choice("pgd", "radius", radius, RADII)
-    check_choice("pgd", "granularity", granularity, GROUPS)
+        check_number("mat.attack", "step_size", step_size)
+    check_choice("mat.attack", "norm", norm, NORMS)
+    check_choice("mat.attack", "radius", radius, RADII)
+    check_choice("mat.attack", "granularity", granularity, GROUPS)
     if radius == "relative" and norm != "l2":
         raise ValueError(
-            "pgd config: radius 'relative' needs norm 'l2' (a norm r scales an L2 "
+            "mat.attack config: radius 'relative' needs norm 'l2' (a norm r scales an L2 "
             "ball; an Linf box has no such r)"
+        )
+
+
+def _check_eval(model: nn.Module | None) -> None:
+    if model is None:
+        return
+    if not isinstance(model, nn.Module):
+        raise TypeError(f"mat.attack: model must be an nn.Module, got {type(model).__name__}")
+    training = [name or type(model).__name__ for name, m in model.named_modules() if m.training]
+    if training:
+        raise ValueError(
+            f"mat.attack: {type(model).__name__} has modules in training mode "
+            f"({', '.join(training[:3])}{', ...' if len(training) > 3 else ''}); call "
+            f"model.eval() first: dropout would make the attack's numbers random draws"
         )
 
 

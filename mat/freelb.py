@@ -70,6 +70,11 @@ class FreeLB(Perturbation):
         """The ball, the step, and a start whose expected norm is the budget: max_norm = adv_lr
         = budget, init_mag = budget * sqrt(3) (a U(-1, 1) draw's RMS is 1 / sqrt(3))."""
         l2_budget_only(cls.__name__, options)
+        if options.get("max_norm", budget) == 0:
+            raise ValueError(
+                "FreeLB: budget= is the ball's radius, and max_norm=0 leaves it unbounded; "
+                "leave max_norm out, or give adv_lr and init_mag without a budget"
+            )
         return {"adv_lr": budget, "max_norm": budget, "init_mag": budget * 3**0.5}
 
     def _init_delta(self, y: torch.Tensor) -> torch.Tensor:

@@ -58,6 +58,8 @@ class Perturbation(abc.ABC):
     clean_start: ClassVar[bool] = True
     default_steps: ClassVar[int | None] = 3
     state_names: ClassVar[tuple[str, ...]] = ()
+    legacy: ClassVar[dict[str, Any]] = {}  # config fields added since states were first saved,
+    # with what the saving code did before they existed (a missing field is read as that)
 
     def __init__(
         self,
@@ -116,6 +118,18 @@ class Perturbation(abc.ABC):
         >>> FreeLB.make_config({"budget": 0.01, "adv_lr": 0.02}).max_norm
         0.01
         """
+        fields = dataclasses.asdict(base) if base is not None else {}
+        return cls.config_class(**{**fields, **cls.expand_options(options)})
+
+    @classmethod
+    def expand_options(cls, options: dict[str, Any]) -> dict[str, Any]:
+        """The config fields `options` set: `budget` mapped (`budget_options`), then the
+        options given beside it; an unknown option names the valid ones.
+
+        >>> from mat.pgd import PGD
+        >>> PGD.expand_options({"budget": 0.1, "norm": "l2"})
+        {'eps': 0.1, 'step_size': 0.03, 'norm': 'l2'}
+        """
         options = dict(options)
         valid = [f.name for f in dataclasses.fields(cls.config_class)]
         unknown = sorted(set(options) - {*valid, "budget"})
@@ -125,12 +139,11 @@ class Perturbation(abc.ABC):
                 f"valid: {', '.join([*valid, 'budget'])}"
             )
         budget = options.pop("budget", None)
-        fields = dataclasses.asdict(base) if base is not None else {}
+        fields: dict[str, Any] = {}
         if budget is not None:
             check_number(cls.__name__, "budget", budget)
             fields.update(cls.budget_options(float(budget), options))
-        fields.update(options)
-        return cls.config_class(**fields)
+        return {**fields, **options}
 
     @classmethod
     def budget_options(cls, budget: float, options: dict[str, Any]) -> dict[str, Any]:
@@ -223,7 +236,8 @@ class Perturbation(abc.ABC):
                 scale = scale.clone()
                 dist.all_reduce(scale)
                 scale /= dist.get_world_size()
-        if not bool(torch.isfinite(grad).all()):
+        finite = bool(torch.isfinite(grad).all())
+        if not finite or (scale is not None and not bool(torch.isfinite(scale).all())):
             self.skipped += 1
             return False
         self.t += 1
@@ -266,13 +280,17 @@ class Perturbation(abc.ABC):
         return self._mean_norms(added.float(), self._r)
 
     def _mean_norms(self, x: torch.Tensor, r: torch.Tensor | None) -> tuple[float, float]:
-        norms = group_norm(x, group_dims(self.granularity, x.ndim))
+        dims = group_dims(self.granularity, x.ndim)
+        norms = group_norm(x, dims)
         relative = norms / r if r is not None else torch.zeros_like(norms)
-        weight = self._pass_mask
-        if self.granularity == "token" and weight is not None and weight.shape == norms.shape:
-            real = weight.sum().clamp_min(1.0)
-            return float((norms * weight).sum() / real), float((relative * weight).sum() / real)
-        return float(norms.mean()), float(relative.mean())
+        mask = self._pass_mask
+        if mask is None or self.persistent or mask.ndim != x.ndim:
+            return float(norms.mean()), float(relative.mean())
+        # A group counts when it has a real entry: a padded position (token) or an all-padded
+        # sample is no group.
+        weight = (mask.expand_as(x).sum(dim=dims, keepdim=True) > 0).float()
+        real = weight.sum().clamp_min(1.0)
+        return float((norms * weight).sum() / real), float((relative * weight).sum() / real)
 
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue the exact same trajectory."""
@@ -287,8 +305,9 @@ class Perturbation(abc.ABC):
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore what `state_dict()` returned; the config must match this site's."""
-        # Fields added since a state was saved take their defaults: what the saving code did.
-        defaults = dataclasses.asdict(self.config_class())
+        # Fields added since a state was saved take what the saving code did: the default, or
+        # for a field that changed the method's behaviour, its `legacy` value.
+        defaults = {**dataclasses.asdict(self.config_class()), **self.legacy}
         saved = {**defaults, **dict(state.get("config", {}))}
         for key, value in saved.items():
             if isinstance(value, list):
@@ -392,7 +411,7 @@ class Perturbation(abc.ABC):
         if not self.persistent:
             return group_norm(x, group_dims(self.granularity, x.ndim)).clamp_min(tiny)
         norms = torch.linalg.vector_norm(x, dim=-1)  # one per position
-        real = norms.numel() if self._mask is None else self._mask.float().sum()
+        real = norms.numel() if self._mask is None else self._mask.float().sum().clamp_min(1.0)
         return (norms.sum() / real).clamp_min(tiny)
 
     def masked(self, x: torch.Tensor) -> torch.Tensor:

@@ -23,42 +23,44 @@ from mat.update import group_dims, normalised_step_, project_
 class PGDConfig:
     """PGD's hyper-parameters (defaults: the idiom's epsilon 1.0, alpha 0.3, L2).
 
-    >>> PGDConfig().step_size, FGMConfig().step_size  # FGM's is its eps
-    (0.3, 1.0)
+    >>> PGDConfig().step, FGMConfig(eps=2.0).step  # FGM's is its eps
+    (0.3, 2.0)
     """
 
     eps: float = 1.0  # radius of the ball (l2: per group; linf: per entry)
-    step_size: float = 0.3  # alpha: l2, alpha * g / ||g||; linf, alpha * sign(g)
+    step_size: float | None = 0.3  # alpha: l2, alpha * g / ||g||; linf, alpha * sign(g);
+    # None is eps
     norm: str = "l2"  # "l2" (L2-normalised steps) or "linf" (signed steps, clamped)
     granularity: str = "sample"  # "sample" or "token"
     radius: str = "absolute"  # "relative" (l2 only): eps and step_size times the clean norm r
 
     def __post_init__(self) -> None:
         check_number("PGD", "eps", self.eps)
-        check_number("PGD", "step_size", self.step_size)
+        if self.step_size is not None:  # None: a step of length eps
+            check_number("PGD", "step_size", self.step_size)
         check_choice("PGD", "norm", self.norm, ("l2", "linf"))
         check_choice("PGD", "granularity", self.granularity, ("sample", "token"))
         check_choice("PGD", "radius", self.radius, RADII)
         if self.radius == "relative" and self.norm != "l2":
             raise ValueError("PGD config: radius 'relative' needs norm 'l2' (a norm r scales)")
 
+    @property
+    def step(self) -> float:
+        """The step's length: step_size, or eps where it is None (FGM's default)."""
+        return self.eps if self.step_size is None else self.step_size
+
 
 @dataclass(frozen=True)
 class FGMConfig(PGDConfig):
     """FGM: one step of length eps (the idiom's r = epsilon * g / ||g||), K = 2 passes.
 
-    `step_size` is eps unless given (the idiom has no step of its own).
+    `step_size` None (the default) is eps, whatever eps is (the idiom has no step of its own).
 
-    >>> FGMConfig(eps=2.0).step_size
-    2.0
+    >>> FGMConfig(eps=2.0).step, FGMConfig(eps=2.0, step_size=0.5).step
+    (2.0, 0.5)
     """
 
     step_size: float | None = None
-
-    def __post_init__(self) -> None:
-        if self.step_size is None:
-            object.__setattr__(self, "step_size", self.eps)
-        super().__post_init__()
 
 
 class PGD(Perturbation):
@@ -88,10 +90,10 @@ class PGD(Perturbation):
         cfg = self.config
         dims = group_dims(cfg.granularity, self.delta.ndim)
         if cfg.norm == "linf":
-            normalised_step_(self.delta, grad, cfg.step_size, "sign", dims)
+            normalised_step_(self.delta, grad, cfg.step, "sign", dims)
             self.delta.clamp_(-cfg.eps, cfg.eps)
             return
-        step = cfg.step_size if scale is None else cfg.step_size * scale
+        step = cfg.step if scale is None else cfg.step * scale
         normalised_step_(self.delta, grad, step, "l2", dims)
         project_(self.delta, cfg.eps if scale is None else cfg.eps * scale, dims)
 

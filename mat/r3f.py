@@ -24,6 +24,18 @@ from mat.update import group_dims
 SIZES = ("entry", "group")
 
 
+class _ZeroGradient(torch.autograd.Function):
+    """The identity forward, a zero gradient backward: a detach that keeps the graph."""
+
+    @staticmethod
+    def forward(ctx, y: torch.Tensor) -> torch.Tensor:
+        return y.view_as(y)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        return torch.zeros_like(grad)
+
+
 @dataclass(frozen=True)
 class R3FConfig:
     """R3F's hyper-parameters (fairseq's defaults).
@@ -68,16 +80,26 @@ class R3F(Perturbation):
 
     method = "r3f"
     config_class = R3FConfig
+    legacy = {"detach": False, "size": "entry"}  # what states saved before these fields did
     schedule = R3F_SCHEDULE
     default_steps = None
 
     @classmethod
     def budget_options(cls, budget: float, options: dict) -> dict:
         """The noise's expected norm per group: eps = budget, size = "group"."""
+        if options.get("size", "group") != "group":
+            raise ValueError(
+                "R3F: budget= is the noise's norm per group, and size='entry' sizes each entry; "
+                "leave size out (budget sets 'group'), or give eps without a budget"
+            )
         return {"eps": budget, "size": "group"}
 
     def _base(self, y: torch.Tensor) -> torch.Tensor:
-        return y.detach() if self.config.detach else y
+        # Not y.detach(): the graph stays connected (DDP with find_unused_parameters, which
+        # the Hugging Face Trainer turns on, would otherwise see the site's parameters unused
+        # in the last forward and then get their gradient from the clean one), the gradient
+        # that flows back is zero: what fairseq's detach() gives, parameter by parameter.
+        return _ZeroGradient.apply(y) if self.config.detach else y
 
     def _added(self, y: torch.Tensor) -> torch.Tensor:
         cfg = self.config

@@ -47,13 +47,15 @@ MODES = ("ascent", "free")
 class Passes:
     """What `Schedule.run` did on one batch; `AdversarialTrainer.step` turns it into `StepStats`.
 
-    `losses` is every forward's task loss in order; `clean` says whether `losses[0]` is a clean
-    pass's; `kls` the KL terms of the passes that had one; `norms` each site's realised norm
-    (`AdversarialTrainer.norms()`, taken at the pass whose delta the stats report).
+    `losses` is every forward's task loss in order (floats, or detached scalar tensors: the
+    trainer reads them once, at the end, so a GPU step syncs once); `clean` says whether
+    `losses[0]` is a clean pass's; `kls` the KL terms of the passes that had one; `norms` each
+    site's realised norm (`AdversarialTrainer.norms()`, taken at the pass whose delta the stats
+    report).
     """
 
-    losses: list[float] = field(default_factory=list)
-    kls: list[float] = field(default_factory=list)
+    losses: list[Any] = field(default_factory=list)
+    kls: list[Any] = field(default_factory=list)
     norms: dict[str, tuple[float, float]] = field(default_factory=dict)
     clean: bool = False
 
@@ -243,12 +245,12 @@ class Ascent(Schedule):
                     weight = 1.0 / self.steps
                     if self.kl_weight > 0:
                         kl = symmetric_kl(logits, clean_logits)
-                        done.kls.append(float(kl.detach()))
+                        done.kls.append(kl.detach())
                         total = loss + self.kl_weight * kl
                 if last:
                     done.norms = trainer.norms()
                 trainer.backward(total, weight)
-            done.losses.append(float(loss.detach()))
+            done.losses.append(loss.detach())
             # After the last pass only a persistent delta has a future; per-sample ones are reset.
             if not last or any(p.persistent for p in sites):
                 trainer.update(weight, only_persistent=last)
@@ -298,7 +300,7 @@ class Free(Schedule):
         norms = trainer.norms()  # the delta this pass used
         trainer.backward(loss, 1.0)
         trainer.update(1.0)
-        return Passes(losses=[float(loss.detach())], norms=norms)
+        return Passes(losses=[loss.detach()], norms=norms)
 
 
 @dataclass(frozen=True)
@@ -313,7 +315,7 @@ class Noise(Schedule):
         loss, _ = trainer.forward(closure, need_logits=False)
         norms = trainer.norms()
         trainer.backward(loss, 1.0)
-        return Passes(losses=[float(loss.detach())], norms=norms)
+        return Passes(losses=[loss.detach()], norms=norms)
 
 
 @dataclass(frozen=True)
@@ -366,7 +368,7 @@ class Regularised(Schedule):
         for pert in sites.values():
             pert.disarm()  # the clean pass: every hook an exact no-op
         loss, clean_logits = trainer.forward(closure, need_logits=True)
-        done = Passes(losses=[float(loss.detach())], clean=True, norms=_zeros(sites))
+        done = Passes(losses=[loss.detach()], clean=True, norms=_zeros(sites))
         dropped = False
         for _ in range(self.probes):
             for pert in sites.values():
@@ -374,9 +376,9 @@ class Regularised(Schedule):
             with trainer.no_sync(), trainer.frozen_bn():
                 probe_loss, logits = trainer.forward(closure, need_logits=True)
                 rows = logits.numel() // max(1, logits.shape[-1])
-                objective = symmetric_kl(logits, clean_logits) * rows  # summed over rows
-                dropped = not trainer.ascend(objective)
-            done.losses.append(float(probe_loss.detach()))
+                # summed over rows (mean * rows: a loss scaler scales the mean, not the sum)
+                dropped = not trainer.ascend(symmetric_kl(logits, clean_logits), times=rows)
+            done.losses.append(probe_loss.detach())
             if dropped:
                 break
         total = loss * self.clean_weight
@@ -387,8 +389,8 @@ class Regularised(Schedule):
                 adv_loss, logits = trainer.forward(closure, need_logits=True)
             done.norms = trainer.norms()
             kl = symmetric_kl(logits, clean_logits, detach_target=self.detach_target)
-            done.kls.append(float(kl.detach()))
-            done.losses.append(float(adv_loss.detach()))
+            done.kls.append(kl.detach())
+            done.losses.append(adv_loss.detach())
             total = total + self.weight * kl
         trainer.backward(total, 1.0)
         return done

@@ -17,6 +17,8 @@ from mat.schedule import MODES, Schedule
 
 __all__ = ["MODES", "AdversarialTrainer", "Closure", "StepStats"]
 
+NEUTRAL = {("clean_weight", 1.0), ("kl_weight", 0.0)}  # options that change nothing when given
+
 Closure = Callable[[], "torch.Tensor | tuple[torch.Tensor, torch.Tensor]"]
 
 
@@ -119,8 +121,11 @@ class AdversarialTrainer:
                 f"AdversarialTrainer: {type(next(iter(self.sites.values()))).__name__}.schedule "
                 f"must be a mat.Schedule instance (e.g. mat.ASCENT), got {schedule!r}"
             )
+        # Given means set to something; a weight at its neutral value (clean_weight 1, kl_weight
+        # 0) asks for nothing, so a shared option table works for every method.
         given = {"steps": steps, "mode": mode, "clean_weight": clean_weight}
         given = {k: v for k, v in {**given, "kl_weight": kl_weight}.items() if v is not None}
+        given = {k: v for k, v in given.items() if (k, v) not in NEUTRAL}
         self.schedule: Schedule = schedule.configure(self.sites, given)
 
     # What the configured schedule says, for callers that print or check it.
@@ -157,7 +162,8 @@ class AdversarialTrainer:
             for pert in self.sites.values():
                 pert.disarm()
                 pert.set_mask(None)
-        losses = done.losses
+        losses = [float(x) for x in done.losses]
+        kls = [float(x) for x in done.kls]
         clean = losses[0] if done.clean else None
         perturbed = losses if clean is None else losses[1:] or losses
         norms = {n: done.norms.get(n, (0.0, 0.0)) for n in self.sites}
@@ -165,7 +171,7 @@ class AdversarialTrainer:
             clean_loss=clean,
             adv_loss=sum(perturbed) / len(perturbed),
             losses=tuple(losses),
-            kl=sum(done.kls) / len(done.kls) if done.kls else None,
+            kl=sum(kls) / len(kls) if kls else None,
             delta_norm={n: v[0] for n, v in norms.items()},
             delta_norm_relative={n: v[1] for n, v in norms.items()},
             skipped={n: p.skipped - skipped_before[n] for n, p in self.sites.items()},
@@ -197,22 +203,32 @@ class AdversarialTrainer:
                 continue
             pert.update(grad_scale=scale, sync=sync)
 
-    def ascend(self, objective: torch.Tensor) -> bool:
-        """Step every site along the gradient of `objective` with respect to its delta alone
-        (`torch.autograd.grad`: no parameter gradient, no graph kept). False when a site's
-        gradient was not finite (that site's update skipped and counted)."""
-        leaves = {n: p._leaf for n, p in self.sites.items() if p._leaf is not None}
+    def ascend(self, objective: torch.Tensor, times: float = 1.0) -> bool:
+        """Step every site along the gradient of `times` * `objective` with respect to its
+        delta alone (`torch.autograd.grad`: no parameter gradient, no graph kept). Under a loss
+        scaler the objective itself is scaled and `times` applied to the gradient afterwards,
+        so a sum over many rows (`times` = rows, the objective their mean) cannot overflow
+        fp16. False when a site's gradient was not finite (its update skipped and counted)."""
+        leaves = {
+            n: p._leaf
+            for n, p in self.sites.items()
+            if p._leaf is not None and p._leaf.requires_grad  # noise-only sites have none
+        }
         if not leaves:
             return True
         scale = self._loss_scale()
-        scaled = objective * scale if scale != 1.0 else objective
+        if scale == 1.0:
+            scaled, grad_scale = objective * times if times != 1.0 else objective, 1.0
+        else:
+            scaled, grad_scale = objective * scale, scale / times
         grads = torch.autograd.grad(scaled, list(leaves.values()), allow_unused=True)
+        sync = dist.is_available() and dist.is_initialized()
         finite = True
         for name, grad in zip(leaves, grads):
             pert = self.sites[name]
             if grad is not None:
                 before = pert.skipped
-                pert.update(grad_scale=scale, grad=grad)
+                pert.update(grad_scale=grad_scale, sync=sync, grad=grad)
                 finite = finite and pert.skipped == before
         return finite
 
@@ -289,7 +305,7 @@ def _named_sites(sites: Any) -> dict[str, Perturbation]:
 def _one_schedule(sites: Mapping[str, Perturbation]) -> Any:
     """The schedule every site's method names; an error listing them when they differ."""
     schedules = {n: type(p).schedule for n, p in sites.items()}
-    if len({id(s) for s in schedules.values()}) > 1:
+    if len(set(schedules.values())) > 1:  # frozen dataclasses: equal when alike
         listed = ", ".join(
             f"{n} ({sites[n].method}: {getattr(s, 'name', s)})" for n, s in schedules.items()
         )

@@ -115,6 +115,28 @@ class MatConfig:
                 except (TypeError, ValueError) as exc:
                     raise ValueError(f"mat.options ({self.method!r}): {exc}") from None
 
+    def _mat_site(self, site: str) -> PerturbationConfig:
+        """MAT's config at `site`: its own, with `options` over it. A field both set (to
+        different values; a site's at its default sets nothing) is an error, not a silent win."""
+        base, options = getattr(self, site), dict(self.options)
+        if self.method == "random":
+            _check(
+                "direction" not in options,
+                "mat.options: 'random' sets direction='random' itself; leave direction out",
+            )
+            base = dataclasses.replace(base, direction="random")
+        default = PerturbationConfig()
+        for key, value in MomentPerturbation.expand_options(options).items():
+            mine = getattr(base, key)
+            if mine != getattr(default, key) and mine != value and key != "direction":
+                via = key if key in options else "budget"
+                raise ValueError(
+                    f"mat.options sets {key}={value!r} (by {via}) at every site, and "
+                    f"mat.{site}.{key} is {mine!r} (a preset's or a --set): set MAT's {key} in "
+                    f"one place (policy.mat.{key} sets every site's)"
+                )
+        return MomentPerturbation.make_config(options, base=base)
+
     def on(self) -> dict[str, Any]:
         """The config every site that is on gets, in `sites` order (see `site_config`)."""
         return {site: self.site_config(site) for site in self.sites}
@@ -124,10 +146,7 @@ class MatConfig:
         "moment" and "random", the method's `config_class` for others, or None for a plugin
         whose factory is not a `mat.Perturbation` class (its options go in as keywords)."""
         if self.method in ("moment", "random"):
-            base = getattr(self, site)
-            if self.method == "random":
-                base = dataclasses.replace(base, direction="random")
-            return MomentPerturbation.make_config(dict(self.options), base=base)
+            return self._mat_site(site)
         factory = get_method(self.method).factory
         if isinstance(factory, type) and issubclass(factory, Perturbation):
             return factory.make_config(dict(self.options))

@@ -218,9 +218,21 @@ def test_a_method_and_its_config_are_set_from_the_command_line():
     overrides["policy"]["mat"]["options"]["budget"] = 0.05
     config = resolve("quick", "dialmat", 0, overrides).policy.mat.site_config("img")
     assert (config.adv_lr, config.max_norm, config.init_mag) == (0.01, 0.05, 0.05 * 3**0.5)
-    # For MAT the options apply over every site's own config.
-    moment = resolve("quick", "dialmat", 0, {"policy.mat.options.budget": 0.02}).policy.mat
-    assert {(c.eps, c.step_size) for c in moment.on().values()} == {(0.02, 0.02)}
+    # For MAT the options apply over every site's own config, which must not say otherwise:
+    # quick's sites have eps 0.3, so a budget of 0.02 beside them is refused, naming both.
+    moment = resolve("quick", "dialmat", 0, {"policy.mat.options.radius": "relative"}).policy.mat
+    assert {(c.eps, c.radius) for c in moment.on().values()} == {(0.3, "relative")}
+    with pytest.raises(ConfigError, match=r"sets eps=0.02 \(by budget\).*mat.txt.eps is 0.3"):
+        resolve("quick", "dialmat", 0, {"policy.mat.options.budget": 0.02})
+    with pytest.raises(ConfigError, match=r"mat.img.eps is 0.01"):
+        resolve("decisive", "dialmat", 0, {"policy.mat.img.eps": 0.01})
+    with pytest.raises(ConfigError, match="'random' sets direction='random' itself"):
+        resolve(
+            "quick",
+            "dialmat",
+            0,
+            {"policy.mat.method": "random", "policy.mat.options": {"direction": "moment"}},
+        )
     random = resolve("quick", "dialmat-random", 0, {}).policy.mat
     assert random.method == "moment" and random.site_config("img").direction == "random"
 
