@@ -457,3 +457,13 @@ def test_bad_sites_and_forwards_get_clear_errors():
     with pytest.raises(ValueError, match="each radius must be a number >= 0"):
         robust_accuracy(forward, labels, {"emb": emb}, [0.1, -0.1])
     assert not emb._forward_hooks and not head._forward_hooks
+
+
+def test_model_in_training_mode_beyond_the_sites_is_refused_when_given():
+    emb = nn.Embedding(4, 2)
+    model = nn.Sequential(emb, nn.Dropout(0.5), nn.Linear(2, 2)).eval()
+    model[1].train()  # a dropout above the site, left in training mode
+    forward, labels = (lambda: model(torch.arange(4))), torch.tensor([0, 1, 0, 1])
+    mat.attack.pgd(forward, labels, {"emb": emb}, eps=0.1)  # the sites alone cannot see it
+    with pytest.raises(ValueError, match=r"Sequential has modules in training mode \(1\)"):
+        mat.attack.robust_accuracy(forward, labels, {"emb": emb}, [0.0, 0.1], model=model)

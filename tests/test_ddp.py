@@ -162,6 +162,13 @@ def method_worker(rank, store, out):
         calls.clear()
         grads = method_step(name, model, inner, tokens, labels, ddp_model=model)
         results[name] = {"grads": grads, "calls": len(calls)}
+    # find_unused_parameters, as the Hugging Face Trainer sets it: a pass that reaches fewer
+    # parameters than the backward does (R3F's noised copy of a detached output) must not
+    # make the reducer see a parameter ready twice.
+    unused = DDP(inner, find_unused_parameters=True)
+    for name in METHODS:
+        grads = method_step(name, unused, inner, tokens, labels, ddp_model=unused)
+        results[name]["unused_grads"] = grads
     torch.save(results, out)
     dist.destroy_process_group()
 
@@ -176,9 +183,11 @@ def test_every_schedule_syncs_once_per_step_under_ddp(tmp_path):
     # Every method, whatever its passes: one synced backward per step, 2 steps.
     assert calls == {name: 2 * ranks[0]["buckets"] for name in METHODS}, calls
     for name in METHODS:
-        # Both ranks hold the same, all-reduced gradients.
+        # Both ranks hold the same, all-reduced gradients; with find_unused_parameters too.
         for a, b in zip(ranks[0][name]["grads"], ranks[1][name]["grads"]):
             torch.testing.assert_close(a, b, rtol=0, atol=0)
+        for a, b in zip(ranks[0][name]["grads"], ranks[0][name]["unused_grads"]):
+            torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-8)
         if name in ("freelb", "pgd"):  # and they are one process's on the whole batch
             want = method_step(name, single, single, tokens, labels)
             for got, expected in zip(ranks[0][name]["grads"], want):

@@ -535,3 +535,65 @@ def test_smarts_relative_probe_finds_the_same_direction_at_any_embedding_scale()
     # 10x as long (to 1%: mt-dnn's guard, 1e-6 added to the norm, is absolute; it shows where a
     # saturated sample's gradient is exactly 0 and delta keeps its 1e-5 r start).
     torch.testing.assert_close(final10.norm(dim=1), 10 * final.norm(dim=1), rtol=1e-2, atol=0)
+
+
+# -- what a review found ---------------------------------------------------------------------
+
+
+def test_smarts_probe_under_a_loss_scaler_steps_as_without_one():
+    # mt-dnn's raw step at a size where the gradient's magnitude shows: a wrong unscaling of
+    # the summed probe (the loss scale, the rows) would move delta differently.
+    emb, head, x, labels = fitted_classifier()
+    config = dict(eps=0.05, radius="relative", raw_step=True, step_size=1e5)
+    start, plain = smart_start_and_final(emb, head, x, labels, **config)
+    assert F.cosine_similarity(start, plain, dim=1).mean() < 0.99  # the gradient counts
+    pert = mat.SMART(emb, seed=1, granularity="sample", norm_p="l2", **config)
+    scaler = torch.amp.GradScaler("cpu", init_scale=2.0**16)
+
+    def closure():
+        logits = head(emb(x))
+        return F.cross_entropy(logits, labels), logits
+
+    mat.AdversarialTrainer({"emb": pert}, scaler=scaler).step(closure)
+    pert.remove()
+    torch.testing.assert_close(pert.delta.flatten(1), plain, rtol=1e-3, atol=1e-6)
+
+
+def test_a_plugin_on_an_equal_schedule_shares_a_trainer_and_neutral_weights_are_accepted():
+    class Mine(mat.PGD):
+        method = "mine"
+        schedule = mat.Ascent()  # equal to mat.ASCENT, not the same object
+
+    model = Classifier()
+    trainer = mat.AdversarialTrainer({"a": Mine(model.emb), "b": mat.PGD(nn.Embedding(30, 8))})
+    assert trainer.schedule.name == "ascent"
+    # A shared option table: clean_weight 1 and kl_weight 0 ask nothing of any schedule.
+    for name in ("neftune", "smart", "r3f"):
+        pert = mat.create_perturbation(name, nn.Linear(4, 4))
+        mat.AdversarialTrainer({"x": pert}, clean_weight=1.0, kl_weight=0.0)
+
+
+def test_states_saved_before_smarts_and_r3fs_fixes_are_refused_not_switched():
+    for name, field in (("smart", "raw_step"), ("r3f", "detach")):
+        pert = mat.create_perturbation(name, nn.Linear(4, 4))
+        state = pert.state_dict()
+        del state["config"][field]  # as the code before the field wrote it
+        with pytest.raises(ValueError, match=f"differs in: {field}"):
+            mat.create_perturbation(name, nn.Linear(4, 4)).load_state_dict(state)
+
+
+def test_a_universal_relative_delta_survives_an_all_padded_batch():
+    module = Identity()
+    pert = mat.MomentPerturbation(module, eps=0.5, granularity="universal", radius="relative")
+    trainer = mat.AdversarialTrainer({"u": pert}, mode="free")
+    x = torch.randn(2, 3, 4, requires_grad=True)
+    for mask in (torch.ones(2, 3), torch.zeros(2, 3), torch.ones(2, 3)):
+        stats = trainer.step(lambda: module(x).pow(2).sum(), masks={"u": mask})
+        assert torch.isfinite(pert.delta).all() and np.isfinite(stats.delta_norm_relative["u"])
+
+
+def test_budget_is_refused_where_an_option_beside_it_would_unmake_it():
+    with pytest.raises(ValueError, match="size='entry' sizes each entry"):
+        mat.create_perturbation("r3f", nn.Linear(2, 2), budget=0.1, size="entry")
+    with pytest.raises(ValueError, match="max_norm=0 leaves it unbounded"):
+        mat.create_perturbation("freelb", nn.Linear(2, 2), budget=0.1, max_norm=0.0)
