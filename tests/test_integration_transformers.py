@@ -171,6 +171,7 @@ def test_each_method_trains_and_perturbs_what_the_model_sees(method, tmp_path):
     logged = [e for e in trainer.state.log_history if "loss" in e]
     assert len(logged) == 1
     assert math.isfinite(logged[0]["adv_loss"]) and logged[0]["delta_norm/input_embeddings"] > 0
+    assert logged[0]["delta_norm_relative/input_embeddings"] > 0
 
 
 def _sgd_args(path, batch: int, accumulate: int) -> TrainingArguments:

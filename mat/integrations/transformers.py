@@ -37,7 +37,8 @@ How it meets the Trainer's machinery:
   (replicas in threads would share one delta), LOMO optimizers (a fused backward), and
   `TrainingArguments.neftune_noise_alpha` alongside (use `perturbation="neftune"`).
 
-Training logs gain `adv_loss` (the mean perturbed-pass task loss) and `delta_norm/<site>`.
+Training logs gain `adv_loss` (the mean perturbed-pass task loss), `delta_norm/<site>` and
+`delta_norm_relative/<site>` (the realised size, absolute and relative to the clean norm r).
 Checkpoints hold the model, not the sites' state: a universal delta starts afresh on resume
 (save `trainer.perturbation.state_dict()` yourself to carry it over).
 """
@@ -176,7 +177,7 @@ class AdversarialHFTrainer(Trainer):
         **kwargs: Any,
     ) -> None:
         self.last_stats: StepStats | None = None
-        self._since_log: list[tuple[float, dict[str, float]]] = []
+        self._since_log: list[tuple[float, dict[str, float], dict[str, float]]] = []
         super().__init__(*args, **kwargs)
         self._refuse_unsupported()
         self.adversarial_config = _check_options(adversarial_config)
@@ -241,19 +242,23 @@ class AdversarialHFTrainer(Trainer):
             )
             stats = adversarial.step(closure, masks=self._masks(inputs))
         self.last_stats = stats
-        self._since_log.append((stats.adv_loss * divisor, stats.delta_norm))
+        self._since_log.append(
+            (stats.adv_loss * divisor, stats.delta_norm, stats.delta_norm_relative)
+        )
         loss = stats.clean_loss if stats.clean_loss is not None else stats.adv_loss
         return torch.tensor(loss, device=self.args.device)
 
     def log(self, logs: dict[str, float], *args: Any, **kwargs: Any) -> None:
-        """The Trainer's log, with `adv_loss` and `delta_norm/<site>` (means over the
-        micro-batches since the last log) beside a training log's `loss`."""
+        """The Trainer's log, with `adv_loss`, `delta_norm/<site>` and
+        `delta_norm_relative/<site>` (means over the micro-batches since the last log) beside a
+        training log's `loss`."""
         if "loss" in logs and self._since_log:
             n = len(self._since_log)
-            logs = {**logs, "adv_loss": sum(a for a, _ in self._since_log) / n}
-            for name in self._since_log[-1][1]:
-                norms = [norm.get(name, 0.0) for _, norm in self._since_log]
-                logs[f"delta_norm/{name}"] = sum(norms) / n
+            logs = {**logs, "adv_loss": sum(entry[0] for entry in self._since_log) / n}
+            for key, column in (("delta_norm", 1), ("delta_norm_relative", 2)):
+                for name in self._since_log[-1][column]:
+                    norms = [entry[column].get(name, 0.0) for entry in self._since_log]
+                    logs[f"{key}/{name}"] = sum(norms) / n
             self._since_log = []
         super().log(logs, *args, **kwargs)
 
