@@ -4,9 +4,10 @@ Anchor: fairseq `examples/rxf/rxf_src/sentence_prediction_r3f.py`. No ascent: it
 (`mat.R3F_SCHEDULE`) runs a clean forward and a noised forward and one backward of clean loss
 + weight * symmetric KL (in float32), with gradients through both predictions, as fairseq does
 (`--eps 1e-5`, `--noise-type uniform`, `--r3f-lambda 1.0`). The noised forward starts from the
-detached output, as fairseq's `token_embeddings.detach().clone() + noise`: the KL trains the
-network above the site, not the site's module through the noised copy (`detach=False` sends it
-there too). A fresh draw each noised forward; training only.
+detached output, as fairseq's `token_embeddings.detach().clone() + noise`: through the noised
+copy the KL trains the network above the site and nothing at or below it (which it reaches
+through the clean prediction only); `detach=False` sends it there too. A fresh draw each noised
+forward; training only.
 """
 
 from __future__ import annotations

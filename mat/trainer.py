@@ -42,7 +42,8 @@ class StepStats:
     delta_norm: dict[str, float]
     """Per site: the mean group norm of what the hook added in the pass the step reports (the
     last perturbed one; padded positions add nothing and count nothing): the realised budget.
-    MAT: at most the site's radius `eps`; 0.0 where no perturbed pass ran."""
+    MAT: at most the site's radius `eps`. 0.0 where the step has no perturbed pass to report
+    (SMART when a probe's gradient was not finite and the term was dropped)."""
     delta_norm_relative: dict[str, float]
     """Per site: the same, each group's norm divided by r, the clean output's norm over that
     group (a sample's, a position's), then averaged: the budget relative to r."""
