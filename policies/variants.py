@@ -103,28 +103,28 @@ BUILTIN = (  # name, overrides, Table 1 label, the paper's (SR, PWSR) or None, d
         {"mat": {"method": "freelb"}},
         "FreeLB",
         None,
-        "DialMAT's sites with FreeLB instead of MAT (mat.freelb; K = mat.steps passes)",
+        "DialMAT's sites with FreeLB instead of MAT (K = mat.steps passes; options in mat.options)",
     ),
     (
         "dialmat-smart",
         {"mat": {"method": "smart"}},
         "SMART",
         None,
-        "DialMAT's sites with SMART's smoothness term instead of MAT (mat.smart)",
+        "DialMAT's sites with SMART's smoothness term instead of MAT (options in mat.options)",
     ),
     (
         "dialmat-r3f",
         {"mat": {"method": "r3f"}},
         "R3F",
         None,
-        "DialMAT's sites with R3F's noise and KL term instead of MAT (mat.r3f)",
+        "DialMAT's sites with R3F's noise and KL term instead of MAT (options in mat.options)",
     ),
     (
         "dialmat-neftune",
         {"mat": {"method": "neftune"}},
         "NEFTune",
         None,
-        "DialMAT's sites with NEFTune's noise instead of MAT (mat.neftune; no extra pass)",
+        "DialMAT's sites with NEFTune's noise instead of MAT (one pass; options in mat.options)",
     ),
 )
 BUILTIN_VARIANTS = tuple(row[0] for row in BUILTIN)
