@@ -5,18 +5,21 @@ What a user writes (model, `TrainingArguments` and data as for a plain `Trainer`
     from mat.integrations.transformers import AdversarialHFTrainer
 
     trainer = AdversarialHFTrainer(model=model, args=args, train_dataset=train_dataset,
-                                   perturbation="freelb", perturbation_config={"adv_lr": 0.1})
+                                   perturbation="freelb",
+                                   perturbation_config={"budget": 0.05, "radius": "relative"})
     trainer.train()
 
 `perturbation` is a registered method's name (`mat.list_perturbations()`: moment, freelb, pgd,
 fgm, smart, r3f, neftune, random, and plugins' once `encoders` is imported), its options in
-`perturbation_config` (`budget=` among them); or a `mat.Perturbation` made already, e.g. by
-`attach`. The method's `mat.Schedule` decides the passes and whether the loss needs logits.
-`AdversarialTrainer`'s options (steps, mode, clean_weight, kl_weight, freeze_bn) go in
-`adversarial_config`. Each `training_step` runs the
-method's whole schedule on its micro-batch, the attention mask as the padding mask; the
-optimizer step, clipping, scheduler, logging and checkpoints stay the Trainer's. Evaluation and
-prediction run in eval mode, where the hook is an exact no-op.
+`perturbation_config` (`budget=` among them; `dialmat perturbations -v` lists each method's;
+without one, a method that takes a budget gets `DEFAULT_CONFIG`, 0.05 of each sample's clean
+embedding norm, and `{}` asks for the anchor's own defaults); or a `mat.Perturbation` made
+already, e.g. by `attach`. The method's `mat.Schedule` decides the passes and whether the
+loss needs logits. `AdversarialTrainer`'s options (steps, mode, clean_weight, kl_weight,
+freeze_bn) go in `adversarial_config`, not `perturbation_config` (which says so). Each
+`training_step` runs the method's whole schedule on its micro-batch, the attention mask as the
+padding mask; the optimizer step, clipping, scheduler, logging and checkpoints stay the
+Trainer's. Evaluation and prediction run in eval mode, where the hook is an exact no-op.
 
 How it meets the Trainer's machinery:
 - Gradient accumulation: every pass's loss is divided as the installed Trainer's own
@@ -37,15 +40,20 @@ How it meets the Trainer's machinery:
   (replicas in threads would share one delta), LOMO optimizers (a fused backward), and
   `TrainingArguments.neftune_noise_alpha` alongside (use `perturbation="neftune"`).
 
-Training logs gain `adv_loss` (the mean perturbed-pass task loss), `delta_norm/<site>` and
-`delta_norm_relative/<site>` (the realised size, absolute and relative to the clean norm r).
-Checkpoints hold the model, not the sites' state: a universal delta starts afresh on resume
-(save `trainer.perturbation.state_dict()` yourself to carry it over).
+Training logs gain `adv_loss` (the mean perturbed-pass task loss, on `loss`'s scale in every
+accumulation mode), `delta_norm/<site>` and `delta_norm_relative/<site>` (the realised size,
+absolute and relative to the clean norm r); a realised size above 0.5 r is warned about once.
+Each checkpoint folder also holds `mat_state.pt`, every site's state (its generator, a
+persistent delta and moments, the update count): `train(resume_from_checkpoint=...)` restores
+it, so a resumed run is the uninterrupted one, bit for bit. The default site's name is
+`input_embeddings`.
 """
 
 from __future__ import annotations
 
 import contextlib
+import os
+import warnings
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -54,11 +62,17 @@ from torch import nn
 from transformers import Trainer
 
 from mat.perturbation import Perturbation
-from mat.registry import create_perturbation
+from mat.registry import create_perturbation, get_method
 from mat.trainer import AdversarialTrainer, StepStats
 
 DEFAULT_SITE = "input_embeddings"  # the site name `attach` and the trainer use by default
 ADVERSARIAL_OPTIONS = ("steps", "mode", "clean_weight", "kl_weight", "freeze_bn")
+STATE_FILE = "mat_state.pt"  # in each checkpoint folder: every site's state, for exact resume
+LARGE = 0.5  # a realised perturbation above this share of the clean norm r gets a warning
+# What a method named without perturbation_config gets: 5% of each sample's clean embedding
+# norm, whatever the model's scale (a from-config BERT's embeddings have a norm near 0.16, and
+# the anchors' absolute sizes would swamp them).
+DEFAULT_CONFIG = {"budget": 0.05, "radius": "relative"}
 
 
 def unwrap(model: nn.Module) -> nn.Module:
@@ -178,13 +192,25 @@ class AdversarialHFTrainer(Trainer):
     ) -> None:
         self.last_stats: StepStats | None = None
         self._since_log: list[tuple[float, dict[str, float], dict[str, float]]] = []
+        self._logged_step = 0  # the optimizer step the current log window started at
+        self._resume_from: str | None = None  # a checkpoint whose site states load next step
+        self._warned: set[str] = set()
         super().__init__(*args, **kwargs)
         self._refuse_unsupported()
         self.adversarial_config = _check_options(adversarial_config)
         self.perturbation_seed = self.args.seed if perturbation_seed is None else perturbation_seed
         if isinstance(perturbation, str):
+            misplaced = sorted(set(perturbation_config or {}) & set(ADVERSARIAL_OPTIONS))
+            if misplaced:
+                raise TypeError(
+                    f"AdversarialHFTrainer: {', '.join(misplaced)} in perturbation_config are "
+                    f"AdversarialTrainer's options: pass them in adversarial_config "
+                    f"(perturbation_config holds the method's own, `dialmat perturbations -v`)"
+                )
             self._method: str | None = perturbation
-            self._method_config = dict(perturbation_config or {})
+            if perturbation_config is None:
+                perturbation_config = default_config(perturbation)
+            self._method_config = dict(perturbation_config)
             self.sites: dict[str, Perturbation] = {}
         else:
             if perturbation_config:
@@ -220,6 +246,9 @@ class AdversarialHFTrainer(Trainer):
         """All the method's forwards and backwards on one micro-batch; returns the detached
         loss, divided for gradient accumulation as the Trainer divides its own."""
         self._follow(model)
+        if self._resume_from is not None:
+            self._load_sites(self._resume_from)
+            self._resume_from = None
         prepare = getattr(self, "_prepare_context_parallel_inputs", None)  # recent Trainers
         cp_context, inputs = prepare(model, inputs) if prepare else (contextlib.nullcontext, inputs)
         with cp_context():
@@ -242,11 +271,70 @@ class AdversarialHFTrainer(Trainer):
             )
             stats = adversarial.step(closure, masks=self._masks(inputs))
         self.last_stats = stats
-        self._since_log.append(
-            (stats.adv_loss * divisor, stats.delta_norm, stats.delta_norm_relative)
-        )
+        # adv_loss as divided as the returned loss: the log treats both the same way.
+        if not self._since_log:  # a log window starts (after a log, or on a resume)
+            self._logged_step = self.state.global_step
+        self._since_log.append((stats.adv_loss, stats.delta_norm, stats.delta_norm_relative))
+        self._warn_if_large(stats)
         loss = stats.clean_loss if stats.clean_loss is not None else stats.adv_loss
         return torch.tensor(loss, device=self.args.device)
+
+    def train(self, resume_from_checkpoint: str | bool | None = None, *args: Any, **kwargs: Any):
+        """The Trainer's `train`; resuming from a checkpoint also restores every site's state
+        (its generator, a persistent delta and moments, the update count) from the
+        checkpoint's `mat_state.pt`, so the resumed run is the uninterrupted one."""
+        path = resume_from_checkpoint
+        if path is True:
+            from transformers.trainer_utils import get_last_checkpoint
+
+            path = get_last_checkpoint(self.args.output_dir)
+        self._resume_from = path if isinstance(path, str) else None
+        return super().train(resume_from_checkpoint, *args, **kwargs)
+
+    def _save_rng_state(self, output_dir: str) -> None:
+        # The Trainer saves its RNG states in each checkpoint folder; the sites' go beside them.
+        super()._save_rng_state(output_dir)
+        state = {name: pert.state_dict() for name, pert in self.sites.items()}
+        path = os.path.join(output_dir, self._state_file())
+        tmp = f"{path}.tmp-{os.getpid()}"
+        torch.save(state, tmp)
+        os.replace(tmp, path)  # atomic: a killed save leaves the old file or none
+
+    def _load_sites(self, checkpoint: str) -> None:
+        path = os.path.join(checkpoint, self._state_file())
+        if not os.path.isfile(path):
+            warnings.warn(
+                f"AdversarialHFTrainer: {path} is missing (a checkpoint saved without it); the "
+                f"sites start afresh, so the resumed run will differ from an uninterrupted one",
+                stacklevel=2,
+            )
+            return
+        saved = torch.load(path, map_location="cpu", weights_only=False)
+        missing = sorted(set(self.sites) - set(saved))
+        if missing:
+            raise ValueError(
+                f"AdversarialHFTrainer: {path} holds sites {sorted(saved)}, not {missing}; "
+                f"resume with the same perturbation"
+            )
+        for name, pert in self.sites.items():
+            pert.load_state_dict(saved[name])
+
+    def _state_file(self) -> str:
+        if self.args.world_size > 1:  # one per process, as the Trainer's rng_state_<i>.pth
+            return STATE_FILE.replace(".pt", f"_{self.args.process_index}.pt")
+        return STATE_FILE
+
+    def _warn_if_large(self, stats: StepStats) -> None:
+        for name, share in stats.delta_norm_relative.items():
+            if share > LARGE and name not in self._warned:
+                self._warned.add(name)
+                warnings.warn(
+                    f"AdversarialHFTrainer: site {name!r} adds a perturbation of "
+                    f"{share:.2f} r, r the norm of its clean output: as large as the signal, "
+                    f"the model may not learn; a relative budget (perturbation_config="
+                    f"{{'budget': 0.05, 'radius': 'relative'}}) keeps it a fraction of r",
+                    stacklevel=3,
+                )
 
     def log(self, logs: dict[str, float], *args: Any, **kwargs: Any) -> None:
         """The Trainer's log, with `adv_loss`, `delta_norm/<site>` and
@@ -254,7 +342,10 @@ class AdversarialHFTrainer(Trainer):
         training log's `loss`."""
         if "loss" in logs and self._since_log:
             n = len(self._since_log)
-            logs = {**logs, "adv_loss": sum(entry[0] for entry in self._since_log) / n}
+            # As the Trainer computes `loss`: the returned (divided) losses summed, over the
+            # optimizer steps since the last log; the same scale in every accumulation mode.
+            steps = max(1, self.state.global_step - self._logged_step)
+            logs = {**logs, "adv_loss": sum(entry[0] for entry in self._since_log) / steps}
             for key, column in (("delta_norm", 1), ("delta_norm_relative", 2)):
                 for name in self._since_log[-1][column]:
                     norms = [entry[column].get(name, 0.0) for entry in self._since_log]
@@ -380,6 +471,24 @@ class AdversarialHFTrainer(Trainer):
                 "own NEFTune hook on top; use perturbation='neftune', "
                 "perturbation_config={'alpha': ...} instead"
             )
+
+
+def default_config(method: str) -> dict[str, Any]:
+    """`DEFAULT_CONFIG` for a method that takes a budget; {} (its own defaults) for one that
+    does not (a plugin's may not). An unknown name is left for `attach` to report."""
+    factory = getattr(_method_or_none(method), "factory", None)
+    try:
+        factory.budget_options(DEFAULT_CONFIG["budget"], {})
+    except (AttributeError, TypeError, ValueError):
+        return {}
+    return dict(DEFAULT_CONFIG)
+
+
+def _method_or_none(method: str) -> Any:
+    try:
+        return get_method(method)
+    except KeyError:
+        return None
 
 
 def _check_options(options: Mapping[str, Any] | None) -> dict[str, Any]:
