@@ -2,6 +2,7 @@
 gradient accumulation, a documented example that learns, and the errors a new user meets."""
 
 import copy
+from pathlib import Path
 
 import pytest
 import torch
@@ -101,8 +102,13 @@ def test_adv_loss_is_on_the_scale_of_loss_in_every_accumulation_mode(
         assert entry["adv_loss"] == pytest.approx(entry["loss"], rel=1e-3), entry
 
 
+README = Path(__file__).resolve().parents[1] / "README.md"
+EXAMPLE = 'perturbation="freelb",\n    perturbation_config={"budget": 0.05, "radius": "relative"},'
+
+
 def test_the_readmes_example_learns_as_the_plain_trainer_does(tmp_path):
     # The README's configuration, on a model built from a config (embedding norms ~0.16).
+    assert EXAMPLE in README.read_text()  # the example this test trains is the README's
     train, test = ContainsSeven(512, seed=0), ContainsSeven(128, seed=1)
 
     def accuracy(cls, **extra):
