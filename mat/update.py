@@ -44,12 +44,6 @@ def group_norm(x: torch.Tensor, dims: tuple[int, ...]) -> torch.Tensor:
     return torch.linalg.vector_norm(x, dim=dims, keepdim=True)
 
 
-def mean_group_norm(x: torch.Tensor, granularity: str) -> float:
-    """Mean over groups of the groups' norms: how far, on average, a sample (position) moved."""
-    dims = group_dims(granularity, x.ndim)
-    return float(group_norm(x.detach().float(), dims).mean())
-
-
 def project_(delta: torch.Tensor, eps: float | torch.Tensor, dims: tuple[int, ...]) -> torch.Tensor:
     """Project each group of delta onto the eps-ball, in place: times min(1, eps / norm); eps
     is one radius or one per group (broadcastable to delta)."""

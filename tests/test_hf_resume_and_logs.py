@@ -12,13 +12,7 @@ from transformers import Trainer
 
 from mat.integrations.transformers import STATE_FILE, AdversarialHFTrainer
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 def weights(model):

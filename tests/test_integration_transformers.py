@@ -47,14 +47,7 @@ CONFIGS = {
 BUILTINS = sorted(n for n in mat.list_perturbations() if mat.get_method(n).source == "mat")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    # A tiny model's kernels are all thread overhead: on a shared 2-core machine one thread is
-    # several times faster than two.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 class ContainsSeven(Dataset):

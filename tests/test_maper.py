@@ -36,13 +36,7 @@ KINDS = ("feature", "sequence", "words", "feature-pooled", "sequence-pooled", "w
 # "-pooled": answers="pooled", one vector per QA statement instead of its tokens
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Models this small run fastest on one thread (and do not fight a busy machine's cores)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 def tiny_config(kind: str, **extra) -> PolicyConfig:

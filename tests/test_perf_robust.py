@@ -25,15 +25,6 @@ NOISE = ("r3f", "neftune")  # noise drawn afresh, not an ascent inside a ball
 
 
 @pytest.fixture(scope="module")
-def one_thread():
-    # Tiny models: one thread is fastest, and the test machines are shared.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-@pytest.fixture(scope="module")
 def smoke(one_thread):
     results, tables = run_suites("robust", smoke=True)
     return results["robust"], tables[0]
