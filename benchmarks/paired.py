@@ -17,9 +17,16 @@ together (the same seeds, the same episodes), which is what pairing buys: what t
 
 A per-arm interval is the same bootstrap of one arm's per-episode values.
 
+The statistics take (seeds, episodes) arrays and return numbers, as rliable's interval
+estimates do; `arm_matrix`, `paired_arrays` and `compare` only pull those arrays out of a
+results.json. Rendering them is `benchmarks.report`'s.
+
 >>> d = np.array([[1.0, 0.0], [0.0, 0.0]])  # 2 seeds x 2 episodes
 >>> round(float(two_level_means(d, 20_000, seed=0).mean()), 2)  # the mean of the means: 0.25
 0.25
+>>> variant, reference = np.array([[1.0, 1.0], [1.0, 0.0]]), np.array([[1.0, 0.0], [0.0, 0.0]])
+>>> difference(variant, reference)["delta"]  # (1/2 + 1/2) / 2
+0.5
 """
 
 from __future__ import annotations
@@ -30,7 +37,9 @@ from typing import Any
 
 import numpy as np
 
-METRICS = ("sr", "pwsr")
+from benchmarks.metrics import PER_EPISODE, episode_values
+
+METRICS = PER_EPISODE  # the metrics compared: those with a value per episode
 REFERENCES = ("dialmat-no-mat", "baseline")  # what each variant is compared with by default
 Z_ALPHA, Z_POWER = 1.6448536, 0.8416212  # one-sided 5%; 80% power
 MDE_TARGET = 0.03  # the effect the runner is meant to see; a larger MDE is warned about
@@ -38,50 +47,6 @@ MDE_TARGET = 0.03  # the effect the runner is meant to see; a larger MDE is warn
 
 class UnpairedError(ValueError):
     """Two arms were not evaluated on the same episodes in a seed: they cannot be paired."""
-
-
-def episode_values(run: dict[str, Any], metric: str) -> dict[str, float]:
-    """A run's per-episode value of `metric`: success (SR) or success * min(1, L*/L) (PWSR)."""
-    if metric == "sr":
-        return {e["key"]: float(e["success"]) for e in run["episodes"]}
-    if metric == "pwsr":
-        return {
-            e["key"]: float(e["success"]) * min(1.0, e["expert_steps"] / max(e["steps"], 1))
-            for e in run["episodes"]
-        }
-    raise ValueError(f"no per-episode values of metric {metric!r}; valid: {', '.join(METRICS)}")
-
-
-def arm_matrix(results: dict[str, Any], variant: str, metric: str) -> np.ndarray:
-    """(seeds, episodes) of one arm's values, seeds in order, episodes by key."""
-    runs = _finished(results, variant)
-    rows = [episode_values(runs[s], metric) for s in sorted(runs)]
-    keys = sorted(rows[0]) if rows else []
-    for seed, row in zip(sorted(runs), rows):
-        if sorted(row) != keys:
-            raise UnpairedError(
-                f"{variant}: seed {seed} was evaluated on other episodes than seed "
-                f"{min(runs)}; a per-arm interval needs the same episodes in every seed"
-            )
-    return np.array([[row[k] for k in keys] for row in rows])
-
-
-def paired_matrix(results: dict[str, Any], variant: str, reference: str, metric: str) -> np.ndarray:
-    """(shared seeds, episodes) of per-episode differences variant - reference."""
-    mine, theirs = _finished(results, variant), _finished(results, reference)
-    rows = []
-    for seed in sorted(set(mine) & set(theirs)):
-        a, b = episode_values(mine[seed], metric), episode_values(theirs[seed], metric)
-        if sorted(a) != sorted(b):
-            raise UnpairedError(
-                f"seed {seed}: {variant} and {reference} were evaluated on different episodes "
-                f"({len(a)} and {len(b)}, {len(set(a) ^ set(b))} not shared); paired "
-                f"comparisons need the same split and episodes for every arm"
-            )
-        rows.append([a[k] - b[k] for k in sorted(a)])
-    if rows and len({len(r) for r in rows}) > 1:
-        raise UnpairedError(f"{variant} vs {reference}: the seeds hold different episode counts")
-    return np.array(rows, dtype=float)
 
 
 def two_level_means(
@@ -107,42 +72,16 @@ def interval(values: np.ndarray, resamples: int = 10_000, seed: int = 0, level: 
     return float(lo), float(hi)
 
 
-def compare(
-    results: dict[str, Any],
-    references: Sequence[str] = REFERENCES,
-    metrics: Sequence[str] = METRICS,
-    resamples: int = 10_000,
-    seed: int = 0,
-) -> list[dict[str, Any]]:
-    """Every finished variant against every finished reference, per metric. Two references are
-    compared once, the earlier one against the later (w/o MAT - baseline, not its mirror). A
-    pair not evaluated on the same episodes is left out with a warning that names it."""
-    names = [v["name"] for v in results.get("variants", [])] or sorted(
-        {r["variant"] for r in results["runs"]}
-    )
-    done = [n for n in names if _finished(results, n)]
-    references = [r for r in references if r in done]
-    rows = []
-    for i, reference in enumerate(references):
-        later = set(references[i:])  # itself, and the references it is compared against
-        for variant in [n for n in done if n not in later]:
-            for metric in metrics:
-                try:
-                    d = paired_matrix(results, variant, reference, metric)
-                except UnpairedError as exc:  # the rest of the report still stands
-                    warnings.warn(f"not compared: {exc}", stacklevel=2)
-                    continue
-                if d.size == 0:
-                    continue  # no seed both have finished
-                row = {"variant": variant, "reference": reference, "metric": metric}
-                rows.append(row | {"delta": float(d.mean()), **_inference(d, resamples, seed)})
-    return rows
-
-
-def _inference(d: np.ndarray, resamples: int, seed: int) -> dict[str, Any]:
-    """Interval, p-value and MDE of a (seeds, episodes) difference; None for each with one
-    seed, where resampling the episodes alone would ignore the seed-to-seed variance."""
-    out: dict[str, Any] = {"seeds": int(d.shape[0]), "episodes": int(d.shape[1])}
+def difference(
+    variant: np.ndarray, reference: np.ndarray, resamples: int = 10_000, seed: int = 0
+) -> dict[str, Any]:
+    """variant - reference of two (seeds, episodes) arrays, row s and column e the same seed and
+    episode in both: its mean `delta`, the shape, and its interval, p-value and MDE (None for
+    each with one seed, where resampling the episodes alone would ignore the seed variance)."""
+    if variant.shape != reference.shape:
+        raise UnpairedError(f"arrays of shapes {variant.shape} and {reference.shape}: not paired")
+    d = variant - reference
+    out: dict[str, Any] = {"delta": float(d.mean()), "seeds": d.shape[0], "episodes": d.shape[1]}
     if d.shape[0] < 2:
         return out | dict.fromkeys(("ci_low", "ci_high", "p_value", "mde"))
     means = two_level_means(d, resamples, seed)
@@ -155,39 +94,92 @@ def _inference(d: np.ndarray, resamples: int, seed: int) -> dict[str, Any]:
     }
 
 
-def format_comparisons(rows: Sequence[dict[str, Any]], labels: dict[str, str]) -> str:
-    """The paired table as printed and written to results.md, with a line for each MDE above
-    the target."""
-    lines = [
-        "paired differences, variant - reference, on the same seeds and episodes [95% two-level "
-        "bootstrap CI]; p one-sided (variant better); MDE at 80% power",
-        "",
-        "| variant | reference | metric | difference | p | MDE | seeds x episodes |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
-    ]
-    for r in rows:
-        if r["ci_low"] is None:
-            stats = f"{r['delta']:+.3f} (1 seed: no CI) | - | -"
-        else:
-            stats = (
-                f"{r['delta']:+.3f} [{r['ci_low']:+.3f}, {r['ci_high']:+.3f}] | "
-                f"{r['p_value']:.3f} | {r['mde']:.3f}"
+def pairs(names: Sequence[str], references: Sequence[str]) -> list[tuple[str, str]]:
+    """(variant, reference) of every name against every reference among `names`, reference by
+    reference. Two references are compared once, the earlier against the later (w/o MAT -
+    baseline, not its mirror).
+
+    >>> pairs(["baseline", "dialmat-no-mat", "dialmat"], ["dialmat-no-mat", "baseline"])
+    [('dialmat', 'dialmat-no-mat'), ('dialmat-no-mat', 'baseline'), ('dialmat', 'baseline')]
+    """
+    references = [r for r in references if r in names]
+    out = []
+    for i, reference in enumerate(references):
+        later = set(references[i:])  # itself, and the references it is compared against
+        out += [(n, reference) for n in names if n not in later]
+    return out
+
+
+def compare(
+    results: dict[str, Any],
+    references: Sequence[str] = REFERENCES,
+    metrics: Sequence[str] = METRICS,
+    resamples: int = 10_000,
+    seed: int = 0,
+) -> list[dict[str, Any]]:
+    """`difference` of every finished variant against every finished reference (`pairs`), per
+    metric, from a results.json. A pair not evaluated on the same episodes is left out with a
+    warning that names it."""
+    names = [v["name"] for v in results.get("variants", [])] or sorted(
+        {r["variant"] for r in results["runs"]}
+    )
+    rows = []
+    for variant, reference in pairs([n for n in names if _finished(results, n)], references):
+        for metric in metrics:
+            try:
+                mine, theirs = paired_arrays(results, variant, reference, metric)
+            except UnpairedError as exc:  # the rest of the report still stands
+                warnings.warn(f"not compared: {exc}", stacklevel=2)
+                continue
+            if mine.size == 0:
+                continue  # no seed both have finished
+            row = {"variant": variant, "reference": reference, "metric": metric}
+            rows.append(row | difference(mine, theirs, resamples, seed))
+    return rows
+
+
+def run_values(run: dict[str, Any], metric: str) -> dict[str, float]:
+    """A run's per-episode value of `metric`, by episode key."""
+    episodes = run["episodes"]
+    columns = {c: [e[c] for e in episodes] for c in ("success", "steps", "expert_steps")}
+    values = episode_values(metric, **columns).tolist()
+    return dict(zip((e["key"] for e in episodes), values))
+
+
+def arm_matrix(results: dict[str, Any], variant: str, metric: str) -> np.ndarray:
+    """(seeds, episodes) of one arm's values, seeds in order, episodes by key."""
+    runs = _finished(results, variant)
+    rows = [run_values(runs[s], metric) for s in sorted(runs)]
+    keys = sorted(rows[0]) if rows else []
+    for seed, row in zip(sorted(runs), rows):
+        if sorted(row) != keys:
+            raise UnpairedError(
+                f"{variant}: seed {seed} was evaluated on other episodes than seed "
+                f"{min(runs)}; a per-arm interval needs the same episodes in every seed"
             )
-        lines.append(
-            f"| {labels.get(r['variant'], r['variant'])} | "
-            f"{labels.get(r['reference'], r['reference'])} | {r['metric'].upper()} | "
-            f"{stats} | {r['seeds']} x {r['episodes']} |"
-        )
-    weak = [r for r in rows if r["mde"] is not None and r["mde"] > MDE_TARGET]
-    if weak:
-        worst = max(r["mde"] for r in weak)
-        lines += [
-            "",
-            f"Too little power: {len(weak)} of {len(rows)} comparisons cannot detect a "
-            f"difference of {MDE_TARGET} (their MDE is up to {worst:.3f}); an interval that "
-            f"contains 0 there is no evidence of no effect. More seeds and episodes shrink it.",
-        ]
-    return "\n".join(lines)
+    return np.array([[row[k] for k in keys] for row in rows])
+
+
+def paired_arrays(
+    results: dict[str, Any], variant: str, reference: str, metric: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """(shared seeds, episodes) of the two arms' values, the same seed and episode at the same
+    place in both: what `difference` takes."""
+    mine, theirs = _finished(results, variant), _finished(results, reference)
+    rows: tuple[list, list] = ([], [])
+    for seed in sorted(set(mine) & set(theirs)):
+        a, b = run_values(mine[seed], metric), run_values(theirs[seed], metric)
+        if sorted(a) != sorted(b):
+            raise UnpairedError(
+                f"seed {seed}: {variant} and {reference} were evaluated on different episodes "
+                f"({len(a)} and {len(b)}, {len(set(a) ^ set(b))} not shared); paired "
+                f"comparisons need the same split and episodes for every arm"
+            )
+        rows[0].append([a[k] for k in sorted(a)])
+        rows[1].append([b[k] for k in sorted(a)])
+    if len({len(r) for r in rows[0]}) > 1:
+        raise UnpairedError(f"{variant} vs {reference}: the seeds hold different episode counts")
+    return np.array(rows[0], dtype=float), np.array(rows[1], dtype=float)
 
 
 def _finished(results: dict[str, Any], variant: str) -> dict[int, dict[str, Any]]:

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks import paired
-from encoders.atomic import atomic_open, atomic_write_text
+from encoders.shared.atomic import atomic_open, atomic_write_text
 
 METRICS = ("sr", "pwsr", "questions_per_episode")
 
@@ -160,8 +160,56 @@ def format_table(results: dict[str, Any]) -> str:
         ]
     pairs = comparisons(results)
     if pairs:
-        lines += ["", paired.format_comparisons(pairs, _labels(results))]
+        lines += ["", format_comparisons(pairs, _labels(results))]
     return "\n".join(lines)
+
+
+def format_comparisons(rows: Sequence[dict[str, Any]], labels: dict[str, str]) -> str:
+    """The paired table as printed and written to results.md, with the power line when an MDE
+    is above the target."""
+    lines = [
+        "paired differences, variant - reference, on the same seeds and episodes [95% two-level "
+        "bootstrap CI]; p one-sided (variant better); MDE at 80% power",
+        "",
+        "| variant | reference | metric | difference | p | MDE | seeds x episodes |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in rows:
+        if r["ci_low"] is None:
+            stats = f"{r['delta']:+.3f} (1 seed: no CI) | - | -"
+        else:
+            stats = f"{_difference(r)} | {r['p_value']:.3f} | {r['mde']:.3f}"
+        lines.append(
+            f"| {labels.get(r['variant'], r['variant'])} | "
+            f"{labels.get(r['reference'], r['reference'])} | {r['metric'].upper()} | "
+            f"{stats} | {r['seeds']} x {r['episodes']} |"
+        )
+    weak = [r for r in rows if r["mde"] is not None and r["mde"] > paired.MDE_TARGET]
+    if weak:
+        lines += ["", power_line(rows)]
+    return "\n".join(lines)
+
+
+def power_line(rows: Sequence[dict[str, Any]]) -> str:
+    """What the comparisons' MDEs say of the ablation's power against `paired.MDE_TARGET`."""
+    mdes = [r["mde"] for r in rows if r["mde"] is not None]
+    weak = [m for m in mdes if m > paired.MDE_TARGET]
+    if not mdes:
+        return "Power: no comparison has two seeds, so none has an interval or an MDE."
+    if not weak:
+        return (
+            f"Power: every comparison can detect a difference of {paired.MDE_TARGET} (their "
+            f"MDE is at most {max(mdes):.3f})."
+        )
+    return (
+        f"Too little power: {len(weak)} of {len(rows)} comparisons cannot detect a "
+        f"difference of {paired.MDE_TARGET} (their MDE is up to {max(weak):.3f}); an interval "
+        f"that contains 0 there is no evidence of no effect. More seeds and episodes shrink it."
+    )
+
+
+def _difference(r: dict[str, Any]) -> str:
+    return f"{r['delta']:+.3f} [{r['ci_low']:+.3f}, {r['ci_high']:+.3f}]"
 
 
 def _cell(row: dict[str, Any], metric: str) -> str:

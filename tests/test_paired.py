@@ -21,6 +21,24 @@ def _exact_two_level(d: np.ndarray) -> np.ndarray:
     return np.array(means)
 
 
+def _two_level_sd(x: np.ndarray) -> float:
+    """The exact standard deviation of the two-level bootstrap's mean of a (seeds, episodes)
+    array, by hand: the mean of s slots, each slot a seed drawn uniformly and the mean of e
+    episodes drawn from it. A slot's variance is the variance of the seeds' means plus the mean
+    within-seed variance over e (total variance), and the s slots are independent."""
+    s, e = x.shape
+    return float(np.sqrt((x.mean(axis=1).var() + x.var(axis=1).mean() / e) / s))
+
+
+def _plain_two_level(x: np.ndarray, n: int, seed: int) -> np.ndarray:
+    """The two-level bootstrap again, one resample at a time: a second route to its quantiles."""
+    rng = np.random.default_rng(seed)
+    s, e = x.shape
+    return np.array(
+        [np.mean([x[k, rng.integers(0, e, e)] for k in rng.integers(0, s, s)]) for _ in range(n)]
+    )
+
+
 def test_the_two_level_bootstrap_matches_its_exact_enumeration():
     d = np.array([[1.0, 0.0], [0.5, -1.0]])  # 2 seeds x 2 episodes: 4 x 4 x 4 = 64 outcomes
     exact = _exact_two_level(d)
@@ -28,6 +46,7 @@ def test_the_two_level_bootstrap_matches_its_exact_enumeration():
     # by hand: a seed's resampled mean is its mean +- half its spread with prob 1/4 each way,
     # so the exact P(mean <= 0) and the spread follow from the 64 outcomes above
     p_exact, sd_exact = float(np.mean(exact <= 0)), float(exact.std())
+    assert sd_exact == pytest.approx(_two_level_sd(d))  # the formula the tests below use
     n = 200_000
     means = paired.two_level_means(d, n, seed=1)
     assert abs(means.mean() - d.mean()) < 4 * sd_exact / np.sqrt(n)
@@ -66,8 +85,8 @@ def test_pairing_shrinks_the_interval_when_arms_share_their_episodes():
     results = _results({"ref": ref, "var": var})
     (sr,) = [c for c in paired.compare(results, ("ref",)) if c["metric"] == "sr"]
     assert sr["delta"] == pytest.approx((var - ref).mean())
-    unpaired = paired.two_level_means(var, seed=1) - paired.two_level_means(ref, seed=2)
-    width_unpaired = np.subtract(*np.percentile(unpaired, [97.5, 2.5]))
+    # resampled on their own, the arms' means are independent: their variances add
+    width_unpaired = 2 * 1.96 * np.hypot(_two_level_sd(var), _two_level_sd(ref))
     assert sr["ci_high"] - sr["ci_low"] < 0.5 * width_unpaired
     assert sr["ci_low"] > 0 and sr["p_value"] < 0.001
 
@@ -90,16 +109,24 @@ def test_comparisons_by_hand():
     assert ("c", "b", "sr") not in found and ("b", "b", "sr") not in found
     assert {r["variant"] for r in rows if r["reference"] == "c"} == {"a", "b"}
     r = found["a", "b", "sr"]
-    assert (r["seeds"], r["episodes"]) == (2, 4) and 0 < r["p_value"] <= 1
-    d = paired.paired_matrix(results, "a", "b", "sr")
-    assert r["mde"] == pytest.approx(2.4864748 * paired.two_level_means(d).std())
+    assert (r["seeds"], r["episodes"]) == (2, 4)
+    # d = [[0, 1, 0, 0], [0, 0, 0, 0]]: a resample's mean is T/8, T the draws of d[0, 1]. A slot
+    # draws seed 1 (all 0) or seed 0 and misses episode 1 four times: P(0) = 1/2 + 1/2 (3/4)^4
+    # = 337/512 per slot, so P(mean <= 0) = (337/512)^2 = 0.433, and the p-value is that
+    p_zero, n = (337 / 512) ** 2, 10_000
+    assert abs(r["p_value"] - p_zero) < 4 * np.sqrt(p_zero * (1 - p_zero) / n)
+    # P(T <= 3) = 0.9696 and P(T <= 4) = 0.9932 (T a sum of two slots, each 0 w.p. 1/2 and
+    # Binomial(4, 1/4) otherwise): the 2.5% and 97.5% quantiles are T = 0 and T = 4
+    assert (r["ci_low"], r["ci_high"]) == (0.0, 4 / 8)
+    # the MDE is (z_0.95 + z_0.80) = 2.486 exact standard deviations: sqrt((1/64 + 3/32 / 4) / 2)
+    assert r["mde"] == pytest.approx(2.4864748 * np.sqrt(5 / 256), rel=0.03)
     assert set(r) == {
         "variant", "reference", "metric", "delta", "ci_low", "ci_high", "p_value", "mde",
         "seeds", "episodes",
     }  # fmt: skip
     results["runs"][0]["episodes"][0]["key"] = "other:0"
     with pytest.raises(paired.UnpairedError, match="seed 0: a and b were evaluated on different"):
-        paired.paired_matrix(results, "a", "b", "sr")
+        paired.paired_arrays(results, "a", "b", "sr")
     with pytest.warns(UserWarning, match="not compared: seed 0: a and b"):
         left = paired.compare(results, ("b",))
     assert {(r["variant"], r["reference"]) for r in left} == {("c", "b")}
@@ -119,8 +146,12 @@ def test_the_report_prints_the_paired_table_and_warns_of_low_power(tmp_path):
     lines = (tmp_path / "c.csv").read_text().splitlines()
     assert lines[0].startswith("variant,reference,metric,delta") and len(lines) == 3
     # an arm's interval is the two-level one of its episodes, wider than its 2 seeds' range
+    # (a bootstrap of the seeds alone stays inside it)
     (row,) = [r for r in report.table_rows(results) if r["variant"] == "dialmat"]
-    assert row["sr_ci"] == paired.interval(paired.arm_matrix(results, "dialmat", "sr"))
+    lo, hi = row["sr_ci"]
+    assert lo < var.mean(axis=1).min() and var.mean(axis=1).max() < hi
+    again = np.percentile(_plain_two_level(var, 4000, seed=5), [2.5, 97.5])
+    assert (lo, hi) == pytest.approx(again, abs=0.01)  # the means' grid: steps of 1/120
 
 
 def test_a_partial_ablation_marks_what_is_missing_and_one_seed_has_no_interval(tmp_path):
