@@ -30,8 +30,8 @@ from benchmarks.console import STAGES, run_line, say, stage
 from benchmarks.lock import folder_lock
 from benchmarks.policy_data import demos_from_episodes
 from benchmarks.tasks import TaskUnsupportedError, create_task
-from encoders.atomic import atomic_write_json
-from encoders.progress import progress_bar
+from encoders.shared.atomic import atomic_write_json
+from encoders.shared.progress import progress_bar
 from policies.data import Vocab, all_texts, cap_demos
 from policies.distributed import check_device
 from policies.features import FeatureTables, Featurizer

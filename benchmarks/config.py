@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from encoders.registry import Entry, RegistrationError, Registry, UnknownNameError
+from encoders.shared.registry import Entry, RegistrationError, Registry, UnknownNameError
 from policies.config import PolicyConfig, QuestionerConfig, TrainConfig
 from policies.overrides import ConfigError, apply, check_keys, merge
 from policies.variants import BUILTIN_VARIANTS, make_config

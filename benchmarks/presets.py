@@ -45,15 +45,9 @@ BUILTIN = {  # name -> (overrides, seeds of an ablation, description[, variants 
             SMALL,
             {
                 "task": {"name": "dialgrid", "preset": "quick"},
-                # Made to fit 15 minutes on 2 cores, on a day the machine runs 2x slow too (the
-                # five Table 1 rows on all 2714 training demos took 16.3 minutes then, README):
-                # one pooled vector per answer (the answers' tokens cost 3x),
-                # no dropout on the attention weights (on CPU that alone draws a
-                # (B, heads, S, S) mask per layer), 3 epochs on 2000 of the training demos,
-                # 3 of Questioner pretraining and
-                # 32 RL episodes (two updates). MAT's radius 0.3 at every site was chosen on
-                # pseudo_valid, at 4 epochs (SR 0.342, against 0.336 at 1.0, 0.314 at 3.0 and
-                # 0.336 without MAT; 3 seeds each, within noise of each other).
+                # Sized to fit 15 minutes on 2 cores: pooled answers, no attention dropout, 3
+                # epochs on 2000 demos, a short Questioner. Why each, and how MAT's radius 0.3
+                # was chosen on pseudo_valid: docs/notes/history.md.
                 "policy": {
                     "answers": "pooled",
                     "attention_dropout": 0.0,
@@ -136,13 +130,12 @@ BUILTIN["quick-pretrained"] = (
 )
 
 
-# The decisive test of MAT (README, "The decisive test"): the shifted data with 2.1x the unseen
+# The decisive test of MAT (docs/guides/ablation.md): the shifted data with 2.1x the unseen
 # episodes (pseudo_test 569), 600 training demos (a gap between fit and generalisation to
 # regularise), all-MiniLM-L6-v2 in the DeBERTa role, 20 epochs with the checkpoint chosen on
 # pseudo_valid loss, 10 seeds, and MAT with a radius relative to each site's output norm, which
 # a model cannot escape by scaling its embeddings. Radius 0.003 and K=3 were chosen on
-# pseudo_valid only (seeds 0-3, paired with w/o MAT, SR difference): 0.001 +0.032, 0.003 +0.039,
-# 0.01 +0.005 at K=3; K=2 at radius 0.003 for 30 epochs (the same wall time) +0.028 (README).
+# pseudo_valid only (the sweep: docs/notes/history.md).
 # Every method gets the same budget, not a tuned one: `budget=0.003` with a relative radius,
 # what every built-in method maps onto its own parameters (mat's budget table), so that the
 # mean norm of what each hook adds is 0.003 r per sample (r the clean output's norm; SMART's is

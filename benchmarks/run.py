@@ -33,7 +33,7 @@ from benchmarks.policy_data import demos_from_episodes, make_spec
 from benchmarks.tasks import create_task
 from benchmarks.tasks.base import Task, VectorEnv
 from benchmarks.tasks.dataset import read_manifest, require_split
-from encoders.atomic import atomic_write_json, atomic_write_text
+from encoders.shared.atomic import atomic_write_json, atomic_write_text
 from policies import checkpoint
 from policies.config import QuestionerConfig
 from policies.data import Vocab, cap_demos

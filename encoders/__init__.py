@@ -1,45 +1,63 @@
 """Text and image encoders behind one interface, registered through pluggy, and the feature cache.
 
+The names below are imported on first use (PEP 562), so that `import encoders.shared.progress`
+and the other shared, torch-free modules do not pull in torch and the encoder libraries.
+
 >>> import encoders
 >>> enc = encoders.create_encoder("tiny-resnet")
 >>> enc.modality, enc.embed_dim
 ('image', 64)
+>>> sorted(encoders.__all__) == sorted(encoders._EXPORTS)
+True
 """
 
-from encoders.base import MODALITIES, Encoder, Features
-from encoders.create import (
-    DEFAULT_PLUGINS,
-    ENCODERS,
-    EncoderInfo,
-    EncoderOptionError,
-    EncoderRegistrationError,
-    UnknownEncoderError,
-    create_encoder,
-    encoder_info,
-    encoder_infos,
-    list_encoders,
-)
-from encoders.hookspecs import hookimpl, hookspec
-from encoders.perturbations import PERTURBATIONS
-from encoders.plugins import load_plugins, plugin_errors, plugin_manager
-from encoders.registry import Entry, RegistrationError, Registry, UnknownNameError
-from encoders.weights import WeightsNotFoundError
+from __future__ import annotations
 
-__all__ = [
+import importlib
+from typing import TYPE_CHECKING, Any
+
+# public name -> the module that defines it
+_EXPORTS = {
+    "MODALITIES": "encoders.base",
+    "Encoder": "encoders.base",
+    "Features": "encoders.base",
+    "DEFAULT_PLUGINS": "encoders.create",
+    "ENCODERS": "encoders.create",
+    "EncoderInfo": "encoders.create",
+    "EncoderOptionError": "encoders.create",
+    "EncoderRegistrationError": "encoders.create",
+    "UnknownEncoderError": "encoders.create",
+    "create_encoder": "encoders.create",
+    "encoder_info": "encoders.create",
+    "encoder_infos": "encoders.create",
+    "list_encoders": "encoders.create",
+    "hookimpl": "encoders.shared.plugins",
+    "hookspec": "encoders.shared.plugins",
+    "load_plugins": "encoders.shared.plugins",
+    "plugin_errors": "encoders.shared.plugins",
+    "plugin_manager": "encoders.shared.plugins",
+    "PERTURBATIONS": "encoders.perturbations",
+    "Entry": "encoders.shared.registry",
+    "RegistrationError": "encoders.shared.registry",
+    "Registry": "encoders.shared.registry",
+    "UnknownNameError": "encoders.shared.registry",
+    "WeightsNotFoundError": "encoders.weights",
+}
+__all__ = [  # the names of _EXPORTS, written out for tools that read them statically
     "DEFAULT_PLUGINS",
     "ENCODERS",
-    "Entry",
-    "MODALITIES",
-    "PERTURBATIONS",
-    "RegistrationError",
-    "Registry",
-    "UnknownNameError",
     "Encoder",
     "EncoderInfo",
     "EncoderOptionError",
     "EncoderRegistrationError",
+    "Entry",
     "Features",
+    "MODALITIES",
+    "PERTURBATIONS",
+    "RegistrationError",
+    "Registry",
     "UnknownEncoderError",
+    "UnknownNameError",
     "WeightsNotFoundError",
     "create_encoder",
     "encoder_info",
@@ -51,3 +69,42 @@ __all__ = [
     "plugin_errors",
     "plugin_manager",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'encoders' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value  # once: the next lookup is a plain attribute
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_EXPORTS})
+
+
+if TYPE_CHECKING:  # for type checkers and IDEs, which do not run __getattr__
+    from encoders.base import MODALITIES, Encoder, Features
+    from encoders.create import (
+        DEFAULT_PLUGINS,
+        ENCODERS,
+        EncoderInfo,
+        EncoderOptionError,
+        EncoderRegistrationError,
+        UnknownEncoderError,
+        create_encoder,
+        encoder_info,
+        encoder_infos,
+        list_encoders,
+    )
+    from encoders.perturbations import PERTURBATIONS
+    from encoders.shared.plugins import (
+        hookimpl,
+        hookspec,
+        load_plugins,
+        plugin_errors,
+        plugin_manager,
+    )
+    from encoders.shared.registry import Entry, RegistrationError, Registry, UnknownNameError
+    from encoders.weights import WeightsNotFoundError

@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from encoders.atomic import sha256_file, temp_dir
 from encoders.base import Encoder
-from encoders.progress import progress_bar
+from encoders.shared.atomic import sha256_file, temp_dir
+from encoders.shared.progress import progress_bar
 
 ARRAYS = ("pooled", "tokens", "mask")
 

@@ -11,7 +11,7 @@ import inspect
 from typing import Any
 
 from encoders.base import MODALITIES, Encoder
-from encoders.registry import (
+from encoders.shared.registry import (
     Entry,
     RegistrationError,
     Registry,

@@ -1,9 +1,7 @@
 """The encoder hook: plugins hand over names and factories, so listing never builds a model."""
 
-from pluggy import HookimplMarker, HookspecMarker
-
-hookspec = HookspecMarker("dialmat")
-hookimpl = HookimplMarker("dialmat")
+from encoders.shared.plugins import hookimpl as hookimpl
+from encoders.shared.plugins import hookspec
 
 
 @hookspec

@@ -3,8 +3,10 @@
 `mat` needs torch alone, so it cannot read entry points through pluggy itself. This module adds
 the registry of perturbation methods to the one plugin manager (hook `register_perturbations`,
 entry-point group `dialmat.perturbations`) and hands `mat.registry` a source of the names plugins
-register, so `mat.create_perturbation` and `mat.list_perturbations` see them once `encoders` is
-imported (every dialmat package but `mat` imports it). A plugin module implements:
+register, so `mat.create_perturbation` and `mat.list_perturbations` see them once this module is
+imported. It re-exports those lookups (`get_method`, `create_perturbation`, `list_perturbations`:
+mat's one registry, with the plugins' methods in it), which is how `policies` reaches them. A
+plugin module implements:
 
     import mat, encoders
 
@@ -18,13 +20,18 @@ to import or to register is reported (`encoders.plugin_errors()`) and the others
 
 >>> PERTURBATIONS.hook, PERTURBATIONS.group
 ('register_perturbations', 'dialmat.perturbations')
+>>> get_method("moment").source
+'mat'
 """
 
 from __future__ import annotations
 
-from encoders.hookspecs import hookspec
-from encoders.registry import Entry, Registry, require_callable
+from encoders.shared.plugins import hookspec
+from encoders.shared.registry import Entry, Registry, require_callable
 from mat import registry as mat_registry
+from mat.registry import create_perturbation, get_method, list_perturbations
+
+__all__ = ["PERTURBATIONS", "create_perturbation", "get_method", "list_perturbations"]
 
 
 @hookspec

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 GRANULARITIES = ("sample", "token", "universal")
 RADII = ("absolute", "relative")
@@ -61,14 +61,6 @@ class PerturbationConfig:
         if not self.init_std >= 0:
             raise ValueError(f"MAT config: init_std must be >= 0, got {self.init_std!r}")
         object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))
-
-    @property
-    def persistent(self) -> bool:
-        """True when delta and its moments carry over from one batch to the next."""
-        return self.granularity == "universal"
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def check_choice(method: str, field: str, value: object, valid: tuple[str, ...]) -> None:

@@ -3,8 +3,9 @@
 The built-ins are registered here; `register_perturbation` adds one in-process. Third-party
 methods come from pluggy plugins in the entry-point group `dialmat.perturbations`, through the
 same plugin manager as encoders (`encoders.perturbations`): that layer hands mat a *source* of
-extra names when it is imported (any dialmat package but `mat` imports it), so `mat` itself
-needs torch alone.
+extra names when it is imported (`policies` looks methods up through it), so `mat` itself needs
+torch alone. This is the one registry of methods: every lookup, the plugin layer's included,
+ends in `get_method` here.
 
 >>> list_perturbations()[:4]
 ['fgm', 'freelb', 'moment', 'neftune']
@@ -122,13 +123,21 @@ def get_method(name: str) -> Method:
     """The registration of `name`; an unknown one names close matches and every method."""
     methods = _methods()
     if name not in methods:
-        close = difflib.get_close_matches(name, list(methods), n=3)
-        hint = f" (did you mean {', '.join(repr(c) for c in close)}?)" if close else ""
-        raise UnknownPerturbation(
-            f"unknown perturbation {name!r}{hint}; registered: {', '.join(sorted(methods))}"
-            + _unloaded_plugins()
-        )
+        raise UnknownPerturbation(unknown_name("perturbation", name, methods) + _unloaded_plugins())
     return methods[name]
+
+
+def unknown_name(kind: str, name: str, names) -> str:
+    """The one wording of an unknown name in dialmat, lm-eval's; `encoders.shared.registry`
+    words its registries' (encoders, tasks, variants, presets) the same way, and a test holds
+    the two to it (mat cannot import that torch-free layer's code, nor it mat's).
+
+    >>> unknown_name("perturbation", "freelbb", ["freelb", "pgd"])
+    "Unknown perturbation 'freelbb'. Did you mean: freelb? Available: freelb, pgd"
+    """
+    close = difflib.get_close_matches(name, list(names), n=3, cutoff=0.5)
+    hint = f" Did you mean: {', '.join(close)}?" if close else ""
+    return f"Unknown {kind} {name!r}.{hint} Available: {', '.join(sorted(names))}"
 
 
 def _unloaded_plugins() -> str:
@@ -145,7 +154,8 @@ def _unloaded_plugins() -> str:
         return ""
     return (
         f". Installed plugin distributions ({', '.join(dists)}) register methods through "
-        f"dialmat's plugin layer, which mat alone does not load: `import encoders` first"
+        f"dialmat's plugin layer, which mat alone does not load: `import encoders.perturbations` "
+        f"first"
     )
 
 

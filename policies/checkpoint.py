@@ -15,7 +15,7 @@ from typing import Any
 
 import torch
 
-from encoders.atomic import atomic_open
+from encoders.shared.atomic import atomic_open
 
 FORMAT = 1  # bump when what a checkpoint holds changes; older ones are refused, not misread
 

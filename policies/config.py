@@ -22,8 +22,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-import encoders.perturbations  # noqa: F401  (plugins' methods for mat's registry)
-from mat import MomentPerturbation, Perturbation, PerturbationConfig, get_method
+from encoders.perturbations import get_method  # mat's registry, plugins' methods in it
+from mat import MomentPerturbation, Perturbation, PerturbationConfig
 
 WORDS = "words"  # the baseline's text "encoder": trainable word embeddings, as in E.T.
 MAT_SITES = ("txt", "ans", "img", "act")  # h_txt, h_ans, h_img, h_act of the paper
@@ -225,7 +225,6 @@ class TrainConfig:
     # one copy of each subgoal per QA combination)
     object_weight: float = 1.0  # weight of the object cross-entropy on interaction steps
     max_demos: int = 0  # train on at most this many demos (0: all), the same for every run
-    select_by: str = "val_loss"  # model selection on pseudo_valid: "val_loss" (teacher-forced)
     checkpoint_every: int = 50  # optimizer steps between resumable checkpoints
     seed: int = 0
 
@@ -234,7 +233,6 @@ class TrainConfig:
         _check(self.lr > 0 and self.grad_clip > 0, "lr and grad_clip must be > 0")
         _check(0.0 <= self.answer_rate <= 1.0, "answer_rate must be in [0, 1]")
         _check(all(0 < m < 1 for m in self.milestones), "milestones are fractions in (0, 1)")
-        _check(self.select_by == "val_loss", f"select_by: only 'val_loss', got {self.select_by!r}")
         _check(self.checkpoint_every >= 1, "checkpoint_every must be >= 1")
         _check(self.max_demos >= 0, f"max_demos must be >= 0 (0: all), got {self.max_demos}")
 

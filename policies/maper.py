@@ -329,24 +329,6 @@ class MAPer(nn.Module):
         out = self.encoder(x, torch.cat([lang_q, times], 1), torch.cat([lang_k, times], 1))
         return self._heads(out[:, lang.shape[1] :])
 
-    def loss(
-        self,
-        inputs: Inputs,
-        actions: torch.Tensor,
-        objects: torch.Tensor,
-        counts: tuple[int, int] | None = None,
-        object_weight: float = 1.0,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Cross-entropy against the expert's actions (and objects on interaction steps).
-
-        Targets are -100 where there is nothing to predict. Each term is a sum over steps
-        divided by `counts` (steps, object steps) of the *whole* batch, which a DDP rank knows
-        although it holds a part: so ranks' gradients average to the single-process gradient.
-        Returns (loss, action logits).
-        """
-        logits, obj_logits = self(inputs)
-        return imitation_loss(logits, obj_logits, actions, objects, counts, object_weight), logits
-
     @torch.no_grad()
     def begin(self, inputs: Inputs) -> list[dict]:
         """Run the language (instruction + answers) once; the caches `extend` appends to."""

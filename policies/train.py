@@ -26,7 +26,7 @@ import torch
 from torch import nn
 
 import mat
-from encoders.progress import progress_bar
+from encoders.shared.progress import progress_bar
 from policies import checkpoint
 from policies.batch import choose_answers, collate
 from policies.config import TrainConfig
@@ -97,7 +97,7 @@ def train_performer(
 
     Writes `out/last.pt` (resumable, every `checkpoint_every` steps and at each epoch's end) and
     `out/best.pt` (the selected weights); an existing `last.pt` is resumed. `max_batches` stops
-    early (for throughput measurements), without selecting.
+    early, without selecting: `dialmat perf policies` times training batches with it.
     """
     trainer = _Trainer(performer, config, len(demos), Path(out))
     trainer.resume()

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from encoders.registry import Entry, RegistrationError, Registry, UnknownNameError
+from encoders.shared.registry import Entry, RegistrationError, Registry, UnknownNameError
 from policies.config import PolicyConfig
 from policies.hookspecs import hookimpl
 from policies.overrides import apply, check_keys

@@ -167,7 +167,7 @@ def test_errors_name_the_dotted_path_the_type_and_the_choices():
         ({"policy.mat.img.eps": -1}, "policy.mat.img: MAT config: eps must be a number > 0"),
         ({"policy.heads": 5}, "policy: d_model must be a multiple of heads"),
         ({"policy.mat.sites": ["txt", "hands"]}, "unknown MAT sites ['hands']"),
-        ({"policy.mat.method": "freelbb"}, "unknown perturbation 'freelbb' (did you mean 'freelb'"),
+        ({"policy.mat.method": "freelbb"}, "Unknown perturbation 'freelbb'. Did you mean: freelb?"),
         (
             {"policy.mat.method": "freelb", "policy.mat.options.norm": "l3"},
             "FreeLB config: unknown norm 'l3'; valid: l2, linf",

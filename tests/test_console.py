@@ -10,7 +10,7 @@ import sys
 import pytest
 from clirun import dialmat
 
-from encoders.progress import INTERVAL
+from encoders.shared.progress import INTERVAL
 
 SMALL = ["--set", "train.epochs=2", "--set", "questioner.rl_episodes=4"]
 
@@ -68,7 +68,7 @@ def test_train_prints_each_epoch_and_where_it_saved(tiny_dataset, tmp_path, env)
 def test_plain_progress_lines_are_spaced(tmp_path):
     """Off a terminal a bar writes a line at most every INTERVAL seconds, and its last."""
     code = (
-        "import time\nfrom encoders.progress import progress_bar\n"
+        "import time\nfrom encoders.shared.progress import progress_bar\n"
         "for _ in progress_bar(range(50), desc='work'):\n    time.sleep(0.01)\n"
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)

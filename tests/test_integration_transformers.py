@@ -350,7 +350,7 @@ def test_attach_names_a_model_without_input_embeddings():
         attach(nn.DataParallel(model), "moment")
     with pytest.raises(TypeError, match="Linear has no get_input_embeddings"):
         attach(nn.Linear(2, 2), "moment")
-    with pytest.raises(UnknownPerturbation, match="did you mean 'moment'"):
+    with pytest.raises(UnknownPerturbation, match="Did you mean: moment"):
         attach(tiny_bert(), "momentum")
 
 
@@ -405,7 +405,7 @@ def test_model_init_gets_the_site_on_the_model_it_makes(tmp_path):
 @pytest.mark.parametrize(
     ("options", "error", "match"),
     [
-        (dict(perturbation="momentum"), UnknownPerturbation, "did you mean 'moment'"),
+        (dict(perturbation="momentum"), UnknownPerturbation, "Did you mean: moment"),
         (dict(adversarial_config={"scaler": None}), TypeError, "scaler: set by the trainer"),
         (dict(adversarial_config={"stepz": 3}), TypeError, "valid: steps, mode"),
         (dict(adversarial_config={"steps": 1}), ValueError, "steps >= 2"),

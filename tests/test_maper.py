@@ -17,7 +17,7 @@ from policies.batch import IGNORE, choose_answers, collate
 from policies.config import TINY_ENCODERS, PolicyConfig
 from policies.data import Demo, Vocab
 from policies.features import FeatureTables, Featurizer
-from policies.maper import Inputs, MAPer
+from policies.maper import Inputs, MAPer, imitation_loss
 
 LENGTHS = (5, 3)  # episode lengths of the two samples; the second is padded by two steps
 T = max(LENGTHS)
@@ -357,6 +357,13 @@ def hand_terms(logits, targets_):
     return total, n
 
 
+def loss_of(model, inputs, actions, objects, **options):
+    """The training loop's loss of one batch (`policies.train`): the forward, then the
+    imitation loss; with the action logits."""
+    logits, obj_logits = model(inputs)
+    return imitation_loss(logits, obj_logits, actions, objects, **options), logits
+
+
 def test_loss_is_the_mean_over_real_steps_plus_the_object_term():
     model = tiny_model("feature").eval()
     inputs = random_inputs(model.config)
@@ -367,20 +374,20 @@ def test_loss_is_the_mean_over_real_steps_plus_the_object_term():
     o_sum, m = hand_terms(obj, objects)
     assert (n, m) == (8, 3)  # 5 + 3 real steps; 3 of them interactions
 
-    loss, logits = model.loss(inputs, actions, objects)
+    loss, logits = loss_of(model, inputs, actions, objects)
     assert torch.equal(logits, act)
     assert loss.item() == pytest.approx(a_sum / n + o_sum / m, rel=1e-5)
 
-    loss, _ = model.loss(inputs, actions, objects, object_weight=0.5)
+    loss, _ = loss_of(model, inputs, actions, objects, object_weight=0.5)
     assert loss.item() == pytest.approx(a_sum / n + 0.5 * o_sum / m, rel=1e-5)
 
     # A DDP rank divides by the whole batch's counts, which it is told.
-    loss, _ = model.loss(inputs, actions, objects, counts=(20, 7))
+    loss, _ = loss_of(model, inputs, actions, objects, counts=(20, 7))
     assert loss.item() == pytest.approx(a_sum / 20 + o_sum / 7, rel=1e-5)
 
     # No interaction step anywhere: no object term (and no 0/0).
     none = torch.full_like(objects, IGNORE)
-    loss, _ = model.loss(inputs, actions, none)
+    loss, _ = loss_of(model, inputs, actions, none)
     assert loss.item() == pytest.approx(a_sum / n, rel=1e-5)
     loss.backward()
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
@@ -394,7 +401,7 @@ def test_loss_without_an_object_head():
         act, obj = model(inputs)
     assert obj is None
     a_sum, n = hand_terms(act, actions)
-    loss, _ = model.loss(inputs, actions, torch.full_like(actions, IGNORE))
+    loss, _ = loss_of(model, inputs, actions, torch.full_like(actions, IGNORE))
     assert loss.item() == pytest.approx(a_sum / n, rel=1e-5)
 
 
@@ -475,7 +482,7 @@ def test_collated_batch_runs_through_the_baseline():
     frames = [{"resnet": torch.randn(len(d.actions), 4, generator=g).numpy()} for d in demos]
     answers = [d.answers for d in demos]
     inputs, actions, objects = collate(demos, answers, text, frames, NUM_ACTIONS, NUM_OBJECTS)
-    loss, logits = model.loss(inputs, actions, objects)
+    loss, logits = loss_of(model, inputs, actions, objects)
     assert logits.shape == (2, 3, NUM_ACTIONS) and torch.isfinite(loss)
 
 
@@ -610,7 +617,7 @@ def test_adversarial_step_keeps_padding_unperturbed(kind):
     trainer = mat.AdversarialTrainer(perts, steps=2, mode="ascent")
 
     def closure():
-        return model.loss(inputs, actions, objects)[0]
+        return loss_of(model, inputs, actions, objects)[0]
 
     with torch.no_grad():
         clean_loss = float(closure())

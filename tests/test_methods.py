@@ -387,7 +387,7 @@ def test_every_built_in_is_created_by_name_and_steps_a_model():
 
 
 def test_registry_errors_name_the_method_and_what_is_valid():
-    with pytest.raises(KeyError, match=r"unknown perturbation 'freelbb' \(did you mean 'freelb'"):
+    with pytest.raises(KeyError, match=r"Unknown perturbation 'freelbb'\. Did you mean: freelb\?"):
         mat.create_perturbation("freelbb", Identity())
     with pytest.raises(TypeError, match="unknown option.*adv_rate.*valid: adv_lr"):
         mat.create_perturbation("freelb", Identity(), adv_rate=0.1)

@@ -287,7 +287,7 @@ def test_a_broken_perturbation_plugin_is_reported_and_the_others_load(register_p
 
 def test_an_entry_point_perturbation_is_discovered_and_trains(installed):
     code = (
-        "import json, warnings, torch, encoders, mat\n"
+        "import json, warnings, torch, encoders.perturbations, mat\n"
         "warnings.simplefilter('ignore')\n"
         "emb = torch.nn.Embedding(5, 4)\n"
         "pert = mat.create_perturbation('demo-sign', emb, step=0.25)\n"
@@ -404,11 +404,11 @@ def test_an_installed_plugin_schedule_trains_through_the_hf_trainer(installed, t
         "    print(__import__('json').dumps(str(e)))\n"
     )
     message = run_installed(installed, hint)  # mat alone loads no plugins, and says how to
-    assert "(dialmat-demo-plugin)" in message and "`import encoders` first" in message
+    assert "(dialmat-demo-plugin)" in message and "`import encoders.perturbations` first" in message
     code = f"""
 import json, torch, warnings
 warnings.simplefilter("ignore")
-import encoders  # the plugin layer: mat alone reads no entry points
+import encoders.perturbations  # the plugin layer: mat alone reads no entry points
 from transformers import BertConfig, BertForSequenceClassification, TrainingArguments
 from mat.integrations.transformers import AdversarialHFTrainer
 torch.manual_seed(0)
@@ -428,3 +428,23 @@ print(json.dumps({{"passes": stats.passes, "kl": stats.kl is not None,
 """
     got = run_installed(installed, code)
     assert got == {"passes": 3, "kl": True, "norm": pytest.approx(0.1, rel=1e-4), "schedule": "vat"}
+
+
+@pytest.mark.parametrize(
+    "name, names",
+    [
+        ("freelbb", ["freelb", "pgd", "moment"]),
+        ("zzz", ["a", "b"]),
+        ("tiny-resnt", ["tiny-resnet"]),
+    ],
+)
+def test_an_unknown_name_is_worded_one_way_by_every_registry(name, names):
+    """mat's registry and the shared one cannot import each other's code, so each words the
+    error itself: held here to one format, lm-eval's."""
+    from encoders.shared.registry import unknown_name as shared
+    from mat.registry import unknown_name as of_mat
+
+    close = [n for n in names if n.startswith(name[:3])]
+    hint = f" Did you mean: {', '.join(close)}?" if close else ""
+    expected = f"Unknown thing {name!r}.{hint} Available: {', '.join(sorted(names))}"
+    assert of_mat("thing", name, names) == shared("thing", name, names) == expected

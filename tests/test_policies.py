@@ -50,8 +50,9 @@ def test_every_variant_builds_trains_and_acts(name, make_performer, tiny_demos, 
     task, train, valid, test = tiny_demos
     performer, tables, vtables = make_performer(name)
     before = _params(performer.model)
+    one_batch = train[: ONE_EPOCH.batch_size]  # an epoch of one batch, then its validation
     state = train_performer(
-        performer, ONE_EPOCH, train, tables, valid, vtables, tmp_path, progress=False, max_batches=1
+        performer, ONE_EPOCH, one_batch, tables, valid, vtables, tmp_path, progress=False
     )
     assert state.step == 1
     after = performer.model.state_dict()
@@ -72,8 +73,9 @@ def test_mat_sites_make_the_training_step_differ(variant, make_performer, tiny_d
         performer, tables, vtables = make_performer(
             name, dropout=0.0, attention_dropout=0.0, input_dropout=0.0
         )
+        one_batch = train[: ONE_EPOCH.batch_size]
         train_performer(
-            performer, ONE_EPOCH, train, tables, valid, vtables, tmp_path / name, False, 1
+            performer, ONE_EPOCH, one_batch, tables, valid, vtables, tmp_path / name, False
         )
         runs[name] = performer.model.state_dict()
     assert any(not torch.equal(runs[variant][k], runs["dialmat-no-mat"][k]) for k in runs[variant])
@@ -262,7 +264,7 @@ def test_a_failed_action_is_not_repeated_at_once(repeat_failed, make_performer, 
 def test_pooled_answers_train_and_are_read_online(make_performer, tiny_demos, tmp_path):
     task, train, valid, test = tiny_demos
     performer, tables, vtables = make_performer("dialmat", answers="pooled")
-    train_performer(performer, ONE_EPOCH, train, tables, valid, vtables, tmp_path, False, 1)
+    train_performer(performer, ONE_EPOCH, train[:4], tables, valid, vtables, tmp_path, False)
     venv = VectorEnv(task.make_env, 2)
     texts = [e.subgoal.instruction for e in test[:2]]
     records = run_episodes(performer, venv, test[:2], texts, AskAll(task.objects))

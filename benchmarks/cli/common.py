@@ -75,7 +75,7 @@ def user_errors() -> tuple[type[Exception], ...]:
     caught, so that --help stays fast.)"""
     from benchmarks.ablate import RunFailedError
     from benchmarks.lock import FolderLockedError
-    from encoders.registry import UnknownNameError
+    from encoders.shared.registry import UnknownNameError
     from policies.train import NonFiniteLossError
 
     return (

@@ -52,7 +52,7 @@ examples:
 
 def run(args: argparse.Namespace) -> int:
     from benchmarks import run as runs
-    from encoders.atomic import atomic_write_json
+    from encoders.shared.atomic import atomic_write_json
 
     result = runs.eval_run(
         args.run,

@@ -28,10 +28,10 @@ examples:
 
 def run(args: argparse.Namespace) -> int:
     import encoders
-    import mat
+    from encoders.perturbations import get_method, list_perturbations
 
-    names = [n for n in mat.list_perturbations() if fnmatch.fnmatchcase(n, args.pattern or "*")]
-    methods = [mat.get_method(n) for n in names]
+    names = [n for n in list_perturbations() if fnmatch.fnmatchcase(n, args.pattern or "*")]
+    methods = [get_method(n) for n in names]
     width = max([len(n) for n in names] + [4])
     print(f"{'name':<{width}}  {'schedule':<8}  {'source':<14}  description")
     for m in methods:

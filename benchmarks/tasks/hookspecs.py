@@ -4,8 +4,8 @@ A plugin marks its implementation with this package's `hookimpl`.
 """
 
 # dialmat's one pair of markers (project "dialmat"), exported here for this package's plugins
-from encoders.hookspecs import hookimpl as hookimpl
-from encoders.hookspecs import hookspec
+from encoders.shared.plugins import hookimpl as hookimpl
+from encoders.shared.plugins import hookspec
 
 
 @hookspec

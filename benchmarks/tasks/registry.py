@@ -7,7 +7,7 @@ distribution's `dialmat.tasks` entry point, the same way.
 from __future__ import annotations
 
 from benchmarks.tasks.base import Task
-from encoders.registry import (
+from encoders.shared.registry import (
     Entry,
     RegistrationError,
     Registry,

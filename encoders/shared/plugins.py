@@ -1,9 +1,9 @@
 """The one pluggy plugin manager of dialmat: built-ins and entry points, loaded lazily.
 
-Each `encoders.registry.Registry` (encoders, tasks, policy variants, presets) adds its hook spec,
-its entry-point group (`dialmat.encoders`, ...) and its built-in plugins here the first time it is
-read; built-ins are registered through the same hook as third-party plugins. Loading happens on
-first use, once per new group. Environment switches (as pytest and llm have):
+Each `encoders.shared.registry.Registry` (encoders, tasks, policy variants, presets) adds its
+hook spec, its entry-point group (`dialmat.encoders`, ...) and its built-in plugins here the first
+time it is read; built-ins are registered through the same hook as third-party plugins. Loading
+happens on first use, once per new group. Environment switches (as pytest and llm have):
 
 - `DIALMAT_DISABLE_PLUGIN_AUTOLOAD=1`: load no entry-point plugins (built-ins still load);
 - `DIALMAT_LOAD_PLUGINS=a,b`: load only the entry-point plugins named a and b ('' for none).
@@ -23,6 +23,11 @@ from types import ModuleType
 import pluggy
 
 PROJECT = "dialmat"
+
+# The markers every dialmat hook is declared (`hookspec`) and implemented (`hookimpl`) with;
+# `encoders.hookimpl`, `policies.hookimpl` and `benchmarks.hookimpl` are these.
+hookspec = pluggy.HookspecMarker(PROJECT)
+hookimpl = pluggy.HookimplMarker(PROJECT)
 
 
 class PluginManager(pluggy.PluginManager):

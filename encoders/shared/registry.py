@@ -24,7 +24,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from encoders import plugins
+from encoders.shared import plugins
 
 
 class RegistrationError(ValueError):
