@@ -1,0 +1,91 @@
+# The documentation site: `make docs` (mkdocs build --strict, which .ci/run runs too); output in
+# site/. Guides are written by hand, the API reference is generated from the docstrings by
+# mkdocstrings, and the results pages (docs/results/) are generated from committed results
+# files by `dialmat report`. Every code block of the site and the README runs or is parsed in
+# tests/test_docs.py.
+site_name: dialmat
+site_description: >-
+  Moment-based adversarial training (MAT) for any PyTorch embedding, and an open
+  reimplementation of DialMAT.
+docs_dir: docs
+site_dir: site
+strict: true
+exclude_docs: |  # not pages: the API extension, and the results' notes and data folders (their
+  _ext/          # results.md is `dialmat report`'s own copy; the pages include the notes)
+  results/*.notes.md
+  results/*/results.md
+
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - navigation.top
+    - content.code.copy
+
+# a broken link or anchor, an absolute link or a page left out of the nav fails the strict build
+validation:
+  omitted_files: warn
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn
+  links:
+    not_found: warn
+    anchors: warn
+
+markdown_extensions:
+  - admonition
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.highlight
+  - pymdownx.superfences
+  - pymdownx.snippets:  # docs/changelog.md includes the CHANGELOG from the root
+      base_path: ["."]
+      check_paths: true
+
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: [.]
+          options:
+            extensions:
+              - docs/_ext/doctest_blocks.py:DoctestBlocks  # doctests as pycon blocks
+            docstring_style: google
+            show_source: false
+            show_root_heading: true
+            show_submodules: false
+            filters: ["!^_"]
+            members_order: source
+            merge_init_into_class: true
+            separate_signature: true
+            show_signature_annotations: false
+
+nav:
+  - Home: index.md
+  - Guides:
+      - MAT on your model: guides/mat.md
+      - The methods and their budgets: guides/methods.md
+      - The Hugging Face Trainer: guides/huggingface.md
+      - Encoders and plugins: guides/encoders.md
+      - Tasks and data: guides/tasks.md
+      - Policies and variants: guides/policies.md
+      - The run config: guides/config.md
+      - The ablation runner: guides/ablation.md
+      - Performance: guides/performance.md
+      - The design: guides/design.md
+  - Results:
+      - Quick: results/quick.md
+      - Decisive: results/decisive.md
+      - The other methods on the decisive test: results/decisive-methods.md
+      - Robust accuracy: results/robust.md
+  - API reference:
+      - api/index.md
+      - mat: api/mat.md
+      - encoders: api/encoders.md
+      - policies: api/policies.md
+      - benchmarks: api/benchmarks.md
+  - Notes:
+      - History: notes/history.md
+      - Changelog: changelog.md
