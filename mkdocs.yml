@@ -55,6 +55,7 @@ plugins:
             docstring_style: google
             show_source: false
             show_root_heading: true
+            heading_level: 3
             show_submodules: false
             filters: ["!^_"]
             members_order: source
