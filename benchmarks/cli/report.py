@@ -1,10 +1,12 @@
 """`dialmat report`: an ablation's table, CSV and plot again, from its results.json alone (and
-with `--with`, other ablations' arms beside its own)."""
+with `--with`, other ablations' arms beside its own); a results page from them, or the results
+in the compact form that docs/results/ commits."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 from pathlib import Path
 
@@ -25,6 +27,10 @@ examples:
                                     a sweep point's arms beside one w/o MAT arm, paired
   dialmat report results/quick --compare-to baseline
                                     the paired differences against the baseline alone
+  dialmat report results/quick --compact docs/results/quick/results.json
+                                    the results in columns, lossless, to commit (~0.1 MB)
+  dialmat report docs/results/quick --notes docs/results/quick.notes.md --page docs/results/quick.md
+                                    the results page: what ran, the headline, the tables
 """,
     )
     rep.add_argument("results", help="the results folder (or its results.json)")
@@ -49,28 +55,82 @@ examples:
         help="add another ablation's arms (same split, seeds and episodes; other variants), "
         "e.g. one w/o MAT run once for every point of a sweep; repeatable",
     )
+    rep.add_argument(
+        "--page",
+        type=Path,
+        default=None,
+        metavar="PAGE.md",
+        help="write a results page (what was run, the headline, the tables) to PAGE.md, and not "
+        "the files beside results.json",
+    )
+    rep.add_argument(
+        "--notes",
+        type=Path,
+        default=None,
+        metavar="NOTES.md",
+        help="hand-written markdown that the page holds verbatim (with --page); keep numbers "
+        "out of it, the page's come from the data",
+    )
+    rep.add_argument(
+        "--compact",
+        type=Path,
+        default=None,
+        metavar="FILE.json",
+        help="write the results in the compact form (episodes' outcomes as columns, lossless; "
+        "dialmat report reads it as it reads results.json) to FILE.json, and not the files "
+        "beside results.json",
+    )
     rep.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from benchmarks import report
 
+    if args.notes and not args.page:
+        raise ValueError("--notes is what a page holds: give --page too")
+    if args.compact and args.others:
+        raise ValueError("--compact writes one ablation: compact each, then give them to --with")
     path, results = _read(Path(args.results))
+    sources = [(path, results)]  # each ablation as read, for the page's "what was run"
     for other in args.others:  # its own errors name the folder and what differs
-        results = report.merge(results, _read(Path(other))[1], other)
+        sources.append(_read(Path(other)))
+        results = report.merge(results, sources[-1][1], other)
     try:
         if args.compare_to or args.others:
             from benchmarks import paired
             from benchmarks.cli.common import names
 
             refs = tuple(names(args.compare_to)) if args.compare_to else paired.REFERENCES
-            results["comparisons"] = paired.compare(results, refs)
-        written = report.render(results, path.parent)
+            results = results | {"comparisons": paired.compare(results, refs)}
+        if args.page or args.compact:
+            written = _write(args, results, sources)
+        else:
+            written = report.render(results, path.parent)
     except (ValueError, KeyError, TypeError) as exc:
         raise ValueError(f"{path} is not an ablation's results ({exc!r})") from None
-    print_results(results, args.results_format, path.parent)
+    if not (args.page or args.compact):
+        print_results(results, args.results_format, path.parent)
     print("wrote " + ", ".join(str(p) for p in written), file=sys.stderr)
     return 0
+
+
+def _write(args: argparse.Namespace, results: dict, sources: list) -> list[Path]:
+    """--compact's file and --page's page."""
+    from benchmarks import report
+
+    written = [report.write_compact(results, args.compact)] if args.compact else []
+    if args.page:
+        notes = args.notes.read_text() if args.notes else None
+        written.append(report.write_page(args.page, results, sources, page_command(args), notes))
+    return written
+
+
+def page_command(args: argparse.Namespace) -> str:
+    """The `dialmat report` command that writes the page again, as the page shows it."""
+    parts = ["dialmat", "report", args.results, *(x for o in args.others for x in ("--with", o))]
+    parts += ["--compare-to", args.compare_to] if args.compare_to else []
+    parts += ["--notes", str(args.notes)] if args.notes else []
+    return shlex.join([*parts, "--page", str(args.page)])
 
 
 def _read(path: Path) -> tuple[Path, dict]:
@@ -78,8 +138,10 @@ def _read(path: Path) -> tuple[Path, dict]:
     path = path / "results.json" if path.is_dir() else path
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist; run dialmat ablate first")
+    from benchmarks import report
+
     try:
-        return path, json.loads(path.read_text())
+        return path, report.expand(json.loads(path.read_text()))  # full or compact
     except ValueError as exc:  # not JSON at all
         raise ValueError(f"{path} is not an ablation's results ({exc!r})") from None
 
