@@ -1,9 +1,9 @@
 """Subgoal-episode metrics, DialFRED's and ALFRED's, named so they cannot be confused.
 
 - SR: mean subgoal success.
-- PWSR: mean of success * min(1, L*/L), L* the expert's length, L the agent's (DialFRED's logged
-  definition: an unweighted mean over episodes).
-- PLW-SR: ALFRED's path-length-weighted aggregate, sum(s * min(1, L*/L) * L*) / sum(L*).
+- PWSR: mean of `success * min(1, L*/L)`, L* the expert's length, L the agent's (DialFRED's
+  logged definition: an unweighted mean over episodes).
+- PLW-SR: ALFRED's path-length-weighted aggregate, `sum(s * min(1, L*/L) * L*) / sum(L*)`.
 
 >>> outcomes = [EpisodeOutcome("a:0", True, steps=4, expert_steps=2),
 ...             EpisodeOutcome("b:0", False, steps=9, expert_steps=6)]
@@ -44,8 +44,8 @@ class EpisodeOutcome:
 
 
 def path_weighted(success, steps, expert_steps) -> np.ndarray:
-    """PWSR's value of an episode, success * min(1, L*/L), elementwise over arrays (L counts
-    the <<stop>>, so it is at least 1; the max only keeps a malformed 0 from dividing)."""
+    """PWSR's value of an episode, `success * min(1, L*/L)`, elementwise over arrays (L counts
+    the `<<stop>>`, so it is at least 1; the max only keeps a malformed 0 from dividing)."""
     weight = np.minimum(1.0, np.asarray(expert_steps) / np.maximum(steps, 1))
     return np.asarray(success, dtype=float) * weight
 
