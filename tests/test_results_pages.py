@@ -197,3 +197,29 @@ def test_report_writes_a_compact_file_and_a_page_and_nothing_beside_the_data(tmp
     assert capsys.readouterr().out == ""
     with pytest.raises(SystemExit, match="--notes is what a page holds: give --page too"):
         main(["report", str(compact), "--notes", str(notes)])
+
+
+def test_a_page_of_two_ablations_pairs_their_arms_as_one(tmp_path):
+    """The quick ablation cut in two (its arms in two results files, as the decisive page will
+    hold two ablations): the page of both, `--with` the second, says what each ran and has the
+    tables of the whole, to the character."""
+    whole = report.load(RESULTS / "quick")
+    halves = {
+        "a": ["baseline", "dialmat-no-mat"],
+        "b": ["dialmat-clip-text", "dialmat-mat-action", "dialmat"],
+    }
+    for name, names in halves.items():
+        part = {k: v for k, v in whole.items() if k != "comparisons"}
+        part["config"] = dict(whole["config"], variants=names)
+        part["variants"] = [v for v in whole["variants"] if v["name"] in names]
+        part["runs"] = [r for r in whole["runs"] if r["variant"] in names]
+        report.write_compact(part, tmp_path / name / "results.json")
+    page = tmp_path / "page.md"
+    argv = ["report", str(tmp_path / "a"), "--with", str(tmp_path / "b")]
+    assert main([*argv, "--page", str(page)]) == 0
+    text = page.read_text()
+    assert "--variants baseline,dialmat-no-mat \\\n" in text
+    assert "--variants dialmat-clip-text,dialmat-mat-action,dialmat \\\n" in text
+    assert "[a/results.json](a/results.json), [b/results.json](b/results.json)" in text
+    tables = (RESULTS / "quick.md").read_text().split("## Arms")[1]
+    assert text.split("## Arms")[1] == tables
