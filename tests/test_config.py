@@ -30,7 +30,8 @@ from policies.overrides import (
 from policies.policy import Performer
 from policies.train import make_mat
 
-README = Path(__file__).resolve().parent.parent / "README.md"
+ROOT = Path(__file__).resolve().parent.parent
+PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]  # what users read
 
 
 def cli_config(*argv, command="train"):
@@ -106,15 +107,19 @@ def test_training_fields_at_depth_two_keep_their_siblings():
 
 
 def _readme_overrides():
-    """Every `--set KEY=VALUE` the README shows, parsed as a shell would."""
-    text = README.read_text()
+    """Every `--set KEY=VALUE` the README and the docs show, parsed as a shell would."""
+    text = "\n".join(page.read_text() for page in PAGES)
     found = re.findall(r"--set\s+('[^']*'|\"[^\"]*\"|\S+?)(?=[\s`]|$)", text)
     pairs = {shlex.split(token)[0] for token in found}
     return sorted(p for p in pairs if re.match(r"[a-z_]+[.=]", p))  # not the KEY=VALUE prose
 
 
+def test_the_docs_show_overrides():  # else the test below would check nothing, silently
+    assert len(_readme_overrides()) >= 5
+
+
 @pytest.mark.parametrize("pair", _readme_overrides())
-def test_every_override_the_readme_documents_reaches_its_field(pair):
+def test_every_override_the_docs_show_reaches_its_field(pair):
     key, _, text = pair.partition("=")
     value = json.loads(text) if text[:1] in '{["0123456789-' or text in ("true", "false") else text
     config = cli_config("--set", pair)

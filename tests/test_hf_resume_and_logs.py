@@ -96,13 +96,13 @@ def test_adv_loss_is_on_the_scale_of_loss_in_every_accumulation_mode(
         assert entry["adv_loss"] == pytest.approx(entry["loss"], rel=1e-3), entry
 
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+GUIDE = Path(__file__).resolve().parents[1] / "docs" / "guides" / "huggingface.md"
 EXAMPLE = 'perturbation="freelb",\n    perturbation_config={"budget": 0.05, "radius": "relative"},'
 
 
-def test_the_readmes_example_learns_as_the_plain_trainer_does(tmp_path):
-    # The README's configuration, on a model built from a config (embedding norms ~0.16).
-    assert EXAMPLE in README.read_text()  # the example this test trains is the README's
+def test_the_guides_example_learns_as_the_plain_trainer_does(tmp_path):
+    # The guide's configuration, on a model built from a config (embedding norms ~0.16).
+    assert EXAMPLE in GUIDE.read_text()  # the example this test trains is the guide's
     train, test = ContainsSeven(512, seed=0), ContainsSeven(128, seed=1)
 
     def accuracy(cls, **extra):

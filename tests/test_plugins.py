@@ -172,18 +172,19 @@ def test_an_encoder_without_a_modality_is_refused(register_plugin):
         encoders.list_encoders()
 
 
-def readme_plugin_files() -> dict[str, str]:
-    """The README's plugin example: each block after a `<!-- plugin-example: FILE -->` mark."""
-    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+def guide_plugin_files() -> dict[str, str]:
+    """The plugin example of the encoders guide: each block after a `<!-- plugin-example: FILE
+    -->` mark."""
+    text = (Path(__file__).resolve().parents[1] / "docs/guides/encoders.md").read_text()
     found = re.findall(r"<!-- plugin-example: (\S+) -->\n```\w+\n(.*?)```", text, re.S)
     return dict(found)
 
 
-def test_the_readme_plugin_example_installs_lists_and_encodes(tmp_path):
-    """The example as a user takes it: its two files written as they stand in the README, the
+def test_the_guides_plugin_example_installs_lists_and_encodes(tmp_path):
+    """The example as a user takes it: its two files written as they stand in the guide, the
     distribution pip-installed (into a target on PYTHONPATH), then `dialmat encoders` and
     `create_encoder` in a fresh process."""
-    files = readme_plugin_files()
+    files = guide_plugin_files()
     assert sorted(files) == ["my_encoders.py", "pyproject.toml"]
     dist = tmp_path / "my-encoders"
     dist.mkdir()
