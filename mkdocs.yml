@@ -10,8 +10,10 @@ site_description: >-
 docs_dir: docs
 site_dir: site
 strict: true
-exclude_docs: |  # not pages: the API extension, and the results' notes and data folders (their
-  _ext/          # results.md is `dialmat report`'s own copy; the pages include the notes)
+# Not pages: the API reference's griffe extension, the results' notes (each page includes its
+# own) and the results.md that `dialmat report` writes beside each data file.
+exclude_docs: |
+  _ext/
   results/*.notes.md
   results/*/results.md
 
