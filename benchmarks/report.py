@@ -120,7 +120,7 @@ def compact(results: dict[str, Any]) -> dict[str, Any]:
     configs: dict[str, Any] = {}
     rows = []
     for run in runs:
-        row = {"variant": run["variant"], "seed": run["seed"]}  # the rest as the run had it:
+        row = {"variant": run["variant"], "seed": run["seed"]}  # first, to read; other keys kept
         row |= {k: v for k, v in run.items() if k not in ("config", "summary", "episodes")}
         if "config" in run:
             base = configs.setdefault(run["variant"], _seeded(run["config"], None))
@@ -162,11 +162,9 @@ def expand(data: dict[str, Any]) -> dict[str, Any]:
 def compact_json(data: dict[str, Any], indent: str = "") -> str:
     """JSON with every list of numbers (a run's column) and every flat record on one line, so
     that the file reads and diffs a line per column."""
-    values = data.values() if isinstance(data, dict) else data if isinstance(data, list) else ()
-    if isinstance(data, list) and not any(isinstance(v, dict | list) for v in data):
-        return json.dumps(data, separators=(",", ":"))  # a column: its commas alone
-    if not any(isinstance(v, dict | list) for v in values):
-        return json.dumps(data)
+    children = data.values() if isinstance(data, dict) else data if isinstance(data, list) else ()
+    if not any(isinstance(v, dict | list) for v in children):  # one line; a column without spaces
+        return json.dumps(data, separators=(",", ":") if isinstance(data, list) else None)
     inner = indent + "  "
     if isinstance(data, dict):
         items = [f"{inner}{json.dumps(k)}: {compact_json(v, inner)}" for k, v in data.items()]
@@ -188,8 +186,8 @@ def load(path: str | Path) -> dict[str, Any]:
 def _outcomes(columns: dict[str, list]) -> list[EpisodeOutcome]:
     rows = zip(*(columns[c] for c in (*SHARED, *COLUMNS)))
     return [
-        EpisodeOutcome(key, bool(success), steps, expert, fails, questions, invalid)
-        for key, expert, success, steps, questions, invalid, fails in rows
+        EpisodeOutcome(key, bool(success), steps, expert, fails, questions, invalid_questions)
+        for key, expert, success, steps, questions, invalid_questions, fails in rows
     ]
 
 
