@@ -48,7 +48,7 @@ class Perturbation(abc.ABC):
     `budget=eps` (a keyword beside the method's own options) means the same for every built-in
     method: the mean per-group norm of what the hook adds is eps (eps r with a relative
     radius); at most eps for the ascent methods, whose ball it is. Each method maps it onto
-    its own parameters (`budget_options`; the table is in the README); an option given
+    its own parameters (`budget_options`; the table: docs/guides/methods.md); an option given
     explicitly overrides the map.
     """
 

@@ -297,3 +297,16 @@ def test_a_sites_own_value_wins_over_the_all_sites_value_in_any_order():
     ):
         mat = cli_config(*argv).policy.mat
         assert (mat.txt.eps, mat.ans.eps, mat.img.eps, mat.act.eps) == (0.5, 0.4, 0.4, 0.4), argv
+
+
+def test_the_preset_help_names_every_built_in_preset():
+    import argparse
+
+    from benchmarks.cli.common import add_run_options
+    from benchmarks.presets import BUILTIN
+
+    parser = argparse.ArgumentParser()
+    add_run_options(parser, "out")
+    (action,) = [a for a in parser._actions if "--preset" in a.option_strings]
+    named = set(action.help.replace(",", " ").split())
+    assert set(BUILTIN) <= named, set(BUILTIN) - named

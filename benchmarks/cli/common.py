@@ -116,7 +116,8 @@ def add_run_options(parser: argparse.ArgumentParser, out_help: str) -> None:
     parser.add_argument(
         "--preset",
         default="quick",
-        help="quick (default), quick-pretrained, standard, paper or tiny (benchmarks/presets.py)",
+        help="a run preset: quick (default), quick-pretrained, decisive, standard, paper, tiny "
+        "(benchmarks/presets.py) or a plugin's",
     )
     parser.add_argument("--out", required=True, help=out_help)
     parser.add_argument("--data", default=None, help="dataset folder (default: under DIALMAT_HOME)")

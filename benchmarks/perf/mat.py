@@ -50,7 +50,8 @@ class Mode:
     {}
     """
 
-    name: str  # the row's name ("mode" in the JSON; MAT's rows keep the names the README cites)
+    # the row's name ("mode" in the JSON; MAT's rows keep the names the performance guide cites)
+    name: str
     method: str | None = None  # a registered perturbation; None is a clean step
     config: dict[str, Any] = field(default_factory=dict)  # the method's options
     trainer: dict[str, Any] = field(default_factory=dict)  # AdversarialTrainer's steps and mode

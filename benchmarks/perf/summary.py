@@ -17,7 +17,7 @@ def summary_rows(results: dict[str, Any]) -> list[tuple[str, float, str]]:
     for r in results.get("mat", {}).get("rows", []):
         if r["mode"] == "clean":
             continue
-        # MAT's rows keep the names the README cites; the others are their method's (its
+        # MAT's rows keep the names the performance guide cites; the others are their method's (its
         # schedule is in the suite's table).
         name = f"MAT {r['mode']}" if r["method"] == "moment" else r["method"]
         rows.append((f"{name} step over a clean step", r["ratio"], "time"))
