@@ -113,7 +113,17 @@ SHARED = ("key", "expert_steps")  # per episode, the same in every run
 
 def compact(results: dict[str, Any]) -> dict[str, Any]:
     """`results` in columns (what `compact_json` writes); what a run does not share (another
-    config, other episodes, a summary its episodes do not give) stays in that run's row."""
+    config, other episodes, a summary its episodes do not give) stays in that run's row.
+
+    >>> outcomes = [EpisodeOutcome("t:0", True, steps=3, expert_steps=2)]
+    >>> run = {"variant": "a", "seed": 0, "summary": summarize(outcomes),
+    ...        "episodes": [o.to_dict() for o in outcomes]}
+    >>> data = compact({"runs": [run]})
+    >>> data["episodes"], data["runs"][0]["success"], data["runs"][0]["steps"]
+    ({'key': ['t:0'], 'expert_steps': [2]}, [1], [3])
+    >>> expand(data) == {"runs": [run]}
+    True
+    """
     runs = results["runs"]
     first = next((r["episodes"] for r in runs if r.get("episodes")), [])
     shared = {c: [e[c] for e in first] for c in SHARED}
@@ -161,7 +171,17 @@ def expand(data: dict[str, Any]) -> dict[str, Any]:
 
 def compact_json(data: dict[str, Any], indent: str = "") -> str:
     """JSON with every list of numbers (a run's column) and every flat record on one line, so
-    that the file reads and diffs a line per column."""
+    that the file reads and diffs a line per column.
+
+    >>> print(compact_json({"run": {"seed": 0, "steps": [3, 9]}, "machine": {"cpus": 2}}))
+    {
+      "run": {
+        "seed": 0,
+        "steps": [3,9]
+      },
+      "machine": {"cpus": 2}
+    }
+    """
     children = data.values() if isinstance(data, dict) else data if isinstance(data, list) else ()
     if not any(isinstance(v, dict | list) for v in children):  # one line; a column without spaces
         return json.dumps(data, separators=(",", ":") if isinstance(data, list) else None)
