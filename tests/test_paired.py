@@ -204,9 +204,8 @@ def test_the_plot_zooms_to_the_data_and_marks_baseline_paper_and_few_seeds(tmp_p
     lo, hi = ax.get_xlim()
     drawn = [v for r in rows for v in (*r["sr_ci"], *r["sr_values"], r["paper"][0])]
     assert 0 < lo < min(drawn) and max(drawn) < hi < 1  # zoomed in, everything inside
-    assert [line.get_xdata()[0] for line in ax.lines if line.get_label() == "baseline mean"] == [
-        rows[0]["sr"]
-    ]
+    means = [line.get_xdata()[0] for line in ax.lines if line.get_label() == "baseline mean"]
+    assert means == [pytest.approx(base.mean())]  # the baseline's SR over its seeds and episodes
     diamonds = [line for line in ax.lines if line.get_marker() == "D"]
     assert [float(d.get_xdata()[0]) for d in diamonds] == [0.31, 0.39]  # the paper's SR
     plt.close("all")
