@@ -21,7 +21,7 @@ test-fast: $(VENV)/.installed
 # The documentation site (mkdocs-material, mkdocstrings), built strict: a broken link or a
 # docstring reference that does not resolve fails the build. Output: site/.
 docs: $(VENV)/.installed
-	$(BIN)/mkdocs build --strict
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict
 
 docs-serve: $(VENV)/.installed
 	$(BIN)/mkdocs serve --dev-addr 127.0.0.1:8000

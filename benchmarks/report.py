@@ -13,11 +13,7 @@ for metrics without per-episode values (questions per episode is shown as a mean
 from __future__ import annotations
 
 import csv
-import hashlib
 import io
-import json
-import os
-import shlex
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -25,7 +21,6 @@ from typing import Any
 import numpy as np
 
 from benchmarks import paired
-from benchmarks.metrics import EpisodeOutcome, summarize
 from encoders.shared.atomic import atomic_open, atomic_write_text
 
 METRICS = ("sr", "pwsr", "questions_per_episode")
@@ -102,140 +97,6 @@ def merge(results: dict[str, Any], other: dict[str, Any], name: str) -> dict[str
     return merged
 
 
-# The compact form of results.json, for committing: the episodes' keys and expert lengths once
-# (every run of a split shares them), one config per variant (its runs differ only in the seed),
-# each run's outcomes as columns, and no summary that its episodes give again. Lossless:
-# `expand(compact(r)) == r`, checked before `compact` returns.
-SEEDED = ("seed", "train.seed", "questioner.seed")  # what resolve(seed=) sets in a run's config
-COLUMNS = ("success", "steps", "questions", "invalid_questions", "fails")  # per run
-SHARED = ("key", "expert_steps")  # per episode, the same in every run
-
-
-def compact(results: dict[str, Any]) -> dict[str, Any]:
-    """`results` in columns (what `compact_json` writes); what a run does not share (another
-    config, other episodes, a summary its episodes do not give) stays in that run's row.
-
-    >>> outcomes = [EpisodeOutcome("t:0", True, steps=3, expert_steps=2)]
-    >>> run = {"variant": "a", "seed": 0, "summary": summarize(outcomes),
-    ...        "episodes": [o.to_dict() for o in outcomes]}
-    >>> data = compact({"runs": [run]})
-    >>> data["episodes"], data["runs"][0]["success"], data["runs"][0]["steps"]
-    ({'key': ['t:0'], 'expert_steps': [2]}, [1], [3])
-    >>> expand(data) == {"runs": [run]}
-    True
-    """
-    runs = results["runs"]
-    first = next((r["episodes"] for r in runs if r.get("episodes")), [])
-    shared = {c: [e[c] for e in first] for c in SHARED}
-    configs: dict[str, Any] = {}
-    rows = []
-    for run in runs:
-        row = {"variant": run["variant"], "seed": run["seed"]}  # first, to read; other keys kept
-        row |= {k: v for k, v in run.items() if k not in ("config", "summary", "episodes")}
-        if "config" in run:
-            base = configs.setdefault(run["variant"], _seeded(run["config"], None))
-            if _seeded(base, run["seed"]) != run["config"]:
-                row["config"] = run["config"]
-        episodes = run.get("episodes") or []
-        own = {c: [e[c] for e in episodes] for c in (*SHARED, *COLUMNS)}
-        row |= {c: own[c] for c in SHARED if episodes and own[c] != shared[c]}
-        row |= {c: [int(v) for v in own[c]] for c in COLUMNS if episodes}
-        if run.get("summary") and (not episodes or _summary(own) != run["summary"]):
-            row["summary"] = run["summary"]
-        rows.append(row)
-    out = {"layout": "columns", "full_sha256": _sha256(results)}
-    out |= {k: v for k, v in results.items() if k != "runs"}
-    out |= {"configs": configs, "episodes": shared, "runs": rows}
-    if expand(out) != results:
-        raise ValueError("these results do not survive the compact form: keep results.json")
-    return out
-
-
-def expand(data: dict[str, Any]) -> dict[str, Any]:
-    """results.json as the runner writes it, from `compact`'s form (or as it is, if full)."""
-    if data.get("layout") != "columns":
-        return data
-    runs = []
-    for row in data["runs"]:
-        run = {k: v for k, v in row.items() if k not in (*SHARED, *COLUMNS)}
-        if "config" not in run and row["variant"] in data["configs"]:
-            run["config"] = _seeded(data["configs"][row["variant"]], row["seed"])
-        if "success" in row:
-            columns = data["episodes"] | {c: row[c] for c in (*SHARED, *COLUMNS) if c in row}
-            run["episodes"] = [o.to_dict() for o in _outcomes(columns)]
-            run.setdefault("summary", _summary(columns))
-        runs.append(run)
-    drop = ("layout", "full_sha256", "configs", "episodes", "runs")
-    return {k: v for k, v in data.items() if k not in drop} | {"runs": runs}
-
-
-def compact_json(data: dict[str, Any], indent: str = "") -> str:
-    """JSON with every list of numbers (a run's column) and every flat record on one line, so
-    that the file reads and diffs a line per column.
-
-    >>> print(compact_json({"run": {"seed": 0, "steps": [3, 9]}, "machine": {"cpus": 2}}))
-    {
-      "run": {
-        "seed": 0,
-        "steps": [3,9]
-      },
-      "machine": {"cpus": 2}
-    }
-    """
-    children = data.values() if isinstance(data, dict) else data if isinstance(data, list) else ()
-    if not any(isinstance(v, dict | list) for v in children):  # one line; a column without spaces
-        return json.dumps(data, separators=(",", ":") if isinstance(data, list) else None)
-    inner = indent + "  "
-    if isinstance(data, dict):
-        items = [f"{inner}{json.dumps(k)}: {compact_json(v, inner)}" for k, v in data.items()]
-        return "{\n" + ",\n".join(items) + f"\n{indent}}}"
-    return "[\n" + ",\n".join(inner + compact_json(v, inner) for v in data) + f"\n{indent}]"
-
-
-def write_compact(results: dict[str, Any], path: str | Path) -> Path:
-    """`compact(results)` as `compact_json` to `path`; the path."""
-    return atomic_write_text(path, compact_json(compact(results)) + "\n")
-
-
-def load(path: str | Path) -> dict[str, Any]:
-    """An ablation's results from its folder or results file, full or compact, in full form."""
-    path = Path(path)
-    return expand(json.loads((path / "results.json" if path.is_dir() else path).read_text()))
-
-
-def _outcomes(columns: dict[str, list]) -> list[EpisodeOutcome]:
-    rows = zip(*(columns[c] for c in (*SHARED, *COLUMNS)))
-    return [
-        EpisodeOutcome(key, bool(success), steps, expert, fails, questions, invalid_questions)
-        for key, expert, success, steps, questions, invalid_questions, fails in rows
-    ]
-
-
-def _summary(columns: dict[str, list]) -> dict[str, float]:
-    return summarize(_outcomes(columns))
-
-
-def _seeded(config: dict[str, Any], seed: int | None) -> dict[str, Any]:
-    """`config` with the fields the seed sets given `seed` (None: taken out)."""
-    out = json.loads(json.dumps(config))  # a deep copy
-    for path in SEEDED:
-        *parents, name = path.split(".")
-        node = out
-        for parent in parents:
-            node = node.get(parent, {})  # a missing section: a throwaway dict
-        if seed is None:
-            node.pop(name, None)
-        else:
-            node[name] = seed
-    return out
-
-
-def _sha256(results: dict[str, Any]) -> str:
-    """Of results.json as the runner writes it (indented, keys sorted): the file this came from."""
-    text = json.dumps(results, indent=2, sort_keys=True) + "\n"
-    return hashlib.sha256(text.encode()).hexdigest()
-
-
 def comparisons(results: dict[str, Any]) -> list[dict[str, Any]]:
     """The paired differences results.json holds, or computed now (an older results.json)."""
     if "comparisons" in results:
@@ -243,7 +104,7 @@ def comparisons(results: dict[str, Any]) -> list[dict[str, Any]]:
     return paired.compare(results)
 
 
-def _labels(results: dict[str, Any]) -> dict[str, str]:
+def arm_labels(results: dict[str, Any]) -> dict[str, str]:
     return {v["name"]: v["label"] for v in _variants(results)}
 
 
@@ -271,7 +132,7 @@ def format_table(results: dict[str, Any]) -> str:
     tables = [format_arms(results)]
     pairs = comparisons(results)
     if pairs:
-        tables.append(format_comparisons(pairs, _labels(results)))
+        tables.append(format_comparisons(pairs, arm_labels(results)))
     return "\n\n".join(tables)
 
 
@@ -323,7 +184,7 @@ def format_comparisons(rows: Sequence[dict[str, Any]], labels: dict[str, str]) -
         if r["ci_low"] is None:
             stats = f"{r['delta']:+.3f} (1 seed: no CI) | - | -"
         else:
-            stats = f"{_difference(r)} | {r['p_value']:.3f} | {r['mde']:.3f}"
+            stats = f"{format_difference(r)} | {r['p_value']:.3f} | {r['mde']:.3f}"
         lines.append(
             f"| {labels.get(r['variant'], r['variant'])} | "
             f"{labels.get(r['reference'], r['reference'])} | {r['metric'].upper()} | "
@@ -353,125 +214,8 @@ def power_line(rows: Sequence[dict[str, Any]]) -> str:
     )
 
 
-def _difference(r: dict[str, Any]) -> str:
+def format_difference(r: dict[str, Any]) -> str:
     return f"{r['delta']:+.3f} [{r['ci_low']:+.3f}, {r['ci_high']:+.3f}]"
-
-
-def format_page(
-    results: dict[str, Any],
-    sources: Sequence[tuple[Path, dict[str, Any]]],
-    command: str,
-    page: Path,
-    notes: str | None = None,
-) -> str:
-    """A results page in markdown, every number on it from `results`: the arms of `sources`
-    ((results file, its contents) of each ablation, merged). A title, `command` (what makes the
-    page again), each ablation's command and setup, the headline differences, `notes` (hand-
-    written, verbatim), the arms, the paired differences and the power line."""
-    cfg, pairs, labels = results["config"], comparisons(results), _labels(results)
-    links = ", ".join(f"[{_link(p, page)}]({_link(p, page)})" for p, _ in sources)
-    lines = [
-        f"# Results of the `{cfg['preset']}` preset on {cfg['split']}",
-        "",
-        f"Generated by `{command}` from {links}: every number on this page comes from the "
-        "data. Edit the data or the notes, not the page.",
-        "",
-        "## What was run",
-        "",
-    ]
-    for path, source in sources:
-        lines += ["```bash", ablate_command(source, path), "```", "", *_setup(source), ""]
-    lines += ["## Headline", "", *_headline(pairs, labels), ""]
-    if notes:
-        lines += ["## Notes", "", notes.strip(), ""]
-    lines += ["## Arms", "", format_arms(results), ""]
-    if pairs:
-        lines += ["## Paired differences", "", format_comparisons(pairs, labels), ""]
-        if not any(r["mde"] is not None and r["mde"] > paired.MDE_TARGET for r in pairs):
-            lines += [power_line(pairs), ""]  # the table has the line when power is short
-    return "\n".join(lines)
-
-
-def write_page(page: Path, results: dict[str, Any], sources, command: str, notes=None) -> Path:
-    """`format_page` to `page`; the path."""
-    return atomic_write_text(page, format_page(results, sources, command, page, notes))
-
-
-def ablate_command(results: dict[str, Any], path: Path) -> str:
-    """The `dialmat ablate` command that runs these results again, every option explicit, into
-    results/NAME (NAME: the folder of results.json at `path`)."""
-    cfg = results["config"]
-    name = path.parent.name if path.name == "results.json" else path.stem
-    references = dict.fromkeys(c["reference"] for c in results.get("comparisons", []))
-    parts = [
-        f"dialmat ablate --preset {cfg['preset']} --out results/{name}",
-        f"--split {cfg['split']} --questioner {cfg['questioner']}",
-        f"--variants {','.join(cfg['variants'])}",
-        f"--seeds {','.join(map(str, cfg['seeds']))}",
-        *(f"--set {shlex.quote(f'{k}={v}')}" for k, v in _assignments(cfg["overrides"])),
-    ]
-    if references:
-        parts.append(f"--compare-to {','.join(references)}")
-    return " \\\n    ".join(parts)
-
-
-def _assignments(overrides: dict[str, Any], prefix: str = "") -> list[tuple[str, str]]:
-    """Nested overrides as --set's KEY=VALUE pairs (VALUE JSON, a string bare)."""
-    out = []
-    for key, value in overrides.items():
-        if isinstance(value, dict):
-            out += _assignments(value, f"{prefix}{key}.")
-        else:
-            out.append((prefix + key, value if isinstance(value, str) else json.dumps(value)))
-    return out
-
-
-def _setup(results: dict[str, Any]) -> list[str]:
-    """What an ablation ran, and on what: arms, seeds and episodes; software and machine."""
-    cfg, runs = results["config"], [r for r in results["runs"] if r.get("episodes")]
-    episodes = {tuple(e["key"] for e in r["episodes"]) for r in runs}
-    size = f"{cfg['split']} episodes, not the same ones in every run"
-    if len(episodes) == 1:
-        size = f"{len(next(iter(episodes)))} {cfg['split']} episodes, the same in every run"
-    arms = f"{len(cfg['variants'])} arms x {len(cfg['seeds'])} seeds x {size}"
-    versions = ", ".join(f"{k} {v}" for k, v in results.get("versions", {}).items())
-    machine = results.get("machine", {})
-    lines = [f"- {arms}; questioner {cfg['questioner']}"]
-    if len(runs) < len(results["runs"]):
-        lines.append(f"- {len(runs)} of {len(results['runs'])} runs finished")
-    if versions:
-        lines.append(f"- {versions}; {machine.get('cpus')} CPUs, {machine.get('platform')}")
-    return lines
-
-
-def _headline(pairs: Sequence[dict[str, Any]], labels: dict[str, str]) -> list[str]:
-    """One line per compared pair, its metrics' differences and intervals; then the intervals
-    that exclude 0."""
-    if not pairs:
-        return ["No arms were compared."]
-    by_pair: dict[tuple[str, str], list[str]] = {}
-    for r in pairs:
-        estimate = _difference(r) if r["ci_low"] is not None else f"{r['delta']:+.3f} (1 seed)"
-        by_pair.setdefault((r["variant"], r["reference"]), []).append(
-            f"{r['metric'].upper()} {estimate}"
-        )
-    lines = ["Paired differences, variant - reference, mean [95% CI]:", ""]
-    for (variant, reference), stats in by_pair.items():
-        lines.append(f"- {_pair(labels, variant, reference)}: {', '.join(stats)}")
-    clear = [
-        f"{_pair(labels, r['variant'], r['reference'])} {r['metric'].upper()} {_difference(r)}"
-        for r in pairs
-        if r["ci_low"] is not None and (r["ci_low"] > 0 or r["ci_high"] < 0)
-    ]
-    return lines + ["", f"Intervals that exclude 0: {'; '.join(clear) or 'none'}."]
-
-
-def _pair(labels: dict[str, str], variant: str, reference: str) -> str:
-    return f"{labels.get(variant, variant)} - {labels.get(reference, reference)}"
-
-
-def _link(path: Path, page: Path) -> str:
-    return os.path.relpath(path, page.parent)
 
 
 def _cell(row: dict[str, Any], metric: str) -> str:
@@ -607,7 +351,7 @@ def _plot_label(row: dict[str, Any]) -> str:
 
 def _plot_differences(ax, diffs: list[dict[str, Any]], results: dict[str, Any]) -> None:
     """Paired SR differences with their intervals, and the zero line they are read against."""
-    labels = _labels(results)
+    labels = arm_labels(results)
     y = np.arange(len(diffs))
     delta = np.array([c["delta"] for c in diffs])
     lo = delta - np.array([c["ci_low"] for c in diffs])

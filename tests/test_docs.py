@@ -405,6 +405,34 @@ def test_the_api_reference_shows_every_export(package):
     assert shown == set(module.__all__), (set(module.__all__) - shown, shown - set(module.__all__))
 
 
+API_PAGES = [p for p in sorted((DOCS / "api").glob("*.md")) if "\n::: " in p.read_text()]
+
+
+def test_the_api_pages_are_found():
+    assert {p.stem for p in API_PAGES} == set(API.values()) | {"benchmarks"}
+
+
+@pytest.mark.parametrize("page", API_PAGES, ids=name)
+def test_every_name_an_api_page_shows_exists(page):
+    """mkdocstrings skips a `members:` entry that names nothing, silently: a renamed function
+    would vanish from the reference. Every `::: module` exists, and so does each member listed
+    under it."""
+    found = re.findall(r"^::: ([\w.]+)\n((?:    .*\n)*)", page.read_text(), re.M)
+    for target, options in found:
+        parts = target.split(".")
+        for cut in range(len(parts), 0, -1):  # the longest importable prefix, then attributes
+            try:
+                obj = importlib.import_module(".".join(parts[:cut]))
+                break
+            except ModuleNotFoundError:
+                continue
+        for attr in parts[cut:]:
+            assert hasattr(obj, attr), f"{page.name}: {target} does not exist"
+            obj = getattr(obj, attr)
+        for member in re.findall(r"^        - (\w+)$", options, re.M):
+            assert hasattr(obj, member), f"{page.name}: {target}.{member} does not exist"
+
+
 def test_doctests_in_docstrings_are_fenced_as_pycon_for_the_site():
     pytest.importorskip("griffe")
     path = DOCS / "_ext" / "doctest_blocks.py"  # loaded by path, as mkdocstrings loads it

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks import report
+from benchmarks import report, results_file
 from benchmarks.cli import build_parser, main
 from benchmarks.metrics import EpisodeOutcome, summarize
 
@@ -55,7 +55,7 @@ def test_the_compact_data_are_the_runners_results_json_without_loss(name):
     path = RESULTS / name / "results.json"
     data = json.loads(path.read_text())
     assert data["layout"] == "columns" and path.stat().st_size < 500_000
-    full = _runner_json(report.load(path))
+    full = _runner_json(results_file.load(path))
     assert hashlib.sha256(full.encode()).hexdigest() == data["full_sha256"]
     assert path.stat().st_size < 0.4 * len(full)
 
@@ -66,9 +66,9 @@ def test_both_forms_render_the_tables_the_runner_printed(name):
     above shows) give the tables `dialmat ablate` printed when it ran (its results.md, kept
     beside the data), to the character."""
     printed = (RESULTS / name / "results.md").read_text()
-    full = json.loads(_runner_json(report.load(RESULTS / name)))
+    full = json.loads(_runner_json(results_file.load(RESULTS / name)))
     assert report.format_table(full) + "\n" == printed
-    assert report.format_table(report.load(RESULTS / name)) + "\n" == printed
+    assert report.format_table(results_file.load(RESULTS / name)) + "\n" == printed
 
 
 def test_dialmat_report_reads_either_form_and_prints_the_quick_table(tmp_path, capsys):
@@ -77,7 +77,9 @@ def test_dialmat_report_reads_either_form_and_prints_the_quick_table(tmp_path, c
     printed = (RESULTS / "quick" / "results.md").read_text()
     shutil.copytree(RESULTS / "quick", tmp_path / "compact")
     (tmp_path / "full").mkdir()
-    (tmp_path / "full" / "results.json").write_text(_runner_json(report.load(RESULTS / "quick")))
+    (tmp_path / "full" / "results.json").write_text(
+        _runner_json(results_file.load(RESULTS / "quick"))
+    )
     for form in ("compact", "full"):
         (tmp_path / form / "results.md").unlink(missing_ok=True)
         assert main(["report", str(tmp_path / form)]) == 0
@@ -106,7 +108,7 @@ def test_a_page_says_what_ran_and_its_headline_is_its_table(name):
     page = (RESULTS / name).read_text()
     command = COMMAND.search(page).group(1)
     source = shlex.split(command)[2]
-    results = report.load(RESULTS.parent.parent / source)
+    results = results_file.load(RESULTS.parent.parent / source)
     block = re.search(r"```bash\n(.*?)```", page, re.DOTALL).group(1).replace("\\\n", " ")
     args = build_parser().parse_args(shlex.split(block)[1:])
     cfg = results["config"]
@@ -163,12 +165,12 @@ def test_compact_keeps_in_a_run_what_it_does_not_share():
     ]
     runs[1]["summary"] = dict(runs[1]["summary"], sr=0.5)  # not what its episodes give
     results = {"format": 2, "config": {"split": "pseudo_test"}, "runs": runs}
-    data = json.loads(report.compact_json(report.compact(results)))
-    assert report.expand(data) == results
+    data = json.loads(results_file.compact_json(results_file.compact(results)))
+    assert results_file.expand(data) == results
     rows = {(r["variant"], r["seed"]): r for r in data["runs"]}
     assert data["episodes"] == {"key": ["t0:0", "t1:0", "t2:0"], "expert_steps": [2, 2, 2]}
     assert data["configs"]["a"] == {"variant": "a", "train": {"lr": 0.1}}  # no seed in it
-    assert set(rows["a", 0]) == {"variant", "seed", *report.COLUMNS}
+    assert set(rows["a", 0]) == {"variant", "seed", *results_file.COLUMNS}
     assert rows["a", 0]["success"] == [1, 0, 1] and rows["a", 0]["steps"] == [2, 4, 3]
     assert rows["a", 1]["summary"]["sr"] == 0.5
     assert rows["b", 1]["config"] == odd_config and "config" not in rows["b", 0]
@@ -176,14 +178,16 @@ def test_compact_keeps_in_a_run_what_it_does_not_share():
     assert rows["c", 1] == {"variant": "c", "seed": 1}
     runs[0]["episodes"][0]["extra"] = 1  # a field the columns do not hold
     with pytest.raises(ValueError, match="do not survive the compact form"):
-        report.compact(results)
+        results_file.compact(results)
 
 
 def test_report_writes_a_compact_file_and_a_page_and_nothing_beside_the_data(tmp_path, capsys):
     """--compact and --page write what they name and not results.md, the CSVs or the plot; the
     page holds the notes verbatim and names the command that makes it."""
     shutil.copytree(RESULTS / "quick", tmp_path / "quick")
-    (tmp_path / "quick" / "results.json").write_text(_runner_json(report.load(RESULTS / "quick")))
+    (tmp_path / "quick" / "results.json").write_text(
+        _runner_json(results_file.load(RESULTS / "quick"))
+    )
     (tmp_path / "quick" / "results.md").unlink()
     compact, page, notes = tmp_path / "q.json", tmp_path / "q.md", tmp_path / "n.md"
     notes.write_text("Hand-written, *verbatim*.\n")
@@ -203,7 +207,7 @@ def test_a_page_of_two_ablations_pairs_their_arms_as_one(tmp_path):
     """The quick ablation cut in two (its arms in two results files, as the decisive page will
     hold two ablations): the page of both, `--with` the second, says what each ran and has the
     tables of the whole, to the character."""
-    whole = report.load(RESULTS / "quick")
+    whole = results_file.load(RESULTS / "quick")
     halves = {
         "a": ["baseline", "dialmat-no-mat"],
         "b": ["dialmat-clip-text", "dialmat-mat-action", "dialmat"],
@@ -213,7 +217,7 @@ def test_a_page_of_two_ablations_pairs_their_arms_as_one(tmp_path):
         part["config"] = dict(whole["config"], variants=names)
         part["variants"] = [v for v in whole["variants"] if v["name"] in names]
         part["runs"] = [r for r in whole["runs"] if r["variant"] in names]
-        report.write_compact(part, tmp_path / name / "results.json")
+        results_file.write_compact(part, tmp_path / name / "results.json")
     page = tmp_path / "page.md"
     argv = ["report", str(tmp_path / "a"), "--with", str(tmp_path / "b")]
     assert main([*argv, "--page", str(page)]) == 0

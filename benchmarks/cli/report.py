@@ -116,12 +116,12 @@ def run(args: argparse.Namespace) -> int:
 
 def _write(args: argparse.Namespace, results: dict, sources: list) -> list[Path]:
     """--compact's file and --page's page."""
-    from benchmarks import report
+    from benchmarks import pages, results_file
 
-    written = [report.write_compact(results, args.compact)] if args.compact else []
+    written = [results_file.write_compact(results, args.compact)] if args.compact else []
     if args.page:
         notes = args.notes.read_text() if args.notes else None
-        written.append(report.write_page(args.page, results, sources, page_command(args), notes))
+        written.append(pages.write_page(args.page, results, sources, page_command(args), notes))
     return written
 
 
@@ -138,10 +138,10 @@ def _read(path: Path) -> tuple[Path, dict]:
     path = path / "results.json" if path.is_dir() else path
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist; run dialmat ablate first")
-    from benchmarks import report
+    from benchmarks import results_file
 
     try:
-        return path, report.expand(json.loads(path.read_text()))  # full or compact
+        return path, results_file.expand(json.loads(path.read_text()))  # full or compact
     except ValueError as exc:  # not JSON at all
         raise ValueError(f"{path} is not an ablation's results ({exc!r})") from None
 
