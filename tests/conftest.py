@@ -110,3 +110,34 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.fixture
+def env(tmp_path, monkeypatch):
+    """A DIALMAT_HOME of the test's own (the datasets and the feature cache it makes go there):
+    set in this process for in-process commands; returned as the environment of a subprocess,
+    one torch thread each (the machines are shared)."""
+    home = str(tmp_path / "home")
+    monkeypatch.setenv("DIALMAT_HOME", home)
+    return dict(os.environ, DIALMAT_HOME=home, OMP_NUM_THREADS="1")
+
+
+@pytest.fixture(scope="session")
+def perf_quick(tmp_path_factory):
+    """`dialmat perf --quick --threads 1 --json PATH`, every suite, run once per session (about
+    a minute): its stdout, the JSON it wrote, and its wall time on the test's own clock (every
+    time it reports lies inside). The perf tests of test_cli and test_perf read it."""
+    import json
+    import time
+    from types import SimpleNamespace
+
+    from clirun import dialmat
+
+    root = tmp_path_factory.mktemp("perf-quick")
+    path = root / "perf.json"
+    env = dict(os.environ, DIALMAT_HOME=str(root / "home"))
+    start = time.monotonic()
+    proc = dialmat("perf", "--quick", "--threads", "1", "--json", path, env=env, check=True)
+    wall_s = time.monotonic() - start
+    results = json.loads(path.read_text())
+    return SimpleNamespace(stdout=proc.stdout, results=results, path=path, wall_s=wall_s)

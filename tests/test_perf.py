@@ -6,10 +6,8 @@ ones.
 """
 
 import dataclasses
-import json
 import math
-import subprocess
-import sys
+import time
 
 import numpy as np
 import pytest
@@ -38,17 +36,9 @@ FORWARDS = {
 }
 
 
-def dialmat(*args):
-    proc = subprocess.run(
-        [sys.executable, "-m", "benchmarks", *args], capture_output=True, text=True, timeout=300
-    )
-    assert proc.returncode == 0, proc.stderr
-    return proc.stdout
-
-
-def test_perf_mat_quick_has_every_builtin_method_with_its_schedules_passes():
-    # One thread: on a shared 2-core machine, spinning thread pools make tiny steps crawl.
-    result = json.loads(dialmat("perf", "mat", "--quick", "--threads", "1", "--json", "-"))["mat"]
+@pytest.mark.slow
+def test_perf_mat_quick_has_every_builtin_method_with_its_schedules_passes(perf_quick):
+    result = perf_quick.results["mat"]  # one thread: tiny steps on a shared machine
     rows = {r["mode"]: r for r in result["rows"]}
     registry = {n for n in mat.list_perturbations() if mat.get_method(n).source == "mat"}
     assert registry == BUILTINS  # a new built-in needs its expected passes here
@@ -87,14 +77,26 @@ def test_perf_cache_reads_back_exactly_what_an_independent_encode_gives(tmp_path
     cfg = cache.CachePerfConfig(
         encoders="tiny", frames=5, sentences=6, batch_size=4, reads=1, root=str(tmp_path)
     )
+    start = time.perf_counter()
     result = cache.run(cfg, progress=False)
+    wall_s = time.perf_counter() - start  # the test's own clock around the whole run
     rows = {r["name"]: r for r in result["rows"]}
     assert set(rows) == {"tiny-clip-text", "tiny-deberta", "tiny-clip-image", "tiny-resnet"}
     inputs = {"text": sentences(6), "image": frames(5, size=224)}
     for name, r in rows.items():
         assert r["available"] and r["same_features"], name
-        assert r["encode_per_s"] > 0 and r["cached_per_s"] > 0
-        assert r["speedup"] == pytest.approx(r["cached_per_s"] / r["encode_per_s"])
+        # The rates are the config's 6 sentences or 5 frames over the times measured, and those
+        # are seconds of this run: every one of them together fits in its wall time.
+        count = 6 if r["modality"] == "text" else 5
+        assert r["items"] == count and r["encode_s"] > 0 and r["read_s"] > 0, name
+        assert r["encode_per_s"] == pytest.approx(count / r["encode_s"]), name
+        assert r["cached_per_s"] == pytest.approx(count / r["read_s"]), name
+        assert r["speedup"] == pytest.approx(r["encode_s"] / r["read_s"]), name
+    spent = sum(
+        r["build_s"] + r["fingerprint_s"] + r["encode_s"] + r["read_s"] for r in rows.values()
+    )
+    assert spent < wall_s
+    for name, r in rows.items():
         # Built again here, the encoder finds the suite's entry and encodes nothing...
         enc = encoders.create_encoder(name, **r["options"])
         items = inputs[enc.modality]
@@ -136,8 +138,8 @@ def test_perf_cache_reports_an_encoder_it_cannot_build_as_unavailable(tmp_path):
 
 
 @pytest.mark.slow
-def test_perf_cache_quick_builds_the_papers_architectures_offline():
-    result = json.loads(dialmat("perf", "cache", "--quick", "--json", "-"))["cache"]
+def test_perf_cache_quick_builds_the_papers_architectures_offline(perf_quick):
+    result = perf_quick.results["cache"]
     rows = {r["encoder"]: r for r in result["rows"]}
     assert list(rows) == [
         "clip-text ViT-L-14",
