@@ -4,12 +4,14 @@ import itertools
 import json
 import os
 import signal
+import struct
 import subprocess
 import sys
 import time
 
 import numpy as np
 import pytest
+from clirun import HANG_S, command
 
 from benchmarks import ablate, report, run
 from benchmarks.cli import main
@@ -17,11 +19,6 @@ from benchmarks.config import RunConfig
 from policies.overrides import from_data
 
 SMALL = {"train.epochs": 1, "questioner.rl_episodes": 4}
-
-
-@pytest.fixture
-def home(tmp_path, monkeypatch):
-    monkeypatch.setenv("DIALMAT_HOME", str(tmp_path / "home"))
 
 
 def _config(data, **kw):
@@ -43,7 +40,9 @@ def test_bootstrap_ci_matches_every_resample_enumerated():
     assert report.bootstrap_ci([0.7]) == (0.7, 0.7)
 
 
-def test_ablation_writes_table_csv_json_and_resumes(tiny_dataset, tmp_path, home, capsys):
+def test_ablation_writes_table_csv_json_and_resumes(
+    tiny_dataset, tmp_path, env, capsys, monkeypatch
+):
     out = tmp_path / "results"
     results = ablate.ablate(_config(tiny_dataset), out, jobs=2, progress=False)
     assert [(r["variant"], r["seed"]) for r in results["runs"]] == [
@@ -80,9 +79,12 @@ def test_ablation_writes_table_csv_json_and_resumes(tiny_dataset, tmp_path, home
     assert pairs[0]["delta"] == pytest.approx(sr["dialmat"] - sr["baseline"])  # same episodes
     assert "| DialMAT | Baseline | SR |" in (out / "results.md").read_text()
     assert len((out / "comparisons.csv").read_text().splitlines()) == 3
-    png = out / "results.png"
-    if png.exists():
-        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # The plot (`make` installs the plot extra): a PNG of 16 x 3.2 inches at 120 dpi, by hand
+    # from report.plot's layout: three panels (SR, PWSR, the paired SR difference), half an
+    # inch per arm (2) plus 2.2 for the titles and legend.
+    png = (out / "results.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    assert struct.unpack(">II", png[16:24]) == (16 * 120, round(3.2 * 120))
 
     # Killed after three runs: the fourth's result is missing. A rerun does only that one and
     # ends with the same results.
@@ -100,9 +102,15 @@ def test_ablation_writes_table_csv_json_and_resumes(tiny_dataset, tmp_path, home
     assert main(["report", str(out)]) == 0
     assert report.format_table(again) in capsys.readouterr().out
     assert (out / "results.md").exists()
+    # Without matplotlib (no plot extra) every file but the plot still comes.
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # `import matplotlib` then fails
+    (out / "results.png").unlink()
+    written = report.render(again, out)
+    assert [p.name for p in written] == ["results.md", "results.csv", "comparisons.csv"]
+    assert not (out / "results.png").exists()
 
 
-def test_workers_run_the_config_the_parent_resolved(tiny_dataset, tmp_path, home, register_plugin):
+def test_workers_run_the_config_the_parent_resolved(tiny_dataset, tmp_path, env, register_plugin):
     """The preset is registered in this process only (no entry point), so a spawned worker that
     resolved a preset again would fail with "Unknown preset": it runs the config it is handed."""
     import benchmarks
@@ -125,7 +133,7 @@ def test_workers_run_the_config_the_parent_resolved(tiny_dataset, tmp_path, home
     assert run.read_run(folder) == config.runs()[("dialmat-no-mat", 0)]
 
 
-def test_a_folder_of_another_ablation_is_refused(tiny_dataset, tmp_path, home):
+def test_a_folder_of_another_ablation_is_refused(tiny_dataset, tmp_path, env):
     out = tmp_path / "results"
     ablate.ablate(_config(tiny_dataset, variants=("baseline",), seeds=(0,)), out, progress=False)
     with pytest.raises(ablate.AblationFolderError, match="differs in: seeds"):
@@ -137,7 +145,7 @@ def test_a_folder_of_another_ablation_is_refused(tiny_dataset, tmp_path, home):
     assert not ablate.run_dir(out, "baseline", 0).exists()
 
 
-def test_bad_input_is_refused_before_any_work(tmp_path, home):
+def test_bad_input_is_refused_before_any_work(tmp_path, env):
     out = str(tmp_path / "results")
     cases = [
         (["--variants", "baseline,dialmatt"], "Did you mean: dialmat"),
@@ -181,12 +189,15 @@ def test_an_ablation_runs_its_presets_variants_unless_told(register_plugin):
     import benchmarks
     from benchmarks.cli.ablate import _variants
     from benchmarks.config import PresetRegistrationError, preset_info
-    from policies.variants import BUILTIN_VARIANTS
+    from policies.variants import BUILTIN_VARIANTS, PAPER_VARIANTS
 
     table1 = ("baseline", "dialmat-no-mat", "dialmat-clip-text", "dialmat-mat-action", "dialmat")
     assert ablate.AblationConfig().variants == table1 == preset_info("quick").variants
+    assert PAPER_VARIANTS == table1  # the variants with the paper's numbers: its five rows
     assert ablate.AblationConfig("tiny").variants == BUILTIN_VARIANTS
-    assert set(table1) < set(BUILTIN_VARIANTS) and len(BUILTIN_VARIANTS) == 13
+    # every built-in once (an ablation refuses a variant given twice), Table 1's among them
+    assert len(set(BUILTIN_VARIANTS)) == len(BUILTIN_VARIANTS)
+    assert set(table1) < set(BUILTIN_VARIANTS)
     assert ablate.AblationConfig("quick", ("dialmat",)).variants == ("dialmat",)
     assert _variants("all") == BUILTIN_VARIANTS and _variants(None) == ()
 
@@ -205,21 +216,33 @@ def test_ablate_help_has_examples(capsys):
         main(["ablate", "--help"])
     text = capsys.readouterr().out
     assert "examples:" in text and "dialmat report" in text
-    json.dumps(ablate.AblationConfig().to_dict())  # the config is JSON as written
+    # ablate.json holds the config as data, and a rerun compares it with what it reads back:
+    # it must come back from JSON equal (tuples as lists, --set keys nested)
+    config = ablate.AblationConfig("tiny", ("baseline",), (0, 2), {"train.epochs": 1})
+    data = {
+        "preset": "tiny",
+        "variants": ["baseline"],
+        "seeds": [0, 2],
+        "overrides": {"train": {"epochs": 1}},
+        "split": "pseudo_test",
+        "questioner": "learned",
+    }
+    assert json.loads(json.dumps(config.to_dict())) == config.to_dict() == data  # fmt: skip
 
 
 @pytest.mark.slow
-def test_a_killed_ablation_resumes_to_the_table_of_an_uninterrupted_one(tiny_dataset, tmp_path):
+def test_a_killed_ablation_resumes_to_the_table_of_an_uninterrupted_one(
+    tiny_dataset, tmp_path, env
+):
     """A real SIGKILL of the whole process group (the CLI and its workers) while runs are in
     flight; the same command then finishes, and every run's episodes and the printed table
     equal those of an ablation that was never interrupted."""
-    env = dict(os.environ, DIALMAT_HOME=str(tmp_path / "home"), OMP_NUM_THREADS="1")
 
     def cmd(out):
         sets = [a for k, v in SMALL.items() for a in ("--set", f"{k}={v}")]
-        return [sys.executable, "-m", "benchmarks", "ablate", "--preset", "tiny", "--out",
-                str(out), "--data", str(tiny_dataset), "--variants", "baseline,dialmat",
-                "--seeds", "0,1", "--jobs", "2", "--no-progress", *sets]  # fmt: skip
+        return command("ablate", "--preset", "tiny", "--out", out, "--data", tiny_dataset,
+                       "--variants", "baseline,dialmat", "--seeds", "0,1", "--jobs", "2",
+                       "--no-progress", *sets)  # fmt: skip
 
     whole, killed = tmp_path / "whole", tmp_path / "killed"
     printed = subprocess.run(cmd(whole), env=env, check=True, capture_output=True, text=True)
@@ -230,7 +253,7 @@ def test_a_killed_ablation_resumes_to_the_table_of_an_uninterrupted_one(tiny_dat
     first = killed / "runs" / "dialmat-s0" / "eval" / "pseudo_test-learned.json"
     start = time.monotonic()
     while not first.exists():
-        assert proc.poll() is None and time.monotonic() - start < 300, "no run finished"
+        assert proc.poll() is None and time.monotonic() - start < HANG_S, "no run finished"
         time.sleep(0.01)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
@@ -242,7 +265,7 @@ def test_a_killed_ablation_resumes_to_the_table_of_an_uninterrupted_one(tiny_dat
     assert a["runs"] == b["runs"] and len(a["runs"]) == 4
 
 
-def test_the_shared_stage_caches_what_a_capped_run_reads(tiny_dataset, tmp_path, home):
+def test_the_shared_stage_caches_what_a_capped_run_reads(tiny_dataset, tmp_path, env):
     """With train.max_demos, the features the ablation computes once are those of the capped
     training set, so a run's own tables read the cache and encode nothing."""
     from benchmarks.config import home as dialmat_home
@@ -267,7 +290,7 @@ def test_the_shared_stage_caches_what_a_capped_run_reads(tiny_dataset, tmp_path,
     assert sorted(cache.rglob("*")) == written  # every table was a cache hit
 
 
-def test_report_with_another_ablations_arms_pairs_them(tiny_dataset, tmp_path, home, capsys):
+def test_report_with_another_ablations_arms_pairs_them(tiny_dataset, tmp_path, env, capsys):
     """A sweep's points share one reference arm: `report A --with B` pairs A's arms with B's as
     if one ablation had run them all, and refuses what cannot be merged."""
     both = tmp_path / "both"

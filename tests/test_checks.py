@@ -3,7 +3,6 @@ split, output folder) comes before the first write. Through the CLI in a subproc
 meets it: one line on stderr, exit 1, no traceback."""
 
 import json
-import os
 import shutil
 import subprocess
 
@@ -20,11 +19,6 @@ def refused(proc, command: str, *words: str) -> None:
     assert "Traceback" not in proc.stderr
     for word in words:
         assert word in proc.stderr, (word, proc.stderr)
-
-
-@pytest.fixture
-def env(tmp_path):
-    return dict(os.environ, DIALMAT_HOME=str(tmp_path / "home"), OMP_NUM_THREADS="1")
 
 
 def test_a_failed_start_writes_nothing_and_the_fixed_rerun_trains(tiny_dataset, tmp_path, env):

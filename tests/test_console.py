@@ -2,22 +2,13 @@
 plain lines (no carriage returns) when stderr is not a terminal, and where things were saved."""
 
 import json
-import os
 import re
-import subprocess
-import sys
 
-import pytest
 from clirun import dialmat
 
-from encoders.shared.progress import INTERVAL
+from encoders.shared.progress import INTERVAL, progress_bar
 
 SMALL = ["--set", "train.epochs=2", "--set", "questioner.rl_episodes=4"]
-
-
-@pytest.fixture
-def env(tmp_path):
-    return dict(os.environ, DIALMAT_HOME=str(tmp_path / "home"), OMP_NUM_THREADS="1")
 
 
 def test_an_ablation_tells_its_stages_runs_and_files(tiny_dataset, tmp_path, env):
@@ -65,13 +56,22 @@ def test_train_prints_each_epoch_and_where_it_saved(tiny_dataset, tmp_path, env)
     assert again.stdout.startswith("already trained: baseline (seed 0)")
 
 
-def test_plain_progress_lines_are_spaced(tmp_path):
-    """Off a terminal a bar writes a line at most every INTERVAL seconds, and its last."""
-    code = (
-        "import time\nfrom encoders.shared.progress import progress_bar\n"
-        "for _ in progress_bar(range(50), desc='work'):\n    time.sleep(0.01)\n"
-    )
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    lines = proc.stderr.splitlines()
-    assert INTERVAL >= 5 and 1 <= len(lines) <= 2, lines  # 0.5 s of work: the first and last
-    assert lines[-1].startswith("work: 100%") and "50/50" in lines[-1]
+def test_plain_progress_lines_are_spaced(monkeypatch, capsys):
+    """Off a terminal (stderr captured) a bar writes its first line, then one whenever INTERVAL
+    seconds have passed since the last, and its last. On a clock of its own: one second per
+    item, whatever the machine's speed."""
+    import tqdm
+
+    now = [0.0]
+    monkeypatch.setattr(tqdm.std, "time", lambda: now[0])  # the clock tqdm reads
+    monkeypatch.setattr(tqdm.tqdm, "monitor_interval", 0)  # no thread that reads the real one
+    for _ in progress_bar(range(50), desc="work"):
+        now[0] += 1.0
+    err = capsys.readouterr().err
+    assert "\r" not in err
+    # By hand, INTERVAL = 15 s at 1 item/s over 50 s: lines at 0, 15, 30 and 45 items, then 50.
+    assert INTERVAL == 15
+    shown = re.findall(r"^work: +\d+%.*? (\d+)/50 \[(\d\d:\d\d)<", err, re.M)
+    assert shown == [("0", "00:00"), ("15", "00:15"), ("30", "00:30"), ("45", "00:45"),
+                     ("50", "00:50")], err  # fmt: skip
+    assert len(err.splitlines()) == 5

@@ -9,7 +9,7 @@ import sys
 import time
 
 import pytest
-from clirun import dialmat
+from clirun import HANG_S, command, dialmat
 
 from benchmarks.lock import LOCK_FILE, FolderLockedError, folder_lock
 
@@ -21,11 +21,6 @@ with folder_lock(sys.argv[1], "dialmat holder --out x"):
     print("held", flush=True)
     time.sleep(600)
 """
-
-
-@pytest.fixture
-def env(tmp_path):
-    return dict(os.environ, DIALMAT_HOME=str(tmp_path / "home"), OMP_NUM_THREADS="1")
 
 
 @pytest.fixture
@@ -90,21 +85,21 @@ def test_a_restart_cannot_delete_the_runs_of_an_ablation_in_flight(tiny_dataset,
     whole table. (Before the lock, it deleted the first's runs and the table lost rows.)"""
     out = tmp_path / "results"
     first = subprocess.Popen(
-        [sys.executable, "-m", "benchmarks", "ablate", "--preset", "tiny", "--out", str(out),
-         "--data", str(tiny_dataset), "--variants", "baseline,dialmat", "--seeds", "0,1",
-         "--jobs", "1", "--no-progress", *SMALL],
+        command("ablate", "--preset", "tiny", "--out", out, "--data", tiny_dataset,
+                "--variants", "baseline,dialmat", "--seeds", "0,1", "--jobs", "1",
+                "--no-progress", *SMALL),
         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     start = time.monotonic()
     while not list(out.glob("runs/*/eval/*.json")):
-        assert first.poll() is None and time.monotonic() - start < 300, "no run finished"
+        assert first.poll() is None and time.monotonic() - start < HANG_S, "no run finished"
         time.sleep(0.05)
     second = dialmat(
         "ablate", "--preset", "tiny", "--out", str(out), "--data", str(tiny_dataset),
         "--variants", "baseline", "--seeds", "0", "--restart", "--no-progress", *SMALL,
         env=env,
     )  # fmt: skip
-    stdout, stderr = first.communicate(timeout=600)
+    stdout, stderr = first.communicate(timeout=HANG_S)
     assert first.returncode == 0, stderr
     assert second.returncode == 1 and f"pid {first.pid}" in second.stderr, second.stderr
     runs = json.loads((out / "results.json").read_text())["runs"]

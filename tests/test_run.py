@@ -1,7 +1,6 @@
 """Whole runs through the command line: train, eval, a real SIGKILL and resume, DDP, bad input."""
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -10,6 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from clirun import HANG_S, command
 
 from benchmarks import run
 from benchmarks.cli import main
@@ -20,29 +20,10 @@ NO_DROPOUT += ["--set", "policy.attention_dropout=0.0"]
 LONGER = ["--set", "train.epochs=4", "--set", "questioner.rl_episodes=24"]
 
 
-@pytest.fixture
-def env(tmp_path, monkeypatch):
-    home = tmp_path / "home"
-    monkeypatch.setenv("DIALMAT_HOME", str(home))
-    e = dict(os.environ, DIALMAT_HOME=str(home), OMP_NUM_THREADS="1")
-    return e
-
-
 def _train_cmd(out, data, *extra):
-    return [
-        sys.executable,
-        "-m",
-        "benchmarks",
-        "train",
-        "--preset",
-        "tiny",
-        "--out",
-        str(out),
-        "--data",
-        str(data),
-        "--no-progress",
-        *extra,
-    ]
+    return command(
+        "train", "--preset", "tiny", "--out", out, "--data", data, "--no-progress", *extra
+    )
 
 
 def _weights(path, key):
@@ -53,7 +34,7 @@ def _same(a, b):
     return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
-def _kill_when(cmd, env, path: Path, timeout=300) -> bool:
+def _kill_when(cmd, env, path: Path, timeout=HANG_S) -> bool:
     """Start cmd, SIGKILL it as soon as `path` exists; True if it was still running then."""
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     start = time.monotonic()
