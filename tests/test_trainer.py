@@ -136,8 +136,21 @@ def test_free_mode_is_one_pass_with_a_persistent_universal_delta():
 def test_consistency_term():
     model = make()
     trainer = mat.AdversarialTrainer(sites(model, eps=1.0), steps=3, kl_weight=1.5)
-    stats = trainer.step(closure_for(model, batch(), with_logits=True))
-    assert stats.kl > 0
+    inner, seen = closure_for(model, batch(), with_logits=True), []
+
+    def recording():
+        loss, logits = inner()
+        seen.append(logits.detach().clone())
+        return loss, logits
+
+    stats = trainer.step(recording)
+    # Second route: torch.distributions' KL between each perturbed pass's predictions and the
+    # clean pass's, both ways, averaged over the 4 x 6 positions, then over the 2 perturbed passes.
+    clean, *perturbed = (torch.distributions.Categorical(logits=x) for x in seen)
+    kl = torch.distributions.kl_divergence
+    expected = sum(float((kl(p, clean) + kl(clean, p)).mean()) for p in perturbed) / 2
+    assert len(seen) == 3 and expected > 1e-4  # the perturbation moved the predictions
+    assert stats.kl == pytest.approx(expected, rel=1e-5)
     with pytest.raises(TypeError, match=r"must return \(loss, logits\)"):
         trainer.step(closure_for(model, batch()))
 
