@@ -441,15 +441,15 @@ def test_state_dict_round_trip_for_every_method():
         a = mat.create_perturbation(name, nn.Linear(4, 4), seed=3)
         b = mat.create_perturbation(name, nn.Linear(4, 4), seed=99)
         x = torch.zeros(2, 3, 4)
-        with a.armed():
-            out = a.module(x)
-            if out.requires_grad:  # R3F's noised copy is detached: nothing to backpropagate
-                (out * torch.as_tensor(GRADS[0])).sum().backward()
+        with a.armed():  # every method's output keeps the graph (R3F's detach included)
+            (a.module(x) * torch.as_tensor(GRADS[0])).sum().backward()
         a.update()
         b.load_state_dict(a.state_dict())
         assert b.t == a.t and b.generator.get_state().equal(a.generator.get_state())
+        # R3F and NEFTune draw their noise afresh each pass: no delta to carry; the others do
+        assert (a.delta is None) == (name in ("r3f", "neftune")), name
         if a.delta is not None:
-            assert torch.equal(a.delta, b.delta)
+            assert a.delta.abs().sum() > 0 and torch.equal(a.delta, b.delta), name
 
 
 # -- the anchors' behaviour where we once drifted --------------------------------------------
