@@ -11,6 +11,10 @@ os.environ.update(
         "HF_HOME": _hub,  # an empty cache: no test can pass by finding real weights
         "HF_HUB_CACHE": os.path.join(_hub, "hub"),
         "DIALMAT_DISABLE_PLUGIN_AUTOLOAD": "1",
+        # One torch thread in this process and every one it starts: the tests' models are tiny,
+        # so a second thread only adds overhead, and on a shared machine it waits for a core
+        # (a Performer built 8x slower with two). Set before torch is imported, which reads it.
+        "OMP_NUM_THREADS": "1",
     }
 )
 

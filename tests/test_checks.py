@@ -21,6 +21,7 @@ def refused(proc, command: str, *words: str) -> None:
         assert word in proc.stderr, (word, proc.stderr)
 
 
+@pytest.mark.slow
 def test_a_failed_start_writes_nothing_and_the_fixed_rerun_trains(tiny_dataset, tmp_path, env):
     out = tmp_path / "run"
     train = ["train", "--preset", "tiny", "--variant", "baseline", "--out", out, *SMALL]
@@ -46,6 +47,7 @@ def test_a_misspelt_split_fails_before_the_ablation_trains(tiny_dataset, tmp_pat
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_an_out_that_is_a_file_is_named(tiny_dataset, tmp_path, env):
     (tmp_path / "file").write_text("mine")
     for out in (tmp_path / "file", tmp_path / "file" / "run"):
@@ -58,6 +60,7 @@ def test_an_out_that_is_a_file_is_named(tiny_dataset, tmp_path, env):
     assert (tmp_path / "file").read_text() == "mine"
 
 
+@pytest.mark.slow
 def test_a_dataset_made_with_overrides_is_used_as_it_is(tmp_path, env):
     """`dialmat data --set ...` makes a dataset no preset describes; train reads it (its
     manifest says what it is) instead of refusing it as a preset's dataset of another config."""
@@ -72,6 +75,7 @@ def test_a_dataset_made_with_overrides_is_used_as_it_is(tmp_path, env):
     assert not (tmp_path / "home" / "data").exists()  # nor the preset's made beside it
 
 
+@pytest.mark.slow
 def test_eval_reads_a_done_evaluation_and_follows_moved_data(tiny_dataset, tmp_path, env):
     data = tmp_path / "data"
     shutil.copytree(tiny_dataset, data)
@@ -100,6 +104,7 @@ def test_eval_reads_a_done_evaluation_and_follows_moved_data(tiny_dataset, tmp_p
     assert path.stat().st_mtime_ns != stamp
 
 
+@pytest.mark.slow
 def test_training_that_diverges_exits_non_zero_in_one_line(tiny_dataset, tmp_path, env):
     out = tmp_path / "run"
     train = ["train", "--preset", "tiny", "--variant", "baseline", "--out", out]
@@ -111,6 +116,7 @@ def test_training_that_diverges_exits_non_zero_in_one_line(tiny_dataset, tmp_pat
     assert "Warning" not in proc.stderr  # skips are counted in the history, not printed
 
 
+@pytest.mark.slow
 def test_a_damaged_dataset_is_repaired_to_the_same_bytes(tmp_path, env):
     data = tmp_path / "data"
     assert (
@@ -137,6 +143,7 @@ def test_a_damaged_dataset_is_repaired_to_the_same_bytes(tmp_path, env):
     assert "repaired" not in again.stdout and "files checked" in again.stdout
 
 
+@pytest.mark.slow
 def test_damaged_files_a_user_meets_are_named_in_one_line(tiny_dataset, tmp_path, env):
     data = tmp_path / "data"
     shutil.copytree(tiny_dataset, data)
@@ -164,6 +171,7 @@ def small_disk(tmp_path):
     subprocess.run(["umount", "-l", str(disk)], check=True)
 
 
+@pytest.mark.slow
 def test_a_full_or_read_only_disk_is_named_as_such(tiny_dataset, tmp_path, env, small_disk):
     train = ["train", "--preset", "tiny", "--variant", "baseline", "--data", tiny_dataset, *SMALL]
     full = dialmat(*train, "--out", small_disk / "run", env=env)
@@ -174,6 +182,7 @@ def test_a_full_or_read_only_disk_is_named_as_such(tiny_dataset, tmp_path, env, 
     refused(read_only, "train", "Read-only file system (EROFS)", "write elsewhere")
 
 
+@pytest.mark.slow
 def test_report_on_a_file_that_is_not_results_is_named(tmp_path, env):
     for text in ("not json at all", '{"some": "other json"}'):
         path = tmp_path / "results.json"

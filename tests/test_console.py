@@ -4,6 +4,7 @@ plain lines (no carriage returns) when stderr is not a terminal, and where thing
 import json
 import re
 
+import pytest
 from clirun import dialmat
 
 from encoders.shared.progress import INTERVAL, progress_bar
@@ -11,6 +12,7 @@ from encoders.shared.progress import INTERVAL, progress_bar
 SMALL = ["--set", "train.epochs=2", "--set", "questioner.rl_episodes=4"]
 
 
+@pytest.mark.slow
 def test_an_ablation_tells_its_stages_runs_and_files(tiny_dataset, tmp_path, env):
     out = tmp_path / "results"
     proc = dialmat(
@@ -37,6 +39,7 @@ def test_an_ablation_tells_its_stages_runs_and_files(tiny_dataset, tmp_path, env
     assert "== " not in proc.stdout
 
 
+@pytest.mark.slow
 def test_train_prints_each_epoch_and_where_it_saved(tiny_dataset, tmp_path, env):
     out = tmp_path / "run"
     train = ["train", "--preset", "tiny", "--variant", "baseline", "--out", out,

@@ -103,6 +103,7 @@ def worker(rank, store, out):
     dist.destroy_process_group()
 
 
+@pytest.mark.slow
 def test_ddp_matches_one_process_on_the_whole_batch(tmp_path):
     results = spawn(worker, tmp_path)
 

@@ -85,6 +85,7 @@ def test_generation_is_deterministic_across_job_counts(tmp_path, tiny_dataset):
     assert _snapshot(tmp_path / "two") == _snapshot(tiny_dataset)
 
 
+@pytest.mark.slow
 def test_killed_generation_resumes_without_rewriting(tmp_path):
     out = tmp_path / "data"
     args = command("data", "--preset", "quick", "--out", out, "--jobs", 1, "--no-progress",

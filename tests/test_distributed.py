@@ -51,6 +51,7 @@ def worker(rank, port, out):
     torch.save({**found, "inside": inside, "after": dist.is_initialized()}, out)
 
 
+@pytest.mark.slow
 def test_under_torchrun_a_gloo_group_serves_the_block(tmp_path):
     if not dist.is_available() or not dist.is_gloo_available():
         pytest.skip("torch.distributed with gloo is not available in this build")

@@ -60,10 +60,13 @@ def test_the_lock_of_a_killed_process_is_taken_over(tmp_path, holder):
 
 @pytest.mark.parametrize(
     "command",
-    [
-        ["ablate", "--preset", "tiny", "--variants", "baseline", "--seeds", "0"],
+    [  # each a CLI start (3 s): train's alone in the fast tier
+        pytest.param(
+            ["ablate", "--preset", "tiny", "--variants", "baseline", "--seeds", "0"],
+            marks=pytest.mark.slow,
+        ),
         ["train", "--preset", "tiny", "--variant", "baseline"],
-        ["data", "--preset", "tiny"],
+        pytest.param(["data", "--preset", "tiny"], marks=pytest.mark.slow),
     ],
     ids=lambda c: c[0],
 )
@@ -79,6 +82,7 @@ def test_every_writer_is_refused_in_one_line_while_another_holds_its_folder(
     assert sorted(p.name for p in (tmp_path / "held").iterdir()) == [LOCK_FILE]  # nothing written
 
 
+@pytest.mark.slow
 def test_a_restart_cannot_delete_the_runs_of_an_ablation_in_flight(tiny_dataset, tmp_path, env):
     """Two real `dialmat ablate` processes: the second, with --restart and another config, comes
     while the first has a finished run and others to do. It is refused; the first finishes its

@@ -92,6 +92,7 @@ def test_a_folder_that_is_not_whole_bert_is_refused(tmp_path):
         encoders.create_encoder("minilm", pretrained=str(folder))
 
 
+@pytest.mark.slow
 def test_without_the_extra_installed(tmp_path):
     """In a fresh interpreter where the extra's package cannot be found (as if not installed):
     random minilm builds, the pretrained one and the quick-pretrained preset stop at once
