@@ -6,6 +6,7 @@ import pytest
 
 from benchmarks.cli import main
 from benchmarks.tasks import Task, UnknownTaskError, create_task, hookimpl, task_infos
+from benchmarks.tasks.dialgrid.config import preset
 
 
 class EchoTask(Task):
@@ -65,7 +66,11 @@ def test_data_then_scripted(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "pseudo_test" in printed and "| unseen instruction tokens |" in printed
     manifest = json.loads((out / "dataset.json").read_text())
-    assert manifest["complete"] and len(manifest["splits"]["train"]) == 12
+    # every trajectory the preset asks for: per level configuration, times its levels (3 x 4)
+    (train,) = [spec for spec in preset("tiny").splits if spec.name == "train"]
+    assert manifest["complete"] and len(manifest["splits"]["train"]) == train.per_level * len(
+        train.levels
+    )
     assert (
         main(
             [
