@@ -1,7 +1,9 @@
-"""`dialmat ARGS` in a subprocess, as a user runs it: what the CLI tests share."""
+"""`dialmat ARGS` in a subprocess, as a user runs it, and waiting on processes: what the tests
+that start processes share."""
 
 import subprocess
 import sys
+import time
 
 # A guard against a hang, far above the normal time of any command the tests run (the longest,
 # `perf --quick`, takes about a minute): it never judges speed, and a busy machine stays under it.
@@ -20,3 +22,19 @@ def dialmat(*args, env=None, check=False, timeout=HANG_S):
     if check:
         assert proc.returncode == 0, proc.stderr
     return proc
+
+
+def join_ranks(procs, timeout=HANG_S):
+    """Wait for started multiprocessing ranks until all have exited or one has failed; then end
+    the rest (a rank left in a collective would wait for its dead peer) and return the exit
+    codes. However slow the machine, a healthy run is waited for; only a hang hits `timeout`."""
+    start = time.monotonic()
+    while any(p.is_alive() for p in procs) and time.monotonic() - start < timeout:
+        if any(p.exitcode not in (None, 0) for p in procs):
+            break
+        time.sleep(0.05)
+    for p in procs:
+        if p.is_alive():
+            p.kill()
+        p.join()
+    return [p.exitcode for p in procs]

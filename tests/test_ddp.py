@@ -7,6 +7,7 @@ import pytest
 import torch
 import torch.distributed as dist
 import torch.nn.functional as F
+from clirun import join_ranks
 from torch import nn
 from torch.distributed.algorithms.ddp_comm_hooks.default_hooks import allreduce_hook
 from torch.nn.parallel import DistributedDataParallel as DDP
@@ -85,9 +86,8 @@ def spawn(worker, tmp_path):
     ]
     for p in procs:
         p.start()
-    for p in procs:
-        p.join(timeout=180)
-    assert all(p.exitcode == 0 for p in procs), [p.exitcode for p in procs]
+    codes = join_ranks(procs)
+    assert codes == [0] * WORLD, codes
     return [torch.load(o) for o in outs]
 
 

@@ -8,6 +8,7 @@ import socket
 import pytest
 import torch
 import torch.distributed as dist
+from clirun import join_ranks
 
 from policies.distributed import all_ranks, barrier, distributed, gather, global_sum, rank_world
 
@@ -63,9 +64,8 @@ def test_under_torchrun_a_gloo_group_serves_the_block(tmp_path):
     procs = [ctx.Process(target=worker, args=(r, port, outs[r])) for r in range(WORLD)]
     for p in procs:
         p.start()
-    for p in procs:
-        p.join(timeout=120)
-    assert all(p.exitcode == 0 for p in procs), [p.exitcode for p in procs]
+    codes = join_ranks(procs)
+    assert codes == [0] * WORLD, codes
     for rank, out in enumerate(outs):
         got = torch.load(out)
         assert got["inside"] and not got["after"]

@@ -7,6 +7,7 @@ import sys
 
 import pytest
 import torch
+from clirun import HANG_S
 
 import encoders
 from encoders import minilm
@@ -119,5 +120,7 @@ rows = perf.run(items=8, batch_size=8, repeats=1, progress=False)["rows"]
 assert [r["encoder"] for r in rows if "minilm" in r["encoder"]] == ["minilm (random)"], rows
 print("ok")
 """
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=HANG_S
+    )
     assert proc.returncode == 0 and proc.stdout.strip().endswith("ok"), proc.stderr
