@@ -1,4 +1,5 @@
-"""Tests never touch the network, and see only the built-in plugins unless a test adds one."""
+"""Tests never touch the network, run one torch thread, and see only the built-in plugins unless a
+test adds one."""
 
 import os
 import tempfile
@@ -119,11 +120,10 @@ def one_thread():
 @pytest.fixture
 def env(tmp_path, monkeypatch):
     """A DIALMAT_HOME of the test's own (the datasets and the feature cache it makes go there):
-    set in this process for in-process commands; returned as the environment of a subprocess,
-    one torch thread each (the machines are shared)."""
+    set in this process for in-process commands; returned as the environment of a subprocess."""
     home = str(tmp_path / "home")
     monkeypatch.setenv("DIALMAT_HOME", home)
-    return dict(os.environ, DIALMAT_HOME=home, OMP_NUM_THREADS="1")
+    return dict(os.environ, DIALMAT_HOME=home)
 
 
 @pytest.fixture(scope="session")
