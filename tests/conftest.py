@@ -105,18 +105,6 @@ def make_performer(tiny_demos):
     return make
 
 
-@pytest.fixture(scope="module")
-def one_thread():
-    """One torch thread for a module: tiny models' kernels are all thread overhead, and the
-    test machines are shared (`pytestmark = pytest.mark.usefixtures("one_thread")`)."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture
 def env(tmp_path, monkeypatch):
     """A DIALMAT_HOME of the test's own (the datasets and the feature cache it makes go there):

@@ -130,7 +130,6 @@ CHECKS = {
 }
 
 
-@pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 @pytest.mark.parametrize("page", pages_with("python"))
 def test_the_python_blocks_of_a_page_run(page, tmp_path, monkeypatch, capsys):
     import encoders

@@ -12,8 +12,6 @@ from transformers import Trainer
 
 from mat.integrations.transformers import STATE_FILE, AdversarialHFTrainer
 
-pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
-
 
 def weights(model):
     return torch.cat([p.detach().flatten() for p in model.parameters()])

@@ -47,9 +47,6 @@ CONFIGS = {
 BUILTINS = sorted(n for n in mat.list_perturbations() if mat.get_method(n).source == "mat")
 
 
-pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
-
-
 class ContainsSeven(Dataset):
     """n sequences of length 8 (5 to 8 real tokens from 8..99, then PAD), label = 7 is in it."""
 

@@ -36,9 +36,6 @@ KINDS = ("feature", "sequence", "words", "feature-pooled", "sequence-pooled", "w
 # "-pooled": answers="pooled", one vector per QA statement instead of its tokens
 
 
-pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
-
-
 def tiny_config(kind: str, **extra) -> PolicyConfig:
     kind, pooled = kind.removesuffix("-pooled"), kind.endswith("-pooled")
     answers = "pooled" if pooled else "tokens"

@@ -25,7 +25,7 @@ NOISE = ("r3f", "neftune")  # noise drawn afresh, not an ascent inside a ball
 
 
 @pytest.fixture(scope="module")
-def smoke(one_thread):
+def smoke():
     results, tables = run_suites("robust", smoke=True)
     return results["robust"], tables[0]
 
@@ -67,14 +67,14 @@ def test_the_table_names_every_arm_and_says_whether_the_interval_is_above_zero(s
     assert len(verdicts) == 2 * len(METHODS) - 1 and set(verdicts) <= {"yes", "no"}
 
 
-def test_two_runs_give_the_same_numbers(smoke, one_thread):
+def test_two_runs_give_the_same_numbers(smoke):
     again = run_suites("robust", smoke=True)[0]["robust"]
     first = dict(smoke[0])
     assert first.pop("seconds") > 0 and again.pop("seconds") > 0
     assert again == first
 
 
-def test_radius_zero_is_the_plain_accuracy_and_every_arm_starts_from_the_same_weights(one_thread):
+def test_radius_zero_is_the_plain_accuracy_and_every_arm_starts_from_the_same_weights():
     cfg = RobustConfig(**SMOKE["robust"])
     data = splits(cfg, token_weights(cfg), seed=3)
     model, _ = train(cfg, data, 3, "moment", 0.05)

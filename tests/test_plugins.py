@@ -8,11 +8,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import clirun
 import pytest
 import torch
 import torch.nn.functional as F
 
 import encoders
+import encoders.perturbations  # plugins' methods into mat's registry, as a user connects them
 import mat
 
 DIST = Path(__file__).parent / "plugin_dist"
@@ -132,6 +134,7 @@ def list_in_subprocess(site, **env):
     return json.loads(proc.stdout)
 
 
+@pytest.mark.slow  # pip-installs a distribution, or runs its own process
 def test_entry_point_plugins_are_discovered_and_a_broken_one_is_reported(installed):
     got = list_in_subprocess(installed)
     assert "demo-bow" in got["names"] and "tiny-resnet" in got["names"]
@@ -143,6 +146,7 @@ def test_entry_point_plugins_are_discovered_and_a_broken_one_is_reported(install
     ), got["errors"]
 
 
+@pytest.mark.slow  # pip-installs a distribution, or runs its own process
 def test_environment_switches_restrict_autoload(installed):
     off = list_in_subprocess(installed, DIALMAT_DISABLE_PLUGIN_AUTOLOAD="1")
     assert "demo-bow" not in off["names"] and "tiny-resnet" in off["names"] and not off["errors"]
@@ -180,6 +184,7 @@ def guide_plugin_files() -> dict[str, str]:
     return dict(found)
 
 
+@pytest.mark.slow  # pip-installs a distribution, or runs its own process
 def test_the_guides_plugin_example_installs_lists_and_encodes(tmp_path):
     """The example as a user takes it: its two files written as they stand in the guide, the
     distribution pip-installed (into a target on PYTHONPATH), then `dialmat encoders` and
@@ -199,8 +204,8 @@ def test_the_guides_plugin_example_installs_lists_and_encodes(tmp_path):
     environ = {k: v for k, v in os.environ.items() if not k.startswith("DIALMAT_")}
     environ["PYTHONPATH"] = str(site)
     listed = subprocess.run(
-        [sys.executable, "-m", "benchmarks", "encoders", "char-*"],
-        capture_output=True, text=True, env=environ, timeout=300,
+        clirun.command("encoders", "char-*"),
+        capture_output=True, text=True, env=environ, timeout=clirun.HANG_S,
     )  # fmt: skip
     assert listed.returncode == 0, listed.stderr
     assert "char-codes" in listed.stdout and "character codes, embedded" in listed.stdout
@@ -286,6 +291,7 @@ def test_a_broken_perturbation_plugin_is_reported_and_the_others_load(register_p
     assert any("no luck" in e for e in encoders.plugin_errors())
 
 
+@pytest.mark.slow  # pip-installs a distribution, or runs its own process
 def test_an_entry_point_perturbation_is_discovered_and_trains(installed):
     code = (
         "import json, warnings, torch, encoders.perturbations, mat\n"
@@ -368,7 +374,7 @@ def test_a_plugin_schedule_runs_through_adversarial_trainer_as_vat_defines_it(re
         mat.AdversarialTrainer({"tok": pert}, steps=3)
 
 
-def run_installed(installed, code, timeout=600):
+def run_installed(installed, code, timeout=clirun.HANG_S):
     environ = {k: v for k, v in os.environ.items() if not k.startswith("DIALMAT_")}
     environ.update(PYTHONPATH=str(installed))
     proc = subprocess.run(
@@ -378,6 +384,7 @@ def run_installed(installed, code, timeout=600):
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow  # pip-installs a distribution, or runs its own process
 def test_an_installed_plugin_schedule_trains_the_dialmat_policy(installed, tiny_dataset, tmp_path):
     code = (
         "import json, sys, torch\n"
@@ -396,6 +403,7 @@ def test_an_installed_plugin_schedule_trains_the_dialmat_policy(installed, tiny_
     assert got["mat"] == ["act", "ans", "img", "txt"] and set(got["eps"]) == {0.05}
 
 
+@pytest.mark.slow  # pip-installs a distribution, or runs its own process
 def test_an_installed_plugin_schedule_trains_through_the_hf_trainer(installed, tmp_path):
     hint = (
         "import mat\n"

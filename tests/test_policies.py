@@ -22,9 +22,6 @@ def _params(model):
     return {k: v.detach().clone() for k, v in model.state_dict().items()}
 
 
-pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
-
-
 def test_the_paper_rows_and_ablations_are_registered():
     names = [info.name for info in variants.variant_infos()]
     for name in (
