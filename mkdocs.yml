@@ -81,7 +81,6 @@ nav:
   - Results:
       - Quick: results/quick.md
       - Decisive: results/decisive.md
-      - The other methods on the decisive test: results/decisive-methods.md
       - Robust accuracy: results/robust.md
   - API reference:
       - api/index.md

@@ -335,14 +335,13 @@ def test_the_readmes_headline_numbers_are_the_results_pages(page, section):
     assert rows, section
     for row in rows:
         variant = re.search(r"\(`([\w-]+)`\)", row["method"]).group(1)
-        if variant not in on_page:  # only a row that says it is from another run may be absent
-            assert row.get("run") == "earlier full run", f"{variant} is not on {page}"
-            continue
+        assert variant in on_page, f"{variant} is not on {page}"
         assert row["SR"] in on_page[variant], (variant, row["SR"], on_page[variant])
-        if "paper SR" in row:
+        if "paper SR" in row:  # "-" where the paper has no such row
             from policies import variant_info
 
-            assert float(row["paper SR"]) == variant_info(variant).paper[0], variant
+            paper = variant_info(variant).paper
+            assert row["paper SR"] == ("-" if paper is None else f"{paper[0]:.2f}"), variant
     claim = re.search(rf"DialMAT - w/o MAT: ({NUMBER}) SR \[({NUMBER}), ({NUMBER})\]", section)
     assert claim, section
     found = paired(text, "DialMAT", "w/o MAT")
