@@ -351,6 +351,23 @@ def test_the_readmes_headline_numbers_are_the_results_pages(page, section):
         assert found[3] == mde.group(1)
 
 
+
+@pytest.mark.parametrize(
+    "heading, page",
+    [("## The quick ablation", "quick.md"), ("## The decisive test of MAT", "decisive.md")],
+)
+def test_the_ablation_guides_numbers_are_on_the_results_page(heading, page):
+    """The guide says in words what a results page shows: each result it quotes (a number with
+    three decimals; a pair may be quoted the other way round, so the magnitude) is on the
+    generated page, so a rerun that moves one fails here until the words are read again."""
+    guide = (DOCS / "guides" / "ablation.md").read_text()
+    section = guide.split(heading, 1)[1].split("\n## ", 1)[0]
+    text = (DOCS / "results" / page).read_text()
+    on_page = {n.lstrip("+-") for n in re.findall(NUMBER, text)}
+    quoted = {n.lstrip("+-") for n in re.findall(NUMBER, section)}
+    assert quoted, heading
+    assert quoted <= on_page, sorted(quoted - on_page)
+
 def test_every_headline_table_is_checked():
     assert sorted(p.values[0] for p in headlines()) == [
         "docs/results/decisive.md",
