@@ -351,7 +351,6 @@ def test_the_readmes_headline_numbers_are_the_results_pages(page, section):
         assert found[3] == mde.group(1)
 
 
-
 @pytest.mark.parametrize(
     "heading, page",
     [("## The quick ablation", "quick.md"), ("## The decisive test of MAT", "decisive.md")],
@@ -367,6 +366,7 @@ def test_the_ablation_guides_numbers_are_on_the_results_page(heading, page):
     quoted = {n.lstrip("+-") for n in re.findall(NUMBER, section)}
     assert quoted, heading
     assert quoted <= on_page, sorted(quoted - on_page)
+
 
 def test_every_headline_table_is_checked():
     assert sorted(p.values[0] for p in headlines()) == [
