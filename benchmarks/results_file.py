@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.metrics import EpisodeOutcome, summarize
-from encoders.shared.atomic import atomic_write_text
+from encoders.shared.atomic import atomic_write_text, json_text
 
 SEEDED = ("seed", "train.seed", "questioner.seed")  # what resolve(seed=) sets in a run's config
 COLUMNS = ("success", "steps", "questions", "invalid_questions", "fails")  # per run
@@ -142,6 +142,5 @@ def _seeded(config: dict[str, Any], seed: int | None) -> dict[str, Any]:
 
 
 def _sha256(results: dict[str, Any]) -> str:
-    """Of results.json as the runner writes it (indented, keys sorted): the file this came from."""
-    text = json.dumps(results, indent=2, sort_keys=True) + "\n"
-    return hashlib.sha256(text.encode()).hexdigest()
+    """Of results.json as the runner writes it (`json_text`): the file this came from."""
+    return hashlib.sha256(json_text(results).encode()).hexdigest()

@@ -93,6 +93,11 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     return Path(path)
 
 
+def json_text(data: Any) -> str:
+    """`data` as the JSON files of dialmat hold it: indented, keys sorted, a final newline."""
+    return json.dumps(data, indent=2, sort_keys=True) + "\n"
+
+
 def atomic_write_json(path: str | os.PathLike, data: Any) -> Path:
-    """`atomic_write_text` of `data` as indented JSON."""
-    return atomic_write_text(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
+    """`atomic_write_text` of `data` as `json_text`."""
+    return atomic_write_text(path, json_text(data))
