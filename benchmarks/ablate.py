@@ -139,9 +139,10 @@ def _ablate(config, out, runs, jobs, restart, progress, references, device) -> d
     task = create_task(first.task.name)
     with stage("data", f"{first.task.name} {first.task.preset} in {first.data}", progress):
         run.prepare_data(first, task, progress)
-    with stage("features", "every encoder's, of train and pseudo_valid, cached", progress):
-        _features(task, runs.values(), progress)
-    todo = [key for key in runs if not _eval_file(config, run_dir(out, *key)).exists()]
+    splits = _feature_splits(config, first)
+    with stage("features", f"every encoder's, of {' and '.join(splits)}, cached", progress):
+        _features(task, runs.values(), splits, progress)
+    todo = [key for key in runs if not _done(config, run_dir(out, *key), runs[key])]
     # The longest first (MAT's extra passes), so that the last runs to finish are short ones.
     todo.sort(key=lambda key: not runs[key].policy.mat.sites)
     detail = (
@@ -247,12 +248,20 @@ def run_one(
     return time.perf_counter() - start
 
 
-def _features(task, configs, progress: bool) -> None:
-    """The feature cache of every encoder the runs use, of the splits every run reads: the same
-    tables train_run builds (train as capped), so that every run's lookups are cache hits."""
+def _feature_splits(config: AblationConfig, first: RunConfig) -> tuple[str, ...]:
+    """The splits every run reads features of: train and pseudo_valid, and the evaluated split
+    when robust accuracy is measured on its demos."""
+    extra = first.eval.robust_radii and config.split not in SHARED_SPLITS
+    return (*SHARED_SPLITS, config.split) if extra else SHARED_SPLITS
+
+
+def _features(task, configs, splits: Sequence[str], progress: bool) -> None:
+    """The feature cache of every encoder the runs use, of `splits`: the same tables train_run
+    and the robust evaluation build (train as capped), so that every run's lookups are cache
+    hits (and no two runs in parallel encode the same split)."""
     first = next(iter(configs))
     data = Path(first.data)
-    splits = {s: demos_from_episodes(task.load(data, s).episodes(), task) for s in SHARED_SPLITS}
+    splits = {s: demos_from_episodes(task.load(data, s).episodes(), task) for s in splits}
     vocab = Vocab.build(all_texts(splits["train"]))
     seen = set()
     for config in configs:
@@ -268,6 +277,15 @@ def _features(task, configs, progress: bool) -> None:
 
 def _eval_file(config: AblationConfig, folder: Path) -> Path:
     return run.eval_file(folder, config.split, config.questioner)
+
+
+def _done(config: AblationConfig, folder: Path, run_config: RunConfig) -> bool:
+    """Evaluated, with robust accuracy if the run's config asks for it (an evaluation from
+    before it was measured gains it, without training or evaluating online again)."""
+    path = _eval_file(config, folder)
+    if not path.exists():
+        return False
+    return not run_config.eval.robust_radii or "robust" in json.loads(path.read_text())
 
 
 def collect(
@@ -287,6 +305,8 @@ def collect(
         if path.exists():
             result = json.loads(path.read_text())
             entry.update(summary=result["summary"], episodes=result["episodes"])
+            if "robust" in result:
+                entry["robust"] = result["robust"]
         entries.append(entry)
     table = report.variant_rows(config.variants)
     results = {

@@ -42,13 +42,38 @@ class TaskConfig:
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """Online evaluation."""
+    """Online evaluation, and the robust accuracy measured beside it (`policies.robust`).
+
+    Every arm is attacked at the same radii, whatever it trained with, so that arms compare at
+    one radius; `robust_radii=()` turns the measurement off.
+    """
 
     envs: int = 64  # episodes stepped together (one batched policy forward per tick)
+    # L2 PGD radii, fractions of each sample's clean norm r at each input projection: from
+    # below the decisive preset's training radius (0.003) to where clean training loses a
+    # quarter of its accuracy
+    robust_radii: tuple[float, ...] = (0.001, 0.003, 0.01, 0.03, 0.1)
+    attack_steps: int = 5  # PGD steps of 2.5 radius / steps (10 moved no accuracy by 0.005)
+    attack_batch: int = 64  # demos attacked together, of similar lengths
 
     def __post_init__(self) -> None:
         if self.envs < 1:
             raise ValueError(f"envs must be >= 1, got {self.envs}")
+        if any(
+            not isinstance(r, float | int) or isinstance(r, bool) or not r > 0
+            for r in self.robust_radii
+        ) or len(set(self.robust_radii)) != len(self.robust_radii):
+            raise ValueError(
+                f"eval.robust_radii must be distinct numbers > 0 (fractions of the clean norm; "
+                f"the clean point is always measured), or [] for none, got {self.robust_radii}"
+            )
+        if list(self.robust_radii) != sorted(self.robust_radii):
+            raise ValueError(f"eval.robust_radii must ascend, got {self.robust_radii}")
+        if self.attack_steps < 1 or self.attack_batch < 1:
+            raise ValueError(
+                f"eval.attack_steps and eval.attack_batch must be >= 1, got "
+                f"{self.attack_steps} and {self.attack_batch}"
+            )
 
 
 @dataclass(frozen=True)

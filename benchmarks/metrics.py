@@ -14,6 +14,17 @@ Per-episode values, for paired statistics, come from `episode_values` on arrays:
 
 >>> episode_values("pwsr", success=[1, 1, 0], steps=[4, 1, 9], expert_steps=[2, 2, 6])
 array([0.5, 1. , 0. ])
+
+Robust accuracy (`policies.robust`) has one value per expert demo, the fraction of its steps
+predicted right: `acc` at the clean point, `rob@R` under attack at radius R r on all four input
+projections, `rob-mat@R` on the variant's own MAT sites. Each demo counts once, as an episode
+does in SR:
+
+>>> block = {"attack": {"radii": [0.01], "sets": {"all": ["txt"]}},
+...          "demos": [{"key": "a:0", "steps": 4, "clean": 4, "robust": {"all": [2]}},
+...                    {"key": "b:0", "steps": 2, "clean": 1, "robust": {"all": [0]}}]}
+>>> robust_summary(block)
+{'acc': 0.75, 'rob@0.01': 0.25}
 """
 
 from __future__ import annotations
@@ -24,6 +35,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 PER_EPISODE = ("sr", "pwsr")  # the metrics with a value per episode, which pairing needs
+CLEAN_ACCURACY = "acc"  # teacher-forced action accuracy on the split's demos, clean
+ALL_SITES = "all"  # the attacked set of all four input projections (policies.robust.ALL)
 
 
 @dataclass(frozen=True)
@@ -80,3 +93,56 @@ def summarize(outcomes: Sequence[EpisodeOutcome]) -> dict[str, float]:
         else 0.0,
         "mean_fails": sum(o.fails for o in outcomes) / n,
     }
+
+
+def robust_metric(radius: float, sites: str = ALL_SITES) -> str:
+    """The name of robust accuracy at `radius` on a site set: `rob@0.01`, `rob-mat@0.01`.
+
+    >>> robust_metric(0.003), robust_metric(0.1, "mat"), parse_robust("rob-mat@0.1")
+    ('rob@0.003', 'rob-mat@0.1', ('mat', 0.1))
+    """
+    return f"rob@{radius:g}" if sites == ALL_SITES else f"rob-{sites}@{radius:g}"
+
+
+def parse_robust(metric: str) -> tuple[str, float] | None:
+    """(site set, radius) of a robust metric's name; None for any other metric."""
+    head, at, radius = metric.partition("@")
+    if not at or not (head == "rob" or head.startswith("rob-")):
+        return None
+    try:
+        return (head[4:] or ALL_SITES), float(radius)
+    except ValueError:
+        return None
+
+
+def robust_metrics(block: dict) -> list[str]:
+    """The metrics a robust block (an eval file's `robust`) has a value of, in table order:
+    `acc`, then every radius of each site set."""
+    attack = block["attack"]
+    names = [CLEAN_ACCURACY]
+    for sites in attack["sets"]:
+        names += [robust_metric(r, sites) for r in attack["radii"]]
+    return names
+
+
+def demo_values(block: dict, metric: str) -> dict[str, float]:
+    """Each demo's value of a robust metric (`acc`, `rob@R`, `rob-mat@R`), by demo key: the
+    fraction of its steps right at the clean point, or right after every iterate at radius R."""
+    demos = block["demos"]
+    if metric == CLEAN_ACCURACY:
+        return {d["key"]: d["clean"] / d["steps"] for d in demos}
+    parsed = parse_robust(metric)
+    attack = block["attack"]
+    if parsed is None or parsed[0] not in attack["sets"] or parsed[1] not in attack["radii"]:
+        raise ValueError(
+            f"no per-demo values of metric {metric!r} here; valid: "
+            f"{', '.join(robust_metrics(block))}"
+        )
+    sites, radius = parsed
+    i = attack["radii"].index(radius)
+    return {d["key"]: d["robust"][sites][i] / d["steps"] for d in demos}
+
+
+def robust_summary(block: dict) -> dict[str, float]:
+    """The mean over demos of each robust metric (`robust_metrics`)."""
+    return {m: float(np.mean(list(demo_values(block, m).values()))) for m in robust_metrics(block)}

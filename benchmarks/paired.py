@@ -37,9 +37,16 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.metrics import PER_EPISODE, episode_values
+from benchmarks.metrics import (
+    ALL_SITES,
+    CLEAN_ACCURACY,
+    PER_EPISODE,
+    demo_values,
+    episode_values,
+    robust_metric,
+)
 
-METRICS = PER_EPISODE  # the metrics compared: those with a value per episode
+METRICS = PER_EPISODE  # the metrics every evaluation has a value of per episode
 REFERENCES = ("dialmat-no-mat", "baseline")  # what each variant is compared with by default
 Z_ALPHA, Z_POWER = 1.6448536, 0.8416212  # one-sided 5%; 80% power
 MDE_TARGET = 0.03  # the effect the runner is meant to see; a larger MDE is warned about
@@ -110,19 +117,37 @@ def pairs(names: Sequence[str], references: Sequence[str]) -> list[tuple[str, st
     return out
 
 
+def compared_metrics(results: dict[str, Any]) -> list[str]:
+    """What `compare` compares by default: SR and PWSR, and where the runs measured robust
+    accuracy, the clean accuracy and the accuracy under attack on all four input projections at
+    each radius (the radii of the first run that has them). The variant's own MAT sites differ
+    from arm to arm, so their accuracy is reported per arm, not paired.
+
+    >>> compared_metrics({"runs": [{"robust": {"attack": {"radii": [0.01, 0.1]}}}]})
+    ['sr', 'pwsr', 'acc', 'rob@0.01', 'rob@0.1']
+    """
+    block = next((r["robust"] for r in results["runs"] if r.get("robust")), None)
+    if block is None:
+        return list(METRICS)
+    radii = block["attack"]["radii"]
+    return [*METRICS, CLEAN_ACCURACY, *(robust_metric(r, ALL_SITES) for r in radii)]
+
+
 def compare(
     results: dict[str, Any],
     references: Sequence[str] = REFERENCES,
-    metrics: Sequence[str] = METRICS,
+    metrics: Sequence[str] | None = None,
     resamples: int = 10_000,
     seed: int = 0,
 ) -> list[dict[str, Any]]:
     """`difference` of every finished variant against every finished reference (`pairs`), per
-    metric, from a results.json. A pair not evaluated on the same episodes is left out with a
-    warning that names it."""
+    metric (by default `compared_metrics`), from a results.json. A pair not evaluated on the
+    same episodes (or, for robust accuracy, the same demos under the same attack) is left out
+    with a warning that names it."""
     names = [v["name"] for v in results.get("variants", [])] or sorted(
         {r["variant"] for r in results["runs"]}
     )
+    metrics = compared_metrics(results) if metrics is None else metrics
     rows = []
     for variant, reference in pairs([n for n in names if _finished(results, n)], references):
         for metric in metrics:
@@ -139,7 +164,15 @@ def compare(
 
 
 def run_values(run: dict[str, Any], metric: str) -> dict[str, float]:
-    """A run's per-episode value of `metric`, by episode key."""
+    """A run's per-episode value of `metric`, by episode key (robust accuracy: per demo, by
+    the demo's key, which is its episode's)."""
+    if metric not in PER_EPISODE:
+        if not run.get("robust"):
+            raise UnpairedError(
+                f"{run['variant']} seed {run['seed']} has no robust accuracy ({metric}): its "
+                "evaluation ran with eval.robust_radii=[]; evaluate it again to add it"
+            )
+        return demo_values(run["robust"], metric)
     episodes = run["episodes"]
     columns = {c: [e[c] for e in episodes] for c in ("success", "steps", "expert_steps")}
     values = episode_values(metric, **columns).tolist()
@@ -168,6 +201,8 @@ def paired_arrays(
     mine, theirs = _finished(results, variant), _finished(results, reference)
     rows: tuple[list, list] = ([], [])
     for seed in sorted(set(mine) & set(theirs)):
+        if metric not in PER_EPISODE:
+            _same_attack(mine[seed], theirs[seed], metric)
         a, b = run_values(mine[seed], metric), run_values(theirs[seed], metric)
         if sorted(a) != sorted(b):
             raise UnpairedError(
@@ -180,6 +215,20 @@ def paired_arrays(
     if len({len(r) for r in rows[0]}) > 1:
         raise UnpairedError(f"{variant} vs {reference}: the seeds hold different episode counts")
     return np.array(rows[0], dtype=float), np.array(rows[1], dtype=float)
+
+
+def _same_attack(mine: dict[str, Any], theirs: dict[str, Any], metric: str) -> None:
+    """Robust accuracies pair only under one attack (steps, radii, norm; the sites are named
+    by the metric)."""
+    attacks = [
+        {k: v for k, v in (r.get("robust") or {}).get("attack", {}).items() if k != "sets"}
+        for r in (mine, theirs)
+    ]
+    if attacks[0] and attacks[1] and attacks[0] != attacks[1]:
+        raise UnpairedError(
+            f"seed {mine['seed']}: {mine['variant']} and {theirs['variant']} were attacked "
+            f"differently ({attacks[0]} and {attacks[1]}): {metric} does not pair"
+        )
 
 
 def _finished(results: dict[str, Any], variant: str) -> dict[int, dict[str, Any]]:

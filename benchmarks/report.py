@@ -21,9 +21,21 @@ from typing import Any
 import numpy as np
 
 from benchmarks import paired
+from benchmarks.metrics import CLEAN_ACCURACY, parse_robust
 from encoders.shared.atomic import atomic_open, atomic_write_text
 
 METRICS = ("sr", "pwsr", "questions_per_episode")
+
+
+def robust_columns(results: dict[str, Any]) -> list[str]:
+    """The robust accuracy metrics the tables show (`paired.compared_metrics` past SR and
+    PWSR): clean accuracy, then every radius on all four input projections; none when no run
+    measured it."""
+    return paired.compared_metrics(results)[len(paired.METRICS) :]
+
+
+def robust_radii(results: dict[str, Any]) -> list[float]:
+    return [parse_robust(m)[1] for m in robust_columns(results)[1:]]
 
 
 def bootstrap_ci(
@@ -55,8 +67,8 @@ def table_rows(results: dict[str, Any]) -> list[dict[str, Any]]:
         row = {"variant": name, "label": variant["label"], "seeds": len(done)}
         row["planned"] = len(planned)
         row["missing"] = sorted(r["seed"] for r in planned if not r.get("summary"))
-        for m in METRICS:
-            values = [r["summary"][m] for r in done]
+        for m in (*METRICS, *robust_columns(results)):
+            values = [r["summary"][m] for r in done if m in r["summary"]]
             row[m] = float(np.mean(values)) if values else None
             row[f"{m}_ci"] = _arm_ci(results, name, m, values) if len(values) > 1 else None
             row[f"{m}_values"] = values
@@ -68,7 +80,8 @@ def table_rows(results: dict[str, Any]) -> list[dict[str, Any]]:
 def _arm_ci(results, variant: str, metric: str, values: list[float]) -> tuple[float, float]:
     """Two-level bootstrap where every run kept its episodes; the seeds' bootstrap otherwise."""
     runs = [r for r in results["runs"] if r["variant"] == variant and r.get("summary")]
-    if metric in paired.METRICS and all(r.get("episodes") for r in runs):
+    per_episode = metric in paired.METRICS or parse_robust(metric) or metric == CLEAN_ACCURACY
+    if per_episode and all(r.get("episodes") for r in runs):
         try:
             return paired.interval(paired.arm_matrix(results, variant, metric))
         except paired.UnpairedError:
@@ -128,12 +141,71 @@ def variant_rows(names: Sequence[str]) -> list[dict[str, Any]]:
 
 
 def format_table(results: dict[str, Any]) -> str:
-    """The tables as printed and as written to results.md: the arms, then their differences."""
+    """The tables as printed and as written to results.md: the arms, then their differences;
+    then, where it was measured, robust accuracy per arm and its paired differences."""
     tables = [format_arms(results)]
-    pairs = comparisons(results)
+    pairs, labels = comparisons(results), arm_labels(results)
     if pairs:
-        tables.append(format_comparisons(pairs, arm_labels(results)))
+        tables.append(format_comparisons(pairs, labels))
+    if robust_columns(results):
+        tables.append(format_robust_arms(results))
+        if any(parse_robust(r["metric"]) for r in pairs):
+            tables.append(format_robust_comparisons(pairs, labels))
     return "\n\n".join(tables)
+
+
+def format_robust_arms(results: dict[str, Any]) -> str:
+    """Robust accuracy per arm: teacher-forced action accuracy on the split's expert demos,
+    clean and under L2 PGD on all four input projections at each radius."""
+    columns, radii = robust_columns(results), robust_radii(results)
+    attack = next(r["robust"]["attack"] for r in results["runs"] if r.get("robust"))
+    lines = [
+        f"robust accuracy on {results['config']['split']}'s expert demos: the fraction of a "
+        f"demo's steps whose action stays right (teacher-forced), mean over demos and seeds "
+        f"[95% two-level bootstrap CI]; L2 PGD, {attack['steps']} steps, on all four input "
+        "projections, radius a fraction of each sample's clean norm r",
+        "",
+        "| method | seeds | clean | " + " | ".join(f"{r:g} r" for r in radii) + " |",
+        "| --- | --- | --- | " + " | ".join("---" for _ in radii) + " |",
+    ]
+    for row in table_rows(results):
+        if not row[CLEAN_ACCURACY + "_values"]:
+            continue  # not run, or evaluated without it
+        cells = " | ".join(_cell(row, m) for m in columns)
+        lines.append(f"| {row['label']} (`{row['variant']}`) | {row['seeds']} | {cells} |")
+    return "\n".join(lines)
+
+
+def format_robust_comparisons(rows: Sequence[dict[str, Any]], labels: dict[str, str]) -> str:
+    """Paired differences in robust accuracy, a row per pair, a column per radius (demo by demo
+    within a seed, the same two-level bootstrap); the largest MDE of the row beside it."""
+    by_pair: dict[tuple[str, str], dict[str, dict[str, Any]]] = {}
+    for r in rows:
+        if r["metric"] == CLEAN_ACCURACY or parse_robust(r["metric"]):
+            by_pair.setdefault((r["variant"], r["reference"]), {})[r["metric"]] = r
+    metrics = list(next(iter(by_pair.values())))
+    names = ["clean" if m == CLEAN_ACCURACY else f"{parse_robust(m)[1]:g} r" for m in metrics]
+    lines = [
+        "paired differences in robust accuracy, variant - reference, demo by demo within a seed "
+        "[95% two-level bootstrap CI]; MDE at 80% power, the largest of the row",
+        "",
+        "| variant | reference | " + " | ".join(names) + " | MDE | seeds x demos |",
+        "| --- | --- | " + " | ".join("---" for _ in names) + " | --- | --- |",
+    ]
+    for (variant, reference), cells in by_pair.items():
+        shown = [_difference(cells[m]) if m in cells else "-" for m in metrics]
+        mdes = [c["mde"] for c in cells.values() if c["mde"] is not None]
+        mde = f"{max(mdes):.3f}" if mdes else "-"
+        first = next(iter(cells.values()))
+        lines.append(
+            f"| {labels.get(variant, variant)} | {labels.get(reference, reference)} | "
+            f"{' | '.join(shown)} | {mde} | {first['seeds']} x {first['episodes']} |"
+        )
+    return "\n".join(lines)
+
+
+def _difference(r: dict[str, Any]) -> str:
+    return format_difference(r) if r["ci_low"] is not None else f"{r['delta']:+.3f} (1 seed)"
 
 
 def format_arms(results: dict[str, Any]) -> str:
@@ -180,6 +252,7 @@ def format_comparisons(rows: Sequence[dict[str, Any]], labels: dict[str, str]) -
         "| variant | reference | metric | difference | p | MDE | seeds x episodes |",
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
+    rows = [r for r in rows if r["metric"] in paired.METRICS]  # robust: its own table
     for r in rows:
         if r["ci_low"] is None:
             stats = f"{r['delta']:+.3f} (1 seed: no CI) | - | -"
@@ -231,6 +304,8 @@ def write_csv(results: dict[str, Any], path: str | Path) -> None:
     """One row per run: variant, seed and its summary metrics."""
     keys = ["variant", "seed", "episodes", "sr", "pwsr", "plw_sr", "questions_per_episode"]
     keys += ["invalid_question_rate", "mean_fails"]
+    robust = list(dict.fromkeys(k for r in results["runs"] for k in r.get("summary", {})))
+    keys += [k for k in robust if k == CLEAN_ACCURACY or parse_robust(k)]  # own sites too
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=keys, lineterminator="\n")
     writer.writeheader()
@@ -240,7 +315,7 @@ def write_csv(results: dict[str, Any], path: str | Path) -> None:
                 {
                     "variant": run["variant"],
                     "seed": run["seed"],
-                    **{k: run["summary"][k] for k in keys[2:]},
+                    **{k: run["summary"].get(k, "") for k in keys[2:]},
                 }
             )
     atomic_write_text(path, buffer.getvalue())
@@ -366,9 +441,50 @@ def _plot_differences(ax, diffs: list[dict[str, Any]], results: dict[str, Any]) 
     ax.grid(axis="x", alpha=0.3)
 
 
+def plot_robust(results: dict[str, Any], path: str | Path) -> bool:
+    """Robust accuracy against the attack's radius, a curve per arm with its 95% interval as a
+    band, as a PNG; False without matplotlib or without robust accuracy in `results`. The radii
+    (a 1-3-10 ladder) are evenly spaced, the clean point first."""
+    columns = robust_columns(results)
+    rows = [r for r in table_rows(results) if columns and r[CLEAN_ACCURACY + "_values"]]
+    if not rows:
+        return False
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    fig, ax = plt.subplots(figsize=(9, 5.5), layout="constrained")
+    x = np.arange(len(columns))
+    colours = plt.get_cmap("tab10" if len(rows) <= 10 else "tab20")
+    for i, row in enumerate(rows):
+        colour = colours(i % colours.N)
+        mean = [row[m] for m in columns]
+        ax.plot(x, mean, "o-", color=colour, lw=1.5, ms=4, label=row["label"])
+        if all(row[m + "_ci"] is not None for m in columns):
+            lo, hi = zip(*(row[m + "_ci"] for m in columns))
+            ax.fill_between(x, lo, hi, color=colour, alpha=0.15, lw=0)
+    ax.set_xticks(x, ["clean", *(f"{r:g} r" for r in robust_radii(results))])
+    ax.set_xlabel("L2 PGD radius on all four input projections (a fraction of the clean norm r)")
+    ax.set_ylabel("teacher-forced action accuracy")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, frameon=False, loc="lower left")
+    ax.set_title(
+        f"robust accuracy on {results['config']['split']}, preset "
+        f"{results['config']['preset']!r}: mean over seeds and demos, 95% two-level CI"
+    )
+    with atomic_open(path, "wb") as f:
+        fig.savefig(f, format="png", dpi=120)
+    plt.close(fig)
+    return True
+
+
 def render(results: dict[str, Any], out: str | Path) -> list[Path]:
-    """results.md, results.csv, comparisons.csv and results.png next to results.json; the paths
-    written. Comparisons an older results.json lacks are computed once and kept in `results`."""
+    """results.md, results.csv, comparisons.csv, results.png and (where robust accuracy was
+    measured) robust.png next to results.json; the paths written. Comparisons an older
+    results.json lacks are computed once and kept in `results`."""
     out = Path(out)
     if "comparisons" not in results:  # an older results.json: bootstrap once, not per output
         results["comparisons"] = paired.compare(results)
@@ -378,4 +494,6 @@ def render(results: dict[str, Any], out: str | Path) -> list[Path]:
     written += [out / "results.csv", out / "comparisons.csv"]
     if plot(results, out / "results.png"):
         written.append(out / "results.png")
+    if plot_robust(results, out / "robust.png"):
+        written.append(out / "robust.png")
     return written

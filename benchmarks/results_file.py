@@ -2,8 +2,9 @@
 (`dialmat report --compact`), which `load` reads alike.
 
 The compact form holds the episodes' keys and expert lengths once (every run of a split shares
-them), one config per variant (its runs differ only in the seed), each run's outcomes as
-columns, and no summary that its episodes give again. Lossless: `expand(compact(r)) == r`,
+them), and so the demos' keys and steps of robust accuracy, one config per variant (its runs
+differ only in the seed), each run's outcomes as columns, and no summary that its episodes and
+demos give again. Lossless: `expand(compact(r)) == r`,
 checked before `compact` returns, and it keeps the sha256 of the full file it came from.
 """
 
@@ -14,12 +15,13 @@ import json
 from pathlib import Path
 from typing import Any
 
-from benchmarks.metrics import EpisodeOutcome, summarize
+from benchmarks.metrics import EpisodeOutcome, robust_summary, summarize
 from encoders.shared.atomic import atomic_write_text, json_text
 
 SEEDED = ("seed", "train.seed", "questioner.seed")  # what resolve(seed=) sets in a run's config
 COLUMNS = ("success", "steps", "questions", "invalid_questions", "fails")  # per run
 SHARED = ("key", "expert_steps")  # per episode, the same in every run
+DEMO_SHARED = ("key", "steps")  # per demo of robust accuracy, the same in every run
 
 
 def compact(results: dict[str, Any]) -> dict[str, Any]:
@@ -38,11 +40,14 @@ def compact(results: dict[str, Any]) -> dict[str, Any]:
     runs = results["runs"]
     first = next((r["episodes"] for r in runs if r.get("episodes")), [])
     shared = {c: [e[c] for e in first] for c in SHARED}
+    demos = next((r["robust"]["demos"] for r in runs if r.get("robust")), [])
+    shared_demos = {c: [d[c] for d in demos] for c in DEMO_SHARED}
     configs: dict[str, Any] = {}
     rows = []
     for run in runs:
         row = {"variant": run["variant"], "seed": run["seed"]}  # first, to read; other keys kept
-        row |= {k: v for k, v in run.items() if k not in ("config", "summary", "episodes")}
+        drop = ("config", "summary", "episodes", "robust")
+        row |= {k: v for k, v in run.items() if k not in drop}
         if "config" in run:
             base = configs.setdefault(run["variant"], _seeded(run["config"], None))
             if _seeded(base, run["seed"]) != run["config"]:
@@ -51,12 +56,17 @@ def compact(results: dict[str, Any]) -> dict[str, Any]:
         own = {c: [e[c] for e in episodes] for c in (*SHARED, *COLUMNS)}
         row |= {c: own[c] for c in SHARED if episodes and own[c] != shared[c]}
         row |= {c: [int(v) for v in own[c]] for c in COLUMNS if episodes}
-        if run.get("summary") and (not episodes or _summary(own) != run["summary"]):
+        if run.get("robust"):
+            row["robust"] = _robust_columns(run["robust"], shared_demos)
+        given = _summary(own, run.get("robust")) if episodes else None
+        if run.get("summary") and given != run["summary"]:
             row["summary"] = run["summary"]
         rows.append(row)
     out = {"layout": "columns", "full_sha256": _sha256(results)}
     out |= {k: v for k, v in results.items() if k != "runs"}
     out |= {"configs": configs, "episodes": shared, "runs": rows}
+    if demos:
+        out["demos"] = shared_demos
     if expand(out) != results:
         raise ValueError("these results do not survive the compact form: keep results.json")
     return out
@@ -71,12 +81,14 @@ def expand(data: dict[str, Any]) -> dict[str, Any]:
         run = {k: v for k, v in row.items() if k not in (*SHARED, *COLUMNS)}
         if "config" not in run and row["variant"] in data["configs"]:
             run["config"] = _seeded(data["configs"][row["variant"]], row["seed"])
+        if "robust" in row:
+            run["robust"] = _robust_block(row["robust"], data["demos"])
         if "success" in row:
             columns = data["episodes"] | {c: row[c] for c in (*SHARED, *COLUMNS) if c in row}
             run["episodes"] = [o.to_dict() for o in _outcomes(columns)]
-            run.setdefault("summary", _summary(columns))
+            run.setdefault("summary", _summary(columns, run.get("robust")))
         runs.append(run)
-    drop = ("layout", "full_sha256", "configs", "episodes", "runs")
+    drop = ("layout", "full_sha256", "configs", "episodes", "demos", "runs")
     return {k: v for k, v in data.items() if k not in drop} | {"runs": runs}
 
 
@@ -122,8 +134,41 @@ def _outcomes(columns: dict[str, list]) -> list[EpisodeOutcome]:
     ]
 
 
-def _summary(columns: dict[str, list]) -> dict[str, float]:
-    return summarize(_outcomes(columns))
+def _summary(columns: dict[str, list], robust: dict[str, Any] | None = None) -> dict[str, float]:
+    """What `eval_run` writes as the summary: the episodes', then the demos' robust accuracy."""
+    summary = summarize(_outcomes(columns))
+    return summary | robust_summary(robust) if robust else summary
+
+
+def _robust_columns(block: dict[str, Any], shared: dict[str, list]) -> dict[str, Any]:
+    """A run's robust block as columns: the attack, the clean counts, per site set a column of
+    robust counts per radius; the demos' keys and steps only where they are not `shared`."""
+    demos = block["demos"]
+    out: dict[str, Any] = {"attack": block["attack"]}
+    out |= {c: [d[c] for d in demos] for c in DEMO_SHARED if [d[c] for d in demos] != shared[c]}
+    out["clean"] = [d["clean"] for d in demos]
+    sets = block["attack"]["sets"]
+    out["robust"] = {
+        name: [[d["robust"][name][i] for d in demos] for i in range(len(block["attack"]["radii"]))]
+        for name in sets
+    }
+    return out
+
+
+def _robust_block(columns: dict[str, Any], shared: dict[str, list]) -> dict[str, Any]:
+    """The robust block `eval_run` writes, from `_robust_columns`' form."""
+    given = shared | {c: columns[c] for c in DEMO_SHARED if c in columns}
+    robust = columns["robust"]
+    demos = [
+        {
+            "key": key,
+            "steps": steps,
+            "clean": columns["clean"][j],
+            "robust": {name: [radius[j] for radius in per] for name, per in robust.items()},
+        }
+        for j, (key, steps) in enumerate(zip(given["key"], given["steps"]))
+    ]
+    return {"attack": columns["attack"], "demos": demos}
 
 
 def _seeded(config: dict[str, Any], seed: int | None) -> dict[str, Any]:

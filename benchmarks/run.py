@@ -28,7 +28,7 @@ import torch
 
 from benchmarks.config import RunConfig, default_data, home
 from benchmarks.lock import LOCK_FILE, folder_lock
-from benchmarks.metrics import EpisodeOutcome, summarize
+from benchmarks.metrics import EpisodeOutcome, robust_summary, summarize
 from benchmarks.policy_data import demos_from_episodes, make_spec
 from benchmarks.tasks import create_task
 from benchmarks.tasks.base import Task, VectorEnv
@@ -45,6 +45,7 @@ from policies.policy import Performer, PolicySpec
 from policies.questioner import AskAll, AskAppearance, LearnedQuestioner, NeverAsk, QuestionerNet
 from policies.questioner import pretrain as pretrain_questioner
 from policies.rl import train_rl
+from policies.robust import robustness
 from policies.train import train_performer, validation_loss
 
 FORMAT = 2  # of run.json; a folder of another format is refused
@@ -283,26 +284,31 @@ def eval_run(
         )
     check_split(dataclasses.replace(config, data=str(data)), split)
     path = eval_file(out, split, questioner, episodes)
-    if path.is_file() and not restart:
-        done = _read_json(path)
-        if not loss or "loss" in done["summary"]:
-            return done
+    robust = bool(config.eval.robust_radii)
+    result = _read_json(path) if path.is_file() and not restart else None
+    if result is not None and (not loss or "loss" in result["summary"]):
+        if not robust or "robust" in result:
+            return result
     task = create_task(config.task.name)
     performer = load_performer(out, config.variant, device)
-    asker = load_questioner(out, performer, questioner)
     every = _split(task, data, split).episodes()
     eps = every if episodes is None else every[:episodes]
-    venv = VectorEnv(task.make_env, envs or config.eval.envs)
-    outcomes = evaluate(performer, venv, eps, asker, progress)
-    result = {
-        "run": {"format": FORMAT, "config": to_data(config)},
-        "split": split,
-        "questioner": questioner,
-        "summary": summarize(outcomes),
-        "episodes": [o.to_dict() for o in outcomes],
-    }
-    if loss:  # over the whole split, with the performer already loaded
+    if result is None:  # online; a file done before keeps its episodes and gains the rest
+        asker = load_questioner(out, performer, questioner)
+        venv = VectorEnv(task.make_env, envs or config.eval.envs)
+        outcomes = evaluate(performer, venv, eps, asker, progress)
+        result = {
+            "run": {"format": FORMAT, "config": to_data(config)},
+            "split": split,
+            "questioner": questioner,
+            "summary": summarize(outcomes),
+            "episodes": [o.to_dict() for o in outcomes],
+        }
+    if loss and "loss" not in result["summary"]:  # the whole split, the performer loaded
         result["summary"]["loss"] = _demo_loss(performer, task, every, config, progress, split)
+    if robust and "robust" not in result:  # on the demos of the episodes evaluated online
+        result["robust"] = _robustness(performer, task, eps, config, progress, split)
+        result["summary"] |= robust_summary(result["robust"])
     atomic_write_json(path, result)
     return result
 
@@ -325,6 +331,18 @@ def _demo_loss(performer, task, episodes: Sequence, config: RunConfig, progress,
     demos = demos_from_episodes(episodes, task)
     tables = FeatureTables(performer.featurizer, demos, home() / "features", progress, split)
     return validation_loss(performer, demos, tables, config.train)
+
+
+def _robustness(performer, task, episodes: Sequence, config: RunConfig, progress, split) -> dict:
+    """`policies.robust.robustness` of the performer on the episodes' expert demos, the answers
+    shown as in validation, the attack as `config.eval` says."""
+    demos = demos_from_episodes(episodes, task)
+    tables = FeatureTables(performer.featurizer, demos, home() / "features", progress, split)
+    e = config.eval
+    return robustness(
+        performer, demos, tables, e.robust_radii, e.attack_steps, e.attack_batch,
+        config.train.answer_rate, config.train.seed,
+    )  # fmt: skip
 
 
 def evaluate(

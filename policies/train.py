@@ -375,7 +375,7 @@ def validation_loss(
     model = performer.model
     was = model.training
     model.eval()
-    answers = choose_answers(demos, config.answer_rate, _generator(config.seed, -1, -1))
+    answers = choose_answers(demos, config.answer_rate, validation_generator(config.seed))
     total_counts = counts(demos)
     total = 0.0
     for start in range(0, len(demos), config.batch_size):
@@ -402,6 +402,11 @@ def _loss(net, inputs, actions, objects, batch_counts, config, weight=1.0, with_
     loss = loss * weight if weight != 1.0 else loss
     # SMART's and R3F's KL term compares the action predictions of the real (unpadded) steps.
     return (loss, logits[actions != -100]) if with_logits else loss
+
+
+def validation_generator(seed: int) -> torch.Generator:
+    """The stream that draws which answers validation shows each demo (the same every time)."""
+    return _generator(seed, -1, -1)
 
 
 def _generator(seed: int, epoch: int, batch: int) -> torch.Generator:

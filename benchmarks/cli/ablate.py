@@ -104,7 +104,8 @@ def run(args: argparse.Namespace) -> int:
     print_results(results, args.results_format, args.out)
     if args.progress:  # after the table: where everything is
         out = Path(args.out)
-        files = ("results.json", "results.md", "results.csv", "comparisons.csv", "results.png")
+        files = ("results.json", "results.md", "results.csv", "comparisons.csv")
+        files += ("results.png", "robust.png")
         written = ", ".join(str(out / f) for f in files if (out / f).exists())
         print(f"wrote {written}; each run's own files under {out / 'runs'}", file=sys.stderr)
     return 0
