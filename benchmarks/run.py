@@ -18,6 +18,7 @@ import dataclasses
 import json
 import platform
 import shutil
+import time
 import warnings
 from collections.abc import Callable, Iterable, Sequence
 from importlib import metadata
@@ -336,13 +337,15 @@ def _demo_loss(performer, task, episodes: Sequence, config: RunConfig, progress,
 def _robustness(performer, task, episodes: Sequence, config: RunConfig, progress, split) -> dict:
     """`policies.robust.robustness` of the performer on the episodes' expert demos, the answers
     shown as in validation, the attack as `config.eval` says."""
+    start = time.perf_counter()
     demos = demos_from_episodes(episodes, task)
     tables = FeatureTables(performer.featurizer, demos, home() / "features", progress, split)
     e = config.eval
-    return robustness(
+    block = robustness(
         performer, demos, tables, e.robust_radii, e.attack_steps, e.attack_batch,
         config.train.answer_rate, config.train.seed,
     )  # fmt: skip
+    return block | {"seconds": time.perf_counter() - start}  # its cost, features included
 
 
 def evaluate(

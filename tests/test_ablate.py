@@ -69,16 +69,21 @@ def test_ablation_writes_table_csv_json_and_resumes(
     csv_lines = (out / "results.csv").read_text().splitlines()
     assert csv_lines[0].startswith("variant,seed,episodes,sr,pwsr") and len(csv_lines) == 5
     assert "| Baseline (`baseline`) | 2 |" in (out / "results.md").read_text()
-    # the paired differences: DialMAT against the baseline (no w/o MAT ran), SR and PWSR
+    # the paired differences: DialMAT against the baseline (no w/o MAT ran), SR and PWSR, and
+    # robust accuracy at the clean point and at each radius of the ladder every arm shares
     pairs = results["comparisons"]
+    radii = resolved["baseline", 0].eval.robust_radii
+    metrics = ["sr", "pwsr", "acc", *(f"rob@{r:g}" for r in radii)]
     assert [(c["variant"], c["reference"], c["metric"]) for c in pairs] == [
-        ("dialmat", "baseline", "sr"),
-        ("dialmat", "baseline", "pwsr"),
+        ("dialmat", "baseline", m) for m in metrics
     ]
-    sr = {r["variant"]: r["sr"] for r in rows}
-    assert pairs[0]["delta"] == pytest.approx(sr["dialmat"] - sr["baseline"])  # same episodes
-    assert "| DialMAT | Baseline | SR |" in (out / "results.md").read_text()
-    assert len((out / "comparisons.csv").read_text().splitlines()) == 3
+    for metric in ("sr", "acc", f"rob@{radii[-1]:g}"):  # the same episodes, the same demos
+        means = {r["variant"]: r[metric] for r in rows}
+        delta = next(c["delta"] for c in pairs if c["metric"] == metric)
+        assert delta == pytest.approx(means["dialmat"] - means["baseline"])
+    table = (out / "results.md").read_text()
+    assert "| DialMAT | Baseline | SR |" in table and "| DialMAT | Baseline | +" in table
+    assert len((out / "comparisons.csv").read_text().splitlines()) == 1 + len(metrics)
     # The plot (`make` installs the plot extra): a PNG of 16 x 3.2 inches at 120 dpi, by hand
     # from report.plot's layout: three panels (SR, PWSR, the paired SR difference), half an
     # inch per arm (2) plus 2.2 for the titles and legend.
@@ -277,16 +282,20 @@ def test_the_shared_stage_caches_what_a_capped_run_reads(tiny_dataset, tmp_path,
     overrides = {**SMALL, "train.max_demos": 5, "data": str(tiny_dataset)}
     config = _config(tiny_dataset, overrides=overrides)
     configs = list(config.runs().values())
-    ablate._features(create_task("dialgrid"), configs, progress=False)
+    splits = ablate._feature_splits(config, configs[0])
+    assert splits == ("train", "pseudo_valid", "pseudo_test")  # robust accuracy reads its demos
+    ablate._features(create_task("dialgrid"), configs, splits, progress=False)
     cache = dialmat_home() / "features"
     written = sorted(cache.rglob("*"))
     task = create_task("dialgrid")
     train = demos_from_episodes(task.load(tiny_dataset, "train").episodes(), task)
     capped = cap_demos(train, 5)
     assert 5 == len(capped) < len(train)
+    test = demos_from_episodes(task.load(tiny_dataset, "pseudo_test").episodes(), task)
     for cfg in configs:
         featurizer = Featurizer(cfg.policy, Vocab.build(all_texts(capped)))
         FeatureTables(featurizer, capped, cache)
+        FeatureTables(featurizer, test, cache)
     assert sorted(cache.rglob("*")) == written  # every table was a cache hit
 
 
