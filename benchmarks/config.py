@@ -4,8 +4,9 @@
 `RunConfig` it returns is validated, written whole to the run's `run.json` (and to an
 ablation's `results.json`), and passed down as it is; workers receive it, never a preset name
 to resolve again. The order is: the defaults (the paper's), the preset's table, the variant's
-table (over `policy`), then the overrides (`--set`, nested or dotted, merged into what is
-there: a sibling field is never reset).
+table (over `policy`), the preset's table for that variant (`arms`: the decisive preset gives
+each method its own budget this way), then the overrides (`--set`, nested or dotted, merged
+into what is there: a sibling field is never reset).
 
 >>> cfg = resolve("quick", "dialmat", seed=1, overrides={"policy.mat.txt.eps": 0.5})
 >>> cfg.policy.mat.txt.eps, cfg.policy.mat.txt.step_size, cfg.policy.mat.ans.eps
@@ -121,6 +122,20 @@ def _check_preset(entry: Entry) -> None:
     ):
         raise ValueError(f"variants must be a non-empty tuple of names, got {variants!r}")
     check_keys(RunConfig, entry.value)  # every key and type, at registration
+    arms = entry.arms
+    if not isinstance(arms, dict) or not all(isinstance(v, dict) for v in arms.values()):
+        raise ValueError(f"arms must map variant names to override tables, got {arms!r}")
+    stray = sorted(set(arms) - set(variants))
+    if stray:
+        raise ValueError(
+            f"arms names variants the preset does not run: {', '.join(stray)}; its variants: "
+            f"{', '.join(variants)}"
+        )
+    for variant, table in arms.items():
+        try:
+            check_keys(RunConfig, table)
+        except ConfigError as exc:
+            raise ValueError(f"arms[{variant!r}]: {exc}") from None
 
 
 PRESETS = Registry(
@@ -129,15 +144,16 @@ PRESETS = Registry(
     "benchmarks.hookspecs",
     ("benchmarks.presets",),
     check=_check_preset,
-    # optional: how many seeds, and which variants, an ablation runs by default
-    info={"seeds": 3, "variants": BUILTIN_VARIANTS},
+    # optional: how many seeds, and which variants, an ablation runs by default, and overrides
+    # of the preset's own for some of them (e.g. each method at its own budget)
+    info={"seeds": 3, "variants": BUILTIN_VARIANTS, "arms": {}},
     errors=(PresetRegistrationError, UnknownPresetError),
 )
 
 
 def preset_info(name: str) -> Entry:
     """The registration of a preset: `.value` its overrides, `.seeds`, `.variants` (an
-    ablation's defaults), `.description`.
+    ablation's defaults), `.arms` (per variant, overrides over the preset's), `.description`.
 
     >>> preset_info("quick").seeds, preset_info("quick").value["train"]["epochs"]
     (3, 3)
@@ -151,10 +167,13 @@ def resolve(
     seed: int = 0,
     overrides: Mapping[str, Any] | None = None,
 ) -> RunConfig:
-    """The run's config: defaults, then the preset, the variant and `overrides` (see above)."""
-    table = preset_info(preset).value
-    config = apply(RunConfig(variant, preset), table)
+    """The run's config: defaults, then the preset, the variant, the preset's table for that
+    variant (its `arms`, if it has one) and `overrides` (see above)."""
+    info = preset_info(preset)
+    config = apply(RunConfig(variant, preset), info.value)
     config = dataclasses.replace(config, policy=make_config(variant, config.policy))
+    if variant in info.arms:
+        config = apply(config, info.arms[variant])
     overrides = merge(overrides or {})
     for key, flag in FIXED.items():
         if _has(overrides, key):

@@ -179,8 +179,13 @@ BUILTIN["decisive"] = (
 )
 
 
+ARMS: dict[str, dict] = {}  # preset -> {variant: overrides over the preset's}
+
+
 @hookimpl
 def register_presets(register):
     for name, (overrides, seeds, description, *variants) in BUILTIN.items():
         more = {"variants": variants[0]} if variants else {}
+        if name in ARMS:
+            more["arms"] = ARMS[name]
         register(name, overrides, description=description, seeds=seeds, **more)

@@ -310,3 +310,38 @@ def test_the_preset_help_names_every_built_in_preset():
     (action,) = [a for a in parser._actions if "--preset" in a.option_strings]
     named = set(action.help.replace(",", " ").split())
     assert set(BUILTIN) <= named, set(BUILTIN) - named
+
+
+def test_a_presets_arms_give_one_variant_its_own_overrides(register_plugin):
+    """`arms`: a table over the preset's for one variant, after the variant's own and before
+    --set (which still wins); arms for a variant the preset does not run are refused."""
+    import benchmarks
+    from benchmarks.config import PresetRegistrationError, preset_info
+
+    class Arms:
+        @benchmarks.hookimpl
+        def register_presets(self, register):
+            budget = {"policy": {"mat": {"options": {"budget": 0.03}}}}
+            register(
+                "tiny-arms", {"train": {"epochs": 2}}, description="", variants=("dialmat-freelb",
+                "dialmat-smart"), arms={"dialmat-freelb": budget, "dialmat-smart": {"train":
+                {"epochs": 5}}},
+            )  # fmt: skip
+
+    register_plugin(Arms(), "arms")
+    freelb = resolve("tiny-arms", "dialmat-freelb")
+    assert freelb.policy.mat.site_config("txt").max_norm == 0.03 and freelb.train.epochs == 2
+    assert resolve("tiny-arms", "dialmat-smart").train.epochs == 5
+    assert resolve("tiny-arms", "dialmat").policy.mat.options == ()  # no arm of its own
+    over = resolve("tiny-arms", "dialmat-smart", overrides={"train.epochs": 7})
+    assert over.train.epochs == 7
+
+    class Stray:
+        @benchmarks.hookimpl
+        def register_presets(self, register):
+            register("tiny-stray", {}, description="", variants=("dialmat",),
+                     arms={"dialmat-r3f": {"train": {"epochs": 1}}})  # fmt: skip
+
+    register_plugin(Stray(), "stray")
+    with pytest.raises(PresetRegistrationError, match="does not run: dialmat-r3f"):
+        preset_info("tiny-stray")
