@@ -1,5 +1,5 @@
 """The reference policy: MAPer (the performer) and the Questioner, the variants (DialMAT, the
-baseline, the paper's ablations), training with MAT, and online episodes.
+baseline, the paper's ablations), training with MAT, online episodes, and robust accuracy.
 
 This package never sees a task: demonstrations come in as `Demo`s and environments are duck-typed
 (see `policies.online`), so the built-in task, DialFRED or a user's own feed it alike.
@@ -18,6 +18,7 @@ from policies.maper import MAPer
 from policies.online import EpisodeRecord, run_episodes
 from policies.policy import Performer, PolicySpec
 from policies.questioner import AskAll, AskAppearance, LearnedQuestioner, NeverAsk, QuestionerNet
+from policies.robust import DemoRobustness, demo_robustness, robustness, site_sets
 from policies.train import train_performer
 from policies.variants import make_config, variant_info, variant_infos
 
@@ -25,6 +26,7 @@ __all__ = [
     "AskAll",
     "AskAppearance",
     "Demo",
+    "DemoRobustness",
     "EpisodeRecord",
     "LearnedQuestioner",
     "MAPer",
@@ -37,10 +39,13 @@ __all__ = [
     "QuestionerNet",
     "TrainConfig",
     "Vocab",
+    "demo_robustness",
     "hookimpl",
     "make_config",
     "qa_statement",
+    "robustness",
     "run_episodes",
+    "site_sets",
     "train_performer",
     "variant_info",
     "variant_infos",
