@@ -89,5 +89,6 @@ nav:
       - policies: api/policies.md
       - benchmarks: api/benchmarks.md
   - Notes:
+      - Budgets, method by method: notes/budgets.md
       - History: notes/history.md
       - Changelog: changelog.md
