@@ -54,7 +54,9 @@ class EvalConfig:
     # below the decisive preset's training radius (0.003) to where clean training loses a
     # quarter of its accuracy
     robust_radii: tuple[float, ...] = (0.001, 0.003, 0.01, 0.03, 0.1)
-    attack_steps: int = 5  # PGD steps of 2.5 radius / steps (10 moved no accuracy by 0.005)
+    # PGD steps of 2.5 radius / steps: 3 costs 0.7x of 5; on quick's DialMAT and w/o MAT, 10
+    # lowered the accuracy at 0.1 r by 0.009 and at the other radii by at most 0.0003
+    attack_steps: int = 3
     attack_batch: int = 64  # demos attacked together, of similar lengths
 
     def __post_init__(self) -> None:
