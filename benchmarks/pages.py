@@ -18,7 +18,11 @@ from benchmarks.report import (
     format_arms,
     format_comparisons,
     format_difference,
+    format_robust_arms,
+    format_robust_comparisons,
+    metric_label,
     power_line,
+    robust_columns,
 )
 from encoders.shared.atomic import atomic_write_text
 
@@ -51,10 +55,15 @@ def format_page(
     if notes:
         lines += ["## Notes", "", notes.strip(), ""]
     lines += ["## Arms", "", format_arms(results), ""]
+    shown = [r for r in pairs if r["metric"] in paired.METRICS]  # robust: a table of its own
     if pairs:
         lines += ["## Paired differences", "", format_comparisons(pairs, labels), ""]
-        if not any(r["mde"] is not None and r["mde"] > paired.MDE_TARGET for r in pairs):
-            lines += [power_line(pairs), ""]  # the table has the line when power is short
+        if not any(r["mde"] is not None and r["mde"] > paired.MDE_TARGET for r in shown):
+            lines += [power_line(shown), ""]  # the table has the line when power is short
+    if robust_columns(results):
+        lines += ["## Robust accuracy", "", format_robust_arms(results), ""]
+        if len(pairs) > len(shown):
+            lines += [format_robust_comparisons(pairs, labels), ""]
     return "\n".join(lines)
 
 
@@ -120,13 +129,13 @@ def _headline(pairs: Sequence[dict[str, Any]], labels: dict[str, str]) -> list[s
         one_seed = f"{r['delta']:+.3f} (1 seed)"
         estimate = format_difference(r) if r["ci_low"] is not None else one_seed
         by_pair.setdefault((r["variant"], r["reference"]), []).append(
-            f"{r['metric'].upper()} {estimate}"
+            f"{metric_label(r['metric'])} {estimate}"
         )
     lines = ["Paired differences, variant - reference, mean [95% CI]:", ""]
     for (variant, reference), stats in by_pair.items():
         lines.append(f"- {_pair(labels, variant, reference)}: {', '.join(stats)}")
     clear = [
-        f"{_pair(labels, r['variant'], r['reference'])} {r['metric'].upper()} "
+        f"{_pair(labels, r['variant'], r['reference'])} {metric_label(r['metric'])} "
         f"{format_difference(r)}"
         for r in pairs
         if r["ci_low"] is not None and (r["ci_low"] > 0 or r["ci_high"] < 0)

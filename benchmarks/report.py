@@ -38,6 +38,21 @@ def robust_radii(results: dict[str, Any]) -> list[float]:
     return [parse_robust(m)[1] for m in robust_columns(results)[1:]]
 
 
+def metric_label(metric: str) -> str:
+    """A metric's name in words, as the tables and pages show it.
+
+    >>> [metric_label(m) for m in ("sr", "acc", "rob@0.1", "rob-mat@0.1")]
+    ['SR', 'clean acc.', 'acc. at 0.1 r', 'own-site acc. at 0.1 r']
+    """
+    if metric == CLEAN_ACCURACY:
+        return "clean acc."
+    parsed = parse_robust(metric)
+    if parsed is None:
+        return metric.upper()
+    sites, radius = parsed
+    return f"{'' if sites == 'all' else 'own-site '}acc. at {radius:g} r"
+
+
 def bootstrap_ci(
     values: Sequence[float], resamples: int = 10_000, seed: int = 0, level: float = 0.95
 ) -> tuple[float, float]:

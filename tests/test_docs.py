@@ -342,6 +342,11 @@ def test_the_readmes_headline_numbers_are_the_results_pages(page, section):
 
             paper = variant_info(variant).paper
             assert row["paper SR"] == ("-" if paper is None else f"{paper[0]:.2f}"), variant
+        robust = robust_arms(text).get(variant, {})
+        for header, cell in row.items():
+            if header.startswith(ROBUST):  # "robust acc. 0.1 r": the page's "0.1 r" column
+                radius = header.removeprefix(ROBUST)
+                assert robust.get(radius, "").startswith(cell), (variant, header, cell, robust)
     claim = re.search(rf"DialMAT - w/o MAT: ({NUMBER}) SR \[({NUMBER}), ({NUMBER})\]", section)
     assert claim, section
     found = paired(text, "DialMAT", "w/o MAT")
@@ -349,6 +354,25 @@ def test_the_readmes_headline_numbers_are_the_results_pages(page, section):
     mde = re.search(r"MDE (\d\.\d{3})", section[claim.end() :])
     if mde:
         assert found[3] == mde.group(1)
+    said = rf"DialMAT - w/o MAT at (\S+ r): ({NUMBER}) \[({NUMBER}), ({NUMBER})\]"
+    for radius, *numbers in re.findall(said, section):  # in the robust paired table
+        cells = [r for t in tables(text) for r in t if r.get("variant") == "DialMAT"
+                 and r.get("reference") == "w/o MAT" and radius in r]  # fmt: skip
+        assert cells and re.findall(NUMBER, cells[0][radius]) == numbers, (radius, numbers)
+
+
+ROBUST = "robust acc. "  # a README column of robust accuracy at a radius
+
+
+def robust_arms(text: str) -> dict[str, dict[str, str]]:
+    """variant name -> {radius column ("0.1 r"): cell} of the page's robust accuracy table."""
+    found: dict[str, dict[str, str]] = {}
+    for table in tables(text):
+        for row in table:
+            variant = re.search(r"\(`([\w-]+)`\)", next(iter(row.values()), ""))
+            if variant and "clean" in row and "SR" not in row:
+                found[variant.group(1)] = row
+    return found
 
 
 @pytest.mark.parametrize(
