@@ -19,6 +19,7 @@ from benchmarks.cli import (
     policies,
     report,
     scripted,
+    sweep,
     tasks,
     train,
 )
@@ -35,6 +36,7 @@ COMMANDS = (
     train,
     ablate,
     report,
+    sweep,
     evaluate,
 )
 

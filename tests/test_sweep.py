@@ -1,0 +1,72 @@
+"""A budget sweep's tables (benchmarks.sweep, `dialmat sweep`): every point paired with one
+reference arm, the rule of docs/notes/budgets.md, unfinished points named and left out."""
+
+import json
+
+import numpy as np
+import pytest
+
+from benchmarks import sweep
+from benchmarks.cli import main
+
+
+def _ablation(folder, variant, success):
+    """An ablation's results.json of one arm, (seeds, episodes) success, 2 steps of 2 each."""
+    runs = []
+    for seed, row in enumerate(success):
+        episodes = [
+            {"key": f"t{k}:0", "success": bool(v), "steps": 2, "expert_steps": 2}
+            for k, v in enumerate(row)
+        ]
+        runs.append(
+            {"variant": variant, "seed": seed, "episodes": episodes,
+             "summary": {"sr": float(np.mean(row)), "pwsr": float(np.mean(row)),
+                         "questions_per_episode": 0.0}}
+        )  # fmt: skip
+    config = {"split": "pseudo_valid", "questioner": "learned", "preset": "decisive"}
+    results = {
+        "config": config | {"variants": [variant], "seeds": list(range(len(success)))},
+        "variants": [{"name": variant, "label": variant, "paper": None}],
+        "runs": runs,
+    }
+    folder.mkdir(parents=True)
+    (folder / "results.json").write_text(json.dumps(results))
+
+
+def test_the_sweep_pairs_each_point_and_applies_the_rule(tmp_path, capsys):
+    ref = np.array([[1, 0, 0, 0], [0, 1, 0, 0]])
+    _ablation(tmp_path / "no-mat", "dialmat-no-mat", ref)
+    _ablation(tmp_path / "freelb-0.003", "dialmat-freelb", np.array([[1, 1, 0, 0], [0, 1, 0, 0]]))
+    _ablation(tmp_path / "freelb-0.03", "dialmat-freelb", np.array([[1, 1, 1, 0], [0, 1, 0, 0]]))
+    # r3f: two budgets at the same SR to three decimals; the smaller wins
+    _ablation(tmp_path / "r3f-0.0003", "dialmat-r3f", np.array([[1, 1, 0, 0], [0, 1, 0, 0]]))
+    _ablation(tmp_path / "r3f-0.003", "dialmat-r3f", np.array([[1, 0, 0, 0], [1, 1, 0, 0]]))
+    (tmp_path / "smart-3").mkdir()  # started, no results.json yet
+    points, reference, pending = sweep.load(tmp_path)
+    assert [(p.method, p.budget) for p in points] == [
+        ("freelb", 0.003), ("freelb", 0.03), ("r3f", 0.0003), ("r3f", 0.003)
+    ]  # fmt: skip
+    assert pending == ["smart-3"]
+    table = sweep.rows(points, reference)
+    # freelb 0.03 - w/o MAT: seed 0 solves 2 more of 4, seed 1 none: (2/4 + 0) / 2
+    assert table[1]["vs_reference"]["delta"] == pytest.approx(0.25)
+    assert table[1]["sr"] == pytest.approx((3 / 4 + 1 / 4) / 2)
+    means = {"freelb": {0.003: 0.375, 0.03: 0.5}, "r3f": {0.0003: 0.375, 0.003: 0.375}}
+    assert sweep.choose(means) == {"freelb": 0.03, "r3f": 0.0003}
+    assert main(["sweep", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "| freelb | - | 0.375 | 0.500 | 0.03 |" in out
+    assert "| r3f | 0.375 | 0.375 | - | 0.0003 |" in out
+    assert "Not finished: smart-3." in out
+    page = tmp_path / "page.md"
+    assert main(["sweep", str(tmp_path), "--page", str(page)]) == 0
+    assert "| freelb | 0.03 | `dialmat-freelb` | 2 | 0.500 [" in page.read_text()
+
+
+def test_a_folder_that_is_not_a_sweep_is_named(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no no-mat/results.json"):
+        sweep.load(tmp_path)
+    _ablation(tmp_path / "no-mat", "dialmat-no-mat", np.array([[1, 0], [0, 1]]))
+    (tmp_path / "notes").mkdir()
+    with pytest.raises(ValueError, match="notes: not a sweep point"):
+        sweep.load(tmp_path)
