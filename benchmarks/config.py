@@ -133,6 +133,12 @@ def _check_preset(entry: Entry) -> None:
             f"arms names variants the preset does not run: {', '.join(stray)}; its variants: "
             f"{', '.join(variants)}"
         )
+    references = entry.references
+    if not isinstance(references, tuple) or not set(references) <= set(variants):
+        raise ValueError(
+            f"references must be a tuple of the preset's variants ({', '.join(variants)}), got "
+            f"{references!r}"
+        )
     for variant, table in arms.items():
         try:
             check_keys(RunConfig, table)
@@ -146,16 +152,18 @@ PRESETS = Registry(
     "benchmarks.hookspecs",
     ("benchmarks.presets",),
     check=_check_preset,
-    # optional: how many seeds, and which variants, an ablation runs by default, and overrides
-    # of the preset's own for some of them (e.g. each method at its own budget)
-    info={"seeds": 3, "variants": BUILTIN_VARIANTS, "arms": {}},
+    # optional: how many seeds, and which variants, an ablation runs by default, overrides of
+    # the preset's own for some of them (e.g. each method at its own budget), and the arms its
+    # ablation compares every other with (() for the runner's default: w/o MAT, the baseline)
+    info={"seeds": 3, "variants": BUILTIN_VARIANTS, "arms": {}, "references": ()},
     errors=(PresetRegistrationError, UnknownPresetError),
 )
 
 
 def preset_info(name: str) -> Entry:
     """The registration of a preset: `.value` its overrides, `.seeds`, `.variants` (an
-    ablation's defaults), `.arms` (per variant, overrides over the preset's), `.description`.
+    ablation's defaults), `.arms` (per variant, overrides over the preset's), `.references`
+    (what its ablation compares with by default; () for the runner's), `.description`.
 
     >>> preset_info("quick").seeds, preset_info("quick").value["train"]["epochs"]
     (3, 3)

@@ -180,6 +180,9 @@ BUILTIN["decisive"] = (
 
 
 ARMS: dict[str, dict] = {}  # preset -> {variant: overrides over the preset's}
+# The decisive test compares every arm with w/o MAT and with the random control (the same norm
+# along random directions: is it the adversarial direction that helps, or any noise?).
+REFERENCES = {"decisive": ("dialmat-no-mat", "dialmat-random")}
 
 
 @hookimpl
@@ -188,4 +191,6 @@ def register_presets(register):
         more = {"variants": variants[0]} if variants else {}
         if name in ARMS:
             more["arms"] = ARMS[name]
+        if name in REFERENCES:
+            more["references"] = REFERENCES[name]
         register(name, overrides, description=description, seeds=seeds, **more)

@@ -345,3 +345,10 @@ def test_a_presets_arms_give_one_variant_its_own_overrides(register_plugin):
     register_plugin(Stray(), "stray")
     with pytest.raises(PresetRegistrationError, match="does not run: dialmat-r3f"):
         preset_info("tiny-stray")
+
+
+def test_a_preset_names_its_ablations_references():
+    from benchmarks.config import preset_info
+
+    assert preset_info("decisive").references == ("dialmat-no-mat", "dialmat-random")
+    assert preset_info("quick").references == ()  # the runner's default: w/o MAT, the baseline

@@ -52,8 +52,8 @@ def add_parser(sub) -> None:
     ab.add_argument(
         "--compare-to",
         default=None,
-        help="comma-separated references of the paired differences (default: "
-        "dialmat-no-mat,baseline, those the ablation runs)",
+        help="comma-separated references of the paired differences (default: the preset's, "
+        "else dialmat-no-mat,baseline; those the ablation runs)",
     )
     ab.add_argument(
         "--device", default="cpu", help="cpu (default) or cuda: where the runs train and evaluate"
@@ -81,6 +81,7 @@ def add_parser(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from benchmarks import ablate, paired
+    from benchmarks.config import preset_info
 
     if args.jobs is not None and args.jobs < 1:
         raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
@@ -97,7 +98,8 @@ def run(args: argparse.Namespace) -> int:
         args.questioner,
     )
     jobs = args.jobs or os.cpu_count() or 1
-    references = tuple(names(args.compare_to)) if args.compare_to else paired.REFERENCES
+    own = preset_info(args.preset).references  # the preset's, e.g. decisive's random control
+    references = tuple(names(args.compare_to)) if args.compare_to else own or paired.REFERENCES
     results = ablate.ablate(
         config, args.out, jobs, args.restart, args.progress, references, args.device
     )
