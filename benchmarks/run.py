@@ -264,10 +264,12 @@ def eval_run(
     data: str | Path | None = None,
     restart: bool = False,
 ) -> dict[str, Any]:
-    """Online evaluation of a trained run on a split; writes `eval_file(...)`. An evaluation
-    done before is read back, not repeated, unless `restart`. With `loss`, the summary also has
-    the split's teacher-forced loss (`split_loss`). `data`: where the run's dataset is now, if
-    it moved since training."""
+    """Online evaluation of a trained run on a split; writes `eval_file(...)`. With the run's
+    `eval.robust_radii` (the default), the file also has robust accuracy on the evaluated
+    episodes' expert demos (`robust`, per demo; `acc` and `rob@R` in the summary). An evaluation
+    done before is read back, not repeated, unless `restart`; one without what is asked for now
+    gains it, keeping its episodes. With `loss`, the summary also has the split's teacher-forced
+    loss (`split_loss`). `data`: where the run's dataset is now, if it moved since training."""
     if questioner not in QUESTIONERS:
         raise ValueError(f"unknown questioner {questioner!r}; valid: {', '.join(QUESTIONERS)}")
     if episodes is not None and episodes < 1:
@@ -308,8 +310,11 @@ def eval_run(
     if loss and "loss" not in result["summary"]:  # the whole split, the performer loaded
         result["summary"]["loss"] = _demo_loss(performer, task, every, config, progress, split)
     if robust and "robust" not in result:  # on the demos of the episodes evaluated online
+        start = time.perf_counter()
         result["robust"] = _robustness(performer, task, eps, config, progress, split)
         result["summary"] |= robust_summary(result["robust"])
+        # its cost, features included: kept here, out of the results, which a rerun reproduces
+        result.setdefault("seconds", {})["robust"] = time.perf_counter() - start
     atomic_write_json(path, result)
     return result
 
@@ -337,15 +342,13 @@ def _demo_loss(performer, task, episodes: Sequence, config: RunConfig, progress,
 def _robustness(performer, task, episodes: Sequence, config: RunConfig, progress, split) -> dict:
     """`policies.robust.robustness` of the performer on the episodes' expert demos, the answers
     shown as in validation, the attack as `config.eval` says."""
-    start = time.perf_counter()
     demos = demos_from_episodes(episodes, task)
     tables = FeatureTables(performer.featurizer, demos, home() / "features", progress, split)
     e = config.eval
-    block = robustness(
+    return robustness(
         performer, demos, tables, e.robust_radii, e.attack_steps, e.attack_batch,
         config.train.answer_rate, config.train.seed,
     )  # fmt: skip
-    return block | {"seconds": time.perf_counter() - start}  # its cost, features included
 
 
 def evaluate(

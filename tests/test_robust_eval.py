@@ -111,7 +111,7 @@ def test_every_evaluation_file_has_each_demos_outcome(tiny_dataset, tmp_path, en
     path.write_text(json.dumps(old))
     again = run.eval_run(out, "pseudo_test", "never", progress=False)
     assert again["episodes"][0]["steps"] == 999
-    assert again["robust"]["demos"] == block["demos"] and block["seconds"] > 0
+    assert again["robust"] == block and again["seconds"]["robust"] > 0  # its cost, kept apart
     assert json.loads(path.read_text())["summary"]["acc"] == result["summary"]["acc"]
     off = tmp_path / "off"
     _train(tiny_dataset, off, "eval.robust_radii=[]")

@@ -119,7 +119,10 @@ def test_train_and_eval_through_the_cli(tiny_dataset, tmp_path, env, capsys):
     assert never["summary"]["questions_per_episode"] == 0
     assert asked["summary"]["questions_per_episode"] >= 1
     assert len(never["episodes"]) == never["summary"]["episodes"] > 0
-    assert "SR" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "SR" in printed
+    clean = f"clean {never['summary']['acc']:.3f}  0.001 r {never['summary']['rob@0.001']:.3f}"
+    assert f"robust accuracy on its expert demos: {clean}" in printed
     # --loss: the kept checkpoint is the one with the lowest pseudo_valid loss, so measuring
     # that loss again gives the history's minimum; another split gives its own
     history = json.loads((out / "performer" / "history.json").read_text())["history"]

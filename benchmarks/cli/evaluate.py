@@ -66,6 +66,8 @@ def run(args: argparse.Namespace) -> int:
         args.data,
         args.restart,
     )
+    from benchmarks.metrics import robust_metric
+
     s = result["summary"]
     if args.json == "-":
         print(json.dumps(result, indent=2))
@@ -78,6 +80,10 @@ def run(args: argparse.Namespace) -> int:
         f"invalid {s['invalid_question_rate']:.2f}"
         + (f"  loss {s['loss']:.4f}" if args.loss else "")
     )
+    if "robust" in result:  # the accuracy under attack, on all four input projections
+        radii = result["robust"]["attack"]["radii"]
+        at = "  ".join(f"{r:g} r {s[robust_metric(r)]:.3f}" for r in radii)
+        print(f"robust accuracy on its expert demos: clean {s['acc']:.3f}  {at}")
     if args.json:
         atomic_write_json(args.json, result)
     return 0
