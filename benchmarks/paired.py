@@ -15,7 +15,9 @@ together (the same seeds, the same episodes), which is what pairing buys: what t
   80% of the time with this many seeds and episodes, (z_0.95 + z_0.80) x the resamples' standard
   deviation (a normal approximation with the observed seed and episode variance).
 
-A per-arm interval is the same bootstrap of one arm's per-episode values.
+A per-arm interval is the same bootstrap of one arm's per-episode values. Robust accuracy
+(`benchmarks.metrics.demo_values`) has one value per expert demo, keyed by its episode's key, so
+it pairs the same way, demo by demo within a seed, when both arms were attacked alike.
 
 The statistics take (seeds, episodes) arrays and return numbers, as rliable's interval
 estimates do; `arm_matrix`, `paired_arrays` and `compare` only pull those arrays out of a
