@@ -5,8 +5,8 @@ A sweep is a folder of ablations, one per point, named `<method>-<budget>` (`fre
 the reference's, `no-mat`, all on the same split, seeds and episodes. A point holds one arm,
 which is paired with the reference arm (`report.merge`), episode by episode within a seed.
 
-The rule, stated before the sweep ran: a method's budget is the point with the highest mean SR,
-a tie at three decimals going to the smaller budget.
+The rule (docs/notes/budgets.md): a method's budget is the point with the highest mean SR, a
+tie at three decimals going to the smaller budget.
 
 >>> choose({"moment": {0.003: 0.3504, 0.03: 0.3496}, "r3f": {0.0003: 0.31, 0.003: 0.3102}})
 {'moment': 0.003, 'r3f': 0.0003}
