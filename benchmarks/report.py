@@ -458,8 +458,11 @@ def _plot_differences(ax, diffs: list[dict[str, Any]], results: dict[str, Any]) 
 
 def plot_robust(results: dict[str, Any], path: str | Path) -> bool:
     """Robust accuracy against the attack's radius, a curve per arm with its 95% interval as a
-    band, as a PNG; False without matplotlib or without robust accuracy in `results`. The radii
-    (a 1-3-10 ladder) are evenly spaced, the clean point first."""
+    band, and beside it, where the results hold them, the paired differences from the first
+    reference (w/o MAT by default), as a PNG; False without matplotlib or without robust
+    accuracy in `results`. The radii (a 1-3-10 ladder) are evenly spaced, the clean point
+    first. The arms' bands share the seeds' spread and overlap; the paired panel is the one to
+    read a difference from."""
     columns = robust_columns(results)
     rows = [r for r in table_rows(results) if columns and r[CLEAN_ACCURACY + "_values"]]
     if not rows:
@@ -471,29 +474,62 @@ def plot_robust(results: dict[str, Any], path: str | Path) -> bool:
         import matplotlib.pyplot as plt
     except ImportError:
         return False
-    fig, ax = plt.subplots(figsize=(9, 5.5), layout="constrained")
+    pairs = [c for c in comparisons(results) if c["metric"] in columns and c["ci_low"] is not None]
+    reference = pairs[0]["reference"] if pairs else None
+    pairs = [c for c in pairs if c["reference"] == reference]
+    fig, axes = plt.subplots(1, 2 if pairs else 1, figsize=(16 if pairs else 9, 5.5),
+                             layout="constrained", squeeze=False)  # fmt: skip
     x = np.arange(len(columns))
+    ticks = ["clean", *(f"{r:g} r" for r in robust_radii(results))]
     colours = plt.get_cmap("tab10" if len(rows) <= 10 else "tab20")
-    for i, row in enumerate(rows):
-        colour = colours(i % colours.N)
-        mean = [row[m] for m in columns]
-        ax.plot(x, mean, "o-", color=colour, lw=1.5, ms=4, label=row["label"])
+    colour_of = {row["variant"]: colours(i % colours.N) for i, row in enumerate(rows)}
+    ax = axes[0][0]
+    for row in rows:
+        colour = colour_of[row["variant"]]
+        ax.plot(x, [row[m] for m in columns], "o-", color=colour, lw=1.5, ms=4, label=row["label"])
         if all(row[m + "_ci"] is not None for m in columns):
             lo, hi = zip(*(row[m + "_ci"] for m in columns))
             ax.fill_between(x, lo, hi, color=colour, alpha=0.15, lw=0)
-    ax.set_xticks(x, ["clean", *(f"{r:g} r" for r in robust_radii(results))])
-    ax.set_xlabel("L2 PGD radius on all four input projections (a fraction of the clean norm r)")
     ax.set_ylabel("teacher-forced action accuracy")
-    ax.grid(alpha=0.3)
     ax.legend(fontsize=8, frameon=False, loc="lower left")
-    ax.set_title(
-        f"robust accuracy on {results['config']['split']}, preset "
-        f"{results['config']['preset']!r}: mean over seeds and demos, 95% two-level CI"
+    ax.set_title("per arm: mean over seeds and demos, 95% two-level CI")
+    if pairs:
+        _plot_robust_differences(axes[0][1], pairs, columns, colour_of, arm_labels(results))
+    for ax in axes[0]:
+        ax.set_xticks(x, ticks)
+        ax.set_xlabel("L2 PGD radius on all four input projections (a fraction of the clean r)")
+        ax.grid(alpha=0.3)
+    fig.suptitle(
+        f"robust accuracy on {results['config']['split']}, preset {results['config']['preset']!r}"
     )
     with atomic_open(path, "wb") as f:
         fig.savefig(f, format="png", dpi=120)
     plt.close(fig)
     return True
+
+
+def _plot_robust_differences(ax, pairs, columns, colour_of, labels) -> None:
+    """Paired robust-accuracy differences from one reference, a curve per arm with its 95%
+    interval as error bars, against a zero line."""
+    reference = pairs[0]["reference"]
+    by_variant: dict[str, dict[str, dict[str, Any]]] = {}
+    for c in pairs:
+        by_variant.setdefault(c["variant"], {})[c["metric"]] = c
+    x = np.arange(len(columns))
+    for k, (variant, cells) in enumerate(by_variant.items()):
+        shift = (k - (len(by_variant) - 1) / 2) * 0.06  # side by side, not on top of each other
+        shown = [m for m in columns if m in cells]
+        at = np.array([columns.index(m) for m in shown]) + shift
+        delta = np.array([cells[m]["delta"] for m in shown])
+        lo = delta - np.array([cells[m]["ci_low"] for m in shown])
+        hi = np.array([cells[m]["ci_high"] for m in shown]) - delta
+        ax.errorbar(at, delta, yerr=[lo, hi], fmt="o-", ms=3, lw=1, capsize=2,
+                    color=colour_of.get(variant), label=labels.get(variant, variant))  # fmt: skip
+    ax.axhline(0.0, color="k", lw=1)
+    ax.set_xlim(x[0] - 0.5, x[-1] + 0.5)
+    ax.set_ylabel(f"difference from {labels.get(reference, reference)}")
+    ax.legend(fontsize=8, frameon=False, loc="upper left")
+    ax.set_title(f"paired, arm - {labels.get(reference, reference)}: demo by demo, 95% CI")
 
 
 def render(results: dict[str, Any], out: str | Path) -> list[Path]:

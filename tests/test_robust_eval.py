@@ -3,6 +3,7 @@ under L2 PGD (policies.robust), in every evaluation file, results.json, its comp
 tables, the CSV and the paired comparisons."""
 
 import json
+import struct
 
 import numpy as np
 import pytest
@@ -171,6 +172,13 @@ def test_robust_accuracy_is_compared_demo_by_demo_and_tabled(tmp_path):
     packed = results_file.compact(results)
     assert "robust" not in json.dumps(packed["runs"][0].get("summary", {}))
     assert results_file.expand(json.loads(json.dumps(packed))) == results
+    # robust.png: 16 x 5.5 inches at 120 dpi with the paired panel beside the arms' curves (from
+    # report.plot_robust's layout), 9 x 5.5 with no comparison to draw
+    for pairs, width in ((results["comparisons"], 16), ([], 9)):
+        png = tmp_path / f"robust-{width}.png"
+        assert report.plot_robust(results | {"comparisons": pairs}, png)
+        assert struct.unpack(">II", png.read_bytes()[16:24]) == (width * 120, round(5.5 * 120))
+    assert not report.plot_robust({**results, "runs": []}, tmp_path / "none.png")
     results["runs"][0]["robust"]["attack"]["steps"] = 10
     with pytest.warns(UserWarning, match="attacked differently"):
         left = paired.compare(results, ("b",))
