@@ -33,6 +33,7 @@ results.json. Rendering them is `benchmarks.report`'s.
 
 from __future__ import annotations
 
+import functools
 import warnings
 from collections.abc import Sequence
 from typing import Any
@@ -76,6 +77,15 @@ def two_level_means(
 
 def interval(values: np.ndarray, resamples: int = 10_000, seed: int = 0, level: float = 0.95):
     """(low, high) of the two-level bootstrap of `values`' mean."""
+    values = np.ascontiguousarray(values, dtype=float)
+    return _interval(values.shape, values.tobytes(), resamples, seed, level)
+
+
+@functools.lru_cache(maxsize=512)
+def _interval(shape, data: bytes, resamples: int, seed: int, level: float) -> tuple[float, float]:
+    # Deterministic in its inputs, and a report asks for each arm's interval once per table and
+    # plot (8 metrics x 10 arms of 10 x 569 values: ~0.4 s each), so it is kept by value.
+    values = np.frombuffer(data).reshape(shape)
     tail = (1 - level) / 2 * 100
     lo, hi = np.percentile(two_level_means(values, resamples, seed), [tail, 100 - tail])
     return float(lo), float(hi)
