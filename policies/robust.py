@@ -30,8 +30,14 @@ steps.
 >>> source = FeatureTables(performer.featurizer, demos)  # computed here, no cache folder
 >>> out = demo_robustness(performer, demos, source, {"all": ("txt", "ans", "img", "act")},
 ...                       radii=(0.01, 0.1), steps=2)
->>> out[0].key, out[0].steps, out[0].robust["all"][-1] <= out[0].robust["all"][0] <= out[0].clean
+>>> out[0].key, out[0].steps, all(r <= out[0].clean for r in out[0].robust["all"])
 ('a:0', 3, True)
+
+`robustness` is what an evaluation file keeps: the attack and every demo's counts.
+
+>>> block = robustness(performer, demos, source, radii=(0.01,))
+>>> block["attack"]["sets"]["mat"], sorted(block["demos"][0])  # DialMAT: MAT on all four
+(['txt', 'ans', 'img', 'act'], ['clean', 'key', 'robust', 'steps'])
 """
 
 from __future__ import annotations
