@@ -187,7 +187,8 @@ def format_robust_arms(results: dict[str, Any]) -> str:
         if not row[CLEAN_ACCURACY + "_values"]:
             continue  # not run, or evaluated without it
         cells = " | ".join(_cell(row, m) for m in columns)
-        lines.append(f"| {row['label']} (`{row['variant']}`) | {row['seeds']} | {cells} |")
+        seeds = len(row[CLEAN_ACCURACY + "_values"])  # those measured (all, unless turned off)
+        lines.append(f"| {row['label']} (`{row['variant']}`) | {seeds} | {cells} |")
     return "\n".join(lines)
 
 
