@@ -3,7 +3,9 @@ rule that picks each method's budget (docs/notes/budgets.md).
 
 A sweep is a folder of ablations, one per point, named `<method>-<budget>` (`freelb-0.03`), and
 the reference's, `no-mat`, all on the same split, seeds and episodes. A point holds one arm,
-which is paired with the reference arm (`report.merge`), episode by episode within a seed.
+which is paired with the reference arm (`report.merge`), episode by episode within a seed. An
+optional `plan.json` ({method: [budgets]}) names the points planned, so that a point not started
+yet counts as unfinished and its method gets no budget before it has run.
 
 The rule (docs/notes/budgets.md): a method's budget is the point with the highest mean SR, a
 tie at three decimals going to the smaller budget.
@@ -14,6 +16,7 @@ tie at three decimals going to the smaller budget.
 
 from __future__ import annotations
 
+import json
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -23,6 +26,7 @@ from typing import Any
 from benchmarks import paired, report, results_file
 
 REFERENCE = "no-mat"  # the folder of the reference arm
+PLAN = "plan.json"  # optional: {method: [budgets]}, the points planned
 POINT = re.compile(r"^(?P<method>[a-z0-9_]+(?:-[a-z0-9_]+)*?)-(?P<budget>\d[\d.e+-]*)$")
 
 
@@ -66,6 +70,12 @@ def load(folder: str | Path) -> tuple[list[Point], dict[str, Any], list[str]]:
         budget = float(match["budget"])
         points.append(Point(match["method"], budget, sub, variants[0], results))
     points.sort(key=lambda p: (p.method, p.budget))
+    plan = folder / PLAN
+    if plan.is_file():
+        planned = json.loads(plan.read_text())
+        names = {f"{method}-{b:g}" for method, budgets in planned.items() for b in budgets}
+        started = {p.folder.name for p in points} | set(pending)
+        pending = sorted(set(pending) | (names - started))  # and those not started yet
     return points, results_file.load(reference), pending
 
 

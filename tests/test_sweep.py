@@ -58,6 +58,12 @@ def test_the_sweep_pairs_each_point_and_applies_the_rule(tmp_path, capsys):
     assert "| freelb | - | 0.375 | 0.500 | 0.03 |" in out
     assert "| r3f | 0.375 | 0.375 | - | 0.0003 |" in out
     assert "Not finished: smart-3." in out
+    # a plan names a point not started: its method gets no budget yet
+    (tmp_path / "plan.json").write_text(json.dumps({"freelb": [0.003, 0.03, 0.3]}))
+    assert sweep.load(tmp_path)[2] == ["freelb-0.3", "smart-3"]
+    assert main(["sweep", str(tmp_path)]) == 0
+    assert "| freelb | - | 0.375 | 0.500 | not yet |" in capsys.readouterr().out
+    (tmp_path / "plan.json").unlink()
     page = tmp_path / "page.md"
     assert main(["sweep", str(tmp_path), "--page", str(page)]) == 0
     assert "| freelb | 0.03 | `dialmat-freelb` | 2 | 0.500 [" in page.read_text()
