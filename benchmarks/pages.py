@@ -126,10 +126,8 @@ def _headline(pairs: Sequence[dict[str, Any]], labels: dict[str, str]) -> list[s
         return ["No arms were compared."]
     by_pair: dict[tuple[str, str], list[str]] = {}
     for r in pairs:
-        one_seed = f"{r['delta']:+.3f} (1 seed)"
-        estimate = format_difference(r) if r["ci_low"] is not None else one_seed
         by_pair.setdefault((r["variant"], r["reference"]), []).append(
-            f"{metric_label(r['metric'])} {estimate}"
+            f"{metric_label(r['metric'])} {format_difference(r)}"
         )
     lines = ["Paired differences, variant - reference, mean [95% CI]:", ""]
     for (variant, reference), stats in by_pair.items():

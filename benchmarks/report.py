@@ -209,7 +209,7 @@ def format_robust_comparisons(rows: Sequence[dict[str, Any]], labels: dict[str, 
         "| --- | --- | " + " | ".join("---" for _ in names) + " | --- | --- |",
     ]
     for (variant, reference), cells in by_pair.items():
-        shown = [_difference(cells[m]) if m in cells else "-" for m in metrics]
+        shown = [format_difference(cells[m]) if m in cells else "-" for m in metrics]
         mdes = [c["mde"] for c in cells.values() if c["mde"] is not None]
         mde = f"{max(mdes):.3f}" if mdes else "-"
         first = next(iter(cells.values()))
@@ -218,10 +218,6 @@ def format_robust_comparisons(rows: Sequence[dict[str, Any]], labels: dict[str, 
             f"{' | '.join(shown)} | {mde} | {first['seeds']} x {first['episodes']} |"
         )
     return "\n".join(lines)
-
-
-def _difference(r: dict[str, Any]) -> str:
-    return format_difference(r) if r["ci_low"] is not None else f"{r['delta']:+.3f} (1 seed)"
 
 
 def format_arms(results: dict[str, Any]) -> str:
@@ -304,6 +300,9 @@ def power_line(rows: Sequence[dict[str, Any]]) -> str:
 
 
 def format_difference(r: dict[str, Any]) -> str:
+    """A paired difference and its interval, or with one seed (no interval) the mean alone."""
+    if r["ci_low"] is None:
+        return f"{r['delta']:+.3f} (1 seed)"
     return f"{r['delta']:+.3f} [{r['ci_low']:+.3f}, {r['ci_high']:+.3f}]"
 
 

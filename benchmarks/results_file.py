@@ -144,7 +144,7 @@ def _robust_columns(block: dict[str, Any], shared: dict[str, list]) -> dict[str,
     """A run's robust block as columns: the attack, the clean counts, per site set a column of
     robust counts per radius; the demos' keys and steps only where they are not `shared`."""
     demos = block["demos"]
-    out: dict[str, Any] = {k: v for k, v in block.items() if k != "demos"}  # attack, seconds
+    out: dict[str, Any] = {"attack": block["attack"]}
     out |= {c: [d[c] for d in demos] for c in DEMO_SHARED if [d[c] for d in demos] != shared[c]}
     out["clean"] = [d["clean"] for d in demos]
     sets = block["attack"]["sets"]
@@ -168,10 +168,7 @@ def _robust_block(columns: dict[str, Any], shared: dict[str, list]) -> dict[str,
         }
         for j, (key, steps) in enumerate(zip(given["key"], given["steps"]))
     ]
-    rest = {
-        k: v for k, v in columns.items() if k not in (*DEMO_SHARED, "attack", "clean", "robust")
-    }
-    return {"attack": columns["attack"], "demos": demos} | rest  # the order eval_run writes
+    return {"attack": columns["attack"], "demos": demos}
 
 
 def _seeded(config: dict[str, Any], seed: int | None) -> dict[str, Any]:
