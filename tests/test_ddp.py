@@ -77,6 +77,15 @@ def start(rank, store):
     return inner, model, calls, tokens[share], labels[share]
 
 
+def finish():
+    """Tear down only once both ranks are past their last collective: a rank that destroys its
+    group while its peer's gloo threads still talk to it can abort at exit ("terminate called
+    without an active exception", seen once in CI). The caller drops its DDP wrappers first,
+    so that no reducer outlives the group."""
+    dist.barrier()
+    dist.destroy_process_group()
+
+
 def spawn(worker, tmp_path):
     """Run `worker(rank, store, out)` on WORLD processes; each rank's saved result."""
     ctx = mp.get_context("spawn")
@@ -100,7 +109,8 @@ def worker(rank, store, out):
     calls.clear()
     ascent_grads, delta = run(model, inner, tokens, labels, ddp_model=model)
     torch.save({"grads": ascent_grads, "delta": delta, "buckets": buckets, "calls": calls}, out)
-    dist.destroy_process_group()
+    del model
+    finish()
 
 
 @pytest.mark.slow
@@ -171,7 +181,8 @@ def method_worker(rank, store, out):
         grads = method_step(name, unused, inner, tokens, labels, ddp_model=unused)
         results[name]["unused_grads"] = grads
     torch.save(results, out)
-    dist.destroy_process_group()
+    del model, unused
+    finish()
 
 
 @pytest.mark.slow

@@ -8,7 +8,7 @@
 # data on any clone. A point half run resumes from its runs folder (dialmat ablate resumes).
 # Robust accuracy is off: the rule reads SR alone, and pseudo_test's runs measure it.
 #
-#   bash benchmarks/sweeps/budgets.sh [RUNS]     RUNS: the raw ablations (default results/budgets)
+#   bash benchmarks/scripts/budgets.sh [RUNS]     RUNS: the raw ablations (default results/budgets)
 #   dialmat sweep docs/results/budgets           the table, and each method's budget when done
 set -euo pipefail
 cd "$(dirname "$0")/../.."
