@@ -4,7 +4,7 @@
 # the grid round by round, then R3F's and SMART's extra points).
 #
 # Each point, once its four runs finish, is compacted into docs/results/budgets/<point>/ (a few
-# kB, committed), and a point already there is skipped: the sweep resumes from the committed
+# kB, committed, beside the table the runner printed), and a point already there is skipped: the sweep resumes from the committed
 # data on any clone. A point half run resumes from its runs folder (dialmat ablate resumes).
 # Robust accuracy is off: the rule reads SR alone, and pseudo_test's runs measure it.
 #
@@ -29,6 +29,7 @@ point() {  # point NAME ABLATE-ARGS...: run one point unless its compact results
     "$bin/dialmat" ablate "${common[@]}" "$@" --out "$runs/$name"
     mkdir -p "$data/$name"
     "$bin/dialmat" report "$runs/$name" --compact "$data/$name/results.json" > /dev/null
+    cp "$runs/$name/results.md" "$data/$name/results.md"
     echo "$name: $(date -u +%H:%M:%S) done"
 }
 
