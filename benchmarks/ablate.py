@@ -6,6 +6,9 @@ encoder the variants use. Each run lives in `RESULTS/runs/<variant>-s<seed>/` (r
 own, see `benchmarks.run`) and counts as done when its evaluation file exists, so a killed
 ablation rerun with the same arguments skips finished runs and resumes the others.
 `results.json` is rewritten (atomically) as runs finish; the table, CSV and plot come from it.
+A folder carried to another machine without its runs/ (results.json alone, either form, with
+ablate.json) resumes too: a run results.json holds, finished and of the config resolved now,
+gets its evaluation file back from it and is not run again.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-from benchmarks import paired, report, run
+from benchmarks import paired, report, results_file, run
 from benchmarks.config import RunConfig, home, preset_info, resolve
 from benchmarks.console import STAGES, run_line, say, stage
 from benchmarks.lock import folder_lock
@@ -142,6 +145,9 @@ def _ablate(config, out, runs, jobs, restart, progress, references, device) -> d
     splits = _feature_splits(config, first)
     with stage("features", f"every encoder's, of {' and '.join(splits)}, cached", progress):
         _features(task, runs.values(), splits, progress)
+    restored = _restore(config, out, runs)
+    if restored:
+        say(f"   {len(restored)} finished runs restored from {out / 'results.json'}", progress)
     todo = [key for key in runs if not _done(config, run_dir(out, *key), runs[key])]
     # The longest first (MAT's extra passes), so that the last runs to finish are short ones.
     todo.sort(key=lambda key: not runs[key].policy.mat.sites)
@@ -288,6 +294,36 @@ def _done(config: AblationConfig, folder: Path, run_config: RunConfig) -> bool:
     return not run_config.eval.robust_radii or "robust" in json.loads(path.read_text())
 
 
+def _restore(
+    config: AblationConfig, out: Path, runs: dict[tuple[str, int], RunConfig]
+) -> list[tuple[str, int]]:
+    """The runs that `out/results.json` holds finished, with the config resolved for them now,
+    but whose folders have no evaluation file (runs/ was not carried along): each gets its
+    evaluation file back from the record, so that it counts as done and is collected as it was.
+    A run whose config has changed since (another preset table, another default) runs again."""
+    path = out / "results.json"
+    if not path.is_file():
+        return []
+    restored = []
+    for entry in results_file.load(path)["runs"]:  # of this ablation: _claim checked
+        key = (entry["variant"], entry["seed"])
+        if key not in runs or not entry.get("summary"):
+            continue
+        target = _eval_file(config, run_dir(out, *key))
+        if target.exists() or entry.get("config") != to_data(runs[key]):
+            continue
+        result = {
+            "run": {"format": run.FORMAT, "config": entry["config"]},
+            "split": config.split,
+            "questioner": config.questioner,
+            **{k: entry[k] for k in ("summary", "episodes", "robust") if k in entry},
+            "restored_from": "results.json",
+        }
+        atomic_write_json(target, result)
+        restored.append(key)
+    return restored
+
+
 def collect(
     config: AblationConfig,
     out: Path,
@@ -329,18 +365,23 @@ def collect(
 
 
 def _claim(out: Path, config: AblationConfig, restart: bool) -> None:
-    path = out / "ablate.json"
+    """The folder for this ablation: refused if its ablate.json, or the results.json that runs
+    are restored from, is another ablation's; emptied of those with `restart`."""
+    path, record = out / "ablate.json", out / "results.json"
     mine = config.to_dict()
-    if path.exists():
-        theirs = json.loads(path.read_text())
+    for name, theirs in (
+        (path, json.loads(path.read_text()) if path.exists() else mine),
+        (record, results_file.load(record)["config"] if record.exists() else mine),
+    ):
         if theirs != mine:
             if not restart:
                 diff = differences(mine, theirs)
                 raise AblationFolderError(
-                    f"{out} holds an ablation of another config (differs in: "
+                    f"{name} is of an ablation of another config (differs in: "
                     f"{', '.join(diff)}); pass --restart to start over there, or another --out"
                 )
             shutil.rmtree(out / "runs", ignore_errors=True)
+            record.unlink(missing_ok=True)  # not a record to restore from
     atomic_write_json(path, mine)
 
 

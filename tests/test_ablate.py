@@ -141,13 +141,49 @@ def test_workers_run_the_config_the_parent_resolved(tiny_dataset, tmp_path, env,
 def test_a_folder_of_another_ablation_is_refused(tiny_dataset, tmp_path, env):
     out = tmp_path / "results"
     ablate.ablate(_config(tiny_dataset, variants=("baseline",), seeds=(0,)), out, progress=False)
-    with pytest.raises(ablate.AblationFolderError, match="differs in: seeds"):
+    with pytest.raises(ablate.AblationFolderError, match="ablate.json is of .*differs in: seeds"):
         config = _config(tiny_dataset, variants=("baseline",), seeds=(0, 1))
         ablate.ablate(config, out, progress=False)
     config = _config(tiny_dataset, variants=("baseline",), seeds=(1,))
     restarted = ablate.ablate(config, out, restart=True, progress=False)
     assert [r["seed"] for r in restarted["runs"]] == [1]
     assert not ablate.run_dir(out, "baseline", 0).exists()
+
+
+def test_a_folder_carried_without_its_runs_resumes_from_results_json(tiny_dataset, tmp_path, env):
+    """ablate.json and the compact results.json alone (what a repository holds of a run longer
+    than a session): the same ablation on another machine runs nothing again and ends with the
+    same results, except for a run whose config has changed since, which runs again."""
+    config = _config(tiny_dataset, variants=("baseline",), seeds=(0, 1))
+    home = tmp_path / "home"
+    whole = ablate.ablate(config, home, progress=False)
+    carried = tmp_path / "carried"
+    carried.mkdir()
+    (carried / "ablate.json").write_bytes((home / "ablate.json").read_bytes())
+    assert main(["report", str(home), "--compact", str(carried / "results.json")]) == 0
+
+    again = ablate.ablate(config, carried, progress=False)
+    assert again["runs"] == whole["runs"]
+    assert not list(carried.glob("runs/*/performer"))  # nothing trained
+
+    # A record whose config is not the one resolved now (here seed 1's lr, as if a preset's
+    # table had changed since): that run alone runs again, and its entry is the true one.
+    stale = tmp_path / "stale"
+    stale.mkdir()
+    (stale / "ablate.json").write_bytes((home / "ablate.json").read_bytes())
+    record = json.loads((home / "results.json").read_text())
+    record["runs"][1]["config"]["train"]["lr"] *= 2
+    (stale / "results.json").write_text(json.dumps(record))
+    third = ablate.ablate(config, stale, progress=False)
+    assert [p.parent.name for p in stale.glob("runs/*/performer")] == ["baseline-s1"]
+    assert third["runs"] == whole["runs"]
+
+    # results.json of another ablation is refused by name, as ablate.json of one is
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "results.json").write_bytes((home / "results.json").read_bytes())
+    with pytest.raises(ablate.AblationFolderError, match=r"results.json is of .*differs in: seeds"):
+        ablate.ablate(_config(tiny_dataset, variants=("baseline",), seeds=(0,)), other)
 
 
 def test_bad_input_is_refused_before_any_work(tmp_path, env):
