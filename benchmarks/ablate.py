@@ -29,7 +29,7 @@ from typing import Any
 
 from benchmarks import paired, report, results_file, run
 from benchmarks.config import RunConfig, home, preset_info, resolve
-from benchmarks.console import STAGES, run_line, say, stage
+from benchmarks.console import STAGES, one_line_warnings, run_line, say, stage
 from benchmarks.lock import folder_lock
 from benchmarks.policy_data import demos_from_episodes
 from benchmarks.tasks import TaskUnsupportedError, create_task
@@ -242,6 +242,7 @@ def run_one(
     import torch
 
     start = time.perf_counter()
+    one_line_warnings()  # a worker's warnings read as the parent's do
     torch.set_num_threads(1)  # runs are the parallelism; threads would fight over the cores
 
     def done(name: str) -> None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import sys
 import time
+import warnings
 from collections.abc import Iterator
 from typing import Any
 
@@ -47,3 +48,24 @@ def run_line(variant: str, seed: int, summary: dict[str, Any], seconds: float) -
         f"   {variant} seed {seed}: SR {summary['sr']:.3f}  PWSR {summary['pwsr']:.3f}  "
         f"({duration(seconds)})"
     )
+
+
+def one_line_warnings() -> None:
+    """Warnings as the CLI's other messages are, one plain line (`warning: ...`) on stderr, not
+    Python's `file:line: UserWarning` with the source line after it. For the command's own
+    process and its workers; a library caller keeps Python's format.
+
+    >>> import io
+    >>> python_s = warnings.showwarning
+    >>> one_line_warnings()
+    >>> with contextlib.redirect_stderr(io.StringIO()) as err:
+    ...     warnings.warn("plugin 'x' skipped")
+    >>> err.getvalue()
+    "warning: plugin 'x' skipped\n"
+    >>> warnings.showwarning = python_s
+    """
+
+    def show(message, category, filename, lineno, file=None, line=None) -> None:
+        print(f"warning: {message}", file=file or sys.stderr)
+
+    warnings.showwarning = show

@@ -274,6 +274,8 @@ def eval_run(
         raise ValueError(f"unknown questioner {questioner!r}; valid: {', '.join(QUESTIONERS)}")
     if episodes is not None and episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
+    if envs is not None and envs < 1:
+        raise ValueError(f"--envs (episodes stepped together) must be >= 1, got {envs}")
     check_device(device)
     out = Path(out)
     config = read_run(out)

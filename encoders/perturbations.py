@@ -26,6 +26,8 @@ to import or to register is reported (`encoders.plugin_errors()`) and the others
 
 from __future__ import annotations
 
+import inspect
+
 from encoders.shared.plugins import hookspec
 from encoders.shared.registry import Entry, Registry, require_callable
 from mat import registry as mat_registry
@@ -44,6 +46,12 @@ def _check(entry: Entry) -> None:
     require_callable(entry)
     if entry.name in mat_registry.BUILTINS:
         raise ValueError(f"{entry.name!r} is a built-in method of mat; pick another name")
+    missing = sorted(getattr(entry.value, "__abstractmethods__", ()))
+    if inspect.isclass(entry.value) and missing:  # it would fail only when a run builds it
+        raise TypeError(
+            f"its class {entry.value.__name__} does not implement {', '.join(missing)} "
+            "(mat.Perturbation's abstract methods)"
+        )
 
 
 PERTURBATIONS = Registry("perturbation", "perturbations", "encoders.perturbations", check=_check)

@@ -24,6 +24,15 @@ def dialmat(*args, env=None, check=False, timeout=HANG_S):
     return proc
 
 
+def refused(proc, command: str, *words: str) -> None:
+    """Exit 1 with one line, `dialmat COMMAND: ...` holding `words`, and no traceback."""
+    assert proc.returncode == 1, (proc.returncode, proc.stderr)
+    assert proc.stderr.startswith(f"dialmat {command}: ") and proc.stderr.count("\n") == 1
+    assert "Traceback" not in proc.stderr
+    for word in words:
+        assert word in proc.stderr, (word, proc.stderr)
+
+
 def join_ranks(procs, timeout=HANG_S):
     """Wait for started multiprocessing ranks until all have exited or one has failed; then end
     the rest (a rank left in a collective would wait for its dead peer) and return the exit

@@ -229,7 +229,8 @@ def test_an_ablation_runs_its_presets_variants_unless_told(register_plugin):
     --variants all runs every registered one; a preset's variants are checked at registration."""
     import benchmarks
     from benchmarks.cli.ablate import _variants
-    from benchmarks.config import PresetRegistrationError, preset_info
+    from benchmarks.config import preset_info
+    from encoders.shared.registry import UnknownNameError
     from policies.variants import BUILTIN_VARIANTS, PAPER_VARIANTS
 
     table1 = ("baseline", "dialmat-no-mat", "dialmat-clip-text", "dialmat-mat-action", "dialmat")
@@ -248,8 +249,9 @@ def test_an_ablation_runs_its_presets_variants_unless_told(register_plugin):
             register("empty", {}, description="", variants=())
 
     register_plugin(NoVariants(), "no-variants")
-    with pytest.raises(PresetRegistrationError, match="variants must be a non-empty tuple"):
-        preset_info("empty")
+    with pytest.warns(UserWarning, match="variants must be a non-empty tuple"):
+        with pytest.raises(UnknownNameError, match="Unknown preset 'empty'"):
+            preset_info("empty")
 
 
 def test_ablate_help_has_examples(capsys):

@@ -7,18 +7,9 @@ import shutil
 import subprocess
 
 import pytest
-from clirun import dialmat
+from clirun import dialmat, refused
 
 SMALL = ["--set", "train.epochs=1", "--set", "questioner.rl_episodes=4", "--no-progress"]
-
-
-def refused(proc, command: str, *words: str) -> None:
-    """Exit 1 with one line, `dialmat COMMAND: ...` holding `words`, and no traceback."""
-    assert proc.returncode == 1, (proc.returncode, proc.stderr)
-    assert proc.stderr.startswith(f"dialmat {command}: ") and proc.stderr.count("\n") == 1
-    assert "Traceback" not in proc.stderr
-    for word in words:
-        assert word in proc.stderr, (word, proc.stderr)
 
 
 @pytest.mark.slow

@@ -316,7 +316,8 @@ def test_a_presets_arms_give_one_variant_its_own_overrides(register_plugin):
     """`arms`: a table over the preset's for one variant, after the variant's own and before
     --set (which still wins); arms for a variant the preset does not run are refused."""
     import benchmarks
-    from benchmarks.config import PresetRegistrationError, preset_info
+    from benchmarks.config import preset_info
+    from encoders.shared.registry import UnknownNameError
 
     class Arms:
         @benchmarks.hookimpl
@@ -343,8 +344,9 @@ def test_a_presets_arms_give_one_variant_its_own_overrides(register_plugin):
                      arms={"dialmat-r3f": {"train": {"epochs": 1}}})  # fmt: skip
 
     register_plugin(Stray(), "stray")
-    with pytest.raises(PresetRegistrationError, match="does not run: dialmat-r3f"):
-        preset_info("tiny-stray")
+    with pytest.warns(UserWarning, match="does not run: dialmat-r3f"):
+        with pytest.raises(UnknownNameError, match="Unknown preset 'tiny-stray'"):
+            preset_info("tiny-stray")
 
 
 def test_a_preset_names_its_ablations_references():

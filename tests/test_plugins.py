@@ -62,11 +62,25 @@ def test_a_duplicate_name_names_both_plugins(register_plugin):
             register("tiny-resnet", lambda pretrained=False: None, modality="image")
 
     register_plugin(Clash(), "clash")
-    with pytest.raises(encoders.EncoderRegistrationError) as err:
+    # The third party yields (pluggy called it first) and every other name still works.
+    with pytest.warns(UserWarning, match="'tiny-resnet' is registered twice") as caught:
+        names = encoders.list_encoders()
+    message = str(caught[0].message)
+    assert "'encoders.resnet'" in message and "'clash'" in message and "(skipped)" in message
+    assert encoders.encoder_info("tiny-resnet").plugin == "encoders.resnet"
+    assert "tiny-clip-text" in names and any("'clash'" in e for e in encoders.plugin_errors())
+
+
+def test_a_clash_of_a_plugin_the_user_asked_for_is_an_error(register_plugin, monkeypatch):
+    class Clash:
+        @encoders.hookimpl
+        def register_encoders(self, register):
+            register("tiny-resnet", lambda pretrained=False: None, modality="image")
+
+    register_plugin(Clash(), "clash")
+    monkeypatch.setenv("DIALMAT_LOAD_PLUGINS", "clash")  # "load this one": it must work
+    with pytest.raises(encoders.EncoderRegistrationError, match="'tiny-resnet' is registered tw"):
         encoders.list_encoders()
-    message = str(err.value)
-    assert "'tiny-resnet' is registered twice" in message
-    assert "'encoders.resnet'" in message and "'clash'" in message
 
 
 def test_a_plugin_that_raises_is_reported_and_the_others_still_list(register_plugin):
@@ -161,8 +175,8 @@ def test_a_registration_keyword_the_registry_does_not_take_is_named(register_plu
             register("typo", lambda pretrained=False: None, modality="text", modalty="text")
 
     register_plugin(Typo(), "typo-plugin")
-    with pytest.raises(encoders.EncoderRegistrationError, match="unknown keyword modalty; valid"):
-        encoders.list_encoders()
+    with pytest.warns(UserWarning, match="unknown keyword modalty; valid"):
+        assert "typo" not in encoders.list_encoders()
 
 
 def test_an_encoder_without_a_modality_is_refused(register_plugin):
@@ -172,8 +186,8 @@ def test_an_encoder_without_a_modality_is_refused(register_plugin):
             register("nomod", lambda pretrained=False: None)
 
     register_plugin(NoModality(), "nomod-plugin")
-    with pytest.raises(encoders.EncoderRegistrationError, match="'nomod' wrongly: modality None"):
-        encoders.list_encoders()
+    with pytest.warns(UserWarning, match="'nomod' wrongly: modality None"):
+        assert "nomod" not in encoders.list_encoders()
 
 
 def guide_plugin_files() -> dict[str, str]:
@@ -273,8 +287,23 @@ def test_a_plugin_taking_a_built_in_name_is_refused_by_name(register_plugin):
             register("freelb", HalfStep)
 
     register_plugin(Squatter(), "squatter")
-    with pytest.raises(encoders.RegistrationError, match="'squatter'.*'freelb' is a built-in"):
-        mat.list_perturbations()
+    with pytest.warns(UserWarning, match="'squatter'.*'freelb' is a built-in"):
+        names = mat.list_perturbations()
+    assert "freelb" in names and mat.get_method("freelb").source == "mat"  # the built-in's
+
+
+def test_a_perturbation_class_that_cannot_be_built_is_refused_at_registration(register_plugin):
+    class NoStep(mat.Perturbation):  # forgot _step: Python cannot instantiate it
+        pass
+
+    class Plugin:
+        @encoders.hookimpl
+        def register_perturbations(self, register):
+            register("no-step", NoStep)
+
+    register_plugin(Plugin(), "no-step-plugin")
+    with pytest.warns(UserWarning, match="'no-step' wrongly: .*NoStep does not implement _step"):
+        assert "no-step" not in mat.list_perturbations()
 
 
 def test_a_broken_perturbation_plugin_is_reported_and_the_others_load(register_plugin):

@@ -98,8 +98,8 @@ def test_a_third_party_variant_registers_and_bad_overrides_are_named(register_pl
             register("broken", {"no_such_field": 1})
 
     register_plugin(Broken(), "broken-variants")
-    with pytest.raises(variants.VariantRegistrationError, match="broken-variants.*no_such_field"):
-        variants.variant_infos()
+    with pytest.warns(UserWarning, match="broken-variants.*no_such_field.*skipped"):
+        assert "broken" not in [v.name for v in variants.variant_infos()]
 
 
 def test_an_unknown_variant_lists_the_known_ones():

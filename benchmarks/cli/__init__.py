@@ -8,6 +8,7 @@ mistake prints one line naming the command and the thing, not a traceback.
 from __future__ import annotations
 
 import argparse
+import warnings
 
 from benchmarks.cli import (
     ablate,
@@ -24,6 +25,7 @@ from benchmarks.cli import (
     train,
 )
 from benchmarks.cli.common import EXAMPLES, run_command, version
+from benchmarks.console import one_line_warnings
 
 COMMANDS = (
     perf,
@@ -61,4 +63,6 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 0
-    return run_command(args)
+    with warnings.catch_warnings():  # restores Python's format after an in-process call
+        one_line_warnings()
+        return run_command(args)

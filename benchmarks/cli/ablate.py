@@ -8,7 +8,13 @@ import sys
 from pathlib import Path
 
 from benchmarks.cli.common import add_parser as add_command
-from benchmarks.cli.common import add_progress, add_run_options, names, run_overrides
+from benchmarks.cli.common import (
+    add_progress,
+    add_run_options,
+    check_references,
+    given_names,
+    run_overrides,
+)
 from benchmarks.cli.report import print_results
 
 EXAMPLES = """\
@@ -85,10 +91,12 @@ def run(args: argparse.Namespace) -> int:
 
     if args.jobs is not None and args.jobs < 1:
         raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
+    seeds = given_names("--seeds", args.seeds, "seed") or ()
     try:
-        seeds = tuple(int(s) for s in names(args.seeds)) if args.seeds else ()
+        seeds = tuple(int(s) for s in seeds)
     except ValueError:
         raise ValueError(f"--seeds wants comma-separated integers, got {args.seeds!r}") from None
+    compare_to = given_names("--compare-to", args.compare_to, "arm")
     config = ablate.AblationConfig(
         args.preset,
         _variants(args.variants),
@@ -99,7 +107,9 @@ def run(args: argparse.Namespace) -> int:
     )
     jobs = args.jobs or os.cpu_count() or 1
     own = preset_info(args.preset).references  # the preset's, e.g. decisive's random control
-    references = tuple(names(args.compare_to)) if args.compare_to else own or paired.REFERENCES
+    if compare_to is not None:  # named: each must be an arm, before any work
+        check_references(compare_to, config.variants)
+    references = tuple(compare_to) if compare_to is not None else own or paired.REFERENCES
     results = ablate.ablate(
         config, args.out, jobs, args.restart, args.progress, references, args.device
     )
@@ -119,4 +129,4 @@ def _variants(arg: str | None) -> tuple[str, ...]:
 
     if arg == "all":
         return tuple(entry.name for entry in VARIANTS.entries())
-    return tuple(names(arg)) if arg else ()
+    return tuple(given_names("--variants", arg, "variant") or ())

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import errno
 import sys
+from collections.abc import Sequence
 from importlib import metadata
 
 EXAMPLES = """\
@@ -155,6 +156,31 @@ def run_overrides(args: argparse.Namespace) -> dict:
 
 def names(text: str) -> list[str]:
     return [t.strip() for t in text.split(",") if t.strip()]
+
+
+def given_names(option: str, text: str | None, what: str) -> list[str] | None:
+    """A comma-separated option: None when it was not given (the default applies), its names
+    when it was; given but naming nothing (`--seeds ""`) is refused rather than read as not
+    given, which would run the default, perhaps a whole preset's ablation."""
+    if text is None:
+        return None
+    found = names(text)
+    if not found:
+        raise ValueError(
+            f"{option} names no {what} (got {text!r}); name at least one, or leave {option} "
+            "out for the default"
+        )
+    return found
+
+
+def check_references(refs: Sequence[str], arms: Sequence[str]) -> None:
+    """--compare-to: every reference must be an arm of the ablation (with did-you-mean), or its
+    paired table would silently be left out."""
+    from encoders.shared.registry import unknown_name
+
+    for ref in refs:
+        if ref not in arms:
+            raise ValueError(f"--compare-to: {unknown_name('arm', ref, arms)} (its arms)")
 
 
 def warn(message: str) -> None:

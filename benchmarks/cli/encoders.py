@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 
 from benchmarks.cli.common import add_parser as add_command
-from benchmarks.cli.common import warn
 
 
 def add_parser(sub) -> None:
@@ -32,6 +31,4 @@ def run(args: argparse.Namespace) -> int:
     for info in rows:
         plugin = info.plugin + (f" ({info.distribution})" if info.distribution else "")
         print(f"{info.name:<{width}}  {info.modality:<8}  {plugin:<18}  {info.description}")
-    for error in encoders.plugin_errors():
-        warn(error)
-    return 0
+    return 0  # a plugin skipped was a warning when it was read, once

@@ -7,7 +7,6 @@ import dataclasses
 import fnmatch
 
 from benchmarks.cli.common import add_parser as add_command
-from benchmarks.cli.common import warn
 
 
 def add_parser(sub) -> None:
@@ -27,7 +26,6 @@ examples:
 
 
 def run(args: argparse.Namespace) -> int:
-    import encoders
     from encoders.perturbations import get_method, list_perturbations
 
     names = [n for n in list_perturbations() if fnmatch.fnmatchcase(n, args.pattern or "*")]
@@ -49,6 +47,4 @@ def run(args: argparse.Namespace) -> int:
                 for k, v in mapped.items()
             )
             print(f"{'':<{width}}    budget=1 sets: {shown}")
-    for error in encoders.plugin_errors():
-        warn(error)
-    return 0
+    return 0  # a plugin skipped was a warning when it was read, once

@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from benchmarks.cli.common import add_parser as add_command
+from benchmarks.cli.common import check_references, given_names
 
 
 def add_parser(sub) -> None:
@@ -95,12 +96,14 @@ def run(args: argparse.Namespace) -> int:
     for other in args.others:  # its own errors name the folder and what differs
         sources.append(_read(Path(other)))
         results = report.merge(results, sources[-1][1], other)
+    refs = given_names("--compare-to", args.compare_to, "arm")
+    if refs is not None:  # named: each must be an arm of these results, before any write
+        check_references(refs, list(dict.fromkeys(r["variant"] for r in results["runs"])))
     try:
-        if args.compare_to or args.others:
+        if refs is not None or args.others:
             from benchmarks import paired
-            from benchmarks.cli.common import names
 
-            refs = tuple(names(args.compare_to)) if args.compare_to else paired.REFERENCES
+            refs = tuple(refs) if refs is not None else paired.REFERENCES
             results = results | {"comparisons": paired.compare(results, refs)}
         if args.page or args.compact:
             written = _write(args, results, sources)

@@ -8,8 +8,10 @@ happens on first use, once per new group. Environment switches (as pytest and ll
 - `DIALMAT_DISABLE_PLUGIN_AUTOLOAD=1`: load no entry-point plugins (built-ins still load);
 - `DIALMAT_LOAD_PLUGINS=a,b`: load only the entry-point plugins named a and b ('' for none).
 
-A plugin that fails to import is reported by plugin and distribution name, with its error, and
-the others still load; `plugin_errors()` lists the failures.
+A plugin that fails to import, raises in its hook, or registers wrongly (a name taken, a bad
+value) is reported by plugin and distribution name, with its error, and skipped; the others
+still load. `plugin_errors()` lists the failures. A built-in's failure, or that of a plugin
+`DIALMAT_LOAD_PLUGINS` names, is an error instead.
 """
 
 from __future__ import annotations
@@ -93,13 +95,28 @@ def _register(pm: PluginManager, name: str, load, dist: str | None) -> None:
         plugin = load()
     except Exception as exc:  # one broken plugin must not take the others down
         where = f" from distribution {dist!r}" if dist else ""
-        message = f"Error importing dialmat plugin {name!r}{where}: {type(exc).__name__}: {exc}"
-        pm.errors.append(message)
-        warnings.warn(message, stacklevel=3)
+        report(f"Error importing dialmat plugin {name!r}{where}: {type(exc).__name__}: {exc}")
         return
     pm.register(plugin, name=name)
     if dist:
         pm.distributions[name] = dist
+
+
+def report(message: str) -> None:
+    """A plugin skipped (it failed to import, raised, or registered wrongly): a warning, once
+    per message however often the registries are read, and a line of `plugin_errors()`."""
+    pm = plugin_manager()
+    if message not in pm.errors:
+        pm.errors.append(message)
+        warnings.warn(message, stacklevel=2)
+
+
+def must_load(name: str) -> bool:
+    """Whether a plugin's failure is an error rather than a warning: a built-in (a bug of
+    dialmat's), or one that `DIALMAT_LOAD_PLUGINS` names (the user asked for it)."""
+    only = os.environ.get("DIALMAT_LOAD_PLUGINS")
+    asked = only is not None and name in {n.strip() for n in only.split(",")}
+    return name in plugin_manager().default_plugins or asked
 
 
 def plugin_errors() -> list[str]:
@@ -123,10 +140,7 @@ def call_register_hook(hook: str, make_register, reraise: type[Exception]) -> No
             raise
         except Exception as exc:  # report the plugin, keep the others
             where = f" from distribution {dist!r}" if dist else ""
-            message = (
+            report(
                 f"dialmat plugin {plugin_name!r}{where} failed in {hook}: "
                 f"{type(exc).__name__}: {exc}"
             )
-            if message not in pm.errors:
-                pm.errors.append(message)
-                warnings.warn(message, stacklevel=4)

@@ -5,8 +5,9 @@ A `Registry` is a kind of thing ("encoder"), the hook plugins implement to hand 
 third parties declare and the built-in plugins. Its hook spec is added to the one plugin
 manager the first time the registry is read, not when a module is imported. Each plugin's
 `register(name, value, description=..., **info)` goes through the same checks: a name taken
-twice names both plugins; a `check` the registry was given validates each registration; a
-plugin that raises is reported (with its distribution) and the others still register. Reading
+twice names both plugins; a `check` the registry was given validates each registration. A
+plugin that raises or registers wrongly is reported (with its distribution) and skipped, and
+the others still register; a built-in never yields to a third party's name. Reading
 an unknown name suggests close matches and lists every name.
 
 >>> from encoders.create import ENCODERS
@@ -112,15 +113,24 @@ class Registry:
         def make_register(plugin: str, dist: str | None):
             def register(name: str, value: Any, *, description: str = "", **info: Any) -> None:
                 if name in found:
-                    raise self.registration_error(
-                        f"{self.kind} {name!r} is registered twice: by plugin "
-                        f"{found[name].plugin!r} and by plugin {plugin!r}; rename one of them"
+                    first = found[name].plugin
+                    clash = (
+                        f"{self.kind} {name!r} is registered twice: by plugin {first!r} and by "
+                        f"plugin {plugin!r}; rename one of them"
                     )
+                    # A third party yields to a built-in whichever registered first (pluggy
+                    # calls the plugins registered last first); else the second one yields.
+                    if plugins.must_load(plugin) and not plugins.must_load(first):
+                        self._refuse(first, clash)
+                        del found[name]
+                    else:
+                        return self._refuse(plugin, clash)
                 unknown = sorted(set(info) - set(self.info))
                 if unknown:
-                    raise self.registration_error(
+                    return self._refuse(
+                        plugin,
                         f"plugin {plugin!r} registers {self.kind} {name!r} with unknown keyword "
-                        f"{', '.join(unknown)}; valid: {', '.join(['description', *self.info])}"
+                        f"{', '.join(unknown)}; valid: {', '.join(['description', *self.info])}",
                     )
                 entry = Entry(name, value, description, plugin, dist, {**self.info, **info})
                 if self.check is not None:
@@ -128,15 +138,23 @@ class Registry:
                         self.check(entry)
                     except (ValueError, TypeError, KeyError) as exc:
                         message = exc.args[0] if isinstance(exc, KeyError) else exc
-                        raise self.registration_error(
-                            f"plugin {plugin!r} registers {self.kind} {name!r} wrongly: {message}"
-                        ) from None
+                        return self._refuse(
+                            plugin,
+                            f"plugin {plugin!r} registers {self.kind} {name!r} wrongly: {message}",
+                        )
                 found[name] = entry
 
             return register
 
         plugins.call_register_hook(self.hook, make_register, self.registration_error)
         return found
+
+    def _refuse(self, plugin: str, message: str) -> None:
+        """A registration refused: the plugin's name is skipped with a warning, and the rest
+        work; an error if the plugin must load (a built-in, or one DIALMAT_LOAD_PLUGINS names)."""
+        if plugins.must_load(plugin):
+            raise self.registration_error(message)
+        plugins.report(f"{message} (skipped)")
 
 
 def require_callable(entry: Entry) -> None:
