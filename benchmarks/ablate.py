@@ -31,7 +31,7 @@ from benchmarks import paired, report, results_file, run
 from benchmarks.config import RunConfig, home, preset_info, resolve
 from benchmarks.console import STAGES, one_line_warnings, run_line, say, stage
 from benchmarks.lock import folder_lock
-from benchmarks.policy_data import demos_from_episodes
+from benchmarks.policy_data import demos_from_episodes, make_spec
 from benchmarks.tasks import TaskUnsupportedError, create_task
 from encoders.shared.atomic import atomic_write_json
 from encoders.shared.progress import progress_bar
@@ -39,6 +39,7 @@ from policies.data import Vocab, all_texts, cap_demos
 from policies.distributed import check_device
 from policies.features import FeatureTables, Featurizer
 from policies.overrides import differences, merge, to_data
+from policies.policy import Performer
 
 SHARED_SPLITS = ("train", "pseudo_valid")  # the splits whose features every run reads
 
@@ -102,7 +103,7 @@ class AblationConfig:
             raise ValueError(f"the ablation evaluates online, and {exc}") from None
         run.check_data(first, task)
         run.check_split(first, self.split)  # a misspelt split fails now, not after training
-        run.check_weights(runs.values())
+        run.check_encoders(runs.values())
         return runs
 
     def to_dict(self) -> dict[str, Any]:
@@ -137,7 +138,7 @@ def ablate(
 
 
 def _ablate(config, out, runs, jobs, restart, progress, references, device) -> dict[str, Any]:
-    _claim(out, config, restart)
+    _claim(out, config, restart, write=False)  # a folder of another ablation: refused now
     first = next(iter(runs.values()))
     task = create_task(first.task.name)
     with stage("data", f"{first.task.name} {first.task.preset} in {first.data}", progress):
@@ -145,6 +146,9 @@ def _ablate(config, out, runs, jobs, restart, progress, references, device) -> d
     splits = _feature_splits(config, first)
     with stage("features", f"every encoder's, of {' and '.join(splits)}, cached", progress):
         _features(task, runs.values(), splits, progress)
+    # ablate.json once every input has been read and every variant built (_features): a
+    # damaged dataset or a method that cannot be built leaves nothing to refuse the fix with
+    _claim(out, config, restart)
     restored = _restore(config, out, runs)
     if restored:
         say(f"   {len(restored)} finished runs restored from {out / 'results.json'}", progress)
@@ -265,7 +269,8 @@ def _feature_splits(config: AblationConfig, first: RunConfig) -> tuple[str, ...]
 def _features(task, configs, splits: Sequence[str], progress: bool) -> None:
     """The feature cache of every encoder the runs use, of `splits`: the same tables train_run
     and the robust evaluation build (train as capped), so that every run's lookups are cache
-    hits (and no two runs in parallel encode the same split)."""
+    hits (and no two runs in parallel encode the same split). Every variant's performer and
+    MAT sites are built once too, so that one that cannot be fails before any run starts."""
     first = next(iter(configs))
     data = Path(first.data)
     splits = {s: demos_from_episodes(task.load(data, s).episodes(), task) for s in splits}
@@ -280,6 +285,13 @@ def _features(task, configs, splits: Sequence[str], progress: bool) -> None:
             for split, demos in splits.items():
                 demos = cap_demos(demos, cap) if split == "train" else demos
                 FeatureTables(featurizer, demos, home() / "features", progress, split)
+    built = set()
+    for config in configs:
+        if config.variant not in built:  # a variant's runs differ in their seeds alone
+            built.add(config.variant)
+            train = cap_demos(splits["train"], config.train.max_demos)
+            spec = make_spec(config.variant, config.policy, task, train)
+            run.check_mat(Performer(spec), config.seed)
 
 
 def _eval_file(config: AblationConfig, folder: Path) -> Path:
@@ -365,9 +377,10 @@ def collect(
     return results
 
 
-def _claim(out: Path, config: AblationConfig, restart: bool) -> None:
+def _claim(out: Path, config: AblationConfig, restart: bool, write: bool = True) -> None:
     """The folder for this ablation: refused if its ablate.json, or the results.json that runs
-    are restored from, is another ablation's; emptied of those with `restart`."""
+    are restored from, is another ablation's; emptied of those with `restart`. Without
+    `write`, only the refusal: nothing is changed."""
     path, record = out / "ablate.json", out / "results.json"
     mine = config.to_dict()
     for name, theirs in (
@@ -381,9 +394,11 @@ def _claim(out: Path, config: AblationConfig, restart: bool) -> None:
                     f"{name} is of an ablation of another config (differs in: "
                     f"{', '.join(diff)}); pass --restart to start over there, or another --out"
                 )
-            shutil.rmtree(out / "runs", ignore_errors=True)
-            record.unlink(missing_ok=True)  # not a record to restore from
-    atomic_write_json(path, mine)
+            if write:
+                shutil.rmtree(out / "runs", ignore_errors=True)
+                record.unlink(missing_ok=True)  # not a record to restore from
+    if write:
+        atomic_write_json(path, mine)
 
 
 def _git_commit() -> str | None:

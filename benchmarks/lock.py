@@ -4,7 +4,8 @@
 write it. A second writer is refused at once, told who holds it; nobody waits. The lock is an
 `fcntl.flock` on `FOLDER/.dialmat.lock`, which the kernel releases when the holder exits or is
 killed, so a lock file left by a dead process is simply taken over. The file also records the
-holder (pid, command line, start time) so that the refusal can name it.
+holder (pid, command line, start time) so that the refusal can name it. A folder the lock
+created is removed again if nothing but the lock file was written to it (a failed start).
 
 >>> import tempfile
 >>> folder = tempfile.mkdtemp()
@@ -40,6 +41,7 @@ def folder_lock(folder: str | os.PathLike, command: str | None = None) -> Iterat
     """Hold `folder`'s lock for the block (creating the folder); `command` names the holder
     (default: this process's command line). Raises `FolderLockedError` if another holds it."""
     folder = Path(folder)
+    made = [f for f in (folder, *folder.parents) if not f.exists()]  # what the lock creates
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / LOCK_FILE
     fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
@@ -60,7 +62,15 @@ def folder_lock(folder: str | os.PathLike, command: str | None = None) -> Iterat
         os.pwrite(fd, (json.dumps(holder) + "\n").encode(), 0)
         yield folder
     finally:
+        # A command that failed before writing anything leaves nothing, not an empty folder
+        # (the file goes while the lock is still held).
+        empty = made and [p.name for p in folder.iterdir()] == [LOCK_FILE]
+        if empty:
+            path.unlink()
         os.close(fd)  # releases the lock; the file stays, for the next holder to overwrite
+        for created in made if empty else ():  # the folder, then the parents made for it
+            with contextlib.suppress(OSError):  # one another process has written to stays
+                created.rmdir()
 
 
 def _holder(path: Path) -> str:

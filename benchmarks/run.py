@@ -32,8 +32,9 @@ from benchmarks.lock import LOCK_FILE, folder_lock
 from benchmarks.metrics import EpisodeOutcome, robust_summary, summarize
 from benchmarks.policy_data import demos_from_episodes, make_spec
 from benchmarks.tasks import create_task
-from benchmarks.tasks.base import Task, VectorEnv
+from benchmarks.tasks.base import Task, TaskUnsupportedError, VectorEnv
 from benchmarks.tasks.dataset import read_manifest, require_split
+from encoders.perturbations import get_method
 from encoders.shared.atomic import atomic_write_json, atomic_write_text
 from policies import checkpoint
 from policies.config import QuestionerConfig
@@ -47,7 +48,7 @@ from policies.questioner import AskAll, AskAppearance, LearnedQuestioner, NeverA
 from policies.questioner import pretrain as pretrain_questioner
 from policies.rl import train_rl
 from policies.robust import robustness
-from policies.train import train_performer, validation_loss
+from policies.train import make_mat, train_performer, validation_loss
 
 FORMAT = 2  # of run.json; a folder of another format is refused
 QUESTIONERS = ("learned", "never", "all", "appearance")
@@ -67,14 +68,13 @@ def versions() -> dict[str, str]:
     return out
 
 
-def check_weights(configs: Iterable[RunConfig]) -> None:
-    """Build every encoder the runs need that loads pretrained weights, so that missing weights
-    fail now, naming the encoder and where they were looked for, not after data and training."""
+def check_encoders(configs: Iterable[RunConfig]) -> None:
+    """Build every encoder the runs need, so that an unknown encoder, a bad option or missing
+    pretrained weights fail now, naming the encoder (and where weights were looked for), not
+    after the data, or after run.json or ablate.json were written."""
     seen = set()
     for config in configs:
         policy = config.policy
-        if not any(key == "pretrained" for _, key, _ in policy.encoder_options):
-            continue
         key = (policy.text, policy.image, policy.encoders, policy.encoder_options)
         if key not in seen:
             seen.add(key)
@@ -100,6 +100,39 @@ def check_data(config: RunConfig, task: Task) -> None:
             f"--data {data}: its generation did not finish; run the dialmat data command that "
             "made it again to complete it"
         )
+
+
+def check_online(config: RunConfig, task: Task) -> None:
+    """The Questioner's RL steps the task's environment: a task without one here fails now,
+    not after the performer has trained."""
+    if config.questioner.rl_episodes > 0:
+        try:
+            task.make_env()
+        except TaskUnsupportedError as exc:
+            raise ValueError(
+                f"training the Questioner steps the environment, and {exc}; or set "
+                "questioner.rl_episodes=0 to train it by imitation alone"
+            ) from None
+
+
+def check_mat(performer: Performer, seed: int) -> None:
+    """Build the run's MAT sites on its performer once and remove them: a method that cannot
+    be built (a plugin's, say) fails before anything is written. The global RNG is left as it
+    was, so that training is what it would have been."""
+    method = performer.spec.config.mat.method
+    with torch.random.fork_rng(devices=[]):
+        try:
+            sites, _ = make_mat(performer.model, performer.spec, seed=seed)
+        except (ValueError, KeyError):  # our own checks' errors, already worded
+            raise
+        except Exception as exc:  # a plugin's factory: any error, named as the method's
+            source = get_method(method).source
+            raise ValueError(
+                f"policy.mat.method {method!r} (from {source}) could not be built on this "
+                f"run's model: {type(exc).__name__}: {exc}"
+            ) from None
+        for site in sites.values():
+            site.remove()
 
 
 def check_split(config: RunConfig, split: str) -> None:
@@ -136,11 +169,12 @@ def train_run(
     """
     # every check before the first write: a failed start leaves nothing behind
     check_device(device)
-    check_weights([config])  # missing pretrained weights fail here, naming where they looked
+    check_encoders([config])  # a name, an option, missing weights: each fails here
     out, data = Path(out), Path(config.data)
     rank, world = rank_world()
     task = create_task(config.task.name)
     check_data(config, task)
+    check_online(config, task)
     check_out(out)
     # rank 0 writes the folder (the other ranks only read it), so it alone holds the lock
     with folder_lock(out) if rank == 0 else contextlib.nullcontext():
@@ -150,26 +184,35 @@ def train_run(
 
 def _train_run(config, out, data, task, rank, world, progress, device, restart, on_stage):
     if rank == 0:
-        _claim(out, config, restart)
         prepare_data(config, task, progress)  # resumes; nothing to do when complete
     barrier(world)
-    if rank != 0:
-        _claim(out, config)  # checks what rank 0 wrote
+    # Everything the run reads is read, and its model and MAT built, before run.json claims the
+    # folder: damaged data, or a method that cannot be built, fails here and leaves no run.json
+    # to refuse the corrected command with.
     train = demos_from_episodes(_split(task, data, "train").episodes(), task)
     train = cap_demos(train, config.train.max_demos)
     valid = demos_from_episodes(_split(task, data, "pseudo_valid").episodes(), task)
     spec = make_spec(config.variant, config.policy, task, train)
     torch.manual_seed(config.seed)  # the performer's initial weights
     performer = Performer(spec, device)
+    check_mat(performer, config.seed)
     cache = home() / "features"
+    tables = vtables = None
+    for turn in (0, 1):  # rank 0 fills the cache (every frame read), then the others read it
+        if (rank == 0) == (turn == 0):
+            featurizer = performer.featurizer
+            tables = FeatureTables(featurizer, train, cache, progress, "train")
+            vtables = FeatureTables(featurizer, valid, cache, progress, "pseudo_valid")
+        barrier(world)
+    if rank == 0:
+        _claim(out, config, restart)
+    barrier(world)
+    if rank != 0:
+        _claim(out, config)  # checks what rank 0 wrote
+    if rank == 0:
+        _check_performer(out, config.variant)
+    barrier(world)
     if not (out / "performer" / "done").exists():
-        tables = vtables = None
-        for turn in (0, 1):  # rank 0 fills the cache, then the others read it
-            if (rank == 0) == (turn == 0):
-                featurizer = performer.featurizer
-                tables = FeatureTables(featurizer, train, cache, progress, "train")
-                vtables = FeatureTables(featurizer, valid, cache, progress, "pseudo_valid")
-            barrier(world)
         state = train_performer(
             performer, config.train, train, tables, valid, vtables, out / "performer", progress
         )
@@ -181,10 +224,29 @@ def _train_run(config, out, data, task, rank, world, progress, device, restart, 
         return config
     on_stage("performer")
     performer = load_performer(out, config.variant, device)
-    if not (out / "questioner.pt").exists():
+    if (
+        checkpoint.resumable(out / "questioner.pt", kind="questioner", variant=config.variant)
+        is None
+    ):
         _train_questioner(performer, task, data, train, config.questioner, out, progress)
     on_stage("questioner")
     return config
+
+
+def _check_performer(out: Path, variant: str) -> None:
+    """A performer marked done whose best.pt cannot be read is trained again from the start
+    (the same seed gives the same weights): its best.pt is set aside, and last.pt, which holds
+    the end of training (past the epoch best.pt was chosen at, so no way back to it), removed."""
+    folder = out / "performer"
+    if not (folder / "done").exists():
+        return
+    try:
+        checkpoint.load(folder / "best.pt", kind="performer", variant=variant)
+    except checkpoint.UnreadableCheckpointError as exc:
+        (folder / "last.pt").unlink(missing_ok=True)
+        (folder / "done").unlink()
+        message = f"{exc}: set aside as best.pt.damaged; the performer trains again from the start"
+        checkpoint.set_aside(folder / "best.pt", message)
 
 
 def _train_questioner(performer, task, data, train, qconfig, out, progress) -> None:
@@ -219,8 +281,19 @@ def _train_questioner(performer, task, data, train, qconfig, out, progress) -> N
     checkpoint.save(out / "questioner.pt", payload, kind="questioner", variant=spec.variant)
 
 
+def _trained(path: Path, kind: str, variant: str | None) -> dict:
+    """A finished stage's checkpoint; one that cannot be read says how to get it back."""
+    try:
+        return checkpoint.load(path, kind=kind, variant=variant)
+    except checkpoint.UnreadableCheckpointError as exc:
+        raise checkpoint.UnreadableCheckpointError(
+            f"{exc}; run this run's dialmat train command again: it sets the file aside and "
+            "trains that stage again"
+        ) from None
+
+
 def load_performer(out: str | Path, variant: str | None = None, device: str = "cpu") -> Performer:
-    saved = checkpoint.load(Path(out) / "performer" / "best.pt", kind="performer", variant=variant)
+    saved = _trained(Path(out) / "performer" / "best.pt", "performer", variant)
     performer = Performer(PolicySpec.from_dict(saved["spec"]), device)
     performer.model.load_state_dict(saved["model"])
     return performer
@@ -237,7 +310,7 @@ def load_questioner(out: str | Path, performer: Performer, name: str):
         return AskAppearance(spec.objects)
     if name != "learned":
         raise ValueError(f"unknown questioner {name!r}; valid: {', '.join(QUESTIONERS)}")
-    saved = checkpoint.load(Path(out) / "questioner.pt", kind="questioner", variant=spec.variant)
+    saved = _trained(Path(out) / "questioner.pt", "questioner", spec.variant)
     qconfig = from_data(QuestionerConfig, saved["config"])
     frame_dim = sum(performer.featurizer.frame_dims(spec.frame_shape).values())
     net = QuestionerNet(len(spec.vocab), frame_dim, len(spec.objects), qconfig)
@@ -402,13 +475,21 @@ def _read_json(path: Path) -> dict:
         raise RunFolderError(f"{path} is not valid JSON ({exc}); remove it or --restart") from None
 
 
-def check_out(out: Path) -> None:
+def check_out(out: Path, option: str = "--out") -> None:
     """An output folder that can be one: not a file, nor under one."""
     for folder in (out, *out.parents):
         if folder.exists():
             if not folder.is_dir():
-                raise NotADirectoryError(f"--out {out}: {folder} is a file, not a folder")
+                raise NotADirectoryError(f"{option} {out}: {folder} is a file, not a folder")
             return
+
+
+def check_file_out(path: Path, option: str) -> None:
+    """An output file that can be one: not a folder, nor under a file; checked before the work
+    whose result it will hold."""
+    if path.is_dir():
+        raise ValueError(f"{option} {path}: is a folder; give the path of a file to write")
+    check_out(path.parent, option)
 
 
 def _claim(out: Path, config: RunConfig, restart: bool = False) -> None:
@@ -422,7 +503,7 @@ def _claim(out: Path, config: RunConfig, restart: bool = False) -> None:
             if not restart:
                 raise
             existing = None
-        if existing == config:
+        if existing == config and not restart:
             return
         if not restart:
             diff = differences(to_data(config), to_data(existing))

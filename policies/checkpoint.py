@@ -24,6 +24,10 @@ class CheckpointError(ValueError):
     """A checkpoint that is missing, unreadable, or from another variant, kind or version."""
 
 
+class UnreadableCheckpointError(CheckpointError):
+    """A checkpoint file that torch cannot read: truncated, overwritten, not a checkpoint."""
+
+
 def save(path: str | os.PathLike, payload: dict[str, Any], *, kind: str, variant: str) -> None:
     """torch.save through a temporary file and a rename: a kill leaves the old file or the new."""
     with atomic_open(path, "wb") as f:
@@ -39,7 +43,7 @@ def load(path: str | os.PathLike, *, kind: str, variant: str | None = None) -> d
         data = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:  # truncated, not a torch file, ...
         problem = f"{type(exc).__name__}: {exc}"
-        raise CheckpointError(f"{path}: unreadable checkpoint ({problem})") from None
+        raise UnreadableCheckpointError(f"{path}: unreadable checkpoint ({problem})") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         found = data.get("format") if isinstance(data, dict) else type(data).__name__
         raise CheckpointError(
@@ -54,3 +58,35 @@ def load(path: str | os.PathLike, *, kind: str, variant: str | None = None) -> d
             f"run folder or the same variant"
         )
     return data
+
+
+def resumable(path: str | os.PathLike, *, kind: str, variant: str) -> dict[str, Any] | None:
+    """The checkpoint to go on from at `path`, or None to start the stage from its beginning:
+    there is none, or it cannot be read (a disk or a hand damaged it; writes are atomic), and
+    it is then set aside as PATH.damaged with a warning. Starting over gives what a run never
+    interrupted gives (the same seeds). One of another run (kind, variant, format) is refused.
+
+    >>> import tempfile, pathlib, warnings
+    >>> path = pathlib.Path(tempfile.mkdtemp()) / "last.pt"
+    >>> _ = path.write_bytes(b"cut sho")
+    >>> with warnings.catch_warnings(record=True) as caught:
+    ...     resumable(path, kind="performer-train", variant="dialmat")
+    >>> path.exists(), path.with_name("last.pt.damaged").exists()
+    (False, True)
+    """
+    path = Path(path)
+    if not path.exists():
+        return None
+    try:
+        return load(path, kind=kind, variant=variant)
+    except UnreadableCheckpointError as exc:
+        set_aside(path, f"{exc}: set aside as {path.name}.damaged; this stage starts over")
+        return None
+
+
+def set_aside(path: Path, message: str) -> None:
+    """Rename a damaged file to PATH.damaged (kept for a look, never read) and say so."""
+    import warnings
+
+    os.replace(path, path.with_name(path.name + ".damaged"))
+    warnings.warn(message, stacklevel=3)

@@ -82,8 +82,10 @@ def train_rl(
     batches = -(-config.rl_episodes // config.rl_batch)
     history: list[dict] = []
     path = None if out is None else Path(out) / "questioner-rl.pt"
-    if path is not None and path.exists():
-        saved = checkpoint.load(path, kind="questioner-rl", variant=variant)
+    saved = (
+        None if path is None else checkpoint.resumable(path, kind="questioner-rl", variant=variant)
+    )
+    if saved is not None:  # else none, or damaged and set aside: from the start
         net.load_state_dict(saved["net"])
         optimizer.load_state_dict(saved["optimizer"])
         history = saved["history"]

@@ -230,9 +230,9 @@ class _Trainer:
 
     def resume(self) -> None:
         """Carry on from `last.pt` when there is one (of this same run, saved by as many ranks)."""
-        if not self.last.exists():
+        saved = checkpoint.resumable(self.last, kind="performer-train", variant=self.spec.variant)
+        if saved is None:  # none, or damaged and set aside: from the start
             return
-        saved = checkpoint.load(self.last, kind="performer-train", variant=self.spec.variant)
         _check_same_run(saved, self.spec, self.config, self.last)
         self.model.load_state_dict(saved["model"])
         self.optimizer.load_state_dict(saved["optimizer"])

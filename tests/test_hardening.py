@@ -4,8 +4,10 @@ process, as a user runs it."""
 
 import json
 import os
+import shutil
 
 import pytest
+import torch
 from clirun import dialmat, refused
 
 SMALL = ["--set", "train.epochs=1", "--set", "questioner.rl_episodes=4", "--no-progress"]
@@ -129,3 +131,117 @@ def test_a_plugin_that_registers_wrongly_is_skipped_and_the_rest_work(tiny_datas
     asked = dict(env, DIALMAT_LOAD_PLUGINS="dialmat_squatter")
     proc = dialmat("perturbations", env=asked)
     refused(proc, "perturbations", "'dialmat_squatter'", "'freelb' is a built-in method of mat")
+
+
+EXPLODING = """
+import encoders
+import mat
+
+
+class Exploding(mat.MomentPerturbation):
+    def __init__(self, module, **config):
+        raise RuntimeError("needs a GPU")
+
+
+@encoders.hookimpl
+def register_perturbations(register):
+    register("exploding", Exploding, description="fails to build")
+"""
+
+
+@pytest.mark.slow
+def test_a_start_that_fails_any_check_writes_nothing_and_the_fix_runs(tiny_dataset, tmp_path, env):
+    """Each of these fails after the checks of the arguments, on reading the data or building
+    the model: train and ablate must still write nothing (no run.json, ablate.json or folder),
+    so that the corrected command is not refused as a folder of another run."""
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    damaged = tmp_path / "damaged"
+    shutil.copytree(tiny_dataset, damaged)
+    frames = sorted((damaged / "train").glob("*/frames.npz"))[0]
+    frames.write_bytes(frames.read_bytes()[:100])  # truncated
+    site = tmp_path / "site"
+    site.mkdir()
+    fake_distribution(site, "dialmat-exploding", "dialmat_exploding", EXPLODING,
+                      ("dialmat.perturbations",))  # fmt: skip
+    env = {k: v for k, v in env.items() if k != "DIALMAT_DISABLE_PLUGIN_AUTOLOAD"}
+    env = dict(env, PYTHONPATH=str(site))
+    good = ["--data", tiny_dataset]
+    cases = {
+        "an unknown encoder": (good + ["--set", "policy.encoders.resnet=nope-enc"],
+                               "Unknown encoder 'nope-enc'"),
+        "a bad encoder option": (good + ["--set", "policy.encoder_options.resnet.foo=1"],
+                                 "has no option 'foo'"),
+        "an empty --data folder": (["--data", empty], str(empty)),
+        "damaged data": (["--data", damaged], str(frames)),
+        "a task without an environment": (good + ["--task", "dialfred"], "dialfred"),
+        "a method that fails to build": (good + ["--set", "policy.mat.method=exploding"],
+                                         "'exploding' (from dialmat_exploding) could not be built"),
+    }  # fmt: skip
+    for case, (args, words) in cases.items():
+        for command, variant in (("train", "--variant"), ("ablate", "--variants")):
+            out = tmp_path / command / case.replace(" ", "-")
+            argv = [command, "--preset", "tiny", variant, "dialmat", "--out", out, *SMALL]
+            refused(dialmat(*argv, *args, env=env), command, words)
+            assert not out.exists(), (case, command, sorted(out.rglob("*")))
+    # the corrected command then runs in the folder the failed one was given
+    out = tmp_path / "train" / "damaged-data"
+    argv = ["train", "--preset", "tiny", "--variant", "dialmat", "--out", out, *good, *SMALL]
+    assert dialmat(*argv, env=env).returncode == 0
+
+
+def state(path):
+    return torch.load(path, map_location="cpu", weights_only=False)
+
+
+def same_weights(a, b, key):
+    assert a[key].keys() == b[key].keys()
+    assert all(torch.equal(a[key][k], b[key][k]) for k in a[key]), key
+
+
+@pytest.mark.slow
+def test_a_damaged_checkpoint_is_set_aside_and_its_stage_trains_again(tiny_dataset, tmp_path, env):
+    """A checkpoint truncated on disk: a plain rerun of train sets it aside (PATH.damaged, with
+    a warning) and trains that stage again, to the same weights as a run never damaged (the
+    same seeds); eval names the file and the fix; --restart always starts over."""
+    argv = ["train", "--preset", "tiny", "--variant", "dialmat", "--data", tiny_dataset, *SMALL]
+    whole, run = tmp_path / "whole", tmp_path / "run"
+    for out in (whole, run):
+        dialmat(*argv, "--out", out, env=env, check=True)
+    want_performer = state(whole / "performer" / "best.pt")
+    want_questioner = state(whole / "questioner.pt")
+
+    def cut(path):
+        path.write_bytes(path.read_bytes()[:200])
+
+    # last.pt of a run killed mid-training (no done marker yet), damaged
+    (run / "performer" / "done").unlink()
+    cut(run / "performer" / "last.pt")
+    proc = dialmat(*argv, "--out", run, env=env, check=True)
+    assert "last.pt: unreadable checkpoint" in proc.stderr and "set aside" in proc.stderr
+    assert (run / "performer" / "last.pt.damaged").exists()
+    same_weights(state(run / "performer" / "best.pt"), want_performer, "model")
+
+    # best.pt of a finished performer: eval says what to do; train trains it again
+    cut(run / "performer" / "best.pt")
+    proc = dialmat("eval", "--run", run, "--questioner", "never", env=env)
+    refused(proc, "eval", "best.pt: unreadable checkpoint", "run this run's dialmat train")
+    proc = dialmat(*argv, "--out", run, env=env, check=True)
+    assert "best.pt: unreadable checkpoint" in proc.stderr
+    same_weights(state(run / "performer" / "best.pt"), want_performer, "model")
+
+    # questioner.pt: not "already trained"; trained again
+    cut(run / "questioner.pt")
+    refused(dialmat("eval", "--run", run, env=env), "eval", "questioner.pt: unreadable")
+    proc = dialmat(*argv, "--out", run, env=env, check=True)
+    assert "questioner.pt: unreadable checkpoint" in proc.stderr
+    same_weights(state(run / "questioner.pt"), want_questioner, "net")
+    assert dialmat("eval", "--run", run, "--no-progress", env=env).returncode == 0
+
+    # --restart on the same config starts over: the old files go, the weights come back
+    cut(run / "performer" / "last.pt")
+    (run / "performer" / "history.json").write_text("{}")  # a mark the restart must remove
+    dialmat(*argv, "--out", run, "--restart", env=env, check=True)
+    assert json.loads((run / "performer" / "history.json").read_text()) != {}
+    assert not list(run.rglob("*.damaged")) and not (run / "eval").exists()
+    same_weights(state(run / "performer" / "best.pt"), want_performer, "model")

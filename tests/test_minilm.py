@@ -108,7 +108,7 @@ from benchmarks.perf import encoders as perf
 assert encoders.create_encoder("minilm").weights == "random"
 for attempt in (
     lambda: encoders.create_encoder("minilm", pretrained=True),
-    lambda: run.check_weights([resolve("quick-pretrained", "dialmat")]),
+    lambda: run.check_encoders([resolve("quick-pretrained", "dialmat")]),
 ):
     try:
         attempt()

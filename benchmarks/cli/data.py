@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from benchmarks.cli.common import add_overrides, add_progress
 from benchmarks.cli.common import add_parser as add_command
@@ -45,6 +46,7 @@ examples:
 
 
 def run(args: argparse.Namespace) -> int:
+    from benchmarks.run import check_out
     from benchmarks.tasks import SPLITS, create_task
     from benchmarks.tasks.shift import format_stats, shift_stats
     from policies.overrides import parse_assignments
@@ -58,6 +60,7 @@ def run(args: argparse.Namespace) -> int:
         )
     if args.jobs is not None and args.jobs < 1:
         raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
+    check_out(Path(args.out))
     try:
         manifest = task.generate(
             args.preset,

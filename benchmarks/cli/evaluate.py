@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 from benchmarks.cli.common import add_parser as add_command
 from benchmarks.cli.common import add_progress
@@ -54,6 +55,8 @@ def run(args: argparse.Namespace) -> int:
     from benchmarks import run as runs
     from encoders.shared.atomic import atomic_write_json
 
+    if args.json and args.json != "-":  # before the evaluation, which may take minutes
+        runs.check_file_out(Path(args.json), "--json")
     result = runs.eval_run(
         args.run,
         args.split,
