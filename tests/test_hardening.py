@@ -245,3 +245,32 @@ def test_a_damaged_checkpoint_is_set_aside_and_its_stage_trains_again(tiny_datas
     assert json.loads((run / "performer" / "history.json").read_text()) != {}
     assert not list(run.rglob("*.damaged")) and not (run / "eval").exists()
     same_weights(state(run / "performer" / "best.pt"), want_performer, "model")
+
+
+@pytest.mark.slow
+def test_a_scene_field_of_the_wrong_kind_is_named_when_the_split_loads(tiny_dataset, tmp_path, env):
+    """dialgrid's scene.seed set to "one": train and eval name the file and the field and skip
+    that trajectory, as the loader skips any malformed one, rather than an evaluation failing
+    on `int("one")` naming neither."""
+    data = tmp_path / "data"
+    shutil.copytree(tiny_dataset, data)
+    manifest = json.loads((data / "dataset.json").read_text())
+    bad = {  # one trajectory that train reads, one that pseudo_test (half of valid_unseen) does
+        "train": data / "train" / manifest["splits"]["train"][-1] / "traj_data.json",
+        "pseudo_test": data
+        / "valid_unseen"
+        / manifest["splits"]["pseudo_test"][0]
+        / "traj_data.json",
+    }
+    for path in bad.values():
+        record = json.loads(path.read_text())
+        record["scene"]["seed"] = "one"
+        path.write_text(json.dumps(record))
+    out = tmp_path / "run"
+    train = ["train", "--preset", "tiny", "--variant", "baseline", "--data", data, "--out", out]
+    proc = dialmat(*train, *SMALL, env=env, check=True)
+    assert f"{bad['train']}: field 'scene.seed': must be int, got str" in proc.stderr
+    proc = dialmat("eval", "--run", out, "--questioner", "never", "--no-progress", env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert f"{bad['pseudo_test']}: field 'scene.seed': must be int, got str" in proc.stderr
+    assert "invalid literal" not in proc.stderr and "Traceback" not in proc.stderr

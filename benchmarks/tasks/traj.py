@@ -65,7 +65,7 @@ def parse_trajectory(
     frames_path: Path | None = None,
 ) -> Trajectory:
     """Turn a decoded `traj_data.json` into a `Trajectory`, checking every field it reads."""
-    field = _Fields(path)
+    field = Fields(path)
     if not isinstance(data, dict):
         raise field.error("<root>", f"must be an object, got {type(data).__name__}")
     if "task_id" in data or path is None or path.name == "traj_data.json":
@@ -150,7 +150,7 @@ def parse_trajectory(
     )
 
 
-class _Fields:
+class Fields:
     """Typed field access whose errors name the file and the dotted field."""
 
     def __init__(self, path: Path | None) -> None:
@@ -172,14 +172,14 @@ class _Fields:
         return self.check(obj[key], kind, prefix + key)
 
 
-def _strings(field: _Fields, obj: dict, key: str, prefix: str) -> list[str]:
+def _strings(field: Fields, obj: dict, key: str, prefix: str) -> list[str]:
     values = field.get(obj, key, list, prefix)
     for i, v in enumerate(values):
         field.check(v, str, f"{prefix}{key}[{i}]")
     return values
 
 
-def _verb(field: _Fields, entry: Any, k: int) -> tuple[tuple[str, ...], tuple[str, ...]]:
+def _verb(field: Fields, entry: Any, k: int) -> tuple[tuple[str, ...], tuple[str, ...]]:
     name = f"plan.high_pddl[{k}].discrete_action"
     entry = field.check(entry, dict, f"plan.high_pddl[{k}]")
     action = field.get(entry, "discrete_action", dict, f"plan.high_pddl[{k}].")
@@ -201,7 +201,7 @@ def _is_dialfred(high: list) -> bool:
     return any(isinstance(h["discrete_action"]["action"], list) for h in high)
 
 
-def _low_action(field: _Fields, a: Any, j: int, n_subgoals: int) -> LowAction:
+def _low_action(field: Fields, a: Any, j: int, n_subgoals: int) -> LowAction:
     a = field.check(a, dict, f"plan.low_actions[{j}]")
     action = field.get(a, "discrete_action", dict, f"plan.low_actions[{j}].")
     name = field.get(action, "action", str, f"plan.low_actions[{j}].discrete_action.")
@@ -216,7 +216,7 @@ def _low_action(field: _Fields, a: Any, j: int, n_subgoals: int) -> LowAction:
     return LowAction(name, high_idx, obj)
 
 
-def _appended_qa(field: _Fields, anns: list, n: int) -> dict[int, list[Answer]]:
+def _appended_qa(field: Fields, anns: list, n: int) -> dict[int, list[Answer]]:
     """DialFRED's QA, appended to the high_descs of annotations 1.. as <<loc>> obj <<ans>> text."""
     found: dict[int, dict[tuple, Answer]] = {}
     for t, ann in enumerate(anns):
@@ -240,7 +240,7 @@ def _appended_qa(field: _Fields, anns: list, n: int) -> dict[int, list[Answer]]:
     return {k: list(v.values()) for k, v in found.items()}
 
 
-def _structured_qa(field: _Fields, qa: Any, k: int) -> tuple[Answer, ...]:
+def _structured_qa(field: Fields, qa: Any, k: int) -> tuple[Answer, ...]:
     """Our generator's `qa[k] = {"location": {noun: text}, "appearance": {...}, "direction": s}`."""
     qa = field.check(qa, list, "qa")
     if k >= len(qa):
@@ -260,7 +260,7 @@ def _structured_qa(field: _Fields, qa: Any, k: int) -> tuple[Answer, ...]:
     return tuple(answers)
 
 
-def _necessary(field: _Fields, labels: Any, k: int) -> tuple[tuple[str, str | None], ...]:
+def _necessary(field: Fields, labels: Any, k: int) -> tuple[tuple[str, str | None], ...]:
     labels = field.check(labels, list, "necessary")
     if k >= len(labels):
         raise field.error("necessary", f"has no entry for subgoal {k}")

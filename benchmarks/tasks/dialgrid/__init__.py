@@ -13,7 +13,9 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.tasks.base import Task
+from benchmarks.tasks.dataset import LoadResult, load_split
 from benchmarks.tasks.hookspecs import hookimpl
+from benchmarks.tasks.traj import TrajFormatError
 
 
 class DialGridTask(Task):
@@ -53,6 +55,23 @@ class DialGridTask(Task):
 
         cfg = self.config(preset, **overrides)
         return generate(cfg, out, jobs, progress, overwrite, verify)
+
+    def load(self, root: str | Path, split: str) -> LoadResult:
+        """The split as every task loads it, and each trajectory's scene checked as dialgrid
+        replays it (`scene.check_scene`): one with a bad field is reported and skipped."""
+        from benchmarks.tasks.dialgrid.scene import check_scene
+
+        result = load_split(root, split)
+        kept = []
+        for traj in result.trajectories:
+            try:
+                check_scene(traj.scene, len(traj.subgoals), traj.path)
+            except TrajFormatError as exc:
+                result.errors.append(exc)
+                continue
+            kept.append(traj)
+        result.trajectories = kept
+        return result
 
     def make_env(self, max_steps: int | None = None, max_fails: int | None = None, **options: Any):
         from benchmarks.tasks.dialgrid.env import DialGridEnv
