@@ -18,6 +18,7 @@ import json
 import os
 import platform
 import shutil
+import signal
 import subprocess
 import time
 from collections.abc import Sequence
@@ -27,7 +28,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-from benchmarks import paired, report, results_file, run
+from benchmarks import orphans, paired, report, results_file, run
 from benchmarks.config import RunConfig, home, preset_info, resolve
 from benchmarks.console import STAGES, one_line_warnings, run_line, say, stage
 from benchmarks.lock import folder_lock
@@ -183,11 +184,14 @@ def _run_all(config, out, runs, todo, jobs, progress, device) -> None:
     # forked from a server that has imported the libraries and done nothing else (no torch
     # threads, no state of the parent's): a spawned worker spent ~8 s of each run importing.
     ctx = get_context("forkserver")
-    ctx.set_forkserver_preload(list(PRELOAD))
+    os.environ[orphans.PARENT] = str(os.getpid())  # the forkserver dies with this process
+    ctx.set_forkserver_preload([orphans.__name__, *PRELOAD])
     # a Manager's queue carries (run folder, stage) as each ends; only a bar needs it
     with (
         ctx.Manager() if progress else contextlib.nullcontext() as manager,
-        ProcessPoolExecutor(jobs, mp_context=ctx, max_tasks_per_child=1) as pool,
+        ProcessPoolExecutor(
+            jobs, mp_context=ctx, max_tasks_per_child=1, initializer=_leave_sigint_to_parent
+        ) as pool,
     ):
         events = manager.Queue() if progress else None
         futures = {
@@ -203,27 +207,60 @@ def _run_all(config, out, runs, todo, jobs, progress, device) -> None:
             for key in todo
         }
         pending = set(futures)
-        while pending:
-            done, pending = wait(pending, timeout=1.0, return_when=FIRST_COMPLETED)
-            _drain(events, bar)
-            for future in done:
-                variant, seed = futures[future]
-                try:
-                    seconds = future.result()
-                except Exception as exc:  # stop at once, naming the run; finished runs stay
-                    for other in futures:
-                        other.cancel()
-                    raise RunFailedError(
-                        f"run {variant} seed {seed} failed ({type(exc).__name__}: {exc}); its "
-                        f"folder is {run_dir(out, variant, seed)}. Finished runs are kept: the "
-                        f"same command resumes"
-                    ) from exc
-                results = collect(config, out, runs)  # reads the run's eval file, once
-                entry = next(
-                    r for r in results["runs"] if (r["variant"], r["seed"]) == (variant, seed)
-                )
-                say(run_line(variant, seed, entry["summary"], seconds), progress)
+        try:
+            while pending:
+                done, pending = wait(pending, timeout=1.0, return_when=FIRST_COMPLETED)
+                _drain(events, bar)
+                for future in done:
+                    variant, seed = futures[future]
+                    try:
+                        seconds = future.result()
+                    except Exception as exc:  # stop, naming the run; finished runs stay
+                        raise RunFailedError(
+                            f"run {variant} seed {seed} failed ({type(exc).__name__}: {exc}); "
+                            f"its folder is {run_dir(out, variant, seed)}. Finished runs are "
+                            f"kept: the same command resumes"
+                        ) from exc
+                    results = collect(config, out, runs)  # reads the run's eval file, once
+                    entry = next(
+                        r for r in results["runs"] if (r["variant"], r["seed"]) == (variant, seed)
+                    )
+                    say(run_line(variant, seed, entry["summary"], seconds), progress)
+        except BaseException:  # a failed run or Ctrl-C: no run starts, none goes on
+            _stop(pool, futures)
+            raise
     bar.close()
+
+
+def _leave_sigint_to_parent() -> None:
+    """A worker ignores Ctrl-C, which the terminal sends to every process of the group: the
+    parent stops the workers itself (`_stop`), with one message instead of a traceback each.
+    SIGTERM, which `_stop` sends, exits through Python's own exit, so that what the worker
+    holds (the semaphores its progress bars' locks are) is released, not reported leaked."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _exit_on_term)
+
+
+def _exit_on_term(signum, frame) -> None:
+    raise SystemExit(128 + signum)
+
+
+def _stop(pool: ProcessPoolExecutor, futures, grace: float = 10.0) -> None:
+    """Cancel the runs not started and stop those in flight (each resumes from its last
+    checkpoint next time; every file is written atomically): SIGTERM, then SIGKILL for a worker
+    still alive after `grace` seconds. Python before 3.14 has no public call to stop a pool's
+    running workers, so their processes are signalled by hand."""
+    for future in futures:
+        future.cancel()
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    for process in processes:
+        process.terminate()
+    end = time.monotonic() + grace
+    for process in processes:
+        process.join(max(end - time.monotonic(), 0))
+        if process.is_alive():
+            process.kill()
+    pool.shutdown(wait=False, cancel_futures=True)
 
 
 def _drain(events, bar) -> None:

@@ -5,10 +5,13 @@ process, as a user runs it."""
 import json
 import os
 import shutil
+import signal
+import subprocess
+import time
 
 import pytest
 import torch
-from clirun import dialmat, refused
+from clirun import HANG_S, command, dialmat, refused
 
 SMALL = ["--set", "train.epochs=1", "--set", "questioner.rl_episodes=4", "--no-progress"]
 
@@ -179,11 +182,11 @@ def test_a_start_that_fails_any_check_writes_nothing_and_the_fix_runs(tiny_datas
                                          "'exploding' (from dialmat_exploding) could not be built"),
     }  # fmt: skip
     for case, (args, words) in cases.items():
-        for command, variant in (("train", "--variant"), ("ablate", "--variants")):
-            out = tmp_path / command / case.replace(" ", "-")
-            argv = [command, "--preset", "tiny", variant, "dialmat", "--out", out, *SMALL]
-            refused(dialmat(*argv, *args, env=env), command, words)
-            assert not out.exists(), (case, command, sorted(out.rglob("*")))
+        for name, variant in (("train", "--variant"), ("ablate", "--variants")):
+            out = tmp_path / name / case.replace(" ", "-")
+            argv = [name, "--preset", "tiny", variant, "dialmat", "--out", out, *SMALL]
+            refused(dialmat(*argv, *args, env=env), name, words)
+            assert not out.exists(), (case, name, sorted(out.rglob("*")))
     # the corrected command then runs in the folder the failed one was given
     out = tmp_path / "train" / "damaged-data"
     argv = ["train", "--preset", "tiny", "--variant", "dialmat", "--out", out, *good, *SMALL]
@@ -274,3 +277,76 @@ def test_a_scene_field_of_the_wrong_kind_is_named_when_the_split_loads(tiny_data
     assert proc.returncode == 0, proc.stderr
     assert f"{bad['pseudo_test']}: field 'scene.seed': must be int, got str" in proc.stderr
     assert "invalid literal" not in proc.stderr and "Traceback" not in proc.stderr
+
+
+def gone(proc, within):
+    """Whether every process of `proc`'s group has exited within `within` seconds (`proc`
+    reaped here, the others by whoever adopts them)."""
+    end = time.monotonic() + within
+    while time.monotonic() < end:
+        proc.poll()  # else the parent lingers as a zombie, still a member of its group
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            return True
+        time.sleep(0.1)
+    return False
+
+
+# Runs long enough (60 epochs: about 30 s each here) that a worker left alive would still be
+# training, or writing its run, well after the 10 s the test allows for every process to end.
+LONG = [
+    *("--preset", "tiny", "--variants", "dialmat", "--seeds", "0,1", "--jobs", "2"),
+    *("--no-progress", "--set", "train.epochs=60", "--set", "questioner.rl_episodes=4"),
+]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tiny_dataset, tmp_path_factory):
+    """The long ablation run to its end: its printed table, results.json and environment."""
+    root = tmp_path_factory.mktemp("uninterrupted")
+    env = dict(os.environ, DIALMAT_HOME=str(root / "home"))
+    out = root / "whole"
+    proc = dialmat("ablate", *LONG, "--data", tiny_dataset, "--out", out, env=env, check=True)
+    return proc.stdout, json.loads((out / "results.json").read_text()), env
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how", ["ctrl-c", "kill -9"])
+def test_a_stopped_ablation_leaves_no_process_and_the_same_command_resumes(
+    how, tiny_dataset, tmp_path, uninterrupted
+):
+    """Ctrl-C (SIGINT to the whole group, as a terminal sends it) or SIGKILL of the parent
+    alone, while runs are in flight: every process it started (forkserver, workers, manager,
+    resource tracker) is gone within seconds and no run goes on; Ctrl-C exits 130 with one
+    line and no traceback; the same command, run at once, resumes to the results of an
+    ablation never stopped."""
+    printed, whole, env = uninterrupted
+    out = tmp_path / "stopped"
+    argv = command("ablate", *LONG, "--data", tiny_dataset, "--out", out)
+    proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)  # fmt: skip
+    start = time.monotonic()
+    while not list(out.glob("runs/*/run.json")):  # a run in flight
+        assert proc.poll() is None and time.monotonic() - start < HANG_S, "no run started"
+        time.sleep(0.05)
+    stopped = time.monotonic()
+    if how == "ctrl-c":
+        os.killpg(proc.pid, signal.SIGINT)
+    else:
+        os.kill(proc.pid, signal.SIGKILL)
+    assert gone(proc, within=10), "processes of the stopped ablation are still alive"
+    took = time.monotonic() - stopped
+    _, stderr = proc.communicate(timeout=HANG_S)
+    assert not list(out.glob("runs/*/eval/*.json")), f"a run finished in the {took:.1f} s"
+    if how == "ctrl-c":
+        assert proc.returncode == 130, stderr
+        assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr
+        assert stderr.splitlines() == [
+            f"dialmat ablate: interrupted; what finished is kept in {out}: the same command resumes"
+        ]
+    else:
+        assert proc.returncode == -signal.SIGKILL
+    again = dialmat("ablate", *LONG, "--data", tiny_dataset, "--out", out, env=env, check=True)
+    assert again.stdout == printed  # at once: no lock left held by an orphan
+    assert json.loads((out / "results.json").read_text())["runs"] == whole["runs"]

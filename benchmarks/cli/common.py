@@ -47,6 +47,9 @@ def run_command(args: argparse.Namespace) -> int:
     """Run the parsed command; a user error exits with `dialmat COMMAND: message`."""
     try:
         return args.func(args)
+    except KeyboardInterrupt:  # Ctrl-C: one line, what was kept, and the shell's 130
+        print(f"dialmat {args.command}: interrupted; {_kept(args)}", file=sys.stderr)
+        return 130
     except user_errors() as exc:
         message = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         raise SystemExit(f"dialmat {args.command}: {message}") from None
@@ -58,6 +61,15 @@ def run_command(args: argparse.Namespace) -> int:
             f"dialmat {args.command}: {where}: {exc.strerror} ({errno.errorcode[exc.errno]}); "
             f"{DISK_ERRORS[exc.errno]}"
         ) from None
+
+
+def _kept(args: argparse.Namespace) -> str:
+    """What an interrupted command leaves: every file is written atomically and every long
+    stage checkpoints itself, so the same command resumes."""
+    out = getattr(args, "out", None) or getattr(args, "run", None)
+    if args.command in ("ablate", "train", "data", "eval") and out:
+        return f"what finished is kept in {out}: the same command resumes"
+    return "nothing was half-written"
 
 
 DISK_ERRORS = {  # what a user does about a disk that refuses a write
