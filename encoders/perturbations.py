@@ -15,8 +15,9 @@ plugin module implements:
         register("my-method", MyPerturbation, description="...")
 
 where `MyPerturbation(module, *, seed, name, **config)` returns a `mat.Perturbation`. A name
-that a built-in has, or that two plugins take, is refused naming the plugin; a plugin that fails
-to import or to register is reported (`encoders.plugin_errors()`) and the others still load.
+that a built-in has, or that two plugins take, or a class with abstract methods left, is
+reported naming the plugin and skipped, as a plugin that fails to import is
+(`encoders.plugin_errors()`); the others still load.
 
 >>> PERTURBATIONS.hook, PERTURBATIONS.group
 ('register_perturbations', 'dialmat.perturbations')

@@ -350,3 +350,41 @@ def test_a_stopped_ablation_leaves_no_process_and_the_same_command_resumes(
     again = dialmat("ablate", *LONG, "--data", tiny_dataset, "--out", out, env=env, check=True)
     assert again.stdout == printed  # at once: no lock left held by an orphan
     assert json.loads((out / "results.json").read_text())["runs"] == whole["runs"]
+
+
+@pytest.mark.slow
+def test_an_output_of_the_wrong_kind_is_named_before_any_work(finished, tmp_path):
+    results, env = finished
+    file = tmp_path / "file"
+    file.write_text("mine")
+    proc = dialmat("data", "--preset", "tiny", "--out", file, "--no-progress", env=env)
+    refused(proc, "data", f"--out {file}: {file} is a file, not a folder")
+    assert file.read_text() == "mine"
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    run = results / "runs" / "baseline-s0"
+    proc = dialmat("eval", "--run", run, "--split", "valid_seen", "--json", folder, env=env)
+    refused(proc, "eval", f"--json {folder}: is a folder; give the path of a file")
+    assert not (run / "eval" / "valid_seen-learned.json").exists()  # refused before evaluating
+
+
+@pytest.mark.slow
+def test_ctrl_c_during_train_is_one_line_and_the_same_command_resumes(tiny_dataset, tmp_path, env):
+    out = tmp_path / "run"
+    argv = command("train", "--preset", "tiny", "--variant", "dialmat", "--data", tiny_dataset,
+                   "--out", out, "--set", "train.epochs=20", "--no-progress")  # fmt: skip
+    proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)  # fmt: skip
+    start = time.monotonic()
+    while not (out / "performer" / "last.pt").exists():  # training, a checkpoint written
+        assert proc.poll() is None and time.monotonic() - start < HANG_S, "no checkpoint"
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, stderr = proc.communicate(timeout=HANG_S)
+    assert proc.returncode == 130 and stderr.splitlines() == [
+        f"dialmat train: interrupted; what finished is kept in {out}: the same command resumes"
+    ], stderr
+    assert not (out / "performer" / "done").exists()
+    resumed = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=HANG_S)
+    assert resumed.returncode == 0, resumed.stderr
+    assert (out / "performer" / "done").exists() and (out / "questioner.pt").exists()
