@@ -60,8 +60,8 @@ def one_line_warnings() -> None:
     >>> one_line_warnings()
     >>> with contextlib.redirect_stderr(io.StringIO()) as err:
     ...     warnings.warn("plugin 'x' skipped")
-    >>> err.getvalue()
-    "warning: plugin 'x' skipped\n"
+    >>> err.getvalue().splitlines()
+    ["warning: plugin 'x' skipped"]
     >>> warnings.showwarning = python_s
     """
 
