@@ -15,7 +15,7 @@ strict: true
 exclude_docs: |
   _ext/
   results/*.notes.md
-  results/*/results.md
+  results/**/results.md
 
 theme:
   name: material
@@ -81,6 +81,7 @@ nav:
   - Results:
       - Quick: results/quick.md
       - Decisive: results/decisive.md
+      - Budget sweep: results/budgets.md
       - Robust accuracy: results/robust.md
   - API reference:
       - api/index.md
