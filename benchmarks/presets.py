@@ -136,11 +136,11 @@ BUILTIN["quick-pretrained"] = (
 # pseudo_valid loss, 10 seeds, and MAT with a radius relative to each site's output norm, which
 # a model cannot escape by scaling its embeddings. Radius 0.003 and K=3 were chosen on
 # pseudo_valid only (the sweep: docs/notes/history.md).
-# Every method gets the same budget, not a tuned one: `budget=0.003` with a relative radius,
-# what every built-in method maps onto its own parameters (mat's budget table), so that the
-# mean norm of what each hook adds is 0.003 r per sample (r the clean output's norm; SMART's is
-# per token, 0.003 of each token's norm, the same 0.003 r per sample in all); their other
-# settings at their anchors' defaults. For MAT the map is eps = step_size = 0.003, as before;
+# Each method's own budget is in ARMS, below. The preset's default is the shared one:
+# `budget=0.003` with a relative radius, which every built-in method maps onto its own
+# parameters (mat's budget table), so that the mean norm of what each hook adds is 0.003 r per
+# sample (r the clean output's norm; SMART's is per token, the same 0.003 r per sample in all);
+# their other settings at their anchors' defaults. For MAT the map is eps = step_size = 0.003;
 # its per-site configs say the same (quick's 0.3 would otherwise contradict the budget, which
 # MatConfig refuses rather than let one of them win silently).
 BUDGET = {
@@ -179,7 +179,29 @@ BUILTIN["decisive"] = (
 )
 
 
-ARMS: dict[str, dict] = {}  # preset -> {variant: overrides over the preset's}
+def _at(budget: float, mat: bool) -> dict:
+    """One arm at its own budget (relative to r); MAT and its controls set eps and step_size to
+    it as well, which their per-site configs must agree with."""
+    sizes = {"eps": budget, "step_size": budget} if mat else {}
+    return {"policy": {"mat": {"options": {"budget": budget}, **sizes}}}
+
+
+# preset -> {variant: overrides over the preset's}. The decisive arms run each method at the
+# budget its sweep chose on pseudo_valid (docs/results/budgets.md; the rule, docs/notes/budgets.md;
+# tests/test_sweep.py applies it again to the committed points). Every method chose 0.003 r, the
+# preset's shared budget, which is the smallest point of the grid but for R3F's extra 0.0003.
+ARMS: dict[str, dict] = {
+    "decisive": {
+        "dialmat": _at(0.003, mat=True),
+        "dialmat-mat-text": _at(0.003, mat=True),  # MAT's budget
+        "dialmat-random": _at(0.003, mat=True),
+        "dialmat-fgm": _at(0.003, mat=True),
+        "dialmat-freelb": _at(0.003, mat=False),
+        "dialmat-smart": _at(0.003, mat=False),
+        "dialmat-r3f": _at(0.003, mat=False),
+        "dialmat-neftune": _at(0.003, mat=False),
+    }
+}
 # The decisive test compares every arm with w/o MAT and with the random control (the same norm
 # along random directions: is it the adversarial direction that helps, or any noise?).
 REFERENCES = {"decisive": ("dialmat-no-mat", "dialmat-random")}

@@ -2,6 +2,7 @@
 reference arm, the rule of docs/notes/budgets.md, unfinished points named and left out."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -76,3 +77,37 @@ def test_a_folder_that_is_not_a_sweep_is_named(tmp_path):
     (tmp_path / "notes").mkdir()
     with pytest.raises(ValueError, match="notes: not a sweep point"):
         sweep.load(tmp_path)
+
+
+SWEEP = Path(__file__).resolve().parents[1] / "docs" / "results" / "budgets"
+# Each method's arms in the decisive test (MAT for text runs at MAT's budget) and whether its
+# eps and step_size are the budget too (MAT and its two controls; the methods guide)
+ARMS = {
+    "moment": (("dialmat", "dialmat-mat-text"), True),
+    "random": (("dialmat-random",), True),
+    "fgm": (("dialmat-fgm",), True),
+    "freelb": (("dialmat-freelb",), False),
+    "smart": (("dialmat-smart",), False),
+    "r3f": (("dialmat-r3f",), False),
+    "neftune": (("dialmat-neftune",), False),
+}
+
+
+def test_the_decisive_preset_runs_each_method_at_the_budget_its_sweep_chose():
+    """The rule applied again to the committed sweep (pseudo_valid only) gives the budget that
+    every arm of the decisive preset resolves to, on every MAT site."""
+    from benchmarks.config import resolve
+
+    points, reference, pending = sweep.load(SWEEP)
+    assert not pending, f"the sweep has points to run: {pending}"
+    means: dict = {}
+    for row in sweep.rows(points, reference):
+        means.setdefault(row["method"], {})[row["budget"]] = row["sr"]
+    chosen = sweep.choose(means)
+    for method, (variants, mat_family) in ARMS.items():
+        for variant in variants:
+            mat = resolve("decisive", variant).policy.mat
+            assert dict(mat.options)["budget"] == chosen[method], (variant, chosen[method])
+            if mat_family:
+                sizes = {(c.eps, c.step_size) for c in mat.on().values()}
+                assert sizes == {(chosen[method], chosen[method])}, (variant, sizes)
