@@ -62,7 +62,7 @@ BUILTIN = {  # name -> (overrides, seeds of an ablation, description[, variants 
         3,
         "the embedded default: tiny encoders, single-room BabyAI levels, CPU minutes",
         # The paper's Table 1 rows; MAT on text or image alone are two more variants that
-        # `--variants` adds (7 x 3 runs do not fit 15 minutes on a slow day of this machine).
+        # `--variants` adds (7 x 3 runs do not fit the demo's 15 minutes on 2 cores).
         PAPER_VARIANTS,
     ),
     "standard": (

@@ -36,7 +36,6 @@ _EXPORTS = {
     "load_plugins": "encoders.shared.plugins",
     "plugin_errors": "encoders.shared.plugins",
     "plugin_manager": "encoders.shared.plugins",
-    "PERTURBATIONS": "encoders.perturbations",
     "Entry": "encoders.shared.registry",
     "RegistrationError": "encoders.shared.registry",
     "Registry": "encoders.shared.registry",
@@ -53,7 +52,6 @@ __all__ = [  # the names of _EXPORTS, written out for tools that read them stati
     "Entry",
     "Features",
     "MODALITIES",
-    "PERTURBATIONS",
     "RegistrationError",
     "Registry",
     "UnknownEncoderError",
@@ -98,7 +96,6 @@ if TYPE_CHECKING:  # for type checkers and IDEs, which do not run __getattr__
         encoder_infos,
         list_encoders,
     )
-    from encoders.perturbations import PERTURBATIONS
     from encoders.shared.plugins import (
         hookimpl,
         hookspec,

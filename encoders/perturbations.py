@@ -19,7 +19,10 @@ that a built-in has, or that two plugins take, or a class with abstract methods 
 reported naming the plugin and skipped, as a plugin that fails to import is
 (`encoders.plugin_errors()`); the others still load.
 
->>> PERTURBATIONS.hook, PERTURBATIONS.group
+The lookups are mat's: one registry, one error (with did-you-mean) for built-ins and plugins
+alike. The pluggy layer's own registry, which holds the plugins' entries only, is private.
+
+>>> _PLUGINS.hook, _PLUGINS.group
 ('register_perturbations', 'dialmat.perturbations')
 >>> get_method("moment").source
 'mat'
@@ -34,7 +37,7 @@ from encoders.shared.registry import Entry, Registry, require_callable
 from mat import registry as mat_registry
 from mat.registry import create_perturbation, get_method, list_perturbations
 
-__all__ = ["PERTURBATIONS", "create_perturbation", "get_method", "list_perturbations"]
+__all__ = ["create_perturbation", "get_method", "list_perturbations"]
 
 
 @hookspec
@@ -55,13 +58,13 @@ def _check(entry: Entry) -> None:
         )
 
 
-PERTURBATIONS = Registry("perturbation", "perturbations", "encoders.perturbations", check=_check)
+_PLUGINS = Registry("perturbation", "perturbations", "encoders.perturbations", check=_check)
 
 
 def _plugin_methods() -> dict[str, mat_registry.Method]:
     return {
         e.name: mat_registry.Method(e.name, e.value, e.description, source=e.plugin)
-        for e in PERTURBATIONS.entries()
+        for e in _PLUGINS.entries()
     }
 
 

@@ -324,11 +324,10 @@ def paired(text: str, variant: str, reference: str) -> tuple[str, str, str, str]
 
 @pytest.mark.parametrize("page, section", headlines())
 def test_the_readmes_headline_numbers_are_the_results_pages(page, section):
-    """Skips only while the results page is not generated yet (docs/results/, `dialmat
-    report --page`)."""
+    """The README's headline tables and paired lines hold the numbers of the committed
+    results pages (docs/results/, `dialmat report --page`)."""
     results = ROOT / page
-    if not results.exists():
-        pytest.skip(f"{page} is not generated yet")
+    assert results.exists(), f"the README quotes {page}, which is not committed"
     text = results.read_text()
     on_page = arms(text)
     rows = tables(section)[0]

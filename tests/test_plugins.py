@@ -123,7 +123,7 @@ def installed(tmp_path_factory):
         ],
         check=True,
         capture_output=True,
-        timeout=300,
+        timeout=clirun.HANG_S,
     )
     return target
 
@@ -142,7 +142,11 @@ def list_in_subprocess(site, **env):
     environ = {k: v for k, v in os.environ.items() if not k.startswith("DIALMAT_")}
     environ.update(PYTHONPATH=str(site), **env)
     proc = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, env=environ, timeout=300
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        env=environ,
+        timeout=clirun.HANG_S,
     )
     assert proc.returncode == 0, proc.stderr
     return json.loads(proc.stdout)
@@ -213,7 +217,7 @@ def test_the_guides_plugin_example_installs_lists_and_encodes(tmp_path):
     subprocess.run(
         [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
          "--target", str(site), str(dist)],
-        check=True, capture_output=True, timeout=300,
+        check=True, capture_output=True, timeout=clirun.HANG_S,
     )  # fmt: skip
     environ = {k: v for k, v in os.environ.items() if not k.startswith("DIALMAT_")}
     environ["PYTHONPATH"] = str(site)
@@ -234,7 +238,11 @@ def test_the_guides_plugin_example_installs_lists_and_encodes(tmp_path):
         " 'dist': encoders.encoder_info('char-codes').distribution}))"
     )
     proc = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, env=environ, timeout=300
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        env=environ,
+        timeout=clirun.HANG_S,
     )
     assert proc.returncode == 0, proc.stderr
     got = json.loads(proc.stdout)
@@ -337,7 +345,11 @@ def test_an_entry_point_perturbation_is_discovered_and_trains(installed):
     environ = {k: v for k, v in os.environ.items() if not k.startswith("DIALMAT_")}
     environ.update(PYTHONPATH=str(installed))
     proc = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, env=environ, timeout=300
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        env=environ,
+        timeout=clirun.HANG_S,
     )
     assert proc.returncode == 0, proc.stderr
     got = json.loads(proc.stdout)
