@@ -336,6 +336,9 @@ def test_the_readmes_headline_numbers_are_the_results_pages(page, section):
         variant = re.search(r"\(`([\w-]+)`\)", row["method"]).group(1)
         assert variant in on_page, f"{variant} is not on {page}"
         assert row["SR"] in on_page[variant], (variant, row["SR"], on_page[variant])
+        if "PWSR" in row:
+            pwsr = [r["PWSR"].split(" ")[0] for r in arm_rows(text)[variant]]
+            assert row["PWSR"] in pwsr, (variant, row["PWSR"], pwsr)
         if "paper SR" in row:  # "-" where the paper has no such row
             from policies import variant_info
 
@@ -353,6 +356,14 @@ def test_the_readmes_headline_numbers_are_the_results_pages(page, section):
     mde = re.search(r"MDE (\d\.\d{3})", section[claim.end() :])
     if mde:
         assert found[3] == mde.group(1)
+    for table in tables(section)[1:]:  # tables of paired differences, a column per pair
+        for row in table:
+            variant = re.sub(r" \(`[\w-]+`\)$", "", row["method"])
+            for header, cell in row.items():
+                if pair := PAIR.match(header):
+                    metric, reference = pair.groups()
+                    on = page_pair(text, variant, reference, metric.removeprefix(ROBUST))
+                    assert cell == on, (variant, header, cell, on)
     said = rf"DialMAT - w/o MAT at (\S+ r): ({NUMBER}) \[({NUMBER}), ({NUMBER})\]"
     for radius, *numbers in re.findall(said, section):  # in the robust paired table
         cells = [r for t in tables(text) for r in t if r.get("variant") == "DialMAT"
@@ -361,6 +372,32 @@ def test_the_readmes_headline_numbers_are_the_results_pages(page, section):
 
 
 ROBUST = "robust acc. "  # a README column of robust accuracy at a radius
+PAIR = re.compile(r"^(SR|PWSR|robust acc\. \S+ r) - (.+)$")  # a README column "SR - w/o MAT"
+
+
+def arm_rows(text: str) -> dict[str, list[dict[str, str]]]:
+    """variant name -> every row of the page's arms tables (those with an SR column)."""
+    found: dict[str, list[dict[str, str]]] = {}
+    for table in tables(text):
+        for row in table:
+            variant = re.search(r"\(`([\w-]+)`\)", next(iter(row.values()), ""))
+            if variant and "SR" in row:
+                found.setdefault(variant.group(1), []).append(row)
+    return found
+
+
+def page_pair(text: str, variant: str, reference: str, metric: str) -> str | None:
+    """A README cell of variant - reference, "difference [low, high], MDE m", as the page's
+    paired tables print it: `metric` SR or PWSR from the paired table, a radius ("0.1 r") from
+    the robust one (whose MDE is the largest of its row)."""
+    for table in tables(text):
+        for row in table:
+            if (row.get("variant"), row.get("reference")) != (variant, reference):
+                continue
+            if row.get("metric") == metric or ("metric" not in row and metric in row):
+                cell = row["difference"] if "metric" in row else row[metric]
+                return f"{cell}, MDE {row['MDE']}"
+    return None
 
 
 def robust_arms(text: str) -> dict[str, dict[str, str]]:
