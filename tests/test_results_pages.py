@@ -25,6 +25,9 @@ ABLATIONS = sorted(
     for pattern in ("*/results.json", "*/*/results.json")
     for p in RESULTS.glob(pattern)
 )
+# Those that finished, with the table the runner printed; the others are checkpoints of an
+# ablation still running (benchmarks/scripts/decisive.sh commits them as it goes)
+PRINTED = [a for a in ABLATIONS if (RESULTS / a / "results.md").exists()]
 
 
 def _runner_json(results: dict) -> str:
@@ -60,13 +63,22 @@ def test_the_compact_data_are_the_runners_results_json_without_loss(name):
     it recorded) of the results.json it was made from; it is a fraction of its size."""
     path = RESULTS / name / "results.json"
     data = json.loads(path.read_text())
-    assert data["layout"] == "columns" and path.stat().st_size < 500_000
+    assert data["layout"] == "columns" and path.stat().st_size < 4_000_000  # decisive: ~3 MB
     full = _runner_json(results_file.load(path))
     assert hashlib.sha256(full.encode()).hexdigest() == data["full_sha256"]
     assert path.stat().st_size < 0.4 * len(full)
 
 
-@pytest.mark.parametrize("name", ABLATIONS)
+@pytest.mark.parametrize("name", sorted(set(ABLATIONS) - set(PRINTED)))
+def test_a_folder_without_the_printed_table_is_an_ablation_in_progress(name):
+    """Only a checkpoint of an ablation still running may lack its results.md: some of its
+    runs have not finished, and no page is made from it."""
+    results = results_file.load(RESULTS / name)
+    assert any(r.get("summary") is None for r in results["runs"]), f"{name} has finished"
+    assert not any(f"docs/results/{name} " in (RESULTS / p).read_text() for p in PAGES)
+
+
+@pytest.mark.parametrize("name", PRINTED)
 def test_both_forms_render_the_tables_the_runner_printed(name):
     """The compact file and the full results.json (the bytes the runner wrote, as the test
     above shows) give the tables `dialmat ablate` printed when it ran (its results.md, kept
