@@ -13,24 +13,21 @@ gets its evaluation file back from it and is not run again.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import platform
 import shutil
-import signal
 import subprocess
-import time
 from collections.abc import Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-from benchmarks import orphans, paired, report, results_file, run
+from benchmarks import paired, report, results_file, run
 from benchmarks.config import RunConfig, home, preset_info, resolve
-from benchmarks.console import STAGES, one_line_warnings, run_line, say, stage
+from benchmarks.console import STAGES, run_line, say, stage
+from benchmarks.launchers import Launcher, RunTask, describe
+from benchmarks.launchers.local import LocalLauncher
 from benchmarks.lock import folder_lock
 from benchmarks.policy_data import demos_from_episodes, make_spec
 from benchmarks.tasks import TaskUnsupportedError, create_task
@@ -111,9 +108,6 @@ class AblationConfig:
         return to_data(self)
 
 
-PRELOAD = ("benchmarks.run", "open_clip", "transformers", "timm", "minigrid")
-
-
 def run_dir(out: Path, variant: str, seed: int) -> Path:
     return out / "runs" / f"{variant}-s{seed}"
 
@@ -126,19 +120,22 @@ def ablate(
     progress: bool = True,
     references: Sequence[str] = paired.REFERENCES,
     device: str = "cpu",
+    launcher: Launcher | None = None,
 ) -> dict[str, Any]:
     """Run (or finish) the ablation in `out`; returns the results (also in results.json), with
     every variant's paired differences against each of `references` that it ran. Every run
-    trains and evaluates on `device`."""
+    trains and evaluates on `device`, `jobs` at a time in local processes, or as `launcher`
+    places them (`benchmarks.launchers`: a Ray cluster's tasks)."""
     runs = config.check()
     out = Path(out)
     check_device(device)
     run.check_out(out)
+    launcher = launcher or LocalLauncher(jobs)
     with folder_lock(out):  # a second ablate (even --restart) is refused while this one runs
-        return _ablate(config, out, runs, jobs, restart, progress, references, device)
+        return _ablate(config, out, runs, launcher, restart, progress, references, device)
 
 
-def _ablate(config, out, runs, jobs, restart, progress, references, device) -> dict[str, Any]:
+def _ablate(config, out, runs, launcher, restart, progress, references, device) -> dict[str, Any]:
     _claim(out, config, restart, write=False)  # a folder of another ablation: refused now
     first = next(iter(runs.values()))
     task = create_task(first.task.name)
@@ -158,20 +155,20 @@ def _ablate(config, out, runs, jobs, restart, progress, references, device) -> d
     todo.sort(key=lambda key: not runs[key].policy.mat.sites)
     detail = (
         f"{len(config.variants)} variants x {len(config.seeds)} seeds, {len(todo)} to run, "
-        f"{min(jobs, max(len(todo), 1))} at a time"
+        f"{launcher.describe(len(todo))}"
     )
     with stage("runs", detail, progress):
         if todo:
-            _run_all(config, out, runs, todo, jobs, progress, device)
+            _run_all(config, out, runs, todo, launcher, progress, device)
     with stage("report", "paired comparisons, table, CSV and plot", progress):
         results = collect(config, out, runs, references)
         report.render(results, out)
     return results
 
 
-def _run_all(config, out, runs, todo, jobs, progress, device) -> None:
-    """The runs in `todo`, `jobs` at a time, each in a fresh process; a line per finished run,
-    and a bar counting the stages (performer, Questioner, evaluation) of those in flight."""
+def _run_all(config, out, runs, todo, launcher, progress, device) -> None:
+    """The runs in `todo`, as `launcher` places them; a line per finished run, and a bar
+    counting the stages (performer, Questioner, evaluation) the run folders show done."""
     bar = progress_bar(
         total=len(STAGES) * len(runs),
         initial=len(STAGES) * (len(runs) - len(todo)),
@@ -179,121 +176,24 @@ def _run_all(config, out, runs, todo, jobs, progress, device) -> None:
         unit="stage",
         disable=not progress,
     )
-    # A fresh process per run: a worker reused for run after run grew to 2 GB and ran its
-    # later evaluations 2x slower than a fresh process did, on the same episodes. Each is
-    # forked from a server that has imported the libraries and done nothing else (no torch
-    # threads, no state of the parent's): a spawned worker spent ~8 s of each run importing.
-    ctx = get_context("forkserver")
-    os.environ[orphans.PARENT] = str(os.getpid())  # the forkserver dies with this process
-    ctx.set_forkserver_preload([orphans.__name__, *PRELOAD])
-    # a Manager's queue carries (run folder, stage) as each ends; only a bar needs it
-    with (
-        ctx.Manager() if progress else contextlib.nullcontext() as manager,
-        ProcessPoolExecutor(
-            jobs, mp_context=ctx, max_tasks_per_child=1, initializer=_leave_sigint_to_parent
-        ) as pool,
-    ):
-        events = manager.Queue() if progress else None
-        futures = {
-            pool.submit(
-                run_one,
-                runs[key],
-                str(run_dir(out, *key)),
-                config.split,
-                config.questioner,
-                device,
-                events,
-            ): key
-            for key in todo
-        }
-        pending = set(futures)
-        try:
-            while pending:
-                done, pending = wait(pending, timeout=1.0, return_when=FIRST_COMPLETED)
-                _drain(events, bar)
-                for future in done:
-                    variant, seed = futures[future]
-                    try:
-                        seconds = future.result()
-                    except Exception as exc:  # stop, naming the run; finished runs stay
-                        raise RunFailedError(
-                            f"run {variant} seed {seed} failed ({type(exc).__name__}: {exc}); "
-                            f"its folder is {run_dir(out, variant, seed)}. Finished runs are "
-                            f"kept: the same command resumes"
-                        ) from exc
-                    results = collect(config, out, runs)  # reads the run's eval file, once
-                    entry = next(
-                        r for r in results["runs"] if (r["variant"], r["seed"]) == (variant, seed)
-                    )
-                    say(run_line(variant, seed, entry["summary"], seconds), progress)
-        except BaseException:  # a failed run or Ctrl-C: no run starts, none goes on
-            _stop(pool, futures)
-            raise
-    bar.close()
+    tasks = [
+        RunTask(v, s, runs[v, s], str(run_dir(out, v, s)), config.split, config.questioner, device)
+        for v, s in todo
+    ]
 
+    def finished(task: RunTask, seconds: float) -> None:
+        results = collect(config, out, runs)  # reads the run's eval file, once
+        entry = next(
+            r for r in results["runs"] if (r["variant"], r["seed"]) == (task.variant, task.seed)
+        )
+        say(run_line(task.variant, task.seed, entry["summary"], seconds), progress)
 
-def _leave_sigint_to_parent() -> None:
-    """A worker ignores Ctrl-C, which the terminal sends to every process of the group: the
-    parent stops the workers itself (`_stop`), with one message instead of a traceback each.
-    SIGTERM, which `_stop` sends, exits through Python's own exit, so that what the worker
-    holds (the semaphores its progress bars' locks are) is released, not reported leaked."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, _exit_on_term)
-
-
-def _exit_on_term(signum, frame) -> None:
-    raise SystemExit(128 + signum)
-
-
-def _stop(pool: ProcessPoolExecutor, futures, grace: float = 10.0) -> None:
-    """Cancel the runs not started and stop those in flight (each resumes from its last
-    checkpoint next time; every file is written atomically): SIGTERM, then SIGKILL for a worker
-    still alive after `grace` seconds. Python before 3.14 has no public call to stop a pool's
-    running workers, so their processes are signalled by hand."""
-    for future in futures:
-        future.cancel()
-    processes = list((getattr(pool, "_processes", None) or {}).values())
-    for process in processes:
-        process.terminate()
-    end = time.monotonic() + grace
-    for process in processes:
-        process.join(max(end - time.monotonic(), 0))
-        if process.is_alive():
-            process.kill()
-    pool.shutdown(wait=False, cancel_futures=True)
-
-
-def _drain(events, bar) -> None:
-    """Count the stages the workers have reported since the last look."""
-    while events is not None and not events.empty():
-        events.get()
-        bar.update(1)
-
-
-def run_one(
-    config: RunConfig,
-    folder: str,
-    split: str,
-    questioner: str,
-    device: str = "cpu",
-    events: Any = None,
-) -> float:
-    """One run in a worker process: train (resuming), then evaluate; the config as resolved.
-    Each stage as it ends goes to `events` (a queue), if given; returns the seconds taken."""
-    import torch
-
-    start = time.perf_counter()
-    one_line_warnings()  # a worker's warnings read as the parent's do
-    torch.set_num_threads(1)  # runs are the parallelism; threads would fight over the cores
-
-    def done(name: str) -> None:
-        if events is not None:
-            events.put((folder, name))
-
-    run.train_run(config, folder, progress=False, device=device, on_stage=done)
-    run.eval_run(folder, split, questioner, progress=False, device=device)
-    done("eval")
-    return time.perf_counter() - start
+    try:
+        failures = launcher.run(tasks, finished, bar)
+    finally:
+        bar.close()
+    if failures:
+        raise RunFailedError(describe(failures, out)) from failures[0].error
 
 
 def _feature_splits(config: AblationConfig, first: RunConfig) -> tuple[str, ...]:

@@ -1,0 +1,91 @@
+"""Where an ablation's runs execute: `local`, a pool of fresh processes on this machine (the
+default), or `ray`, tasks on a Ray cluster (`benchmarks.launchers.ray`, the `dialmat[ray]`
+extra). Either way the run folders are the record: a run is done when its evaluation file
+exists, a rerun skips it, and an interrupted run resumes from its checkpoints.
+
+A launcher takes the runs still to do (`RunTask`), reports each one that finishes through a
+callback, moves a bar of stages, and returns the runs that failed (`RunFailure`): the first
+one, the others stopped, or with `keep_going` all of them once the rest have finished.
+
+>>> task = RunTask("dialmat", 0, None, "/tmp/no-such-ablation/runs/dialmat-s0",
+...                "pseudo_test", "learned")
+>>> stages_done(task)  # nothing there yet: performer, Questioner and evaluation to do
+0
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+from benchmarks import run
+from benchmarks.config import RunConfig
+
+LAUNCHERS = ("local", "ray")
+
+
+@dataclass(frozen=True)
+class RunTask:
+    """One run to launch: its arm and seed, its resolved config, and its folder."""
+
+    variant: str
+    seed: int
+    config: RunConfig | None
+    folder: str
+    split: str
+    questioner: str
+    device: str = "cpu"
+
+    @property
+    def eval_file(self) -> Path:
+        return run.eval_file(self.folder, self.split, self.questioner)
+
+
+@dataclass(frozen=True)
+class RunFailure:
+    """A run that did not finish: what happened, and the exception when there is one."""
+
+    task: RunTask
+    reason: str
+    error: BaseException | None = None
+
+
+Finished = Callable[[RunTask, float], None]  # a run and its seconds, as it finishes
+
+
+class Launcher(Protocol):
+    def describe(self, todo: int) -> str:
+        """How `todo` runs will run ("2 at a time"), for the stage's header."""
+
+    def run(self, tasks: Sequence[RunTask], finished: Finished, bar: Any) -> list[RunFailure]:
+        """Run `tasks`; `finished` for each as it ends well; the failures."""
+
+
+def stages_done(task: RunTask) -> int:
+    """How many of a run's stages (`console.STAGES`) its folder shows done: the performer
+    (`performer/done`), the Questioner (`questioner.pt`), the evaluation (its file). Read from
+    the folder, so it works wherever the run runs, on a filesystem the driver shares."""
+    folder = Path(task.folder)
+    marks = (folder / "performer" / "done", folder / "questioner.pt", task.eval_file)
+    return sum(mark.exists() for mark in marks)
+
+
+def show_stages(bar: Any, base: int, tasks: Sequence[RunTask]) -> None:
+    """Move `bar` to the stages the folders of `tasks` show done, over `base` (those of the
+    runs finished before)."""
+    shown = base + sum(stages_done(t) for t in tasks)
+    if shown > bar.n:
+        bar.update(shown - bar.n)
+
+
+def describe(failures: Sequence[RunFailure], out: Path) -> str:
+    """One message for the runs that failed, each by arm and seed."""
+    each = "; ".join(f"run {f.task.variant} seed {f.task.seed} {f.reason}" for f in failures)
+    where = (
+        f"its folder is {failures[0].task.folder}"
+        if len(failures) == 1
+        else f"their folders are under {out / 'runs'}"
+    )
+    return f"{each}; {where}. Finished runs are kept: the same command resumes"
