@@ -34,7 +34,6 @@ from benchmarks.tasks import TaskUnsupportedError, create_task
 from encoders.shared.atomic import atomic_write_json
 from encoders.shared.progress import progress_bar
 from policies.data import Vocab, all_texts, cap_demos
-from policies.distributed import check_device
 from policies.features import FeatureTables, Featurizer
 from policies.overrides import differences, merge, to_data
 from policies.policy import Performer
@@ -128,11 +127,14 @@ def ablate(
     places them (`benchmarks.launchers`: a Ray cluster's tasks)."""
     runs = config.check()
     out = Path(out)
-    check_device(device)
     run.check_out(out)
     launcher = launcher or LocalLauncher(jobs)
-    with folder_lock(out):  # a second ablate (even --restart) is refused while this one runs
-        return _ablate(config, out, runs, launcher, restart, progress, references, device)
+    launcher.check(device)  # the device here, or Ray's cluster and its resources
+    try:
+        with folder_lock(out):  # a second ablate (even --restart) is refused while it runs
+            return _ablate(config, out, runs, launcher, restart, progress, references, device)
+    finally:
+        launcher.close()
 
 
 def _ablate(config, out, runs, launcher, restart, progress, references, device) -> dict[str, Any]:

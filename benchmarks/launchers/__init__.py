@@ -59,6 +59,12 @@ class Launcher(Protocol):
     def describe(self, todo: int) -> str:
         """How `todo` runs will run ("2 at a time"), for the stage's header."""
 
+    def check(self, device: str) -> None:
+        """Before any work: can runs train on `device` where this launcher puts them?"""
+
+    def close(self) -> None:
+        """Let go of what `check` took (a cluster started for the command)."""
+
     def run(self, tasks: Sequence[RunTask], finished: Finished, bar: Any) -> list[RunFailure]:
         """Run `tasks`; `finished` for each as it ends well; the failures."""
 

@@ -18,6 +18,7 @@ from typing import Any
 
 from benchmarks import orphans
 from benchmarks.launchers import Finished, RunFailure, RunTask, show_stages
+from policies.distributed import check_device
 
 PRELOAD = ("benchmarks.run", "open_clip", "transformers", "timm", "minigrid")
 
@@ -33,6 +34,12 @@ class LocalLauncher:
 
     def describe(self, todo: int) -> str:
         return f"{min(self.jobs, max(todo, 1))} at a time"
+
+    def check(self, device: str) -> None:
+        check_device(device)  # this machine's
+
+    def close(self) -> None:
+        pass
 
     def run(self, tasks: Sequence[RunTask], finished: Finished, bar: Any) -> list[RunFailure]:
         # A fresh process per run: a worker reused for run after run grew to 2 GB and ran its
@@ -70,9 +77,9 @@ class LocalLauncher:
         return failures
 
 
-def run_task(task: RunTask) -> float:
+def run_task(task: RunTask, threads: int = 1) -> float:
     """One run in a worker process: train (resuming), then evaluate; the config as resolved
-    by the parent. Returns the seconds taken."""
+    by the parent, with `threads` torch threads. Returns the seconds taken."""
     import torch
 
     from benchmarks import run
@@ -80,7 +87,7 @@ def run_task(task: RunTask) -> float:
 
     start = time.perf_counter()
     one_line_warnings()  # a worker's warnings read as the parent's do
-    torch.set_num_threads(1)  # runs are the parallelism; threads would fight over the cores
+    torch.set_num_threads(threads)  # runs are the parallelism; more would fight over the cores
     run.train_run(task.config, task.folder, progress=False, device=task.device)
     run.eval_run(task.folder, task.split, task.questioner, progress=False, device=task.device)
     return time.perf_counter() - start
