@@ -30,6 +30,10 @@ examples:
   dialmat ablate --preset quick --out results/eps --split pseudo_valid --set policy.mat.eps=1.0
                       every MAT site's radius (policy.mat.img.eps=1.0: one site's), tuned on
                       pseudo_valid, never on pseudo_test
+  dialmat ablate --preset decisive --out /shared/decisive --launcher ray --address auto
+                      every run a task on a running Ray cluster (pip install 'dialmat[ray]')
+  dialmat ablate --preset paper --out results/p --launcher ray --gpus-per-run 1 --device cuda
+                      on a Ray cluster of this machine's GPUs, each run on a GPU of its own
   dialmat report results/quick      re-render the table, CSV and plot from results.json
 """
 
@@ -81,6 +85,40 @@ def add_parser(sub) -> None:
         choices=["markdown", "csv", "json"],
         help="what to print when done (all are written)",
     )
+    ab.add_argument(
+        "--keep-going",
+        action="store_true",
+        help="when a run fails, let the others finish (default: stop them); the failed are named",
+    )
+    launch = ab.add_argument_group("where the runs run")
+    launch.add_argument(
+        "--launcher",
+        default="local",
+        choices=["local", "ray"],
+        help="local: processes on this machine (default); ray: tasks on a Ray cluster",
+    )
+    launch.add_argument(
+        "--address",
+        default=None,
+        help="ray: the running cluster ('auto', or HOST:PORT; default: start one on this machine "
+        "for the command)",
+    )
+    launch.add_argument(
+        "--cpus-per-run", type=float, default=None, help="ray: CPUs each run asks for (default 1)"
+    )
+    launch.add_argument(
+        "--gpus-per-run",
+        type=float,
+        default=None,
+        help="ray: GPUs each run asks for (default 0; with --device cuda, at least 1)",
+    )
+    launch.add_argument(
+        "--max-retries",
+        type=int,
+        default=None,
+        help="ray: reruns of a run whose worker or node died (default 2; a run whose code "
+        "raised is never rerun)",
+    )
     add_progress(ab)
     ab.set_defaults(func=run)
 
@@ -111,7 +149,14 @@ def run(args: argparse.Namespace) -> int:
         check_references(compare_to, config.variants)
     references = tuple(compare_to) if compare_to is not None else own or paired.REFERENCES
     results = ablate.ablate(
-        config, args.out, jobs, args.restart, args.progress, references, args.device
+        config,
+        args.out,
+        jobs,
+        args.restart,
+        args.progress,
+        references,
+        args.device,
+        _launcher(args, jobs),
     )
     print_results(results, args.results_format, args.out)
     if args.progress:  # after the table: where everything is
@@ -130,3 +175,29 @@ def _variants(arg: str | None) -> tuple[str, ...]:
     if arg == "all":
         return tuple(entry.name for entry in VARIANTS.entries())
     return tuple(given_names("--variants", arg, "variant") or ())
+
+
+RAY_ONLY = ("address", "cpus_per_run", "gpus_per_run", "max_retries")
+
+
+def _launcher(args: argparse.Namespace, jobs: int):
+    """The launcher the flags ask for; a Ray flag without `--launcher ray` is refused."""
+    if args.launcher == "local":
+        given = [
+            f"--{name.replace('_', '-')}" for name in RAY_ONLY if getattr(args, name) is not None
+        ]
+        if given:
+            raise ValueError(f"{', '.join(given)}: the Ray launcher's; add --launcher ray")
+        from benchmarks.launchers.local import LocalLauncher
+
+        return LocalLauncher(jobs, args.keep_going)
+    from benchmarks.launchers.ray import RayLauncher
+
+    return RayLauncher(
+        args.address,
+        1.0 if args.cpus_per_run is None else args.cpus_per_run,
+        0.0 if args.gpus_per_run is None else args.gpus_per_run,
+        2 if args.max_retries is None else args.max_retries,
+        args.keep_going,
+        args.jobs,
+    )
