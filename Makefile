@@ -10,7 +10,7 @@ BIN    := $(VENV)/bin
 demo: $(VENV)/.installed
 	$(BIN)/dialmat ablate --preset quick --out results/quick
 
-test: $(VENV)/.installed
+test: $(VENV)/.installed $(VENV)/.installed-test
 	$(BIN)/python -m pytest
 
 # The edit-test loop: the suite without the tests marked slow (subprocess CLIs, multi-process
@@ -34,6 +34,11 @@ $(VENV)/.installed: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev,plot,pretrained,docs]'
+	touch $@
+
+# What the whole suite tests beyond the demo: the Ray launcher. `make demo` does not need it.
+$(VENV)/.installed-test: $(VENV)/.installed
+	$(BIN)/python -m pip install --quiet -e '.[dev,plot,pretrained,docs,ray]'
 	touch $@
 
 clean:

@@ -286,8 +286,8 @@ def run_on_ray(task: RunTask, cwd: str, threads: int) -> dict[str, Any]:
 
 def private_env(folder: str | os.PathLike) -> dict[str, str]:
     """The environment a cluster private to this machine starts in (`PRIVATE_ENV`), with its
-    token written under `folder` rather than `~/.ray`. For `ray.init`, `ray start` or
-    `ray.cluster_utils.Cluster` alike.
+    token and temporary files under `folder` rather than `~/.ray` and `/tmp/ray`. For
+    `ray.init`, `ray start` or `ray.cluster_utils.Cluster` alike.
 
     >>> env = private_env(tempfile.mkdtemp())
     >>> env["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"], len(Path(env["RAY_AUTH_TOKEN_PATH"]).read_text())
@@ -295,7 +295,8 @@ def private_env(folder: str | os.PathLike) -> dict[str, str]:
     """
     token = Path(folder) / "auth_token"
     token.write_text(secrets.token_hex(32))
-    return {**PRIVATE_ENV, "RAY_AUTH_TOKEN_PATH": str(token)}
+    # RAY_TMPDIR: the session folders and the address file, not /tmp/ray
+    return {**PRIVATE_ENV, "RAY_AUTH_TOKEN_PATH": str(token), "RAY_TMPDIR": str(folder)}
 
 
 def _has(node: Mapping[str, Any], resource: str, amount: float) -> bool:
