@@ -108,7 +108,7 @@ def cluster(tmp_path_factory):
     assert not ray._private.ray_constants.ENABLE_RAY_CLUSTER, "ray was imported too early"
     nodes = Cluster(
         initialize_head=True,
-        head_node_args={"num_cpus": 1, "include_dashboard": False, "temp_dir": str(folder)},
+        head_node_args={"num_cpus": 1, "include_dashboard": False, "temp_dir": str(folder / "ray")},
     )
     gpus = nodes.add_node(num_cpus=1, num_gpus=2)
     ray.init(address=nodes.address, configure_logging=False, log_to_driver=False)

@@ -165,7 +165,7 @@ class RayLauncher:
         ray.init(
             num_cpus=self.jobs * self.cpus,
             include_dashboard=False,
-            _temp_dir=str(self._started),
+            _temp_dir=str(self._started / "ray"),
             **quiet,
         )
 
@@ -295,6 +295,7 @@ def private_env(folder: str | os.PathLike) -> dict[str, str]:
     """
     token = Path(folder) / "auth_token"
     token.write_text(secrets.token_hex(32))
+    (Path(folder) / "ray").mkdir(exist_ok=True)  # Ray's own root (`temp_dir`) under RAY_TMPDIR
     # RAY_TMPDIR: the session folders and the address file, not /tmp/ray
     return {**PRIVATE_ENV, "RAY_AUTH_TOKEN_PATH": str(token), "RAY_TMPDIR": str(folder)}
 
