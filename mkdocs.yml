@@ -76,6 +76,7 @@ nav:
       - Policies and variants: guides/policies.md
       - The run config: guides/config.md
       - The ablation runner: guides/ablation.md
+      - Beyond one machine: guides/cluster.md
       - Performance: guides/performance.md
       - The design: guides/design.md
   - Results:

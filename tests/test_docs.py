@@ -13,6 +13,7 @@ import importlib.util
 import math
 import re
 import shlex
+import subprocess
 import types
 from pathlib import Path
 
@@ -22,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 DOCS = ROOT / "docs"
 PAGES = [README, ROOT / "CHANGELOG.md", *sorted(DOCS.rglob("*.md"))]
-LANGUAGES = ("python", "bash", "text", "toml")
+LANGUAGES = ("python", "bash", "sh", "text", "toml")  # sh: a whole script (sbatch)
 FENCE = re.compile(r"^```(\S*)\n(.*?)^```$", re.M | re.S)
 
 
@@ -227,6 +228,20 @@ def test_the_bash_blocks_of_a_page_name_real_commands(page):
                 assert not unknown, f"{where}: no Makefile target {unknown}"
             else:
                 assert program in ("pip", "git", "cd"), f"{where}: what runs {command[0]!r}?"
+
+
+@pytest.mark.parametrize("page", pages_with("sh"))
+def test_the_scripts_of_a_page_parse_and_their_dialmat_commands_are_real(page):
+    """An sh block is a script (an sbatch file): bash parses it, and each dialmat command in
+    it is checked as a bash block's are."""
+    for _, code, line in blocks(page, "sh"):
+        where = f"{name(page)}:{line}"
+        proc = subprocess.run(["bash", "-n"], input=code, capture_output=True, text=True)
+        assert proc.returncode == 0, f"{where}: {proc.stderr}"
+        found = [c for c in commands(code) if Path(c[0]).name == "dialmat"]
+        assert found, f"{where}: a script without a dialmat command"
+        for command in found:
+            check_dialmat(command[1:], where)
 
 
 def test_the_makefile_has_the_targets_the_readme_promises():
