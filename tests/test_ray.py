@@ -313,14 +313,17 @@ def test_a_cluster_of_its_own_stays_on_127_0_0_1_and_gives_the_local_results(
     argv += ["--variants", "baseline,dialmat", "--seeds", "0,1", "--launcher", "ray", "--jobs", "2"]
     # the user's environment: none of the module cluster's settings
     environ = {k: v for k, v in env.items() if not k.startswith("RAY_") and k not in PROXIES}
-    environ.update(HOME=str(home), TMPDIR=str(tmp_path / "tmp"))
-    (tmp_path / "tmp").mkdir()
+    # a TMPDIR too deep for Ray's socket paths: the launcher takes /tmp instead
+    environ.update(HOME=str(home), TMPDIR=str(tmp_path))
+    shared = Path("/tmp/ray").exists()
+    before = set(Path("/tmp").glob("dialmat-ray-*"))
     proc = subprocess.Popen(command(*argv), env=environ, stderr=subprocess.PIPE, text=True)
     with SocketWatch(proc.pid) as watch:
         _, stderr = proc.communicate(timeout=HANG_S)
     assert proc.returncode == 0, stderr
     watch.check()
-    assert not (home / ".ray").exists() and not (tmp_path / "tmp" / "ray").exists()
-    assert not list((tmp_path / "tmp").iterdir())  # its temporary folder went with it
+    assert not (home / ".ray").exists()  # no token in the user's home
+    assert Path("/tmp/ray").exists() == shared  # no session folder in Ray's default place
+    assert set(Path("/tmp").glob("dialmat-ray-*")) == before  # its own went with it
     results = json.loads((out / "results.json").read_text())
     assert _outcomes(results) == _outcomes(local_results)

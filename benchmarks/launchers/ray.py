@@ -143,7 +143,7 @@ class RayLauncher:
         it once, on import (imported before, it listens on every interface)."""
         imported = sys.modules.get("ray")
         if self.address is None and not (imported and imported.is_initialized()):
-            self._started = Path(tempfile.mkdtemp(prefix="dialmat-ray-"))  # short: sockets
+            self._started = temp_folder()
             self._set_env(private_env(self._started))
             if imported and imported._private.ray_constants.ENABLE_RAY_CLUSTER:
                 self.close()
@@ -282,6 +282,14 @@ def run_on_ray(task: RunTask, cwd: str, threads: int) -> dict[str, Any]:
         "gpu_ids": [str(g) for g in ray.get_gpu_ids()],
         "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES"),
     }
+
+
+def temp_folder() -> Path:
+    """A new folder for a private cluster's files. Ray's socket paths add about 88 bytes to it,
+    and a Unix socket's path stops at 107: a longer temporary root than 16 bytes (a TMPDIR deep
+    in a home or a test's folder) would fail to start, so /tmp is taken instead."""
+    root = tempfile.gettempdir()
+    return Path(tempfile.mkdtemp(prefix="dialmat-ray-", dir=root if len(root) <= 16 else "/tmp"))
 
 
 def private_env(folder: str | os.PathLike) -> dict[str, str]:
