@@ -36,9 +36,10 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev,plot,pretrained,docs]'
 	touch $@
 
-# What the whole suite tests beyond the demo: the Ray launcher. `make demo` does not need it.
+# What the whole suite tests beyond the demo: the Ray launcher and run tracking (MLflow,
+# TensorBoard). `make demo` does not need them.
 $(VENV)/.installed-test: $(VENV)/.installed
-	$(BIN)/python -m pip install --quiet -e '.[dev,plot,pretrained,docs,ray]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,plot,pretrained,docs,ray,track]'
 	touch $@
 
 clean:

@@ -31,6 +31,7 @@ from benchmarks.launchers.local import LocalLauncher
 from benchmarks.lock import folder_lock
 from benchmarks.policy_data import demos_from_episodes, make_spec
 from benchmarks.tasks import TaskUnsupportedError, create_task
+from benchmarks.tracking import Tracking
 from encoders.shared.atomic import atomic_write_json
 from encoders.shared.progress import progress_bar
 from policies.data import Vocab, all_texts, cap_demos
@@ -120,11 +121,13 @@ def ablate(
     references: Sequence[str] = paired.REFERENCES,
     device: str = "cpu",
     launcher: Launcher | None = None,
+    track: Tracking | None = None,
 ) -> dict[str, Any]:
     """Run (or finish) the ablation in `out`; returns the results (also in results.json), with
     every variant's paired differences against each of `references` that it ran. Every run
     trains and evaluates on `device`, `jobs` at a time in local processes, or as `launcher`
-    places them (`benchmarks.launchers`: a Ray cluster's tasks)."""
+    places them (`benchmarks.launchers`: a Ray cluster's tasks). With `track`, each run logs
+    to MLflow (by default a file store in `out/mlruns`) or TensorBoard as it trains."""
     runs = config.check()
     out = Path(out)
     run.check_out(out)
@@ -132,12 +135,17 @@ def ablate(
     launcher.check(device)  # the device here, or Ray's cluster and its resources
     try:
         with folder_lock(out):  # a second ablate (even --restart) is refused while it runs
-            return _ablate(config, out, runs, launcher, restart, progress, references, device)
+            track = track.under(out) if track else None
+            return _ablate(
+                config, out, runs, launcher, restart, progress, references, device, track
+            )
     finally:
         launcher.close()
 
 
-def _ablate(config, out, runs, launcher, restart, progress, references, device) -> dict[str, Any]:
+def _ablate(
+    config, out, runs, launcher, restart, progress, references, device, track
+) -> dict[str, Any]:
     _claim(out, config, restart, write=False)  # a folder of another ablation: refused now
     first = next(iter(runs.values()))
     task = create_task(first.task.name)
@@ -161,14 +169,14 @@ def _ablate(config, out, runs, launcher, restart, progress, references, device) 
     )
     with stage("runs", detail, progress):
         if todo:
-            _run_all(config, out, runs, todo, launcher, progress, device)
+            _run_all(config, out, runs, todo, launcher, progress, device, track)
     with stage("report", "paired comparisons, table, CSV and plot", progress):
         results = collect(config, out, runs, references)
         report.render(results, out)
     return results
 
 
-def _run_all(config, out, runs, todo, launcher, progress, device) -> None:
+def _run_all(config, out, runs, todo, launcher, progress, device, track) -> None:
     """The runs in `todo`, as `launcher` places them; a line per finished run, and a bar
     counting the stages (performer, Questioner, evaluation) the run folders show done."""
     bar = progress_bar(
@@ -178,10 +186,8 @@ def _run_all(config, out, runs, todo, launcher, progress, device) -> None:
         unit="stage",
         disable=not progress,
     )
-    tasks = [
-        RunTask(v, s, runs[v, s], str(run_dir(out, v, s)), config.split, config.questioner, device)
-        for v, s in todo
-    ]
+    where = dict(split=config.split, questioner=config.questioner, device=device, track=track)
+    tasks = [RunTask(v, s, runs[v, s], str(run_dir(out, v, s)), **where) for v, s in todo]
 
     def finished(task: RunTask, seconds: float) -> None:
         results = collect(config, out, runs)  # reads the run's eval file, once

@@ -159,10 +159,12 @@ def train_run(
     device: str = "cpu",
     restart: bool = False,
     on_stage: Callable[[str], None] | None = None,
+    on_epoch: Callable[[dict], None] | None = None,
 ) -> RunConfig:
     """Train the performer and the Questioner of one run (resuming a killed one); run.json.
     A folder of another run is refused, or with `restart` emptied and started over.
-    `on_stage("performer")`, then `on_stage("questioner")`, as each is done (or found done).
+    `on_stage("performer")`, then `on_stage("questioner")`, as each is done (or found done);
+    `on_epoch(row)` with each of the performer's epochs as it ends (its tracking).
 
     Under torchrun, every rank trains the performer (DDP) and rank 0 alone then trains the
     Questioner; rank 0 makes the data and the feature cache first, the others then read them.
@@ -179,10 +181,12 @@ def train_run(
     # rank 0 writes the folder (the other ranks only read it), so it alone holds the lock
     with folder_lock(out) if rank == 0 else contextlib.nullcontext():
         stages = on_stage or (lambda name: None)
-        return _train_run(config, out, data, task, rank, world, progress, device, restart, stages)
+        return _train_run(
+            config, out, data, task, rank, world, progress, device, restart, stages, on_epoch
+        )
 
 
-def _train_run(config, out, data, task, rank, world, progress, device, restart, on_stage):
+def _train_run(config, out, data, task, rank, world, progress, device, restart, on_stage, on_epoch):
     if rank == 0:
         prepare_data(config, task, progress)  # resumes; nothing to do when complete
     barrier(world)
@@ -214,7 +218,15 @@ def _train_run(config, out, data, task, rank, world, progress, device, restart, 
     barrier(world)
     if not (out / "performer" / "done").exists():
         state = train_performer(
-            performer, config.train, train, tables, valid, vtables, out / "performer", progress
+            performer,
+            config.train,
+            train,
+            tables,
+            valid,
+            vtables,
+            out / "performer",
+            progress,
+            on_epoch=on_epoch,
         )
         if rank == 0:
             atomic_write_json(out / "performer" / "history.json", state.__dict__)

@@ -17,7 +17,7 @@ import math
 import sys
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -57,6 +57,9 @@ class TrainState:
     best: dict | None = None  # {"epoch", "val_loss"} of the weights kept
     epoch_losses: list[float] = field(default_factory=list)  # of the epoch in progress, so the
     epoch_norms: list[float] = field(default_factory=list)  # history is exact across a resume
+    # each MAT site's realised perturbation per step of the epoch, and relative to r
+    epoch_deltas: dict[str, list[float]] = field(default_factory=dict)
+    epoch_relative: dict[str, list[float]] = field(default_factory=dict)
 
 
 def make_batch(
@@ -92,12 +95,16 @@ def train_performer(
     out: str | Path,
     progress: bool = True,
     max_batches: int | None = None,
+    on_epoch: Callable[[dict], None] | None = None,
 ) -> TrainState:
     """Train `performer.model` on `demos`, keep the weights with the lowest validation loss.
 
     Writes `out/last.pt` (resumable, every `checkpoint_every` steps and at each epoch's end) and
     `out/best.pt` (the selected weights); an existing `last.pt` is resumed. `max_batches` stops
     early, without selecting: `dialmat perf policies` times training batches with it.
+    `on_epoch(row)` gets each epoch's history row as it ends, on rank 0 (a run's tracking):
+    train and validation loss, learning rate, gradient norm and, per MAT site, the mean
+    realised perturbation (`delta_norm`, `delta_norm_relative`).
     """
     trainer = _Trainer(performer, config, len(demos), Path(out))
     trainer.resume()
@@ -137,6 +144,8 @@ def train_performer(
                 if state.step % config.checkpoint_every == 0:
                     trainer.save_last()
             trainer.end_epoch(val_demos, val_source)
+            if on_epoch is not None and trainer.rank == 0:
+                on_epoch(state.history[-1])
             if shown:  # one line per epoch, above the bar
                 bar.write(_epoch_line(state, time.perf_counter() - epoch_start), sys.stderr)
         if len(state.skipped) > MAX_SKIPPED * state.step:  # also when resumed at the end
@@ -261,6 +270,9 @@ class _Trainer:
                 closure = functools.partial(closure, with_logits=True)
             masks = {k: v for k, v in self.model.site_masks(inputs).items() if k in self.sites}
             stats = self.adversary.step(closure, masks=masks)
+            for name, norm in stats.delta_norm.items():
+                state.epoch_deltas.setdefault(name, []).append(norm)
+                state.epoch_relative.setdefault(name, []).append(stats.delta_norm_relative[name])
             # NEFTune and FreeLB have no clean pass: their loss is that of the perturbed ones.
             loss_value = stats.adv_loss if stats.clean_loss is None else stats.clean_loss
         else:
@@ -328,6 +340,12 @@ class _Trainer:
                 "skipped": sum(row["epoch"] == state.epoch for row in state.skipped),
             }
         )
+        if state.epoch_deltas:  # a MAT arm: each site's mean realised perturbation
+            for key, per_site in (
+                ("delta_norm", state.epoch_deltas),
+                ("delta_norm_relative", state.epoch_relative),
+            ):
+                state.history[-1][key] = {k: float(np.mean(v)) for k, v in sorted(per_site.items())}
         if state.best is None or val < state.best["val_loss"]:
             state.best = {"epoch": state.epoch, "val_loss": val}
             if self.rank == 0:
@@ -339,6 +357,7 @@ class _Trainer:
         state.epoch += 1
         state.batch = 0
         state.epoch_losses, state.epoch_norms = [], []
+        state.epoch_deltas, state.epoch_relative = {}, {}
         self.save_last()
 
     def save_last(self) -> None:

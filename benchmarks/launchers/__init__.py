@@ -22,6 +22,7 @@ from typing import Any, Protocol
 
 from benchmarks import run
 from benchmarks.config import RunConfig
+from benchmarks.tracking import Tracking
 
 LAUNCHERS = ("local", "ray")
 
@@ -37,6 +38,7 @@ class RunTask:
     split: str
     questioner: str
     device: str = "cpu"
+    track: Tracking | None = None  # MLflow or TensorBoard, as it trains (benchmarks.tracking)
 
     @property
     def eval_file(self) -> Path:

@@ -88,8 +88,21 @@ def run_task(task: RunTask, threads: int = 1) -> float:
     start = time.perf_counter()
     one_line_warnings()  # a worker's warnings read as the parent's do
     torch.set_num_threads(threads)  # runs are the parallelism; more would fight over the cores
-    run.train_run(task.config, task.folder, progress=False, device=task.device)
-    run.eval_run(task.folder, task.split, task.questioner, progress=False, device=task.device)
+    tracker = None
+    if task.track is not None:
+        from benchmarks.tracking import open_tracker
+        from policies.overrides import to_data
+
+        name = f"{task.variant}-s{task.seed}"
+        tracker = open_tracker(task.track, task.folder, name, to_data(task.config))
+    on_epoch = tracker.epoch if tracker else None
+    run.train_run(task.config, task.folder, progress=False, device=task.device, on_epoch=on_epoch)
+    result = run.eval_run(
+        task.folder, task.split, task.questioner, progress=False, device=task.device
+    )
+    if tracker:
+        tracker.final(result["summary"])
+        tracker.close()
     return time.perf_counter() - start
 
 

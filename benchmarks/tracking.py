@@ -1,0 +1,160 @@
+"""A run's numbers logged to MLflow or TensorBoard as it trains (`--track`, off by default; the
+`track` extra).
+
+- MLflow: one MLflow run per run folder (variant x seed), with the `RunConfig` as parameters
+  (dotted keys), each epoch's metrics (train and validation loss, learning rate, gradient
+  norm, each MAT site's realised perturbation, absolute and relative to r) and the final SR
+  and PWSR. Without a tracking URI, a local store under the output folder, `OUT/mlflow.db`
+  (`mlflow ui --backend-store-uri sqlite:///OUT/mlflow.db`): MLflow 3 refuses new file stores.
+  SQLite suits one machine; a cluster's runs want an MLflow server (`--track-uri`). A resumed
+  run goes on in the same MLflow run: its id is kept in `RUN/tracking.json`.
+- TensorBoard: event files in `RUN/tensorboard/` (`tensorboard --logdir OUT`).
+
+MLflow 3 sends usage telemetry unless told not to: `QUIET` is set before it is imported.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from encoders.shared.atomic import atomic_write_json
+
+TRACKERS = ("mlflow", "tensorboard")
+EXTRA = "dialmat[track]"
+QUIET = {"MLFLOW_DISABLE_TELEMETRY": "true", "DO_NOT_TRACK": "true"}
+
+
+@dataclass(frozen=True)
+class Tracking:
+    """What to log a run to: `kind` one of `TRACKERS`; `uri` MLflow's tracking URI."""
+
+    kind: str
+    uri: str | None = None
+    experiment: str = "dialmat"
+
+    def __post_init__(self) -> None:
+        if self.kind not in TRACKERS:
+            raise ValueError(f"unknown tracker {self.kind!r}; valid: {', '.join(TRACKERS)}")
+
+    def under(self, out: Path) -> Tracking:
+        """The same, with MLflow's default store made `out/mlflow.db`, and the store and the
+        experiment made now: by one process, not by the first runs in a race."""
+        if self.kind != "mlflow":
+            return self
+        uri = self.uri or f"sqlite:///{Path(out).resolve() / 'mlflow.db'}"
+        os.environ.update(QUIET)
+        client = _needs("mlflow").MlflowClient(tracking_uri=uri)
+        if client.get_experiment_by_name(self.experiment) is None:
+            client.create_experiment(self.experiment)
+        return Tracking(self.kind, uri, self.experiment)
+
+
+def flatten(data: Any, prefix: str = "") -> dict[str, str]:
+    """A nested config as dotted keys and string values (MLflow's parameters).
+
+    >>> flatten({"policy": {"mat": {"eps": 0.3}, "answers": "pooled"}, "seed": 0})
+    {'policy.mat.eps': '0.3', 'policy.answers': 'pooled', 'seed': '0'}
+    """
+    if isinstance(data, dict):
+        out: dict[str, str] = {}
+        for key, value in data.items():
+            out.update(flatten(value, f"{prefix}{key}."))
+        return out
+    return {prefix.rstrip("."): json.dumps(data) if isinstance(data, list) else str(data)}
+
+
+def epoch_metrics(row: dict[str, Any]) -> dict[str, float]:
+    """An epoch's history row as metric names and values."""
+    metrics = {k: row[k] for k in ("train_loss", "val_loss", "lr", "grad_norm") if k in row}
+    for key in ("delta_norm", "delta_norm_relative"):
+        metrics.update({f"{key}/{site}": v for site, v in row.get(key, {}).items()})
+    return {k: float(v) for k, v in metrics.items()}
+
+
+def open_tracker(tracking: Tracking, folder: str | Path, name: str, params: dict[str, Any]):
+    """The tracker of the run in `folder`, named `name` (variant-s<seed>), with `params`."""
+    if tracking.kind == "mlflow":
+        return MlflowTracker(tracking, Path(folder), name, params)
+    return TensorboardTracker(Path(folder))
+
+
+def _needs(module: str):
+    try:
+        return __import__(module, fromlist=["_"])
+    except ImportError:
+        message = f"--track needs {module}, which is not installed: pip install '{EXTRA}'"
+        raise ValueError(message) from None
+
+
+class MlflowTracker:
+    def __init__(self, tracking: Tracking, folder: Path, name: str, params: dict[str, Any]):
+        os.environ.update(QUIET)
+        mlflow = _needs("mlflow")
+        self._entities = _needs("mlflow.entities")
+        self.client = mlflow.MlflowClient(tracking_uri=tracking.uri)
+        self.record = folder / "tracking.json"
+        saved = json.loads(self.record.read_text()) if self.record.exists() else {}
+        if saved.get("mlflow_uri") == tracking.uri and saved.get("mlflow_run_id"):
+            self.run_id = saved["mlflow_run_id"]  # a resumed run goes on where it was
+            self.client.update_run(self.run_id, status="RUNNING")
+            return
+        experiment = self._experiment(tracking.experiment)
+        self.run_id = self.client.create_run(experiment, run_name=name).info.run_id
+        Param = self._entities.Param
+        self.client.log_batch(self.run_id, params=[Param(k, v) for k, v in flatten(params).items()])
+        atomic_write_json(self.record, {"mlflow_uri": tracking.uri, "mlflow_run_id": self.run_id})
+
+    def _experiment(self, name: str) -> str:
+        """The experiment's id; made if missing (two workers may race to make it)."""
+        for _ in range(2):
+            found = self.client.get_experiment_by_name(name)
+            if found is not None:
+                return found.experiment_id
+            try:
+                return self.client.create_experiment(name)
+            except Exception:  # another worker made it first: look it up again
+                continue
+        raise RuntimeError(f"MLflow experiment {name!r} could not be made or found")
+
+    def epoch(self, row: dict[str, Any]) -> None:
+        stamp = int(time.time() * 1000)
+        Metric = self._entities.Metric
+        metrics = [Metric(k, v, stamp, row["epoch"]) for k, v in epoch_metrics(row).items()]
+        self.client.log_batch(self.run_id, metrics=metrics)
+
+    def final(self, summary: dict[str, Any]) -> None:
+        stamp = int(time.time() * 1000)
+        Metric = self._entities.Metric
+        metrics = [Metric(k, float(summary[k]), stamp, 0) for k in ("sr", "pwsr") if k in summary]
+        self.client.log_batch(self.run_id, metrics=metrics)
+        self.client.set_terminated(self.run_id)
+
+    def close(self) -> None:
+        pass
+
+
+class TensorboardTracker:
+    def __init__(self, folder: Path):
+        _needs("tensorboard")
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.writer = SummaryWriter(log_dir=str(folder / "tensorboard"))
+
+    def epoch(self, row: dict[str, Any]) -> None:
+        for key, value in epoch_metrics(row).items():
+            self.writer.add_scalar(key, value, row["epoch"])
+        self.writer.flush()
+
+    def final(self, summary: dict[str, Any]) -> None:
+        for key in ("sr", "pwsr"):
+            if key in summary:
+                self.writer.add_scalar(f"eval/{key}", float(summary[key]), 0)
+        self.writer.flush()
+
+    def close(self) -> None:
+        self.writer.close()
