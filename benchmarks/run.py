@@ -159,12 +159,12 @@ def train_run(
     device: str = "cpu",
     restart: bool = False,
     on_stage: Callable[[str], None] | None = None,
-    on_epoch: Callable[[dict], None] | None = None,
+    on_epoch: Callable[[list[dict]], None] | None = None,
 ) -> RunConfig:
     """Train the performer and the Questioner of one run (resuming a killed one); run.json.
     A folder of another run is refused, or with `restart` emptied and started over.
     `on_stage("performer")`, then `on_stage("questioner")`, as each is done (or found done);
-    `on_epoch(row)` with each of the performer's epochs as it ends (its tracking).
+    `on_epoch(history)` as each of the performer's epochs ends (its tracking).
 
     Under torchrun, every rank trains the performer (DDP) and rank 0 alone then trains the
     Questioner; rank 0 makes the data and the feature cache first, the others then read them.

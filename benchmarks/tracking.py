@@ -100,14 +100,22 @@ class MlflowTracker:
         self.record = folder / "tracking.json"
         saved = json.loads(self.record.read_text()) if self.record.exists() else {}
         if saved.get("mlflow_uri") == tracking.uri and saved.get("mlflow_run_id"):
-            self.run_id = saved["mlflow_run_id"]  # a resumed run goes on where it was
+            self.run_id, self.uri = saved["mlflow_run_id"], tracking.uri  # goes on where it was
+            self.logged = saved.get("logged_epochs", 0)
             self.client.update_run(self.run_id, status="RUNNING")
             return
         experiment = self._experiment(tracking.experiment)
         self.run_id = self.client.create_run(experiment, run_name=name).info.run_id
+        self.uri, self.logged = tracking.uri, 0
         Param = self._entities.Param
         self.client.log_batch(self.run_id, params=[Param(k, v) for k, v in flatten(params).items()])
-        atomic_write_json(self.record, {"mlflow_uri": tracking.uri, "mlflow_run_id": self.run_id})
+        self._save()
+
+    def _save(self) -> None:
+        atomic_write_json(
+            self.record,
+            {"mlflow_uri": self.uri, "mlflow_run_id": self.run_id, "logged_epochs": self.logged},
+        )
 
     def _experiment(self, name: str) -> str:
         """The experiment's id; made if missing (two workers may race to make it)."""
@@ -121,11 +129,15 @@ class MlflowTracker:
                 continue
         raise RuntimeError(f"MLflow experiment {name!r} could not be made or found")
 
-    def epoch(self, row: dict[str, Any]) -> None:
+    def epochs(self, history: list[dict[str, Any]]) -> None:
+        """The epochs of `history` not logged yet (a resumed run's are logged once)."""
         stamp = int(time.time() * 1000)
         Metric = self._entities.Metric
-        metrics = [Metric(k, v, stamp, row["epoch"]) for k, v in epoch_metrics(row).items()]
-        self.client.log_batch(self.run_id, metrics=metrics)
+        for row in history[self.logged :]:
+            metrics = [Metric(k, v, stamp, row["epoch"]) for k, v in epoch_metrics(row).items()]
+            self.client.log_batch(self.run_id, metrics=metrics)
+            self.logged += 1
+            self._save()
 
     def final(self, summary: dict[str, Any]) -> None:
         stamp = int(time.time() * 1000)
@@ -144,10 +156,15 @@ class TensorboardTracker:
         from torch.utils.tensorboard import SummaryWriter
 
         self.writer = SummaryWriter(log_dir=str(folder / "tensorboard"))
+        self.logged = 0
 
-    def epoch(self, row: dict[str, Any]) -> None:
-        for key, value in epoch_metrics(row).items():
-            self.writer.add_scalar(key, value, row["epoch"])
+    def epochs(self, history: list[dict[str, Any]]) -> None:
+        """The epochs of `history` not written yet (by this writer: a resumed run writes a new
+        event file, and TensorBoard reads a step's last value)."""
+        for row in history[self.logged :]:
+            for key, value in epoch_metrics(row).items():
+                self.writer.add_scalar(key, value, row["epoch"])
+            self.logged += 1
         self.writer.flush()
 
     def final(self, summary: dict[str, Any]) -> None:

@@ -95,15 +95,15 @@ def train_performer(
     out: str | Path,
     progress: bool = True,
     max_batches: int | None = None,
-    on_epoch: Callable[[dict], None] | None = None,
+    on_epoch: Callable[[list[dict]], None] | None = None,
 ) -> TrainState:
     """Train `performer.model` on `demos`, keep the weights with the lowest validation loss.
 
     Writes `out/last.pt` (resumable, every `checkpoint_every` steps and at each epoch's end) and
     `out/best.pt` (the selected weights); an existing `last.pt` is resumed. `max_batches` stops
     early, without selecting: `dialmat perf policies` times training batches with it.
-    `on_epoch(row)` gets each epoch's history row as it ends, on rank 0 (a run's tracking):
-    train and validation loss, learning rate, gradient norm and, per MAT site, the mean
+    `on_epoch(history)` gets the history as each epoch ends, on rank 0 (a run's tracking): per
+    epoch, train and validation loss, learning rate, gradient norm and, per MAT site, the mean
     realised perturbation (`delta_norm`, `delta_norm_relative`).
     """
     trainer = _Trainer(performer, config, len(demos), Path(out))
@@ -145,7 +145,7 @@ def train_performer(
                     trainer.save_last()
             trainer.end_epoch(val_demos, val_source)
             if on_epoch is not None and trainer.rank == 0:
-                on_epoch(state.history[-1])
+                on_epoch(state.history)
             if shown:  # one line per epoch, above the bar
                 bar.write(_epoch_line(state, time.perf_counter() - epoch_start), sys.stderr)
         if len(state.skipped) > MAX_SKIPPED * state.step:  # also when resumed at the end

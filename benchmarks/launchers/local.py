@@ -8,12 +8,14 @@ their checkpoints next time.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import time
 from collections.abc import Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from multiprocessing import get_context
+from pathlib import Path
 from typing import Any
 
 from benchmarks import orphans
@@ -95,8 +97,11 @@ def run_task(task: RunTask, threads: int = 1) -> float:
 
         name = f"{task.variant}-s{task.seed}"
         tracker = open_tracker(task.track, task.folder, name, to_data(task.config))
-    on_epoch = tracker.epoch if tracker else None
+    on_epoch = tracker.epochs if tracker else None
     run.train_run(task.config, task.folder, progress=False, device=task.device, on_epoch=on_epoch)
+    if tracker:  # every epoch, also those of a stage a killed run had finished unlogged
+        history = Path(task.folder) / "performer" / "history.json"
+        tracker.epochs(json.loads(history.read_text())["history"])
     result = run.eval_run(
         task.folder, task.split, task.questioner, progress=False, device=task.device
     )

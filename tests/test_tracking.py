@@ -1,0 +1,120 @@
+"""`--track mlflow|tensorboard`: what each run logs, read back with each library's own reader
+(`mlflow.search_runs` and the metric history; TensorBoard's `EventAccumulator`), held to the
+run's own history.json and evaluation; a killed and resumed run goes on in one MLflow run."""
+
+import json
+import os
+import signal
+import subprocess
+import time
+
+import pytest
+from clirun import HANG_S, command
+
+from benchmarks import ablate
+from benchmarks.cli import main
+from benchmarks.tracking import QUIET, Tracking, epoch_metrics, flatten
+from policies.overrides import to_data
+
+ARGS = {"train.epochs": 3, "questioner.rl_episodes": 4}
+
+
+def _config(data):
+    return ablate.AblationConfig("tiny", ("baseline", "dialmat"), (0,), {**ARGS, "data": str(data)})
+
+
+def _history(out, variant):
+    path = ablate.run_dir(out, variant, 0) / "performer" / "history.json"
+    return json.loads(path.read_text())["history"]
+
+
+def _mlflow(out):
+    """The MLflow runs of the ablation in `out` by name, and a client of its store."""
+    os.environ.update(QUIET)
+    import mlflow
+
+    uri = f"sqlite:///{out / 'mlflow.db'}"
+    mlflow.set_tracking_uri(uri)
+    runs = mlflow.search_runs(experiment_names=["dialmat"], output_format="list")
+    client = mlflow.MlflowClient(uri)
+    return {run.info.run_name: run for run in runs}, client
+
+
+@pytest.mark.slow
+def test_mlflow_holds_each_runs_config_epochs_and_result(tiny_dataset, tmp_path, env):
+    out = tmp_path / "results"
+    config = _config(tiny_dataset)
+    results = ablate.ablate(config, out, progress=False, track=Tracking("mlflow"))
+    runs, client = _mlflow(out)
+    assert sorted(runs) == ["baseline-s0", "dialmat-s0"]
+    resolved = config.runs()
+    for entry in results["runs"]:
+        name, key = f"{entry['variant']}-s0", (entry["variant"], 0)
+        run = runs[name]
+        assert run.data.params == flatten(to_data(resolved[key]))  # the RunConfig, whole
+        assert run.data.metrics["sr"] == entry["summary"]["sr"]
+        assert run.data.metrics["pwsr"] == entry["summary"]["pwsr"]
+        history = _history(out, entry["variant"])
+        for metric in epoch_metrics(history[0]):  # each epoch once, as history.json has it
+            logged = client.get_metric_history(run.info.run_id, metric)
+            expected = [(row["epoch"], epoch_metrics(row)[metric]) for row in history]
+            assert sorted((m.step, m.value) for m in logged) == expected, (name, metric)
+    sites = {"txt", "ans", "img", "act"}
+    assert {k.split("/")[1] for k in runs["dialmat-s0"].data.metrics if "/" in k} == sites
+    assert not [k for k in runs["baseline-s0"].data.metrics if k.startswith("delta_norm")]
+    assert 0 < runs["dialmat-s0"].data.metrics["delta_norm_relative/txt"] < 1
+
+
+@pytest.mark.slow
+def test_tensorboard_has_each_epoch_in_the_run_folder(tiny_dataset, tmp_path, env):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out = tmp_path / "results"
+    results = ablate.ablate(
+        _config(tiny_dataset), out, progress=False, track=Tracking("tensorboard")
+    )
+    for entry in results["runs"]:
+        folder = ablate.run_dir(out, entry["variant"], 0) / "tensorboard"
+        events = EventAccumulator(str(folder))
+        events.Reload()
+        history = _history(out, entry["variant"])
+        for metric in epoch_metrics(history[0]):
+            logged = [(e.step, e.value) for e in events.Scalars(metric)]
+            expected = [(row["epoch"], epoch_metrics(row)[metric]) for row in history]
+            assert logged == pytest.approx(expected, rel=1e-6), metric  # float32 on disk
+        assert events.Scalars("eval/sr")[0].value == pytest.approx(entry["summary"]["sr"])
+
+
+@pytest.mark.slow
+def test_a_killed_run_resumes_in_the_same_mlflow_run(tiny_dataset, tmp_path, env):
+    """SIGKILL of the ablation while a run trains, then the same command: one MLflow run per
+    variant x seed, each epoch logged once, as history.json has it."""
+    out = tmp_path / "results"
+    argv = ["ablate", "--preset", "tiny", "--variants", "dialmat", "--seeds", "0", "--jobs", "1"]
+    argv += ["--data", str(tiny_dataset), "--out", str(out), "--no-progress", "--track", "mlflow"]
+    argv += ["--set", "train.epochs=12", "--set", "questioner.rl_episodes=4"]
+    first = subprocess.Popen(command(*argv), env=env, start_new_session=True)
+    checkpoint = ablate.run_dir(out, "dialmat", 0) / "performer" / "last.pt"
+    start = time.monotonic()
+    while not checkpoint.exists():  # a checkpoint: some epochs logged, others to come
+        assert first.poll() is None and time.monotonic() - start < HANG_S, "no checkpoint"
+        time.sleep(0.05)
+    os.killpg(first.pid, signal.SIGKILL)
+    first.wait()
+    rerun = subprocess.run(command(*argv), env=env, capture_output=True, text=True, timeout=HANG_S)
+    assert rerun.returncode == 0, rerun.stderr
+    runs, client = _mlflow(out)
+    assert list(runs) == ["dialmat-s0"]
+    logged = client.get_metric_history(runs["dialmat-s0"].info.run_id, "val_loss")
+    expected = [(row["epoch"], row["val_loss"]) for row in _history(out, "dialmat")]
+    assert sorted((m.step, m.value) for m in logged) == expected
+
+
+def test_a_tracking_uri_without_mlflow_is_refused(tmp_path):
+    argv = ["ablate", "--preset", "tiny", "--out", str(tmp_path / "r"), "--track-uri", "x"]
+    with pytest.raises(SystemExit) as exit:
+        main(argv)
+    assert str(exit.value) == (
+        "dialmat ablate: --track-uri is MLflow's tracking URI; add --track mlflow"
+    )
+    assert not (tmp_path / "r").exists()
