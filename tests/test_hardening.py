@@ -279,6 +279,14 @@ def test_a_scene_field_of_the_wrong_kind_is_named_when_the_split_loads(tiny_data
     assert "invalid literal" not in proc.stderr and "Traceback" not in proc.stderr
 
 
+def as_in_a_terminal() -> None:
+    """A child's Ctrl-C as a terminal's foreground job has it: Python's KeyboardInterrupt.
+    A process started in the background by a non-interactive shell (`cmd &`, as a CI script
+    may start the suite) ignores SIGINT, and its children inherit that: under it, both
+    Ctrl-C tests failed, the signal ignored and the command run to its end."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def gone(proc, within):
     """Whether every process of `proc`'s group has exited within `within` seconds (`proc`
     reaped here, the others by whoever adopts them)."""
@@ -294,8 +302,7 @@ def gone(proc, within):
 
 
 # Runs long enough (60 epochs: about 30 s each here) that a worker left alive would still be
-# training well after the 10 s a kill -9 allows; one left alive by Ctrl-C, whose wait is a hang
-# guard of 60 s, would finish its run meanwhile, and the test finds no run finished.
+# training, or writing its run, well after the 10 s the test allows for every process to end.
 LONG = [
     *("--preset", "tiny", "--variants", "dialmat", "--seeds", "0,1", "--jobs", "2"),
     *("--no-progress", "--set", "train.epochs=60", "--set", "questioner.rl_episodes=4"),
@@ -326,7 +333,8 @@ def test_a_stopped_ablation_leaves_no_process_and_the_same_command_resumes(
     out = tmp_path / "stopped"
     argv = command("ablate", *LONG, "--data", tiny_dataset, "--out", out)
     proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)  # fmt: skip
+                            text=True, start_new_session=True,
+                            preexec_fn=as_in_a_terminal)  # fmt: skip
     start = time.monotonic()
     while not list(out.glob("runs/*/run.json")):  # a run in flight
         assert proc.poll() is None and time.monotonic() - start < HANG_S, "no run started"
@@ -336,10 +344,7 @@ def test_a_stopped_ablation_leaves_no_process_and_the_same_command_resumes(
         os.killpg(proc.pid, signal.SIGINT)
     else:
         os.kill(proc.pid, signal.SIGKILL)
-    # kill -9: the kernel ends them at once (an orphan lived 18 s); Ctrl-C: the workers exit
-    # through Python, SIGKILLed after a 10 s grace, which a loaded machine stretches: 60 s only
-    # guards against a process left behind, which would train for a minute more
-    assert gone(proc, within=10 if how == "kill -9" else 60), "processes are still alive"
+    assert gone(proc, within=10), "processes of the stopped ablation are still alive"
     took = time.monotonic() - stopped
     _, stderr = proc.communicate(timeout=HANG_S)
     assert not list(out.glob("runs/*/eval/*.json")), f"a run finished in the {took:.1f} s"
@@ -376,14 +381,14 @@ def test_an_output_of_the_wrong_kind_is_named_before_any_work(finished, tmp_path
 def test_ctrl_c_during_train_is_one_line_and_the_same_command_resumes(tiny_dataset, tmp_path, env):
     out = tmp_path / "run"
     argv = command("train", "--preset", "tiny", "--variant", "dialmat", "--data", tiny_dataset,
-                   "--out", out, "--set", "train.epochs=60", "--no-progress")  # fmt: skip
+                   "--out", out, "--set", "train.epochs=20", "--no-progress")  # fmt: skip
     proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)  # fmt: skip
+                            text=True, start_new_session=True,
+                            preexec_fn=as_in_a_terminal)  # fmt: skip
     start = time.monotonic()
     while not (out / "performer" / "last.pt").exists():  # training, a checkpoint written
         assert proc.poll() is None and time.monotonic() - start < HANG_S, "no checkpoint"
         time.sleep(0.05)
-    # still training (60 epochs, a checkpoint at the first's end): the signal lands there
     assert proc.poll() is None, "training ended before the test could interrupt it"
     os.killpg(proc.pid, signal.SIGINT)
     _, stderr = proc.communicate(timeout=HANG_S)
