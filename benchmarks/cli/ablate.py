@@ -182,22 +182,14 @@ RAY_ONLY = ("address", "cpus_per_run", "gpus_per_run", "max_retries")
 
 def _launcher(args: argparse.Namespace, jobs: int):
     """The launcher the flags ask for; a Ray flag without `--launcher ray` is refused."""
+    given = {name: getattr(args, name) for name in RAY_ONLY if getattr(args, name) is not None}
     if args.launcher == "local":
-        given = [
-            f"--{name.replace('_', '-')}" for name in RAY_ONLY if getattr(args, name) is not None
-        ]
         if given:
-            raise ValueError(f"{', '.join(given)}: the Ray launcher's; add --launcher ray")
+            flags = ", ".join(f"--{name.replace('_', '-')}" for name in given)
+            raise ValueError(f"{flags}: the Ray launcher's; add --launcher ray")
         from benchmarks.launchers.local import LocalLauncher
 
         return LocalLauncher(jobs, args.keep_going)
     from benchmarks.launchers.ray import RayLauncher
 
-    return RayLauncher(
-        args.address,
-        1.0 if args.cpus_per_run is None else args.cpus_per_run,
-        0.0 if args.gpus_per_run is None else args.gpus_per_run,
-        2 if args.max_retries is None else args.max_retries,
-        args.keep_going,
-        args.jobs,
-    )
+    return RayLauncher(keep_going=args.keep_going, jobs=args.jobs, **given)  # its defaults

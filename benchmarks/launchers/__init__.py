@@ -78,6 +78,11 @@ def stages_done(task: RunTask) -> int:
     return sum(mark.exists() for mark in marks)
 
 
+def failed(exc: BaseException) -> str:
+    """How a run whose code raised is reported, whichever launcher ran it."""
+    return f"failed ({type(exc).__name__}: {exc})"
+
+
 def show_stages(bar: Any, base: int, tasks: Sequence[RunTask]) -> None:
     """Move `bar` to the stages the folders of `tasks` show done, over `base` (those of the
     runs finished before)."""

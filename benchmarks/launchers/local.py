@@ -17,7 +17,7 @@ from multiprocessing import get_context
 from typing import Any
 
 from benchmarks import orphans
-from benchmarks.launchers import Finished, RunFailure, RunTask, show_stages
+from benchmarks.launchers import Finished, RunFailure, RunTask, failed, show_stages
 from policies.distributed import check_device
 
 PRELOAD = ("benchmarks.run", "open_clip", "transformers", "timm", "minigrid")
@@ -65,7 +65,7 @@ class LocalLauncher:
                         try:
                             seconds = future.result()
                         except Exception as exc:  # reported by arm and seed; finished runs stay
-                            failures.append(RunFailure(task, _failed(exc), exc))
+                            failures.append(RunFailure(task, failed(exc), exc))
                             if not self.keep_going:
                                 _stop(pool, futures)
                                 return failures
@@ -91,10 +91,6 @@ def run_task(task: RunTask, threads: int = 1) -> float:
     run.train_run(task.config, task.folder, progress=False, device=task.device)
     run.eval_run(task.folder, task.split, task.questioner, progress=False, device=task.device)
     return time.perf_counter() - start
-
-
-def _failed(exc: BaseException) -> str:
-    return f"failed ({type(exc).__name__}: {exc})"
 
 
 def _leave_sigint_to_parent() -> None:

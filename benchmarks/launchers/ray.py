@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.config import home
-from benchmarks.launchers import Finished, RunFailure, RunTask, show_stages
+from benchmarks.launchers import Finished, RunFailure, RunTask, failed, show_stages
 from encoders.shared.atomic import atomic_write_json
 
 EXTRA = "dialmat[ray]"
@@ -109,10 +109,7 @@ class RayLauncher:
         )
 
     def describe(self, todo: int) -> str:
-        where = f"at {self.address}" if self.address else "started for this command"
-        return (
-            f"as Ray tasks of {self.cpus:g} CPUs and {self.gpus:g} GPUs each, on a cluster {where}"
-        )
+        return f"as Ray tasks of {self.cpus:g} CPUs and {self.gpus:g} GPUs each, on {self.where}"
 
     def check(self, device: str) -> None:
         """Ray, the cluster and its resources, before any work: a run asking for what no node
@@ -213,9 +210,7 @@ class RayLauncher:
                         info = ray.get(ref)
                     except ray.exceptions.RayTaskError as exc:  # the run's code raised
                         cause = exc.cause if exc.cause is not None else exc
-                        failure = RunFailure(
-                            task, f"failed ({type(cause).__name__}: {cause})", cause
-                        )
+                        failure = RunFailure(task, failed(cause), cause)
                     except ray.exceptions.RayError as exc:  # its worker or node died, again
                         failure = RunFailure(
                             task,
