@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks import orphans
-from benchmarks.launchers import Finished, RunFailure, RunTask, show_stages
+from benchmarks.launchers import Finished, RunFailure, RunTask, failed, show_stages
 from policies.distributed import check_device
 
 PRELOAD = ("benchmarks.run", "open_clip", "transformers", "timm", "minigrid")
@@ -67,7 +67,7 @@ class LocalLauncher:
                         try:
                             seconds = future.result()
                         except Exception as exc:  # reported by arm and seed; finished runs stay
-                            failures.append(RunFailure(task, _failed(exc), exc))
+                            failures.append(RunFailure(task, failed(exc), exc))
                             if not self.keep_going:
                                 _stop(pool, futures)
                                 return failures
@@ -109,10 +109,6 @@ def run_task(task: RunTask, threads: int = 1) -> float:
         tracker.final(result["summary"])
         tracker.close()
     return time.perf_counter() - start
-
-
-def _failed(exc: BaseException) -> str:
-    return f"failed ({type(exc).__name__}: {exc})"
 
 
 def _leave_sigint_to_parent() -> None:
