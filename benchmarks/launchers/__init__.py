@@ -1,4 +1,4 @@
-"""Where an ablation's runs execute: `local`, a pool of fresh processes on this machine (the
+"""Where an ablation's runs execute: `local`, a fresh process per run on this machine (the
 default), or `ray`, tasks on a Ray cluster (`benchmarks.launchers.ray`, the `dialmat[ray]`
 extra). Either way the run folders are the record: a run is done when its evaluation file
 exists, a rerun skips it, and an interrupted run resumes from its checkpoints.

@@ -1,19 +1,24 @@
-"""The local launcher: the runs in a pool of fresh processes on this machine, `jobs` at a time.
+"""The local launcher: each run in a fresh process of its own on this machine, `jobs` at a time.
 
-Each run gets a process of its own, forked from a server that has imported the libraries and
-done nothing else. A kill -9 of the ablation takes the pool with it (`benchmarks.orphans`);
-Ctrl-C or a failed run cancels the pending runs and stops those in flight, which resume from
-their checkpoints next time.
+Each process is forked from a server that has imported the libraries and done nothing else. A
+kill -9 of the ablation takes them with it (`benchmarks.orphans`); Ctrl-C or a failed run
+starts no other run and stops those in flight, which resume from their checkpoints next time.
+The launcher starts and stops these processes itself, not through a `ProcessPoolExecutor`:
+Python before 3.14 cannot stop a pool's running workers, and a pool stopped by hand while its
+workers end replaced them, could start a queued run, and crashed its thread with a traceback
+(Python before 3.13, seen under load).
 """
 
 from __future__ import annotations
 
 import os
+import pickle
 import signal
 import time
+import traceback
 from collections.abc import Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from multiprocessing import get_context
+from multiprocessing.connection import Connection, wait
 from typing import Any
 
 from benchmarks import orphans
@@ -21,6 +26,7 @@ from benchmarks.launchers import Finished, RunFailure, RunTask, failed, show_sta
 from policies.distributed import check_device
 
 PRELOAD = ("benchmarks.run", "open_clip", "transformers", "timm", "minigrid")
+GRACE_S = 10.0  # a stopped run's time to unwind after SIGTERM, before SIGKILL
 
 
 class LocalLauncher:
@@ -51,30 +57,90 @@ class LocalLauncher:
         ctx.set_forkserver_preload([orphans.__name__, *PRELOAD])
         failures: list[RunFailure] = []
         base = bar.n  # the stages of the runs finished before
-        with ProcessPoolExecutor(
-            self.jobs, mp_context=ctx, max_tasks_per_child=1, initializer=_leave_sigint_to_parent
-        ) as pool:
-            futures = {pool.submit(run_task, task): task for task in tasks}
-            pending = set(futures)
-            try:
-                while pending:
-                    done, pending = wait(pending, timeout=1.0, return_when=FIRST_COMPLETED)
-                    show_stages(bar, base, tasks)
-                    for future in done:
-                        task = futures[future]
-                        try:
-                            seconds = future.result()
-                        except Exception as exc:  # reported by arm and seed; finished runs stay
-                            failures.append(RunFailure(task, failed(exc), exc))
-                            if not self.keep_going:
-                                _stop(pool, futures)
-                                return failures
-                            continue
-                        finished(task, seconds)
-            except BaseException:  # Ctrl-C: no run starts, none goes on
-                _stop(pool, futures)
-                raise
+        todo, running = list(tasks), []
+        try:
+            while todo or running:
+                while todo and len(running) < self.jobs:
+                    running.append(_Worker(ctx, todo.pop(0)))
+                wait([h for w in running for h in w.handles], timeout=1.0)
+                show_stages(bar, base, tasks)
+                for worker in [w for w in running if w.ended()]:
+                    running.remove(worker)
+                    outcome = worker.outcome()
+                    if isinstance(outcome, RunFailure):  # reported by arm and seed
+                        failures.append(outcome)
+                        if not self.keep_going:
+                            return failures  # `finally` stops the others; finished runs stay
+                    else:
+                        finished(worker.task, outcome)
+        finally:  # also on Ctrl-C: no run starts, none goes on
+            _stop(running)
         return failures
+
+
+class _Worker:
+    """One run in a process of its own, and the one reply it sends: its seconds, or what it
+    raised. It ends without a reply when it is killed (SIGKILL, out of memory) or stopped."""
+
+    def __init__(self, ctx, task: RunTask):
+        self.task = task
+        self.conn, reply = ctx.Pipe(duplex=False)
+        self.process = ctx.Process(target=_work, args=(task, reply))
+        self.process.start()
+        reply.close()  # the child's end: EOF here once the child has gone
+        self.reply: tuple | None = None
+
+    @property
+    def handles(self) -> list:
+        # The reply is read as soon as it comes: a child blocked writing a long one to a full
+        # pipe would never exit.
+        return [self.process.sentinel] + ([self.conn] if self.reply is None else [])
+
+    def ended(self) -> bool:
+        if self.reply is None and self.conn.poll():
+            try:
+                self.reply = self.conn.recv()
+            except Exception:  # EOF: gone without a reply; or one that cannot be read
+                self.reply = ()
+        return not self.process.is_alive()
+
+    def outcome(self) -> float | RunFailure:
+        self.ended()  # a reply sent just before the exit
+        self.process.join()
+        self.conn.close()
+        if self.reply and self.reply[0] == "done":
+            return self.reply[1]
+        if self.reply and self.reply[0] == "raised":
+            _, exc, where = self.reply
+            exc.__cause__ = _RemoteTraceback(where)
+            return RunFailure(self.task, failed(exc), exc)
+        code = self.process.exitcode
+        how = f"killed by signal {-code}" if code < 0 else f"exit code {code}"
+        return RunFailure(self.task, f"ended without a result ({how}; out of memory?)")
+
+
+class _RemoteTraceback(Exception):
+    """The traceback of a run that raised in its process, as the cause of what it raised."""
+
+    def __str__(self) -> str:
+        return "\n" + self.args[0]
+
+
+def _work(task: RunTask, reply: Connection) -> None:
+    """A worker process: the run, then one reply. SIGTERM from `_stop` raises SystemExit in
+    the run, which unwinds it (its `finally` blocks, its locks) and ends the process."""
+    _leave_sigint_to_parent()
+    try:
+        seconds = run_task(task)
+    except Exception as exc:
+        where = traceback.format_exc()
+        try:
+            pickle.dumps(exc)
+        except Exception:  # an exception that cannot cross processes: its words do
+            exc = RuntimeError(f"{type(exc).__name__}: {exc}")
+        reply.send(("raised", exc, where))
+    else:
+        reply.send(("done", seconds))
 
 
 def run_task(task: RunTask, threads: int = 1) -> float:
@@ -106,19 +172,15 @@ def _exit_on_term(signum, frame) -> None:
     raise SystemExit(128 + signum)
 
 
-def _stop(pool: ProcessPoolExecutor, futures, grace: float = 10.0) -> None:
-    """Cancel the runs not started and stop those in flight (each resumes from its last
-    checkpoint next time; every file is written atomically): SIGTERM, then SIGKILL for a worker
-    still alive after `grace` seconds. Python before 3.14 has no public call to stop a pool's
-    running workers, so their processes are signalled by hand."""
-    for future in futures:
-        future.cancel()
-    processes = list((getattr(pool, "_processes", None) or {}).values())
-    for process in processes:
-        process.terminate()
+def _stop(workers: Sequence[_Worker], grace: float = GRACE_S) -> None:
+    """Stop the runs in flight (each resumes from its last checkpoint next time; every file is
+    written atomically): SIGTERM, then SIGKILL for a process still alive after `grace` s."""
+    for worker in workers:
+        worker.process.terminate()
     end = time.monotonic() + grace
-    for process in processes:
-        process.join(max(end - time.monotonic(), 0))
-        if process.is_alive():
-            process.kill()
-    pool.shutdown(wait=False, cancel_futures=True)
+    for worker in workers:
+        worker.process.join(max(end - time.monotonic(), 0))
+        if worker.process.is_alive():
+            worker.process.kill()
+            worker.process.join()
+        worker.conn.close()

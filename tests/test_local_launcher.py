@@ -1,0 +1,120 @@
+"""The local launcher's failures, in real processes: a run whose code raises and a run whose
+process is killed are each named by arm and seed; with keep_going the others finish; the same
+command then resumes to the results of an ablation that never failed. (Ctrl-C and kill -9 of
+the ablation itself are in test_hardening.)"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+import traceback
+
+import pytest
+from clirun import HANG_S
+
+from benchmarks import ablate
+from benchmarks.launchers.local import LocalLauncher
+
+SMALL = {"train.epochs": 1, "questioner.rl_episodes": 4}
+RUNS = [("baseline", 0), ("baseline", 1), ("dialmat", 0), ("dialmat", 1)]
+
+
+def _config(data):
+    return ablate.AblationConfig(
+        "tiny", ("baseline", "dialmat"), (0, 1), {**SMALL, "data": str(data)}
+    )
+
+
+def _outcomes(results: dict) -> dict:
+    return {
+        (r["variant"], r["seed"]): (r["summary"], r["episodes"], r.get("robust"))
+        for r in results["runs"]
+    }
+
+
+def _finished(out) -> list:
+    return [key for key in RUNS if list((ablate.run_dir(out, *key) / "eval").glob("*.json"))]
+
+
+@pytest.fixture(autouse=True)
+def home(tmp_path, monkeypatch):
+    monkeypatch.setenv("DIALMAT_HOME", str(tmp_path / "home"))
+
+
+@pytest.fixture(scope="module")
+def never_failed(tiny_dataset, tmp_path_factory):
+    saved = os.environ.get("DIALMAT_HOME")
+    os.environ["DIALMAT_HOME"] = str(tmp_path_factory.mktemp("home"))
+    try:
+        out = tmp_path_factory.mktemp("whole") / "results"
+        return ablate.ablate(_config(tiny_dataset), out, jobs=2, progress=False)
+    finally:
+        os.environ.pop("DIALMAT_HOME") if saved is None else os.environ.update(DIALMAT_HOME=saved)
+
+
+@pytest.mark.slow
+def test_a_run_whose_code_raises_is_named_with_its_traceback_and_the_others_finish(
+    tiny_dataset, tmp_path
+):
+    """A run folder that holds another run: the worker refuses it (a ValueError in the run's
+    code). The error names the arm and seed, carries the worker's traceback as its cause, and
+    with keep_going the other three runs finish."""
+    out = tmp_path / "results"
+    theirs = ablate.run_dir(out, "baseline", 0)
+    theirs.mkdir(parents=True)
+    (theirs / "run.json").write_text(json.dumps({"format": 0, "config": {}}) + "\n")
+    launcher = LocalLauncher(jobs=2, keep_going=True)
+    with pytest.raises(ablate.RunFailedError, match=r"^run baseline seed 0 failed \(") as caught:
+        ablate.ablate(_config(tiny_dataset), out, progress=False, launcher=launcher)
+    assert isinstance(caught.value.__cause__, ValueError)
+    where = "".join(traceback.format_exception(caught.value.__cause__))
+    assert "in train_run" in where  # the worker's own frames, not only the parent's
+    assert _finished(out) == RUNS[1:]
+
+
+@pytest.mark.slow
+def test_a_killed_run_is_named_the_others_finish_and_the_rerun_gives_the_same_results(
+    tiny_dataset, tmp_path, never_failed
+):
+    """SIGKILL of one run's process while it trains (as the kernel's out-of-memory killer
+    would): that run is reported killed, the other three finish, and the rerun resumes to the
+    results of an ablation that never failed."""
+    out = tmp_path / "results"
+    killed = {}
+
+    def kill_one():
+        deadline = time.monotonic() + HANG_S
+        while not killed and time.monotonic() < deadline:
+            for key in RUNS:  # a worker is in a run while it holds the run's lock
+                lock = ablate.run_dir(out, *key) / ".dialmat.lock"
+                try:
+                    pid = json.loads(lock.read_text())["pid"]
+                except (OSError, ValueError, KeyError):
+                    continue
+                if pid == os.getpid() or key in _finished(out):
+                    continue
+                try:
+                    os.kill(pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    continue  # it had just finished
+                killed[key] = pid
+                return
+            time.sleep(0.05)
+
+    killer = threading.Thread(target=kill_one)
+    killer.start()
+    launcher = LocalLauncher(jobs=2, keep_going=True)
+    with pytest.raises(ablate.RunFailedError) as caught:
+        ablate.ablate(_config(tiny_dataset), out, progress=False, launcher=launcher)
+    killer.join()
+    ((key, _),) = killed.items()
+    variant, seed = key
+    assert str(caught.value).startswith(
+        f"run {variant} seed {seed} ended without a result (killed by signal 9"
+    )
+    assert _finished(out) == [k for k in RUNS if k != key]
+    again = ablate.ablate(_config(tiny_dataset), out, jobs=2, progress=False)
+    assert _outcomes(again) == _outcomes(never_failed)
