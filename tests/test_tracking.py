@@ -79,9 +79,10 @@ def test_tensorboard_has_each_epoch_in_the_run_folder(tiny_dataset, tmp_path, en
         events.Reload()
         history = _history(out, entry["variant"])
         for metric in epoch_metrics(history[0]):
-            logged = [(e.step, e.value) for e in events.Scalars(metric)]
-            expected = [(row["epoch"], epoch_metrics(row)[metric]) for row in history]
-            assert logged == pytest.approx(expected, rel=1e-6), metric  # float32 on disk
+            scalars = events.Scalars(metric)
+            assert [e.step for e in scalars] == [row["epoch"] for row in history], metric
+            expected = [epoch_metrics(row)[metric] for row in history]
+            assert [e.value for e in scalars] == pytest.approx(expected, rel=1e-6), metric  # f32
         assert events.Scalars("eval/sr")[0].value == pytest.approx(entry["summary"]["sr"])
 
 
@@ -94,13 +95,14 @@ def test_a_killed_run_resumes_in_the_same_mlflow_run(tiny_dataset, tmp_path, env
     argv += ["--data", str(tiny_dataset), "--out", str(out), "--no-progress", "--track", "mlflow"]
     argv += ["--set", "train.epochs=12", "--set", "questioner.rl_episodes=4"]
     first = subprocess.Popen(command(*argv), env=env, start_new_session=True)
-    checkpoint = ablate.run_dir(out, "dialmat", 0) / "performer" / "last.pt"
+    record = ablate.run_dir(out, "dialmat", 0) / "tracking.json"
     start = time.monotonic()
-    while not checkpoint.exists():  # a checkpoint: some epochs logged, others to come
-        assert first.poll() is None and time.monotonic() - start < HANG_S, "no checkpoint"
+    while _logged(record) < 1:  # some epochs logged, others to come
+        assert first.poll() is None and time.monotonic() - start < HANG_S, "no epoch logged"
         time.sleep(0.05)
     os.killpg(first.pid, signal.SIGKILL)
     first.wait()
+    assert 1 <= _logged(record) < 12
     rerun = subprocess.run(command(*argv), env=env, capture_output=True, text=True, timeout=HANG_S)
     assert rerun.returncode == 0, rerun.stderr
     runs, client = _mlflow(out)
@@ -108,6 +110,13 @@ def test_a_killed_run_resumes_in_the_same_mlflow_run(tiny_dataset, tmp_path, env
     logged = client.get_metric_history(runs["dialmat-s0"].info.run_id, "val_loss")
     expected = [(row["epoch"], row["val_loss"]) for row in _history(out, "dialmat")]
     assert sorted((m.step, m.value) for m in logged) == expected
+
+
+def _logged(record) -> int:
+    try:
+        return json.loads(record.read_text())["logged_epochs"]
+    except (OSError, ValueError, KeyError):
+        return 0
 
 
 def test_a_tracking_uri_without_mlflow_is_refused(tmp_path):
