@@ -127,15 +127,19 @@ def ablate(
     every variant's paired differences against each of `references` that it ran. Every run
     trains and evaluates on `device`, `jobs` at a time in local processes, or as `launcher`
     places them (`benchmarks.launchers`: a Ray cluster's tasks). With `track`, each run logs
-    to MLflow (by default a file store in `out/mlruns`) or TensorBoard as it trains."""
+    to MLflow (by default a SQLite store, `out/mlflow.db`) or TensorBoard as it trains."""
     runs = config.check()
     out = Path(out)
     run.check_out(out)
+    if track:
+        track.check()  # its library installed, before any work
     launcher = launcher or LocalLauncher(jobs)
     launcher.check(device)  # the device here, or Ray's cluster and its resources
     try:
         with folder_lock(out):  # a second ablate (even --restart) is refused while it runs
-            track = track.under(out) if track else None
+            if track:
+                track = track.under(out)
+                track.prepare()
             return _ablate(
                 config, out, runs, launcher, restart, progress, references, device, track
             )

@@ -16,8 +16,10 @@ MLflow 3 sends usage telemetry unless told not to: `QUIET` is set before it is i
 from __future__ import annotations
 
 import json
+import logging
 import os
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,17 +43,24 @@ class Tracking:
         if self.kind not in TRACKERS:
             raise ValueError(f"unknown tracker {self.kind!r}; valid: {', '.join(TRACKERS)}")
 
-    def under(self, out: Path) -> Tracking:
-        """The same, with MLflow's default store made `out/mlflow.db`, and the store and the
-        experiment made now: by one process, not by the first runs in a race."""
-        if self.kind != "mlflow":
+    def check(self) -> None:
+        """Before any work: the library this tracker needs, or an error naming the extra."""
+        _needs("mlflow" if self.kind == "mlflow" else "tensorboard")
+
+    def under(self, out: str | Path) -> Tracking:
+        """The same, with MLflow's default store made `out/mlflow.db`."""
+        if self.kind != "mlflow" or self.uri:
             return self
-        uri = self.uri or f"sqlite:///{Path(out).resolve() / 'mlflow.db'}"
-        os.environ.update(QUIET)
-        client = _needs("mlflow").MlflowClient(tracking_uri=uri)
-        if client.get_experiment_by_name(self.experiment) is None:
-            client.create_experiment(self.experiment)
-        return Tracking(self.kind, uri, self.experiment)
+        store = Path(out).resolve() / "mlflow.db"
+        return Tracking(self.kind, f"sqlite:///{store}", self.experiment)
+
+    def prepare(self) -> None:
+        """Make MLflow's store and experiment now: by one process (an ablation's), not by its
+        first runs in a race."""
+        if self.kind == "mlflow":
+            client = _mlflow_client(self.uri)
+            if client.get_experiment_by_name(self.experiment) is None:
+                client.create_experiment(self.experiment)
 
 
 def flatten(data: Any, prefix: str = "") -> dict[str, str]:
@@ -77,10 +86,41 @@ def epoch_metrics(row: dict[str, Any]) -> dict[str, float]:
 
 
 def open_tracker(tracking: Tracking, folder: str | Path, name: str, params: dict[str, Any]):
-    """The tracker of the run in `folder`, named `name` (variant-s<seed>), with `params`."""
+    """The tracker of the run in `folder`, named `name` (variant-s<seed>), with `params`. It
+    opens at its first use, when the run has claimed its folder: a folder the run refuses
+    (another run's) gets no MLflow run, and a restarted run a new one."""
     if tracking.kind == "mlflow":
-        return MlflowTracker(tracking, Path(folder), name, params)
-    return TensorboardTracker(Path(folder))
+        return _Deferred(lambda: MlflowTracker(tracking, Path(folder), name, params))
+    return _Deferred(lambda: TensorboardTracker(Path(folder)))
+
+
+class _Deferred:
+    """A tracker made at its first use."""
+
+    def __init__(self, make):
+        self._make, self._tracker = make, None
+
+    def _opened(self):
+        if self._tracker is None:
+            self._tracker = self._make()
+        return self._tracker
+
+    def epochs(self, history: list[dict[str, Any]]) -> None:
+        self._opened().epochs(history)
+
+    def final(self, summary: dict[str, Any]) -> None:
+        self._opened().final(summary)
+
+    def close(self) -> None:
+        if self._tracker is not None:
+            self._tracker.close()
+
+
+def catch_up(tracker, folder: str | Path) -> None:
+    """After training: every epoch of the run's history.json that `tracker` has not logged,
+    such as those of a stage that a killed run finished before it could log them."""
+    history = Path(folder) / "performer" / "history.json"
+    tracker.epochs(json.loads(history.read_text())["history"])
 
 
 def _needs(module: str):
@@ -91,12 +131,20 @@ def _needs(module: str):
         raise ValueError(message) from None
 
 
+def _mlflow_client(uri: str | None):
+    """An MLflow client of `uri`, MLflow's telemetry off (`QUIET`, read when it is imported),
+    without the deprecation warning that its SQLite store gives on every start (about
+    SQLAlchemy's API, not ours) or its INFO lines about making its tables."""
+    os.environ.update(QUIET)
+    logging.getLogger("mlflow.store.db.utils").setLevel(logging.WARNING)
+    warnings.filterwarnings("ignore", message="The ``noload`` loader strategy is deprecated")
+    return _needs("mlflow").MlflowClient(tracking_uri=uri)
+
+
 class MlflowTracker:
     def __init__(self, tracking: Tracking, folder: Path, name: str, params: dict[str, Any]):
-        os.environ.update(QUIET)
-        mlflow = _needs("mlflow")
+        self.client = _mlflow_client(tracking.uri)
         self._entities = _needs("mlflow.entities")
-        self.client = mlflow.MlflowClient(tracking_uri=tracking.uri)
         self.record = folder / "tracking.json"
         saved = json.loads(self.record.read_text()) if self.record.exists() else {}
         if saved.get("mlflow_uri") == tracking.uri and saved.get("mlflow_run_id"):

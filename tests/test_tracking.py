@@ -29,7 +29,7 @@ def _history(out, variant):
 
 
 def _mlflow(out):
-    """The MLflow runs of the ablation in `out` by name, and a client of its store."""
+    """The MLflow runs of the ablation (or run) in `out` by name, and a client of its store."""
     os.environ.update(QUIET)
     import mlflow
 
@@ -110,6 +110,35 @@ def test_a_killed_run_resumes_in_the_same_mlflow_run(tiny_dataset, tmp_path, env
     logged = client.get_metric_history(runs["dialmat-s0"].info.run_id, "val_loss")
     expected = [(row["epoch"], row["val_loss"]) for row in _history(out, "dialmat")]
     assert sorted((m.step, m.value) for m in logged) == expected
+
+
+@pytest.mark.slow
+def test_dialmat_train_tracks_its_run_and_a_refused_folder_gets_none(
+    tiny_dataset, tmp_path, env, capsys
+):
+    """`dialmat train --track mlflow`: one MLflow run in OUT/mlflow.db with the config and
+    every epoch. The same command on a folder of another run is refused before anything is
+    logged or written there."""
+    out = tmp_path / "run"
+    argv = ["train", "--preset", "tiny", "--variant", "dialmat", "--out", str(out)]
+    argv += ["--set", f"data={tiny_dataset}", "--set", "train.epochs=2"]
+    argv += ["--set", "questioner.rl_episodes=4", "--no-progress", "--track", "mlflow"]
+    assert main(argv) == 0
+    assert capsys.readouterr().err == ""  # none of MLflow's warnings or INFO lines
+    runs, client = _mlflow(out)
+    assert list(runs) == ["dialmat-s0"]
+    history = json.loads((out / "performer" / "history.json").read_text())["history"]
+    logged = client.get_metric_history(runs["dialmat-s0"].info.run_id, "train_loss")
+    assert sorted((m.step, m.value) for m in logged) == [
+        (row["epoch"], row["train_loss"]) for row in history
+    ]
+    assert runs["dialmat-s0"].data.params["train.epochs"] == "2"
+    other = tmp_path / "other"
+    assert main([*argv[:6], str(other), *argv[7:-2], "--no-progress"]) == 0  # not tracked
+    before = sorted(p.name for p in other.iterdir())
+    with pytest.raises(SystemExit, match="holds another run"):
+        main([*argv[:6], str(other), *argv[7:], "--seed", "1"])
+    assert sorted(p.name for p in other.iterdir()) == before  # no mlflow.db, no tracking.json
 
 
 def _logged(record) -> int:

@@ -11,9 +11,11 @@ from benchmarks.cli.common import add_parser as add_command
 from benchmarks.cli.common import (
     add_progress,
     add_run_options,
+    add_tracking,
     check_references,
     given_names,
     run_overrides,
+    tracking,
 )
 from benchmarks.cli.report import print_results
 
@@ -90,18 +92,7 @@ def add_parser(sub) -> None:
         action="store_true",
         help="when a run fails, let the others finish (default: stop them); the failed are named",
     )
-    ab.add_argument(
-        "--track",
-        default=None,
-        choices=["mlflow", "tensorboard"],
-        help="log each run as it trains: MLflow (default store: OUT/mlflow.db) or TensorBoard "
-        "(event files in each run folder); pip install 'dialmat[track]'",
-    )
-    ab.add_argument(
-        "--track-uri",
-        default=None,
-        help="mlflow: the tracking URI (default: sqlite:///OUT/mlflow.db)",
-    )
+    add_tracking(ab, "OUT/mlflow.db")
     launch = ab.add_argument_group("where the runs run")
     launch.add_argument(
         "--launcher",
@@ -169,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
         references,
         args.device,
         _launcher(args, jobs),
-        _tracking(args),
+        tracking(args),
     )
     print_results(results, args.results_format, args.out)
     if args.progress:  # after the table: where everything is
@@ -206,14 +197,3 @@ def _launcher(args: argparse.Namespace, jobs: int):
     from benchmarks.launchers.ray import RayLauncher
 
     return RayLauncher(keep_going=args.keep_going, jobs=args.jobs, **given)  # its defaults
-
-
-def _tracking(args: argparse.Namespace):
-    """--track and --track-uri; a URI without MLflow is refused."""
-    if args.track_uri is not None and args.track != "mlflow":
-        raise ValueError("--track-uri is MLflow's tracking URI; add --track mlflow")
-    if args.track is None:
-        return None
-    from benchmarks.tracking import Tracking
-
-    return Tracking(args.track, args.track_uri)

@@ -197,3 +197,31 @@ def check_references(refs: Sequence[str], arms: Sequence[str]) -> None:
 
 def warn(message: str) -> None:
     print(f"warning: {message}", file=sys.stderr)
+
+
+def add_tracking(parser: argparse.ArgumentParser, store: str) -> None:
+    """--track and --track-uri; `store` is where MLflow's default store goes."""
+    parser.add_argument(
+        "--track",
+        default=None,
+        choices=["mlflow", "tensorboard"],
+        help=f"log each run as it trains: MLflow (default store: {store}) or TensorBoard "
+        "(event files in each run folder); pip install 'dialmat[track]'",
+    )
+    parser.add_argument(
+        "--track-uri",
+        default=None,
+        help=f"mlflow: the tracking URI (default: sqlite:///{store})",
+    )
+
+
+def tracking(args: argparse.Namespace):
+    """The `benchmarks.tracking.Tracking` that --track and --track-uri ask for, or None; a URI
+    without MLflow is refused."""
+    if args.track_uri is not None and args.track != "mlflow":
+        raise ValueError("--track-uri is MLflow's tracking URI; add --track mlflow")
+    if args.track is None:
+        return None
+    from benchmarks.tracking import Tracking
+
+    return Tracking(args.track, args.track_uri)

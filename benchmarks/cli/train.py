@@ -8,7 +8,8 @@ import os
 from pathlib import Path
 
 from benchmarks.cli.common import add_parser as add_command
-from benchmarks.cli.common import add_progress, add_run_options, run_overrides
+from benchmarks.cli.common import add_progress, add_run_options, add_tracking, run_overrides
+from benchmarks.cli.common import tracking as tracking_of
 
 
 def add_parser(sub) -> None:
@@ -26,6 +27,8 @@ examples:
                                     one MAT site's radius (policy.mat.eps: every site's)
   dialmat train --variant dialmat --out runs/d1 --set train.lr=3e-4 --restart
                                     start over in a folder of another run
+  dialmat train --variant dialmat --out runs/d1 --track mlflow
+                                    each epoch logged to MLflow (runs/d1/mlflow.db)
   torchrun --nproc_per_node 2 -m benchmarks train --variant dialmat --out runs/ddp
                                     data-parallel over two processes (same numbers as one)
 """,
@@ -39,6 +42,7 @@ examples:
     train.add_argument(
         "--restart", action="store_true", help="start over in a folder of another run"
     )
+    add_tracking(train, "OUT/mlflow.db")
     add_progress(train)
     train.set_defaults(func=run)
 
@@ -52,11 +56,31 @@ def run(args: argparse.Namespace) -> int:
     check_device(args.device)  # before torchrun's process group would try to use it
     out = Path(args.out)
     done = (out / "questioner.pt").is_file() and not args.restart
+    lead = os.environ.get("RANK", "0") == "0"  # under torchrun: one line, one tracked run
+    tracker = _tracker(tracking_of(args), config, out) if lead else None
     with distributed(args.device) as device:
-        runs.train_run(config, out, args.progress, device, args.restart)
-    if os.environ.get("RANK", "0") == "0":  # under torchrun, one line for the run
+        on_epoch = tracker.epochs if tracker else None
+        runs.train_run(config, out, args.progress, device, args.restart, on_epoch=on_epoch)
+    if tracker:
+        from benchmarks.tracking import catch_up
+
+        catch_up(tracker, out)
+        tracker.close()
+    if lead:
         print(_summary(config, out, done))
     return 0
+
+
+def _tracker(track, config, out: Path):
+    """The run's tracker (--track), or None; it opens once the run has claimed `out`."""
+    if track is None:
+        return None
+    from benchmarks.tracking import open_tracker
+    from policies.overrides import to_data
+
+    track.check()
+    name = f"{config.variant}-s{config.seed}"
+    return open_tracker(track.under(out), out, name, to_data(config))
 
 
 def _summary(config, out: Path, done_before: bool) -> str:

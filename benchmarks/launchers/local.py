@@ -11,7 +11,6 @@ workers end replaced them, could start a queued run, and crashed its thread with
 
 from __future__ import annotations
 
-import json
 import os
 import pickle
 import signal
@@ -20,7 +19,6 @@ import traceback
 from collections.abc import Sequence
 from multiprocessing import get_context
 from multiprocessing.connection import Connection, wait
-from pathlib import Path
 from typing import Any
 
 from benchmarks import orphans
@@ -158,16 +156,15 @@ def run_task(task: RunTask, threads: int = 1) -> float:
     torch.set_num_threads(threads)  # runs are the parallelism; more would fight over the cores
     tracker = None
     if task.track is not None:
-        from benchmarks.tracking import open_tracker
+        from benchmarks.tracking import catch_up, open_tracker
         from policies.overrides import to_data
 
         name = f"{task.variant}-s{task.seed}"
         tracker = open_tracker(task.track, task.folder, name, to_data(task.config))
     on_epoch = tracker.epochs if tracker else None
     run.train_run(task.config, task.folder, progress=False, device=task.device, on_epoch=on_epoch)
-    if tracker:  # every epoch, also those of a stage a killed run had finished unlogged
-        history = Path(task.folder) / "performer" / "history.json"
-        tracker.epochs(json.loads(history.read_text())["history"])
+    if tracker:
+        catch_up(tracker, task.folder)
     result = run.eval_run(
         task.folder, task.split, task.questioner, progress=False, device=task.device
     )
