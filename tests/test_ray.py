@@ -20,10 +20,12 @@ from pathlib import Path
 
 import pytest
 from clirun import HANG_S, command
+from test_tracking import check_mlflow, check_tensorboard
 
 from benchmarks import ablate
 from benchmarks.cli import main
 from benchmarks.launchers.ray import PROXIES, LauncherError, RayLauncher, private_env
+from benchmarks.tracking import Tracking
 
 SMALL = {"train.epochs": 1, "questioner.rl_episodes": 4}
 RUNS = [("baseline", 0), ("baseline", 1), ("dialmat", 0), ("dialmat", 1)]
@@ -199,6 +201,28 @@ def test_each_gpu_run_gets_a_pretend_gpu_of_its_own(
     for info in where.values():  # Ray's id, and the variable torch would read
         assert len(info["gpu_ids"]) == 1 and info["cuda_visible_devices"] == info["gpu_ids"][0]
     assert {info["gpu_ids"][0] for info in where.values()} == {"0", "1"}  # two at a time
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["mlflow", "tensorboard"])
+def test_every_worker_logs_its_run_and_tracking_changes_no_result(
+    kind, cluster, tiny_dataset, local_results, tmp_path, env
+):
+    """--track under Ray: each run, on either node, logged to the one MLflow store (SQLite
+    under the ablation's folder, which the nodes share here) or to its folder's event files,
+    read back with the library's own reader; the results are the local launcher's. The
+    module's socket watch covers these runs too: MLflow opened no socket off 127.0.0.1."""
+    out = tmp_path / "results"
+    config = _config(tiny_dataset)
+    launcher = RayLauncher(cluster["address"])
+    track = Tracking(kind)
+    results = ablate.ablate(config, out, progress=False, launcher=launcher, track=track)
+    assert _outcomes(results) == _outcomes(local_results)
+    assert len({info["node_id"] for info in _ray_json(out).values()}) == 2  # both nodes logged
+    if kind == "mlflow":
+        check_mlflow(out, results, config.runs())
+    else:
+        check_tensorboard(out, results)
 
 
 @pytest.mark.slow

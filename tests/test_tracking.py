@@ -23,8 +23,8 @@ def _config(data):
     return ablate.AblationConfig("tiny", ("baseline", "dialmat"), (0,), {**ARGS, "data": str(data)})
 
 
-def _history(out, variant):
-    path = ablate.run_dir(out, variant, 0) / "performer" / "history.json"
+def _history(out, variant, seed=0):
+    path = ablate.run_dir(out, variant, seed) / "performer" / "history.json"
     return json.loads(path.read_text())["history"]
 
 
@@ -40,25 +40,50 @@ def _mlflow(out):
     return {run.info.run_name: run for run in runs}, client
 
 
+def check_mlflow(out, results: dict, configs: dict) -> dict:
+    """The ablation in `out` logged one MLflow run per run of `results`: its RunConfig (of
+    `configs`, by variant and seed) as parameters, each epoch once as history.json has it, and
+    its SR and PWSR. Returns the MLflow runs by name."""
+    runs, client = _mlflow(out)
+    names = {f"{e['variant']}-s{e['seed']}": e for e in results["runs"]}
+    assert sorted(runs) == sorted(names)
+    for name, entry in names.items():
+        run, key = runs[name], (entry["variant"], entry["seed"])
+        assert run.data.params == flatten(to_data(configs[key]))  # the RunConfig, whole
+        assert run.data.metrics["sr"] == entry["summary"]["sr"]
+        assert run.data.metrics["pwsr"] == entry["summary"]["pwsr"]
+        history = _history(out, *key)
+        for metric in epoch_metrics(history[0]):
+            logged = client.get_metric_history(run.info.run_id, metric)
+            expected = [(row["epoch"], epoch_metrics(row)[metric]) for row in history]
+            assert sorted((m.step, m.value) for m in logged) == expected, (name, metric)
+    return runs
+
+
+def check_tensorboard(out, results: dict) -> None:
+    """Each run of `results` has event files in its folder with every epoch and its SR, read
+    back with TensorBoard's EventAccumulator."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    for entry in results["runs"]:
+        key = (entry["variant"], entry["seed"])
+        events = EventAccumulator(str(ablate.run_dir(out, *key) / "tensorboard"))
+        events.Reload()
+        history = _history(out, *key)
+        for metric in epoch_metrics(history[0]):
+            scalars = events.Scalars(metric)
+            assert [e.step for e in scalars] == [row["epoch"] for row in history], metric
+            expected = [epoch_metrics(row)[metric] for row in history]
+            assert [e.value for e in scalars] == pytest.approx(expected, rel=1e-6), metric  # f32
+        assert events.Scalars("eval/sr")[0].value == pytest.approx(entry["summary"]["sr"])
+
+
 @pytest.mark.slow
 def test_mlflow_holds_each_runs_config_epochs_and_result(tiny_dataset, tmp_path, env):
     out = tmp_path / "results"
     config = _config(tiny_dataset)
     results = ablate.ablate(config, out, progress=False, track=Tracking("mlflow"))
-    runs, client = _mlflow(out)
-    assert sorted(runs) == ["baseline-s0", "dialmat-s0"]
-    resolved = config.runs()
-    for entry in results["runs"]:
-        name, key = f"{entry['variant']}-s0", (entry["variant"], 0)
-        run = runs[name]
-        assert run.data.params == flatten(to_data(resolved[key]))  # the RunConfig, whole
-        assert run.data.metrics["sr"] == entry["summary"]["sr"]
-        assert run.data.metrics["pwsr"] == entry["summary"]["pwsr"]
-        history = _history(out, entry["variant"])
-        for metric in epoch_metrics(history[0]):  # each epoch once, as history.json has it
-            logged = client.get_metric_history(run.info.run_id, metric)
-            expected = [(row["epoch"], epoch_metrics(row)[metric]) for row in history]
-            assert sorted((m.step, m.value) for m in logged) == expected, (name, metric)
+    runs = check_mlflow(out, results, config.runs())
     sites = {"txt", "ans", "img", "act"}
     assert {k.split("/")[1] for k in runs["dialmat-s0"].data.metrics if "/" in k} == sites
     assert not [k for k in runs["baseline-s0"].data.metrics if k.startswith("delta_norm")]
@@ -67,23 +92,9 @@ def test_mlflow_holds_each_runs_config_epochs_and_result(tiny_dataset, tmp_path,
 
 @pytest.mark.slow
 def test_tensorboard_has_each_epoch_in_the_run_folder(tiny_dataset, tmp_path, env):
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
     out = tmp_path / "results"
-    results = ablate.ablate(
-        _config(tiny_dataset), out, progress=False, track=Tracking("tensorboard")
-    )
-    for entry in results["runs"]:
-        folder = ablate.run_dir(out, entry["variant"], 0) / "tensorboard"
-        events = EventAccumulator(str(folder))
-        events.Reload()
-        history = _history(out, entry["variant"])
-        for metric in epoch_metrics(history[0]):
-            scalars = events.Scalars(metric)
-            assert [e.step for e in scalars] == [row["epoch"] for row in history], metric
-            expected = [epoch_metrics(row)[metric] for row in history]
-            assert [e.value for e in scalars] == pytest.approx(expected, rel=1e-6), metric  # f32
-        assert events.Scalars("eval/sr")[0].value == pytest.approx(entry["summary"]["sr"])
+    track = Tracking("tensorboard")
+    check_tensorboard(out, ablate.ablate(_config(tiny_dataset), out, progress=False, track=track))
 
 
 @pytest.mark.slow
