@@ -226,6 +226,26 @@ def test_every_worker_logs_its_run_and_tracking_changes_no_result(
 
 
 @pytest.mark.slow
+def test_perf_launchers_times_one_ablation_under_each_and_finds_the_same_results(env):
+    """`dialmat perf launchers --quick`, in a process of its own (its own private cluster):
+    both launchers ran the same runs, measured the same, and the figures add up: a run phase
+    holds its runs' own seconds, `jobs` at a time, plus the overhead per run."""
+    argv = command("perf", "launchers", "--quick", "--json", "-")
+    proc = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=HANG_S)
+    assert proc.returncode == 0, proc.stderr
+    found = json.loads(proc.stdout)["launchers"]
+    assert [row["launcher"] for row in found["rows"]] == ["local", "ray"]
+    assert found["same_results"] is True
+    for row in found["rows"]:
+        assert row["runs"] == 2 and row["own_per_run_s"] > 0
+        slots = row["runs"] * (row["own_per_run_s"] + row["overhead_per_run_s"])
+        assert slots == pytest.approx(row["run_phase_s"] * found["jobs"])
+    local, ray = found["rows"]
+    assert found["ray_over_local"] == pytest.approx(ray["run_phase_s"] / local["run_phase_s"])
+    assert ray["start_s"] > local["start_s"]  # Ray's start is its cluster's
+
+
+@pytest.mark.slow
 def test_a_run_no_node_can_hold_is_refused_before_any_work(cluster, tiny_dataset, tmp_path, env):
     out = tmp_path / "results"
     launcher = RayLauncher(cluster["address"], gpus_per_run=3)

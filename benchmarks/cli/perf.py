@@ -20,6 +20,8 @@ examples:
   dialmat perf cache                the feature cache against ViT-L/14, DeBERTa-v3-base, ResNet-50
   dialmat perf policies             training from the cache vs re-encoding; batched evaluation
   dialmat perf robust --threads 1   accuracy under embedding-space PGD each method buys (paired)
+  dialmat perf launchers --preset quick
+                                    the quick ablation under the local and the Ray launcher
   dialmat perf mat --json perf.json also write the figures as JSON ('-' for stdout)
   dialmat perf mat --device cuda    the same on a GPU (peak memory from the CUDA allocator)
 """,
@@ -28,8 +30,11 @@ examples:
         "suite",
         nargs="?",
         default="all",
-        choices=["all", "mat", "encoders", "cache", "tasks", "policies", "robust"],
-        help="what to measure (default: all)",
+        choices=["all", "mat", "encoders", "cache", "tasks", "policies", "robust", "launchers"],
+        help="what to measure (default: all; launchers, which needs dialmat[ray], only when named)",
+    )
+    perf.add_argument(
+        "--preset", default=None, help="launchers: the ablation to run under each (default tiny)"
     )
     perf.add_argument("--device", default="cpu", help="cpu (default) or cuda[:N]")
     perf.add_argument(
@@ -53,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
     from encoders.shared.atomic import atomic_write_json
 
     results, tables = run_suites(
-        args.suite, args.device, args.rounds, args.threads, args.memory, args.quick
+        args.suite, args.device, args.rounds, args.threads, args.memory, args.quick, args.preset
     )
     if args.json == "-":
         print(json.dumps(results, indent=2))

@@ -7,8 +7,9 @@ at the paper's encoder sizes: ViT-L/14, DeBERTa-v3-base, ResNet-50, random weigh
 (dialgrid against the bare BabyAI bot), `policies` (training from the cache, batched
 evaluation) and `robust` (not a timing: the accuracy under embedding-space PGD each adversarial
 method buys a small classifier, paired against clean training and the random control).
-`smoke=True` runs each at the small sizes of `SMOKE`: seconds (the paper-sized encoders: half a
-minute), for tests.
+`launchers` (the same ablation under the local and the Ray launcher; the `ray` extra, minutes)
+runs only when named. `smoke=True` runs each at the small sizes of `SMOKE`: seconds (the
+paper-sized encoders: half a minute), for tests.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import dataclasses
 from typing import Any
 
 SUITES = ("mat", "encoders", "cache", "tasks", "policies", "robust")
+NAMED_ONLY = ("launchers",)  # not in "all": it needs the ray extra and runs whole ablations
 # Per suite, the arguments of a seconds-long smoke run (`dialmat perf --quick`).
 SMOKE: dict[str, dict[str, Any]] = {
     "mat": dict(vocab=50, d_model=16, layers=1, heads=2, seq_len=8, batch=4, rounds=3),
@@ -27,6 +29,11 @@ SMOKE: dict[str, dict[str, Any]] = {
     "robust": dict(seeds=2, train=128, val=64, test=64, steps=8, attack_steps=3, resamples=200),
 }
 SMOKE["mat"].update(memory_steps=2, warmup=1)
+SMOKE["launchers"] = dict(
+    variants=("baseline", "dialmat"),
+    seeds=(0,),
+    overrides=(("train.epochs", 1), ("questioner.rl_episodes", 4)),
+)
 
 
 def run_suites(
@@ -36,10 +43,15 @@ def run_suites(
     threads: int | None = None,
     memory: bool = True,
     smoke: bool = False,
+    preset: str | None = None,
 ) -> tuple[dict[str, Any], list[str]]:
-    """(results, printable tables) of `suite` ("all" adds the summary of every ratio)."""
-    if suite != "all" and suite not in SUITES:
-        raise ValueError(f"unknown perf suite {suite!r}; valid: all, {', '.join(SUITES)}")
+    """(results, printable tables) of `suite` ("all" adds the summary of every ratio);
+    `preset` is the launchers suite's ablation (default tiny)."""
+    if suite != "all" and suite not in SUITES + NAMED_ONLY:
+        valid = ", ".join(("all", *SUITES, *NAMED_ONLY))
+        raise ValueError(f"unknown perf suite {suite!r}; valid: {valid}")
+    if preset is not None and suite != "launchers":
+        raise ValueError("--preset is the launchers suite's ablation: dialmat perf launchers")
     for name, value in (("rounds", rounds), ("threads", threads)):
         if value is not None and value < 1:
             raise ValueError(f"--{name} must be >= 1, got {value}")
@@ -58,6 +70,10 @@ def run_suites(
             results[name] = module.run(cfg)
         elif name == "cache":
             results[name] = module.run(module.CachePerfConfig(**(SMOKE[name] if smoke else {})))
+        elif name == "launchers":
+            cfg = module.LauncherPerfConfig(**(SMOKE[name] if smoke else {}))
+            cfg = cfg if preset is None else dataclasses.replace(cfg, preset=preset)
+            results[name] = module.run(cfg)
         elif name == "robust":
             cfg = module.RobustConfig(**(SMOKE[name] if smoke else {}))
             results[name] = module.run(dataclasses.replace(cfg, device=device))

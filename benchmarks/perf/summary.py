@@ -41,6 +41,10 @@ def summary_rows(results: dict[str, Any]) -> list[tuple[str, float, str]]:
     if pol:
         rows.append(("training from the cache over re-encoding", pol["cached_over_live"], "speed"))
         rows.append(("batched evaluation over one at a time", pol["batched_over_single"], "speed"))
+    launchers = results.get("launchers")
+    if launchers:
+        name = f"Ray launcher's run phase over the local one ({launchers['preset']})"
+        rows.append((name, launchers["ray_over_local"], "time"))
     return rows
 
 
