@@ -14,6 +14,7 @@ import math
 import re
 import shlex
 import subprocess
+import sys
 import types
 from pathlib import Path
 
@@ -226,8 +227,21 @@ def test_the_bash_blocks_of_a_page_name_real_commands(page):
             elif program == "make":
                 unknown = {t for t in command[1:] if "=" not in t} - targets
                 assert not unknown, f"{where}: no Makefile target {unknown}"
+            elif program in ("mlflow", "tensorboard"):  # the track extra's
+                check_flags(command, where)
             else:
                 assert program in ("pip", "git", "cd"), f"{where}: what runs {command[0]!r}?"
+
+
+def check_flags(command: list[str], where: str) -> None:
+    """Each --flag of `command` (`mlflow ui ...`, `tensorboard ...`) is one that the program's
+    own --help names, from the venv (the track extra, which `make test` installs)."""
+    program = str(Path(sys.executable).parent / command[0])
+    words = command[:2] if command[0] == "mlflow" else command[:1]  # mlflow's subcommand
+    proc = subprocess.run([program, *words[1:], "--help"], capture_output=True, text=True)
+    assert proc.returncode == 0, f"{where}: {shlex.join(words)} --help: {proc.stderr[-300:]}"
+    for flag in (c.split("=")[0] for c in command if c.startswith("--")):
+        assert flag in proc.stdout, f"{where}: {shlex.join(words)} has no {flag}"
 
 
 @pytest.mark.parametrize("page", pages_with("sh"))
