@@ -377,6 +377,8 @@ def test_the_readmes_headline_numbers_are_the_results_pages(page, section):
             for header, cell in row.items():
                 if pair := PAIR.match(header):
                     metric, reference = pair.groups()
+                    if reference == variant and cell == "-":
+                        continue  # an arm against itself: no pair
                     on = page_pair(text, variant, reference, metric.removeprefix(ROBUST))
                     assert cell == on, (variant, header, cell, on)
     said = rf"DialMAT - w/o MAT at (\S+ r): ({NUMBER}) \[({NUMBER}), ({NUMBER})\]"

@@ -37,7 +37,7 @@ def _runner_json(results: dict) -> str:
 
 def test_the_quick_and_decisive_pages_are_generated():
     assert {"quick.md", "decisive.md"} <= set(PAGES)
-    assert {"quick", "decisive-fixes"} <= set(ABLATIONS)
+    assert {"quick", "decisive"} <= set(PRINTED)
 
 
 @pytest.mark.parametrize("name", PAGES)
@@ -69,13 +69,14 @@ def test_the_compact_data_are_the_runners_results_json_without_loss(name):
     assert path.stat().st_size < 0.4 * len(full)
 
 
-@pytest.mark.parametrize("name", sorted(set(ABLATIONS) - set(PRINTED)))
-def test_a_folder_without_the_printed_table_is_an_ablation_in_progress(name):
+def test_a_folder_without_the_printed_table_is_an_ablation_in_progress():
     """Only a checkpoint of an ablation still running may lack its results.md: some of its
-    runs have not finished, and no page is made from it."""
-    results = results_file.load(RESULTS / name)
-    assert any(r.get("summary") is None for r in results["runs"]), f"{name} has finished"
-    assert not any(f"docs/results/{name} " in (RESULTS / p).read_text() for p in PAGES)
+    runs have not finished, and no page is made from it. (None today: the decisive run, which
+    was one, has finished.)"""
+    for name in sorted(set(ABLATIONS) - set(PRINTED)):
+        results = results_file.load(RESULTS / name)
+        assert any(r.get("summary") is None for r in results["runs"]), f"{name} has finished"
+        assert not any(f"docs/results/{name} " in (RESULTS / p).read_text() for p in PAGES)
 
 
 @pytest.mark.parametrize("name", PRINTED)
@@ -105,18 +106,30 @@ def test_dialmat_report_reads_either_form_and_prints_the_quick_table(tmp_path, c
         assert (tmp_path / form / "results.md").read_text() == printed, form
 
 
-def test_the_decisive_page_pairs_what_the_runner_paired_and_its_mirror():
-    """The page's references are DialMAT, then w/o MAT; the runner's were the other way round.
-    Its pairs that the runner printed are the same lines; DialMAT - w/o MAT is the runner's
-    w/o MAT - DialMAT mirrored (the same resamples, negated: the interval's ends swap)."""
+DECISIVE_ARMS = [
+    *("baseline", "dialmat-no-mat", "dialmat", "dialmat-random", "dialmat-fgm"),
+    *("dialmat-mat-text", "dialmat-freelb", "dialmat-smart", "dialmat-r3f", "dialmat-neftune"),
+]
+
+
+def test_the_decisive_test_is_one_ablation_of_every_arm_on_the_same_episodes():
+    """Issue 27: one ablation of the decisive preset, every arm, 10 seeds, each run on the
+    same 569 pseudo_test episodes, paired against w/o MAT and the random control; the page is
+    made from it."""
+    results = results_file.load(RESULTS / "decisive")
+    cfg = results["config"]
+    assert (cfg["preset"], cfg["split"]) == ("decisive", "pseudo_test")
+    assert sorted(cfg["variants"]) == sorted(DECISIVE_ARMS) and cfg["seeds"] == list(range(10))
+    runs = results["runs"]
+    assert sorted((r["variant"], r["seed"]) for r in runs) == sorted(
+        (v, s) for v in DECISIVE_ARMS for s in range(10)
+    )
+    episodes = {tuple(e["key"] for e in r["episodes"]) for r in runs}
+    assert len(episodes) == 1 and len(next(iter(episodes))) == 569
+    references = {c["reference"] for c in results["comparisons"]}
+    assert references == {"dialmat-no-mat", "dialmat-random"}
     page = (RESULTS / "decisive.md").read_text()
-    printed = (RESULTS / "decisive-fixes" / "results.md").read_text()
-    rows = [line for line in printed.splitlines() if re.search(r" \| (SR|PWSR) \| ", line)]
-    mirrored = [r for r in rows if r.startswith("| w/o MAT | DialMAT |")]
-    assert len(mirrored) == 2 and all(r in page for r in rows if r not in mirrored)
-    sr = re.search(r"\| SR \| ([-+]\d\.\d+) \[([-+]\d\.\d+), ([-+]\d\.\d+)\]", mirrored[0])
-    delta, low, high = (float(x) for x in sr.groups())
-    assert f"- DialMAT - w/o MAT: SR {-delta:+.3f} [{-high:+.3f}, {-low:+.3f}]" in page
+    assert "from [decisive/results.json](decisive/results.json)" in page
 
 
 @pytest.mark.parametrize("name", REPORTS)
