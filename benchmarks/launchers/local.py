@@ -135,7 +135,7 @@ def _work(task: RunTask, reply: Connection) -> None:
     except Exception as exc:
         where = traceback.format_exc()
         try:
-            pickle.dumps(exc)
+            pickle.loads(pickle.dumps(exc))  # both ways: some pickle but cannot be rebuilt
         except Exception:  # an exception that cannot cross processes: its words do
             exc = RuntimeError(f"{type(exc).__name__}: {exc}")
         reply.send(("raised", exc, where))
