@@ -242,6 +242,8 @@ def test_perf_launchers_times_one_ablation_under_each_and_finds_the_same_results
         assert slots == pytest.approx(row["run_phase_s"] * found["jobs"])
     local, ray = found["rows"]
     assert found["ray_over_local"] == pytest.approx(ray["run_phase_s"] / local["run_phase_s"])
+    added = (ray["run_phase_s"] - local["run_phase_s"]) * found["jobs"] / ray["runs"]
+    assert found["added_per_run_s"] == pytest.approx(added)
     assert ray["start_s"] > local["start_s"]  # Ray's start is its cluster's
 
 

@@ -12,8 +12,11 @@ command with room for `jobs` runs of 1 CPU. Measured for each:
   both), and the slot time it took beyond that, `runs x jobs / count - own`: the process start,
   the imports, the scheduling, the waiting for the last run of a wave.
 
-The ratio is Ray's run phase over the local one; `same results` says whether every run
-measured the same (episodes, summary, robust counts) under both, as the tests require.
+The ratio is Ray's run phase over the local one, and what Ray adds per run is the difference
+in slot time, `(ray - local run phase) x jobs / count`, of which the difference in own seconds
+is inside the run: a fresh Ray worker imports the libraries that the local forkserver has
+preloaded. `same results` says whether every run measured the same (episodes, summary, robust
+counts) under both, as the tests require.
 
 >>> LauncherPerfConfig().preset, LauncherPerfConfig(preset="quick").jobs
 ('tiny', 2)
@@ -103,7 +106,10 @@ def run(config: LauncherPerfConfig = LauncherPerfConfig()) -> dict[str, Any]:
         "jobs": config.jobs,
         "rows": rows,
         "ray_over_local": ray["run_phase_s"] / local["run_phase_s"],
-        "added_per_run_s": ray["overhead_per_run_s"] - local["overhead_per_run_s"],
+        # the slot time Ray adds to a run: outside the run, and inside it (a fresh Ray worker
+        # imports the libraries that the local launcher's forkserver has preloaded)
+        "added_per_run_s": (ray["run_phase_s"] - local["run_phase_s"]) * config.jobs / ray["runs"],
+        "added_inside_run_s": ray["own_per_run_s"] - local["own_per_run_s"],
         "same_results": outcomes[0] == outcomes[1],
     }
 
@@ -127,6 +133,7 @@ def format_table(r: dict) -> str:
     same = "yes" if r["same_results"] else "NO"
     lines.append(
         f"Ray's run phase over the local one: {r['ray_over_local']:.2f}; Ray adds "
-        f"{r['added_per_run_s']:.1f} s per run; same results under both: {same}"
+        f"{r['added_per_run_s']:.1f} s of slot time per run ({r['added_inside_run_s']:.1f} s of "
+        f"it inside the run); same results under both: {same}"
     )
     return "\n".join(lines)
