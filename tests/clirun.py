@@ -1,6 +1,9 @@
 """`dialmat ARGS` in a subprocess, as a user runs it, and waiting on processes: what the tests
 that start processes share."""
 
+import json
+import os
+import signal
 import subprocess
 import sys
 import time
@@ -47,3 +50,28 @@ def join_ranks(procs, timeout=HANG_S):
             p.kill()
         p.join()
     return [p.exitcode for p in procs]
+
+
+def kill_a_run(out, keys, skip, killed: dict, poll: float = 0.05) -> None:
+    """SIGKILL, by pid, the process in a run of the ablation in `out`: the first of the runs
+    `keys` (variant, seed) whose folder lock names a pid for which `skip(key, pid)` is false
+    (a finished run's lock file still names the process it had). Records it in `killed`, as
+    {key: pid}; for a thread beside the ablation, which gives up after HANG_S."""
+    from benchmarks.ablate import run_dir
+
+    deadline = time.monotonic() + HANG_S
+    while not killed and time.monotonic() < deadline:
+        for key in keys:  # a process is in a run while it holds the run's lock
+            try:
+                pid = json.loads((run_dir(out, *key) / ".dialmat.lock").read_text())["pid"]
+            except (OSError, ValueError, KeyError):
+                continue
+            if skip(key, pid):
+                continue
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                continue  # it had just finished
+            killed[key] = pid
+            return
+        time.sleep(poll)

@@ -7,13 +7,11 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import threading
-import time
 import traceback
 
 import pytest
-from clirun import HANG_S
+from clirun import kill_a_run
 
 from benchmarks import ablate
 from benchmarks.launchers.local import LocalLauncher
@@ -83,28 +81,12 @@ def test_a_killed_run_is_named_the_others_finish_and_the_rerun_gives_the_same_re
     would): that run is reported killed, the other three finish, and the rerun resumes to the
     results of an ablation that never failed."""
     out = tmp_path / "results"
-    killed = {}
+    killed: dict = {}
 
-    def kill_one():
-        deadline = time.monotonic() + HANG_S
-        while not killed and time.monotonic() < deadline:
-            for key in RUNS:  # a worker is in a run while it holds the run's lock
-                lock = ablate.run_dir(out, *key) / ".dialmat.lock"
-                try:
-                    pid = json.loads(lock.read_text())["pid"]
-                except (OSError, ValueError, KeyError):
-                    continue
-                if pid == os.getpid() or key in _finished(out):
-                    continue
-                try:
-                    os.kill(pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    continue  # it had just finished
-                killed[key] = pid
-                return
-            time.sleep(0.05)
+    def skip(key, pid) -> bool:  # the ablation itself, or a finished run
+        return pid == os.getpid() or key in _finished(out)
 
-    killer = threading.Thread(target=kill_one)
+    killer = threading.Thread(target=kill_a_run, args=(out, RUNS, skip, killed))
     killer.start()
     launcher = LocalLauncher(jobs=2, keep_going=True)
     with pytest.raises(ablate.RunFailedError) as caught:

@@ -10,7 +10,6 @@ command starts for itself runs `dialmat` in a process of its own, as a user does
 import ipaddress
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -19,7 +18,7 @@ import time
 from pathlib import Path
 
 import pytest
-from clirun import HANG_S, command
+from clirun import HANG_S, command, kill_a_run
 from test_tracking import check_mlflow, check_tensorboard
 
 from benchmarks import ablate
@@ -265,25 +264,12 @@ def test_a_killed_worker_is_retried_and_the_results_are_the_same(
     """SIGKILL, by pid, of the worker that holds a run's folder lock: Ray runs it again in a
     new worker, which resumes the folder; the table is the uninterrupted one."""
     out = tmp_path / "results"
-    killed = {}
+    killed: dict = {}
 
-    def kill_one() -> None:
-        deadline = time.monotonic() + HANG_S
-        while not killed and time.monotonic() < deadline:
-            for key in RUNS:  # a worker is in a run once it holds the run's lock
-                lock = ablate.run_dir(out, *key) / ".dialmat.lock"
-                try:
-                    pid = json.loads(lock.read_text())["pid"]
-                except (OSError, ValueError, KeyError):
-                    continue
-                if (ablate.run_dir(out, *key) / "ray.json").exists() or not _ray_worker(pid):
-                    continue  # a finished run's lock file names the worker it had
-                os.kill(pid, signal.SIGKILL)
-                killed[key] = pid
-                return
-            time.sleep(0.2)
+    def skip(key, pid) -> bool:  # a finished run, or not a Ray worker
+        return (ablate.run_dir(out, *key) / "ray.json").exists() or not _ray_worker(pid)
 
-    killer = threading.Thread(target=kill_one)
+    killer = threading.Thread(target=kill_a_run, args=(out, RUNS, skip, killed, 0.2))
     killer.start()
     launcher = RayLauncher(cluster["address"], max_retries=2)
     results = ablate.ablate(_config(tiny_dataset), out, progress=False, launcher=launcher)
