@@ -58,9 +58,7 @@ class Tracking:
         """Make MLflow's store and experiment now: by one process (an ablation's), not by its
         first runs in a race."""
         if self.kind == "mlflow":
-            client = _mlflow_client(self.uri)
-            if client.get_experiment_by_name(self.experiment) is None:
-                client.create_experiment(self.experiment)
+            _experiment_id(_mlflow_client(self.uri), self.experiment)
 
 
 def flatten(data: Any, prefix: str = "") -> dict[str, str]:
@@ -85,11 +83,15 @@ def epoch_metrics(row: dict[str, Any]) -> dict[str, float]:
     return {k: float(v) for k, v in metrics.items()}
 
 
-def open_tracker(tracking: Tracking, folder: str | Path, name: str, params: dict[str, Any]):
-    """The tracker of the run in `folder`, named `name` (variant-s<seed>), with `params`. It
-    opens at its first use, when the run has claimed its folder: a folder the run refuses
-    (another run's) gets no MLflow run, and a restarted run a new one."""
+def open_tracker(tracking: Tracking, folder: str | Path, config):
+    """The tracker of the run of `config` (a `RunConfig`) in `folder`: an MLflow run named
+    variant-s<seed> with the whole config as parameters, or the folder's event files. It opens
+    at its first use, when the run has claimed its folder: a folder the run refuses (another
+    run's) gets no MLflow run, and a restarted run a new one."""
     if tracking.kind == "mlflow":
+        from policies.overrides import to_data  # torch: only once a run is tracked
+
+        name, params = f"{config.variant}-s{config.seed}", to_data(config)
         return _Deferred(lambda: MlflowTracker(tracking, Path(folder), name, params))
     return _Deferred(lambda: TensorboardTracker(Path(folder)))
 
@@ -141,6 +143,20 @@ def _mlflow_client(uri: str | None):
     return _needs("mlflow").MlflowClient(tracking_uri=uri)
 
 
+def _experiment_id(client, name: str) -> str:
+    """The id of MLflow's experiment `name`; made if missing (two workers may race to make
+    it)."""
+    for _ in range(2):
+        found = client.get_experiment_by_name(name)
+        if found is not None:
+            return found.experiment_id
+        try:
+            return client.create_experiment(name)
+        except Exception:  # another worker made it first: look it up again
+            continue
+    raise RuntimeError(f"MLflow experiment {name!r} could not be made or found")
+
+
 class MlflowTracker:
     def __init__(self, tracking: Tracking, folder: Path, name: str, params: dict[str, Any]):
         self.client = _mlflow_client(tracking.uri)
@@ -152,7 +168,7 @@ class MlflowTracker:
             self.logged = saved.get("logged_epochs", 0)
             self.client.update_run(self.run_id, status="RUNNING")
             return
-        experiment = self._experiment(tracking.experiment)
+        experiment = _experiment_id(self.client, tracking.experiment)
         self.run_id = self.client.create_run(experiment, run_name=name).info.run_id
         self.uri, self.logged = tracking.uri, 0
         Param = self._entities.Param
@@ -164,18 +180,6 @@ class MlflowTracker:
             self.record,
             {"mlflow_uri": self.uri, "mlflow_run_id": self.run_id, "logged_epochs": self.logged},
         )
-
-    def _experiment(self, name: str) -> str:
-        """The experiment's id; made if missing (two workers may race to make it)."""
-        for _ in range(2):
-            found = self.client.get_experiment_by_name(name)
-            if found is not None:
-                return found.experiment_id
-            try:
-                return self.client.create_experiment(name)
-            except Exception:  # another worker made it first: look it up again
-                continue
-        raise RuntimeError(f"MLflow experiment {name!r} could not be made or found")
 
     def epochs(self, history: list[dict[str, Any]]) -> None:
         """The epochs of `history` not logged yet (a resumed run's are logged once)."""

@@ -115,6 +115,24 @@ def env(tmp_path, monkeypatch):
 
 
 @pytest.fixture(scope="session")
+def tiny_ablation_results(tiny_dataset, tmp_path_factory):
+    """The launcher tests' tiny ablation (`tiny_ablation.tiny_config`) run to its end under the
+    local launcher, once per session, in a DIALMAT_HOME of its own: what every launcher, and
+    every interrupted and resumed ablation, must give."""
+    from tiny_ablation import tiny_config
+
+    from benchmarks import ablate
+
+    saved = os.environ.get("DIALMAT_HOME")
+    os.environ["DIALMAT_HOME"] = str(tmp_path_factory.mktemp("tiny-ablation-home"))
+    try:
+        out = tmp_path_factory.mktemp("tiny-ablation") / "results"
+        return ablate.ablate(tiny_config(tiny_dataset), out, jobs=2, progress=False)
+    finally:
+        os.environ.pop("DIALMAT_HOME") if saved is None else os.environ.update(DIALMAT_HOME=saved)
+
+
+@pytest.fixture(scope="session")
 def perf_quick(tmp_path_factory):
     """`dialmat perf --quick --threads 1 --json PATH`, every suite, run once per session (about
     a minute): its stdout, the JSON it wrote, and its wall time on the test's own clock (every

@@ -12,25 +12,10 @@ import traceback
 
 import pytest
 from clirun import kill_a_run
+from tiny_ablation import RUNS, outcomes, tiny_config
 
 from benchmarks import ablate
 from benchmarks.launchers.local import LocalLauncher
-
-SMALL = {"train.epochs": 1, "questioner.rl_episodes": 4}
-RUNS = [("baseline", 0), ("baseline", 1), ("dialmat", 0), ("dialmat", 1)]
-
-
-def _config(data):
-    return ablate.AblationConfig(
-        "tiny", ("baseline", "dialmat"), (0, 1), {**SMALL, "data": str(data)}
-    )
-
-
-def _outcomes(results: dict) -> dict:
-    return {
-        (r["variant"], r["seed"]): (r["summary"], r["episodes"], r.get("robust"))
-        for r in results["runs"]
-    }
 
 
 def _finished(out) -> list:
@@ -40,17 +25,6 @@ def _finished(out) -> list:
 @pytest.fixture(autouse=True)
 def home(tmp_path, monkeypatch):
     monkeypatch.setenv("DIALMAT_HOME", str(tmp_path / "home"))
-
-
-@pytest.fixture(scope="module")
-def never_failed(tiny_dataset, tmp_path_factory):
-    saved = os.environ.get("DIALMAT_HOME")
-    os.environ["DIALMAT_HOME"] = str(tmp_path_factory.mktemp("home"))
-    try:
-        out = tmp_path_factory.mktemp("whole") / "results"
-        return ablate.ablate(_config(tiny_dataset), out, jobs=2, progress=False)
-    finally:
-        os.environ.pop("DIALMAT_HOME") if saved is None else os.environ.update(DIALMAT_HOME=saved)
 
 
 @pytest.mark.slow
@@ -66,7 +40,7 @@ def test_a_run_whose_code_raises_is_named_with_its_traceback_and_the_others_fini
     (theirs / "run.json").write_text(json.dumps({"format": 0, "config": {}}) + "\n")
     launcher = LocalLauncher(jobs=2, keep_going=True)
     with pytest.raises(ablate.RunFailedError, match=r"^run baseline seed 0 failed \(") as caught:
-        ablate.ablate(_config(tiny_dataset), out, progress=False, launcher=launcher)
+        ablate.ablate(tiny_config(tiny_dataset), out, progress=False, launcher=launcher)
     assert isinstance(caught.value.__cause__, ValueError)
     where = "".join(traceback.format_exception(caught.value.__cause__))
     assert "in train_run" in where  # the worker's own frames, not only the parent's
@@ -75,7 +49,7 @@ def test_a_run_whose_code_raises_is_named_with_its_traceback_and_the_others_fini
 
 @pytest.mark.slow
 def test_a_killed_run_is_named_the_others_finish_and_the_rerun_gives_the_same_results(
-    tiny_dataset, tmp_path, never_failed
+    tiny_dataset, tmp_path, tiny_ablation_results
 ):
     """SIGKILL of one run's process while it trains (as the kernel's out-of-memory killer
     would): that run is reported killed, the other three finish, and the rerun resumes to the
@@ -90,7 +64,7 @@ def test_a_killed_run_is_named_the_others_finish_and_the_rerun_gives_the_same_re
     killer.start()
     launcher = LocalLauncher(jobs=2, keep_going=True)
     with pytest.raises(ablate.RunFailedError) as caught:
-        ablate.ablate(_config(tiny_dataset), out, progress=False, launcher=launcher)
+        ablate.ablate(tiny_config(tiny_dataset), out, progress=False, launcher=launcher)
     killer.join()
     ((key, _),) = killed.items()
     variant, seed = key
@@ -98,5 +72,5 @@ def test_a_killed_run_is_named_the_others_finish_and_the_rerun_gives_the_same_re
         f"run {variant} seed {seed} ended without a result (killed by signal 9"
     )
     assert _finished(out) == [k for k in RUNS if k != key]
-    again = ablate.ablate(_config(tiny_dataset), out, jobs=2, progress=False)
-    assert _outcomes(again) == _outcomes(never_failed)
+    again = ablate.ablate(tiny_config(tiny_dataset), out, jobs=2, progress=False)
+    assert outcomes(again) == outcomes(tiny_ablation_results)

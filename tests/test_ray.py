@@ -20,27 +20,12 @@ from pathlib import Path
 import pytest
 from clirun import HANG_S, command, kill_a_run
 from test_tracking import check_mlflow, check_tensorboard
+from tiny_ablation import RUNS, outcomes, tiny_config
 
 from benchmarks import ablate
 from benchmarks.cli import main
 from benchmarks.launchers.ray import PROXIES, LauncherError, RayLauncher, private_env
 from benchmarks.tracking import Tracking
-
-SMALL = {"train.epochs": 1, "questioner.rl_episodes": 4}
-RUNS = [("baseline", 0), ("baseline", 1), ("dialmat", 0), ("dialmat", 1)]
-
-
-def _config(data):
-    overrides = {**SMALL, "data": str(data)}
-    return ablate.AblationConfig("tiny", ("baseline", "dialmat"), (0, 1), overrides)
-
-
-def _outcomes(results: dict) -> dict:
-    """Per run, what it measured: its summary, every episode, its robust counts."""
-    return {
-        (r["variant"], r["seed"]): (r["summary"], r["episodes"], r.get("robust"))
-        for r in results["runs"]
-    }
 
 
 def _loopback(ip: str) -> bool:
@@ -123,19 +108,6 @@ def cluster(tmp_path_factory):
     watch.check()  # every socket of the module's ablations was on 127.0.0.1
 
 
-@pytest.fixture(scope="module")
-def local_results(tiny_dataset, tmp_path_factory):
-    """The tiny ablation under the local launcher: what every launcher must give."""
-    home = tmp_path_factory.mktemp("local-home")
-    saved = os.environ.get("DIALMAT_HOME")
-    os.environ["DIALMAT_HOME"] = str(home)
-    try:
-        out = tmp_path_factory.mktemp("local") / "results"
-        return ablate.ablate(_config(tiny_dataset), out, jobs=2, progress=False)
-    finally:
-        os.environ.pop("DIALMAT_HOME") if saved is None else os.environ.update(DIALMAT_HOME=saved)
-
-
 def _ray_worker(pid: int) -> bool:
     """A live Ray worker (its process title is `ray::<task>`)."""
     import psutil
@@ -176,12 +148,12 @@ def test_a_ray_flag_without_the_ray_launcher_is_refused(tmp_path):
 
 @pytest.mark.slow
 def test_runs_spread_over_two_nodes_and_equal_the_local_launchers(
-    cluster, tiny_dataset, local_results, tmp_path, env
+    cluster, tiny_dataset, tiny_ablation_results, tmp_path, env
 ):
     out = tmp_path / "results"
     launcher = RayLauncher(cluster["address"])
-    results = ablate.ablate(_config(tiny_dataset), out, progress=False, launcher=launcher)
-    assert _outcomes(results) == _outcomes(local_results)
+    results = ablate.ablate(tiny_config(tiny_dataset), out, progress=False, launcher=launcher)
+    assert outcomes(results) == outcomes(tiny_ablation_results)
     where = _ray_json(out)
     assert len({info["node_id"] for info in where.values()}) == 2, where  # 1 CPU each: both
     assert all(info["node"] == "127.0.0.1" for info in where.values())
@@ -189,12 +161,12 @@ def test_runs_spread_over_two_nodes_and_equal_the_local_launchers(
 
 @pytest.mark.slow
 def test_each_gpu_run_gets_a_pretend_gpu_of_its_own(
-    cluster, tiny_dataset, local_results, tmp_path, env
+    cluster, tiny_dataset, tiny_ablation_results, tmp_path, env
 ):
     out = tmp_path / "results"
     launcher = RayLauncher(cluster["address"], cpus_per_run=0.5, gpus_per_run=1)
-    results = ablate.ablate(_config(tiny_dataset), out, progress=False, launcher=launcher)
-    assert _outcomes(results) == _outcomes(local_results)  # on CPU: the GPUs are pretend
+    results = ablate.ablate(tiny_config(tiny_dataset), out, progress=False, launcher=launcher)
+    assert outcomes(results) == outcomes(tiny_ablation_results)  # on CPU: the GPUs are pretend
     where = _ray_json(out)
     assert all(info["node_id"] == cluster["gpu_node"] for info in where.values())
     for info in where.values():  # Ray's id, and the variable torch would read
@@ -205,18 +177,18 @@ def test_each_gpu_run_gets_a_pretend_gpu_of_its_own(
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["mlflow", "tensorboard"])
 def test_every_worker_logs_its_run_and_tracking_changes_no_result(
-    kind, cluster, tiny_dataset, local_results, tmp_path, env
+    kind, cluster, tiny_dataset, tiny_ablation_results, tmp_path, env
 ):
     """--track under Ray: each run, on either node, logged to the one MLflow store (SQLite
     under the ablation's folder, which the nodes share here) or to its folder's event files,
     read back with the library's own reader; the results are the local launcher's. The
     module's socket watch covers these runs too: MLflow opened no socket off 127.0.0.1."""
     out = tmp_path / "results"
-    config = _config(tiny_dataset)
+    config = tiny_config(tiny_dataset)
     launcher = RayLauncher(cluster["address"])
     track = Tracking(kind)
     results = ablate.ablate(config, out, progress=False, launcher=launcher, track=track)
-    assert _outcomes(results) == _outcomes(local_results)
+    assert outcomes(results) == outcomes(tiny_ablation_results)
     assert len({info["node_id"] for info in _ray_json(out).values()}) == 2  # both nodes logged
     if kind == "mlflow":
         check_mlflow(out, results, config.runs())
@@ -253,13 +225,13 @@ def test_a_run_no_node_can_hold_is_refused_before_any_work(cluster, tiny_dataset
     with pytest.raises(
         LauncherError, match=r"no node of the cluster at .* has the 1 CPUs and 3 GPUs"
     ):
-        ablate.ablate(_config(tiny_dataset), out, progress=False, launcher=launcher)
+        ablate.ablate(tiny_config(tiny_dataset), out, progress=False, launcher=launcher)
     assert not out.exists()
 
 
 @pytest.mark.slow
 def test_a_killed_worker_is_retried_and_the_results_are_the_same(
-    cluster, tiny_dataset, local_results, tmp_path, env
+    cluster, tiny_dataset, tiny_ablation_results, tmp_path, env
 ):
     """SIGKILL, by pid, of the worker that holds a run's folder lock: Ray runs it again in a
     new worker, which resumes the folder; the table is the uninterrupted one."""
@@ -272,12 +244,12 @@ def test_a_killed_worker_is_retried_and_the_results_are_the_same(
     killer = threading.Thread(target=kill_a_run, args=(out, RUNS, skip, killed, 0.2))
     killer.start()
     launcher = RayLauncher(cluster["address"], max_retries=2)
-    results = ablate.ablate(_config(tiny_dataset), out, progress=False, launcher=launcher)
+    results = ablate.ablate(tiny_config(tiny_dataset), out, progress=False, launcher=launcher)
     killer.join()
     assert killed, "no worker was seen in a run"
     ((key, pid),) = killed.items()
     assert _ray_json(out)[key]["pid"] != pid  # finished by another worker
-    assert _outcomes(results) == _outcomes(local_results)
+    assert outcomes(results) == outcomes(tiny_ablation_results)
 
 
 @pytest.mark.slow
@@ -292,7 +264,7 @@ def test_a_run_whose_code_raises_is_named_not_retried_and_the_others_finish(
     (theirs / "run.json").write_text(json.dumps({"format": 0, "config": {}}) + "\n")
     launcher = RayLauncher(cluster["address"], keep_going=True)
     with pytest.raises(ablate.RunFailedError, match=r"^run baseline seed 0 failed \(") as caught:
-        ablate.ablate(_config(tiny_dataset), out, progress=False, launcher=launcher)
+        ablate.ablate(tiny_config(tiny_dataset), out, progress=False, launcher=launcher)
     assert "lost its worker" not in str(caught.value)  # raised in code: not a retry case
     done = [key for key in RUNS if (ablate.run_dir(out, *key) / "ray.json").exists()]
     assert done == RUNS[1:]
@@ -300,7 +272,7 @@ def test_a_run_whose_code_raises_is_named_not_retried_and_the_others_finish(
 
 @pytest.mark.slow
 def test_a_killed_driver_rerun_skips_the_finished_runs(
-    cluster, tiny_dataset, local_results, tmp_path, env
+    cluster, tiny_dataset, tiny_ablation_results, tmp_path, env
 ):
     out = tmp_path / "results"
     argv = ["ablate", "--preset", "tiny", "--out", str(out), "--set", f"data={tiny_dataset}"]
@@ -321,7 +293,7 @@ def test_a_killed_driver_rerun_skips_the_finished_runs(
     assert rerun.returncode == 0, rerun.stderr
     assert {key: _ray_json_of(out, key) for key in before} == before  # not run again
     results = json.loads((out / "results.json").read_text())
-    assert _outcomes(results) == _outcomes(local_results)
+    assert outcomes(results) == outcomes(tiny_ablation_results)
 
 
 def _finished(out: Path) -> list:
@@ -334,7 +306,7 @@ def _ray_json_of(out: Path, key) -> str:
 
 @pytest.mark.slow
 def test_a_cluster_of_its_own_stays_on_127_0_0_1_and_gives_the_local_results(
-    tiny_dataset, local_results, tmp_path, env
+    tiny_dataset, tiny_ablation_results, tmp_path, env
 ):
     """`--launcher ray` without --address, in a process of its own, as a user runs it: every
     socket of it and its cluster on 127.0.0.1, no request to another address, nothing under
@@ -358,4 +330,4 @@ def test_a_cluster_of_its_own_stays_on_127_0_0_1_and_gives_the_local_results(
     assert Path("/tmp/ray").exists() == shared  # no session folder in Ray's default place
     assert set(Path("/tmp").glob("dialmat-ray-*")) == before  # its own went with it
     results = json.loads((out / "results.json").read_text())
-    assert _outcomes(results) == _outcomes(local_results)
+    assert outcomes(results) == outcomes(tiny_ablation_results)

@@ -76,11 +76,9 @@ def _tracker(track, config, out: Path):
     if track is None:
         return None
     from benchmarks.tracking import open_tracker
-    from policies.overrides import to_data
 
     track.check()
-    name = f"{config.variant}-s{config.seed}"
-    return open_tracker(track.under(out), out, name, to_data(config))
+    return open_tracker(track.under(out), out, config)
 
 
 def _summary(config, out: Path, done_before: bool) -> str:

@@ -157,10 +157,8 @@ def run_task(task: RunTask, threads: int = 1) -> float:
     tracker = None
     if task.track is not None:
         from benchmarks.tracking import catch_up, open_tracker
-        from policies.overrides import to_data
 
-        name = f"{task.variant}-s{task.seed}"
-        tracker = open_tracker(task.track, task.folder, name, to_data(task.config))
+        tracker = open_tracker(task.track, task.folder, task.config)
     on_epoch = tracker.epochs if tracker else None
     run.train_run(task.config, task.folder, progress=False, device=task.device, on_epoch=on_epoch)
     if tracker:
