@@ -36,10 +36,10 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev,plot,pretrained,docs]'
 	touch $@
 
-# What the whole suite tests beyond the demo: the Ray launcher and run tracking (MLflow,
-# TensorBoard). `make demo` does not need them.
+# What the whole suite tests beyond the demo: the Ray launcher, run tracking (MLflow,
+# TensorBoard) and the fine-tuning stacks (TRL, PEFT, Lightning). `make demo` needs none.
 $(VENV)/.installed-test: $(VENV)/.installed
-	$(BIN)/python -m pip install --quiet -e '.[dev,plot,pretrained,docs,ray,track]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,plot,pretrained,docs,ray,track,finetune]'
 	touch $@
 
 clean:

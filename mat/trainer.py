@@ -84,7 +84,10 @@ class AdversarialTrainer:
     running statistics after each extra pass, so they move once per batch as in clean training.
     `freeze_bn=True` without `model` is an error: there would be nothing to freeze. Each site
     takes its key as its `name` (used in error messages); a site name or module given twice is
-    an error.
+    an error. `backward` is the caller's own backward, for loops that own it
+    (`accelerator.backward`, a `LightningModule`'s `manual_backward`): each pass's weighted
+    loss goes to it instead of `.backward()`, and since it scales the loss itself, pass the
+    scaler it scales with as `scaler` (its scale divided out of the delta gradients), or none.
 
     >>> from mat.moment import MomentPerturbation
     >>> model = nn.Sequential(nn.Embedding(10, 8), nn.Flatten(), nn.Linear(24, 2))
@@ -107,14 +110,22 @@ class AdversarialTrainer:
         scaler: Any = None,
         model: nn.Module | None = None,
         freeze_bn: bool | None = None,
+        backward: Callable[[torch.Tensor], Any] | None = None,
     ) -> None:
         self.sites = _named_sites(sites)
+        if backward is not None and not callable(backward):
+            raise TypeError(
+                f"AdversarialTrainer: backward must be a callable taking the loss (e.g. "
+                f"accelerator.backward, LightningModule.manual_backward), got "
+                f"{type(backward).__name__}"
+            )
         if freeze_bn and model is None:
             raise ValueError(
                 "AdversarialTrainer: freeze_bn=True needs model=, the module whose batch-norm "
                 "statistics the extra passes must not move"
             )
-        self.scaler, self.model = scaler, model
+        self.scaler, self.model, self._backward = scaler, model, backward
+        self.share = 1.0  # this batch's share of the optimizer step (`step(share=)`)
         self.freeze_bn = model is not None if freeze_bn is None else freeze_bn
         schedule = _one_schedule(self.sites)
         if not isinstance(schedule, Schedule):
@@ -146,15 +157,40 @@ class AdversarialTrainer:
         return float(getattr(self.schedule, "kl_weight", 0.0))
 
     def step(
-        self, closure: Closure, masks: Mapping[str, torch.Tensor | None] | None = None
+        self,
+        closure: Closure,
+        masks: Mapping[str, torch.Tensor | None] | None = None,
+        *,
+        positions: Mapping[str, torch.Tensor | None] | None = None,
+        share: float = 1.0,
     ) -> StepStats:
-        """Run the passes for one batch; `masks` maps site names to padding masks for it."""
-        unknown = sorted(set(masks or {}) - set(self.sites))
-        if unknown:
-            raise KeyError(f"masks given for unknown sites {unknown}; sites: {sorted(self.sites)}")
+        """Run the passes for one batch; `masks` maps site names to padding masks for it.
+
+        `positions` maps site names to the batch's position ids (B, L) when rows are packed,
+        several sequences to a row (a position id restarting at 0 starts the next): every
+        per-sample group is then a sequence's. `share` is this batch's weight in the optimizer
+        step under gradient accumulation (1/k for one of k equal micro-batches): the terms the
+        schedule adds (SMART's, R3F's and `kl_weight`'s KL) are multiplied by it, as the
+        caller divides the closure's task loss, so a window of k batches of b moves the
+        parameters as one batch of k*b does. The closure's loss is the caller's to divide.
+        """
+        for what, given in (("masks", masks), ("positions", positions)):
+            unknown = sorted(set(given or {}) - set(self.sites))
+            if unknown:
+                raise KeyError(
+                    f"{what} given for unknown sites {unknown}; sites: {sorted(self.sites)}"
+                )
+        if not (isinstance(share, (int, float)) and 0 < share <= 1):
+            raise ValueError(
+                f"AdversarialTrainer.step: share must be in (0, 1] (this batch's share of the "
+                f"optimizer step), got {share!r}"
+            )
+        self.share = float(share)
         skipped_before = {n: p.skipped for n, p in self.sites.items()}
         for name, pert in self.sites.items():
             pert.set_mask((masks or {}).get(name))
+            if positions:
+                pert.set_positions(positions.get(name))
             if not pert.persistent:
                 pert.reset()  # a new batch: per-sample deltas start again
         try:
@@ -163,6 +199,8 @@ class AdversarialTrainer:
             for pert in self.sites.values():
                 pert.disarm()
                 pert.set_mask(None)
+                if positions:
+                    pert.set_positions(None)
         losses = [float(x) for x in done.losses]
         kls = [float(x) for x in done.kls]
         clean = losses[0] if done.clean else None
@@ -186,8 +224,13 @@ class AdversarialTrainer:
         return _loss_and_logits(closure(), need_logits)
 
     def backward(self, total: torch.Tensor, weight: float) -> None:
-        """Backpropagate `weight` * total (through the loss scaler, when there is one)."""
+        """Backpropagate `weight` * total: through the caller's `backward` when given (which
+        scales the loss itself, as `accelerator.backward` and Lightning's `manual_backward`
+        do), else through the loss scaler, when there is one, and `.backward()`."""
         scaled = total * weight
+        if self._backward is not None:
+            self._backward(scaled)
+            return
         if self.scaler is not None:
             scaled = self.scaler.scale(scaled)
         scaled.backward()
