@@ -72,13 +72,15 @@ class Schedule(abc.ABC):
       return the configured copy (`dataclasses.replace(self, ...)`); the default accepts the
       declared options and fills fields of the same names.
     - `needs_logits`: whether the closure must return `(loss, logits)`.
-    - `run(trainer, closure)`: the passes of one batch, with the trainer's tools: `forward`
-      (the closure, its output checked), `backward` (weighted, through the loss scaler),
-      `update` (deltas from the last backward), `ascend` (deltas from the gradient of an
-      objective, no parameter gradients), `norms` (what each site added), `no_sync` (wrap
-      every forward+backward but the last, so a step costs one DDP all-reduce) and
-      `frozen_bn` (extra passes leave batch-norm statistics alone). Parameter gradients are
-      only ever added to, never zeroed; no `retain_graph`.
+    - `run(trainer, closure)`: the passes of one batch, with the trainer's tools: `share` (the
+      batch's share of the optimizer step under gradient accumulation: multiply every term the
+      schedule adds to the loss by it, as the closure's loss comes divided already), `forward`
+      (the closure, its output checked), `backward` (weighted, through the loss scaler or the
+      caller's backward), `update` (deltas from the last backward), `ascend` (deltas from the
+      gradient of an objective, no parameter gradients), `norms` (what each site added),
+      `no_sync` (wrap every forward+backward but the last, so a step costs one DDP all-reduce)
+      and `frozen_bn` (extra passes leave batch-norm statistics alone). Parameter gradients
+      are only ever added to, never zeroed; no `retain_graph`.
     - `describe()`: one line for tables ("ascent K=3").
 
     A made-up schedule, two noised passes at half weight each, on NEFTune's noise:
@@ -176,7 +178,8 @@ class Ascent(Schedule):
     loss and its gradient gives the first update; FreeLB's pass 0 carries its random start.
     Pass k uses the delta after k updates. Each pass's loss is backpropagated with weight 1/K
     (pass 0: `clean_weight`/K), so parameter gradients are the mean over the passes; with
-    `kl_weight` > 0 each perturbed pass adds weight * symmetric_kl(its logits, the clean ones).
+    `kl_weight` > 0 each perturbed pass adds weight * symmetric_kl(its logits, the clean ones),
+    times the trainer's `share` under gradient accumulation.
     Per-sample deltas start afresh each batch. `mode="free"` turns it into `FREE`.
     StepStats: `clean_loss` pass 0's (None without a clean start), `adv_loss` the mean of the
     others, `passes` K forwards and K backwards.
@@ -246,7 +249,8 @@ class Ascent(Schedule):
                     if self.kl_weight > 0:
                         kl = symmetric_kl(logits, clean_logits)
                         done.kls.append(kl.detach())
-                        total = loss + self.kl_weight * kl
+                        # the KL is this batch's mean: its share of the step, as the loss
+                        total = loss + (self.kl_weight * trainer.share) * kl
                 if last:
                     done.norms = trainer.norms()
                 trainer.backward(total, weight)
@@ -322,7 +326,7 @@ class Noise(Schedule):
 class Regularised(Schedule):
     """A clean forward, `probes` ascent passes on the KL term (delta-only gradients), a final
     perturbed forward, and one backward of `clean_weight` * clean loss + `weight` * symmetric
-    KL(final logits, clean logits). SMART (probes >= 1, the clean logits detached in the final
+    KL(final logits, clean logits) (the KL times the trainer's `share` under accumulation). SMART (probes >= 1, the clean logits detached in the final
     term, mt-dnn's one backward) and R3F (no probe, the gradient through both predictions,
     fairseq's) are its two instances; `weight` and `probes` come from the sites' configs.
 
@@ -391,7 +395,7 @@ class Regularised(Schedule):
             kl = symmetric_kl(logits, clean_logits, detach_target=self.detach_target)
             done.kls.append(kl.detach())
             done.losses.append(adv_loss.detach())
-            total = total + self.weight * kl
+            total = total + (self.weight * trainer.share) * kl
         trainer.backward(total, 1.0)
         return done
 

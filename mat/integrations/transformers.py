@@ -25,8 +25,11 @@ How it meets the Trainer's machinery:
 - Gradient accumulation: every pass's loss is divided as the installed Trainer's own
   `training_step` divides its loss: by the micro-batches of the window, unless the loss is
   normalised over the window already (`loss_is_scaled_for_ga`, or a model that takes
-  `num_items_in_batch`). The delta's gradient is that of the divided loss, so a window of two
-  batches of b moves parameters and per-sample deltas as one batch of 2b would. Caveat, the
+  `num_items_in_batch`). The KL terms a schedule adds (SMART's, R3F's, `kl_weight`'s) are
+  each micro-batch's mean, so they get 1/(the window's micro-batches) in every mode
+  (`AdversarialTrainer.step(share=)`). The delta's gradient is that of the divided loss, so a
+  window of two batches of b moves parameters and per-sample deltas as one batch of 2b would
+  (the KL terms: of equal micro-batches, with logits of one shape). Caveat, the
   Trainer's as much as ours (transformers issue 47688): a head that accepts `**kwargs` but
   ignores `num_items_in_batch` (e.g. `BertForSequenceClassification` in transformers 5) gets
   its loss left undivided, so k accumulated batches give k times the gradient; set
@@ -39,6 +42,11 @@ How it meets the Trainer's machinery:
 - Refused, with the reason: DeepSpeed and Megatron-LM (their engines own backward), DataParallel
   (replicas in threads would share one delta), LOMO optimizers (a fused backward), and
   `TrainingArguments.neftune_noise_alpha` alongside (use `perturbation="neftune"`).
+
+Any Trainer subclass (`Seq2SeqTrainer`, TRL's `SFTTrainer`) takes the same step through
+`AdversarialTrainingMixin` (first in the bases) or `adversarial(SFTTrainer)`. Packed rows
+(TRL's packing and padding-free collator: position ids that restart inside a row) are passed
+to the sites as `positions`, so each sequence is a sample of its own.
 
 Training logs gain `adv_loss` (the mean perturbed-pass task loss, on `loss`'s scale in every
 accumulation mode), `delta_norm/<site>` and `delta_norm_relative/<site>` (the realised size,
@@ -161,8 +169,21 @@ def attach(
     return create_perturbation(method, input_embeddings(model), seed=seed, site=site, **config)
 
 
-class AdversarialHFTrainer(Trainer):
-    """A `transformers.Trainer` whose training step runs an adversarial method's passes.
+class AdversarialTrainingMixin:
+    """The adversarial training step, for any `transformers.Trainer` subclass: put it first.
+
+        class AdversarialSFTTrainer(AdversarialTrainingMixin, trl.SFTTrainer): ...
+        class AdversarialSeq2SeqTrainer(AdversarialTrainingMixin, Seq2SeqTrainer): ...
+
+    or `adversarial(SFTTrainer)`, which makes that class. `AdversarialHFTrainer` is the mixin
+    over the plain `Trainer`. The mixin replaces the class's `training_step` (the class's
+    `compute_loss`, `log`, data collation and everything else stay its own): each pass calls
+    the class's `compute_loss`, asking for outputs only when the schedule compares logits. What
+    a `compute_loss` records per call (TRL's `_metrics` and token count) is kept from the first
+    pass alone, so the logs count each batch once; TRL's activation-offloading context, which
+    its `training_step` enters, is entered around the whole step. A `compute_loss` whose logits
+    carry no gradient (TRL's fused LM head recomputes them under no_grad) cannot serve SMART,
+    R3F or `kl_weight`: that is refused at the first step.
 
     Takes the Trainer's arguments, and: `perturbation` (a method's name, default "moment", the
     paper's MAT; or a `mat.Perturbation`, or a mapping of site names to them, already attached
@@ -180,6 +201,24 @@ class AdversarialHFTrainer(Trainer):
         trainer.train()
         trainer.last_stats.kl, trainer.sites["input_embeddings"].norm()
     """
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        # Behind a Trainer in the bases, the Trainer's own training_step would run and the
+        # adversarial one never: say so when the class is made, not after a silent training.
+        mro = cls.__mro__
+        first = mro.index(AdversarialTrainingMixin)
+        behind = [
+            c.__name__
+            for c in mro[1:first]
+            if issubclass(c, Trainer) and not issubclass(c, AdversarialTrainingMixin)
+        ]
+        if behind:
+            raise TypeError(
+                f"{cls.__name__}: AdversarialTrainingMixin must come before "
+                f"{', '.join(behind)} in the bases (class {cls.__name__}("
+                f"AdversarialTrainingMixin, {behind[0]})), or its training_step is never run"
+            )
 
     def __init__(
         self,
@@ -203,7 +242,7 @@ class AdversarialHFTrainer(Trainer):
             misplaced = sorted(set(perturbation_config or {}) & set(ADVERSARIAL_OPTIONS))
             if misplaced:
                 raise TypeError(
-                    f"AdversarialHFTrainer: {', '.join(misplaced)} in perturbation_config are "
+                    f"{type(self).__name__}: {', '.join(misplaced)} in perturbation_config are "
                     f"AdversarialTrainer's options: pass them in adversarial_config "
                     f"(perturbation_config holds the method's own, `dialmat perturbations -v`)"
                 )
@@ -215,7 +254,7 @@ class AdversarialHFTrainer(Trainer):
         else:
             if perturbation_config:
                 raise TypeError(
-                    "AdversarialHFTrainer: perturbation_config configures a method given by "
+                    f"{type(self).__name__}: perturbation_config configures a method given by "
                     "name; this perturbation is made already (set its options when creating it)"
                 )
             self._method, self._method_config = None, {}
@@ -232,7 +271,7 @@ class AdversarialHFTrainer(Trainer):
         """The one site's perturbation (an error when there are several: use `sites`)."""
         if len(self.sites) != 1:
             raise AttributeError(
-                f"AdversarialHFTrainer has {len(self.sites)} sites ({', '.join(self.sites)}); "
+                f"{type(self).__name__} has {len(self.sites)} sites ({', '.join(self.sites)}); "
                 f"use trainer.sites[name]"
             )
         return next(iter(self.sites.values()))
@@ -251,7 +290,9 @@ class AdversarialHFTrainer(Trainer):
             self._resume_from = None
         prepare = getattr(self, "_prepare_context_parallel_inputs", None)  # recent Trainers
         cp_context, inputs = prepare(model, inputs) if prepare else (contextlib.nullcontext, inputs)
-        with cp_context():
+        # TRL's trainers enter activation offloading in their training_step, which this replaces
+        offload = getattr(self, "maybe_activation_offload_context", None)
+        with cp_context(), offload or contextlib.nullcontext(), self._first_pass_records():
             model.train()
             if callable(getattr(self.optimizer, "train", None)):  # schedule-free optimizers
                 self.optimizer.train()
@@ -269,7 +310,12 @@ class AdversarialHFTrainer(Trainer):
             closure = self._closure(
                 model, inputs, num_items_in_batch, divisor, adversarial.needs_logits
             )
-            stats = adversarial.step(closure, masks=self._masks(inputs))
+            stats = adversarial.step(
+                closure,
+                masks=self._masks(inputs),
+                positions=self._positions(inputs),
+                share=1.0 / self._window(),
+            )
         self.last_stats = stats
         # adv_loss as divided as the returned loss: the log treats both the same way.
         if not self._since_log:  # a log window starts (after a log, or on a resume)
@@ -304,7 +350,7 @@ class AdversarialHFTrainer(Trainer):
         path = os.path.join(checkpoint, self._state_file())
         if not os.path.isfile(path):
             warnings.warn(
-                f"AdversarialHFTrainer: {path} is missing (a checkpoint saved without it); the "
+                f"{type(self).__name__}: {path} is missing (a checkpoint saved without it); the "
                 f"sites start afresh, so the resumed run will differ from an uninterrupted one",
                 stacklevel=2,
             )
@@ -313,7 +359,7 @@ class AdversarialHFTrainer(Trainer):
         missing = sorted(set(self.sites) - set(saved))
         if missing:
             raise ValueError(
-                f"AdversarialHFTrainer: {path} holds sites {sorted(saved)}, not {missing}; "
+                f"{type(self).__name__}: {path} holds sites {sorted(saved)}, not {missing}; "
                 f"resume with the same perturbation"
             )
         for name, pert in self.sites.items():
@@ -329,7 +375,7 @@ class AdversarialHFTrainer(Trainer):
             if share > LARGE and name not in self._warned:
                 self._warned.add(name)
                 warnings.warn(
-                    f"AdversarialHFTrainer: site {name!r} adds a perturbation of "
+                    f"{type(self).__name__}: site {name!r} adds a perturbation of "
                     f"{share:.2f} r, r the norm of its clean output: as large as the signal, "
                     f"the model may not learn; a relative budget (perturbation_config="
                     f"{{'budget': 0.05, 'radius': 'relative'}}) keeps it a fraction of r",
@@ -365,24 +411,74 @@ class AdversarialHFTrainer(Trainer):
     ) -> Callable[[], Any]:
         extra = {} if num_items_in_batch is None else {"num_items_in_batch": num_items_in_batch}
 
+        who = type(self).__name__
+
         def closure() -> Any:
             with self.compute_loss_context_manager():
-                # A fresh dict each pass: compute_loss pops "labels" when it smooths them.
-                loss, outputs = self.compute_loss(model, dict(inputs), return_outputs=True, **extra)
+                # A fresh dict each pass: compute_loss pops "labels" when it smooths them. The
+                # outputs only when a term compares logits: TRL's SFTTrainer computes them with
+                # an extra forward when asked.
+                out = self.compute_loss(model, dict(inputs), return_outputs=needs_logits, **extra)
+            if not needs_logits:
+                return out / divisor if divisor != 1 else out
+            loss, outputs = out
             if divisor != 1:
                 loss = loss / divisor
             logits = _logits(outputs)
             if logits is None:
-                if needs_logits:
-                    raise TypeError(
-                        f"AdversarialHFTrainer: {type(outputs).__name__} output has no logits; "
-                        f"this schedule compares perturbed with clean logits (SMART, R3F, "
-                        f"kl_weight > 0)"
-                    )
-                return loss
+                raise TypeError(
+                    f"{who}: {type(outputs).__name__} output has no logits; this schedule "
+                    f"compares perturbed with clean logits (SMART, R3F, kl_weight > 0)"
+                )
+            if loss.requires_grad and not logits.requires_grad:
+                raise ValueError(
+                    f"{who}: compute_loss returns logits without a gradient (TRL's fused LM "
+                    f"head recomputes them under no_grad), and SMART, R3F and kl_weight > 0 "
+                    f"backpropagate through them; use an ascent method or NEFTune, or a "
+                    f"compute_loss whose outputs keep the logits' graph"
+                )
             return loss, logits
 
         return closure
+
+    @contextlib.contextmanager
+    def _first_pass_records(self) -> Any:
+        """What `compute_loss` records per call, kept from the step's first pass alone.
+
+        TRL's trainers append each call's entropy and token accuracy to `self._metrics` and add
+        its tokens to `self._total_train_tokens`: a method's K passes would count a batch K
+        times (and average perturbed passes into the logged metrics). The records are put back
+        as they stood after the first pass, the one a plain step would have run."""
+        metrics = getattr(self, "_metrics", None)
+        if not isinstance(metrics, Mapping):
+            yield
+            return
+        original = self.compute_loss
+        first: dict[str, Any] = {}
+
+        def recorded(*args: Any, **kwargs: Any) -> Any:
+            out = original(*args, **kwargs)
+            if not first:
+                first["metrics"] = _copy_records(metrics)
+                first["tokens"] = getattr(self, "_total_train_tokens", None)
+            return out
+
+        self.compute_loss = recorded  # an instance attribute, for this step's passes only
+        try:
+            yield
+        finally:
+            del self.compute_loss
+            if first:
+                _restore_records(metrics, first["metrics"])
+                if first["tokens"] is not None:
+                    self._total_train_tokens = first["tokens"]
+
+    def _window(self) -> int:
+        """The micro-batches of the current accumulation window (the last may be shorter)."""
+        return int(
+            getattr(self, "current_gradient_accumulation_steps", None)
+            or self.args.gradient_accumulation_steps
+        )
 
     def _ga_divisor(self, num_items_in_batch: torch.Tensor | int | None) -> int:
         """What the Trainer's own training_step divides the loss by: the window's micro-batches,
@@ -393,12 +489,7 @@ class AdversarialHFTrainer(Trainer):
             counted = counted and num_items_in_batch is not None  # the model divides by the count
             own_loss = getattr(self, "compute_loss_func", None) is not None
             scaled = counted or own_loss
-        if scaled:
-            return 1
-        return int(
-            getattr(self, "current_gradient_accumulation_steps", None)
-            or self.args.gradient_accumulation_steps
-        )
+        return 1 if scaled else self._window()
 
     def _masks(self, inputs: Mapping[str, Any]) -> dict[str, torch.Tensor] | None:
         # The attention mask fits the embeddings' leading axes (B, L) when it is input_ids'
@@ -410,11 +501,23 @@ class AdversarialHFTrainer(Trainer):
             return None
         return {n: mask for n, p in self.sites.items() if p.module is self._embeddings}
 
+    def _positions(self, inputs: Mapping[str, Any]) -> dict[str, torch.Tensor] | None:
+        # Packed rows (several sequences to a row: TRL's packing and padding-free collator)
+        # show as position ids that restart inside a row; only then are they the sites' layout.
+        positions, ids = inputs.get("position_ids"), inputs.get("input_ids")
+        if not (isinstance(positions, torch.Tensor) and isinstance(ids, torch.Tensor)):
+            return None
+        if positions.shape != ids.shape or positions.ndim != 2 or positions.shape[1] < 2:
+            return None
+        if bool((positions[:, 1:] == positions[:, :-1] + 1).all()):
+            return None  # one sequence per row
+        return {n: positions for n, p in self.sites.items() if p.module is self._embeddings}
+
     def _check_inputs(self, inputs: Mapping[str, Any]) -> None:
         on_embeddings = [n for n, p in self.sites.items() if p.module is self._embeddings]
         if on_embeddings and inputs.get("input_ids") is None and "inputs_embeds" in inputs:
             raise ValueError(
-                f"AdversarialHFTrainer: the batch passes inputs_embeds, so the input embeddings "
+                f"{type(self).__name__}: the batch passes inputs_embeds, so the input embeddings "
                 f"never run and site(s) {on_embeddings} would perturb nothing; pass input_ids, "
                 f"or attach the site to another module"
             )
@@ -441,7 +544,7 @@ class AdversarialHFTrainer(Trainer):
             outside = [n for n, p in self.sites.items() if id(p.module) not in modules]
             if outside:
                 raise ValueError(
-                    f"AdversarialHFTrainer: site(s) {outside} perturb modules that are not part "
+                    f"{type(self).__name__}: site(s) {outside} perturb modules that are not part "
                     f"of the {type(inner).__name__} being trained; attach them to this model "
                     f"(with model_init, pass the method's name instead)"
                 )
@@ -451,26 +554,67 @@ class AdversarialHFTrainer(Trainer):
         backend = getattr(self.accelerator, "distributed_type", None)
         if backend in ("DEEPSPEED", "MEGATRON_LM"):  # DistributedType is a str enum
             raise ValueError(
-                f"AdversarialHFTrainer: {backend} runs backward in its engine, and "
+                f"{type(self).__name__}: {backend} runs backward in its engine, and "
                 f"AdversarialTrainer calls backward itself; use DDP or FSDP"
             )
         if self.args.n_gpu > 1:
             raise ValueError(
-                f"AdversarialHFTrainer: {self.args.n_gpu} GPUs in one process means "
+                f"{type(self).__name__}: {self.args.n_gpu} GPUs in one process means "
                 f"DataParallel, whose replicas would share one delta across threads; launch "
                 f"with torchrun (DDP), or make one GPU visible"
             )
         if self.args.optim in ("lomo", "adalomo"):
             raise ValueError(
-                f"AdversarialHFTrainer: optim={self.args.optim!r} fuses backward and the update; "
+                f"{type(self).__name__}: optim={self.args.optim!r} fuses backward and the update; "
                 f"pick an optimizer that steps after backward (e.g. adamw_torch)"
             )
         if getattr(self.args, "neftune_noise_alpha", None) is not None:
             raise ValueError(
-                "AdversarialHFTrainer: TrainingArguments.neftune_noise_alpha adds the Trainer's "
+                f"{type(self).__name__}: TrainingArguments.neftune_noise_alpha adds the Trainer's "
                 "own NEFTune hook on top; use perturbation='neftune', "
                 "perturbation_config={'alpha': ...} instead"
             )
+
+
+class AdversarialHFTrainer(AdversarialTrainingMixin, Trainer):
+    """The plain `transformers.Trainer` with the adversarial step (`AdversarialTrainingMixin`).
+
+    >>> issubclass(AdversarialHFTrainer, Trainer), AdversarialHFTrainer.__mro__[1].__name__
+    (True, 'AdversarialTrainingMixin')
+    """
+
+
+_MADE: dict[type, type] = {}  # adversarial(cls): one class per base, so isinstance holds
+
+
+def adversarial(trainer_class: type[Trainer]) -> type[Trainer]:
+    """`trainer_class` (any `transformers.Trainer` subclass) with the adversarial training
+    step: `AdversarialTrainingMixin` put first in its bases. The same class each call.
+
+    >>> from transformers import Seq2SeqTrainer
+    >>> Adv = adversarial(Seq2SeqTrainer)
+    >>> Adv.__name__, issubclass(Adv, Seq2SeqTrainer), adversarial(Seq2SeqTrainer) is Adv
+    ('AdversarialSeq2SeqTrainer', True, True)
+    >>> adversarial(Trainer) is AdversarialHFTrainer
+    True
+    """
+    if not (isinstance(trainer_class, type) and issubclass(trainer_class, Trainer)):
+        raise TypeError(
+            f"adversarial: expected a transformers.Trainer subclass (Trainer, Seq2SeqTrainer, "
+            f"trl.SFTTrainer, ...), got {trainer_class!r}"
+        )
+    if trainer_class is Trainer:
+        return AdversarialHFTrainer
+    if issubclass(trainer_class, AdversarialTrainingMixin):
+        return trainer_class
+    if trainer_class not in _MADE:
+        name = f"Adversarial{trainer_class.__name__}"
+        _MADE[trainer_class] = type(
+            name,
+            (AdversarialTrainingMixin, trainer_class),
+            {"__module__": __name__, "__qualname__": name},
+        )
+    return _MADE[trainer_class]
 
 
 def default_config(method: str) -> dict[str, Any]:
@@ -513,6 +657,21 @@ def _named(sites: Perturbation | Mapping[str, Perturbation]) -> dict[str, Pertur
         f"AdversarialHFTrainer: perturbation must be a method's name, a mat.Perturbation or a "
         f"mapping of site names to them, got {type(sites).__name__}"
     )
+
+
+def _copy_records(metrics: Mapping[str, Any]) -> dict[str, dict[str, list]]:
+    return {mode: {k: list(v) for k, v in table.items()} for mode, table in metrics.items()}
+
+
+def _restore_records(metrics: Any, saved: Mapping[str, Mapping[str, list]]) -> None:
+    # In place: the trainer's tables are defaultdicts its compute_loss appends to.
+    for mode, table in metrics.items():
+        kept = saved.get(mode, {})
+        for key in list(table):
+            if key in kept:
+                table[key][:] = kept[key]
+            else:
+                del table[key]
 
 
 def _logits(outputs: Any) -> torch.Tensor | None:
