@@ -326,9 +326,10 @@ class Noise(Schedule):
 class Regularised(Schedule):
     """A clean forward, `probes` ascent passes on the KL term (delta-only gradients), a final
     perturbed forward, and one backward of `clean_weight` * clean loss + `weight` * symmetric
-    KL(final logits, clean logits) (the KL times the trainer's `share` under accumulation). SMART (probes >= 1, the clean logits detached in the final
-    term, mt-dnn's one backward) and R3F (no probe, the gradient through both predictions,
-    fairseq's) are its two instances; `weight` and `probes` come from the sites' configs.
+    KL(final logits, clean logits), the KL times the trainer's `share` under accumulation.
+    SMART (probes >= 1, the clean logits detached in the final term, mt-dnn's one backward)
+    and R3F (no probe, the gradient through both predictions, fairseq's) are its two
+    instances; `weight` and `probes` come from the sites' configs.
 
     A probe's objective is the symmetric KL summed over rows (mt-dnn's `stable_kl(...,
     reduce=False)`): each sample's delta then sees its own KL's gradient, whatever the batch
