@@ -15,12 +15,12 @@ import copy
 import pytest
 import torch
 import torch.nn.functional as F
+from test_integration_transformers import ContainsSeven, _sgd_args, flat, tiny_bert
 from torch.utils.data import Dataset
 from transformers import LlamaConfig, LlamaForCausalLM
 
 import mat
 from mat.integrations.transformers import AdversarialHFTrainer
-from tests.test_integration_transformers import ContainsSeven, _sgd_args, flat, tiny_bert
 
 LR = 0.5  # _sgd_args' learning rate
 # Each method with a KL term large enough to move the update well past the tolerance.
