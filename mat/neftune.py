@@ -3,8 +3,9 @@
 Anchor: Hugging Face `transformers/integrations/neftune.py` (`neftune_post_forward_hook`):
 `U(-alpha / sqrt(L * d), alpha / sqrt(L * d))` added to the input embeddings while the module is
 in training mode, L * d the output's entries per sample (padding included, as there; the noise
-itself is masked off padded positions). No extra
-pass: the "noise" schedule is one forward and one backward. The paper's alpha: 5, 10 or 15.
+itself is masked off padded positions). On packed rows (`set_positions`) L is each sequence's
+own length, where that hook takes the row's (all its sequences together). No extra pass: the
+"noise" schedule is one forward and one backward. The paper's alpha: 5, 10 or 15.
 """
 
 from __future__ import annotations
@@ -57,12 +58,14 @@ class NEFTune(Perturbation):
     def budget_options(cls, budget: float, options: dict) -> dict:
         """alpha = budget * sqrt(3): U(-1, 1) * alpha / sqrt(L d) has norm alpha / sqrt(3) over
         a sample's L d entries. L counts padded positions (as Hugging Face's hook does), so a
-        padded sample gets less: budget * sqrt(real / all entries)."""
+        padded sample gets less: budget * sqrt(real / all entries); a packed sequence's L is
+        its own length, so each gets the budget."""
         return {"alpha": budget * 3**0.5}
 
     def _added(self, y: torch.Tensor) -> torch.Tensor:
-        entries = math.prod(y.shape[1:]) if y.ndim > 1 else 1
-        magnitude = self.config.alpha / math.sqrt(entries)
+        entries = self.entries(y)  # L d per sample; on packed rows per sequence, (S, 1, 1)
+        root = math.sqrt(entries) if isinstance(entries, float) else entries.sqrt()
+        magnitude = self.config.alpha / root
         noise = self.draw(y.shape, "uniform", y.device)
         self._leaf = noise.mul_(magnitude if self._scale is None else magnitude * self._scale)
         return self._leaf

@@ -11,6 +11,7 @@ a delta kept in the unpacked shape is a leaf whose gradient is per sequence.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -45,7 +46,7 @@ class Layout:
         """S, the number of sequences (with at least one real position)."""
         return int(self.lengths.numel())
 
-    @property
+    @functools.cached_property  # asked for at every group's norm of every pass
     def mask(self) -> torch.Tensor:
         """(S, Lmax) bool: True where a slot of the unpacked view holds a real position."""
         return (self.source < self.rows[0] * self.rows[1]).reshape(self.sequences, self.longest)

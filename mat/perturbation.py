@@ -3,7 +3,8 @@
 A method is a subclass that says what its delta starts as (`_init_delta`), how one gradient
 moves it (`_step`), which schedule `AdversarialTrainer` runs for it (`schedule`, a
 `mat.Schedule`), and what `budget=` means for its parameters (`budget_options`); the hook,
-arming, padding masks, granularities, the relative radius, state and checkpoints live here.
+arming, padding masks, packed rows, granularities, the relative radius, state and checkpoints
+live here.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import abc
 import contextlib
 import dataclasses
+import math
 from collections.abc import Callable, Iterator
 from typing import Any, ClassVar
 
@@ -18,7 +20,9 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
+from mat import packing
 from mat.config import check_number
+from mat.packing import Layout
 from mat.schedule import ASCENT, Schedule
 from mat.update import group_dims, group_norm
 
@@ -44,6 +48,11 @@ class Perturbation(abc.ABC):
     Shared options of every config that has them: `granularity` ("sample": one group per
     sample, "token": per position, "universal": one vector kept across batches) and `radius`
     ("absolute" lengths, or "relative": fractions of the clean output's norm r per group).
+
+    Packed rows (`set_positions`: several sequences to a row, TRL's padding-free batches) make
+    every per-sample group a sequence's: the hook runs the method on the unpacked view (S,
+    Lmax, ...), one sequence to a row (`mat.packing`), so delta, its state, r and the ball are
+    per sequence, and packs what it adds back into the rows.
 
     `budget=eps` (a keyword beside the method's own options) means the same for every built-in
     method: the mean per-group norm of what the hook adds is eps (eps r with a relative
@@ -104,7 +113,10 @@ class Perturbation(abc.ABC):
         self._leaf: torch.Tensor | None = None  # what the hook added; its .grad drives update()
         self._r: torch.Tensor | None = None  # r per group of the last pass: the clean norm
         self._scale: torch.Tensor | None = None  # r where the radius is relative, else None
-        self._mask: torch.Tensor | None = None
+        self._padding: torch.Tensor | None = None  # the caller's mask (`set_mask`), (B, L)
+        self._positions: torch.Tensor | None = None  # packed rows' position ids, (B, L)
+        self._layout: Layout | None = None  # of the rows above; made at the first pass
+        self._pass_layout: Layout | None = None  # the layout the last pass unpacked with
         self._pass_mask: torch.Tensor | None = None  # the mask as the last pass applied it
         self._handle = module.register_forward_hook(self._hook)
 
@@ -196,7 +208,66 @@ class Perturbation(abc.ABC):
         """
         if mask is not None and not isinstance(mask, torch.Tensor):
             raise TypeError(f"site '{self.name}': mask must be a tensor, got {type(mask)}")
-        self._mask = mask
+        self._padding, self._layout = mask, None
+
+    def set_positions(self, position_ids: torch.Tensor | None) -> None:
+        """Position ids (B, L) of packed rows for the next forwards; None: plain rows again.
+
+        A sequence starts at each row's first position and wherever a position id is not the
+        previous one plus 1 (TRL's padding-free and packing collators restart at 0). Each
+        sequence is then one sample: its own delta, norms, relative radius r, ball, random
+        start and NEFTune's L. With a padding mask too, padded positions belong to no sequence.
+        The output must be (B, L, features), B and L those of the ids. delta and its state
+        have the unpacked shape (S, Lmax, ...), one sequence to a row; `pass_delta` the rows'.
+
+        >>> from mat.moment import MomentPerturbation
+        >>> emb = nn.Embedding(10, 4)
+        >>> pert = MomentPerturbation(emb, eps=0.5)
+        >>> pert.set_positions(torch.tensor([[0, 1, 2, 0, 1]]))  # two sequences, 3 and 2 long
+        >>> with pert.armed():
+        ...     emb(torch.tensor([[1, 2, 3, 4, 5]])).sum().backward()
+        >>> pert.update(), [round(n, 4) for n in pert.delta.flatten(1).norm(dim=1).tolist()]
+        (True, [0.5, 0.5])
+        >>> pert.remove()
+        """
+        if position_ids is not None and not (
+            isinstance(position_ids, torch.Tensor)
+            and position_ids.ndim == 2
+            and not position_ids.is_floating_point()
+            and not position_ids.is_complex()
+        ):
+            got = (
+                f"{position_ids.dtype} tensor of shape {tuple(position_ids.shape)}"
+                if isinstance(position_ids, torch.Tensor)
+                else type(position_ids).__name__
+            )
+            raise TypeError(
+                f"site '{self.name}': position ids must be a (B, L) integer tensor, got {got}"
+            )
+        self._positions, self._layout = position_ids, None
+
+    @property
+    def layout(self) -> Layout | None:
+        """Where the packed rows' sequences sit (`mat.packing.Layout`); None for plain rows."""
+        if self._positions is None:
+            return None
+        if self._layout is None:  # made lazily: set_mask and set_positions come in any order
+            padding = self._padding
+            if padding is not None and tuple(padding.shape) != tuple(self._positions.shape):
+                raise ValueError(
+                    f"site '{self.name}': padding mask of shape {tuple(padding.shape)} does not "
+                    f"fit position ids of shape {tuple(self._positions.shape)}; both are the "
+                    f"rows' (B, L)"
+                )
+            self._layout = packing.layout(self._positions, padding)
+        return self._layout
+
+    @property
+    def _mask(self) -> torch.Tensor | None:
+        """The mask the groups see: the caller's, or on packed rows the unpacked view's (S,
+        Lmax), True where a slot holds one of the sequence's real positions."""
+        lay = self.layout
+        return self._padding if lay is None else lay.mask
 
     # -- state --------------------------------------------------------------------------------
 
@@ -263,6 +334,13 @@ class Perturbation(abc.ABC):
         """What the hook added in the current pass (zeros in a clean pass, nothing on padded
         positions); None before it ran. A universal delta's is the vector added at every real
         position."""
+        added = self._pass_added()
+        if added is None or self._pass_layout is None or self.persistent:
+            return added
+        return self._pass_layout.pack(added)  # packed rows: in the rows' shape, as added
+
+    def _pass_added(self) -> torch.Tensor | None:
+        """pass_delta in the shape the groups have: on packed rows the unpacked view's."""
         if self._leaf is None:
             return None
         added = self._leaf.detach()
@@ -274,7 +352,7 @@ class Perturbation(abc.ABC):
         """The current pass's realised size: the mean over groups (real ones: a padded position
         is no group) of the norm of what the hook added, absolute and relative to r, the clean
         output's norm over the same group. (0, 0) before a pass ran."""
-        added = self.pass_delta
+        added = self._pass_added()
         if added is None:
             return 0.0, 0.0
         return self._mean_norms(added.float(), self._r)
@@ -340,12 +418,30 @@ class Perturbation(abc.ABC):
         if not (self._armed and module.training):
             return None  # an exact no-op
         y, rebuild = split_output(output, self.name, self.module, type(self).__name__)
-        self._r = self._scale_of(y)  # r of every pass: StepStats reports the size relative to it
+        # Packed rows: the method sees one sequence to a row, so its per-sample groups are
+        # sequences; what it adds is packed back (a gather: the gradient reaches the leaf).
+        self._pass_layout = lay = self._layout_for(y)
+        view = y if lay is None else lay.unpack(y)
+        self._r = self._scale_of(view)  # r of every pass: StepStats reports the size relative to it
         self._scale = self._r if self.relative else None
-        self._pass_mask = None if self._mask is None else self._mask_for(y)
-        leaf = self._added(y)
+        self._pass_mask = None if self._mask is None else self._mask_for(view)
+        leaf = self._added(view)
         added = leaf if self._pass_mask is None else leaf * self._pass_mask
+        if lay is not None:
+            added = lay.pack(added)
         return rebuild(self._base(y) + added.to(y.dtype))
+
+    def _layout_for(self, y: torch.Tensor) -> Layout | None:
+        """The packed rows' layout, checked against the output: None for plain rows."""
+        lay = self.layout
+        if lay is not None and (y.ndim < 3 or tuple(y.shape[:2]) != lay.rows):
+            raise ValueError(
+                f"site '{self.name}': {type(self).__name__} cannot treat packed sequences as "
+                f"samples here: position ids {lay.rows} need an output (B, L, features) with "
+                f"those leading axes, got {tuple(y.shape)}; give positions only for per-token "
+                f"sites (the input embeddings), or leave them out for this one"
+            )
+        return lay
 
     def _base(self, y: torch.Tensor) -> torch.Tensor:
         """What delta is added to: the output itself (R3F may detach it, as fairseq does)."""
@@ -397,6 +493,23 @@ class Perturbation(abc.ABC):
         else:
             noise = torch.rand(shape, generator=self.generator).mul_(2.0).sub_(1.0)
         return noise.to(device)
+
+    def entries(self, x: torch.Tensor) -> float | torch.Tensor:
+        """n, the entries of each group that a size 1 / sqrt(n) spreads over (NEFTune's L d, a
+        group's RMS r / sqrt(n)): all of them, padding included (as Hugging Face's NEFTune
+        counts), or on packed rows each sequence's own real entries, L_s d, not the view's Lmax d.
+
+        >>> from mat.neftune import NEFTune
+        >>> pert = NEFTune(nn.Embedding(10, 4))
+        >>> pert.entries(torch.zeros(2, 3, 4))
+        12.0
+        >>> pert.remove()
+        """
+        dims = group_dims(self.granularity, x.ndim)
+        if self.layout is None:  # as `masked` sees the rows: packed or not
+            return float(math.prod(x.shape[d] for d in dims))
+        real = self.masked(torch.ones_like(x, dtype=torch.float32))
+        return real.sum(dim=dims, keepdim=True).clamp_min(1.0)
 
     def shape_for(self, y: torch.Tensor) -> torch.Size:
         """delta's shape for output y: y's own, or its feature axis for a universal delta."""

@@ -106,7 +106,7 @@ class R3F(Perturbation):
         cfg = self.config
         noise = self.draw(y.shape, cfg.noise, y.device)
         if cfg.size == "entry":
-            size = cfg.eps * _rms(self._scale, noise, self.granularity)
+            size = cfg.eps * _rms(self._scale, self.entries(noise))
         else:
             spread = 3**0.5 if cfg.noise == "uniform" else 1.0  # U(-1, 1)'s RMS is 1 / sqrt(3)
             size = cfg.eps * spread / self._real_entries(y).sqrt()

@@ -99,7 +99,7 @@ class SMART(Perturbation):
 
     def _init_delta(self, y: torch.Tensor) -> torch.Tensor:
         noise = self.masked(self.draw(self.shape_for(y), "normal", y.device))
-        return noise.mul_(self.config.noise_var * _rms(self._scale, noise, self.granularity))
+        return noise.mul_(self.config.noise_var * _rms(self._scale, self.entries(noise)))
 
     def _step(self, grad: torch.Tensor, scale: torch.Tensor | None) -> None:
         cfg = self.config
@@ -124,12 +124,13 @@ def _unit(x: torch.Tensor, norm_p: str, dims: tuple[int, ...], guard: float) -> 
     return x / (x.abs().amax(dim=dims, keepdim=True) + guard)
 
 
-def _rms(scale: torch.Tensor | None, x: torch.Tensor, granularity: str) -> float | torch.Tensor:
-    """1, or with a relative radius the group's RMS: r / sqrt(entries per group)."""
+def _rms(scale: torch.Tensor | None, entries: float | torch.Tensor) -> float | torch.Tensor:
+    """1, or with a relative radius the group's RMS: r / sqrt(entries per group), the entries
+    `Perturbation.entries` counts (a packed sequence's own, not its unpacked row's).
+
+    >>> _rms(None, 4.0), _rms(torch.tensor(6.0), 4.0).item()
+    (1.0, 3.0)
+    """
     if scale is None:
         return 1.0
-    dims = group_dims(granularity, x.ndim)
-    entries = 1
-    for d in dims:
-        entries *= x.shape[d]
     return scale / entries**0.5
