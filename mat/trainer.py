@@ -173,6 +173,8 @@ class AdversarialTrainer:
         schedule adds (SMART's, R3F's and `kl_weight`'s KL) are multiplied by it, as the
         caller divides the closure's task loss, so a window of k batches of b moves the
         parameters as one batch of k*b does. The closure's loss is the caller's to divide.
+        Under `backward=accelerator.backward` leave both alone (the loss whole, share 1):
+        accelerate divides every loss it is given by its `gradient_accumulation_steps`.
         """
         for what, given in (("masks", masks), ("positions", positions)):
             unknown = sorted(set(given or {}) - set(self.sites))

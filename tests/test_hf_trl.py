@@ -164,14 +164,34 @@ def test_sft_trainer_takes_the_adversarial_step_and_logs_each_batch_once(method,
 
 @pytest.mark.parametrize("method", ["smart", "r3f"])
 def test_sft_trainers_fused_head_cannot_serve_a_kl_term_and_says_so_in_one_line(method, tmp_path):
-    with pytest.raises(ValueError, match="fused LM head") as err:
-        adversarial(trl.SFTTrainer)(
+    with pytest.raises(ValueError, match="TRL's SFTTrainer.compute_loss") as err:
+        adversarial(trl.SFTTrainer)(  # refused when made, before any training
             model=tiny_llama(),
             args=sft_args(tmp_path, max_steps=1),
             train_dataset=sequences(8),
             processing_class=tokenizer(),
             perturbation=method,
-        ).train()
+        )
+    assert "\n" not in str(err.value) and "fused LM head" in str(err.value)
+
+
+def test_a_kl_term_through_a_compute_loss_that_drops_the_logits_graph_is_refused(tmp_path):
+    """The same refusal for a loss not TRL's, at the first step: logits without a gradient."""
+
+    class NoGradLogits(trl.SFTTrainer):
+        def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
+            return super().compute_loss(model, inputs, return_outputs, num_items_in_batch)
+
+    trainer = adversarial(NoGradLogits)(
+        model=tiny_llama(),
+        args=sft_args(tmp_path, max_steps=1),
+        train_dataset=sequences(8),
+        processing_class=tokenizer(),
+        perturbation="moment",
+        adversarial_config={"kl_weight": 1.0},
+    )
+    with pytest.raises(ValueError, match="logits without a gradient") as err:
+        trainer.train()
     assert "\n" not in str(err.value)
 
 
@@ -255,3 +275,46 @@ def test_the_mixin_behind_a_trainer_is_refused_when_the_class_is_made():
             pass
 
     assert "training_step is never run" in str(err.value)
+
+
+def test_padding_free_rows_give_each_sequence_its_own_neftune_scale(tmp_path):
+    """TRL's padding-free collator packs a batch into one row (position ids restarting at 0,
+    no attention mask): NEFTune's noise is alpha / sqrt(L d) with L each sequence's length, as
+    on unpacked rows, not the row's (transformers' own hook uses the row's)."""
+    alpha, model = 5.0, tiny_llama()
+    embedding = model.get_input_embeddings()
+    seen: list[tuple[torch.Tensor, torch.Tensor]] = []
+    positions: list[torch.Tensor] = []
+    model.register_forward_pre_hook(
+        lambda m, a, kw: positions.append(kw["position_ids"]), with_kwargs=True
+    )
+
+    def spy(module, args, output):
+        clean = torch.nn.functional.embedding(args[0], module.weight)
+        seen.append((args[0], (output - clean).detach()))
+
+    trainer = adversarial(trl.SFTTrainer)(
+        model=model,
+        args=sft_args(tmp_path, max_steps=2, padding_free=True),
+        train_dataset=sequences(),
+        processing_class=tokenizer(),
+        perturbation="neftune",
+        perturbation_config={"alpha": alpha},
+    )
+    embedding.register_forward_hook(spy)
+    trainer.train()
+
+    assert len(seen) == len(positions) == 2
+    d = embedding.embedding_dim
+    longer_than_the_rows = 0
+    for (ids, noise), pos in zip(seen, positions):
+        assert ids.shape[0] == 1  # one packed row
+        starts = [i for i in range(pos.shape[1]) if pos[0, i] == 0] + [pos.shape[1]]
+        assert len(starts) - 1 == 4  # the batch's four sequences
+        row_bound = alpha / math.sqrt(pos.shape[1] * d)
+        for a, b in zip(starts, starts[1:]):
+            bound = alpha / math.sqrt((b - a) * d)
+            peak = float(noise[0, a:b].abs().max())
+            assert 0.9 * bound < peak <= bound * (1 + 1e-6)
+            longer_than_the_rows += peak > row_bound
+    assert longer_than_the_rows == 8  # every sequence's noise exceeds the row's scale

@@ -409,6 +409,7 @@ def test_model_init_gets_the_site_on_the_model_it_makes(tmp_path):
         (dict(perturbation="smart", adversarial_config={"steps": 3}), ValueError, "not an option"),
         (dict(perturbation_config={"eps": 2.0}, perturbation=None), TypeError, "made already"),
         (dict(args_extra={"neftune_noise_alpha": 5.0}), ValueError, "perturbation='neftune'"),
+        (dict(args_extra={"fsdp": True}), ValueError, "FSDP is refused: not tested"),
         (dict(perturbation=None), ValueError, "not part of the BertForSequenceClassification"),
     ],
 )

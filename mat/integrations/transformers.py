@@ -39,9 +39,10 @@ How it meets the Trainer's machinery:
   that update (and the optimizer's step, as the scaler always does). Autocast is accelerate's.
 - DDP: the step's trainer gets the wrapped model, so every backward of a step but the last runs
   in `no_sync()` (the Trainer already wraps a window's earlier micro-batches in it).
-- Refused, with the reason: DeepSpeed and Megatron-LM (their engines own backward), DataParallel
-  (replicas in threads would share one delta), LOMO optimizers (a fused backward), and
-  `TrainingArguments.neftune_noise_alpha` alongside (use `perturbation="neftune"`).
+- Refused, with the reason: DeepSpeed and Megatron-LM (their engines own backward), FSDP (not
+  tested yet), DataParallel (replicas in threads would share one delta), LOMO optimizers (a
+  fused backward), `TrainingArguments.neftune_noise_alpha` alongside (use
+  `perturbation="neftune"`), and SMART, R3F or `kl_weight` through TRL's fused LM head.
 
 Any Trainer subclass (`Seq2SeqTrainer`, TRL's `SFTTrainer`) takes the same step through
 `AdversarialTrainingMixin` (first in the bases) or `adversarial(SFTTrainer)`. Packed rows
@@ -183,7 +184,7 @@ class AdversarialTrainingMixin:
     pass alone, so the logs count each batch once; TRL's activation-offloading context, which
     its `training_step` enters, is entered around the whole step. A `compute_loss` whose logits
     carry no gradient (TRL's fused LM head recomputes them under no_grad) cannot serve SMART,
-    R3F or `kl_weight`: that is refused at the first step.
+    R3F or `kl_weight`: TRL's is refused when the trainer is made, any other at the first step.
 
     Takes the Trainer's arguments, and: `perturbation` (a method's name, default "moment", the
     paper's MAT; or a `mat.Perturbation`, or a mapping of site names to them, already attached
@@ -234,6 +235,9 @@ class AdversarialTrainingMixin:
         self._logged_step = 0  # the optimizer step the current log window started at
         self._resume_from: str | None = None  # a checkpoint whose site states load next step
         self._warned: set[str] = set()
+        given = kwargs.get("args", args[1] if len(args) > 1 else None)
+        if getattr(given, "fsdp", None):  # before the Trainer starts one
+            self._refuse("FSDP")
         super().__init__(*args, **kwargs)
         self._refuse_unsupported()
         self.adversarial_config = _check_options(adversarial_config)
@@ -264,7 +268,16 @@ class AdversarialTrainingMixin:
         self._follow(self.model)
         # Check steps, mode and the weights now, with the library's own messages, rather than
         # at the first training step.
-        AdversarialTrainer(self.sites, model=self.model, **self.adversarial_config)
+        checked = AdversarialTrainer(self.sites, model=self.model, **self.adversarial_config)
+        owner = _fused_head_owner(type(self))
+        if checked.needs_logits and owner is not None:
+            raise ValueError(
+                f"{type(self).__name__}: the {checked.schedule.name!r} schedule compares "
+                f"perturbed with clean logits (SMART, R3F, kl_weight > 0), and TRL's "
+                f"{owner}.compute_loss "
+                f"builds none with a gradient (its fused LM head); use an ascent method or "
+                f"NEFTune, or override compute_loss to return the model's own logits"
+            )
 
     @property
     def perturbation(self) -> Perturbation:
@@ -550,13 +563,23 @@ class AdversarialTrainingMixin:
                 )
         self._model = inner
 
+    def _refuse(self, stack: str) -> None:
+        why = {
+            "FSDP": "not tested with the adversarial step yet (the passes' backward calls on "
+            "sharded parameters, the delta beside them)",
+            "DEEPSPEED": "its engine runs backward, and the adversarial step calls backward "
+            "once per pass itself",
+            "MEGATRON_LM": "its engine runs backward, and the adversarial step calls backward "
+            "once per pass itself",
+        }[stack]
+        raise ValueError(f"{type(self).__name__}: {stack} is refused: {why}; use DDP (torchrun)")
+
     def _refuse_unsupported(self) -> None:
         backend = getattr(self.accelerator, "distributed_type", None)
-        if backend in ("DEEPSPEED", "MEGATRON_LM"):  # DistributedType is a str enum
-            raise ValueError(
-                f"{type(self).__name__}: {backend} runs backward in its engine, and "
-                f"AdversarialTrainer calls backward itself; use DDP or FSDP"
-            )
+        if backend in ("DEEPSPEED", "MEGATRON_LM", "FSDP"):  # DistributedType is a str enum
+            self._refuse(getattr(backend, "value", backend))
+        if getattr(self, "is_fsdp_enabled", False):  # FSDP set up through accelerate's config
+            self._refuse("FSDP")
         if self.args.n_gpu > 1:
             raise ValueError(
                 f"{type(self).__name__}: {self.args.n_gpu} GPUs in one process means "
@@ -657,6 +680,15 @@ def _named(sites: Perturbation | Mapping[str, Perturbation]) -> dict[str, Pertur
         f"AdversarialHFTrainer: perturbation must be a method's name, a mat.Perturbation or a "
         f"mapping of site names to them, got {type(sites).__name__}"
     )
+
+
+def _fused_head_owner(cls: type) -> str | None:
+    """The TRL class whose `compute_loss` `cls` runs (it returns no logits with a gradient), or
+    None when the loss is computed elsewhere."""
+    for base in cls.__mro__:
+        if "compute_loss" in vars(base):
+            return base.__name__ if base.__module__.split(".")[0] == "trl" else None
+    return None
 
 
 def _copy_records(metrics: Mapping[str, Any]) -> dict[str, dict[str, list]]:
