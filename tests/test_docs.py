@@ -119,6 +119,19 @@ def check_huggingface_guide(scope: dict, out: str) -> None:
     assert trainer.state.global_step == scope["args"].max_steps  # it trained, through our steps
     assert math.isfinite(trainer.state.log_history[-1]["train_loss"])
     assert trainer.sites["input_embeddings"].method == "freelb"
+    # TRL: each logged window counts its tokens once (8 sequences of 4 to 8 tokens a step)
+    sft, logs = scope["sft"], scope["sft_logs"]
+    assert sft.state.global_step == 4 and len(logs) == 2
+    assert sft.perturbation.module is sft.model.get_input_embeddings()
+    assert 2 * 8 * 4 <= logs[0]["num_tokens"] <= 2 * 8 * 8
+    # packing: the rows were packed, and each sequence's noise sits under its own bound
+    assert scope["packed"].state.global_step == 4
+    assert all(0.5 < peak <= 1.0 + 1e-6 for peak in scope["peaks"])
+    # Lightning and accelerate: every step ran, and the tiny BERTs learned the first token
+    losses = scope["module"].clean_losses
+    assert scope["lightning_trainer"].global_step == len(losses) == 16 and losses[-1] < losses[0]
+    assert scope["updates"] == 16 and len(scope["accelerate_losses"]) == 32
+    assert scope["accelerate_losses"][-1] < scope["accelerate_losses"][0]
 
 
 CHECKS = {
