@@ -211,19 +211,21 @@ def test_the_trainers_checkpointed_step_is_the_step_by_hand(method, model_name, 
             activation_checkpointing=True,
             activation_checkpointing_kwargs={"use_reentrant": reentrant},
         )
-        trainer = AdversarialHFTrainer(
+        options = dict(
             model=model,
             args=args,
             train_dataset=data,
             perturbation=method,
             perturbation_config=CONFIGS[method],
         )
-        trainer.model_accepts_loss_kwargs = False  # BERT's head ignores the count: divide here
         if reentrant and method in PROBES_NEED_NON_REENTRANT:
-            # refused: by torch at the first probe today, by the trainer once it checks (below)
-            with pytest.raises((RuntimeError, ValueError), match="use_reentrant"):
-                trainer.train()
+            # refused in one line when the trainer is made, before the Trainer turns it on
+            with pytest.raises(ValueError, match="use_reentrant") as err:
+                AdversarialHFTrainer(**options)
+            assert "\n" not in str(err.value)
             continue
+        trainer = AdversarialHFTrainer(**options)
+        trainer.model_accepts_loss_kwargs = False  # BERT's head ignores the count: divide here
         trainer.train()
         assert model.is_activation_checkpointing  # the Trainer turned it on
         after = dict(model.named_parameters())
@@ -237,26 +239,25 @@ def test_the_trainers_checkpointed_step_is_the_step_by_hand(method, model_name, 
             )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="nothing refuses SMART under reentrant checkpointing: torch raises a RuntimeError "
-    "from the first step's first probe, naming neither SMART nor the trainer",
-)
-def test_smart_with_reentrant_checkpointing_is_refused_before_a_forward(tmp_path):
-    args = make_args(
-        tmp_path,
-        max_steps=1,
-        activation_checkpointing=True,
-        activation_checkpointing_kwargs={"use_reentrant": True},
-    )
+@pytest.mark.parametrize("route", ["arguments", "model"])
+def test_smart_with_reentrant_checkpointing_is_refused_before_a_forward(route, tmp_path):
+    """Asked for in the Trainer's arguments: refused when the trainer is made; turned on on
+    the model itself: refused at the first step, before its first forward."""
+    reentrant = {"use_reentrant": True}
     model = tiny_llama()
+    if route == "arguments":
+        extra = dict(activation_checkpointing=True, activation_checkpointing_kwargs=reentrant)
+    else:
+        extra = {}
+        model.gradient_checkpointing_enable(reentrant)
+    args = make_args(tmp_path, max_steps=1, **extra)
     forwards = []
     model.register_forward_hook(lambda *_: forwards.append(1))
-    with pytest.raises(ValueError, match=r"(?s)smart.*reentrant.*use_reentrant"):
+    with pytest.raises(ValueError, match=r"smart with reentrant.*use_reentrant") as err:
         AdversarialHFTrainer(
             model=model, args=args, train_dataset=CausalSeven(8), perturbation="smart"
         ).train()
-    assert not forwards
+    assert not forwards and "\n" not in str(err.value)
 
 
 def inner_module(model: torch.nn.Module) -> torch.nn.Module:
@@ -284,11 +285,6 @@ def test_an_ascent_site_inside_a_checkpointed_layer_gets_the_same_gradients(meth
     assert_same_grads(grads(model), grads(plain))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="a site inside a checkpointed layer is rerun in backward: NEFTune and R3F redraw "
-    "their noise, SMART's clean pass reruns armed; nothing refuses it",
-)
 @pytest.mark.parametrize("method", ["neftune", "r3f", "smart"])
 def test_a_site_the_rerun_would_change_is_refused_inside_a_checkpointed_layer(method, tmp_path):
     model = tiny_llama()

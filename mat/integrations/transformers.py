@@ -72,6 +72,7 @@ from transformers import Trainer
 
 from mat.perturbation import Perturbation
 from mat.registry import create_perturbation, get_method
+from mat.schedule import Ascent, Free
 from mat.trainer import AdversarialTrainer, StepStats
 
 DEFAULT_SITE = "input_embeddings"  # the site name `attach` and the trainer use by default
@@ -269,6 +270,8 @@ class AdversarialTrainingMixin:
         # Check steps, mode and the weights now, with the library's own messages, rather than
         # at the first training step.
         checked = AdversarialTrainer(self.sites, model=self.model, **self.adversarial_config)
+        if _reentrant_checkpointing(self.args):  # refused now, before the Trainer turns it on
+            _refuse_probes_under_reentrant(type(self).__name__, checked.schedule)
         owner = _fused_head_owner(type(self))
         if checked.needs_logits and owner is not None:
             raise ValueError(
@@ -320,6 +323,7 @@ class AdversarialTrainingMixin:
                 scaler=getattr(self.accelerator, "scaler", None),
                 **self.adversarial_config,
             )
+            self._refuse_checkpointing_conflicts(model, adversarial.schedule)
             closure = self._closure(
                 model, inputs, num_items_in_batch, divisor, adversarial.needs_logits
             )
@@ -563,6 +567,29 @@ class AdversarialTrainingMixin:
                 )
         self._model = inner
 
+    def _refuse_checkpointing_conflicts(self, model: nn.Module, schedule: Any) -> None:
+        """Refuse what activation checkpointing would break: SMART's probes under a reentrant
+        checkpoint (torch refuses them mid-step), and a site inside a checkpointed layer whose
+        hook would not add the same when backward reruns the layer (silently wrong)."""
+        layers = _checkpointed_layers(unwrap(model))
+        if not layers:
+            return
+        who = type(self).__name__
+        if any(reentrant for _, reentrant in layers.values()):
+            _refuse_probes_under_reentrant(who, schedule)
+        if isinstance(schedule, (Ascent, Free)):
+            return  # one delta leaf per pass, armed through its backward: the rerun adds the same
+        for site, pert in self.sites.items():
+            for name, (layer, _) in layers.items():
+                if pert.module is not layer and any(m is pert.module for m in layer.modules()):
+                    raise ValueError(
+                        f"{who}: site {site!r} ({pert.method}) is inside the checkpointed layer "
+                        f"{name} ({type(layer).__name__}), which backward reruns, and its hook "
+                        f"would not add the same on the rerun (new noise, or the clean pass "
+                        f"perturbed); attach it outside the checkpointed layers (the input "
+                        f"embeddings, or the layer itself) or turn activation_checkpointing off"
+                    )
+
     def _refuse(self, stack: str) -> None:
         why = {
             "FSDP": "not tested with the adversarial step yet (the passes' backward calls on "
@@ -680,6 +707,44 @@ def _named(sites: Perturbation | Mapping[str, Perturbation]) -> dict[str, Pertur
         f"AdversarialHFTrainer: perturbation must be a method's name, a mat.Perturbation or a "
         f"mapping of site names to them, got {type(sites).__name__}"
     )
+
+
+def _refuse_probes_under_reentrant(who: str, schedule: Any) -> None:
+    if getattr(schedule, "probes", 0):
+        raise ValueError(
+            f"{who}: {schedule.name} with reentrant activation checkpointing is refused: its "
+            f"probes take delta-only gradients (torch.autograd.grad), which a reentrant "
+            f"checkpoint cannot pass; set activation_checkpointing_kwargs="
+            f"{{'use_reentrant': False}} (transformers' default)"
+        )
+
+
+def _checkpointed_layers(model: nn.Module) -> dict[str, tuple[nn.Module, bool]]:
+    """The layers transformers checkpoints in `model`, by name, each with whether it does so
+    reentrantly (torch's checkpoint reads an unset `use_reentrant` as True)."""
+    try:
+        from transformers.modeling_layers import GradientCheckpointingLayer
+    except ImportError:  # older transformers checkpoint inside each model's own layer loop
+        return {}
+    layers = {}
+    for name, module in model.named_modules():
+        if isinstance(module, GradientCheckpointingLayer) and module.gradient_checkpointing:
+            func = getattr(module, "_gradient_checkpointing_func", None)
+            keywords = getattr(func, "keywords", {})
+            layers[name] = (module, bool(keywords.get("use_reentrant", True)))
+    return layers
+
+
+def _reentrant_checkpointing(args: Any) -> bool:
+    """Whether the Trainer's arguments ask for reentrant activation checkpointing (transformers
+    5 names it activation_checkpointing, gradient_checkpointing before)."""
+    on = getattr(args, "activation_checkpointing", False) or getattr(
+        args, "gradient_checkpointing", False
+    )
+    options = getattr(args, "activation_checkpointing_kwargs", None) or getattr(
+        args, "gradient_checkpointing_kwargs", None
+    )
+    return bool(on) and bool((options or {}).get("use_reentrant", False))
 
 
 def _fused_head_owner(cls: type) -> str | None:
