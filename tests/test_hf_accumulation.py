@@ -15,9 +15,8 @@ import copy
 import pytest
 import torch
 import torch.nn.functional as F
-from test_integration_transformers import ContainsSeven, _sgd_args, flat, tiny_bert
+from test_integration_transformers import ContainsSeven, _sgd_args, flat, tiny_bert, tiny_llama
 from torch.utils.data import Dataset
-from transformers import LlamaConfig, LlamaForCausalLM
 
 import mat
 from mat.integrations.transformers import AdversarialHFTrainer
@@ -47,20 +46,6 @@ class Tokens(Dataset):
     def __getitem__(self, i: int) -> dict:
         ids = self.ids[i]
         return {"input_ids": ids, "attention_mask": torch.ones_like(ids), "labels": ids}
-
-
-def tiny_llama() -> LlamaForCausalLM:
-    torch.manual_seed(0)
-    config = LlamaConfig(
-        vocab_size=100,
-        hidden_size=32,
-        intermediate_size=64,
-        num_hidden_layers=2,
-        num_attention_heads=2,
-        num_key_value_heads=2,
-        max_position_embeddings=16,
-    )
-    return LlamaForCausalLM(config)
 
 
 class Order:

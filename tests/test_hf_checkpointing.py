@@ -15,9 +15,15 @@ import pytest
 import torch
 import torch.nn.functional as F
 from peft import LoraConfig, get_peft_model
-from test_integration_transformers import BUILTINS, CONFIGS, ContainsSeven, make_args, tiny_bert
+from test_integration_transformers import (
+    BUILTINS,
+    CONFIGS,
+    ContainsSeven,
+    make_args,
+    tiny_bert,
+    tiny_llama,
+)
 from torch.utils.data import Dataset
-from transformers import LlamaConfig, LlamaForCausalLM
 
 import mat
 from mat.integrations.transformers import AdversarialHFTrainer
@@ -50,20 +56,6 @@ class CausalSeven(Dataset):
     def batch(self, rows: slice = slice(None)) -> dict:
         items = [self[i] for i in range(len(self))[rows]]
         return {k: torch.stack([item[k] for item in items]) for k in items[0]}
-
-
-def tiny_llama(seed: int = 0) -> LlamaForCausalLM:
-    torch.manual_seed(seed)
-    config = LlamaConfig(
-        vocab_size=100,
-        hidden_size=32,
-        intermediate_size=64,
-        num_hidden_layers=2,
-        num_attention_heads=2,
-        num_key_value_heads=2,
-        max_position_embeddings=16,
-    )
-    return LlamaForCausalLM(config)
 
 
 def lora_llama(seed: int = 0, dropout: float = 0.0):

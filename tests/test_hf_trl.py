@@ -12,8 +12,8 @@ import math
 import pytest
 import torch
 from test_integration_transformers import CONFIGS, ContainsSeven, make_args, tiny_bert
+from test_integration_transformers import tiny_llama as llama
 from transformers import (
-    LlamaConfig,
     LlamaForCausalLM,
     PreTrainedTokenizerFast,
     Seq2SeqTrainer,
@@ -41,6 +41,10 @@ SFT_CONFIGS = {
 }
 
 
+def tiny_llama() -> "LlamaForCausalLM":
+    return llama(pad_token_id=0, eos_token_id=1)  # the tokenizer's pad and end
+
+
 def tokenizer() -> PreTrainedTokenizerFast:
     """A word-level tokenizer over w0..w96, built in memory (nothing to download)."""
     vocab = {"<pad>": 0, "<eos>": 1, "<unk>": 2, **{f"w{i}": i + 3 for i in range(VOCAB - 3)}}
@@ -57,22 +61,6 @@ def sequences(n: int = 32, seed: int = 0):
     lengths = torch.randint(4, 9, (n,), generator=g)
     rows = [torch.randint(3, VOCAB, (int(k),), generator=g).tolist() for k in lengths]
     return datasets.Dataset.from_dict({"input_ids": rows})
-
-
-def tiny_llama(seed: int = 0) -> LlamaForCausalLM:
-    torch.manual_seed(seed)
-    config = LlamaConfig(
-        vocab_size=VOCAB,
-        hidden_size=32,
-        intermediate_size=64,
-        num_hidden_layers=2,
-        num_attention_heads=2,
-        num_key_value_heads=2,
-        max_position_embeddings=32,
-        pad_token_id=0,
-        eos_token_id=1,
-    )
-    return LlamaForCausalLM(config)
 
 
 def sft_args(path, **overrides) -> "trl.SFTConfig":

@@ -17,6 +17,8 @@ from torch.utils.data import Dataset
 from transformers import (
     BertConfig,
     BertForSequenceClassification,
+    LlamaConfig,
+    LlamaForCausalLM,
     PretrainedConfig,
     PreTrainedModel,
     Trainer,
@@ -84,6 +86,22 @@ def tiny_bert(dropout: float = 0.1, seed: int = 0) -> BertForSequenceClassificat
         attention_probs_dropout_prob=dropout,
     )
     return BertForSequenceClassification(config)
+
+
+def tiny_llama(seed: int = 0, **overrides) -> LlamaForCausalLM:
+    """A two-layer causal LM from a config (hidden 32, vocab 100): `overrides` are the
+    config's (TRL's tests give the pad and end tokens)."""
+    torch.manual_seed(seed)
+    options = dict(
+        vocab_size=100,
+        hidden_size=32,
+        intermediate_size=64,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        num_key_value_heads=2,
+        max_position_embeddings=32,
+    )
+    return LlamaForCausalLM(LlamaConfig(**{**options, **overrides}))
 
 
 def make_args(path, **overrides) -> TrainingArguments:
