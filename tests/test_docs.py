@@ -124,6 +124,13 @@ def check_huggingface_guide(scope: dict, out: str) -> None:
     assert sft.state.global_step == 4 and len(logs) == 2
     assert sft.perturbation.module is sft.model.get_input_embeddings()
     assert 2 * 8 * 4 <= logs[0]["num_tokens"] <= 2 * 8 * 8
+    # PEFT: the site is the frozen base embeddings, and the adapter alone moved
+    lora = scope["lora_model"]
+    base_embeddings = lora.get_base_model().get_input_embeddings()
+    assert scope["lora_trainer"].perturbation.module is base_embeddings
+    trainable = {n for n, p in lora.named_parameters() if p.requires_grad}
+    assert scope["moved"] == trainable and len(trainable) == 8
+    assert all("lora_" in n for n in trainable)
     # packing: the rows were packed, and each sequence's noise sits under its own bound
     assert scope["packed"].state.global_step == 4
     assert all(0.5 < peak <= 1.0 + 1e-6 for peak in scope["peaks"])
