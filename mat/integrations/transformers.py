@@ -70,105 +70,35 @@ import torch
 from torch import nn
 from transformers import Trainer
 
+from mat.integrations import hf_stacks
+from mat.integrations.hf_sites import (  # re-exported: this module is the public door
+    DEFAULT_CONFIG,
+    DEFAULT_SITE,
+    attach,
+    default_config,
+    input_embeddings,
+    unwrap,
+)
 from mat.perturbation import Perturbation
-from mat.registry import create_perturbation, get_method
-from mat.schedule import Ascent, Free
 from mat.trainer import AdversarialTrainer, StepStats
 
-DEFAULT_SITE = "input_embeddings"  # the site name `attach` and the trainer use by default
+__all__ = [
+    "ADVERSARIAL_OPTIONS",
+    "DEFAULT_CONFIG",
+    "DEFAULT_SITE",
+    "STATE_FILE",
+    "AdversarialHFTrainer",
+    "AdversarialTrainingMixin",
+    "adversarial",
+    "attach",
+    "default_config",
+    "input_embeddings",
+    "unwrap",
+]
+
 ADVERSARIAL_OPTIONS = ("steps", "mode", "clean_weight", "kl_weight", "freeze_bn")
 STATE_FILE = "mat_state.pt"  # in each checkpoint folder: every site's state, for exact resume
 LARGE = 0.5  # a realised perturbation above this share of the clean norm r gets a warning
-# What a method named without perturbation_config gets: 5% of each sample's clean embedding
-# norm, whatever the model's scale (a from-config BERT's embeddings have a norm near 0.16, and
-# the anchors' absolute sizes would swamp them).
-DEFAULT_CONFIG = {"budget": 0.05, "radius": "relative"}
-
-
-def unwrap(model: nn.Module) -> nn.Module:
-    """The model inside its training wrappers, however nested: DDP, DataParallel, FSDP and
-    DeepSpeed (`.module`), `torch.compile` (`._orig_mod`) and PEFT (`get_base_model()`).
-
-    >>> inner = nn.Linear(2, 2)
-    >>> unwrap(nn.DataParallel(nn.DataParallel(inner))) is inner
-    True
-    """
-    seen = [model]
-    while True:
-        if isinstance(getattr(model, "_orig_mod", None), nn.Module):
-            model = model._orig_mod
-        elif callable(getattr(model, "get_base_model", None)):  # a PEFT model
-            model = model.get_base_model()
-        elif _is_wrapper(model):
-            model = model.module
-        else:
-            return model
-        if any(model is m for m in seen):  # a wrapper that returns itself: nothing more inside
-            return model
-        seen.append(model)
-
-
-def _is_wrapper(model: nn.Module) -> bool:
-    # A model may hold a submodule called `module`: only a class without input embeddings of
-    # its own (DDP, DataParallel, FSDP, a DeepSpeed engine) counts as a wrapper.
-    inner = getattr(model, "module", None)
-    return isinstance(inner, nn.Module) and not hasattr(type(model), "get_input_embeddings")
-
-
-def input_embeddings(model: nn.Module) -> nn.Module:
-    """`get_input_embeddings()` of the model inside `model`'s wrappers; an error naming the
-    model's type when it has none.
-
-    >>> input_embeddings(nn.Linear(2, 2))
-    Traceback (most recent call last):
-    ...
-    TypeError: Linear has no get_input_embeddings(); ...
-    """
-    inner = unwrap(model)
-    what = type(inner).__name__
-    if inner is not model:
-        what += f" (inside {type(model).__name__})"
-    hint = (
-        "attach works on a transformers PreTrainedModel (or a wrapper of one); to perturb "
-        "another module use mat.create_perturbation(method, module)"
-    )
-    get = getattr(inner, "get_input_embeddings", None)
-    if not callable(get):
-        raise TypeError(f"{what} has no get_input_embeddings(); {hint}")
-    try:
-        embeddings = get()
-    except NotImplementedError as err:
-        raise TypeError(f"{what} has no input embeddings ({err}); {hint}") from err
-    if not isinstance(embeddings, nn.Module):
-        raise TypeError(
-            f"{what}.get_input_embeddings() returned {type(embeddings).__name__}, not a module; "
-            f"{hint}"
-        )
-    return embeddings
-
-
-def attach(
-    model: nn.Module,
-    method: str = "moment",
-    *,
-    seed: int = 0,
-    site: str = DEFAULT_SITE,
-    **config: Any,
-) -> Perturbation:
-    """A `method` perturbation (any registered name) on `model`'s input embeddings, `config`
-    its options. Wrappers (DDP, accelerate, torch.compile, PEFT) are looked through; the model
-    is untouched but for the hook (`.remove()` takes it off).
-
-    >>> from transformers import BertConfig, BertModel
-    >>> tiny = BertConfig(vocab_size=20, hidden_size=8, num_hidden_layers=1,
-    ...                   num_attention_heads=1, intermediate_size=8)
-    >>> model = BertModel(tiny)
-    >>> pert = attach(model, "pgd", eps=0.1)
-    >>> pert.module is model.embeddings.word_embeddings, pert.name, pert.config.eps
-    (True, 'input_embeddings', 0.1)
-    >>> pert.remove()
-    """
-    return create_perturbation(method, input_embeddings(model), seed=seed, site=site, **config)
 
 
 class AdversarialTrainingMixin:
@@ -238,9 +168,9 @@ class AdversarialTrainingMixin:
         self._warned: set[str] = set()
         given = kwargs.get("args", args[1] if len(args) > 1 else None)
         if getattr(given, "fsdp", None):  # before the Trainer starts one
-            self._refuse("FSDP")
+            hf_stacks.refuse_engine(type(self).__name__, "FSDP")
         super().__init__(*args, **kwargs)
-        self._refuse_unsupported()
+        hf_stacks.refuse_unsupported(type(self).__name__, self)
         self.adversarial_config = _check_options(adversarial_config)
         self.perturbation_seed = self.args.seed if perturbation_seed is None else perturbation_seed
         if isinstance(perturbation, str):
@@ -270,17 +200,7 @@ class AdversarialTrainingMixin:
         # Check steps, mode and the weights now, with the library's own messages, rather than
         # at the first training step.
         checked = AdversarialTrainer(self.sites, model=self.model, **self.adversarial_config)
-        if _reentrant_checkpointing(self.args):  # refused now, before the Trainer turns it on
-            _refuse_probes_under_reentrant(type(self).__name__, checked.schedule)
-        owner = _fused_head_owner(type(self))
-        if checked.needs_logits and owner is not None:
-            raise ValueError(
-                f"{type(self).__name__}: the {checked.schedule.name!r} schedule compares "
-                f"perturbed with clean logits (SMART, R3F, kl_weight > 0), and TRL's "
-                f"{owner}.compute_loss "
-                f"builds none with a gradient (its fused LM head); use an ascent method or "
-                f"NEFTune, or override compute_loss to return the model's own logits"
-            )
+        hf_stacks.refuse_schedule(type(self).__name__, type(self), self.args, checked.schedule)
 
     @property
     def perturbation(self) -> Perturbation:
@@ -308,7 +228,8 @@ class AdversarialTrainingMixin:
         cp_context, inputs = prepare(model, inputs) if prepare else (contextlib.nullcontext, inputs)
         # TRL's trainers enter activation offloading in their training_step, which this replaces
         offload = getattr(self, "maybe_activation_offload_context", None)
-        with cp_context(), offload or contextlib.nullcontext(), self._first_pass_records():
+        records = hf_stacks.first_pass_records(self)
+        with cp_context(), offload or contextlib.nullcontext(), records:
             model.train()
             if callable(getattr(self.optimizer, "train", None)):  # schedule-free optimizers
                 self.optimizer.train()
@@ -323,7 +244,9 @@ class AdversarialTrainingMixin:
                 scaler=getattr(self.accelerator, "scaler", None),
                 **self.adversarial_config,
             )
-            self._refuse_checkpointing_conflicts(model, adversarial.schedule)
+            hf_stacks.refuse_checkpointing_conflicts(
+                type(self).__name__, model, self.sites, adversarial.schedule
+            )
             closure = self._closure(
                 model, inputs, num_items_in_batch, divisor, adversarial.needs_logits
             )
@@ -458,38 +381,6 @@ class AdversarialTrainingMixin:
 
         return closure
 
-    @contextlib.contextmanager
-    def _first_pass_records(self) -> Any:
-        """What `compute_loss` records per call, kept from the step's first pass alone.
-
-        TRL's trainers append each call's entropy and token accuracy to `self._metrics` and add
-        its tokens to `self._total_train_tokens`: a method's K passes would count a batch K
-        times (and average perturbed passes into the logged metrics). The records are put back
-        as they stood after the first pass, the one a plain step would have run."""
-        metrics = getattr(self, "_metrics", None)
-        if not isinstance(metrics, Mapping):
-            yield
-            return
-        original = self.compute_loss
-        first: dict[str, Any] = {}
-
-        def recorded(*args: Any, **kwargs: Any) -> Any:
-            out = original(*args, **kwargs)
-            if not first:
-                first["metrics"] = _copy_records(metrics)
-                first["tokens"] = getattr(self, "_total_train_tokens", None)
-            return out
-
-        self.compute_loss = recorded  # an instance attribute, for this step's passes only
-        try:
-            yield
-        finally:
-            del self.compute_loss
-            if first:
-                _restore_records(metrics, first["metrics"])
-                if first["tokens"] is not None:
-                    self._total_train_tokens = first["tokens"]
-
     def _window(self) -> int:
         """The micro-batches of the current accumulation window (the last may be shorter)."""
         return int(
@@ -567,64 +458,6 @@ class AdversarialTrainingMixin:
                 )
         self._model = inner
 
-    def _refuse_checkpointing_conflicts(self, model: nn.Module, schedule: Any) -> None:
-        """Refuse what activation checkpointing would break: SMART's probes under a reentrant
-        checkpoint (torch refuses them mid-step), and a site inside a checkpointed layer whose
-        hook would not add the same when backward reruns the layer (silently wrong)."""
-        layers = _checkpointed_layers(unwrap(model))
-        if not layers:
-            return
-        who = type(self).__name__
-        if any(reentrant for _, reentrant in layers.values()):
-            _refuse_probes_under_reentrant(who, schedule)
-        if isinstance(schedule, (Ascent, Free)):
-            return  # one delta leaf per pass, armed through its backward: the rerun adds the same
-        for site, pert in self.sites.items():
-            for name, (layer, _) in layers.items():
-                if pert.module is not layer and any(m is pert.module for m in layer.modules()):
-                    raise ValueError(
-                        f"{who}: site {site!r} ({pert.method}) is inside the checkpointed layer "
-                        f"{name} ({type(layer).__name__}), which backward reruns, and its hook "
-                        f"would not add the same on the rerun (new noise, or the clean pass "
-                        f"perturbed); attach it outside the checkpointed layers (the input "
-                        f"embeddings, or the layer itself) or turn activation_checkpointing off"
-                    )
-
-    def _refuse(self, stack: str) -> None:
-        why = {
-            "FSDP": "not tested with the adversarial step yet (the passes' backward calls on "
-            "sharded parameters, the delta beside them)",
-            "DEEPSPEED": "its engine runs backward, and the adversarial step calls backward "
-            "once per pass itself",
-            "MEGATRON_LM": "its engine runs backward, and the adversarial step calls backward "
-            "once per pass itself",
-        }[stack]
-        raise ValueError(f"{type(self).__name__}: {stack} is refused: {why}; use DDP (torchrun)")
-
-    def _refuse_unsupported(self) -> None:
-        backend = getattr(self.accelerator, "distributed_type", None)
-        if backend in ("DEEPSPEED", "MEGATRON_LM", "FSDP"):  # DistributedType is a str enum
-            self._refuse(getattr(backend, "value", backend))
-        if getattr(self, "is_fsdp_enabled", False):  # FSDP set up through accelerate's config
-            self._refuse("FSDP")
-        if self.args.n_gpu > 1:
-            raise ValueError(
-                f"{type(self).__name__}: {self.args.n_gpu} GPUs in one process means "
-                f"DataParallel, whose replicas would share one delta across threads; launch "
-                f"with torchrun (DDP), or make one GPU visible"
-            )
-        if self.args.optim in ("lomo", "adalomo"):
-            raise ValueError(
-                f"{type(self).__name__}: optim={self.args.optim!r} fuses backward and the update; "
-                f"pick an optimizer that steps after backward (e.g. adamw_torch)"
-            )
-        if getattr(self.args, "neftune_noise_alpha", None) is not None:
-            raise ValueError(
-                f"{type(self).__name__}: TrainingArguments.neftune_noise_alpha adds the Trainer's "
-                "own NEFTune hook on top; use perturbation='neftune', "
-                "perturbation_config={'alpha': ...} instead"
-            )
-
 
 class AdversarialHFTrainer(AdversarialTrainingMixin, Trainer):
     """The plain `transformers.Trainer` with the adversarial step (`AdversarialTrainingMixin`).
@@ -667,24 +500,6 @@ def adversarial(trainer_class: type[Trainer]) -> type[Trainer]:
     return _MADE[trainer_class]
 
 
-def default_config(method: str) -> dict[str, Any]:
-    """`DEFAULT_CONFIG` for a method that takes a budget; {} (its own defaults) for one that
-    does not (a plugin's may not). An unknown name is left for `attach` to report."""
-    factory = getattr(_method_or_none(method), "factory", None)
-    try:
-        factory.budget_options(DEFAULT_CONFIG["budget"], {})
-    except (AttributeError, TypeError, ValueError):
-        return {}
-    return dict(DEFAULT_CONFIG)
-
-
-def _method_or_none(method: str) -> Any:
-    try:
-        return get_method(method)
-    except KeyError:
-        return None
-
-
 def _check_options(options: Mapping[str, Any] | None) -> dict[str, Any]:
     options = dict(options or {})
     unknown = sorted(set(options) - set(ADVERSARIAL_OPTIONS))
@@ -707,68 +522,6 @@ def _named(sites: Perturbation | Mapping[str, Perturbation]) -> dict[str, Pertur
         f"AdversarialHFTrainer: perturbation must be a method's name, a mat.Perturbation or a "
         f"mapping of site names to them, got {type(sites).__name__}"
     )
-
-
-def _refuse_probes_under_reentrant(who: str, schedule: Any) -> None:
-    if getattr(schedule, "probes", 0):
-        raise ValueError(
-            f"{who}: {schedule.name} with reentrant activation checkpointing is refused: its "
-            f"probes take delta-only gradients (torch.autograd.grad), which a reentrant "
-            f"checkpoint cannot pass; set activation_checkpointing_kwargs="
-            f"{{'use_reentrant': False}} (transformers' default)"
-        )
-
-
-def _checkpointed_layers(model: nn.Module) -> dict[str, tuple[nn.Module, bool]]:
-    """The layers transformers checkpoints in `model`, by name, each with whether it does so
-    reentrantly (torch's checkpoint reads an unset `use_reentrant` as True)."""
-    try:
-        from transformers.modeling_layers import GradientCheckpointingLayer
-    except ImportError:  # older transformers checkpoint inside each model's own layer loop
-        return {}
-    layers = {}
-    for name, module in model.named_modules():
-        if isinstance(module, GradientCheckpointingLayer) and module.gradient_checkpointing:
-            func = getattr(module, "_gradient_checkpointing_func", None)
-            keywords = getattr(func, "keywords", {})
-            layers[name] = (module, bool(keywords.get("use_reentrant", True)))
-    return layers
-
-
-def _reentrant_checkpointing(args: Any) -> bool:
-    """Whether the Trainer's arguments ask for reentrant activation checkpointing (transformers
-    5 names it activation_checkpointing, gradient_checkpointing before)."""
-    on = getattr(args, "activation_checkpointing", False) or getattr(
-        args, "gradient_checkpointing", False
-    )
-    options = getattr(args, "activation_checkpointing_kwargs", None) or getattr(
-        args, "gradient_checkpointing_kwargs", None
-    )
-    return bool(on) and bool((options or {}).get("use_reentrant", False))
-
-
-def _fused_head_owner(cls: type) -> str | None:
-    """The TRL class whose `compute_loss` `cls` runs (it returns no logits with a gradient), or
-    None when the loss is computed elsewhere."""
-    for base in cls.__mro__:
-        if "compute_loss" in vars(base):
-            return base.__name__ if base.__module__.split(".")[0] == "trl" else None
-    return None
-
-
-def _copy_records(metrics: Mapping[str, Any]) -> dict[str, dict[str, list]]:
-    return {mode: {k: list(v) for k, v in table.items()} for mode, table in metrics.items()}
-
-
-def _restore_records(metrics: Any, saved: Mapping[str, Mapping[str, list]]) -> None:
-    # In place: the trainer's tables are defaultdicts its compute_loss appends to.
-    for mode, table in metrics.items():
-        kept = saved.get(mode, {})
-        for key in list(table):
-            if key in kept:
-                table[key][:] = kept[key]
-            else:
-                del table[key]
 
 
 def _logits(outputs: Any) -> torch.Tensor | None:
