@@ -7,6 +7,9 @@ import json
 
 from benchmarks.cli.common import add_parser as add_command
 
+# hf (benchmarks.perf.hf) runs its own way, only when named, as launchers does
+SUITES = ("all", "mat", "encoders", "cache", "tasks", "policies", "robust", "launchers", "hf")
+
 
 def add_parser(sub) -> None:
     perf = add_command(
@@ -22,6 +25,8 @@ examples:
   dialmat perf robust --threads 1   accuracy under embedding-space PGD each method buys (paired)
   dialmat perf launchers --preset quick
                                     the quick ablation under the local and the Ray launcher
+  dialmat perf hf                   inside the Hugging Face Trainer: NEFTune and FreeLB against
+                                    their peers, every method's step over a clean one
   dialmat perf mat --json perf.json also write the figures as JSON ('-' for stdout)
   dialmat perf mat --device cuda    the same on a GPU (peak memory from the CUDA allocator)
 """,
@@ -30,15 +35,19 @@ examples:
         "suite",
         nargs="?",
         default="all",
-        choices=["all", "mat", "encoders", "cache", "tasks", "policies", "robust", "launchers"],
-        help="what to measure (default: all; launchers, which needs dialmat[ray], only when named)",
+        choices=SUITES,
+        help="what to measure (default: all; launchers, which needs dialmat[ray], and hf, "
+        "minutes, only when named)",
     )
     perf.add_argument(
         "--preset", default=None, help="launchers: the ablation to run under each (default tiny)"
     )
     perf.add_argument("--device", default="cpu", help="cpu (default) or cuda[:N]")
     perf.add_argument(
-        "--rounds", type=int, default=None, help="timing rounds of the mat suite (default 40)"
+        "--rounds",
+        type=int,
+        default=None,
+        help="timing rounds of the mat and hf suites (default 40)",
     )
     perf.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's)")
     perf.add_argument(
@@ -57,9 +66,16 @@ def run(args: argparse.Namespace) -> int:
     from benchmarks.perf import run_suites
     from encoders.shared.atomic import atomic_write_json
 
-    results, tables = run_suites(
-        args.suite, args.device, args.rounds, args.threads, args.memory, args.quick, args.preset
-    )
+    if args.suite == "hf":
+        from benchmarks.perf.hf import run_suite
+
+        if args.preset is not None:
+            raise ValueError("--preset is the launchers suite's ablation: dialmat perf launchers")
+        results, tables = run_suite(args.device, args.rounds, args.threads, args.memory, args.quick)
+    else:
+        results, tables = run_suites(
+            args.suite, args.device, args.rounds, args.threads, args.memory, args.quick, args.preset
+        )
     if args.json == "-":
         print(json.dumps(results, indent=2))
         return 0
