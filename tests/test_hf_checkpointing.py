@@ -241,7 +241,7 @@ def test_smart_with_reentrant_checkpointing_is_refused_before_a_forward(route, t
         extra = dict(activation_checkpointing=True, activation_checkpointing_kwargs=reentrant)
     else:
         extra = {}
-        model.gradient_checkpointing_enable(reentrant)
+        model.activation_checkpointing_enable(reentrant)
     args = make_args(tmp_path, max_steps=1, **extra)
     forwards = []
     model.register_forward_hook(lambda *_: forwards.append(1))

@@ -163,6 +163,7 @@ def test_sft_trainers_fused_head_cannot_serve_a_kl_term_and_says_so_in_one_line(
     assert "\n" not in str(err.value) and "fused LM head" in str(err.value)
 
 
+@pytest.mark.filterwarnings("ignore:`return_outputs=True`:FutureWarning")  # TRL's, on purpose
 def test_a_kl_term_through_a_compute_loss_that_drops_the_logits_graph_is_refused(tmp_path):
     """The same refusal for a loss not TRL's, at the first step: logits without a gradient."""
 
@@ -269,7 +270,7 @@ def test_padding_free_rows_give_each_sequence_its_own_neftune_scale(tmp_path):
     """TRL's padding-free collator packs a batch into one row (position ids restarting at 0,
     no attention mask): NEFTune's noise is alpha / sqrt(L d) with L each sequence's length, as
     on unpacked rows, not the row's (transformers' own hook uses the row's)."""
-    alpha, model = 5.0, tiny_llama()
+    alpha, model = 0.1, tiny_llama()  # small: a from-config model's embeddings are small
     embedding = model.get_input_embeddings()
     seen: list[tuple[torch.Tensor, torch.Tensor]] = []
     positions: list[torch.Tensor] = []
