@@ -112,6 +112,7 @@ class Perturbation(abc.ABC):
         self._clean = False  # armed, but adds zeros: the clean pass that still yields a gradient
         self._leaf: torch.Tensor | None = None  # what the hook added; its .grad drives update()
         self._r: torch.Tensor | None = None  # r per group of the last pass: the clean norm
+        self._view: torch.Tensor | None = None  # the last pass's output, for r when asked
         self._scale: torch.Tensor | None = None  # r where the radius is relative, else None
         self._padding: torch.Tensor | None = None  # the caller's mask (`set_mask`), (B, L)
         self._positions: torch.Tensor | None = None  # packed rows' position ids, (B, L)
@@ -208,6 +209,7 @@ class Perturbation(abc.ABC):
         """
         if mask is not None and not isinstance(mask, torch.Tensor):
             raise TypeError(f"site '{self.name}': mask must be a tensor, got {type(mask)}")
+        self._clean_norms()  # the last pass's r, under the mask it ran with
         self._padding, self._layout = mask, None
 
     def set_positions(self, position_ids: torch.Tensor | None) -> None:
@@ -244,6 +246,7 @@ class Perturbation(abc.ABC):
             raise TypeError(
                 f"site '{self.name}': position ids must be a (B, L) integer tensor, got {got}"
             )
+        self._clean_norms()  # the last pass's r, under the rows it ran with
         self._positions, self._layout = position_ids, None
 
     @property
@@ -277,7 +280,7 @@ class Perturbation(abc.ABC):
         for state in self.state_names:
             setattr(self, state, None)
         self.t = 0
-        self._leaf = None
+        self._leaf, self._view = None, None
 
     def update(
         self, grad_scale: float = 1.0, sync: bool = False, grad: torch.Tensor | None = None
@@ -355,7 +358,15 @@ class Perturbation(abc.ABC):
         added = self._pass_added()
         if added is None:
             return 0.0, 0.0
-        return self._mean_norms(added.float(), self._r)
+        return self._mean_norms(added.float(), self._clean_norms())
+
+    def _clean_norms(self) -> torch.Tensor | None:
+        """r of the current pass, the clean output's norm per group: taken when first asked
+        (or before the mask or rows it ran under change), then the pass's output let go."""
+        if self._r is None and self._view is not None:
+            self._r = self._scale_of(self._view)
+            self._view = None
+        return self._r
 
     def _mean_norms(self, x: torch.Tensor, r: torch.Tensor | None) -> tuple[float, float]:
         dims = group_dims(self.granularity, x.ndim)
@@ -422,8 +433,11 @@ class Perturbation(abc.ABC):
         # sequences; what it adds is packed back (a gather: the gradient reaches the leaf).
         self._pass_layout = lay = self._layout_for(y)
         view = y if lay is None else lay.unpack(y)
-        self._r = self._scale_of(view)  # r of every pass: StepStats reports the size relative to it
-        self._scale = self._r if self.relative else None
+        # r scales the step with a relative radius; otherwise only StepStats asks for it (once a
+        # step, `added_norms`), so it is taken then: per pass a norm over y fewer, and a copy of y
+        # (under a padding mask or in half precision).
+        self._view, self._r = view.detach(), None
+        self._scale = self._clean_norms() if self.relative else None
         self._pass_mask = None if self._mask is None else self._mask_for(view)
         leaf = self._added(view)
         added = leaf if self._pass_mask is None else leaf * self._pass_mask

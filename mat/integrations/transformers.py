@@ -407,6 +407,8 @@ class AdversarialTrainingMixin:
             return None
         if mask.shape != ids.shape:
             return None
+        if bool(mask.all()):  # nothing padded (full or packed rows): no mask to multiply by
+            return None
         return {n: mask for n, p in self.sites.items() if p.module is self._embeddings}
 
     def _positions(self, inputs: Mapping[str, Any]) -> dict[str, torch.Tensor] | None:
