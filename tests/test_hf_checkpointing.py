@@ -23,6 +23,7 @@ from test_integration_transformers import (
     tiny_bert,
     tiny_llama,
 )
+from test_integration_transformers import sgd_args as plain_sgd_args
 from torch.utils.data import Dataset
 
 import mat
@@ -135,17 +136,8 @@ def assert_same_grads(got: dict, expected: dict) -> None:
 
 def sgd_args(path, **extra):
     # Plain SGD, no clipping, batches in order: the update is -lr * the step's gradient.
-    options = dict(
-        per_device_train_batch_size=8,
-        max_steps=1,
-        optim="sgd",
-        learning_rate=0.5,
-        lr_scheduler_type="constant",
-        weight_decay=0.0,
-        max_grad_norm=0.0,
-        train_sampling_strategy="sequential",
-    )
-    return make_args(path, **{**options, **extra})
+    options = dict(per_device_train_batch_size=8, train_sampling_strategy="sequential")
+    return plain_sgd_args(path, **{**options, **extra})
 
 
 def without_dropout(model: torch.nn.Module) -> torch.nn.Module:

@@ -182,12 +182,9 @@ def test_each_method_trains_and_perturbs_what_the_model_sees(method, tmp_path):
     assert logged[0]["delta_norm_relative/input_embeddings"] > 0
 
 
-def _sgd_args(path, batch: int, accumulate: int) -> TrainingArguments:
+def sgd_args(path, **overrides) -> TrainingArguments:
     # Plain SGD without clipping: the update is -lr * the accumulated gradient, nothing else.
-    return make_args(
-        path,
-        per_device_train_batch_size=batch,
-        gradient_accumulation_steps=accumulate,
+    options = dict(
         max_steps=1,
         optim="sgd",
         learning_rate=0.5,
@@ -195,6 +192,11 @@ def _sgd_args(path, batch: int, accumulate: int) -> TrainingArguments:
         weight_decay=0.0,
         max_grad_norm=0.0,
     )
+    return make_args(path, **{**options, **overrides})
+
+
+def _sgd_args(path, batch: int, accumulate: int) -> TrainingArguments:
+    return sgd_args(path, per_device_train_batch_size=batch, gradient_accumulation_steps=accumulate)
 
 
 def test_gradient_accumulation_of_two_batches_of_b_equals_one_batch_of_2b(tmp_path):

@@ -196,6 +196,9 @@ class AdversarialTrainingMixin:
             self.sites = _named(perturbation)
         self._model: nn.Module | None = None  # the unwrapped model the sites were checked on
         self._embeddings: nn.Module | None = None
+        # The model whose checkpointed layers were checked against the sites, at its first
+        # step (the Trainer turns checkpointing on in train(), after this constructor).
+        self._checked: nn.Module | None = None
         self._follow(self.model)
         # Check steps, mode and the weights now, with the library's own messages, rather than
         # at the first training step.
@@ -244,9 +247,11 @@ class AdversarialTrainingMixin:
                 scaler=getattr(self.accelerator, "scaler", None),
                 **self.adversarial_config,
             )
-            hf_stacks.refuse_checkpointing_conflicts(
-                type(self).__name__, model, self.sites, adversarial.schedule
-            )
+            if self._checked is not self._model:  # once per model: not a walk every step
+                hf_stacks.refuse_checkpointing_conflicts(
+                    type(self).__name__, model, self.sites, adversarial.schedule
+                )
+                self._checked = self._model
             closure = self._closure(
                 model, inputs, num_items_in_batch, divisor, adversarial.needs_logits
             )
