@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 import json
 
+from benchmarks import perf as suites  # the names only: each suite imports when it runs
 from benchmarks.cli.common import add_parser as add_command
 
-# hf (benchmarks.perf.hf) runs its own way, only when named, as launchers does
-SUITES = ("all", "mat", "encoders", "cache", "tasks", "policies", "robust", "launchers", "hf")
+SUITES = ("all", *suites.SUITES, *suites.NAMED_ONLY)
 
 
 def add_parser(sub) -> None:
@@ -66,16 +66,9 @@ def run(args: argparse.Namespace) -> int:
     from benchmarks.perf import run_suites
     from encoders.shared.atomic import atomic_write_json
 
-    if args.suite == "hf":
-        from benchmarks.perf.hf import run_suite
-
-        if args.preset is not None:
-            raise ValueError("--preset is the launchers suite's ablation: dialmat perf launchers")
-        results, tables = run_suite(args.device, args.rounds, args.threads, args.memory, args.quick)
-    else:
-        results, tables = run_suites(
-            args.suite, args.device, args.rounds, args.threads, args.memory, args.quick, args.preset
-        )
+    results, tables = run_suites(
+        args.suite, args.device, args.rounds, args.threads, args.memory, args.quick, args.preset
+    )
     if args.json == "-":
         print(json.dumps(results, indent=2))
         return 0

@@ -8,8 +8,9 @@ at the paper's encoder sizes: ViT-L/14, DeBERTa-v3-base, ResNet-50, random weigh
 evaluation) and `robust` (not a timing: the accuracy under embedding-space PGD each adversarial
 method buys a small classifier, paired against clean training and the random control).
 `launchers` (the same ablation under the local and the Ray launcher; the `ray` extra, minutes)
-runs only when named. `smoke=True` runs each at the small sizes of `SMOKE`: seconds (the
-paper-sized encoders: half a minute), for tests.
+and `hf` (inside the Hugging Face Trainer against its peers, minutes) run only when named.
+`smoke=True` runs each at the small sizes of `SMOKE` (hf: its own): seconds (the paper-sized
+encoders: half a minute), for tests.
 """
 
 from __future__ import annotations
@@ -18,7 +19,8 @@ import dataclasses
 from typing import Any
 
 SUITES = ("mat", "encoders", "cache", "tasks", "policies", "robust")
-NAMED_ONLY = ("launchers",)  # not in "all": it needs the ray extra and runs whole ablations
+# Not in "all": launchers needs the ray extra and runs whole ablations; hf takes minutes.
+NAMED_ONLY = ("launchers", "hf")
 # Per suite, the arguments of a seconds-long smoke run (`dialmat perf --quick`).
 SMOKE: dict[str, dict[str, Any]] = {
     "mat": dict(vocab=50, d_model=16, layers=1, heads=2, seq_len=8, batch=4, rounds=3),
@@ -63,7 +65,12 @@ def run_suites(
     tables: list[str] = []
     for name in SUITES if suite == "all" else (suite,):
         module = _suite(name)
-        if name == "mat":
+        if name == "hf":  # its own SMOKE: the Trainer's models at their small sizes
+            cfg = module.HFPerfConfig(**(module.SMOKE if smoke else {}))
+            cfg = dataclasses.replace(cfg, device=device, memory=memory, threads=threads)
+            cfg = cfg if rounds is None else dataclasses.replace(cfg, rounds=rounds)
+            results[name] = module.run(cfg)
+        elif name == "mat":
             cfg = module.MatPerfConfig(**(SMOKE[name] if smoke else {}))
             cfg = dataclasses.replace(cfg, device=device, memory=memory, threads=threads)
             cfg = cfg if rounds is None else dataclasses.replace(cfg, rounds=rounds)

@@ -36,7 +36,7 @@ import statistics
 import tempfile
 import time
 import warnings
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -532,25 +532,6 @@ def _device_name(device: str) -> str:
 
 
 # -- the command ----------------------------------------------------------------------------------
-
-
-def run_suite(
-    device: str = "cpu",
-    rounds: int | None = None,
-    threads: int | None = None,
-    memory: bool = True,
-    smoke: bool = False,
-) -> tuple[dict[str, Any], list[str]]:
-    """`dialmat perf hf`: ({"hf": results}, [its table]), as `benchmarks.perf.run_suites` gives
-    the other suites'; `smoke` runs the sizes of `SMOKE` (seconds)."""
-    for name, value in (("rounds", rounds), ("threads", threads)):
-        if value is not None and value < 1:
-            raise ValueError(f"--{name} must be >= 1, got {value}")
-    cfg = HFPerfConfig(**(SMOKE if smoke else {}))
-    cfg = replace(cfg, device=device, memory=memory, threads=threads)
-    cfg = cfg if rounds is None else replace(cfg, rounds=rounds)
-    result = run(cfg)
-    return {"hf": result}, [format_table(result)]
 
 
 # -- the table ------------------------------------------------------------------------------------
