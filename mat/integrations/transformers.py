@@ -71,6 +71,7 @@ from torch import nn
 from transformers import Trainer
 
 from mat.integrations import hf_stacks
+from mat.integrations.hf_robust import ClassifierRobustness, classifier_robust_accuracy
 from mat.integrations.hf_sites import (  # re-exported: this module is the public door
     DEFAULT_CONFIG,
     DEFAULT_SITE,
@@ -89,8 +90,10 @@ __all__ = [
     "STATE_FILE",
     "AdversarialHFTrainer",
     "AdversarialTrainingMixin",
+    "ClassifierRobustness",
     "adversarial",
     "attach",
+    "classifier_robust_accuracy",
     "default_config",
     "input_embeddings",
     "unwrap",
