@@ -123,7 +123,10 @@ def _check_preset(entry: Entry) -> None:
         or not all(isinstance(v, str) for v in variants)
     ):
         raise ValueError(f"variants must be a non-empty tuple of names, got {variants!r}")
-    check_keys(RunConfig, entry.value)  # every key and type, at registration
+    from benchmarks.kinds import get_kind  # its plugins: once a preset is read
+
+    config_class = get_kind(entry.kind).config_class  # an unknown kind fails here
+    check_keys(config_class, entry.value)  # every key and type, at registration
     arms = entry.arms
     if not isinstance(arms, dict) or not all(isinstance(v, dict) for v in arms.values()):
         raise ValueError(f"arms must map variant names to override tables, got {arms!r}")
@@ -141,7 +144,7 @@ def _check_preset(entry: Entry) -> None:
         )
     for variant, table in arms.items():
         try:
-            check_keys(RunConfig, table)
+            check_keys(config_class, table)
         except ConfigError as exc:
             raise ValueError(f"arms[{variant!r}]: {exc}") from None
 
@@ -150,12 +153,19 @@ PRESETS = Registry(
     "preset",
     "presets",
     "benchmarks.hookspecs",
-    ("benchmarks.presets",),
+    ("benchmarks.presets", "benchmarks.kinds.text.presets"),
     check=_check_preset,
     # optional: how many seeds, and which variants, an ablation runs by default, overrides of
     # the preset's own for some of them (e.g. each method at its own budget), and the arms its
-    # ablation compares every other with (() for the runner's default: w/o MAT, the baseline)
-    info={"seeds": 3, "variants": BUILTIN_VARIANTS, "arms": {}, "references": ()},
+    # ablation compares every other with (() for its kind's default: for the embodied kind
+    # w/o MAT and the baseline), and the kind of run it is (benchmarks.kinds)
+    info={
+        "seeds": 3,
+        "variants": BUILTIN_VARIANTS,
+        "arms": {},
+        "references": (),
+        "kind": "embodied",
+    },
     errors=(PresetRegistrationError, UnknownPresetError),
 )
 
@@ -180,6 +190,11 @@ def resolve(
     """The run's config: defaults, then the preset, the variant, the preset's table for that
     variant (its `arms`, if it has one) and `overrides` (see above)."""
     info = preset_info(preset)
+    if info.kind != "embodied":
+        raise ConfigError(
+            f"preset {preset!r} is of the {info.kind} kind, not a policy's: run it with dialmat "
+            "ablate (its kind resolves its runs)"
+        )
     config = apply(RunConfig(variant, preset), info.value)
     config = dataclasses.replace(config, policy=make_config(variant, config.policy))
     if variant in info.arms:

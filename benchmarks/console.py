@@ -13,9 +13,6 @@ import sys
 import time
 import warnings
 from collections.abc import Iterator
-from typing import Any
-
-STAGES = ("performer", "questioner", "eval")  # what each run of an ablation reports as done
 
 
 def say(text: str, show: bool = True) -> None:
@@ -42,12 +39,14 @@ def duration(seconds: float) -> str:
     return f"{hours}:{minutes:02d}:{secs:02d}" if hours else f"{minutes}:{secs:02d}"
 
 
-def run_line(variant: str, seed: int, summary: dict[str, Any], seconds: float) -> str:
-    """A finished run: its arm, its seed, its SR and PWSR, and how long it took."""
-    return (
-        f"   {variant} seed {seed}: SR {summary['sr']:.3f}  PWSR {summary['pwsr']:.3f}  "
-        f"({duration(seconds)})"
-    )
+def run_line(variant: str, seed: int, numbers: str, seconds: float) -> str:
+    """A finished run: its arm, its seed, its headline numbers (its kind's `run_line`), and
+    how long it took.
+
+    >>> run_line("dialmat", 1, "SR 0.310  PWSR 0.262", 75.0)
+    '   dialmat seed 1: SR 0.310  PWSR 0.262  (1:15)'
+    """
+    return f"   {variant} seed {seed}: {numbers}  ({duration(seconds)})"
 
 
 def one_line_warnings() -> None:

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks import paired
+from benchmarks.kinds import kind_of
 from benchmarks.report import (
     arm_labels,
     comparisons,
@@ -39,6 +40,7 @@ def format_page(
     page again), each ablation's command and setup, the headline differences, `notes` (hand-
     written, verbatim), the arms, the paired differences and the power line."""
     cfg, pairs, labels = results["config"], comparisons(results), arm_labels(results)
+    kind = kind_of(results)
     links = ", ".join(f"[{_link(p, page)}]({_link(p, page)})" for p, _ in sources)
     lines = [
         f"# Results of the `{cfg['preset']}` preset on {cfg['split']}",
@@ -55,15 +57,15 @@ def format_page(
     if notes:
         lines += ["## Notes", "", notes.strip(), ""]
     lines += ["## Arms", "", format_arms(results), ""]
-    shown = [r for r in pairs if r["metric"] in paired.METRICS]  # robust: a table of its own
+    shown = [r for r in pairs if not paired.is_robust(r["metric"])]  # robust: its own table
     if pairs:
-        lines += ["## Paired differences", "", format_comparisons(pairs, labels), ""]
+        lines += ["## Paired differences", "", format_comparisons(pairs, labels, kind.unit), ""]
         if not any(r["mde"] is not None and r["mde"] > paired.MDE_TARGET for r in shown):
             lines += [power_line(shown), ""]  # the table has the line when power is short
     if robust_columns(results):
         lines += ["## Robust accuracy", "", format_robust_arms(results), ""]
         if len(pairs) > len(shown):
-            lines += [format_robust_comparisons(pairs, labels), ""]
+            lines += [format_robust_comparisons(pairs, labels, kind.robust_unit), ""]
     return "\n".join(lines)
 
 
@@ -102,21 +104,31 @@ def _assignments(overrides: dict[str, Any], prefix: str = "") -> list[tuple[str,
 
 
 def _setup(results: dict[str, Any]) -> list[str]:
-    """What an ablation ran, and on what: arms, seeds and episodes; software and machine."""
-    cfg, runs = results["config"], [r for r in results["runs"] if r.get("episodes")]
-    episodes = {tuple(e["key"] for e in r["episodes"]) for r in runs}
-    size = f"{cfg['split']} episodes, not the same ones in every run"
-    if len(episodes) == 1:
-        size = f"{len(next(iter(episodes)))} {cfg['split']} episodes, the same in every run"
+    """What an ablation ran, and on what: arms, seeds and units (episodes, examples); software
+    and machine."""
+    cfg, kind = results["config"], kind_of(results)
+    runs = [r for r in results["runs"] if r.get("episodes") or r.get("units")]
+    units = {_unit_keys(r) for r in runs}
+    size = f"{cfg['split']} {kind.unit}s, not the same ones in every run"
+    if len(units) == 1:
+        size = f"{len(next(iter(units)))} {cfg['split']} {kind.unit}s, the same in every run"
     arms = f"{len(cfg['variants'])} arms x {len(cfg['seeds'])} seeds x {size}"
     versions = ", ".join(f"{k} {v}" for k, v in results.get("versions", {}).items())
     machine = results.get("machine", {})
-    lines = [f"- {arms}; questioner {cfg['questioner']}"]
+    asked = f"; questioner {cfg['questioner']}" if "episodes" in (runs or [{}])[0] else ""
+    lines = [f"- {arms}{asked}"]
     if len(runs) < len(results["runs"]):
         lines.append(f"- {len(runs)} of {len(results['runs'])} runs finished")
     if versions:
         lines.append(f"- {versions}; {machine.get('cpus')} CPUs, {machine.get('platform')}")
     return lines
+
+
+def _unit_keys(run: dict[str, Any]) -> tuple[str, ...]:
+    """The keys of the units a run was evaluated on: its episodes', or its first metric's."""
+    if run.get("episodes"):
+        return tuple(e["key"] for e in run["episodes"])
+    return tuple(next(iter(run["units"].values()))["keys"])
 
 
 def _headline(pairs: Sequence[dict[str, Any]], labels: dict[str, str]) -> list[str]:

@@ -46,6 +46,7 @@ from benchmarks.metrics import (
     PER_EPISODE,
     demo_values,
     episode_values,
+    parse_robust,
     robust_metric,
 )
 
@@ -130,19 +131,29 @@ def pairs(names: Sequence[str], references: Sequence[str]) -> list[tuple[str, st
 
 
 def compared_metrics(results: dict[str, Any]) -> list[str]:
-    """What `compare` compares by default: SR and PWSR, and where the runs measured robust
-    accuracy, the clean accuracy and the accuracy under attack on all four input projections at
-    each radius (the radii of the first run that has them). The variant's own MAT sites differ
-    from arm to arm, so their accuracy is reported per arm, not paired.
+    """What `compare` compares by default: the kind's per-unit metrics (SR and PWSR for
+    episodes; for runs that record `units`, those metrics, in their order), and where the runs
+    measured robust accuracy, the clean accuracy and the accuracy under attack on all the
+    attacked inputs at each radius (the radii of the first run that has them). The variant's
+    own MAT sites differ from arm to arm, so their accuracy is reported per arm, not paired.
 
     >>> compared_metrics({"runs": [{"robust": {"attack": {"radii": [0.01, 0.1]}}}]})
     ['sr', 'pwsr', 'acc', 'rob@0.01', 'rob@0.1']
+    >>> compared_metrics({"runs": [{"units": {"seen_acc": {"keys": [], "values": []}}}]})
+    ['seen_acc']
     """
+    units = next((r["units"] for r in results["runs"] if r.get("units")), None)
+    main = list(METRICS) if units is None else list(units)
     block = next((r["robust"] for r in results["runs"] if r.get("robust")), None)
     if block is None:
-        return list(METRICS)
+        return main
     radii = block["attack"]["radii"]
-    return [*METRICS, CLEAN_ACCURACY, *(robust_metric(r, ALL_SITES) for r in radii)]
+    return [*main, CLEAN_ACCURACY, *(robust_metric(r, ALL_SITES) for r in radii)]
+
+
+def is_robust(metric: str) -> bool:
+    """Whether `metric` is robust accuracy's (clean or at a radius): its own tables."""
+    return metric == CLEAN_ACCURACY or parse_robust(metric) is not None
 
 
 def compare(
@@ -176,13 +187,18 @@ def compare(
 
 
 def run_values(run: dict[str, Any], metric: str) -> dict[str, float]:
-    """A run's per-episode value of `metric`, by episode key (robust accuracy: per demo, by
-    the demo's key, which is its episode's)."""
-    if metric not in PER_EPISODE:
+    """A run's per-unit value of `metric`, by unit key: an episode's (SR, PWSR), a recorded
+    unit's (`units`: per metric, the keys and values), or robust accuracy's per demo or
+    example, by its key (a demo's is its episode's)."""
+    units = run.get("units") or {}
+    if metric in units:
+        return dict(zip(units[metric]["keys"], units[metric]["values"]))
+    if metric not in PER_EPISODE or units:
         if not run.get("robust"):
             raise UnpairedError(
-                f"{run['variant']} seed {run['seed']} has no robust accuracy ({metric}): its "
-                "evaluation ran with eval.robust_radii=[]; evaluate it again to add it"
+                f"{run['variant']} seed {run['seed']} has no values of {metric}: its evaluation "
+                "did not measure it (robust accuracy: eval.robust_radii=[]); evaluate it again "
+                "to add it"
             )
         return demo_values(run["robust"], metric)
     episodes = run["episodes"]
@@ -213,7 +229,7 @@ def paired_arrays(
     mine, theirs = _finished(results, variant), _finished(results, reference)
     rows: tuple[list, list] = ([], [])
     for seed in sorted(set(mine) & set(theirs)):
-        if metric not in PER_EPISODE:
+        if is_robust(metric):
             _same_attack(mine[seed], theirs[seed], metric)
         a, b = run_values(mine[seed], metric), run_values(theirs[seed], metric)
         if sorted(a) != sorted(b):
@@ -247,5 +263,5 @@ def _finished(results: dict[str, Any], variant: str) -> dict[int, dict[str, Any]
     return {
         r["seed"]: r
         for r in results["runs"]
-        if r["variant"] == variant and r.get("summary") and r.get("episodes")
+        if r["variant"] == variant and r.get("summary") and (r.get("episodes") or r.get("units"))
     }

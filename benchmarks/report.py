@@ -21,17 +21,24 @@ from typing import Any
 import numpy as np
 
 from benchmarks import paired
-from benchmarks.metrics import CLEAN_ACCURACY, parse_robust
+from benchmarks.kinds import kind_of
+from benchmarks.metrics import CLEAN_ACCURACY, METRIC_LABELS, parse_robust
 from encoders.shared.atomic import atomic_open, atomic_write_text
 
-METRICS = ("sr", "pwsr", "questions_per_episode")
+MEAN_ONLY = ("questions_per_episode",)  # shown as a mean: no per-episode values to resample
+
+
+def main_metrics(results: dict[str, Any]) -> list[str]:
+    """The per-unit metrics of the arms' table (`paired.compared_metrics` but robust accuracy):
+    SR and PWSR for episodes, a units kind's own (held-out and seen accuracy for text)."""
+    return [m for m in paired.compared_metrics(results) if not paired.is_robust(m)]
 
 
 def robust_columns(results: dict[str, Any]) -> list[str]:
-    """The robust accuracy metrics the tables show (`paired.compared_metrics` past SR and
-    PWSR): clean accuracy, then every radius on all four input projections; none when no run
+    """The robust accuracy metrics the tables show (`paired.compared_metrics` past the main
+    ones): clean accuracy, then every radius on all the attacked inputs; none when no run
     measured it."""
-    return paired.compared_metrics(results)[len(paired.METRICS) :]
+    return [m for m in paired.compared_metrics(results) if paired.is_robust(m)]
 
 
 def robust_radii(results: dict[str, Any]) -> list[float]:
@@ -41,14 +48,14 @@ def robust_radii(results: dict[str, Any]) -> list[float]:
 def metric_label(metric: str) -> str:
     """A metric's name in words, as the tables and pages show it.
 
-    >>> [metric_label(m) for m in ("sr", "acc", "rob@0.1", "rob-mat@0.1")]
-    ['SR', 'clean acc.', 'acc. at 0.1 r', 'own-site acc. at 0.1 r']
+    >>> [metric_label(m) for m in ("sr", "acc", "rob@0.1", "rob-mat@0.1", "seen_acc")]
+    ['SR', 'clean acc.', 'acc. at 0.1 r', 'own-site acc. at 0.1 r', 'seen-test acc.']
     """
     if metric == CLEAN_ACCURACY:
         return "clean acc."
     parsed = parse_robust(metric)
     if parsed is None:
-        return metric.upper()
+        return METRIC_LABELS.get(metric, metric.upper())
     sites, radius = parsed
     return f"{'' if sites == 'all' else 'own-site '}acc. at {radius:g} r"
 
@@ -82,7 +89,8 @@ def table_rows(results: dict[str, Any]) -> list[dict[str, Any]]:
         row = {"variant": name, "label": variant["label"], "seeds": len(done)}
         row["planned"] = len(planned)
         row["missing"] = sorted(r["seed"] for r in planned if not r.get("summary"))
-        for m in (*METRICS, *robust_columns(results)):
+        mean_only = () if _has_units(results) else MEAN_ONLY
+        for m in (*main_metrics(results), *mean_only, *robust_columns(results)):
             values = [r["summary"][m] for r in done if m in r["summary"]]
             row[m] = float(np.mean(values)) if values else None
             row[f"{m}_ci"] = _arm_ci(results, name, m, values) if len(values) > 1 else None
@@ -95,8 +103,7 @@ def table_rows(results: dict[str, Any]) -> list[dict[str, Any]]:
 def _arm_ci(results, variant: str, metric: str, values: list[float]) -> tuple[float, float]:
     """Two-level bootstrap where every run kept its episodes; the seeds' bootstrap otherwise."""
     runs = [r for r in results["runs"] if r["variant"] == variant and r.get("summary")]
-    per_episode = metric in paired.METRICS or parse_robust(metric) or metric == CLEAN_ACCURACY
-    if per_episode and all(r.get("episodes") for r in runs):
+    if metric not in MEAN_ONLY and all(r.get("episodes") or r.get("units") for r in runs):
         try:
             return paired.interval(paired.arm_matrix(results, variant, metric))
         except paired.UnpairedError:
@@ -119,7 +126,8 @@ def merge(results: dict[str, Any], other: dict[str, Any], name: str) -> dict[str
     merged["config"] = dict(results["config"])
     merged["config"]["variants"] = [*results["config"]["variants"], *other["config"]["variants"]]
     rows = {row["name"]: row for row in [*_variants(results), *_variants(other)]}
-    merged["variants"] = [rows[row["name"]] for row in variant_rows(list(rows))]  # table order
+    order = kind_of(results).arm_rows(list(rows))  # the table's order
+    merged["variants"] = [rows[row["name"]] for row in order]
     merged["runs"] = [*results["runs"], *other["runs"]]
     merged.pop("comparisons", None)  # of the arms before the merge
     return merged
@@ -141,31 +149,30 @@ def _variants(results: dict[str, Any]) -> list[dict[str, Any]]:
     format 1 (before they were recorded) takes them from the variants registered now."""
     if "variants" in results:
         return results["variants"]
-    return variant_rows(results["config"]["variants"])
+    return kind_of(results).arm_rows(results["config"]["variants"])
 
 
-def variant_rows(names: Sequence[str]) -> list[dict[str, Any]]:
-    """Name, Table 1 label and the paper's numbers of each variant in `names`, in the order
-    the variants registered (the table's); a name no plugin registers now keeps its name."""
-    from policies.variants import variant_infos
+def _has_units(results: dict[str, Any]) -> bool:
+    """Whether the runs record `units` (a kind's own per-unit metrics), not episodes."""
+    return any(r.get("units") for r in results["runs"])
 
-    known = [e for e in variant_infos() if e.name in names]
-    rows = [{"name": e.name, "label": e.label or e.name, "paper": e.paper} for e in known]
-    seen = {e.name for e in known}
-    return rows + [{"name": n, "label": n, "paper": None} for n in names if n not in seen]
+
+def _units(results: dict[str, Any]) -> str:
+    """What a comparison pairs within a seed, plural: episodes, examples."""
+    return kind_of(results).unit + "s"
 
 
 def format_table(results: dict[str, Any]) -> str:
     """The tables as printed and as written to results.md: the arms, then their differences;
     then, where it was measured, robust accuracy per arm and its paired differences."""
     tables = [format_arms(results)]
-    pairs, labels = comparisons(results), arm_labels(results)
+    pairs, labels, kind = comparisons(results), arm_labels(results), kind_of(results)
     if pairs:
-        tables.append(format_comparisons(pairs, labels))
+        tables.append(format_comparisons(pairs, labels, kind.unit))
     if robust_columns(results):
         tables.append(format_robust_arms(results))
         if any(parse_robust(r["metric"]) for r in pairs):
-            tables.append(format_robust_comparisons(pairs, labels))
+            tables.append(format_robust_comparisons(pairs, labels, kind.robust_unit))
     return "\n\n".join(tables)
 
 
@@ -174,11 +181,9 @@ def format_robust_arms(results: dict[str, Any]) -> str:
     clean and under L2 PGD on all four input projections at each radius."""
     columns, radii = robust_columns(results), robust_radii(results)
     attack = next(r["robust"]["attack"] for r in results["runs"] if r.get("robust"))
+    caption = kind_of(results).robust_caption
     lines = [
-        f"robust accuracy on {results['config']['split']}'s expert demos: the fraction of a "
-        f"demo's steps whose action stays right (teacher-forced), mean over demos and seeds "
-        f"[95% two-level bootstrap CI]; L2 PGD, {attack['steps']} steps, on all four input "
-        "projections, radius a fraction of each sample's clean norm r",
+        caption.format(split=results["config"]["split"], steps=attack["steps"]),
         "",
         "| method | seeds | clean | " + " | ".join(f"{r:g} r" for r in radii) + " |",
         "| --- | --- | --- | " + " | ".join("---" for _ in radii) + " |",
@@ -192,9 +197,12 @@ def format_robust_arms(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def format_robust_comparisons(rows: Sequence[dict[str, Any]], labels: dict[str, str]) -> str:
-    """Paired differences in robust accuracy, a row per pair, a column per radius (demo by demo
-    within a seed, the same two-level bootstrap); the largest MDE of the row beside it."""
+def format_robust_comparisons(
+    rows: Sequence[dict[str, Any]], labels: dict[str, str], unit: str = "demo"
+) -> str:
+    """Paired differences in robust accuracy, a row per pair, a column per radius (demo by demo,
+    or example by example, within a seed, the same two-level bootstrap); the largest MDE of
+    the row beside it."""
     by_pair: dict[tuple[str, str], dict[str, dict[str, Any]]] = {}
     for r in rows:
         if r["metric"] == CLEAN_ACCURACY or parse_robust(r["metric"]):
@@ -202,10 +210,10 @@ def format_robust_comparisons(rows: Sequence[dict[str, Any]], labels: dict[str, 
     metrics = list(next(iter(by_pair.values())))
     names = ["clean" if m == CLEAN_ACCURACY else f"{parse_robust(m)[1]:g} r" for m in metrics]
     lines = [
-        "paired differences in robust accuracy, variant - reference, demo by demo within a seed "
-        "[95% two-level bootstrap CI]; MDE at 80% power, the largest of the row",
+        f"paired differences in robust accuracy, variant - reference, {unit} by {unit} within a "
+        "seed [95% two-level bootstrap CI]; MDE at 80% power, the largest of the row",
         "",
-        "| variant | reference | " + " | ".join(names) + " | MDE | seeds x demos |",
+        "| variant | reference | " + " | ".join(names) + f" | MDE | seeds x {unit}s |",
         "| --- | --- | " + " | ".join("---" for _ in names) + " | --- | --- |",
     ]
     for (variant, reference), cells in by_pair.items():
@@ -221,7 +229,10 @@ def format_robust_comparisons(rows: Sequence[dict[str, Any]], labels: dict[str, 
 
 
 def format_arms(results: dict[str, Any]) -> str:
-    """The arms' table (the paper's Table 1 layout), with a line naming the unfinished runs."""
+    """The arms' table (the paper's Table 1 layout for episodes; a column per main metric for
+    a units kind), with a line naming the unfinished runs."""
+    if _has_units(results):
+        return format_unit_arms(results)
     cfg = results["config"]
     lines = [
         f"{cfg['split']} of preset {cfg['preset']!r}: mean over seeds [95% two-level bootstrap "
@@ -240,9 +251,34 @@ def format_arms(results: dict[str, Any]) -> str:
             f"| {row['label']} (`{row['variant']}`) | {seeds} | {cells[0]} | {cells[1]} "
             f"| {questions} | {paper} |"
         )
+    return "\n".join(lines + _partial(rows))
+
+
+def format_unit_arms(results: dict[str, Any]) -> str:
+    """The arms' table of a units kind: a column per main metric (`main_metrics`), each mean
+    over seeds and units with its two-level interval."""
+    cfg, metrics = results["config"], main_metrics(results)
+    lines = [
+        f"{cfg['split']} of preset {cfg['preset']!r}: mean over seeds [95% two-level bootstrap "
+        f"CI: seeds, then {_units(results)}]",
+        "",
+        "| method | seeds | " + " | ".join(metric_label(m) for m in metrics) + " |",
+        "| --- | --- | " + " | ".join("---" for _ in metrics) + " |",
+    ]
+    rows = table_rows(results)
+    for row in rows:
+        seeds = f"{row['seeds']}" + (f" of {row['planned']}" if row["missing"] else "")
+        cells = " | ".join(_cell(row, m) for m in metrics)
+        lines.append(f"| {row['label']} (`{row['variant']}`) | {seeds} | {cells} |")
+    return "\n".join(lines + _partial(rows))
+
+
+def _partial(rows: list[dict[str, Any]]) -> list[str]:
+    """The line naming the runs that have not finished, if any."""
     missing = [
         f"{r['variant']} seed {', '.join(map(str, r['missing']))}" for r in rows if r["missing"]
     ]
+    lines: list[str] = []
     if missing:
         count = sum(len(r["missing"]) for r in rows)
         planned = sum(r["planned"] for r in rows)
@@ -251,20 +287,22 @@ def format_arms(results: dict[str, Any]) -> str:
             f"Partial: {count} of {planned} runs have not finished ({'; '.join(missing)}); "
             "their rows hold the seeds that have.",
         ]
-    return "\n".join(lines)
+    return lines
 
 
-def format_comparisons(rows: Sequence[dict[str, Any]], labels: dict[str, str]) -> str:
+def format_comparisons(
+    rows: Sequence[dict[str, Any]], labels: dict[str, str], unit: str = "episode"
+) -> str:
     """The paired table as printed and written to results.md, with the power line when an MDE
     is above the target."""
     lines = [
-        "paired differences, variant - reference, on the same seeds and episodes [95% two-level "
+        f"paired differences, variant - reference, on the same seeds and {unit}s [95% two-level "
         "bootstrap CI]; p one-sided (variant better); MDE at 80% power",
         "",
-        "| variant | reference | metric | difference | p | MDE | seeds x episodes |",
+        f"| variant | reference | metric | difference | p | MDE | seeds x {unit}s |",
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
-    rows = [r for r in rows if r["metric"] in paired.METRICS]  # robust: its own table
+    rows = [r for r in rows if not paired.is_robust(r["metric"])]  # robust: its own table
     for r in rows:
         if r["ci_low"] is None:
             stats = f"{r['delta']:+.3f} (1 seed: no CI) | - | -"
@@ -272,7 +310,7 @@ def format_comparisons(rows: Sequence[dict[str, Any]], labels: dict[str, str]) -
             stats = f"{format_difference(r)} | {r['p_value']:.3f} | {r['mde']:.3f}"
         lines.append(
             f"| {labels.get(r['variant'], r['variant'])} | "
-            f"{labels.get(r['reference'], r['reference'])} | {r['metric'].upper()} | "
+            f"{labels.get(r['reference'], r['reference'])} | {metric_label(r['metric'])} | "
             f"{stats} | {r['seeds']} x {r['episodes']} |"
         )
     weak = [r for r in rows if r["mde"] is not None and r["mde"] > paired.MDE_TARGET]
@@ -317,10 +355,13 @@ def _cell(row: dict[str, Any], metric: str) -> str:
 
 def write_csv(results: dict[str, Any], path: str | Path) -> None:
     """One row per run: variant, seed and its summary metrics."""
-    keys = ["variant", "seed", "episodes", "sr", "pwsr", "plw_sr", "questions_per_episode"]
-    keys += ["invalid_question_rate", "mean_fails"]
-    robust = list(dict.fromkeys(k for r in results["runs"] for k in r.get("summary", {})))
-    keys += [k for k in robust if k == CLEAN_ACCURACY or parse_robust(k)]  # own sites too
+    every = list(dict.fromkeys(k for r in results["runs"] for k in r.get("summary", {})))
+    if _has_units(results):  # a units kind's summary, in its own order
+        keys = ["variant", "seed", *every]
+    else:
+        keys = ["variant", "seed", "episodes", "sr", "pwsr", "plw_sr", "questions_per_episode"]
+        keys += ["invalid_question_rate", "mean_fails"]
+        keys += [k for k in every if paired.is_robust(k)]  # own sites too
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=keys, lineterminator="\n")
     writer.writeheader()
@@ -363,24 +404,31 @@ def plot(results: dict[str, Any], path: str | Path) -> bool:
         import matplotlib.pyplot as plt
     except ImportError:
         return False
-    rows = table_rows(results)
-    diffs = [c for c in comparisons(results) if c["metric"] == "sr" and c["ci_low"] is not None]
+    rows, metrics = table_rows(results), main_metrics(results)[:2]
+    if not metrics:
+        return False
+    first_metric = metrics[0]
+    diffs = [
+        c for c in comparisons(results) if c["metric"] == first_metric and c["ci_low"] is not None
+    ]
     height = 0.5 * max(len(rows), len(diffs)) + 2.2
     # constrained: each panel gets the room its own labels need (the differences' are long)
-    fig = plt.figure(figsize=(16 if diffs else 10, height), layout="constrained")
-    first = fig.add_subplot(1, 3 if diffs else 2, 1)
-    axes = [first, fig.add_subplot(1, 3 if diffs else 2, 2, sharey=first)]
-    for ax, metric, index in zip(axes, ("sr", "pwsr"), (0, 1)):
+    panels = len(metrics) + bool(diffs)
+    fig = plt.figure(figsize=(16 if panels == 3 else 10, height), layout="constrained")
+    first = fig.add_subplot(1, panels, 1)
+    axes = [first] + [fig.add_subplot(1, panels, 2, sharey=first)] * (len(metrics) == 2)
+    for ax, metric, index in zip(axes, metrics, (0, 1)):
         _plot_arms(ax, rows, metric, index)
-        ax.set_title(f"{metric.upper()} on {results['config']['split']}")
+        ax.set_title(f"{metric_label(metric)} on {results['config']['split']}")
     axes[0].set_yticks(np.arange(len(rows)), [_plot_label(r) for r in rows])
     axes[0].invert_yaxis()
-    plt.setp(axes[1].get_yticklabels(), visible=False)
-    handles, labels = axes[1].get_legend_handles_labels()
+    for ax in axes[1:]:
+        plt.setp(ax.get_yticklabels(), visible=False)
+    handles, labels = axes[-1].get_legend_handles_labels()
     if handles:  # below the panels, where it hides no point
         fig.legend(handles, labels, loc="outside lower left", ncol=2, fontsize=8, frameon=False)
     if diffs:
-        _plot_differences(fig.add_subplot(1, 3, 3), diffs, results)
+        _plot_differences(fig.add_subplot(1, panels, panels), diffs, results, first_metric)
     fig.suptitle(
         f"dialmat ablation, preset {results['config']['preset']!r}: mean, 95% two-level "
         "bootstrap CI, seeds as dots"
@@ -439,8 +487,11 @@ def _plot_label(row: dict[str, Any]) -> str:
     return row["label"] + (" (1 seed)" if row["seeds"] == 1 else "")
 
 
-def _plot_differences(ax, diffs: list[dict[str, Any]], results: dict[str, Any]) -> None:
-    """Paired SR differences with their intervals, and the zero line they are read against."""
+def _plot_differences(
+    ax, diffs: list[dict[str, Any]], results: dict[str, Any], metric: str = "sr"
+) -> None:
+    """Paired differences of the first main metric (SR) with their intervals, and the zero line
+    they are read against."""
     labels = arm_labels(results)
     y = np.arange(len(diffs))
     delta = np.array([c["delta"] for c in diffs])
@@ -451,7 +502,7 @@ def _plot_differences(ax, diffs: list[dict[str, Any]], results: dict[str, Any]) 
     names = [f"{labels.get(c['variant'], c['variant'])} - " for c in diffs]
     ax.set_yticks(y, [n + labels.get(c["reference"], c["reference"]) for n, c in zip(names, diffs)])
     ax.invert_yaxis()
-    ax.set_title("SR difference, paired")
+    ax.set_title(f"{metric_label(metric)} difference, paired")
     ax.locator_params(axis="x", nbins=5)
     ax.grid(axis="x", alpha=0.3)
 
@@ -490,14 +541,15 @@ def plot_robust(results: dict[str, Any], path: str | Path) -> bool:
         if all(row[m + "_ci"] is not None for m in columns):
             lo, hi = zip(*(row[m + "_ci"] for m in columns))
             ax.fill_between(x, lo, hi, color=colour, alpha=0.15, lw=0)
-    ax.set_ylabel("teacher-forced action accuracy")
+    ax.set_ylabel(kind_of(results).robust_axis)
     ax.legend(fontsize=8, frameon=False, loc="lower left")
-    ax.set_title("per arm: mean over seeds and demos, 95% two-level CI")
+    kind = kind_of(results)
+    ax.set_title(f"per arm: mean over seeds and {kind.robust_unit}s, 95% two-level CI")
     if pairs:
-        _plot_robust_differences(axes[0][1], pairs, columns, colour_of, arm_labels(results))
+        _plot_robust_differences(axes[0][1], pairs, columns, colour_of, arm_labels(results), kind)
     for ax in axes[0]:
         ax.set_xticks(x, ticks)
-        ax.set_xlabel("L2 PGD radius on all four input projections (a fraction of the clean r)")
+        ax.set_xlabel(f"L2 PGD radius on {kind.attacked} (a fraction of the clean r)")
         ax.grid(alpha=0.3)
     fig.suptitle(
         f"robust accuracy on {results['config']['split']}, preset {results['config']['preset']!r}"
@@ -508,7 +560,7 @@ def plot_robust(results: dict[str, Any], path: str | Path) -> bool:
     return True
 
 
-def _plot_robust_differences(ax, pairs, columns, colour_of, labels) -> None:
+def _plot_robust_differences(ax, pairs, columns, colour_of, labels, kind) -> None:
     """Paired robust-accuracy differences from one reference, a curve per arm with its 95%
     interval as error bars, against a zero line."""
     reference = pairs[0]["reference"]
@@ -529,7 +581,8 @@ def _plot_robust_differences(ax, pairs, columns, colour_of, labels) -> None:
     ax.set_xlim(x[0] - 0.5, x[-1] + 0.5)
     ax.set_ylabel(f"difference from {labels.get(reference, reference)}")
     ax.legend(fontsize=8, frameon=False, loc="upper left")
-    ax.set_title(f"paired, arm - {labels.get(reference, reference)}: demo by demo, 95% CI")
+    unit = kind.robust_unit
+    ax.set_title(f"paired, arm - {labels.get(reference, reference)}: {unit} by {unit}, 95% CI")
 
 
 def render(results: dict[str, Any], out: str | Path) -> list[Path]:

@@ -214,11 +214,13 @@ def test_bad_input_is_refused_before_any_work(tmp_path, env):
 
 def test_every_preset_is_a_valid_config():
     from benchmarks.config import PRESETS, resolve
+    from benchmarks.kinds import get_kind
     from policies.variants import BUILTIN_VARIANTS
 
-    for name in PRESETS.names():
-        for variant in BUILTIN_VARIANTS:
-            resolve(name, variant)  # raises on a bad field or value
+    for entry in PRESETS.entries():
+        kind = get_kind(entry.kind)
+        for variant in BUILTIN_VARIANTS if entry.kind == "embodied" else entry.variants:
+            kind.resolve(entry.name, variant, 0)  # raises on a bad field or value
     paper = resolve("paper", "dialmat").policy
     assert paper.d_model == 768 and ("clip-text", "arch", "ViT-L-14") in paper.encoder_options
     assert resolve("standard", "dialmat").task.preset == "standard"
@@ -312,6 +314,7 @@ def test_the_shared_stage_caches_what_a_capped_run_reads(tiny_dataset, tmp_path,
     """With train.max_demos, the features the ablation computes once are those of the capped
     training set, so a run's own tables read the cache and encode nothing."""
     from benchmarks.config import home as dialmat_home
+    from benchmarks.kinds import embodied
     from benchmarks.policy_data import demos_from_episodes
     from benchmarks.tasks import create_task
     from policies.data import Vocab, all_texts, cap_demos
@@ -320,9 +323,9 @@ def test_the_shared_stage_caches_what_a_capped_run_reads(tiny_dataset, tmp_path,
     overrides = {**SMALL, "train.max_demos": 5, "data": str(tiny_dataset)}
     config = _config(tiny_dataset, overrides=overrides)
     configs = list(config.runs().values())
-    splits = ablate._feature_splits(config, configs[0])
+    splits = embodied.feature_splits(config.split, configs[0])
     assert splits == ("train", "pseudo_valid", "pseudo_test")  # robust accuracy reads its demos
-    ablate._features(create_task("dialgrid"), configs, splits, progress=False)
+    embodied.features(create_task("dialgrid"), configs, splits, progress=False)
     cache = dialmat_home() / "features"
     written = sorted(cache.rglob("*"))
     task = create_task("dialgrid")

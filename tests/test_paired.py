@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from benchmarks import paired, report
+from benchmarks.kinds import get_kind
 
 
 def _exact_two_level(d: np.ndarray) -> np.ndarray:
@@ -197,7 +198,7 @@ def test_the_plot_zooms_to_the_data_and_marks_baseline_paper_and_few_seeds(tmp_p
     results = _results({"baseline": base, "dialmat": np.maximum(base, rng.random((3, 200)) < 0.1)})
     for run in results["runs"]:
         run["summary"] |= {"pwsr": run["summary"]["sr"] / 2, "questions_per_episode": 1.0}
-    results["variants"] = report.variant_rows(["baseline", "dialmat"])
+    results["variants"] = get_kind("embodied").arm_rows(["baseline", "dialmat"])
     rows = report.table_rows(results)
     ax = plt.figure().add_subplot()
     report._plot_arms(ax, rows, "sr", 0)

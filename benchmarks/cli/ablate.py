@@ -72,8 +72,9 @@ def add_parser(sub) -> None:
     )
     ab.add_argument(
         "--split",
-        default="pseudo_test",
-        help="where every run is evaluated (default pseudo_test; choose on pseudo_valid)",
+        default="",
+        help="where every run is evaluated (default: the preset kind's, pseudo_test for "
+        "dialgrid and heldout_test for text; choose on pseudo_valid or heldout_valid)",
     )
     ab.add_argument(
         "--questioner", default="learned", help="learned (default), never, all or appearance"
@@ -127,7 +128,7 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from benchmarks import ablate, paired
+    from benchmarks import ablate
     from benchmarks.config import preset_info
 
     if args.jobs is not None and args.jobs < 1:
@@ -150,7 +151,8 @@ def run(args: argparse.Namespace) -> int:
     own = preset_info(args.preset).references  # the preset's, e.g. decisive's random control
     if compare_to is not None:  # named: each must be an arm, before any work
         check_references(compare_to, config.variants)
-    references = tuple(compare_to) if compare_to is not None else own or paired.REFERENCES
+    default = own or config.kind.references
+    references = tuple(compare_to) if compare_to is not None else default
     results = ablate.ablate(
         config,
         args.out,

@@ -20,8 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-from benchmarks import run
-from benchmarks.config import RunConfig
+from benchmarks.kinds import DEFAULT, get_kind
 from benchmarks.tracking import Tracking
 
 LAUNCHERS = ("local", "ray")
@@ -29,20 +28,21 @@ LAUNCHERS = ("local", "ray")
 
 @dataclass(frozen=True)
 class RunTask:
-    """One run to launch: its arm and seed, its resolved config, and its folder."""
+    """One run to launch: its arm and seed, its resolved config, its folder and its kind."""
 
     variant: str
     seed: int
-    config: RunConfig | None
+    config: Any  # the kind's run config (a RunConfig for the embodied kind)
     folder: str
     split: str
     questioner: str
     device: str = "cpu"
     track: Tracking | None = None  # MLflow or TensorBoard, as it trains (benchmarks.tracking)
+    kind: str = DEFAULT  # of benchmarks.kinds
 
     @property
     def eval_file(self) -> Path:
-        return run.eval_file(self.folder, self.split, self.questioner)
+        return get_kind(self.kind).eval_file(self.folder, self.split, self.questioner)
 
 
 @dataclass(frozen=True)
@@ -72,11 +72,11 @@ class Launcher(Protocol):
 
 
 def stages_done(task: RunTask) -> int:
-    """How many of a run's stages (`console.STAGES`) its folder shows done: the performer
-    (`performer/done`), the Questioner (`questioner.pt`), the evaluation (its file). Read from
-    the folder, so it works wherever the run runs, on a filesystem the driver shares."""
-    folder = Path(task.folder)
-    marks = (folder / "performer" / "done", folder / "questioner.pt", task.eval_file)
+    """How many of a run's stages (its kind's `stages`) its folder shows done: for the embodied
+    kind the performer (`performer/done`), the Questioner (`questioner.pt`), the evaluation
+    (its file). Read from the folder, so it works wherever the run runs, on a filesystem the
+    driver shares."""
+    marks = get_kind(task.kind).stage_marks(task.folder, task.split, task.questioner)
     return sum(mark.exists() for mark in marks)
 
 

@@ -144,28 +144,22 @@ def _work(task: RunTask, reply: Connection) -> None:
 
 
 def run_task(task: RunTask, threads: int = 1) -> float:
-    """One run in a worker process: train (resuming), then evaluate; the config as resolved
-    by the parent, with `threads` torch threads. Returns the seconds taken."""
+    """One run in a worker process: train (resuming), then evaluate, as its kind does; the
+    config as resolved by the parent, with `threads` torch threads. Returns the seconds."""
     import torch
 
-    from benchmarks import run
     from benchmarks.console import one_line_warnings
+    from benchmarks.kinds import get_kind
 
     start = time.perf_counter()
     one_line_warnings()  # a worker's warnings read as the parent's do
     torch.set_num_threads(threads)  # runs are the parallelism; more would fight over the cores
     tracker = None
     if task.track is not None:
-        from benchmarks.tracking import catch_up, open_tracker
+        from benchmarks.tracking import open_tracker
 
         tracker = open_tracker(task.track, task.folder, task.config)
-    on_epoch = tracker.epochs if tracker else None
-    run.train_run(task.config, task.folder, progress=False, device=task.device, on_epoch=on_epoch)
-    if tracker:
-        catch_up(tracker, task.folder)
-    result = run.eval_run(
-        task.folder, task.split, task.questioner, progress=False, device=task.device
-    )
+    result = get_kind(task.kind).run(task, tracker)
     if tracker:
         tracker.final(result["summary"])
         tracker.close()

@@ -1,0 +1,282 @@
+"""One text run: fine-tune a sequence classifier through the Hugging Face Trainer, then measure it.
+
+A run folder holds `run.json` (the config, the versions), `trainer/` (the Trainer's
+checkpoints while it trains: a killed run resumes from the last one, bit for bit, the
+method's state included), then `model/` with `model/done` once training has finished, then
+`eval/<split>.json`. The evaluation file has, per example, clean correctness on the evaluated
+split (`heldout_acc`) and on the seen test (`seen_acc`), as `units`, and robust correctness at
+each radius of `eval.robust_radii` (`robust`, in the block `benchmarks.metrics.demo_values`
+reads, one step per example). Every file is written atomically.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from benchmarks.kinds.text.config import TextRunConfig
+from benchmarks.lock import folder_lock
+from encoders.shared.atomic import atomic_write_json, atomic_write_text
+from policies.overrides import ConfigError, differences, from_data, to_data
+
+FORMAT = 1  # of a text run's run.json
+SITE = "input_embeddings"  # where the methods train and the attack perturbs
+
+
+class TextRunFolderError(ValueError):
+    """The folder holds another run, or is not a finished one."""
+
+
+def train(config: TextRunConfig, out: str | Path, progress: bool = False, device: str = "cpu"):
+    """Fine-tune the run's model into `out` (resuming a killed run); a folder of another run
+    is refused, naming what differs."""
+    from benchmarks.tasks.wording import load_examples
+
+    out = Path(out)
+    with folder_lock(out):
+        examples = load_examples(config.data, "train")  # a missing split fails before a write
+        _claim(out, config)
+        if (out / "model" / "done").exists():
+            return
+        tokenizer = make_tokenizer(config, [e.text for e in examples])
+        torch.manual_seed(config.seed)  # the head's initial weights
+        model = make_model(config, tokenizer)
+        trainer = _trainer(config, model, tokenizer, examples, out / "trainer", progress, device)
+        trainer.train(resume_from_checkpoint=_last_checkpoint(out / "trainer"))
+        staging = out / "model.partial"
+        shutil.rmtree(staging, ignore_errors=True)
+        trainer.save_model(str(staging))
+        tokenizer.save_pretrained(str(staging))
+        atomic_write_json(staging / "history.json", {"log": trainer.state.log_history})
+        shutil.rmtree(out / "model", ignore_errors=True)
+        staging.rename(out / "model")
+        atomic_write_text(out / "model" / "done", "")
+        shutil.rmtree(out / "trainer", ignore_errors=True)  # its checkpoints: no longer needed
+
+
+def evaluate(config: TextRunConfig, out: str | Path, split: str, progress: bool = False):
+    """Measure the trained run on `split` (and the seen test); writes and returns its eval
+    file. A finished evaluation is read back, not repeated."""
+    from benchmarks.metrics import robust_summary
+    from benchmarks.tasks.wording import load_examples
+    from mat.integrations.transformers import classifier_robust_accuracy
+
+    out = Path(out)
+    path = eval_file(out, split)
+    if path.is_file():
+        return json.loads(path.read_text())
+    if not (out / "model" / "done").exists():
+        raise TextRunFolderError(f"{out}: training has not finished; train it first")
+    model, tokenizer = load_model(out)
+    e = config.eval
+    units: dict[str, Any] = {}
+    result: dict[str, Any] = {"run": {"format": FORMAT, "config": to_data(config)}, "split": split}
+    radii = [0.0, *e.robust_radii]
+    for metric, name in (("heldout_acc", split), ("seen_acc", e.seen_split)):
+        examples = load_examples(config.data, name)
+        attacked = metric == "heldout_acc" and e.robust_radii
+        measured = classifier_robust_accuracy(
+            model,
+            batches(tokenizer, examples, e.batch_size, config.model.max_length),
+            radii if attacked else [0.0],
+            steps=e.attack_steps,
+            seed=config.seed,
+        )
+        correct = measured.correct.to(torch.int64)
+        keys = [x.key for x in examples]
+        units[metric] = {"keys": keys, "values": correct[:, 0].tolist()}
+        if attacked:
+            result["robust"] = {
+                "attack": {
+                    "radii": list(e.robust_radii),
+                    "steps": e.attack_steps,
+                    "norm": "l2",
+                    "sets": {"all": [SITE]},
+                },
+                "demos": [
+                    {"key": k, "steps": 1, "clean": c[0], "robust": {"all": c[1:]}}
+                    for k, c in zip(keys, correct.tolist())
+                ],
+            }
+    result["units"] = units
+    summary = {"examples": len(units["heldout_acc"]["keys"])}
+    summary |= {m: sum(u["values"]) / len(u["values"]) for m, u in units.items()}
+    if "robust" in result:
+        summary |= robust_summary(result["robust"])
+    result["summary"] = summary
+    atomic_write_json(path, result)
+    if not config.train.keep_model:
+        shutil.rmtree(out / "model", ignore_errors=True)
+        atomic_write_text(out / "model.removed", "the weights were deleted once evaluated\n")
+    return result
+
+
+def _last_checkpoint(folder: Path) -> str | None:
+    """The Trainer's latest checkpoint in `folder` (a killed run's), or None."""
+    from transformers.trainer_utils import get_last_checkpoint
+
+    return get_last_checkpoint(str(folder)) if folder.is_dir() else None
+
+
+def eval_file(out: str | Path, split: str) -> Path:
+    return Path(out) / "eval" / f"{split}.json"
+
+
+def make_tokenizer(config: TextRunConfig, corpus: list[str]):
+    """MiniLM's WordPiece tokenizer, or (random weights) one built from the training sentences."""
+    if config.model.pretrained:
+        from transformers import AutoTokenizer
+
+        from encoders.minilm import packaged_folder
+
+        return AutoTokenizer.from_pretrained(str(packaged_folder()))
+    from encoders.deberta import train_tokenizer
+
+    return train_tokenizer(sorted(set(corpus)))
+
+
+def make_model(config: TextRunConfig, tokenizer):
+    """A BERT sequence classifier over the task's labels: MiniLM's weights, or from a config."""
+    from transformers import BertConfig, BertForSequenceClassification
+
+    from benchmarks.tasks.wording import LABELS
+
+    m = config.model
+    if m.pretrained:
+        from transformers.utils import logging
+
+        from encoders.minilm import packaged_folder
+
+        verbosity = logging.get_verbosity()
+        logging.set_verbosity_error()  # the new head's "newly initialized" report, every run
+        try:
+            return BertForSequenceClassification.from_pretrained(
+                str(packaged_folder()), num_labels=len(LABELS)
+            )
+        finally:
+            logging.set_verbosity(verbosity)
+    bert = BertConfig(
+        vocab_size=len(tokenizer),
+        hidden_size=m.hidden_size,
+        num_hidden_layers=m.layers,
+        num_attention_heads=m.heads,
+        intermediate_size=m.intermediate_size,
+        max_position_embeddings=max(64, m.max_length),
+        num_labels=len(LABELS),
+        pad_token_id=tokenizer.pad_token_id,
+    )
+    return BertForSequenceClassification(bert)
+
+
+def load_model(out: Path):
+    """The fine-tuned model (eval mode) and its tokenizer, from `out/model`."""
+    from transformers import AutoTokenizer, BertForSequenceClassification
+
+    folder = out / "model"
+    if not folder.is_dir():
+        raise TextRunFolderError(
+            f"{out}: its weights are gone (deleted once evaluated, train.keep_model=false); "
+            "train it again with --restart to measure it anew"
+        )
+    model = BertForSequenceClassification.from_pretrained(str(folder)).eval()
+    return model, AutoTokenizer.from_pretrained(str(folder))
+
+
+def batches(tokenizer, examples, size: int, max_length: int):
+    """The examples as the model's batches, in order, each with its labels."""
+    for start in range(0, len(examples), size):
+        chunk = examples[start : start + size]
+        batch = tokenizer(
+            [x.text for x in chunk],
+            padding=True,
+            truncation=True,
+            max_length=max_length,
+            return_tensors="pt",
+        )
+        batch.pop("token_type_ids", None)
+        batch["labels"] = torch.tensor([x.label for x in chunk])
+        yield dict(batch)
+
+
+class _Examples(torch.utils.data.Dataset):
+    """Tokenized training examples, one dict each (the collator pads a batch)."""
+
+    def __init__(self, tokenizer, examples, max_length: int):
+        enc = tokenizer([x.text for x in examples], truncation=True, max_length=max_length)
+        self.rows = [
+            {"input_ids": ids, "attention_mask": mask, "labels": x.label}
+            for ids, mask, x in zip(enc["input_ids"], enc["attention_mask"], examples)
+        ]
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __getitem__(self, i: int) -> dict:
+        return self.rows[i]
+
+
+def _trainer(config, model, tokenizer, examples, folder: Path, progress: bool, device: str):
+    from transformers import DataCollatorWithPadding, Trainer, TrainingArguments
+
+    from mat.integrations.transformers import AdversarialHFTrainer
+
+    t = config.train
+    args = TrainingArguments(
+        output_dir=str(folder),
+        num_train_epochs=t.epochs,
+        per_device_train_batch_size=t.batch_size,
+        learning_rate=t.lr,
+        weight_decay=t.weight_decay,
+        warmup_steps=t.warmup_ratio,  # a float in [0, 1): a ratio of the steps (transformers 5)
+        lr_scheduler_type="linear",
+        seed=t.seed,
+        data_seed=t.seed,
+        save_strategy="steps",
+        save_steps=t.save_steps,
+        save_total_limit=1,
+        logging_steps=t.save_steps,
+        report_to=[],
+        disable_tqdm=not progress,
+        dataloader_num_workers=0,
+        use_cpu=device == "cpu",
+    )
+    kwargs = dict(
+        model=model,
+        args=args,
+        train_dataset=_Examples(tokenizer, examples, config.model.max_length),
+        data_collator=DataCollatorWithPadding(tokenizer),
+    )
+    if not config.method.name:
+        return Trainer(**kwargs)
+    return AdversarialHFTrainer(
+        **kwargs,
+        perturbation=config.method.name,
+        perturbation_config=config.method.perturbation_config(),
+    )
+
+
+def _claim(out: Path, config: TextRunConfig) -> None:
+    """Write run.json, or check that the one there is this run's."""
+    from benchmarks.run import versions
+
+    path = out / "run.json"
+    if path.exists():
+        try:
+            info = json.loads(path.read_text())
+            existing = from_data(TextRunConfig, info["config"])
+        except (ValueError, KeyError, ConfigError) as exc:
+            raise TextRunFolderError(
+                f"{path} cannot be read ({exc}); remove the folder, or pass --restart"
+            ) from None
+        if existing == config:
+            return
+        diff = differences(to_data(config), to_data(existing))
+        raise TextRunFolderError(
+            f"{out} holds another run (differs in: {', '.join(diff)}); pass --restart to start "
+            "over there, or another --out"
+        )
+    atomic_write_json(path, {"format": FORMAT, "config": to_data(config), "versions": versions()})
