@@ -23,13 +23,16 @@ examples:
   dialmat data --preset quick --out data/quick
                                     again on a finished one: its files checked against the
                                     manifest's checksums, damaged ones generated again
+  dialmat data --task wording --preset tiny --out data/wording-tiny
+                                    the text-classification task's examples and their shift
 """,
     )
     data.add_argument("--task", default="dialgrid", help="a task that generates data")
     data.add_argument(
         "--preset",
-        default="quick",
-        help="quick (default), quick-template, quick-large-unseen, standard or tiny",
+        default=None,
+        help="the task's data preset (default: its first; `dialmat tasks` lists them): dialgrid's "
+        "quick (default), quick-template, quick-large-unseen, standard or tiny",
     )
     data.add_argument("--out", required=True, help="the dataset folder")
     data.add_argument("--jobs", type=int, default=None, help="worker processes (default: cores)")
@@ -54,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
     task = create_task(args.task)
     if not task.presets:
         raise ValueError(f"task {args.task!r} does not generate data")
+    args.preset = args.preset or task.presets[0]
     if args.preset not in task.presets:
         raise ValueError(
             f"task {args.task!r} has no preset {args.preset!r}; valid: " + ", ".join(task.presets)
@@ -73,6 +77,10 @@ def run(args: argparse.Namespace) -> int:
         )
     except TypeError as exc:  # a value of the wrong type for the task's config
         raise ValueError(str(exc)) from None
+    describe = getattr(task, "describe", None)  # a task of examples, not trajectories, says
+    if describe is not None:  # what it wrote and its shift itself
+        print(describe(args.out, manifest))
+        return 0
     for split, ids in manifest["splits"].items():
         episodes = manifest["subgoal_episodes"].get(split)
         extra = f", {episodes} subgoal episodes" if episodes is not None else ""

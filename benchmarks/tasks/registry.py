@@ -1,7 +1,7 @@
 """Task names -> factories, filled by plugins through `register_tasks(register)`.
 
-The built-ins (dialgrid, dialfred) are plugins too; a third party adds a task from an installed
-distribution's `dialmat.tasks` entry point, the same way.
+The built-ins (dialgrid, dialfred, wording) are plugins too; a third party adds a task from an
+installed distribution's `dialmat.tasks` entry point, the same way.
 """
 
 from __future__ import annotations
@@ -15,7 +15,11 @@ from encoders.shared.registry import (
     require_callable,
 )
 
-DEFAULT_PLUGINS = ("benchmarks.tasks.dialgrid", "benchmarks.tasks.dialfred")
+DEFAULT_PLUGINS = (
+    "benchmarks.tasks.dialgrid",
+    "benchmarks.tasks.dialfred",
+    "benchmarks.tasks.wording",
+)
 
 TaskInfo = Entry  # .value is the factory
 
@@ -56,7 +60,8 @@ def create_task(name: str) -> Task:
     >>> try:
     ...     create_task("dialgridd")
     ... except UnknownTaskError as exc:
-    ...     print(exc)
-    Unknown task 'dialgridd'. Did you mean: dialgrid, dialfred? Available: dialfred, dialgrid
+    ...     print(*str(exc).split("? "), sep="?\\n")
+    Unknown task 'dialgridd'. Did you mean: dialgrid, dialfred?
+    Available: dialfred, dialgrid, wording
     """
     return TASKS.get(name).value()
