@@ -197,18 +197,23 @@ def check_dialmat(argv: list[str], where: str) -> None:
     from benchmarks.cli import build_parser
     from benchmarks.cli.common import names, run_overrides
     from benchmarks.config import PRESETS, preset_info, resolve
+    from benchmarks.kinds import get_kind
     from benchmarks.tasks import SPLITS, create_task, task_infos
+    from benchmarks.tasks.wording import SPLITS as WORDING_SPLITS
     from policies.variants import VARIANTS
 
     try:
         args = build_parser().parse_args(argv)
     except SystemExit:
         pytest.fail(f"{where}: `dialmat {shlex.join(argv)}` does not parse")
+    preset = getattr(args, "preset", None)
+    kind = get_kind(preset_info(preset).kind) if preset in PRESETS.names() else None
     variants = set(VARIANTS.names())
+    if kind is not None and kind.name != "embodied":
+        variants = {row["name"] for row in kind.arm_rows(preset_info(preset).variants)}
     task = getattr(args, "task", None)
     if task is not None:
         assert task in {t.name for t in task_infos()}, f"{where}: no task {task!r}"
-    preset = getattr(args, "preset", None)
     if args.command == "data":
         presets = create_task(args.task).presets
         assert preset in presets, f"{where}: task {args.task!r} has no data preset {preset!r}"
@@ -220,8 +225,9 @@ def check_dialmat(argv: list[str], where: str) -> None:
         unknown = set(listed) - variants
         assert not unknown, f"{where}: --{option.replace('_', '-')} names no variant {unknown}"
     split = getattr(args, "split", None)
-    if split is not None:
-        assert split in SPLITS, f"{where}: no split {split!r}"
+    if split:  # "" is the kind's default
+        valid = SPLITS if kind is None or kind.name == "embodied" else WORDING_SPLITS
+        assert split in valid, f"{where}: no split {split!r}"
     if args.command in ("train", "ablate"):  # every --set reaches a field, for every arm
         if args.command == "train":
             arms = [args.variant]
@@ -230,7 +236,7 @@ def check_dialmat(argv: list[str], where: str) -> None:
         else:
             arms = list(preset_info(args.preset).variants)
         for arm in arms:
-            resolve(args.preset, arm, 0, run_overrides(args))
+            (kind.resolve if kind else resolve)(args.preset, arm, 0, run_overrides(args))
 
 
 @pytest.mark.parametrize("page", pages_with("bash"))

@@ -114,7 +114,7 @@ class EvalConfig:
 
     seen_split: str = "test"
     # fractions of each example's clean embedding norm r; every arm attacked alike
-    robust_radii: tuple[float, ...] = (0.01, 0.03, 0.1, 0.3)
+    robust_radii: tuple[float, ...] = (0.001, 0.003, 0.01, 0.03)
     attack_steps: int = 3
     batch_size: int = 64
 

@@ -142,13 +142,14 @@ def make_tokenizer(config: TextRunConfig, corpus: list[str]):
 def make_model(config: TextRunConfig, tokenizer):
     """A BERT sequence classifier over the task's labels: MiniLM's weights, or from a config."""
     from transformers import BertConfig, BertForSequenceClassification
+    from transformers.utils import logging
+
+    logging.disable_progress_bar()  # "Loading weights" and "Writing model shards", every run
 
     from benchmarks.tasks.wording import LABELS
 
     m = config.model
     if m.pretrained:
-        from transformers.utils import logging
-
         from encoders.minilm import packaged_folder
 
         verbosity = logging.get_verbosity()
@@ -220,7 +221,7 @@ class _Examples(torch.utils.data.Dataset):
 
 
 def _trainer(config, model, tokenizer, examples, folder: Path, progress: bool, device: str):
-    from transformers import DataCollatorWithPadding, Trainer, TrainingArguments
+    from transformers import DataCollatorWithPadding, PrinterCallback, Trainer, TrainingArguments
 
     from mat.integrations.transformers import AdversarialHFTrainer
 
@@ -251,12 +252,16 @@ def _trainer(config, model, tokenizer, examples, folder: Path, progress: bool, d
         data_collator=DataCollatorWithPadding(tokenizer),
     )
     if not config.method.name:
-        return Trainer(**kwargs)
-    return AdversarialHFTrainer(
-        **kwargs,
-        perturbation=config.method.name,
-        perturbation_config=config.method.perturbation_config(),
-    )
+        trainer = Trainer(**kwargs)
+    else:
+        trainer = AdversarialHFTrainer(
+            **kwargs,
+            perturbation=config.method.name,
+            perturbation_config=config.method.perturbation_config(),
+        )
+    if not progress:  # without its bar the Trainer prints every log dict: the history has them
+        trainer.remove_callback(PrinterCallback)
+    return trainer
 
 
 def _claim(out: Path, config: TextRunConfig) -> None:
