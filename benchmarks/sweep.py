@@ -1,14 +1,16 @@
 """A budget sweep's tables: each method's points, each paired with one reference arm, and the
-rule that picks each method's budget (docs/notes/budgets.md).
+rule that picks each method's budget (docs/notes/budgets.md; the text kind's: the text guide).
 
 A sweep is a folder of ablations, one per point, named `<method>-<budget>` (`freelb-0.03`), and
-the reference's, `no-mat`, all on the same split, seeds and episodes. A point holds one arm,
-which is paired with the reference arm (`report.merge`), episode by episode within a seed. An
-optional `plan.json` ({method: [budgets]}) names the points planned, so that a point not started
-yet counts as unfinished and its method gets no budget before it has run.
+the reference's (`no-mat` for the embodied kind, `plain` for text), all on the same split,
+seeds and units. A point holds one arm, which is paired with the reference arm
+(`report.merge`), unit by unit within a seed, on the kind's first metric (SR; held-out
+accuracy). An optional `plan.json` ({method: [budgets]}) names the points planned, so that a
+point not started yet counts as unfinished and its method gets no budget before it has run.
 
-The rule (docs/notes/budgets.md): a method's budget is the point with the highest mean SR, a
-tie at three decimals going to the smaller budget.
+The rule: a method's budget is the point with the highest mean of that metric, a tie at three
+decimals going to the smaller budget. `edge` says whether the choice is interior (a point with
+a lower mean on each side) or at an end of the method's grid.
 
 >>> choose({"moment": {0.003: 0.3504, 0.03: 0.3496}, "r3f": {0.0003: 0.31, 0.003: 0.3102}})
 {'moment': 0.003, 'r3f': 0.0003}
@@ -24,8 +26,9 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks import paired, report, results_file
+from benchmarks.kinds import kind_of
 
-REFERENCE = "no-mat"  # the folder of the reference arm
+REFERENCES = ("no-mat", "plain")  # the folder of the reference arm: the embodied kind's, text's
 PLAN = "plan.json"  # optional: {method: [budgets]}, the points planned
 POINT = re.compile(r"^(?P<method>[a-z0-9_]+(?:-[a-z0-9_]+)*?)-(?P<budget>\d[\d.e+-]*)$")
 
@@ -46,14 +49,16 @@ def load(folder: str | Path) -> tuple[list[Point], dict[str, Any], list[str]]:
     and the names of the points not finished yet (no results.json, or runs missing from it:
     the rule reads mean SRs, so their methods get no budget until they finish)."""
     folder = Path(folder)
-    reference = folder / REFERENCE
-    if not (reference / "results.json").is_file():
+    found = [folder / name for name in REFERENCES if (folder / name / "results.json").is_file()]
+    if len(found) != 1:
+        names = " or ".join(f"{name}/results.json" for name in REFERENCES)
         raise FileNotFoundError(
-            f"{folder}: no {REFERENCE}/results.json; a sweep pairs every point with one "
-            f"reference arm in {reference}"
+            f"{folder}: {'no' if not found else 'more than one'} {names}; a sweep pairs every "
+            "point with one reference arm there"
         )
+    reference = found[0]
     points, pending = [], []
-    for sub in sorted(p for p in folder.iterdir() if p.is_dir() and p.name != REFERENCE):
+    for sub in sorted(p for p in folder.iterdir() if p.is_dir() and p.name not in REFERENCES):
         match = POINT.match(sub.name)
         if not match:
             raise ValueError(
@@ -79,23 +84,32 @@ def load(folder: str | Path) -> tuple[list[Point], dict[str, Any], list[str]]:
     return points, results_file.load(reference), pending
 
 
+def metric(reference: dict[str, Any]) -> str:
+    """What the sweep chooses by: the kind's first metric (SR; held-out accuracy)."""
+    return report.main_metrics(reference)[0]
+
+
 def rows(points: list[Point], reference: dict[str, Any]) -> list[dict[str, Any]]:
-    """Per point: its mean SR with its interval, and its paired SR difference from the
-    reference arm (`paired.difference`: interval, p and MDE)."""
-    ref = reference["config"]["variants"][0]
+    """Per point: its mean of the sweep's `metric` (`value`) with its interval, its paired
+    difference from the reference arm (`paired.difference`: interval, p and MDE), and its
+    robust accuracy per radius where measured (`robust`: metric -> (mean, interval))."""
+    ref, name = reference["config"]["variants"][0], metric(reference)
     out = []
     for point in points:
         merged = report.merge(point.results, reference, str(point.folder))
         (arm,) = [r for r in report.table_rows(merged) if r["variant"] == point.variant]
-        mine, theirs = paired.paired_arrays(merged, point.variant, ref, "sr")
+        mine, theirs = paired.paired_arrays(merged, point.variant, ref, name)
+        robust = {m: (arm[m], arm[m + "_ci"]) for m in report.robust_columns(merged)}
         out.append(
             {
                 "method": point.method,
                 "budget": point.budget,
                 "variant": point.variant,
                 "seeds": arm["seeds"],
-                "sr": arm["sr"],
-                "sr_ci": arm["sr_ci"],
+                "metric": name,
+                "value": arm[name],
+                "value_ci": arm[name + "_ci"],
+                "robust": {m: v for m, v in robust.items() if v[0] is not None},
                 "vs_reference": paired.difference(mine, theirs),
             }
         )
@@ -103,9 +117,40 @@ def rows(points: list[Point], reference: dict[str, Any]) -> list[dict[str, Any]]
 
 
 def choose(means: Mapping[str, Mapping[float, float]]) -> dict[str, float]:
-    """The rule: per method, the budget of the highest mean SR rounded to three decimals, a tie
+    """The rule: per method, the budget of the highest mean rounded to three decimals, a tie
     going to the smaller budget."""
     return {method: min(by, key=lambda b: (-round(by[b], 3), b)) for method, by in means.items()}
+
+
+def edge(by: Mapping[float, float], chosen: float) -> str:
+    """Where the chosen budget lies in its method's grid: "interior" (a point on each side
+    with a lower mean, at three decimals), else "lowest" or "highest" (no lower point on that
+    side: the grid should go on there, or stop at a floor that is stated).
+
+    >>> edge({0.001: 0.30, 0.003: 0.35, 0.01: 0.31}, 0.003)
+    'interior'
+    >>> edge({0.001: 0.36, 0.003: 0.35}, 0.001)
+    'lowest'
+    """
+    best = round(by[chosen], 3)
+    below = [b for b in by if b < chosen and round(by[b], 3) < best]
+    above = [b for b in by if b > chosen and round(by[b], 3) < best]
+    if below and above:
+        return "interior"
+    return "lowest" if not below else "highest"
+
+
+def _chosen(budget: float, where: str) -> str:
+    """A chosen budget as the table shows it, with where it lies when not interior."""
+    return f"{budget:g}" + ("" if where == "interior" else f" ({where} of its grid)")
+
+
+def means_of(table: list[dict[str, Any]]) -> dict[str, dict[float, float]]:
+    """method -> budget -> mean of the sweep's metric, from `rows`."""
+    means: dict[str, dict[float, float]] = {}
+    for row in table:
+        means.setdefault(row["method"], {})[row["budget"]] = row["value"]
+    return means
 
 
 def format_sweep(
@@ -114,17 +159,20 @@ def format_sweep(
     """The sweep's two tables: SR per method and budget with the budget chosen (none yet for a
     method with a point in `pending`), then every point's paired difference from the
     reference."""
-    means: dict[str, dict[float, float]] = {}
-    for row in table:
-        means.setdefault(row["method"], {})[row["budget"]] = row["sr"]
+    means = means_of(table)
     waiting = {POINT.match(name)["method"] for name in pending}
-    chosen = {m: (f"{b:g}" if m not in waiting else "not yet") for m, b in choose(means).items()}
+    chosen = {
+        m: "not yet" if m in waiting else _chosen(b, edge(means[m], b))
+        for m, b in choose(means).items()
+    }
     budgets = sorted({row["budget"] for row in table})
+    name = metric(reference)
+    label, units = report.metric_label(name), kind_of(reference).unit + "s"
     ref = report.table_rows(reference)[0]
     split = reference["config"]["split"]
     lines = [
-        f"mean SR on {split} per budget (a fraction of the clean norm r; `-`: not a point of "
-        f"that method); the reference, {ref['label']}: {ref['sr']:.3f}",
+        f"mean {label} on {split} per budget (a fraction of the clean norm r; `-`: not a point "
+        f"of that method); the reference, {ref['label']}: {ref[name]:.3f}",
         "",
         "| method | " + " | ".join(f"{b:g} r" for b in budgets) + " | chosen |",
         "| --- | " + " | ".join("---" for _ in budgets) + " | --- |",
@@ -134,20 +182,20 @@ def format_sweep(
         lines.append(f"| {method} | {' | '.join(cells)} | {chosen[method]} |")
     lines += [
         "",
-        f"paired SR difference, point - {ref['label']}, on the same seeds and episodes [95% "
-        "two-level bootstrap CI]; p one-sided; MDE at 80% power",
+        f"paired {label} difference, point - {ref['label']}, on the same seeds and {units} "
+        "[95% two-level bootstrap CI]; p one-sided; MDE at 80% power",
         "",
-        "| method | budget | arm | seeds | SR | difference | p | MDE |",
+        f"| method | budget | arm | seeds | {label} | difference | p | MDE |",
         "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for row in table:
         d = row["vs_reference"]
         if d["ci_low"] is None:
             raise ValueError(f"{row['method']}-{row['budget']:g}: one seed has no interval")
-        lo, hi = row["sr_ci"]
+        lo, hi = row["value_ci"]
         lines.append(
             f"| {row['method']} | {row['budget']:g} | `{row['variant']}` | {row['seeds']} | "
-            f"{row['sr']:.3f} [{lo:.3f}, {hi:.3f}] | {report.format_difference(d)} | "
+            f"{row['value']:.3f} [{lo:.3f}, {hi:.3f}] | {report.format_difference(d)} | "
             f"{d['p_value']:.3f} | {d['mde']:.3f} |"
         )
     if pending:

@@ -51,13 +51,13 @@ def test_the_sweep_pairs_each_point_and_applies_the_rule(tmp_path, capsys):
     table = sweep.rows(points, reference)
     # freelb 0.03 - w/o MAT: seed 0 solves 2 more of 4, seed 1 none: (2/4 + 0) / 2
     assert table[1]["vs_reference"]["delta"] == pytest.approx(0.25)
-    assert table[1]["sr"] == pytest.approx((3 / 4 + 1 / 4) / 2)
+    assert table[1]["value"] == pytest.approx((3 / 4 + 1 / 4) / 2) and table[1]["metric"] == "sr"
     means = {"freelb": {0.003: 0.375, 0.03: 0.5}, "r3f": {0.0003: 0.375, 0.003: 0.375}}
     assert sweep.choose(means) == {"freelb": 0.03, "r3f": 0.0003}
     assert main(["sweep", str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    assert "| freelb | - | 0.375 | 0.500 | 0.03 |" in out
-    assert "| r3f | 0.375 | 0.375 | - | 0.0003 |" in out
+    assert "| freelb | - | 0.375 | 0.500 | 0.03 (highest of its grid) |" in out
+    assert "| r3f | 0.375 | 0.375 | - | 0.0003 (lowest of its grid) |" in out
     assert "Not finished: smart-3." in out
     # a plan names a point not started: its method gets no budget yet
     (tmp_path / "plan.json").write_text(json.dumps({"freelb": [0.003, 0.03, 0.3]}))
@@ -71,7 +71,7 @@ def test_the_sweep_pairs_each_point_and_applies_the_rule(tmp_path, capsys):
 
 
 def test_a_folder_that_is_not_a_sweep_is_named(tmp_path):
-    with pytest.raises(FileNotFoundError, match="no no-mat/results.json"):
+    with pytest.raises(FileNotFoundError, match="no no-mat/results.json or plain/results.json"):
         sweep.load(tmp_path)
     _ablation(tmp_path / "no-mat", "dialmat-no-mat", np.array([[1, 0], [0, 1]]))
     (tmp_path / "notes").mkdir()
@@ -102,7 +102,7 @@ def test_the_decisive_preset_runs_each_method_at_the_budget_its_sweep_chose():
     assert not pending, f"the sweep has points to run: {pending}"
     means: dict = {}
     for row in sweep.rows(points, reference):
-        means.setdefault(row["method"], {})[row["budget"]] = row["sr"]
+        means.setdefault(row["method"], {})[row["budget"]] = row["value"]
     chosen = sweep.choose(means)
     for method, (variants, mat_family) in ARMS.items():
         for variant in variants:
