@@ -118,6 +118,20 @@ class _Deferred:
             self._tracker.close()
 
 
+FINAL = ("sr", "pwsr", "heldout_acc", "seen_acc")  # a run's headline numbers, of either kind
+
+
+def final_metrics(summary: dict[str, Any]) -> dict[str, float]:
+    """What a finished run logs: its kind's headline numbers (SR and PWSR; held-out and seen
+    accuracy), then its robust accuracy at each radius where measured.
+
+    >>> final_metrics({"sr": 0.5, "pwsr": 0.25, "episodes": 9, "rob@0.01": 0.75})
+    {'sr': 0.5, 'pwsr': 0.25, 'rob@0.01': 0.75}
+    """
+    keys = [k for k in FINAL if k in summary] + [k for k in summary if k.startswith("rob")]
+    return {k: float(summary[k]) for k in keys}
+
+
 def catch_up(tracker, folder: str | Path) -> None:
     """After training: every epoch of the run's history.json that `tracker` has not logged,
     such as those of a stage that a killed run finished before it could log them."""
@@ -194,7 +208,7 @@ class MlflowTracker:
     def final(self, summary: dict[str, Any]) -> None:
         stamp = int(time.time() * 1000)
         Metric = self._entities.Metric
-        metrics = [Metric(k, float(summary[k]), stamp, 0) for k in ("sr", "pwsr") if k in summary]
+        metrics = [Metric(k, v, stamp, 0) for k, v in final_metrics(summary).items()]
         self.client.log_batch(self.run_id, metrics=metrics)
         self.client.set_terminated(self.run_id)
 
@@ -220,9 +234,8 @@ class TensorboardTracker:
         self.writer.flush()
 
     def final(self, summary: dict[str, Any]) -> None:
-        for key in ("sr", "pwsr"):
-            if key in summary:
-                self.writer.add_scalar(f"eval/{key}", float(summary[key]), 0)
+        for key, value in final_metrics(summary).items():
+            self.writer.add_scalar(f"eval/{key}", value, 0)
         self.writer.flush()
 
     def close(self) -> None:
