@@ -71,7 +71,9 @@ class ModelConfig:
 class TrainConfig:
     """The Hugging Face Trainer's schedule (AdamW, linear decay after warm-up)."""
 
-    epochs: float = 2.0
+    # 1.5: on heldout_valid plain fine-tuning scored 0.195 after 1 epoch, 0.253 after 1.5 and
+    # 0.255 after 2 (seed 0; valid, seen wordings: 1.000 from 1 epoch), and 2 cost 1.3x 1.5
+    epochs: float = 1.5
     batch_size: int = 32
     lr: float = 5e-5
     weight_decay: float = 0.01

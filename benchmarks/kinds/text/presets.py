@@ -25,7 +25,12 @@ BUILTIN = {  # name -> (overrides, seeds, description)
         "all-MiniLM-L6-v2 fine-tuned through the Hugging Face Trainer, 9 arms; ~3 h on 2 cores",
     ),
     "text-sweep": (
-        {"task": {"name": "wording", "preset": "standard"}},
+        {
+            "task": {"name": "wording", "preset": "standard"},
+            # the frontier's radius alone, and seen accuracy on valid: the sweep reads neither
+            # test split
+            "eval": {"robust_radii": (0.01,), "seen_split": "valid"},
+        },
         3,
         "the text preset's runs for a budget sweep on heldout_valid (--split heldout_valid)",
     ),
