@@ -201,3 +201,70 @@ def format_sweep(
     if pending:
         lines += ["", f"Not finished: {', '.join(pending)}."]
     return "\n".join(lines)
+
+
+def plot_frontier(
+    table: list[dict[str, Any]], reference: dict[str, Any], path: str | Path, robust: str
+) -> bool:
+    """The trade-off each budget buys, as a PNG: per method a line through its budgets, the
+    sweep's metric (held-out accuracy, SR) against robust accuracy at one radius (`robust`, a
+    metric name such as "rob@0.01"), each point with its two intervals; the reference arm a
+    star with its own. False without matplotlib, or when no point measured `robust`. A point
+    up and to the right of the star is both more robust and better."""
+    points = [row for row in table if robust in row["robust"]]
+    ref = report.table_rows(reference)[0]
+    if not points or ref.get(robust) is None:
+        return False
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    name = metric(reference)
+    fig, ax = plt.subplots(figsize=(9, 6.5), layout="constrained")
+    colours = plt.get_cmap("tab10")
+    for i, method in enumerate(dict.fromkeys(row["method"] for row in points)):
+        rows = sorted((r for r in points if r["method"] == method), key=lambda r: r["budget"])
+        x = [r["robust"][robust][0] for r in rows]
+        y = [r["value"] for r in rows]
+        xerr = _errors(x, [r["robust"][robust][1] for r in rows])
+        yerr = _errors(y, [r["value_ci"] for r in rows])
+        ax.errorbar(x, y, xerr=xerr, yerr=yerr, fmt="o-", ms=4, lw=1, capsize=2, alpha=0.85,
+                    color=colours(i % 10), label=method)  # fmt: skip
+        for r, xi, yi in zip(rows, x, y):
+            ax.annotate(f"{r['budget']:g}", (xi, yi), fontsize=6, xytext=(3, 3),
+                        textcoords="offset points", color=colours(i % 10))  # fmt: skip
+    rx, ry = ref[robust], ref[name]
+    ax.errorbar([rx], [ry], xerr=_errors([rx], [ref[robust + "_ci"]]),
+                yerr=_errors([ry], [ref[name + "_ci"]]), fmt="*", ms=14, color="k",
+                capsize=3, label=ref["label"])  # fmt: skip
+    ax.axhline(ry, color="0.5", lw=0.8, ls="--")
+    ax.axvline(rx, color="0.5", lw=0.8, ls="--")
+    split = reference["config"]["split"]
+    ax.set_xlabel(
+        f"{report.metric_label(robust)} on {split} (L2 PGD on {kind_of(reference).attacked})"
+    )
+    ax.set_ylabel(f"{report.metric_label(name)} on {split}")
+    ax.set_title(
+        "each method's budgets (labels: a fraction of r): mean over seeds, 95% two-level CI; "
+        "up and right of the star is better on both",
+        fontsize=9,
+    )
+    ax.legend(fontsize=8, frameon=False, loc="best")
+    ax.grid(alpha=0.3)
+    from encoders.shared.atomic import atomic_open
+
+    with atomic_open(path, "wb") as f:
+        fig.savefig(f, format="png", dpi=120)
+    plt.close(fig)
+    return True
+
+
+def _errors(values: list[float], intervals: list) -> list[list[float]] | None:
+    """Matplotlib's (below, above) error bars from intervals; None when one has none."""
+    if any(ci is None for ci in intervals):
+        return None
+    return [[v - lo for v, (lo, _) in zip(values, intervals)],
+            [hi - v for v, (_, hi) in zip(values, intervals)]]  # fmt: skip

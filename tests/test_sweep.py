@@ -111,3 +111,61 @@ def test_the_decisive_preset_runs_each_method_at_the_budget_its_sweep_chose():
             if mat_family:
                 sizes = {(c.eps, c.step_size) for c in mat.on().values()}
                 assert sizes == {(chosen[method], chosen[method])}, (variant, sizes)
+
+
+def _text_ablation(folder, variant, correct, robust):
+    """A text ablation's results.json of one arm: (seeds, examples) clean and robust (at 0.01 r)
+    correctness on heldout_valid, as the text kind records them."""
+    runs = []
+    for seed, (row, rob) in enumerate(zip(correct, robust)):
+        keys = [f"e{k}" for k in range(len(row))]
+        demos = [
+            {"key": k, "steps": 1, "clean": int(c), "robust": {"all": [int(r)]}}
+            for k, c, r in zip(keys, row, rob)
+        ]
+        values = [int(v) for v in row]
+        summary = {"examples": len(row), "heldout_acc": float(np.mean(row)), "seen_acc": 1.0}
+        summary |= {"acc": float(np.mean(row)), "rob@0.01": float(np.mean(rob))}
+        runs.append(
+            {"variant": variant, "seed": seed, "summary": summary,
+             "units": {"heldout_acc": {"keys": keys, "values": values},
+                       "seen_acc": {"keys": keys, "values": [1] * len(row)}},
+             "robust": {"attack": {"radii": [0.01], "steps": 3, "norm": "l2",
+                                   "sets": {"all": ["input_embeddings"]}}, "demos": demos}}
+        )  # fmt: skip
+    config = {"split": "heldout_valid", "questioner": "learned", "preset": "text-sweep"}
+    results = {
+        "kind": "text",
+        "config": config | {"variants": [variant], "seeds": list(range(len(correct)))},
+        "variants": [{"name": variant, "label": variant, "paper": None}],
+        "runs": runs,
+    }
+    folder.mkdir(parents=True)
+    (folder / "results.json").write_text(json.dumps(results))
+
+
+def test_a_text_sweep_chooses_by_held_out_accuracy_and_draws_its_frontier(tmp_path, capsys):
+    """A text sweep pairs each point with plain fine-tuning example by example, chooses by
+    held-out accuracy, says where the choice lies, and draws accuracy against robust accuracy."""
+    ref = np.array([[1, 0, 0, 0], [0, 1, 0, 0]])
+    _text_ablation(tmp_path / "plain", "plain", ref, np.zeros_like(ref))
+    lows = np.array([[1, 1, 0, 0], [0, 1, 0, 0]])
+    _text_ablation(tmp_path / "freelb-0.001", "freelb", lows, np.zeros_like(ref))
+    _text_ablation(tmp_path / "freelb-0.01", "freelb", np.array([[1, 1, 1, 0], [0, 1, 1, 0]]),
+                   np.array([[1, 1, 0, 0], [0, 1, 0, 0]]))  # fmt: skip
+    _text_ablation(tmp_path / "freelb-0.1", "freelb", ref, ref)
+    points, reference, pending = sweep.load(tmp_path)
+    table = sweep.rows(points, reference)
+    assert [row["metric"] for row in table] == ["heldout_acc"] * 3
+    # freelb 0.01 - plain: seed 0 gets 2 more of 4 right, seed 1 one more: (2/4 + 1/4) / 2
+    assert table[1]["vs_reference"]["delta"] == pytest.approx(0.375)
+    assert table[1]["robust"]["rob@0.01"][0] == pytest.approx((2 / 4 + 1 / 4) / 2)
+    means = sweep.means_of(table)
+    assert sweep.choose(means) == {"freelb": 0.01}
+    assert sweep.edge(means["freelb"], 0.01) == "interior"
+    assert main(["sweep", str(tmp_path), "--plot", str(tmp_path / "frontier.png")]) == 0
+    out = capsys.readouterr().out
+    assert "mean held-out acc. on heldout_valid per budget" in out
+    assert "| freelb | 0.375 | 0.625 | 0.250 | 0.01 |" in out
+    assert "on the same seeds and examples" in out
+    assert (tmp_path / "frontier.png").read_bytes()[:4] == b"\x89PNG"

@@ -27,6 +27,19 @@ examples:
     cmd.add_argument(
         "--page", type=Path, default=None, metavar="PAGE.md", help="write the tables as a page"
     )
+    cmd.add_argument(
+        "--plot",
+        type=Path,
+        default=None,
+        metavar="PLOT.png",
+        help="draw the frontier: each budget's metric against its robust accuracy",
+    )
+    cmd.add_argument(
+        "--robust",
+        default=None,
+        metavar="METRIC",
+        help="the frontier's robust accuracy (default: the first radius the points measured)",
+    )
     cmd.set_defaults(func=run)
 
 
@@ -35,7 +48,18 @@ def run(args: argparse.Namespace) -> int:
     from encoders.shared.atomic import atomic_write_text
 
     points, reference, pending = sweep.load(args.folder)
-    text = sweep.format_sweep(sweep.rows(points, reference), reference, pending)
+    table = sweep.rows(points, reference)
+    text = sweep.format_sweep(table, reference, pending)
+    if args.plot:
+        measured = [m for row in table for m in row["robust"] if m != "acc"]
+        robust = args.robust or (measured[0] if measured else None)
+        if robust is None or not sweep.plot_frontier(table, reference, args.plot, robust):
+            raise ValueError(
+                f"--plot: no point of {args.folder} measured robust accuracy"
+                + (f" {robust}" if robust else "")
+                + " (or matplotlib is missing: the plot extra)"
+            )
+        print(f"wrote {args.plot}", file=sys.stderr)
     if args.page:
         title = f"# The budget sweep, from `{args.folder}`"
         command = f"dialmat sweep {args.folder} --page {args.page}"
