@@ -71,6 +71,27 @@ class Task(ABC):
         raise TaskUnsupportedError(f"task {self.name!r} has no online environment")
 
 
+class TextTask(Task):
+    """A sentence-classification task, the text kind's data: labelled examples per split.
+
+    `examples(root, split)` returns objects with `key` (unique in the split), `text` and
+    `label` (an index into `labels`). The text kind trains on "train", measures seen accuracy
+    on its `eval.seen_split` and evaluates on the split an ablation names (any but "train").
+    A plugin's task with data of its own needs no `generate`: point `data` at its folder.
+    """
+
+    labels: tuple[str, ...] = ()
+    splits: tuple[str, ...] = ("train", "valid", "test")
+
+    def examples(self, root: str | Path, split: str) -> list:
+        raise NotImplementedError
+
+    def load(self, root: str | Path, split: str) -> LoadResult:
+        raise TaskUnsupportedError(
+            f"task {self.name!r} has examples, not trajectories: use its examples(root, split)"
+        )
+
+
 class VectorEnv:
     """Many environments stepped together; finished ones stay finished until the next reset.
 

@@ -49,17 +49,18 @@ class TextKind(RunKind):
         return resolve(preset, arm, seed, overrides)
 
     def check(self, runs: Runs, split: str, questioner: str) -> None:
-        from benchmarks.tasks.wording import SPLITS
+        from benchmarks.kinds.text.run import text_task
 
         if questioner != "learned":
             raise ValueError(f"--questioner {questioner}: the text kind has no Questioner")
-        if split not in SPLITS or split == "train":
-            valid = [s for s in SPLITS if s != "train"]
+        first = next(iter(runs.values()))
+        task = text_task(first)  # an unknown task, or one without examples, fails here
+        if split not in task.splits or split == "train":
+            valid = [s for s in task.splits if s != "train"]
             raise ValueError(
                 f"--split {split!r}: a text ablation evaluates on one of {', '.join(valid)} "
                 "(choose on heldout_valid; heldout_test is read once)"
             )
-        first = next(iter(runs.values()))
         if first.model.pretrained:
             from encoders.minilm import packaged_folder
 
@@ -112,9 +113,13 @@ class TextKind(RunKind):
 
 
 def _generates(config) -> bool:
+    """Whether the run's data is its task preset's, in the default folder, made when missing
+    (a folder named with data= is the user's, read as it is)."""
     from benchmarks.config import default_data
+    from benchmarks.tasks import create_task
 
-    return Path(config.data) == default_data(config.task)
+    task = create_task(config.task.name)
+    return bool(task.presets) and Path(config.data) == default_data(config.task)
 
 
 def _check_data(config) -> None:

@@ -11,6 +11,7 @@ reads, one step per example). Every file is written atomically.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 from pathlib import Path
@@ -34,19 +35,19 @@ class TextRunFolderError(ValueError):
 def train(config: TextRunConfig, out: str | Path, progress: bool = False, device: str = "cpu"):
     """Fine-tune the run's model into `out` (resuming a killed run); a folder of another run
     is refused, naming what differs."""
-    from benchmarks.tasks.wording import load_examples
-
     out = Path(out)
     with folder_lock(out):
-        examples = load_examples(config.data, "train")  # a missing split fails before a write
+        task = text_task(config)
+        examples = task.examples(config.data, "train")  # a missing split fails before a write
         _claim(out, config)
         if (out / "model" / "done").exists():
             return
         tokenizer = make_tokenizer(config, [e.text for e in examples])
         torch.manual_seed(config.seed)  # the head's initial weights
-        model = make_model(config, tokenizer)
+        model = make_model(config, tokenizer, len(task.labels))
         trainer = _trainer(config, model, tokenizer, examples, out / "trainer", progress, device)
-        trainer.train(resume_from_checkpoint=_last_checkpoint(out / "trainer"))
+        with _quiet_transformers():  # its "mtime may not be reliable", on every resume
+            trainer.train(resume_from_checkpoint=_last_checkpoint(out / "trainer"))
         staging = out / "model.partial"
         shutil.rmtree(staging, ignore_errors=True)
         trainer.save_model(str(staging))
@@ -62,7 +63,6 @@ def evaluate(config: TextRunConfig, out: str | Path, split: str, progress: bool 
     """Measure the trained run on `split` (and the seen test); writes and returns its eval
     file. A finished evaluation is read back, not repeated."""
     from benchmarks.metrics import robust_summary
-    from benchmarks.tasks.wording import load_examples
     from mat.integrations.transformers import classifier_robust_accuracy
 
     out = Path(out)
@@ -72,12 +72,13 @@ def evaluate(config: TextRunConfig, out: str | Path, split: str, progress: bool 
     if not (out / "model" / "done").exists():
         raise TextRunFolderError(f"{out}: training has not finished; train it first")
     model, tokenizer = load_model(out)
+    task = text_task(config)
     e = config.eval
     units: dict[str, Any] = {}
     result: dict[str, Any] = {"run": {"format": FORMAT, "config": to_data(config)}, "split": split}
     radii = [0.0, *e.robust_radii]
     for metric, name in (("heldout_acc", split), ("seen_acc", e.seen_split)):
-        examples = load_examples(config.data, name)
+        examples = task.examples(config.data, name)
         attacked = metric == "heldout_acc" and e.robust_radii
         measured = classifier_robust_accuracy(
             model,
@@ -115,6 +116,19 @@ def evaluate(config: TextRunConfig, out: str | Path, split: str, progress: bool 
     return result
 
 
+@contextlib.contextmanager
+def _quiet_transformers():
+    """transformers' own log at errors only, for the block (a worker's console is the table's)."""
+    from transformers.utils import logging
+
+    verbosity = logging.get_verbosity()
+    logging.set_verbosity_error()
+    try:
+        yield
+    finally:
+        logging.set_verbosity(verbosity)
+
+
 def _last_checkpoint(folder: Path) -> str | None:
     """The Trainer's latest checkpoint in `folder` (a killed run's), or None."""
     from transformers.trainer_utils import get_last_checkpoint
@@ -139,27 +153,36 @@ def make_tokenizer(config: TextRunConfig, corpus: list[str]):
     return train_tokenizer(sorted(set(corpus)))
 
 
-def make_model(config: TextRunConfig, tokenizer):
-    """A BERT sequence classifier over the task's labels: MiniLM's weights, or from a config."""
+def text_task(config: TextRunConfig):
+    """The run's task, a sentence-classification one (`benchmarks.tasks.base.TextTask`)."""
+    from benchmarks.tasks import create_task
+    from benchmarks.tasks.base import TextTask
+
+    task = create_task(config.task.name)
+    if not isinstance(task, TextTask):
+        raise TextRunFolderError(
+            f"task {config.task.name!r} is not a sentence-classification task (a "
+            "benchmarks.tasks.base.TextTask with labels and examples): the text kind cannot "
+            "train on it; set task.name to one, e.g. wording"
+        )
+    return task
+
+
+def make_model(config: TextRunConfig, tokenizer, labels: int):
+    """A BERT sequence classifier over `labels` classes: MiniLM's weights, or from a config."""
     from transformers import BertConfig, BertForSequenceClassification
     from transformers.utils import logging
 
     logging.disable_progress_bar()  # "Loading weights" and "Writing model shards", every run
 
-    from benchmarks.tasks.wording import LABELS
-
     m = config.model
     if m.pretrained:
         from encoders.minilm import packaged_folder
 
-        verbosity = logging.get_verbosity()
-        logging.set_verbosity_error()  # the new head's "newly initialized" report, every run
-        try:
+        with _quiet_transformers():  # the new head's "newly initialized" report, every run
             return BertForSequenceClassification.from_pretrained(
-                str(packaged_folder()), num_labels=len(LABELS)
+                str(packaged_folder()), num_labels=labels
             )
-        finally:
-            logging.set_verbosity(verbosity)
     bert = BertConfig(
         vocab_size=len(tokenizer),
         hidden_size=m.hidden_size,
@@ -167,7 +190,7 @@ def make_model(config: TextRunConfig, tokenizer):
         num_attention_heads=m.heads,
         intermediate_size=m.intermediate_size,
         max_position_embeddings=max(64, m.max_length),
-        num_labels=len(LABELS),
+        num_labels=labels,
         pad_token_id=tokenizer.pad_token_id,
     )
     return BertForSequenceClassification(bert)

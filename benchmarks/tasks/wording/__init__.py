@@ -17,7 +17,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from benchmarks.tasks.base import Task, TaskUnsupportedError
+from benchmarks.tasks.base import TextTask
 from benchmarks.tasks.hookspecs import hookimpl
 from benchmarks.tasks.wording.config import HELDOUT_SPLITS, SPLITS, WordingConfig
 from benchmarks.tasks.wording.examples import Example, WordingDataError, load_examples
@@ -38,10 +38,12 @@ __all__ = [
 ]
 
 
-class WordingTask(Task):
+class WordingTask(TextTask):
     name = "wording"
     description = "instruction -> target object (18 labels), seen vs held-out wording (text)"
     presets = ("standard", "tiny")  # wording.config.PRESETS' names
+    labels = LABELS
+    splits = SPLITS
 
     def config(self, preset: str, **overrides: Any) -> WordingConfig:
         from benchmarks.tasks.wording.config import preset as make
@@ -66,12 +68,6 @@ class WordingTask(Task):
 
     def examples(self, root: str | Path, split: str) -> list[Example]:
         return load_examples(root, split)
-
-    def load(self, root: str | Path, split: str):
-        raise TaskUnsupportedError(
-            f"task {self.name!r} has examples, not trajectories: use its examples(root, split) "
-            "(benchmarks.tasks.wording.load_examples)"
-        )
 
     def describe(self, out: str | Path, manifest: dict) -> str:
         """What `dialmat data` prints: the splits, any repaired file, and the shift."""
