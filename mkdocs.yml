@@ -76,6 +76,7 @@ nav:
       - Policies and variants: guides/policies.md
       - The run config: guides/config.md
       - The ablation runner: guides/ablation.md
+      - The text benchmark: guides/text.md
       - Beyond one machine: guides/cluster.md
       - Performance: guides/performance.md
       - The design: guides/design.md
@@ -92,5 +93,6 @@ nav:
       - benchmarks: api/benchmarks.md
   - Notes:
       - Budgets, method by method: notes/budgets.md
+      - The text budgets: notes/text-budgets.md
       - History: notes/history.md
       - Changelog: changelog.md

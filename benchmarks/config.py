@@ -201,7 +201,7 @@ def resolve(
         config = apply(config, info.arms[variant])
     overrides = merge(overrides or {})
     for key, flag in FIXED.items():
-        if _has(overrides, key):
+        if has_field(overrides, key):
             raise ConfigError(f"{key} is not an override: give it with {flag}")
     config = apply(config, overrides)
     config = dataclasses.replace(
@@ -224,7 +224,7 @@ def default_data(task: TaskConfig) -> Path:
     return home() / "data" / f"{task.name}-{task.preset}"
 
 
-def _has(overrides: Mapping[str, Any], dotted: str) -> bool:
+def has_field(overrides: Mapping[str, Any], dotted: str) -> bool:
     """Whether the nested `overrides` set the field at `dotted`."""
     node: Any = overrides
     for part in dotted.split("."):

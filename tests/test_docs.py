@@ -255,6 +255,11 @@ def test_the_bash_blocks_of_a_page_name_real_commands(page):
                 assert not unknown, f"{where}: no Makefile target {unknown}"
             elif program in ("mlflow", "tensorboard"):  # the track extra's
                 check_flags(command, where)
+            elif program == "bash":  # one of the repository's scripts: there, and it parses
+                script = ROOT / command[1]
+                assert script.is_file(), f"{where}: no script {command[1]}"
+                proc = subprocess.run(["bash", "-n", str(script)], capture_output=True, text=True)
+                assert proc.returncode == 0, f"{where}: {proc.stderr}"
             else:
                 assert program in ("pip", "git", "cd"), f"{where}: what runs {command[0]!r}?"
 

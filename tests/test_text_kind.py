@@ -280,14 +280,6 @@ def test_a_killed_run_resumes_to_the_uninterrupted_numbers(arm, home, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    raises=(ValueError, OSError),
-    reason="benchmarks/kinds/text/run.py _last_checkpoint resumes from the newest checkpoint "
-    "folder, though the Trainer writes one file by file: a kill mid-save leaves one without "
-    "trainer_state.json, and every resume fails (FileNotFoundError; ValueError 'Can't find a "
-    "valid checkpoint' when only config.json was written) instead of taking the last whole one",
-)
 def test_a_run_killed_while_it_writes_a_checkpoint_resumes_from_the_last_whole_one(home, tmp_path):
     config = resolve("text-tiny", "moment", 0, _overrides(**KILL_SET))
     _generate(config)
@@ -396,3 +388,17 @@ def test_the_ray_launcher_gives_the_local_runs(ablation, tmp_path):
     local = [r for r in ablation.results["runs"] if r["variant"] == "freelb"]
     assert [(r["variant"], r["seed"]) for r in runs] == [("freelb", s) for s in SEEDS]
     assert runs == local
+
+
+def test_the_seed_and_the_arm_are_not_overrides():
+    """A text run's seed is ablate's --seeds (it sets train.seed too) and its arm --variants:
+    an override of either is refused, naming the flag, not applied and then overwritten."""
+    from policies.overrides import ConfigError
+
+    for overrides, flag in (
+        ({"train": {"seed": 5}}, "train.seed is not an override: give it with --seeds"),
+        ({"seed": 3}, "seed is not an override: give it with --seeds"),
+        ({"variant": "x"}, "variant is not an override: give it with --variants"),
+    ):
+        with pytest.raises(ConfigError, match=flag):
+            resolve("text-tiny", "plain", 0, overrides)

@@ -20,9 +20,15 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from benchmarks.config import TaskConfig, default_data, preset_info
+from benchmarks.config import TaskConfig, default_data, has_field, preset_info
 from policies.overrides import ConfigError, apply, merge
 
+FIXED = {  # fields that resolve's own arguments set -> the flags that give them
+    "variant": "--variants",
+    "preset": "--preset",
+    "seed": "--seeds",
+    "train.seed": "--seeds",
+}
 # arm -> the method it trains with ("" for plain fine-tuning); the random control is MAT's
 # update along random directions, at the same norms
 ARMS = {
@@ -160,10 +166,10 @@ def resolve(
     if arm in info.arms:
         config = apply(config, info.arms[arm])
     overrides = merge(overrides or {})
-    for key in ("variant", "preset", "seed"):
-        if key in overrides:
-            raise ConfigError(f"{key} is not an override: give it with --{key}")
-    if "name" in overrides.get("method", {}):
+    for key, flag in FIXED.items():
+        if has_field(overrides, key):
+            raise ConfigError(f"{key} is not an override: give it with {flag}")
+    if has_field(overrides, "method.name"):
         raise ConfigError("method.name is the arm's: choose the arm with --variants")
     config = apply(config, overrides)
     config = dataclasses.replace(

@@ -130,10 +130,24 @@ def _quiet_transformers():
 
 
 def _last_checkpoint(folder: Path) -> str | None:
-    """The Trainer's latest checkpoint in `folder` (a killed run's), or None."""
-    from transformers.trainer_utils import get_last_checkpoint
+    """The Trainer's latest whole checkpoint in `folder` (a killed run's), or None. The Trainer
+    writes a checkpoint file by file, trainer_state.json last: a run killed while it wrote one
+    leaves a partial folder, which is removed so that the run resumes from the one before."""
+    from transformers.trainer_utils import PREFIX_CHECKPOINT_DIR
 
-    return get_last_checkpoint(str(folder)) if folder.is_dir() else None
+    found = sorted(
+        (p for p in folder.glob(f"{PREFIX_CHECKPOINT_DIR}-*") if p.name.split("-")[-1].isdigit()),
+        key=lambda p: int(p.name.split("-")[-1]),
+        reverse=True,
+    )
+    for checkpoint in found:
+        try:
+            json.loads((checkpoint / "trainer_state.json").read_text())
+        except (OSError, ValueError):  # partial: written when the run was killed
+            shutil.rmtree(checkpoint, ignore_errors=True)
+            continue
+        return str(checkpoint)
+    return None
 
 
 def eval_file(out: str | Path, split: str) -> Path:
