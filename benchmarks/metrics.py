@@ -38,7 +38,7 @@ PER_EPISODE = ("sr", "pwsr")  # the metrics with a value per episode, which pair
 CLEAN_ACCURACY = "acc"  # teacher-forced action accuracy on the split's demos, clean
 ALL_SITES = "all"  # the attacked set of all four input projections (policies.robust.ALL)
 # Names in words of the metrics whose upper-cased name would not read (SR, PWSR do).
-METRIC_LABELS = {"seen_acc": "seen-test acc.", "heldout_acc": "held-out acc."}
+METRIC_LABELS = {"seen_acc": "seen acc.", "heldout_acc": "held-out acc."}
 
 
 @dataclass(frozen=True)

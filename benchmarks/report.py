@@ -49,7 +49,7 @@ def metric_label(metric: str) -> str:
     """A metric's name in words, as the tables and pages show it.
 
     >>> [metric_label(m) for m in ("sr", "acc", "rob@0.1", "rob-mat@0.1", "seen_acc")]
-    ['SR', 'clean acc.', 'acc. at 0.1 r', 'own-site acc. at 0.1 r', 'seen-test acc.']
+    ['SR', 'clean acc.', 'acc. at 0.1 r', 'own-site acc. at 0.1 r', 'seen acc.']
     """
     if metric == CLEAN_ACCURACY:
         return "clean acc."

@@ -144,7 +144,7 @@ def test_ablation_results_are_the_eval_files_and_pairs_are_example_by_example(ab
 def test_tables_and_csv_show_every_arm_and_run(ablation):
     out, md = ablation.out, ablation.md
     evals = {(a, s): _eval(out, a, s) for a in ARMS for s in SEEDS}
-    assert "| method | seeds | held-out acc. | seen-test acc. |" in md
+    assert "| method | seeds | held-out acc. | seen acc. |" in md
     labels = {"plain": "plain fine-tuning", "freelb": "FreeLB", "random": "random control"}
     for arm, label in labels.items():
         means = [np.mean([evals[arm, s]["summary"][m] for s in SEEDS]) for m in METRICS[:2]]
