@@ -9,6 +9,10 @@
 # their wall time in runs.txt), and a point already there is skipped: the sweep resumes from
 # the committed data on any clone. A point half run resumes from its runs folder.
 #
+# A point's 3 runs on 2 cores leave one idle a third of the time, so on 2 cores run two shards,
+# each a run at a time: SHARD=0 SHARDS=2 JOBS=1 and SHARD=1 SHARDS=2 JOBS=1, side by side (the
+# plain reference first, alone: every point is paired with it).
+#
 #   bash benchmarks/scripts/text_budgets.sh [RUNS]  RUNS: the raw ablations (default results/text-budgets)
 #   dialmat sweep docs/results/text-budgets        the tables and each method's budget when done
 set -euo pipefail
@@ -16,12 +20,15 @@ cd "$(dirname "$0")/../.."
 runs=${1:-results/text-budgets}
 data=docs/results/text-budgets
 bin=${DIALMAT_BIN:-.venv/bin}
-common=(--preset text-sweep --split heldout_valid --seeds 0,1,2 --jobs 2)
+common=(--preset text-sweep --split heldout_valid --seeds 0,1,2 --jobs "${JOBS:-2}")
+shard=${SHARD:-0} shards=${SHARDS:-1} index=-1
 methods=(moment random freelb pgd fgm smart r3f neftune)
 
 point() {  # point NAME ABLATE-ARGS...: run one point unless its compact results are there
     local name=$1
     shift
+    index=$((index + 1))
+    (( index % shards == shard )) || return 0  # another shard's point
     if [[ -f $data/$name/results.json ]]; then
         echo "$name: done (in $data)"
         return
