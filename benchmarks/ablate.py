@@ -112,17 +112,20 @@ def ablate(
     jobs: int = 1,
     restart: bool = False,
     progress: bool = True,
-    references: Sequence[str] = paired.REFERENCES,
+    references: Sequence[str] | None = None,
     device: str = "cpu",
     launcher: Launcher | None = None,
     track: Tracking | None = None,
 ) -> dict[str, Any]:
     """Run (or finish) the ablation in `out`; returns the results (also in results.json), with
-    every variant's paired differences against each of `references` that it ran. Every run
+    every variant's paired differences against each of `references` that it ran (default: the
+    preset's, else its kind's). Every run
     trains and evaluates on `device`, `jobs` at a time in local processes, or as `launcher`
     places them (`benchmarks.launchers`: a Ray cluster's tasks). With `track`, each run logs
     to MLflow (by default a SQLite store, `out/mlflow.db`) or TensorBoard as it trains."""
     runs = config.check()
+    if references is None:
+        references = preset_info(config.preset).references or config.kind.references
     out = Path(out)
     run.check_out(out)
     if track:

@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.kinds import kind_of
 from benchmarks.metrics import (
     ALL_SITES,
     CLEAN_ACCURACY,
@@ -51,7 +52,6 @@ from benchmarks.metrics import (
 )
 
 METRICS = PER_EPISODE  # the metrics every evaluation has a value of per episode
-REFERENCES = ("dialmat-no-mat", "baseline")  # what each variant is compared with by default
 Z_ALPHA, Z_POWER = 1.6448536, 0.8416212  # one-sided 5%; 80% power
 MDE_TARGET = 0.03  # the effect the runner is meant to see; a larger MDE is warned about
 
@@ -158,7 +158,7 @@ def is_robust(metric: str) -> bool:
 
 def compare(
     results: dict[str, Any],
-    references: Sequence[str] = REFERENCES,
+    references: Sequence[str] | None = None,
     metrics: Sequence[str] | None = None,
     resamples: int = 10_000,
     seed: int = 0,
@@ -166,7 +166,11 @@ def compare(
     """`difference` of every finished variant against every finished reference (`pairs`), per
     metric (by default `compared_metrics`), from a results.json. A pair not evaluated on the
     same episodes (or, for robust accuracy, the same demos under the same attack) is left out
-    with a warning that names it."""
+    with a warning that names it. `references` default to the kind's (`benchmarks.kinds`: w/o
+    MAT and the baseline for the embodied kind, plain fine-tuning and the random control for
+    text)."""
+    if references is None:
+        references = kind_of(results).references
     names = [v["name"] for v in results.get("variants", [])] or sorted(
         {r["variant"] for r in results["runs"]}
     )

@@ -103,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
         if refs is not None or args.others:
             from benchmarks import paired
 
-            refs = tuple(refs) if refs is not None else paired.REFERENCES
+            refs = None if refs is None else tuple(refs)  # None: the kind's references
             results = results | {"comparisons": paired.compare(results, refs)}
         if args.page or args.compact:
             written = _write(args, results, sources)
