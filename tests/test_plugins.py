@@ -498,3 +498,43 @@ def test_an_unknown_name_is_worded_one_way_by_every_registry(name, names):
     hint = f" Did you mean: {', '.join(close)}?" if close else ""
     expected = f"Unknown thing {name!r}.{hint} Available: {', '.join(sorted(names))}"
     assert of_mat("thing", name, names) == shared("thing", name, names) == expected
+
+
+@pytest.mark.slow  # pip-installs a distribution, and runs an ablation in its own process
+def test_a_kind_of_run_from_a_distribution_runs_through_the_shared_runner(installed, tmp_path):
+    """A third party's kind of run (tests/plugin_dist/dialmat_demo_kind.py: an MLP of two
+    widths, per-point correctness) and its preset, from entry points, run through `dialmat
+    ablate` as the built-in kinds do: worker processes, results.json, the paired bootstrap,
+    the tables; a rerun trains nothing."""
+    environ = {k: v for k, v in os.environ.items() if not k.startswith("DIALMAT_")}
+    environ.update(PYTHONPATH=str(installed), DIALMAT_HOME=str(tmp_path / "home"))
+    out = tmp_path / "parity"
+    argv = [sys.executable, "-m", "benchmarks", "ablate", "--preset", "demo-parity"]
+    argv += ["--out", str(out), "--jobs", "2", "--no-progress"]
+    proc = subprocess.run(argv, capture_output=True, text=True, env=environ, timeout=clirun.HANG_S)
+    assert proc.returncode == 0, proc.stderr
+    results = json.loads((out / "results.json").read_text())
+    assert results["kind"] == "demo-parity"
+    assert [(r["variant"], r["seed"]) for r in results["runs"]] == [
+        (arm, seed) for arm in ("narrow", "wide") for seed in range(3)
+    ]
+    # wide - narrow, point by point within each seed, from the eval files themselves
+    per_seed = []
+    for seed in range(3):
+        wide, narrow = (
+            json.loads((out / "runs" / f"{arm}-s{seed}" / "eval" / "test.json").read_text())
+            for arm in ("wide", "narrow")
+        )
+        a, b = (dict(zip(f["units"]["accuracy"]["keys"], f["units"]["accuracy"]["values"]))
+                for f in (wide, narrow))  # fmt: skip
+        per_seed.append(sum(a[k] - b[k] for k in a) / len(a))
+    (row,) = [c for c in results["comparisons"] if c["metric"] == "accuracy"]
+    assert (row["variant"], row["reference"]) == ("wide", "narrow")
+    assert row["delta"] == pytest.approx(sum(per_seed) / 3) and row["episodes"] == 64
+    table = (out / "results.md").read_text()
+    assert "| method | seeds | ACCURACY |" in table and "seeds and points" in table
+    stamps = {p: p.stat().st_mtime_ns for p in out.glob("runs/*/eval/test.json")}
+    again = subprocess.run(argv, capture_output=True, text=True, env=environ, timeout=clirun.HANG_S)
+    assert again.returncode == 0, again.stderr
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps  # nothing ran again
+    assert json.loads((out / "results.json").read_text())["runs"] == results["runs"]
