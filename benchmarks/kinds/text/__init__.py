@@ -84,10 +84,9 @@ class TextKind(RunKind):
         return eval_file(folder, split)
 
     def stage_marks(self, folder, split, questioner) -> list[Path]:
-        folder = Path(folder)
-        trained = folder / "model" / "done"
-        # a run evaluated without keep_model has its weights deleted: its eval file says done
-        return [trained, self.eval_file(folder, split, questioner)]
+        from benchmarks.kinds.text.run import TRAINED
+
+        return [Path(folder) / TRAINED, self.eval_file(folder, split, questioner)]
 
     def done(self, folder, config, split, questioner) -> bool:
         return self.eval_file(folder, split, questioner).exists()

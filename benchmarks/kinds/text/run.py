@@ -2,11 +2,13 @@
 
 A run folder holds `run.json` (the config, the versions), `trainer/` (the Trainer's
 checkpoints while it trains: a killed run resumes from the last one, bit for bit, the
-method's state included), then `model/` with `model/done` once training has finished, then
-`eval/<split>.json`. The evaluation file has, per example, clean correctness on the evaluated
-split (`heldout_acc`) and on the seen test (`seen_acc`), as `units`, and robust correctness at
-each radius of `eval.robust_radii` (`robust`, in the block `benchmarks.metrics.demo_values`
-reads, one step per example). Every file is written atomically.
+method's state included), then `model/` with `model/done`, `history.json` (the Trainer's
+log) and the mark `trained` once training has finished, then `eval/<split>.json`; the weights
+are deleted once evaluated unless `train.keep_model`. The evaluation file has, per example,
+clean correctness on the evaluated split (`heldout_acc`) and on the seen test (`seen_acc`), as
+`units`, and robust correctness at each radius of `eval.robust_radii` (`robust`, in the block
+`benchmarks.metrics.demo_values` reads, one step per example). Every file is written
+atomically.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from policies.overrides import ConfigError, differences, from_data, to_data
 
 FORMAT = 1  # of a text run's run.json
 SITE = "input_embeddings"  # where the methods train and the attack perturbs
+TRAINED = "trained"  # the mark of a finished training, kept when the weights are deleted
 
 
 class TextRunFolderError(ValueError):
@@ -40,7 +43,7 @@ def train(config: TextRunConfig, out: str | Path, progress: bool = False, device
         task = text_task(config)
         examples = task.examples(config.data, "train")  # a missing split fails before a write
         _claim(out, config)
-        if (out / "model" / "done").exists():
+        if (out / TRAINED).exists():
             return
         tokenizer = make_tokenizer(config, [e.text for e in examples])
         torch.manual_seed(config.seed)  # the head's initial weights
@@ -52,10 +55,12 @@ def train(config: TextRunConfig, out: str | Path, progress: bool = False, device
         shutil.rmtree(staging, ignore_errors=True)
         trainer.save_model(str(staging))
         tokenizer.save_pretrained(str(staging))
-        atomic_write_json(staging / "history.json", {"log": trainer.state.log_history})
         shutil.rmtree(out / "model", ignore_errors=True)
         staging.rename(out / "model")
         atomic_write_text(out / "model" / "done", "")
+        # the Trainer's log, and a mark that outlives the weights (deleted once evaluated)
+        atomic_write_json(out / "history.json", {"log": trainer.state.log_history})
+        atomic_write_text(out / TRAINED, "")
         shutil.rmtree(out / "trainer", ignore_errors=True)  # its checkpoints: no longer needed
 
 
