@@ -245,6 +245,8 @@ def test_the_bash_blocks_of_a_page_name_real_commands(page):
     for _, code, line in blocks(page, "bash"):
         where = f"{name(page)}:{line}"
         for command in commands(code):
+            while re.match(r"^[A-Z_]+=", command[0]):  # NAME=text bash ...: the environment's
+                command = command[1:]
             program = Path(command[0]).name  # .venv/bin/dialmat is dialmat
             if program == "dialmat":
                 check_dialmat(command[1:], where)

@@ -1,20 +1,24 @@
 #!/usr/bin/env bash
-# The decisive test (docs/guides/ablation.md): one ablation of the decisive preset, every arm at
-# the budget the sweep chose for it (benchmarks/presets.py, ARMS), 10 seeds on pseudo_test,
-# which it reads once.
+# A decisive run: one ablation of a preset whose every arm runs at the budget its sweep chose,
+# 10 seeds on the split it reads once. By default dialgrid's (docs/guides/ablation.md: the
+# decisive preset, on pseudo_test, budgets in benchmarks/presets.py ARMS); NAME=text runs the
+# text benchmark's (docs/guides/text.md: the text preset on heldout_test, budgets in
+# benchmarks/kinds/text/presets.py ARMS).
 #
 # It outlives a session: the ablation runs in RUNS, and every minute its results.json so far is
-# compacted into docs/results/decisive/ beside ablate.json (both committed). On a fresh clone,
+# compacted into docs/results/NAME/ beside ablate.json (both committed). On a fresh clone,
 # RUNS is seeded from those two files and the same ablation resumes: a run they hold finished is
-# restored, not run again (benchmarks.ablate). Each finished run's console line (arm, seed, SR,
-# PWSR, wall time) is kept in runs.txt there too: the cost per arm. At the end the page is made
-# from the committed data.
+# restored, not run again (benchmarks.ablate). Each finished run's console line (arm, seed, its
+# metrics, wall time) is kept in runs.txt there too: the cost per arm. At the end the page
+# docs/results/NAME.md is made from the committed data.
 #
-#   bash benchmarks/scripts/decisive.sh [RUNS]   RUNS: the ablation's folder (default results/decisive)
+#   bash benchmarks/scripts/decisive.sh [RUNS]   RUNS: the ablation's folder (default results/NAME)
+#   NAME=text bash benchmarks/scripts/decisive.sh
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-runs=${1:-results/decisive}
-data=docs/results/decisive
+name=${NAME:-decisive}  # the preset, and the name of its results folder and page
+runs=${1:-results/$name}
+data=docs/results/$name
 bin=${DIALMAT_BIN:-.venv/bin}
 
 checkpoint() {  # the ablation's results so far, compact, into the committed folder
@@ -24,7 +28,7 @@ checkpoint() {  # the ablation's results so far, compact, into the committed fol
     mv "$data/results.json.new" "$data/results.json"
     cp "$runs/ablate.json" "$data/ablate.json"
     # the finished runs' lines so far, with those of earlier sessions (the bar's \r split off)
-    tr '\r' '\n' < "$runs/console.log" | grep -aE '^ +[a-z0-9-]+ seed [0-9]+: SR' \
+    tr '\r' '\n' < "$runs/console.log" | grep -aE '^ +[a-z0-9-]+ seed [0-9]+: ' \
         | cat - "$data/runs.txt" 2> /dev/null | sort -u > "$data/runs.txt.new" || true
     mv "$data/runs.txt.new" "$data/runs.txt"
 }
@@ -33,7 +37,7 @@ mkdir -p "$runs"
 for f in ablate.json results.json; do  # a fresh clone: resume from the committed record
     [[ -f $runs/$f || ! -f $data/$f ]] || cp "$data/$f" "$runs/$f"
 done
-"$bin/dialmat" ablate --preset decisive --out "$runs" --jobs 2 2>> "$runs/console.log" &
+"$bin/dialmat" ablate --preset "$name" --out "$runs" --jobs 2 2>> "$runs/console.log" &
 ablation=$!
 trap 'kill $ablation 2> /dev/null' EXIT
 while kill -0 $ablation 2> /dev/null; do
@@ -44,4 +48,4 @@ wait $ablation
 trap - EXIT
 checkpoint
 cp "$runs/results.md" "$data/results.md"
-"$bin/dialmat" report "$data" --page docs/results/decisive.md --notes docs/results/decisive.notes.md
+"$bin/dialmat" report "$data" --page "docs/results/$name.md" --notes "docs/results/$name.notes.md"
