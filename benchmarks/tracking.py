@@ -123,13 +123,14 @@ FINAL = ("sr", "pwsr", "heldout_acc", "seen_acc")  # a run's headline numbers, o
 
 def final_metrics(summary: dict[str, Any]) -> dict[str, float]:
     """What a finished run logs: its kind's headline numbers (SR and PWSR; held-out and seen
-    accuracy), then its robust accuracy at each radius where measured.
+    accuracy), then its robust accuracy at each radius where measured, as rob_at_R (MLflow's
+    names cannot hold an @).
 
     >>> final_metrics({"sr": 0.5, "pwsr": 0.25, "episodes": 9, "rob@0.01": 0.75})
-    {'sr': 0.5, 'pwsr': 0.25, 'rob@0.01': 0.75}
+    {'sr': 0.5, 'pwsr': 0.25, 'rob_at_0.01': 0.75}
     """
     keys = [k for k in FINAL if k in summary] + [k for k in summary if k.startswith("rob")]
-    return {k: float(summary[k]) for k in keys}
+    return {k.replace("@", "_at_"): float(summary[k]) for k in keys}
 
 
 def catch_up(tracker, folder: str | Path) -> None:

@@ -402,3 +402,31 @@ def test_the_seed_and_the_arm_are_not_overrides():
     ):
         with pytest.raises(ConfigError, match=flag):
             resolve("text-tiny", "plain", 0, overrides)
+
+
+@pytest.mark.slow  # MLflow's store
+def test_a_tracked_text_run_logs_its_trainer_steps_and_its_numbers(home, tmp_path):
+    """--track mlflow: each text run's MLflow run holds the Trainer's logged steps (loss,
+    learning rate, the method's delta norms) and, at the end, its held-out and seen accuracy
+    and robust accuracy per radius, equal to its summary."""
+    pytest.importorskip("mlflow")
+    out = tmp_path / "tracked"
+    assert main([*_argv(out, ["freelb"]), "--jobs", "1", "--track", "mlflow"]) == 0
+    from mlflow import MlflowClient
+
+    client = MlflowClient(f"sqlite:///{out / 'mlflow.db'}")
+    experiments = client.search_experiments()
+    runs = client.search_runs([e.experiment_id for e in experiments])
+    assert sorted(r.info.run_name for r in runs) == [f"freelb-s{s}" for s in SEEDS]
+    for run in runs:
+        seed = int(run.info.run_name.rsplit("s", 1)[1])
+        summary = _eval(out, "freelb", seed)["summary"]
+        metrics = run.data.metrics
+        assert metrics["heldout_acc"] == pytest.approx(summary["heldout_acc"])
+        assert metrics["seen_acc"] == pytest.approx(summary["seen_acc"])
+        assert {f"rob_at_{r:g}" for r in RADII} <= set(metrics)
+        log = json.loads((out / "runs" / f"freelb-s{seed}" / "history.json").read_text())["log"]
+        steps = [e["step"] for e in log if "loss" in e]
+        history = client.get_metric_history(run.info.run_id, "train_loss")
+        assert [m.step for m in history] == steps and steps
+        assert "delta_norm_relative/input_embeddings" in metrics

@@ -95,10 +95,12 @@ class TextKind(RunKind):
         return bool(config.method.name)  # a method's extra passes: the longest runs
 
     def run(self, task, tracker=None) -> dict[str, Any]:
-        from benchmarks.kinds.text.run import evaluate, train
+        from benchmarks.kinds.text.run import evaluate, logged_steps, train
 
         if not self.done(Path(task.folder), task.config, task.split, task.questioner):
             train(task.config, task.folder, device=task.device)
+        if tracker:
+            tracker.epochs(logged_steps(task.folder))  # the Trainer's log, once
         return evaluate(task.config, task.folder, task.split)
 
     def arm_rows(self, names: Sequence[str]) -> list[dict[str, Any]]:

@@ -134,6 +134,26 @@ def _quiet_transformers():
         logging.set_verbosity(verbosity)
 
 
+def logged_steps(out: str | Path) -> list[dict[str, Any]]:
+    """The Trainer's training log (history.json) as tracking's rows: per logged step its loss,
+    learning rate, gradient norm and the method's realised delta norms, at `epoch` = the step."""
+    path = Path(out) / "history.json"
+    log = json.loads(path.read_text())["log"] if path.is_file() else []
+    rows = []
+    for entry in log:
+        if "loss" not in entry:  # the run's summary line, not a step's
+            continue
+        row = {"epoch": entry["step"], "train_loss": entry["loss"]}
+        row |= {k: entry[v] for k, v in (("lr", "learning_rate"), ("grad_norm", "grad_norm"))
+                if v in entry}  # fmt: skip
+        for key in ("delta_norm", "delta_norm_relative"):
+            sites = {k.split("/", 1)[1]: v for k, v in entry.items() if k.startswith(key + "/")}
+            if sites:
+                row[key] = sites
+        rows.append(row)
+    return rows
+
+
 def _last_checkpoint(folder: Path) -> str | None:
     """The Trainer's latest whole checkpoint in `folder` (a killed run's), or None. The Trainer
     writes a checkpoint file by file, trainer_state.json last: a run killed while it wrote one
