@@ -125,13 +125,15 @@ def choose(means: Mapping[str, Mapping[float, float]]) -> dict[str, float]:
 def edge(by: Mapping[float, float], chosen: float) -> str:
     """Where the chosen budget lies in its method's grid: "interior" (a point on each side
     with a lower mean, at three decimals), else "lowest" or "highest" (no lower point on that
-    side: the grid should go on there, or stop at a floor that is stated).
+    side: the grid should go on there, or stop at a floor that is stated), or "only".
 
     >>> edge({0.001: 0.30, 0.003: 0.35, 0.01: 0.31}, 0.003)
     'interior'
     >>> edge({0.001: 0.36, 0.003: 0.35}, 0.001)
     'lowest'
     """
+    if len(by) == 1:
+        return "only"
     best = round(by[chosen], 3)
     below = [b for b in by if b < chosen and round(by[b], 3) < best]
     above = [b for b in by if b > chosen and round(by[b], 3) < best]
@@ -142,6 +144,8 @@ def edge(by: Mapping[float, float], chosen: float) -> str:
 
 def _chosen(budget: float, where: str) -> str:
     """A chosen budget as the table shows it, with where it lies when not interior."""
+    if where == "only":
+        return f"{budget:g} (its only point)"
     return f"{budget:g}" + ("" if where == "interior" else f" ({where} of its grid)")
 
 
