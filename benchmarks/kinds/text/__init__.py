@@ -55,11 +55,17 @@ class TextKind(RunKind):
             raise ValueError(f"--questioner {questioner}: the text kind has no Questioner")
         first = next(iter(runs.values()))
         task = text_task(first)  # an unknown task, or one without examples, fails here
-        if split not in task.splits or split == "train":
-            valid = [s for s in task.splits if s != "train"]
+        valid = [s for s in task.splits if s != "train"]
+        if split not in valid:
+            why = " (choose on heldout_valid; heldout_test is read once)"
             raise ValueError(
-                f"--split {split!r}: a text ablation evaluates on one of {', '.join(valid)} "
-                "(choose on heldout_valid; heldout_test is read once)"
+                f"--split {split!r}: a text ablation evaluates on one of {', '.join(valid)}"
+                + (why if "heldout_valid" in valid else "")
+            )
+        if first.eval.seen_split not in valid:
+            raise ValueError(
+                f"eval.seen_split {first.eval.seen_split!r}: not a split of task "
+                f"{task.name!r} but train; valid: {', '.join(valid)}"
             )
         if first.model.pretrained:
             from encoders.minilm import packaged_folder
@@ -101,7 +107,7 @@ class TextKind(RunKind):
             train(task.config, task.folder, device=task.device)
         if tracker:
             tracker.epochs(logged_steps(task.folder))  # the Trainer's log, once
-        return evaluate(task.config, task.folder, task.split)
+        return evaluate(task.config, task.folder, task.split, device=task.device)
 
     def arm_rows(self, names: Sequence[str]) -> list[dict[str, Any]]:
         from benchmarks.kinds.text.config import ARMS, LABELS

@@ -64,9 +64,11 @@ def train(config: TextRunConfig, out: str | Path, progress: bool = False, device
         shutil.rmtree(out / "trainer", ignore_errors=True)  # its checkpoints: no longer needed
 
 
-def evaluate(config: TextRunConfig, out: str | Path, split: str, progress: bool = False):
-    """Measure the trained run on `split` (and the seen test); writes and returns its eval
-    file. A finished evaluation is read back, not repeated."""
+def evaluate(
+    config: TextRunConfig, out: str | Path, split: str, progress: bool = False, device: str = "cpu"
+):
+    """Measure the trained run on `split` (and the seen test) on `device`; writes and returns
+    its eval file. A finished evaluation is read back, not repeated."""
     from benchmarks.metrics import robust_summary
     from mat.integrations.transformers import classifier_robust_accuracy
 
@@ -76,7 +78,7 @@ def evaluate(config: TextRunConfig, out: str | Path, split: str, progress: bool 
         return json.loads(path.read_text())
     if not (out / "model" / "done").exists():
         raise TextRunFolderError(f"{out}: training has not finished; train it first")
-    model, tokenizer = load_model(out)
+    model, tokenizer = load_model(out, device)
     task = text_task(config)
     e = config.eval
     units: dict[str, Any] = {}
@@ -235,8 +237,8 @@ def make_model(config: TextRunConfig, tokenizer, labels: int):
     return BertForSequenceClassification(bert)
 
 
-def load_model(out: Path):
-    """The fine-tuned model (eval mode) and its tokenizer, from `out/model`."""
+def load_model(out: Path, device: str = "cpu"):
+    """The fine-tuned model (eval mode, on `device`) and its tokenizer, from `out/model`."""
     from transformers import AutoTokenizer, BertForSequenceClassification
 
     folder = out / "model"
@@ -245,7 +247,7 @@ def load_model(out: Path):
             f"{out}: its weights are gone (deleted once evaluated, train.keep_model=false); "
             "train it again with --restart to measure it anew"
         )
-    model = BertForSequenceClassification.from_pretrained(str(folder)).eval()
+    model = BertForSequenceClassification.from_pretrained(str(folder)).to(device).eval()
     return model, AutoTokenizer.from_pretrained(str(folder))
 
 
