@@ -169,3 +169,21 @@ def test_a_text_sweep_chooses_by_held_out_accuracy_and_draws_its_frontier(tmp_pa
     assert "| freelb | 0.375 | 0.625 | 0.250 | 0.01 |" in out
     assert "on the same seeds and examples" in out
     assert (tmp_path / "frontier.png").read_bytes()[:4] == b"\x89PNG"
+
+
+TEXT_SWEEP = SWEEP.parent / "text-budgets"
+
+
+def test_the_text_preset_runs_each_method_at_the_budget_its_sweep_chose():
+    """Once the text sweep has finished, the rule applied again to its committed points
+    (heldout_valid only) gives the budget every arm of the text preset resolves to."""
+    from benchmarks.kinds import get_kind
+    from benchmarks.kinds.text.presets import CHOSEN
+
+    points, reference, pending = sweep.load(TEXT_SWEEP)
+    if pending:
+        assert not CHOSEN, "the text preset has budgets, but its sweep has points to run"
+        pytest.skip(f"the text sweep is running: {len(pending)} points to go")
+    chosen = sweep.choose(sweep.means_of(sweep.rows(points, reference)))
+    for method, budget in chosen.items():
+        assert get_kind("text").resolve("text", method, 0).method.budget == budget, method

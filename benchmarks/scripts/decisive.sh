@@ -3,7 +3,7 @@
 # 10 seeds on the split it reads once. By default dialgrid's (docs/guides/ablation.md: the
 # decisive preset, on pseudo_test, budgets in benchmarks/presets.py ARMS); NAME=text runs the
 # text benchmark's (docs/guides/text.md: the text preset on heldout_test, budgets in
-# benchmarks/kinds/text/presets.py ARMS).
+# benchmarks/kinds/text/presets.py CHOSEN).
 #
 # It outlives a session: the ablation runs in RUNS, and every minute its results.json so far is
 # compacted into docs/results/NAME/ beside ablate.json (both committed). On a fresh clone,

@@ -17,6 +17,11 @@ from benchmarks.hookspecs import hookimpl
 from benchmarks.kinds.text.config import ARMS
 
 REFERENCES = ("plain", "random")  # every arm against plain fine-tuning and the random control
+# arm -> its budget in the decisive run, as the sweep chose it on heldout_valid
+# (docs/results/text-budgets, the rule in docs/notes/text-budgets.md; tests/test_sweep.py
+# applies the rule again to the committed points). Empty until the sweep has finished: every
+# arm then runs at the shared default.
+CHOSEN: dict[str, dict] = {}
 
 BUILTIN = {  # name -> (overrides, seeds, description)
     "text": (
@@ -66,4 +71,5 @@ def register_presets(register):
             variants=tuple(ARMS),
             references=REFERENCES,
             kind="text",
+            **({"arms": CHOSEN} if name == "text" else {}),
         )
