@@ -200,9 +200,7 @@ def resolve(
     if variant in info.arms:
         config = apply(config, info.arms[variant])
     overrides = merge(overrides or {})
-    for key, flag in FIXED.items():
-        if has_field(overrides, key):
-            raise ConfigError(f"{key} is not an override: give it with {flag}")
+    refuse_fixed(overrides, FIXED)
     config = apply(config, overrides)
     config = dataclasses.replace(
         config,
@@ -222,6 +220,14 @@ def home() -> Path:
 
 def default_data(task: TaskConfig) -> Path:
     return home() / "data" / f"{task.name}-{task.preset}"
+
+
+def refuse_fixed(overrides: Mapping[str, Any], fixed: Mapping[str, str]) -> None:
+    """A resolver's own arguments (seed, arm, preset) are not overrides: each one `overrides`
+    sets is refused, naming the flag (`fixed`: field -> flag) that gives it."""
+    for key, flag in fixed.items():
+        if has_field(overrides, key):
+            raise ConfigError(f"{key} is not an override: give it with {flag}")
 
 
 def has_field(overrides: Mapping[str, Any], dotted: str) -> bool:

@@ -83,8 +83,9 @@ class TextTask(Task):
     labels: tuple[str, ...] = ()
     splits: tuple[str, ...] = ("train", "valid", "test")
 
+    @abstractmethod
     def examples(self, root: str | Path, split: str) -> list:
-        raise NotImplementedError
+        """The split's examples, in a fixed order."""
 
     def load(self, root: str | Path, split: str) -> LoadResult:
         raise TaskUnsupportedError(

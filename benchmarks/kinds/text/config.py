@@ -20,7 +20,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from benchmarks.config import TaskConfig, default_data, has_field, preset_info
+from benchmarks.config import TaskConfig, default_data, has_field, preset_info, refuse_fixed
 from policies.overrides import ConfigError, apply, merge
 
 FIXED = {  # fields that resolve's own arguments set -> the flags that give them
@@ -166,9 +166,7 @@ def resolve(
     if arm in info.arms:
         config = apply(config, info.arms[arm])
     overrides = merge(overrides or {})
-    for key, flag in FIXED.items():
-        if has_field(overrides, key):
-            raise ConfigError(f"{key} is not an override: give it with {flag}")
+    refuse_fixed(overrides, FIXED)
     if has_field(overrides, "method.name"):
         raise ConfigError("method.name is the arm's: choose the arm with --variants")
     config = apply(config, overrides)
