@@ -101,3 +101,46 @@ def json_text(data: Any) -> str:
 def atomic_write_json(path: str | os.PathLike, data: Any) -> Path:
     """`atomic_write_text` of `data` as `json_text`."""
     return atomic_write_text(path, json_text(data))
+
+
+class DamagedFileError(ValueError):
+    """A file dialmat wrote (or a user handed it) that no longer parses: truncated by a crash of
+    something other than dialmat, emptied, overwritten, or edited by hand."""
+
+
+def read_json(path: str | os.PathLike, fix: str, kind: type | None = dict) -> Any:
+    """The JSON in `path`, or a `DamagedFileError` that names the file, says what is wrong with
+    it and ends with `fix` (what the user does about it). `kind`: the type the top level must
+    have (None: any).
+
+    >>> import tempfile, pathlib
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "run.json"
+    >>> _ = p.write_text('{"a": 1')
+    >>> read_json(p, "remove it")
+    Traceback (most recent call last):
+    ...
+    encoders.shared.atomic.DamagedFileError: ...run.json is damaged (not valid JSON: ...); remove it
+    """
+    path = Path(path)
+    data = path.read_bytes()
+    if not data.strip():
+        raise DamagedFileError(f"{path} is damaged (empty); {fix}")
+    try:
+        value = json.loads(data.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise DamagedFileError(f"{path} is damaged (binary, not JSON text); {fix}") from None
+    except ValueError as exc:  # truncated or edited by hand
+        raise DamagedFileError(f"{path} is damaged (not valid JSON: {exc}); {fix}") from None
+    if kind is not None and not isinstance(value, kind):
+        raise DamagedFileError(
+            f"{path} is damaged (holds a JSON {_json_type(value)}, not {_json_type(kind())}); {fix}"
+        )
+    return value
+
+
+def _json_type(value: Any) -> str:
+    """What JSON calls `value`'s type (an object, an array, ...), for an error message."""
+    names = {dict: "an object", list: "an array", str: "a string", bool: "a boolean"}
+    if value is None:
+        return "null"
+    return names.get(type(value), "a number")
