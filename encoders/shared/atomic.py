@@ -133,14 +133,14 @@ def read_json(path: str | os.PathLike, fix: str, kind: type | None = dict) -> An
         raise DamagedFileError(f"{path} is damaged (not valid JSON: {exc}); {fix}") from None
     if kind is not None and not isinstance(value, kind):
         raise DamagedFileError(
-            f"{path} is damaged (holds a JSON {_json_type(value)}, not {_json_type(kind())}); {fix}"
+            f"{path} is damaged (holds {_json_type(value)}, not {_json_type(kind())}); {fix}"
         )
     return value
 
 
 def _json_type(value: Any) -> str:
-    """What JSON calls `value`'s type (an object, an array, ...), for an error message."""
-    names = {dict: "an object", list: "an array", str: "a string", bool: "a boolean"}
+    """What JSON calls `value` (an object, an array, ...), for an error message."""
+    names = {dict: "a JSON object", list: "a JSON array", str: "a JSON string", bool: "a boolean"}
     if value is None:
-        return "null"
-    return names.get(type(value), "a number")
+        return "JSON null"
+    return names.get(type(value), "a JSON number")
