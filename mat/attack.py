@@ -214,6 +214,8 @@ def robust_accuracy(
         raise ValueError(f"robust_accuracy: radii must be a non-empty list, got {radii!r}")
     for r in radii:
         check_number("robust_accuracy", "each radius", r, strict=False)
+    if options.get("step_size") is not None:  # before radius 0's forward, not at the first attack
+        check_number("mat.attack", "step_size", options["step_size"])
     _check_eval(options.get("model"))
     results = []
     for r in radii:
@@ -423,6 +425,11 @@ def _run(forward: Callable[[], torch.Tensor], labels: torch.Tensor, sites: list[
             f"pgd: labels of shape {tuple(labels.shape)} do not fit logits of shape "
             f"{tuple(logits.shape)}; labels need the logits' leading shape "
             f"{tuple(logits.shape[:-1])} (-100 where a position does not count)"
+        )
+    if labels.numel() == 0:
+        raise ValueError(
+            f"pgd: the batch is empty (labels of shape {tuple(labels.shape)}, logits of shape "
+            f"{tuple(logits.shape)}); forward() must run at least one example"
         )
     if not bool((labels != IGNORE_INDEX).any()):
         raise ValueError("pgd: no position counts (every label is -100)")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 GRANULARITIES = ("sample", "token", "universal")
@@ -40,15 +41,15 @@ class PerturbationConfig:
 
     def __post_init__(self) -> None:
         for field in ("eps", "step_size", "lr", "eps_div"):
-            value = getattr(self, field)
-            if not (isinstance(value, (int, float)) and value > 0):
-                raise ValueError(f"MAT config: {field} must be a number > 0, got {value!r}")
+            check_number("MAT", field, getattr(self, field))
         if self.granularity not in GRANULARITIES:
             raise ValueError(
                 f"MAT config: unknown granularity {self.granularity!r}; "
                 f"valid: {', '.join(GRANULARITIES)}"
             )
-        if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
+        betas = self.betas if isinstance(self.betas, (tuple, list)) else ()
+        numbers = all(isinstance(b, (int, float)) and not isinstance(b, bool) for b in betas)
+        if len(betas) != 2 or not (numbers and all(0.0 <= b < 1.0 for b in betas)):
             raise ValueError(f"MAT config: betas must be two numbers in [0, 1), got {self.betas!r}")
         if self.radius not in RADII:
             raise ValueError(
@@ -58,8 +59,7 @@ class PerturbationConfig:
             raise ValueError(
                 f"MAT config: unknown direction {self.direction!r}; valid: {', '.join(DIRECTIONS)}"
             )
-        if not self.init_std >= 0:
-            raise ValueError(f"MAT config: init_std must be >= 0, got {self.init_std!r}")
+        check_number("MAT", "init_std", self.init_std, strict=False)
         object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))
 
 
@@ -72,13 +72,23 @@ def check_choice(method: str, field: str, value: object, valid: tuple[str, ...])
 def check_number(
     method: str, field: str, value: object, minimum: float = 0.0, strict: bool = True
 ) -> None:
-    """A config field that must be a number above (or, not strict, at least) `minimum`."""
+    """A config field that must be a finite number above (or, not strict, at least) `minimum`.
+
+    Every numeric option of every method comes through here: an infinite radius or step is
+    refused with the others, since its first step would make delta (and the loss) NaN.
+
+    >>> check_number("FreeLB", "adv_lr", float("inf"))
+    Traceback (most recent call last):
+    ...
+    ValueError: FreeLB config: adv_lr must be a number > 0 and finite, got inf
+    """
     ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-    ok = ok and (value > minimum if strict else value >= minimum)
+    ok = ok and math.isfinite(value) and (value > minimum if strict else value >= minimum)
     if not ok:
         sign = ">" if strict else ">="
         raise ValueError(
-            f"{method} config: {field} must be a number {sign} {minimum}, got {value!r}"
+            f"{method} config: {field} must be a number {sign} {minimum:g} and finite, "
+            f"got {value!r}"
         )
 
 

@@ -35,14 +35,15 @@ class PGDConfig:
     radius: str = "absolute"  # "relative" (l2 only): eps and step_size times the clean norm r
 
     def __post_init__(self) -> None:
-        check_number("PGD", "eps", self.eps)
+        kind = type(self).__name__.removesuffix("Config")  # PGD, or FGM for its subclass
+        check_number(kind, "eps", self.eps)
         if self.step_size is not None:  # None: a step of length eps
-            check_number("PGD", "step_size", self.step_size)
-        check_choice("PGD", "norm", self.norm, ("l2", "linf"))
-        check_choice("PGD", "granularity", self.granularity, ("sample", "token"))
-        check_choice("PGD", "radius", self.radius, RADII)
+            check_number(kind, "step_size", self.step_size)
+        check_choice(kind, "norm", self.norm, ("l2", "linf"))
+        check_choice(kind, "granularity", self.granularity, ("sample", "token"))
+        check_choice(kind, "radius", self.radius, RADII)
         if self.radius == "relative" and self.norm != "l2":
-            raise ValueError("PGD config: radius 'relative' needs norm 'l2' (a norm r scales)")
+            raise ValueError(f"{kind} config: radius 'relative' needs norm 'l2' (a norm r scales)")
 
     @property
     def step(self) -> float:

@@ -34,6 +34,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar
 
+from mat.config import check_number
 from mat.consistency import symmetric_kl
 
 if TYPE_CHECKING:  # the trainer imports this module; the schedules only call its methods
@@ -162,11 +163,8 @@ def common(sites: Mapping[str, Perturbation], attribute: str, what: str) -> Any:
 
 
 def check_clean_weight(value: Any) -> float:
-    if not (isinstance(value, (int, float)) and value > 0):
-        raise ValueError(
-            f"AdversarialTrainer: clean_weight must be > 0 (pass 0's gradient is also the "
-            f"first ascent direction), got {value!r}"
-        )
+    # > 0, not >= 0: pass 0's gradient is also the first ascent direction.
+    check_number("AdversarialTrainer", "clean_weight", value)
     return float(value)
 
 
@@ -216,8 +214,7 @@ class Ascent(Schedule):
                 "methods start perturbed (FreeLB); leave it at 1"
             )
         kl_weight = rest.get("kl_weight", 0.0)
-        if not (isinstance(kl_weight, (int, float)) and kl_weight >= 0):
-            raise ValueError(f"AdversarialTrainer: kl_weight must be >= 0, got {kl_weight!r}")
+        check_number("AdversarialTrainer", "kl_weight", kl_weight, strict=False)
         return dataclasses.replace(
             self, steps=steps, clean_weight=clean_weight, kl_weight=float(kl_weight)
         )

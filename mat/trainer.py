@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import warnings
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -15,11 +16,19 @@ from mat.batchnorm import frozen_batchnorm_stats
 from mat.perturbation import Perturbation
 from mat.schedule import MODES, Schedule
 
-__all__ = ["MODES", "AdversarialTrainer", "Closure", "StepStats"]
+__all__ = ["MODES", "AdversarialTrainer", "Closure", "LossNotFiniteError", "StepStats"]
 
 NEUTRAL = {("clean_weight", 1.0), ("kl_weight", 0.0)}  # options that change nothing when given
 
 Closure = Callable[[], "torch.Tensor | tuple[torch.Tensor, torch.Tensor]"]
+
+
+class LossNotFiniteError(FloatingPointError, ValueError):
+    """A pass of `AdversarialTrainer.step` met a NaN or infinite loss: the closure's, or the
+    objective a schedule backpropagates (the loss plus a KL term). Raised before that
+    backward, so no NaN or inf reaches a parameter's gradient from it (what earlier passes of
+    the step backpropagated stays in `.grad`). A ValueError too: a diverged model, a bad batch
+    or a perturbation too large for the model is the user's to fix, and is reported as such."""
 
 
 @dataclass(frozen=True)
@@ -82,6 +91,10 @@ class AdversarialTrainer:
     things: under DDP every backward but the last runs in `no_sync()`, so a step costs one
     all-reduce; and `freeze_bn` (default: on when `model` is given) restores its batch-norm
     running statistics after each extra pass, so they move once per batch as in clean training.
+    A loss that is not finite stops the step with `LossNotFiniteError` before its backward (the
+    delta gradients that overflow under a `scaler` are not that: they skip, as above). A site
+    whose module is in eval mode adds nothing (the hook is a no-op there): the first such step
+    says so in a warning, once per trainer.
     `freeze_bn=True` without `model` is an error: there would be nothing to freeze. Each site
     takes its key as its `name` (used in error messages); a site name or module given twice is
     an error. `backward` is the caller's own backward, for loops that own it
@@ -119,6 +132,11 @@ class AdversarialTrainer:
                 f"accelerator.backward, LightningModule.manual_backward), got "
                 f"{type(backward).__name__}"
             )
+        if freeze_bn is not None and not isinstance(freeze_bn, bool):
+            raise TypeError(
+                f"AdversarialTrainer: freeze_bn must be True, False or None (on when model= is "
+                f"given), got {freeze_bn!r}"
+            )
         if freeze_bn and model is None:
             raise ValueError(
                 "AdversarialTrainer: freeze_bn=True needs model=, the module whose batch-norm "
@@ -126,6 +144,8 @@ class AdversarialTrainer:
             )
         self.scaler, self.model, self._backward = scaler, model, backward
         self.share = 1.0  # this batch's share of the optimizer step (`step(share=)`)
+        self._forwards = 0  # forwards of the step in progress, for LossNotFiniteError's message
+        self._warned_eval = False
         self.freeze_bn = model is not None if freeze_bn is None else freeze_bn
         schedule = _one_schedule(self.sites)
         if not isinstance(schedule, Schedule):
@@ -188,6 +208,8 @@ class AdversarialTrainer:
                 f"optimizer step), got {share!r}"
             )
         self.share = float(share)
+        self._forwards = 0
+        self._warn_if_eval()
         skipped_before = {n: p.skipped for n, p in self.sites.items()}
         for name, pert in self.sites.items():
             pert.set_mask((masks or {}).get(name))
@@ -222,13 +244,25 @@ class AdversarialTrainer:
     # -- the tools a Schedule runs its passes with -------------------------------------------
 
     def forward(self, closure: Closure, need_logits: bool) -> tuple[torch.Tensor, Any]:
-        """Run the closure; its loss, and its logits (None when it returned the loss alone)."""
-        return _loss_and_logits(closure(), need_logits)
+        """Run the closure; its loss, and its logits (None when it returned the loss alone). A
+        loss that is not finite raises `LossNotFiniteError`, before anything backpropagates it."""
+        loss, logits = _loss_and_logits(closure(), need_logits)
+        self._forwards += 1
+        # The loss is read on the host once a pass (a device sync): the price of stopping a NaN
+        # before its backward spreads it over every parameter's gradient.
+        if not bool(torch.isfinite(loss.detach())):
+            raise LossNotFiniteError(self._not_finite("the closure returned a loss of", loss))
+        return loss, logits
 
     def backward(self, total: torch.Tensor, weight: float) -> None:
         """Backpropagate `weight` * total: through the caller's `backward` when given (which
         scales the loss itself, as `accelerator.backward` and Lightning's `manual_backward`
-        do), else through the loss scaler, when there is one, and `.backward()`."""
+        do), else through the loss scaler, when there is one, and `.backward()`. A total that
+        is not finite raises `LossNotFiniteError` instead (the loss is, so a term the schedule
+        added to it is not: a KL term of logits that are not finite)."""
+        if not bool(torch.isfinite(total.detach())):
+            what = "the loss was finite, but the objective (it and the schedule's terms) is"
+            raise LossNotFiniteError(self._not_finite(what, total))
         scaled = total * weight
         if self._backward is not None:
             self._backward(scaled)
@@ -294,6 +328,41 @@ class AdversarialTrainer:
 
     def _loss_scale(self) -> float:
         return float(self.scaler.get_scale()) if self.scaler is not None else 1.0
+
+    def _not_finite(self, what: str, value: torch.Tensor) -> str:
+        """LossNotFiniteError's message: the value, the forward it came from, and what to do."""
+        sites = self.sites.items()
+        perturbed = [repr(n) for n, p in sites if p._armed and not p._clean and p.module.training]
+        if perturbed:
+            where = f"perturbed at {', '.join(perturbed)}"
+            fix = "the perturbation is too large for the model: lower the budget (eps, step_size)"
+        else:
+            where = "the clean pass, nothing perturbed"
+            fix = (
+                "the model or the batch gives it: check the batch (an empty one's mean loss is "
+                "nan) and the learning rate"
+            )
+        kept = " (what earlier passes backpropagated stays in .grad)" if self._forwards > 1 else ""
+        return (
+            f"AdversarialTrainer.step: {what} {float(value.detach())} in forward "
+            f"{self._forwards} of the step ({where}); stopped before its backward, so no NaN "
+            f"reached a gradient{kept}; {fix}"
+        )
+
+    def _warn_if_eval(self) -> None:
+        # A warning, not a refusal: a module's training flag is its owner's, and one kept in
+        # eval mode on purpose (a frozen encoder's) cannot be told from a forgotten
+        # model.train(). Either way the hook adds nothing there (eval mode is an exact no-op),
+        # so the step's extra passes cost what they always do and perturb nothing: say it once.
+        idle = [repr(n) for n, p in self.sites.items() if not p.module.training]
+        if idle and not self._warned_eval:
+            self._warned_eval = True
+            warnings.warn(
+                f"AdversarialTrainer.step: site(s) {', '.join(idle)} in eval mode, where the "
+                f"hook adds nothing: this step runs the {self.schedule.describe()} schedule's "
+                f"passes unperturbed there; call model.train() before step() (warned once)",
+                stacklevel=3,
+            )
 
 
 def _loss_and_logits(out: Any, need_logits: bool) -> tuple[torch.Tensor, torch.Tensor | None]:

@@ -191,11 +191,13 @@ def test_grad_scaler_gradients_are_unscaled_and_non_finite_ones_skipped():
     for n, g in grads(scaled).items():  # parameter gradients stay scaled, for scaler.step()
         torch.testing.assert_close(g, grads(plain)[n] * 2.0**12, rtol=1e-4, atol=1e-6)
 
+    # A scale that overflows: the loss is finite, its scaled gradients are not (the scaler's
+    # case, skipped and counted; a loss that is not finite is an error, tests/test_nonfinite.py).
     model = make()
     pert = mat.MomentPerturbation(model.tok, granularity="universal")
-    trainer = mat.AdversarialTrainer({"txt": pert}, mode="free")
-    tokens, actions, _ = data
-    stats = trainer.step(lambda: model(tokens, actions).sum() * float("inf"))
+    overflowing = torch.amp.GradScaler("cpu", init_scale=float("inf"))
+    trainer = mat.AdversarialTrainer({"txt": pert}, mode="free", scaler=overflowing)
+    stats = trainer.step(closure_for(model, data))
     assert stats.skipped == {"txt": 1} and pert.skipped == 1
     assert pert.t == 0 and torch.equal(pert.delta, torch.zeros(8))
 

@@ -10,6 +10,7 @@ the clean point and at every iterate of the attack (`mat.attack`).
 from __future__ import annotations
 
 import difflib
+import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -134,12 +135,12 @@ def classifier_robust_accuracy(
 def _check_radii(radii: Any) -> list[float]:
     ok = isinstance(radii, (list, tuple)) and len(radii) > 0
     ok = ok and all(
-        isinstance(r, (int, float)) and not isinstance(r, bool) and r >= 0 for r in radii
+        isinstance(r, (int, float)) and not isinstance(r, bool) and 0 <= r < math.inf for r in radii
     )
     if not ok:
         raise ValueError(
-            f"{WHO}: radii must be a non-empty list of numbers >= 0 (0 is the clean point), "
-            f"e.g. [0.0, 0.05, 0.1], got {radii!r}"
+            f"{WHO}: radii must be a non-empty list of numbers >= 0 and finite (0 is the clean "
+            f"point), e.g. [0.0, 0.05, 0.1], got {radii!r}"
         )
     return [float(r) for r in radii]
 
