@@ -81,6 +81,7 @@ from mat.integrations.hf_sites import (  # re-exported: this module is the publi
     unwrap,
 )
 from mat.perturbation import Perturbation
+from mat.schedule import Schedule
 from mat.trainer import AdversarialTrainer, StepStats
 
 __all__ = [
@@ -169,31 +170,25 @@ class AdversarialTrainingMixin:
         self._logged_step = 0  # the optimizer step the current log window started at
         self._resume_from: str | None = None  # a checkpoint whose site states load next step
         self._warned: set[str] = set()
+        who = type(self).__name__
+        # Every option is checked before anything is attached, and those that need no Trainer
+        # before the Trainer is made (it may move the model): a failed construction leaves the
+        # model as it was, and a corrected retry on it attaches one hook, not two.
         given = kwargs.get("args", args[1] if len(args) > 1 else None)
         if getattr(given, "fsdp", None):  # before the Trainer starts one
-            hf_stacks.refuse_engine(type(self).__name__, "FSDP")
-        super().__init__(*args, **kwargs)
-        hf_stacks.refuse_unsupported(type(self).__name__, self)
+            hf_stacks.refuse_engine(who, "FSDP")
         self.adversarial_config = _check_options(adversarial_config)
-        self.perturbation_seed = self.args.seed if perturbation_seed is None else perturbation_seed
+        if not (perturbation_seed is None or _is_int(perturbation_seed)):
+            raise TypeError(f"{who}: perturbation_seed must be an int, got {perturbation_seed!r}")
         if isinstance(perturbation, str):
-            misplaced = sorted(set(perturbation_config or {}) & set(ADVERSARIAL_OPTIONS))
-            if misplaced:
-                raise TypeError(
-                    f"{type(self).__name__}: {', '.join(misplaced)} in perturbation_config are "
-                    f"AdversarialTrainer's options: pass them in adversarial_config "
-                    f"(perturbation_config holds the method's own, `dialmat perturbations -v`)"
-                )
             self._method: str | None = perturbation
-            if perturbation_config is None:
-                perturbation_config = default_config(perturbation)
-            self._method_config = dict(perturbation_config)
+            self._method_config = _method_config(who, perturbation, perturbation_config)
             self.sites: dict[str, Perturbation] = {}
         else:
             if perturbation_config:
                 raise TypeError(
-                    f"{type(self).__name__}: perturbation_config configures a method given by "
-                    "name; this perturbation is made already (set its options when creating it)"
+                    f"{who}: perturbation_config configures a method given by name; this "
+                    f"perturbation is made already (set its options when creating it)"
                 )
             self._method, self._method_config = None, {}
             self.sites = _named(perturbation)
@@ -202,11 +197,15 @@ class AdversarialTrainingMixin:
         # The model whose checkpointed layers were checked against the sites, at its first
         # step (the Trainer turns checkpointing on in train(), after this constructor).
         self._checked: nn.Module | None = None
-        self._follow(self.model)
-        # Check steps, mode and the weights now, with the library's own messages, rather than
-        # at the first training step.
-        checked = AdversarialTrainer(self.sites, model=self.model, **self.adversarial_config)
-        hf_stacks.refuse_schedule(type(self).__name__, type(self), self.args, checked.schedule)
+        model = kwargs.get("model", args[0] if args else None)
+        schedule = None if model is None else self._check_sites(model)
+        super().__init__(*args, **kwargs)
+        hf_stacks.refuse_unsupported(who, self)
+        if schedule is None:  # model_init: the model exists only now
+            schedule = self._check_sites(self.model)
+        hf_stacks.refuse_schedule(who, type(self), self.args, schedule)
+        self.perturbation_seed = self.args.seed if perturbation_seed is None else perturbation_seed
+        self._follow(self.model)  # the method attached last, every check above passed
 
     @property
     def perturbation(self) -> Perturbation:
@@ -440,6 +439,32 @@ class AdversarialTrainingMixin:
                 f"or attach the site to another module"
             )
 
+    def _check_sites(self, model: nn.Module) -> Schedule:
+        """The schedule the sites run on `model`, every option checked (the method's by making
+        it on the model's input embeddings, taken off again at once: its factory sees the
+        module it will be given; steps, mode and the weights by the library's own messages,
+        not at the first training step), with nothing left attached."""
+        if self._method is None:
+            self._check_inside(unwrap(model))
+            return AdversarialTrainer(self.sites, model=model, **self.adversarial_config).schedule
+        probe = attach(unwrap(model), self._method, **self._method_config)
+        try:
+            sites = {probe.name: probe}
+            return AdversarialTrainer(sites, model=model, **self.adversarial_config).schedule
+        finally:
+            probe.remove()
+
+    def _check_inside(self, inner: nn.Module) -> None:
+        """A given Perturbation must perturb a module of the model being trained."""
+        modules = {id(m) for m in inner.modules()}
+        outside = [n for n, p in self.sites.items() if id(p.module) not in modules]
+        if outside:
+            raise ValueError(
+                f"{type(self).__name__}: site(s) {outside} perturb modules that are not part "
+                f"of the {type(inner).__name__} being trained; attach them to this model "
+                f"(with model_init, pass the method's name instead)"
+            )
+
     def _follow(self, model: nn.Module) -> None:
         """Keep the sites on the model being trained: a method given by name is attached (again,
         when model_init made a new model); a given Perturbation must be inside the model."""
@@ -458,14 +483,7 @@ class AdversarialTrainingMixin:
             pert = attach(inner, self._method, seed=self.perturbation_seed, **self._method_config)
             self.sites = {pert.name: pert}
         else:
-            modules = {id(m) for m in inner.modules()}
-            outside = [n for n, p in self.sites.items() if id(p.module) not in modules]
-            if outside:
-                raise ValueError(
-                    f"{type(self).__name__}: site(s) {outside} perturb modules that are not part "
-                    f"of the {type(inner).__name__} being trained; attach them to this model "
-                    f"(with model_init, pass the method's name instead)"
-                )
+            self._check_inside(inner)
         self._model = inner
 
 
@@ -511,6 +529,12 @@ def adversarial(trainer_class: type[Trainer]) -> type[Trainer]:
 
 
 def _check_options(options: Mapping[str, Any] | None) -> dict[str, Any]:
+    if not isinstance(options, (Mapping, type(None))):
+        raise TypeError(
+            f"AdversarialHFTrainer: adversarial_config must be a mapping of AdversarialTrainer's "
+            f"options ({', '.join(ADVERSARIAL_OPTIONS)}), e.g. {{'steps': 3}}, got "
+            f"{type(options).__name__} {options!r}"
+        )
     options = dict(options or {})
     unknown = sorted(set(options) - set(ADVERSARIAL_OPTIONS))
     if unknown:
@@ -521,6 +545,31 @@ def _check_options(options: Mapping[str, Any] | None) -> dict[str, Any]:
             f"{', '.join(unknown)}{why}; valid: {', '.join(ADVERSARIAL_OPTIONS)}"
         )
     return options
+
+
+def _method_config(who: str, method: str, config: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The named method's options: `config`, checked to be a mapping of its own options, or
+    by default `default_config(method)`."""
+    if config is None:
+        return default_config(method)
+    if not isinstance(config, Mapping):
+        raise TypeError(
+            f"{who}: perturbation_config must be a mapping of the method's options (e.g. "
+            f"{DEFAULT_CONFIG}; `dialmat perturbations -v` lists each method's), got "
+            f"{type(config).__name__} {config!r}"
+        )
+    misplaced = sorted(set(config) & set(ADVERSARIAL_OPTIONS))
+    if misplaced:
+        raise TypeError(
+            f"{who}: {', '.join(misplaced)} in perturbation_config are AdversarialTrainer's "
+            f"options: pass them in adversarial_config (perturbation_config holds the method's "
+            f"own, `dialmat perturbations -v`)"
+        )
+    return dict(config)
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
 
 
 def _named(sites: Perturbation | Mapping[str, Perturbation]) -> dict[str, Perturbation]:
