@@ -248,8 +248,9 @@ class AdversarialTrainer:
         loss that is not finite raises `LossNotFiniteError`, before anything backpropagates it."""
         loss, logits = _loss_and_logits(closure(), need_logits)
         self._forwards += 1
-        # The loss is read on the host once a pass (a device sync): the price of stopping a NaN
-        # before its backward spreads it over every parameter's gradient.
+        # The loss is read on the host once a pass (a device sync; backward's check of the total
+        # follows with little left to wait for): the price of stopping a NaN before its
+        # backward spreads it over every parameter's gradient.
         if not bool(torch.isfinite(loss.detach())):
             raise LossNotFiniteError(self._not_finite("the closure returned a loss of", loss))
         return loss, logits
@@ -345,8 +346,8 @@ class AdversarialTrainer:
         kept = " (what earlier passes backpropagated stays in .grad)" if self._forwards > 1 else ""
         return (
             f"AdversarialTrainer.step: {what} {float(value.detach())} in forward "
-            f"{self._forwards} of the step ({where}); stopped before its backward, so no NaN "
-            f"reached a gradient{kept}; {fix}"
+            f"{self._forwards} of the step ({where}); stopped before its backward, so it "
+            f"reached no gradient{kept}; {fix}"
         )
 
     def _warn_if_eval(self) -> None:
