@@ -163,7 +163,7 @@ def existing_gradients(model: Classifier) -> dict[str, torch.Tensor]:
     return {n: p.grad.clone() for n, p in model.named_parameters()}
 
 
-BUILTINS = ["fgm", "freelb", "moment", "neftune", "pgd", "r3f", "random", "smart"]
+BUILTINS = [n for n in mat.list_perturbations() if mat.get_method(n).source == "mat"]
 CASES = [(m, at) for m in BUILTINS for at in range(1, passes_of(m) + 1)]
 
 
