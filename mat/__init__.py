@@ -43,7 +43,7 @@ from mat.schedule import (
     Schedule,
 )
 from mat.smart import SMART, SMARTConfig
-from mat.trainer import MODES, AdversarialTrainer, StepStats
+from mat.trainer import MODES, AdversarialTrainer, LossNotFiniteError, StepStats
 from mat.update import moment_update_
 
 __all__ = [
@@ -63,6 +63,7 @@ __all__ = [
     "FGMConfig",
     "FreeLB",
     "FreeLBConfig",
+    "LossNotFiniteError",
     "MomentPerturbation",
     "NEFTune",
     "NEFTuneConfig",

@@ -269,12 +269,24 @@ class _Trainer:
             if needs_logits(self.adversary):
                 closure = functools.partial(closure, with_logits=True)
             masks = {k: v for k, v in self.model.site_masks(inputs).items() if k in self.sites}
-            stats = self.adversary.step(closure, masks=masks)
-            for name, norm in stats.delta_norm.items():
-                state.epoch_deltas.setdefault(name, []).append(norm)
-                state.epoch_relative.setdefault(name, []).append(stats.delta_norm_relative[name])
-            # NEFTune and FreeLB have no clean pass: their loss is that of the perturbed ones.
-            loss_value = stats.adv_loss if stats.clean_loss is None else stats.clean_loss
+            try:
+                stats = self.adversary.step(closure, masks=masks)
+            except mat.LossNotFiniteError:
+                # The trainer refuses a NaN loss before its backward; skipped and counted like a
+                # plain run's NaN batch (zero_grad below drops what earlier passes added). Under
+                # DDP the other ranks are already in their backward's all-reduce, waiting on
+                # this one: only stopping the run (torchrun ends them) does not hang.
+                if self.world > 1:
+                    raise
+                stats, loss_value = None, float("nan")
+            if stats is not None:
+                for name, norm in stats.delta_norm.items():
+                    state.epoch_deltas.setdefault(name, []).append(norm)
+                    state.epoch_relative.setdefault(name, []).append(
+                        stats.delta_norm_relative[name]
+                    )
+                # NEFTune and FreeLB have no clean pass: their loss is that of the perturbed ones.
+                loss_value = stats.adv_loss if stats.clean_loss is None else stats.clean_loss
         else:
             loss = closure()
             loss.backward()

@@ -139,9 +139,12 @@ class PoisonedTables:
         return out
 
 
-def test_a_nan_batch_is_skipped_and_recorded(make_performer, tiny_demos, tmp_path):
+@pytest.mark.parametrize("variant", ["dialmat-no-mat", "dialmat"])
+def test_a_nan_batch_is_skipped_and_recorded(variant, make_performer, tiny_demos, tmp_path):
+    """With MAT too: its trainer refuses the NaN loss before a backward, and the batch is
+    skipped as a plain run's is, not the run stopped."""
     _, train, valid, _ = tiny_demos
-    performer, tables, vtables = make_performer("dialmat-no-mat")
+    performer, tables, vtables = make_performer(variant)
     size = len(train) // 10  # ten batches or more: one skipped is within MAX_SKIPPED
     config = dataclasses.replace(ONE_EPOCH, batch_size=size)
     poisoned = PoisonedTables(tables, {0})
