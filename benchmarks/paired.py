@@ -96,13 +96,23 @@ def difference(
     variant: np.ndarray, reference: np.ndarray, resamples: int = 10_000, seed: int = 0
 ) -> dict[str, Any]:
     """variant - reference of two (seeds, episodes) arrays, row s and column e the same seed and
-    episode in both: its mean `delta`, the shape, and its interval, p-value and MDE (None for
-    each with one seed, where resampling the episodes alone would ignore the seed variance)."""
+    episode in both: its mean `delta`, the shape, and its interval, p-value and MDE.
+
+    Those four are None with one seed, where resampling the episodes alone would ignore the
+    seed variance. With two seeds or more they are None too, and `no_variation` True, when
+    every pair differs by the same amount (both arms at SR 0 in every episode, or the same
+    outcome everywhere): every resample is then that amount, and an interval of width 0 with
+    "MDE 0" would read as perfect power where the data say nothing about it.
+
+    >>> difference(np.zeros((3, 4)), np.zeros((3, 4)))["no_variation"]
+    True
+    """
     if variant.shape != reference.shape:
         raise UnpairedError(f"arrays of shapes {variant.shape} and {reference.shape}: not paired")
     d = variant - reference
     out: dict[str, Any] = {"delta": float(d.mean()), "seeds": d.shape[0], "episodes": d.shape[1]}
-    if d.shape[0] < 2:
+    out["no_variation"] = d.shape[0] >= 2 and d.size > 0 and bool(np.all(d == d.flat[0]))
+    if d.shape[0] < 2 or out["no_variation"]:
         return out | dict.fromkeys(("ci_low", "ci_high", "p_value", "mde"))
     means = two_level_means(d, resamples, seed)
     lo, hi = np.percentile(means, [2.5, 97.5])

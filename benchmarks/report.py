@@ -304,7 +304,9 @@ def format_comparisons(
     ]
     rows = [r for r in rows if not paired.is_robust(r["metric"])]  # robust: its own table
     for r in rows:
-        if r["ci_low"] is None:
+        if r.get("no_variation"):
+            stats = f"{format_difference(r)} | - | -"
+        elif r["ci_low"] is None:
             stats = f"{r['delta']:+.3f} (1 seed: no CI) | - | -"
         else:
             stats = f"{format_difference(r)} | {r['p_value']:.3f} | {r['mde']:.3f}"
@@ -314,7 +316,7 @@ def format_comparisons(
             f"{stats} | {r['seeds']} x {r['episodes']} |"
         )
     weak = [r for r in rows if r["mde"] is not None and r["mde"] > paired.MDE_TARGET]
-    if weak:
+    if weak or any(r.get("no_variation") for r in rows):
         lines += ["", power_line(rows)]
     return "\n".join(lines)
 
@@ -323,22 +325,37 @@ def power_line(rows: Sequence[dict[str, Any]]) -> str:
     """What the comparisons' MDEs say of the ablation's power against `paired.MDE_TARGET`."""
     mdes = [r["mde"] for r in rows if r["mde"] is not None]
     weak = [m for m in mdes if m > paired.MDE_TARGET]
+    flat = sum(bool(r.get("no_variation")) for r in rows)
+    still = (
+        f" {flat} of {len(rows)} comparisons show no variation (the same difference in every "
+        "unit of every seed), so they have no interval and no MDE: their data say nothing of "
+        "power."
+        if flat
+        else ""
+    )
     if not mdes:
+        if flat:
+            return "Power:" + still
         return "Power: no comparison has two seeds, so none has an interval or an MDE."
     if not weak:
+        every = "every comparison with variation" if flat else "every comparison"
         return (
-            f"Power: every comparison can detect a difference of {paired.MDE_TARGET} (their "
-            f"MDE is at most {max(mdes):.3f})."
+            f"Power: {every} can detect a difference of {paired.MDE_TARGET} (their "
+            f"MDE is at most {max(mdes):.3f})." + still
         )
     return (
         f"Too little power: {len(weak)} of {len(rows)} comparisons cannot detect a "
         f"difference of {paired.MDE_TARGET} (their MDE is up to {max(weak):.3f}); an interval "
         f"that contains 0 there is no evidence of no effect. More seeds and episodes shrink it."
+        + still
     )
 
 
 def format_difference(r: dict[str, Any]) -> str:
-    """A paired difference and its interval, or with one seed (no interval) the mean alone."""
+    """A paired difference and its interval; with one seed (no interval) the mean alone; where
+    the difference never varies (`paired.difference`'s `no_variation`), the mean and that."""
+    if r.get("no_variation"):
+        return f"{r['delta']:+.3f} (no variation)"
     if r["ci_low"] is None:
         return f"{r['delta']:+.3f} (1 seed)"
     return f"{r['delta']:+.3f} [{r['ci_low']:+.3f}, {r['ci_high']:+.3f}]"
@@ -380,12 +397,12 @@ def write_csv(results: dict[str, Any], path: str | Path) -> None:
 def write_comparisons_csv(results: dict[str, Any], path: str | Path) -> None:
     """One row per paired comparison (the keys of results.json's "comparisons")."""
     keys = ["variant", "reference", "metric", "delta", "ci_low", "ci_high", "p_value", "mde"]
-    keys += ["seeds", "episodes"]
+    keys += ["no_variation", "seeds", "episodes"]
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=keys, lineterminator="\n")
     writer.writeheader()
     for row in comparisons(results):
-        writer.writerow({k: row[k] for k in keys})
+        writer.writerow({k: row.get(k, False) if k == "no_variation" else row[k] for k in keys})
     atomic_write_text(path, buffer.getvalue())
 
 

@@ -194,14 +194,22 @@ def format_sweep(
     ]
     for row in table:
         d = row["vs_reference"]
-        if d["ci_low"] is None:
+        if d["ci_low"] is None and not d.get("no_variation"):
             raise ValueError(f"{row['method']}-{row['budget']:g}: one seed has no interval")
         lo, hi = row["value_ci"]
+        power = "- | -" if d.get("no_variation") else f"{d['p_value']:.3f} | {d['mde']:.3f}"
         lines.append(
             f"| {row['method']} | {row['budget']:g} | `{row['variant']}` | {row['seeds']} | "
-            f"{row['value']:.3f} [{lo:.3f}, {hi:.3f}] | {report.format_difference(d)} | "
-            f"{d['p_value']:.3f} | {d['mde']:.3f} |"
+            f"{row['value']:.3f} [{lo:.3f}, {hi:.3f}] | {report.format_difference(d)} | {power} |"
         )
+    flat = [f"{r['method']} {r['budget']:g}" for r in table if r["vs_reference"]["no_variation"]]
+    if flat:
+        lines += [
+            "",
+            f"No variation ({', '.join(flat)}): the point differs from {ref['label']} by the "
+            f"same amount on every one of its {units} in every seed, so it has no interval, p or "
+            "MDE.",
+        ]
     if pending:
         lines += ["", f"Not finished: {', '.join(pending)}."]
     return "\n".join(lines)

@@ -123,8 +123,9 @@ def test_comparisons_by_hand():
     assert r["mde"] == pytest.approx(2.4864748 * np.sqrt(5 / 256), rel=0.03)
     assert set(r) == {
         "variant", "reference", "metric", "delta", "ci_low", "ci_high", "p_value", "mde",
-        "seeds", "episodes",
+        "no_variation", "seeds", "episodes",
     }  # fmt: skip
+    assert r["no_variation"] is False
     results["runs"][0]["episodes"][0]["key"] = "other:0"
     with pytest.raises(paired.UnpairedError, match="seed 0: a and b were evaluated on different"):
         paired.paired_arrays(results, "a", "b", "sr")
@@ -184,6 +185,40 @@ def test_a_partial_ablation_marks_what_is_missing_and_one_seed_has_no_interval(t
     assert "| one | ref | SR | +0.000 (1 seed: no CI) | - | - | 1 x 40 |" in text
     written = report.render(results, tmp_path)  # the CSVs and the plot take the gaps too
     assert (tmp_path / "results.md").read_text() == text + "\n" and len(written) >= 3
+
+
+def test_a_comparison_without_variation_says_so_instead_of_a_zero_width_interval(tmp_path):
+    """Both arms at SR 0 in every episode (a tiny ablation's usual outcome), and an arm that
+    equals its reference in every episode: the difference is exact, so no interval, p or MDE is
+    given (an "MDE 0.000" would read as perfect power), the JSON and CSV carry the flag, and
+    the tables and the power line say "no variation". A pair that differs somewhere keeps its
+    interval. (An arm's own interval stays [0.000, 0.000]: true, and it claims no power.)"""
+    rng = np.random.default_rng(3)
+    same = (rng.random((3, 50)) < 0.4).astype(float)
+    other = same.copy()
+    other[1, 7] = 1 - other[1, 7]  # one episode of one seed differs
+    zero = np.zeros((3, 50))
+    results = _results({"ref": same, "twin": same.copy(), "near": other, "nil": zero})
+    for run in results["runs"]:
+        run["summary"] |= {"pwsr": 0.0, "questions_per_episode": 1.0}
+    results["config"] = {"split": "pseudo_test", "preset": "tiny", "questioner": "never"}
+    rows = {(r["variant"], r["metric"]): r for r in paired.compare(results, ("ref",))}
+    twin, near = rows["twin", "sr"], rows["near", "sr"]
+    assert twin["no_variation"] is True and twin["delta"] == 0.0
+    assert (twin["ci_low"], twin["ci_high"], twin["p_value"], twin["mde"]) == (None,) * 4
+    assert near["no_variation"] is False and near["ci_low"] < near["ci_high"]
+    assert rows["nil", "sr"]["no_variation"] is False  # 0 - ref varies
+    results["comparisons"] = list(rows.values())
+    text = report.format_table(results)
+    assert "| twin | ref | SR | +0.000 (no variation) | - | - | 3 x 50 |" in text
+    assert "comparisons show no variation" in text and "MDE 0.000" not in text
+    report.write_comparisons_csv(results, tmp_path / "c.csv")
+    csv = {tuple(line.split(",")[:3]): line for line in (tmp_path / "c.csv").read_text().split()}
+    assert ",True,3,50" in csv["twin", "ref", "sr"] and ",False,3,50" in csv["near", "ref", "sr"]
+    # two arms at SR 0 everywhere
+    flat = _results({"a": zero, "b": zero.copy()})
+    (sr,) = [c for c in paired.compare(flat, ("a",)) if c["metric"] == "sr"]
+    assert sr["no_variation"] is True and sr["mde"] is None
 
 
 def test_the_plot_zooms_to_the_data_and_marks_baseline_paper_and_few_seeds(tmp_path):

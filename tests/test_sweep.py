@@ -168,6 +168,12 @@ def test_a_text_sweep_chooses_by_held_out_accuracy_and_draws_its_frontier(tmp_pa
     assert "mean held-out acc. on heldout_valid per budget" in out
     assert "| freelb | 0.375 | 0.625 | 0.250 | 0.01 |" in out
     assert "on the same seeds and examples" in out
+    # freelb 0.1 gets plain's outcome on every example: an exact tie, not a zero-width interval
+    assert (
+        "| freelb | 0.1 | `freelb` | 2 | 0.250 [0.000, 0.625] | +0.000 (no variation) | - | - |"
+        in out
+    )
+    assert "No variation (freelb 0.1): the point differs from plain by the same amount" in out
     assert (tmp_path / "frontier.png").read_bytes()[:4] == b"\x89PNG"
 
 
