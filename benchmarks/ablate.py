@@ -11,16 +11,18 @@ ablation rerun with the same arguments skips finished runs and resumes the other
 `results.json` is rewritten (atomically) as runs finish; the table, CSV and plot come from it.
 A folder carried to another machine without its runs/ (results.json alone, either form, with
 ablate.json) resumes too: a run results.json holds, finished and of the config resolved now,
-gets its evaluation file back from it and is not run again.
+gets its evaluation file back from it and is not run again. A damaged results.json is rebuilt
+from runs/ when every run's evaluation file is there, and a damaged ablate.json written again
+from an intact results.json; otherwise the damaged file is refused, naming the fix.
 """
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import shutil
 import subprocess
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,7 +36,7 @@ from benchmarks.launchers import Launcher, RunTask, describe
 from benchmarks.launchers.local import LocalLauncher
 from benchmarks.lock import folder_lock
 from benchmarks.tracking import Tracking
-from encoders.shared.atomic import atomic_write_json
+from encoders.shared.atomic import DamagedFileError, atomic_write_json, read_json, set_aside
 from encoders.shared.progress import progress_bar
 from policies.overrides import differences, merge, to_data
 
@@ -147,12 +149,12 @@ def ablate(
 def _ablate(
     config, out, runs, launcher, restart, progress, references, device, track
 ) -> dict[str, Any]:
-    _claim(out, config, restart, write=False)  # a folder of another ablation: refused now
+    _claim(out, config, runs, restart, write=False)  # a folder of another ablation: refused now
     kind = config.kind
     kind.prepare(runs, config.split, progress)  # the data, the caches: each its own stage
     # ablate.json once every input has been read and every variant built (prepare): a
     # damaged dataset or a method that cannot be built leaves nothing to refuse the fix with
-    _claim(out, config, restart)
+    _claim(out, config, runs, restart)
     restored = _restore(config, out, runs)
     if restored:
         say(f"   {len(restored)} finished runs restored from {out / 'results.json'}", progress)
@@ -260,7 +262,7 @@ def collect(
         path = _eval_file(config, run_dir(out, variant, seed))
         entry: dict[str, Any] = {"variant": variant, "seed": seed, "config": to_data(run_config)}
         if path.exists():
-            result = json.loads(path.read_text())
+            result = read_json(path, EVAL_FIX)
             entry.update({k: result[k] for k in OUTCOMES if k in result})
         entries.append(entry)
     results = {
@@ -283,16 +285,29 @@ def collect(
     return results
 
 
-def _claim(out: Path, config: AblationConfig, restart: bool, write: bool = True) -> None:
+# what to do about a damaged file of the folder (or what was done about it)
+EVAL_FIX = "remove its run's folder and run the same command again: that run is run again"
+ABLATE_FIX = (
+    "nothing else here records this folder's ablation: pass --restart to start over there, "
+    "or another --out"
+)
+REWRITTEN = "written again from results.json, which records the same ablation"
+RESULTS_FIX = (
+    "the runs it holds that runs/ lacks cannot be restored from it: put back a good copy, or "
+    "remove it to run them again"
+)
+REBUILT = "set aside as results.json.damaged, and rebuilt from runs/"
+
+
+def _claim(
+    out: Path, config: AblationConfig, runs: dict, restart: bool, write: bool = True
+) -> None:
     """The folder for this ablation: refused if its ablate.json, or the results.json that runs
     are restored from, is another ablation's; emptied of those with `restart`. Without
     `write`, only the refusal: nothing is changed."""
     path, record = out / "ablate.json", out / "results.json"
     mine = config.to_dict()
-    for name, theirs in (
-        (path, json.loads(path.read_text()) if path.exists() else mine),
-        (record, results_file.load(record)["config"] if record.exists() else mine),
-    ):
+    for name, theirs in _recorded(out, config, runs, restart, write).items():
         if theirs != mine:
             if not restart:
                 diff = differences(mine, theirs)
@@ -305,6 +320,41 @@ def _claim(out: Path, config: AblationConfig, restart: bool, write: bool = True)
                 record.unlink(missing_ok=True)  # not a record to restore from
     if write:
         atomic_write_json(path, mine)
+
+
+def _recorded(out: Path, config: AblationConfig, runs: dict, restart: bool, write: bool) -> dict:
+    """The ablation config that ablate.json and results.json each record (this one's where
+    there is none). A damaged one is left out of the check where the folder still holds what
+    it held: results.json when every run's evaluation file is in runs/ (it is set aside, with
+    `write`, and rebuilt), ablate.json when results.json is intact (it is written again).
+    Otherwise it is refused, naming it and the fix, or with `restart` another ablation's
+    (None), which clears the folder."""
+    path, record = out / "ablate.json", out / "results.json"
+    mine = config.to_dict()
+    found = {path: mine, record: mine}
+    intact = False
+    if record.exists():
+        complete = all(_eval_file(config, run_dir(out, *key)).exists() for key in runs)
+        fix = REBUILT if complete else RESULTS_FIX
+        try:
+            found[record] = results_file.load(record, fix)["config"]
+            intact = True
+        except DamagedFileError as exc:
+            if not (complete or restart):
+                raise
+            found[record] = mine if complete else None
+            if complete and write:
+                set_aside(record, str(exc))
+    if path.exists():
+        try:
+            found[path] = read_json(path, REWRITTEN if intact else ABLATE_FIX)
+        except DamagedFileError as exc:
+            if not (intact or restart):
+                raise
+            found[path] = mine if intact else None
+            if intact and write:
+                warnings.warn(str(exc), stacklevel=2)
+    return found
 
 
 def _git_commit() -> str | None:

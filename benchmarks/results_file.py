@@ -16,12 +16,16 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.metrics import EpisodeOutcome, robust_summary, summarize
-from encoders.shared.atomic import atomic_write_text, json_text
+from encoders.shared.atomic import DamagedFileError, atomic_write_text, json_text, read_json
 
 SEEDED = ("seed", "train.seed", "questioner.seed")  # what resolve(seed=) sets in a run's config
 COLUMNS = ("success", "steps", "questions", "invalid_questions", "fails")  # per run
 SHARED = ("key", "expert_steps")  # per episode, the same in every run
 DEMO_SHARED = ("key", "steps")  # per demo of robust accuracy, the same in every run
+REBUILD = (  # what to do about a damaged results.json
+    "the dialmat ablate command that made it rebuilds it from the runs in runs/ (its config is "
+    "in ablate.json); or put back a good copy"
+)
 
 
 def compact(results: dict[str, Any]) -> dict[str, Any]:
@@ -120,10 +124,15 @@ def write_compact(results: dict[str, Any], path: str | Path) -> Path:
     return atomic_write_text(path, compact_json(compact(results)) + "\n")
 
 
-def load(path: str | Path) -> dict[str, Any]:
-    """An ablation's results from its folder or results file, full or compact, in full form."""
+def load(path: str | Path, fix: str = REBUILD) -> dict[str, Any]:
+    """An ablation's results from its folder or results file, full or compact, in full form;
+    a damaged file is a `DamagedFileError` that ends with `fix`."""
     path = Path(path)
-    return expand(json.loads((path / "results.json" if path.is_dir() else path).read_text()))
+    file = path / "results.json" if path.is_dir() else path
+    data = read_json(file, fix)
+    if not isinstance(data.get("runs"), list):  # a JSON object, but not results
+        raise DamagedFileError.of(file, "holds no list of runs", fix)
+    return expand(data)
 
 
 def _outcomes(columns: dict[str, list]) -> list[EpisodeOutcome]:

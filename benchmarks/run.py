@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import platform
 import shutil
 import time
@@ -35,7 +34,13 @@ from benchmarks.tasks import create_task
 from benchmarks.tasks.base import Task, TaskUnsupportedError, VectorEnv
 from benchmarks.tasks.dataset import read_manifest, require_split
 from encoders.perturbations import get_method
-from encoders.shared.atomic import atomic_write_json, atomic_write_text
+from encoders.shared.atomic import (
+    DamagedFileError,
+    atomic_write_json,
+    atomic_write_text,
+    read_json,
+    set_aside,
+)
 from policies import checkpoint
 from policies.config import QuestionerConfig
 from policies.data import Vocab, cap_demos
@@ -258,7 +263,7 @@ def _check_performer(out: Path, variant: str) -> None:
         (folder / "last.pt").unlink(missing_ok=True)
         (folder / "done").unlink()
         message = f"{exc}: set aside as best.pt.damaged; the performer trains again from the start"
-        checkpoint.set_aside(folder / "best.pt", message)
+        set_aside(folder / "best.pt", message)
 
 
 def _train_questioner(performer, task, data, train, qconfig, out, progress) -> None:
@@ -375,7 +380,8 @@ def eval_run(
     check_split(dataclasses.replace(config, data=str(data)), split)
     path = eval_file(out, split, questioner, episodes)
     robust = bool(config.eval.robust_radii)
-    result = _read_json(path) if path.is_file() and not restart else None
+    fix = "remove it, or pass --restart, to evaluate the run again"
+    result = read_json(path, fix) if path.is_file() and not restart else None
     if result is not None and (not loss or "loss" in result["summary"]):
         if not robust or "robust" in result:
             return result
@@ -469,7 +475,7 @@ def read_run(out: Path) -> RunConfig:
     path = Path(out) / "run.json"
     if not path.is_file():
         raise RunFolderError(f"{out}: not a run folder (no run.json); train one with dialmat train")
-    info = _read_json(path)
+    info = read_json(path, "pass --restart to the dialmat train command that made it, to retrain")
     if info.get("format") != FORMAT:
         raise RunFolderError(
             f"{path}: run format {info.get('format')!r}, this dialmat reads {FORMAT}; retrain"
@@ -478,13 +484,6 @@ def read_run(out: Path) -> RunConfig:
         return from_data(RunConfig, info["config"])
     except ConfigError as exc:
         raise RunFolderError(f"{path}: {exc}") from None
-
-
-def _read_json(path: Path) -> dict:
-    try:
-        return json.loads(path.read_text())
-    except ValueError as exc:  # truncated or edited by hand
-        raise RunFolderError(f"{path} is not valid JSON ({exc}); remove it or --restart") from None
 
 
 def check_out(out: Path, option: str = "--out") -> None:
@@ -511,7 +510,7 @@ def _claim(out: Path, config: RunConfig, restart: bool = False) -> None:
     if path.exists():
         try:
             existing = read_run(out)
-        except RunFolderError:
+        except (RunFolderError, DamagedFileError):
             if not restart:
                 raise
             existing = None

@@ -9,13 +9,14 @@
 
 from __future__ import annotations
 
+import io
 import os
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from encoders.shared.atomic import atomic_open
+from encoders.shared.atomic import atomic_open, set_aside
 
 FORMAT = 1  # bump when what a checkpoint holds changes; older ones are refused, not misread
 
@@ -29,9 +30,15 @@ class UnreadableCheckpointError(CheckpointError):
 
 
 def save(path: str | os.PathLike, payload: dict[str, Any], *, kind: str, variant: str) -> None:
-    """torch.save through a temporary file and a rename: a kill leaves the old file or the new."""
+    """torch.save through a temporary file and a rename: a kill leaves the old file or the new.
+
+    Saved to memory, then written: torch's writer turns a write the disk refuses (full, over
+    a quota or the file-size limit) into a RuntimeError ("unexpected pos") that names neither
+    the file nor the cause, where Python's own write raises the OSError that says both."""
+    buffer = io.BytesIO()
+    torch.save({"format": FORMAT, "kind": kind, "variant": variant, **payload}, buffer)
     with atomic_open(path, "wb") as f:
-        torch.save({"format": FORMAT, "kind": kind, "variant": variant, **payload}, f)
+        f.write(buffer.getbuffer())
 
 
 def load(path: str | os.PathLike, *, kind: str, variant: str | None = None) -> dict[str, Any]:
@@ -82,11 +89,3 @@ def resumable(path: str | os.PathLike, *, kind: str, variant: str) -> dict[str, 
     except UnreadableCheckpointError as exc:
         set_aside(path, f"{exc}: set aside as {path.name}.damaged; this stage starts over")
         return None
-
-
-def set_aside(path: Path, message: str) -> None:
-    """Rename a damaged file to PATH.damaged (kept for a look, never read) and say so."""
-    import warnings
-
-    os.replace(path, path.with_name(path.name + ".damaged"))
-    warnings.warn(message, stacklevel=3)

@@ -91,6 +91,16 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--notes is what a page holds: give --page too")
     if args.compact and args.others:
         raise ValueError("--compact writes one ablation: compact each, then give them to --with")
+    if args.compact or args.page:  # before any work, as every output file is
+        from benchmarks.run import check_file_out
+
+        for option, out in (("--compact", args.compact), ("--page", args.page)):
+            if out is not None:
+                check_file_out(out, option)
+    if args.notes is not None and args.notes.is_dir():
+        raise ValueError(
+            f"--notes {args.notes}: is a folder; give the markdown file the page holds"
+        )
     path, results = _read(Path(args.results))
     sources = [(path, results)]  # each ablation as read, for the page's "what was run"
     for other in args.others:  # its own errors name the folder and what differs
@@ -142,10 +152,16 @@ def _read(path: Path) -> tuple[Path, dict]:
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist; run dialmat ablate first")
     from benchmarks import results_file
+    from encoders.shared.atomic import DamagedFileError
 
     try:
-        return path, results_file.expand(json.loads(path.read_text()))  # full or compact
-    except ValueError as exc:  # not JSON at all
+        return path, results_file.load(path)  # full or compact
+    except DamagedFileError as exc:  # another file, or results damaged: the two look alike
+        raise ValueError(
+            f"{path} is not an ablation's results ({exc.problem}); give an ablation's folder or "
+            f"its results.json, and if this is one, damaged, {results_file.REBUILD}"
+        ) from None
+    except (KeyError, TypeError) as exc:  # runs, but not of results' shape
         raise ValueError(f"{path} is not an ablation's results ({exc!r})") from None
 
 

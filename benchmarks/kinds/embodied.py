@@ -90,12 +90,13 @@ class EmbodiedKind(RunKind):
     def done(self, folder, config, split, questioner) -> bool:
         """Evaluated, with robust accuracy if the run's config asks for it (an evaluation from
         before it was measured gains it, without training or evaluating online again)."""
-        import json
+        from encoders.shared.atomic import read_json
 
         path = self.eval_file(folder, split, questioner)
         if not path.exists():
             return False
-        return not config.eval.robust_radii or "robust" in json.loads(path.read_text())
+        fix = "remove it and run the same command again: that run is evaluated again"
+        return not config.eval.robust_radii or "robust" in read_json(path, fix)
 
     def first(self, config) -> bool:
         return bool(config.policy.mat.sites)  # MAT's extra passes: the longest runs

@@ -14,6 +14,7 @@ import hashlib
 import json
 import os
 import tempfile
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
@@ -105,7 +106,23 @@ def atomic_write_json(path: str | os.PathLike, data: Any) -> Path:
 
 class DamagedFileError(ValueError):
     """A file dialmat wrote (or a user handed it) that no longer parses: truncated by a crash of
-    something other than dialmat, emptied, overwritten, or edited by hand."""
+    something other than dialmat, emptied, overwritten, or edited by hand. `path` and `problem`
+    (what is wrong with it) are kept apart too, for a caller that words the message otherwise.
+    """
+
+    path: Path
+    problem: str
+
+    @classmethod
+    def of(cls, path: str | os.PathLike, problem: str, fix: str) -> DamagedFileError:
+        """`path is damaged (problem); fix`.
+
+        >>> DamagedFileError.of("a.json", "empty", "remove it").problem
+        'empty'
+        """
+        exc = cls(f"{path} is damaged ({problem}); {fix}")
+        exc.path, exc.problem = Path(path), problem  # pickled with it, to and from a worker
+        return exc
 
 
 def read_json(path: str | os.PathLike, fix: str, kind: type | None = dict) -> Any:
@@ -124,18 +141,27 @@ def read_json(path: str | os.PathLike, fix: str, kind: type | None = dict) -> An
     path = Path(path)
     data = path.read_bytes()
     if not data.strip():
-        raise DamagedFileError(f"{path} is damaged (empty); {fix}")
+        raise DamagedFileError.of(path, "empty", fix)
     try:
         value = json.loads(data.decode("utf-8"))
     except UnicodeDecodeError:
-        raise DamagedFileError(f"{path} is damaged (binary, not JSON text); {fix}") from None
+        raise DamagedFileError.of(path, "binary, not JSON text", fix) from None
     except ValueError as exc:  # truncated or edited by hand
-        raise DamagedFileError(f"{path} is damaged (not valid JSON: {exc}); {fix}") from None
+        raise DamagedFileError.of(path, f"not valid JSON: {exc}", fix) from None
     if kind is not None and not isinstance(value, kind):
-        raise DamagedFileError(
-            f"{path} is damaged (holds {_json_type(value)}, not {_json_type(kind())}); {fix}"
-        )
+        problem = f"holds {_json_type(value)}, not {_json_type(kind())}"
+        raise DamagedFileError.of(path, problem, fix)
     return value
+
+
+def set_aside(path: str | os.PathLike, message: str) -> Path:
+    """Rename a damaged file to PATH.damaged (kept for a look, never read) and warn `message`;
+    the new path."""
+    path = Path(path)
+    aside = path.with_name(path.name + ".damaged")
+    os.replace(path, aside)
+    warnings.warn(message, stacklevel=3)
+    return aside
 
 
 def _json_type(value: Any) -> str:

@@ -23,7 +23,7 @@ import torch
 
 from benchmarks.kinds.text.config import TextRunConfig
 from benchmarks.lock import folder_lock
-from encoders.shared.atomic import atomic_write_json, atomic_write_text
+from encoders.shared.atomic import atomic_write_json, atomic_write_text, read_json
 from policies.overrides import ConfigError, differences, from_data, to_data
 
 FORMAT = 1  # of a text run's run.json
@@ -75,7 +75,7 @@ def evaluate(
     out = Path(out)
     path = eval_file(out, split)
     if path.is_file():
-        return json.loads(path.read_text())
+        return read_json(path, _again(out))
     if not (out / "model" / "done").exists():
         raise TextRunFolderError(f"{out}: training has not finished; train it first")
     model, tokenizer = load_model(out, device)
@@ -140,7 +140,7 @@ def logged_steps(out: str | Path) -> list[dict[str, Any]]:
     """The Trainer's training log (history.json) as tracking's rows: per logged step its loss,
     learning rate, gradient norm and the method's realised delta norms, at `epoch` = the step."""
     path = Path(out) / "history.json"
-    log = json.loads(path.read_text())["log"] if path.is_file() else []
+    log = read_json(path, _again(out))["log"] if path.is_file() else []
     rows = []
     for entry in log:
         if "loss" not in entry:  # the run's summary line, not a step's
@@ -175,6 +175,12 @@ def _last_checkpoint(folder: Path) -> str | None:
             continue
         return str(checkpoint)
     return None
+
+
+def _again(folder: str | Path) -> str:
+    """What to do about a damaged file of a run: what it held comes back only from running it
+    again (evaluating again is training again once the weights are deleted)."""
+    return f"remove the run's folder, {folder}, and run it again"
 
 
 def eval_file(out: str | Path, split: str) -> Path:
@@ -334,8 +340,8 @@ def _claim(out: Path, config: TextRunConfig) -> None:
 
     path = out / "run.json"
     if path.exists():
+        info = read_json(path, _again(out))
         try:
-            info = json.loads(path.read_text())
             existing = from_data(TextRunConfig, info["config"])
         except (ValueError, KeyError, ConfigError) as exc:
             raise TextRunFolderError(
