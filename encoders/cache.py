@@ -9,6 +9,7 @@ entry is rebuilt (with a warning), never read. Arrays are memory-mapped for read
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 import shutil
@@ -21,7 +22,7 @@ import numpy as np
 import torch
 
 from encoders.base import Encoder
-from encoders.shared.atomic import sha256_file, temp_dir
+from encoders.shared.atomic import atomic_open, sha256_file, temp_dir
 from encoders.shared.progress import progress_bar
 
 ARRAYS = ("pooled", "tokens", "mask")
@@ -122,7 +123,12 @@ class FeatureCache:
             files = {}
             for key, arr in arrays.items():
                 file = tmp / f"{key}.npy"
-                np.save(file, arr)
+                # To memory, then written: np.save on a full disk raises an OSError with no errno
+                # ("N requested and M written"), where atomic_open's write names cause and file.
+                buffer = io.BytesIO()
+                np.save(buffer, arr)
+                with atomic_open(file, "wb") as f:
+                    f.write(buffer.getbuffer())
                 files[file.name] = {"bytes": file.stat().st_size, "sha256": sha256_file(file)}
             meta = {
                 "encoder": encoder.fingerprint,

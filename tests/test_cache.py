@@ -90,3 +90,37 @@ def test_a_leftover_temporary_folder_is_never_read(tmp_path):
     (entry.parent / ".tmp-killed" / "pooled.npy").write_bytes(b"half")
     out = cache.features(enc, data, progress=False)
     assert not out.hit and out.pooled.shape == (2, enc.embed_dim)
+
+
+WRITE_UNDER_A_LIMIT = """
+import errno, resource, sys
+import encoders
+from encoders.cache import FeatureCache
+resource.setrlimit(resource.RLIMIT_FSIZE, (4096, 4096))  # each .npy larger: the kernel refuses
+cache = FeatureCache(sys.argv[1])
+try:
+    cache.features(encoders.create_encoder("tiny-clip-text"), ["go to the ball"] * 64,
+                   progress=False)
+except OSError as exc:
+    print(errno.errorcode.get(exc.errno), exc.filename)
+"""
+
+
+def test_a_refused_write_raises_the_oserror_that_names_its_cause_and_file(tmp_path):
+    """A cache file the disk refuses (here the file-size limit, for real, in a child: the
+    kernel answers EFBIG as a full disk answers ENOSPC): the OSError has its errno and file,
+    which the CLI turns into one line, not numpy's errno-less "N requested and M written";
+    nothing is left behind."""
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.run(
+        [sys.executable, "-c", WRITE_UNDER_A_LIMIT, str(tmp_path)],
+        capture_output=True, text=True, timeout=600,
+        preexec_fn=lambda: signal.signal(signal.SIGXFSZ, signal.SIG_IGN),  # an error, not a kill
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    code, filename = proc.stdout.split()
+    assert code == "EFBIG" and filename.endswith(".npy"), proc.stdout
+    assert not [p for p in tmp_path.rglob("*") if p.is_file()]  # no entry, no temporary folder

@@ -61,6 +61,7 @@ it, so a resumed run is the uninterrupted one, bit for bit. The default site's n
 from __future__ import annotations
 
 import contextlib
+import io
 import os
 import warnings
 from collections.abc import Callable, Mapping
@@ -290,8 +291,21 @@ class AdversarialTrainingMixin:
         state = {name: pert.state_dict() for name, pert in self.sites.items()}
         path = os.path.join(output_dir, self._state_file())
         tmp = f"{path}.tmp-{os.getpid()}"
-        torch.save(state, tmp)
-        os.replace(tmp, path)  # atomic: a killed save leaves the old file or none
+        # To memory, then written: torch's writer turns a refused write (a full disk) into a
+        # RuntimeError naming neither file nor cause, where Python's write raises the OSError.
+        buffer = io.BytesIO()
+        torch.save(state, buffer)
+        try:
+            with open(tmp, "wb") as f:
+                f.write(buffer.getbuffer())
+            os.replace(tmp, path)  # atomic: a killed save leaves the old file or none
+        except OSError as exc:
+            if exc.filename is None:  # a failed write names no file: name the one being saved
+                raise OSError(exc.errno, exc.strerror, path) from exc
+            raise
+        finally:
+            if os.path.exists(tmp):
+                os.remove(tmp)
 
     def _load_sites(self, checkpoint: str) -> None:
         path = os.path.join(checkpoint, self._state_file())
