@@ -7,7 +7,9 @@
   and PWSR. Without a tracking URI, a local store under the output folder, `OUT/mlflow.db`
   (`mlflow ui --backend-store-uri sqlite:///OUT/mlflow.db`): MLflow 3 refuses new file stores.
   SQLite suits one machine; a cluster's runs want an MLflow server (`--track-uri`). A resumed
-  run goes on in the same MLflow run: its id is kept in `RUN/tracking.json`.
+  run goes on in the same MLflow run: its id is kept in `RUN/tracking.json`. A given store is
+  checked before any work (`check_store`), and each MLflow run ends FINISHED, FAILED or KILLED
+  as its run did (`open_tracker` in a `with` block).
 - TensorBoard: event files in `RUN/tensorboard/` (`tensorboard --logdir OUT`).
 
 MLflow 3 sends usage telemetry unless told not to: `QUIET` is set before it is imported.
@@ -15,20 +17,29 @@ MLflow 3 sends usage telemetry unless told not to: `QUIET` is set before it is i
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import logging
 import os
+import sqlite3
+import tempfile
 import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+from urllib.parse import quote, urlsplit
 
-from encoders.shared.atomic import atomic_write_json
+from encoders.shared.atomic import atomic_write_json, read_json
 
 TRACKERS = ("mlflow", "tensorboard")
 EXTRA = "dialmat[track]"
 QUIET = {"MLFLOW_DISABLE_TELEMETRY": "true", "DO_NOT_TRACK": "true"}
+STORES = "sqlite:///PATH (a SQLite file, made if missing) or http(s)://HOST:PORT (an MLflow server)"
+# How long the check waits for a store: a server that has not answered by then is down or hung
+# (MLflow's own client would retry for minutes; a live server's first answer took 3 s on a busy
+# 2-core machine), and a SQLite store this busy is being written.
+PROBE_S = 10
 
 
 @dataclass(frozen=True)
@@ -44,8 +55,13 @@ class Tracking:
             raise ValueError(f"unknown tracker {self.kind!r}; valid: {', '.join(TRACKERS)}")
 
     def check(self) -> None:
-        """Before any work: the library this tracker needs, or an error naming the extra."""
-        _needs("mlflow" if self.kind == "mlflow" else "tensorboard")
+        """Before any work: the library this tracker needs (or an error naming the extra), and
+        the MLflow store of `uri`, if given, answering and taking a write (`check_store`)."""
+        module = "mlflow" if self.kind == "mlflow" else "tensorboard"
+        if importlib.util.find_spec(module) is None:  # not imported here: MLflow takes seconds
+            raise _missing(module)
+        if self.kind == "mlflow" and self.uri is not None:
+            check_store(self.uri)
 
     def under(self, out: str | Path) -> Tracking:
         """The same, with MLflow's default store made `out/mlflow.db`."""
@@ -59,6 +75,138 @@ class Tracking:
         first runs in a race."""
         if self.kind == "mlflow":
             _experiment_id(_mlflow_client(self.uri), self.experiment)
+
+
+def check_store(uri: str) -> None:
+    """Refuse, in one line naming `uri`, a tracking URI that MLflow could not log to: a form
+    this does not support (MLflow 3 makes no file stores), an MLflow server that does not answer
+    within `PROBE_S` seconds, or a SQLite store (or the folder it would be made in) that cannot
+    be written. Unchecked, MLflow found out once the run had trained, after minutes of retries.
+
+    >>> check_store("nonsense://foo")
+    Traceback (most recent call last):
+    ...
+    ValueError: --track-uri nonsense://foo: not a store dialmat logs to; valid: sqlite:///PATH ...
+    """
+    scheme = urlsplit(uri).scheme.split("+")[0]  # sqlite+pysqlite: SQLAlchemy's driver names
+    if scheme == "sqlite":
+        problem = _sqlite_problem(uri)
+    elif scheme in ("http", "https"):
+        problem = _server_problem(uri)
+    elif scheme in ("", "file"):
+        path = Path(urlsplit(uri).path if scheme else uri).absolute()
+        store = path / "mlflow.db" if path.is_dir() else path
+        problem = (
+            f"a path: MLflow 3 makes no file stores; for a SQLite store there, "
+            f"sqlite:///{store}; valid: {STORES}"
+        )
+    else:
+        problem = f"not a store dialmat logs to; valid: {STORES}"
+    if problem:
+        raise ValueError(f"--track-uri {uri}: {problem}")
+
+
+def _sqlite_problem(uri: str) -> str | None:
+    """What keeps MLflow from writing the SQLite store of `uri`, or None: MLflow makes a missing
+    file (and its folders), so then the nearest folder that exists must take a file."""
+    _, slashes, rest = uri.partition(":///")
+    path = rest.split("?")[0]
+    if not slashes or path in ("", ":memory:"):  # in memory: gone with the process
+        return "names no file; valid: sqlite:///PATH (relative), sqlite:////PATH (absolute)"
+    path = Path(path)
+    if path.is_dir():
+        return f"{path} is a folder; name a file in it: sqlite:///{path.absolute() / 'mlflow.db'}"
+    if path.exists():
+        return _sqlite_write_problem(path)
+    folder = next(p for p in path.absolute().parents if p.exists())
+    try:
+        tempfile.TemporaryFile(dir=folder).close()
+    except OSError as exc:
+        return (
+            f"{folder}, where MLflow would make the store, cannot be written ({exc.strerror}); "
+            "name a folder you may write"
+        )
+    return None
+
+
+def _sqlite_write_problem(path: Path) -> str | None:
+    """A write to the SQLite file `path`, undone: what refused it, or None. A read-only file,
+    or a folder that cannot take its journal, refuses at once, where MLflow retried for 110 s."""
+    try:
+        db = sqlite3.connect(
+            f"file:{quote(str(path))}?mode=rw", uri=True, timeout=PROBE_S, isolation_level=None
+        )
+        try:
+            db.execute("BEGIN IMMEDIATE")  # a writer's lock: another's is waited for
+            db.execute("CREATE TABLE dialmat_write_probe (x)")  # a page and the journal written
+            db.execute("ROLLBACK")
+        finally:
+            db.close()
+    except sqlite3.OperationalError as exc:
+        if "locked" in str(exc):  # another process writes it now: so it can be written
+            return None
+        return (
+            f"{path} cannot be written ({exc}); a SQLite store must be a file you may write, in "
+            "a folder you may write (its journal goes beside it)"
+        )
+    except sqlite3.DatabaseError as exc:
+        return f"{path} is not a SQLite database ({exc}); name an MLflow store, or a new file"
+    return None
+
+
+def _server_problem(uri: str) -> str | None:
+    """What keeps the MLflow server of `uri` from taking our runs, or None: one request to its
+    API through MLflow's own client (its credentials, its TLS settings), not retried, and given
+    `PROBE_S` seconds to connect and as many to answer."""
+    _mlflow()
+    from mlflow.utils.credentials import get_default_host_creds
+    from mlflow.utils.rest_utils import http_request
+
+    endpoint = "/api/2.0/mlflow/experiments/get-by-name"
+    try:
+        response = http_request(
+            get_default_host_creds(uri),
+            endpoint,
+            "GET",
+            max_retries=0,
+            retry_codes=(),  # a 503 is an answer, to report, not a reason to wait
+            timeout=PROBE_S,
+            params={"experiment_name": "dialmat"},
+        )
+    except Exception as exc:  # MLflow's words for what requests raised
+        why = _unreachable(exc)
+        return f"no MLflow server answers ({why}); start one (mlflow server), or name yours"
+    code = response.status_code
+    if code in (401, 403):
+        return (
+            f"the server refuses us (HTTP {code}); give MLflow its credentials "
+            "(MLFLOW_TRACKING_USERNAME and MLFLOW_TRACKING_PASSWORD, or MLFLOW_TRACKING_TOKEN)"
+        )
+    if code != 200 and not (code == 404 and "RESOURCE_DOES_NOT_EXIST" in response.text):
+        return (
+            f"answers, but not as an MLflow server (HTTP {code} from {endpoint}); valid: {STORES}"
+        )
+    return None
+
+
+def _unreachable(exc: Exception) -> str:
+    """Why MLflow's request to a server failed, in words: requests' error is the context of
+    MLflow's, and urllib3's the reason of that (a read timeout, not retried, comes as a
+    ConnectionError whose reason says so; a refused connection's reason is a kind of timeout)."""
+    import requests
+    from urllib3.exceptions import NewConnectionError
+    from urllib3.exceptions import TimeoutError as Urllib3Timeout
+
+    cause = exc.__context__
+    reason = getattr(cause.args[0], "reason", None) if cause and cause.args else None
+    if isinstance(cause, requests.exceptions.SSLError):
+        return "its TLS handshake failed"
+    waited = isinstance(reason, Urllib3Timeout) and not isinstance(reason, NewConnectionError)
+    if isinstance(cause, requests.Timeout) or waited:
+        return f"no answer within {PROBE_S} s"
+    if isinstance(cause, requests.ConnectionError):
+        return "cannot connect: nothing listens at that host and port, or no such host"
+    return " ".join(str(exc).split())
 
 
 def flatten(data: Any, prefix: str = "") -> dict[str, str]:
@@ -87,7 +235,13 @@ def open_tracker(tracking: Tracking, folder: str | Path, config):
     """The tracker of the run of `config` (a `RunConfig`) in `folder`: an MLflow run named
     variant-s<seed> with the whole config as parameters, or the folder's event files. It opens
     at its first use, when the run has claimed its folder: a folder the run refuses (another
-    run's) gets no MLflow run, and a restarted run a new one."""
+    run's) gets no MLflow run, and a restarted run a new one. Hold it in a `with` block, whose
+    end is the MLflow run's: FINISHED, or FAILED if the block raised, or KILLED if it was
+    stopped (Ctrl-C; a launcher's SIGTERM, which a worker turns into SystemExit).
+
+        with open_tracker(tracking, folder, config) as tracker:
+            train(..., on_epoch=tracker.epochs)
+    """
     if tracking.kind == "mlflow":
         from policies.overrides import to_data  # torch: only once a run is tracked
 
@@ -113,9 +267,27 @@ class _Deferred:
     def final(self, summary: dict[str, Any]) -> None:
         self._opened().final(summary)
 
-    def close(self) -> None:
+    def close(self, status: str = "FINISHED") -> None:
         if self._tracker is not None:
-            self._tracker.close()
+            self._tracker.close(status)
+
+    def __enter__(self) -> _Deferred:
+        return self
+
+    def __exit__(self, error: type[BaseException] | None, value, traceback) -> None:
+        try:
+            self.close(_status(error))
+        except Exception:
+            if error is None:
+                raise
+            # else the run's own error is the one to see, not its tracker's on the way out
+
+
+def _status(error: type[BaseException] | None) -> str:
+    """MLflow's end state of a run that ended by `error` (None: it did not raise)."""
+    if error is None:
+        return "FINISHED"
+    return "KILLED" if issubclass(error, (KeyboardInterrupt, SystemExit)) else "FAILED"
 
 
 FINAL = ("sr", "pwsr", "heldout_acc", "seen_acc")  # a run's headline numbers, of either kind
@@ -137,25 +309,33 @@ def catch_up(tracker, folder: str | Path) -> None:
     """After training: every epoch of the run's history.json that `tracker` has not logged,
     such as those of a stage that a killed run finished before it could log them."""
     history = Path(folder) / "performer" / "history.json"
-    tracker.epochs(json.loads(history.read_text())["history"])
+    fix = f"remove {folder} and run the command again, which trains that run anew"
+    tracker.epochs(read_json(history, f"{fix} (dialmat train: or add --restart)")["history"])
 
 
 def _needs(module: str):
     try:
         return __import__(module, fromlist=["_"])
     except ImportError:
-        message = f"--track needs {module}, which is not installed: pip install '{EXTRA}'"
-        raise ValueError(message) from None
+        raise _missing(module) from None
 
 
-def _mlflow_client(uri: str | None):
-    """An MLflow client of `uri`, MLflow's telemetry off (`QUIET`, read when it is imported),
-    without the deprecation warning that its SQLite store gives on every start (about
-    SQLAlchemy's API, not ours) or its INFO lines about making its tables."""
+def _missing(module: str) -> ValueError:
+    return ValueError(f"--track needs {module}, which is not installed: pip install '{EXTRA}'")
+
+
+def _mlflow():
+    """MLflow, its telemetry off (`QUIET`, read when it is imported), without the deprecation
+    warning that its SQLite store gives on every start (about SQLAlchemy's API, not ours) or its
+    INFO lines about making its tables."""
     os.environ.update(QUIET)
     logging.getLogger("mlflow.store.db.utils").setLevel(logging.WARNING)
     warnings.filterwarnings("ignore", message="The ``noload`` loader strategy is deprecated")
-    return _needs("mlflow").MlflowClient(tracking_uri=uri)
+    return _needs("mlflow")
+
+
+def _mlflow_client(uri: str | None):
+    return _mlflow().MlflowClient(tracking_uri=uri)
 
 
 def _experiment_id(client, name: str) -> str:
@@ -177,7 +357,8 @@ class MlflowTracker:
         self.client = _mlflow_client(tracking.uri)
         self._entities = _needs("mlflow.entities")
         self.record = folder / "tracking.json"
-        saved = json.loads(self.record.read_text()) if self.record.exists() else {}
+        fix = "remove it: the run then logs to a new MLflow run"
+        saved = read_json(self.record, fix) if self.record.exists() else {}
         if saved.get("mlflow_uri") == tracking.uri and saved.get("mlflow_run_id"):
             self.run_id, self.uri = saved["mlflow_run_id"], tracking.uri  # goes on where it was
             self.logged = saved.get("logged_epochs", 0)
@@ -211,10 +392,10 @@ class MlflowTracker:
         Metric = self._entities.Metric
         metrics = [Metric(k, v, stamp, 0) for k, v in final_metrics(summary).items()]
         self.client.log_batch(self.run_id, metrics=metrics)
-        self.client.set_terminated(self.run_id)
 
-    def close(self) -> None:
-        pass
+    def close(self, status: str = "FINISHED") -> None:
+        """The MLflow run's end: FINISHED, FAILED or KILLED (resumed, it is RUNNING again)."""
+        self.client.set_terminated(self.run_id, status)
 
 
 class TensorboardTracker:
@@ -239,5 +420,5 @@ class TensorboardTracker:
             self.writer.add_scalar(f"eval/{key}", value, 0)
         self.writer.flush()
 
-    def close(self) -> None:
+    def close(self, status: str = "FINISHED") -> None:  # TensorBoard has no run status
         self.writer.close()

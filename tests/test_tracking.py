@@ -43,13 +43,14 @@ def _mlflow(out):
 def check_mlflow(out, results: dict, configs: dict) -> dict:
     """The ablation in `out` logged one MLflow run per run of `results`: its RunConfig (of
     `configs`, by variant and seed) as parameters, each epoch once as history.json has it, and
-    its SR and PWSR. Returns the MLflow runs by name."""
+    its SR and PWSR, and ended FINISHED. Returns the MLflow runs by name."""
     runs, client = _mlflow(out)
     names = {f"{e['variant']}-s{e['seed']}": e for e in results["runs"]}
     assert sorted(runs) == sorted(names)
     for name, entry in names.items():
         run, key = runs[name], (entry["variant"], entry["seed"])
         assert run.data.params == flatten(to_data(configs[key]))  # the RunConfig, whole
+        assert run.info.status == "FINISHED"
         assert run.data.metrics["sr"] == entry["summary"]["sr"]
         assert run.data.metrics["pwsr"] == entry["summary"]["pwsr"]
         history = _history(out, *key)

@@ -211,7 +211,8 @@ def add_tracking(parser: argparse.ArgumentParser, store: str) -> None:
     parser.add_argument(
         "--track-uri",
         default=None,
-        help=f"mlflow: the tracking URI (default: sqlite:///{store})",
+        help="mlflow: the tracking URI, sqlite:///PATH or http(s)://HOST:PORT (an MLflow server), "
+        f"checked before any work (default: sqlite:///{store})",
     )
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import argparse
-import json
+import contextlib
 import os
 from pathlib import Path
 
@@ -48,6 +48,9 @@ examples:
 
 
 def run(args: argparse.Namespace) -> int:
+    track = tracking_of(args)
+    if track:  # its library, and a given store answering and taking a write: before any work
+        track.check()
     from benchmarks import run as runs
     from benchmarks.config import resolve
     from policies.distributed import check_device, distributed
@@ -57,15 +60,15 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     done = (out / "questioner.pt").is_file() and not args.restart
     lead = os.environ.get("RANK", "0") == "0"  # under torchrun: one line, one tracked run
-    tracker = _tracker(tracking_of(args), config, out) if lead else None
-    with distributed(args.device) as device:
-        on_epoch = tracker.epochs if tracker else None
-        runs.train_run(config, out, args.progress, device, args.restart, on_epoch=on_epoch)
-    if tracker:
-        from benchmarks.tracking import catch_up
+    tracker = _tracker(track, config, out) if lead else None
+    with tracker or contextlib.nullcontext():  # its MLflow run ends as this block does
+        with distributed(args.device) as device:
+            on_epoch = tracker.epochs if tracker else None
+            runs.train_run(config, out, args.progress, device, args.restart, on_epoch=on_epoch)
+        if tracker:
+            from benchmarks.tracking import catch_up
 
-        catch_up(tracker, out)
-        tracker.close()
+            catch_up(tracker, out)
     if lead:
         print(_summary(config, out, done))
     return 0
@@ -77,13 +80,15 @@ def _tracker(track, config, out: Path):
         return None
     from benchmarks.tracking import open_tracker
 
-    track.check()
     return open_tracker(track.under(out), out, config)
 
 
 def _summary(config, out: Path, done_before: bool) -> str:
     """Where the run saved what it trained, and its best epoch by pseudo_valid loss."""
-    state = json.loads((out / "performer" / "history.json").read_text())
+    from encoders.shared.atomic import read_json
+
+    fix = f"the same command with --restart trains the run again (or remove {out})"
+    state = read_json(out / "performer" / "history.json", fix)
     best, epochs = state["best"], len(state["history"])
     what = "already trained" if done_before else "trained"
     return (
