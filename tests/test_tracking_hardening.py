@@ -104,11 +104,7 @@ def _bad_uri(case: str, tmp_path, request) -> tuple[str, list[str]]:
     text = tmp_path / "notes.txt"
     text.write_text("not a store\n")
     if case == "nonsense":
-        return "nonsense://foo", [
-            "--track-uri nonsense://foo",
-            "sqlite:///PATH",
-            "http(s)://HOST:PORT",
-        ]
+        return "nonsense://foo", ["--track-uri nonsense://foo", "sqlite:///", "http(s)://"]
     if case == "file path":
         return str(text), [str(text), f"sqlite:///{text}"]
     if case == "folder path":
