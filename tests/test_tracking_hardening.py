@@ -345,14 +345,7 @@ def test_a_damaged_history_is_named_with_the_fix(trained, tiny_dataset, tmp_path
     refused(proc, "train", str(history), what, "--restart")
 
 
-LOCAL_PY = (
-    "needs benchmarks/launchers/local.py's run_task to hold its tracker in a `with` block "
-    "(another helper's file: see the report)"
-)
-
-
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=LOCAL_PY)
 def test_ctrl_c_of_ablate_leaves_the_run_in_flight_killed(tiny_dataset, tmp_path, env):
     out = tmp_path / "results"
     argv = [
@@ -370,7 +363,6 @@ def test_ctrl_c_of_ablate_leaves_the_run_in_flight_killed(tiny_dataset, tmp_path
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=LOCAL_PY)
 def test_a_failed_run_of_ablate_is_failed(tiny_dataset, tmp_path, env, small_disk):
     """A run of an ablation whose folder's disk fills once an epoch is logged is FAILED."""
     out, store = small_disk / "results", f"sqlite:///{tmp_path / 'store.db'}"

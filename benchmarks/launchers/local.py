@@ -154,15 +154,14 @@ def run_task(task: RunTask, threads: int = 1) -> float:
     start = time.perf_counter()
     one_line_warnings()  # a worker's warnings read as the parent's do
     torch.set_num_threads(threads)  # runs are the parallelism; more would fight over the cores
-    tracker = None
-    if task.track is not None:
+    if task.track is None:
+        get_kind(task.kind).run(task)
+    else:
         from benchmarks.tracking import open_tracker
 
-        tracker = open_tracker(task.track, task.folder, task.config)
-    result = get_kind(task.kind).run(task, tracker)
-    if tracker:
-        tracker.final(result["summary"])
-        tracker.close()
+        # its MLflow run ends as this block does: FINISHED, FAILED, or KILLED when stopped
+        with open_tracker(task.track, task.folder, task.config) as tracker:
+            tracker.final(get_kind(task.kind).run(task, tracker)["summary"])
     return time.perf_counter() - start
 
 
