@@ -425,9 +425,7 @@ def plot(results: dict[str, Any], path: str | Path) -> bool:
     if not metrics:
         return False
     first_metric = metrics[0]
-    diffs = [
-        c for c in comparisons(results) if c["metric"] == first_metric and c["ci_low"] is not None
-    ]
+    diffs = [c for c in comparisons(results) if c["metric"] == first_metric and _drawable(c)]
     height = 0.5 * max(len(rows), len(diffs)) + 2.2
     # constrained: each panel gets the room its own labels need (the differences' are long)
     panels = len(metrics) + bool(diffs)
@@ -464,6 +462,18 @@ def plot(results: dict[str, Any], path: str | Path) -> bool:
 
 
 FEW_SEEDS = 5  # below it, a plot says its intervals are little more than the seeds' range
+
+
+def _drawable(c: dict[str, Any]) -> bool:
+    """A comparison a plot can draw: with an interval, or exact (no variation: a bare point)."""
+    return c["ci_low"] is not None or bool(c.get("no_variation"))
+
+
+def _ends(c: dict[str, Any]) -> tuple[float, float]:
+    """A drawable comparison's interval; an exact one's is its point."""
+    if c.get("no_variation"):
+        return c["delta"], c["delta"]
+    return c["ci_low"], c["ci_high"]
 
 
 def _plot_arms(ax, rows: list[dict[str, Any]], metric: str, index: int) -> None:
@@ -512,8 +522,8 @@ def _plot_differences(
     labels = arm_labels(results)
     y = np.arange(len(diffs))
     delta = np.array([c["delta"] for c in diffs])
-    lo = delta - np.array([c["ci_low"] for c in diffs])
-    hi = np.array([c["ci_high"] for c in diffs]) - delta
+    lo = delta - np.array([_ends(c)[0] for c in diffs])
+    hi = np.array([_ends(c)[1] for c in diffs]) - delta
     ax.errorbar(delta, y, xerr=[lo, hi], fmt="o", color="#c44e52", capsize=3)
     ax.axvline(0.0, color="k", lw=1)
     names = [f"{labels.get(c['variant'], c['variant'])} - " for c in diffs]
@@ -542,7 +552,7 @@ def plot_robust(results: dict[str, Any], path: str | Path) -> bool:
         import matplotlib.pyplot as plt
     except ImportError:
         return False
-    pairs = [c for c in comparisons(results) if c["metric"] in columns and c["ci_low"] is not None]
+    pairs = [c for c in comparisons(results) if c["metric"] in columns and _drawable(c)]
     reference = pairs[0]["reference"] if pairs else None
     pairs = [c for c in pairs if c["reference"] == reference]
     fig, axes = plt.subplots(1, 2 if pairs else 1, figsize=(16 if pairs else 9, 5.5),
@@ -590,8 +600,8 @@ def _plot_robust_differences(ax, pairs, columns, colour_of, labels, kind) -> Non
         shown = [m for m in columns if m in cells]
         at = np.array([columns.index(m) for m in shown]) + shift
         delta = np.array([cells[m]["delta"] for m in shown])
-        lo = delta - np.array([cells[m]["ci_low"] for m in shown])
-        hi = np.array([cells[m]["ci_high"] for m in shown]) - delta
+        lo = delta - np.array([_ends(cells[m])[0] for m in shown])
+        hi = np.array([_ends(cells[m])[1] for m in shown]) - delta
         ax.errorbar(at, delta, yerr=[lo, hi], fmt="o-", ms=3, lw=1, capsize=2,
                     color=colour_of.get(variant), label=labels.get(variant, variant))  # fmt: skip
     ax.axhline(0.0, color="k", lw=1)
