@@ -74,8 +74,9 @@ class SocketWatch:
         self._stop.set()
         self.thread.join()
 
-    def check(self) -> None:
-        assert self.seen, "no socket of the cluster was seen"
+    def check(self, sockets: bool = True) -> None:
+        """No socket off 127.0.0.1 and no request elsewhere; with `sockets`, some were seen."""
+        assert self.seen or not sockets, "no socket of the cluster was seen"
         wide = sorted(s for s in self.seen if not (_loopback(s[1]) and _loopback(s[2])))
         assert not wide, f"sockets not on 127.0.0.1 (pid, local, remote): {wide}"
         outside = sorted(s for s in self.stray if not _loopback(s[1]))
@@ -106,6 +107,21 @@ def cluster(tmp_path_factory):
     os.environ.clear()
     os.environ.update(saved)
     watch.check()  # every socket of the module's ablations was on 127.0.0.1
+
+
+def tiny_argv(out: Path, data, variants: str = "baseline,dialmat", seeds: str = "0,1") -> list:
+    """`dialmat ablate` of the launcher tests' tiny ablation (`tiny_ablation.tiny_config`) into
+    `out`, without progress; `variants` and `seeds` for fewer runs."""
+    argv = ["ablate", "--preset", "tiny", "--out", str(out), "--set", f"data={data}"]
+    argv += ["--set", "train.epochs=1", "--set", "questioner.rl_episodes=4"]
+    return [*argv, "--variants", variants, "--seeds", seeds, "--no-progress"]
+
+
+def user_env(env: dict, home: Path) -> dict:
+    """A user's environment: `env` without the module cluster's settings (RAY_*, the proxies
+    pointed at a closed port), with a HOME of its own."""
+    environ = {k: v for k, v in env.items() if not k.startswith("RAY_") and k not in PROXIES}
+    return {**environ, "HOME": str(home)}
 
 
 def _ray_worker(pid: int) -> bool:
@@ -275,10 +291,7 @@ def test_a_killed_driver_rerun_skips_the_finished_runs(
     cluster, tiny_dataset, tiny_ablation_results, tmp_path, env
 ):
     out = tmp_path / "results"
-    argv = ["ablate", "--preset", "tiny", "--out", str(out), "--set", f"data={tiny_dataset}"]
-    argv += ["--set", "train.epochs=1", "--set", "questioner.rl_episodes=4"]
-    argv += ["--variants", "baseline,dialmat", "--seeds", "0,1"]
-    argv += ["--launcher", "ray", "--address", cluster["address"], "--no-progress"]
+    argv = [*tiny_argv(out, tiny_dataset), "--launcher", "ray", "--address", cluster["address"]]
     first = subprocess.Popen(command(*argv), env=dict(os.environ), stderr=subprocess.PIPE)
     start = time.monotonic()
     while not _finished(out):
@@ -312,13 +325,9 @@ def test_a_cluster_of_its_own_stays_on_127_0_0_1_and_gives_the_local_results(
     socket of it and its cluster on 127.0.0.1, no request to another address, nothing under
     ~/.ray or /tmp/ray, and the local launcher's results run for run."""
     out, home = tmp_path / "results", tmp_path / "user"
-    argv = ["ablate", "--preset", "tiny", "--out", str(out), "--set", f"data={tiny_dataset}"]
-    argv += ["--set", "train.epochs=1", "--set", "questioner.rl_episodes=4"]
-    argv += ["--variants", "baseline,dialmat", "--seeds", "0,1", "--launcher", "ray", "--jobs", "2"]
-    # the user's environment: none of the module cluster's settings
-    environ = {k: v for k, v in env.items() if not k.startswith("RAY_") and k not in PROXIES}
+    argv = [*tiny_argv(out, tiny_dataset), "--launcher", "ray", "--jobs", "2"]
     # a TMPDIR too deep for Ray's socket paths: the launcher takes /tmp instead
-    environ.update(HOME=str(home), TMPDIR=str(tmp_path))
+    environ = {**user_env(env, home), "TMPDIR": str(tmp_path)}
     shared = Path("/tmp/ray").exists()
     before = set(Path("/tmp").glob("dialmat-ray-*"))
     proc = subprocess.Popen(command(*argv), env=environ, stderr=subprocess.PIPE, text=True)
@@ -328,6 +337,6 @@ def test_a_cluster_of_its_own_stays_on_127_0_0_1_and_gives_the_local_results(
     watch.check()
     assert not (home / ".ray").exists()  # no token in the user's home
     assert Path("/tmp/ray").exists() == shared  # no session folder in Ray's default place
-    assert set(Path("/tmp").glob("dialmat-ray-*")) == before  # its own went with it
+    assert not set(Path("/tmp").glob("dialmat-ray-*")) - before  # its own went with it
     results = json.loads((out / "results.json").read_text())
     assert outcomes(results) == outcomes(tiny_ablation_results)

@@ -108,7 +108,11 @@ def add_parser(sub) -> None:
         "for the command)",
     )
     launch.add_argument(
-        "--cpus-per-run", type=float, default=None, help="ray: CPUs each run asks for (default 1)"
+        "--cpus-per-run",
+        type=float,
+        default=None,
+        help="ray: CPUs each run asks for, and its torch threads (default 1; without --address, "
+        "at most this machine's cores)",
     )
     launch.add_argument(
         "--gpus-per-run",
