@@ -10,10 +10,10 @@ import torch
 from benchmarks.perf import SMOKE, run_suites
 from benchmarks.perf.robust import (
     METHODS,
+    REFERENCES,
     RobustConfig,
     attack,
     choose_eps,
-    format_table,
     paired,
     splits,
     token_weights,
@@ -58,19 +58,36 @@ def test_every_arm_has_an_accuracy_per_seed_and_radius_and_robust_never_beats_cl
 
 
 def test_the_table_names_every_arm_and_says_whether_the_interval_is_above_zero(smoke):
+    """The printed table, parsed back, holds the numbers of the results it came from."""
     result, table = smoke
-    assert table == format_table(result)
-    lines = table.splitlines()
-    for arm in ARMS:
-        assert any(line.split()[:1] == [arm] for line in lines), arm
-    verdicts = [line.split()[-1] for line in lines if line.split()[1:2] in (["clean"], ["random"])]
-    assert len(verdicts) == 2 * len(METHODS) - 1 and set(verdicts) <= {"yes", "no"}
+    lines = [line.split() for line in table.splitlines()]
+    # Accuracy: one line per arm, its mean budget (none for clean), its mean at each radius.
+    accuracy = {w[0]: w[1:] for w in lines if w[:1] and w[0] in ARMS and w[1] not in REFERENCES}
+    assert list(accuracy) == ARMS
+    for row in result["rows"]:
+        budget, *means = accuracy[row["arm"]]
+        assert [float(m) for m in means] == pytest.approx(row["mean"], abs=5e-4), row["arm"]
+        if row["arm"] == "clean":
+            assert budget == "-"
+        else:
+            assert float(budget) == pytest.approx(np.mean(row["realised_budget"]), abs=5e-4)
+    # Comparisons: one line per arm and reference, the difference at each radius (before its
+    # interval), and whether the interval at eps is above zero.
+    compared = {(w[0], w[1]): w[2:] for w in lines if w[1:2] and w[1] in REFERENCES}
+    expected = {(c["arm"], c["reference"]) for c in result["comparisons"]}
+    assert set(compared) == expected and len(compared) == 2 * len(METHODS) - 1
+    at_eps = result["radii"].index(result["eps"])
+    for (arm, ref), words in compared.items():
+        mine = [c for c in result["comparisons"] if (c["arm"], c["reference"]) == (arm, ref)]
+        shown = [float(w) for w in words[:-1] if not w.startswith("[")]
+        assert shown == pytest.approx([c["difference"] for c in mine], abs=5e-4), (arm, ref)
+        assert words[-1] == ("yes" if mine[at_eps]["above_zero"] else "no"), (arm, ref)
 
 
 def test_two_runs_give_the_same_numbers(smoke):
     again = run_suites("robust", smoke=True)[0]["robust"]
     first = dict(smoke[0])
-    assert first.pop("seconds") > 0 and again.pop("seconds") > 0
+    first.pop("seconds"), again.pop("seconds")  # how long it took: the one thing measured
     assert again == first
 
 

@@ -112,7 +112,8 @@ def test_every_evaluation_file_has_each_demos_outcome(tiny_dataset, tmp_path, en
     path.write_text(json.dumps(old))
     again = run.eval_run(out, "pseudo_test", "never", progress=False)
     assert again["episodes"][0]["steps"] == 999
-    assert again["robust"] == block and again["seconds"]["robust"] > 0  # its cost, kept apart
+    assert again["robust"] == block
+    assert list(again["seconds"]) == ["robust"]  # its cost, kept apart from the summary
     assert json.loads(path.read_text())["summary"]["acc"] == result["summary"]["acc"]
     off = tmp_path / "off"
     _train(tiny_dataset, off, "eval.robust_radii=[]")
