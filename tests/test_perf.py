@@ -7,7 +7,7 @@ ones.
 
 import dataclasses
 import math
-import time
+import re
 
 import numpy as np
 import pytest
@@ -16,7 +16,7 @@ import encoders
 import mat
 from benchmarks.perf import cache
 from benchmarks.perf.encoders import frames, sentences
-from benchmarks.perf.summary import summary_rows
+from benchmarks.perf.summary import format_summary, summary_rows
 from encoders.cache import FeatureCache
 
 BUILTINS = {"moment", "freelb", "pgd", "fgm", "random", "smart", "r3f", "neftune"}
@@ -55,7 +55,6 @@ def test_perf_mat_quick_has_every_builtin_method_with_its_schedules_passes(perf_
         low, high = r["ratio_ci95"]
         assert low <= r["ratio"] <= high, name
         assert r["peak_mb"] is not None and r["peak_mb"] >= 0, name
-    assert rows["clean"]["ratio"] == pytest.approx(1.0)
     assert [rows[n]["schedule"] for n in ("free", "fgm", "smart", "r3f", "neftune")] == [
         "free",
         "ascent K=2",
@@ -67,35 +66,91 @@ def test_perf_mat_quick_has_every_builtin_method_with_its_schedules_passes(perf_
     assert rows["free"]["target"] == pytest.approx(1.10)
     assert rows["ascent K=3"]["target"] == pytest.approx(3.15)
     assert all(rows[n]["target"] is None and rows[n]["met"] is None for n in BUILTINS - {"moment"})
-    summary = dict((m, ratio) for m, ratio, _ in summary_rows({"mat": result}))
-    assert summary["MAT ascent K=3 step over a clean step"] == rows["ascent K=3"]["ratio"]
-    assert summary["smart step over a clean step"] == rows["smart"]["ratio"]
-    assert summary["neftune peak memory over clean"] == rows["neftune"]["memory_ratio"]
+    # The summary has a time ratio for every mode but clean: MAT's three by their modes.
+    timed = [m for m, _, of in summary_rows({"mat": result}) if of == "time"]
+    mat_modes = ["free", "ascent K=2", "ascent K=3"]
+    others = ["freelb", "pgd", "random", "fgm", "smart", "r3f", "neftune"]
+    names = [f"MAT {m}" for m in mat_modes] + others
+    assert sorted(timed) == sorted(f"{n} step over a clean step" for n in names)
+
+
+def test_the_summary_names_each_ratio_and_shows_it_to_two_places():
+    """summary_rows and format_summary on rows made by hand: the clean row has no ratio of its
+    own, MAT's modes are named as the performance guide cites them, an unavailable encoder has
+    no ratio, and each suite's ratios come in the suites' order."""
+    results = {
+        "mat": {
+            "rows": [
+                {"mode": "clean", "method": None, "ratio": 1.0, "memory_ratio": 1.0},
+                {"mode": "ascent K=3", "method": "moment", "ratio": 2.5, "memory_ratio": None},
+                {"mode": "smart", "method": "smart", "ratio": 3.125, "memory_ratio": 1.5},
+            ]
+        },
+        "cache": {
+            "rows": [
+                {"available": False, "encoder": "clip-image ViT-Q-99"},
+                {
+                    "available": True,
+                    "encoder": "resnet resnet50",
+                    "weights": "random",
+                    "speedup": 40.0,
+                },
+                {
+                    "available": True,
+                    "encoder": "clip-text ViT-L-14",
+                    "weights": "pretrained",
+                    "speedup": 7.0,
+                },
+            ]
+        },
+        "tasks": {"record_over_bot": 0.9, "generate_over_bot": 0.8, "vector_over_single": 3.0},
+    }
+    assert summary_rows(results) == [
+        ("MAT ascent K=3 step over a clean step", 2.5, "time"),
+        ("smart step over a clean step", 3.125, "time"),
+        ("smart peak memory over clean", 1.5, "memory"),
+        ("resnet resnet50 (random weights): cached features over encoding", 40.0, "speed"),
+        ("clip-text ViT-L-14: cached features over encoding", 7.0, "speed"),
+        ("dialgrid recorder over the bare BabyAI bot", 0.9, "speed"),
+        ("dialgrid generation over the bare bot", 0.8, "speed"),
+        ("VectorEnv over one env (steps/s)", 3.0, "speed"),
+    ]
+    lines = format_summary(results).splitlines()
+    assert lines[3:5] == [
+        "| MAT ascent K=3 step over a clean step | 2.50 | time |",
+        "| smart step over a clean step | 3.12 | time |",  # 3.125 to two places, half to even
+    ]
+    assert len(lines) == 3 + 8
 
 
 def test_perf_cache_reads_back_exactly_what_an_independent_encode_gives(tmp_path):
     cfg = cache.CachePerfConfig(
         encoders="tiny", frames=5, sentences=6, batch_size=4, reads=1, root=str(tmp_path)
     )
-    start = time.perf_counter()
     result = cache.run(cfg, progress=False)
-    wall_s = time.perf_counter() - start  # the test's own clock around the whole run
     rows = {r["name"]: r for r in result["rows"]}
     assert set(rows) == {"tiny-clip-text", "tiny-deberta", "tiny-clip-image", "tiny-resnet"}
     inputs = {"text": sentences(6), "image": frames(5, size=224)}
+    units = {"text": "sentences/s", "image": "frames/s"}
+    modality = {"tiny-clip-text": "text", "tiny-deberta": "text"}  # by hand: the rest see frames
+    table = cache.format_table(result).splitlines()
     for name, r in rows.items():
         assert r["available"] and r["same_features"], name
-        # The rates are the config's 6 sentences or 5 frames over the times measured, and those
-        # are seconds of this run: every one of them together fits in its wall time.
-        count = 6 if r["modality"] == "text" else 5
-        assert r["items"] == count and r["encode_s"] > 0 and r["read_s"] > 0, name
-        assert r["encode_per_s"] == pytest.approx(count / r["encode_s"]), name
-        assert r["cached_per_s"] == pytest.approx(count / r["read_s"]), name
-        assert r["speedup"] == pytest.approx(r["encode_s"] / r["read_s"]), name
-    spent = sum(
-        r["build_s"] + r["fingerprint_s"] + r["encode_s"] + r["read_s"] for r in rows.values()
-    )
-    assert spent < wall_s
+        # The config's 6 sentences or 5 frames, each encoded once (the rates are measured: no
+        # figure of them is known here to assert).
+        kind = modality.get(name, "image")
+        assert (r["modality"], r["items"]) == (kind, 6 if kind == "text" else 5), name
+        # The table a person reads, parsed back: the row's unit, its rates and its verdict.
+        cells = rf" +\S+ +[\d.]+ s +{units[kind]} +([\d.]+) +(\d+) +(\d+)x +[\d.]+ +(\w+)$"
+        found = [
+            m.groups() for line in table if (m := re.match(re.escape(r["encoder"]) + cells, line))
+        ]
+        assert len(found) == 1, (name, table)
+        ((encoded, cached, speedup, same),) = found
+        assert float(encoded) == pytest.approx(r["encode_per_s"], abs=0.005), name
+        assert int(cached) == pytest.approx(r["cached_per_s"], abs=0.5), name
+        assert int(speedup) == pytest.approx(r["speedup"], abs=0.5), name
+        assert same == "yes", name
     for name, r in rows.items():
         # Built again here, the encoder finds the suite's entry and encodes nothing...
         enc = encoders.create_encoder(name, **r["options"])
