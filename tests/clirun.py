@@ -36,6 +36,31 @@ def refused(proc, command: str, *words: str) -> None:
         assert word in proc.stderr, (word, proc.stderr)
 
 
+def wait_for(condition, what: str, proc=None, timeout: float = HANG_S, poll: float = 0.05):
+    """Poll `condition()` until it is true. Fail, naming `what`, at once if `proc` (a Popen, the
+    process that should bring it about) exits first, else only at `timeout`: a hang guard, never
+    a judge of speed, so a healthy process is waited for however slow the machine.
+
+    >>> wait_for(lambda: True, "nothing to wait for")
+    """
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if proc is not None and proc.poll() is not None:
+            if condition():  # it came as the process ended
+                return
+            raise AssertionError(f"{what}: never came; the process exited first ({_ended(proc)})")
+        assert time.monotonic() < deadline, f"{what}: not there after {timeout:g} s (a hang)"
+        time.sleep(poll)
+
+
+def _ended(proc) -> str:
+    """Its exit code, and the end of its stderr when the test kept it (a pipe)."""
+    stderr = proc.communicate()[1] if proc.stderr is not None else None
+    if isinstance(stderr, bytes):
+        stderr = stderr.decode(errors="replace")
+    return f"rc {proc.returncode}" + (f"; stderr:\n{stderr[-2000:]}" if stderr else "")
+
+
 def join_ranks(procs, timeout=HANG_S):
     """Wait for started multiprocessing ranks until all have exited or one has failed; then end
     the rest (a rank left in a collective would wait for its dead peer) and return the exit
@@ -52,15 +77,16 @@ def join_ranks(procs, timeout=HANG_S):
     return [p.exitcode for p in procs]
 
 
-def kill_a_run(out, keys, skip, killed: dict, poll: float = 0.05) -> None:
+def kill_a_run(out, keys, skip, killed: dict, poll: float = 0.05, stop=None) -> None:
     """SIGKILL, by pid, the process in a run of the ablation in `out`: the first of the runs
     `keys` (variant, seed) whose folder lock names a pid for which `skip(key, pid)` is false
     (a finished run's lock file still names the process it had). Records it in `killed`, as
-    {key: pid}; for a thread beside the ablation, which gives up after HANG_S."""
+    {key: pid}; for a thread beside the ablation, which gives up at once when `stop` (a
+    threading.Event) is set, as the ablation ends without it, else after HANG_S."""
     from benchmarks.ablate import run_dir
 
     deadline = time.monotonic() + HANG_S
-    while not killed and time.monotonic() < deadline:
+    while not killed and not (stop and stop.is_set()) and time.monotonic() < deadline:
         for key in keys:  # a process is in a run while it holds the run's lock
             try:
                 pid = json.loads((run_dir(out, *key) / ".dialmat.lock").read_text())["pid"]

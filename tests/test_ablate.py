@@ -7,11 +7,10 @@ import signal
 import struct
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
-from clirun import HANG_S, command
+from clirun import command, wait_for
 
 from benchmarks import ablate, report, run
 from benchmarks.cli import main
@@ -296,10 +295,7 @@ def test_a_killed_ablation_resumes_to_the_table_of_an_uninterrupted_one(
         start_new_session=True,
     )  # fmt: skip
     first = killed / "runs" / "dialmat-s0" / "eval" / "pseudo_test-learned.json"
-    start = time.monotonic()
-    while not first.exists():
-        assert proc.poll() is None and time.monotonic() - start < HANG_S, "no run finished"
-        time.sleep(0.01)
+    wait_for(first.exists, f"a first finished run, {first}", proc, poll=0.01)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     finished = sorted(p.parent.parent.name for p in killed.glob("runs/*/eval/*.json"))

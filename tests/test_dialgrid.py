@@ -4,12 +4,11 @@ import json
 import os
 import signal
 import subprocess
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from clirun import HANG_S, command
+from clirun import command, wait_for
 
 from benchmarks.metrics import summarize
 from benchmarks.tasks import SPLITS, VectorEnv, create_task, load_split
@@ -91,15 +90,11 @@ def test_killed_generation_resumes_without_rewriting(tmp_path):
     args = command("data", "--preset", "quick", "--out", out, "--jobs", 1, "--no-progress",
                    "--set", "scale=0.1")  # fmt: skip
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    start = time.monotonic()
 
     def finished() -> list[Path]:  # a temporary .name.xxx folder is one still being written
         return [p for p in out.glob("train/*/traj_data.json") if not p.parent.name.startswith(".")]
 
-    while len(finished()) < 20:  # however long that takes here: HANG_S only guards a hang
-        assert proc.poll() is None, f"dialmat data exited ({proc.returncode}) before 20 were done"
-        assert time.monotonic() - start < HANG_S, "no 20 trajectories written"
-        time.sleep(0.05)
+    wait_for(lambda: len(finished()) >= 20, f"20 trajectories written in {out}/train", proc)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     done = {p.parent.name: os.stat(p).st_mtime_ns for p in finished()}

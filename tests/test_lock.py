@@ -6,10 +6,9 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
 import pytest
-from clirun import HANG_S, command, dialmat
+from clirun import HANG_S, command, dialmat, wait_for
 
 from benchmarks.lock import LOCK_FILE, FolderLockedError, folder_lock
 
@@ -94,10 +93,7 @@ def test_a_restart_cannot_delete_the_runs_of_an_ablation_in_flight(tiny_dataset,
                 "--no-progress", *SMALL),
         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-    start = time.monotonic()
-    while not list(out.glob("runs/*/eval/*.json")):
-        assert first.poll() is None and time.monotonic() - start < HANG_S, "no run finished"
-        time.sleep(0.05)
+    wait_for(lambda: list(out.glob("runs/*/eval/*.json")), f"a finished run in {out}", first)
     second = dialmat(
         "ablate", "--preset", "tiny", "--out", str(out), "--data", str(tiny_dataset),
         "--variants", "baseline", "--seeds", "0", "--restart", "--no-progress", *SMALL,

@@ -4,12 +4,11 @@ import json
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 import torch
-from clirun import HANG_S, command
+from clirun import HANG_S, command, wait_for
 
 from benchmarks import run
 from benchmarks.cli import main
@@ -37,12 +36,11 @@ def _same(a, b):
 def _kill_when(cmd, env, path: Path, timeout=HANG_S) -> bool:
     """Start cmd, SIGKILL it as soon as `path` exists; True if it was still running then."""
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    start = time.monotonic()
-    while not path.exists():
-        if proc.poll() is not None or time.monotonic() - start > timeout:
-            proc.kill()
-            raise AssertionError(f"{path} never appeared (rc {proc.returncode})")
-        time.sleep(0.005)
+    try:
+        wait_for(path.exists, str(path), proc, timeout, poll=0.005)
+    except AssertionError:
+        proc.kill()  # a hang: not left running
+        raise
     running = proc.poll() is None
     proc.send_signal(signal.SIGKILL)
     proc.wait()

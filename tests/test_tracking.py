@@ -6,10 +6,9 @@ import json
 import os
 import signal
 import subprocess
-import time
 
 import pytest
-from clirun import HANG_S, command
+from clirun import HANG_S, command, wait_for
 
 from benchmarks import ablate
 from benchmarks.cli import main
@@ -108,10 +107,8 @@ def test_a_killed_run_resumes_in_the_same_mlflow_run(tiny_dataset, tmp_path, env
     argv += ["--set", "train.epochs=12", "--set", "questioner.rl_episodes=4"]
     first = subprocess.Popen(command(*argv), env=env, start_new_session=True)
     record = ablate.run_dir(out, "dialmat", 0) / "tracking.json"
-    start = time.monotonic()
-    while _logged(record) < 1:  # some epochs logged, others to come
-        assert first.poll() is None and time.monotonic() - start < HANG_S, "no epoch logged"
-        time.sleep(0.05)
+    # some epochs logged, others to come
+    wait_for(lambda: _logged(record) >= 1, f"an epoch logged in {record}", first)
     os.killpg(first.pid, signal.SIGKILL)
     first.wait()
     assert 1 <= _logged(record) < 12
