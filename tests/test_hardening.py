@@ -7,11 +7,10 @@ import os
 import shutil
 import signal
 import subprocess
-import time
 
 import pytest
 import torch
-from clirun import HANG_S, command, dialmat, refused
+from clirun import HANG_S, command, dialmat, refused, wait_for
 
 SMALL = ["--set", "train.epochs=1", "--set", "questioner.rl_episodes=4", "--no-progress"]
 
@@ -287,22 +286,19 @@ def as_in_a_terminal() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-def gone(proc, within):
-    """Whether every process of `proc`'s group has exited within `within` seconds (`proc`
-    reaped here, the others by whoever adopts them)."""
-    end = time.monotonic() + within
-    while time.monotonic() < end:
-        proc.poll()  # else the parent lingers as a zombie, still a member of its group
-        try:
-            os.killpg(proc.pid, 0)
-        except ProcessLookupError:
-            return True
-        time.sleep(0.1)
+def gone(proc) -> bool:
+    """Whether every process of `proc`'s group has exited (`proc` reaped here, the others by
+    whoever adopts them)."""
+    proc.poll()  # else the parent lingers as a zombie, still a member of its group
+    try:
+        os.killpg(proc.pid, 0)
+    except ProcessLookupError:
+        return True
     return False
 
 
-# Runs long enough (60 epochs: about 30 s each here) that a worker left alive would still be
-# training, or writing its run, well after the 10 s the test allows for every process to end.
+# Runs long enough (60 epochs: about 30 s each here) that a worker left alive would go on to
+# finish its run, which the test sees, however long the others take to end.
 LONG = [
     *("--preset", "tiny", "--variants", "dialmat", "--seeds", "0,1", "--jobs", "2"),
     *("--no-progress", "--set", "train.epochs=60", "--set", "questioner.rl_episodes=4"),
@@ -326,7 +322,7 @@ def test_a_stopped_ablation_leaves_no_process_and_the_same_command_resumes(
 ):
     """Ctrl-C (SIGINT to the whole group, as a terminal sends it) or SIGKILL of the parent
     alone, while runs are in flight: every process it started (forkserver, workers, manager,
-    resource tracker) is gone within seconds and no run goes on; Ctrl-C exits 130 with one
+    resource tracker) ends, and none goes on to finish a run; Ctrl-C exits 130 with one
     line and no traceback; the same command, run at once, resumes to the results of an
     ablation never stopped."""
     printed, whole, env = uninterrupted
@@ -335,19 +331,18 @@ def test_a_stopped_ablation_leaves_no_process_and_the_same_command_resumes(
     proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             text=True, start_new_session=True,
                             preexec_fn=as_in_a_terminal)  # fmt: skip
-    start = time.monotonic()
-    while not list(out.glob("runs/*/run.json")):  # a run in flight
-        assert proc.poll() is None and time.monotonic() - start < HANG_S, "no run started"
-        time.sleep(0.05)
-    stopped = time.monotonic()
+    wait_for(lambda: list(out.glob("runs/*/run.json")), f"a run in flight in {out}", proc)
     if how == "ctrl-c":
         os.killpg(proc.pid, signal.SIGINT)
     else:
         os.kill(proc.pid, signal.SIGKILL)
-    assert gone(proc, within=10), "processes of the stopped ablation are still alive"
-    took = time.monotonic() - stopped
+
+    def ended() -> bool:  # every process gone, and none went on to finish a run meanwhile
+        assert not list(out.glob("runs/*/eval/*.json")), "a run finished after the stop"
+        return gone(proc)
+
+    wait_for(ended, "every process of the stopped ablation gone", poll=0.1)
     _, stderr = proc.communicate(timeout=HANG_S)
-    assert not list(out.glob("runs/*/eval/*.json")), f"a run finished in the {took:.1f} s"
     if how == "ctrl-c":
         assert proc.returncode == 130, stderr
         assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr
@@ -385,10 +380,8 @@ def test_ctrl_c_during_train_is_one_line_and_the_same_command_resumes(tiny_datas
     proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             text=True, start_new_session=True,
                             preexec_fn=as_in_a_terminal)  # fmt: skip
-    start = time.monotonic()
-    while not (out / "performer" / "last.pt").exists():  # training, a checkpoint written
-        assert proc.poll() is None and time.monotonic() - start < HANG_S, "no checkpoint"
-        time.sleep(0.05)
+    checkpoint = out / "performer" / "last.pt"  # training, a checkpoint written
+    wait_for(checkpoint.exists, f"a checkpoint, {checkpoint}", proc)
     assert proc.poll() is None, "training ended before the test could interrupt it"
     os.killpg(proc.pid, signal.SIGINT)
     _, stderr = proc.communicate(timeout=HANG_S)

@@ -60,12 +60,19 @@ def test_a_killed_run_is_named_the_others_finish_and_the_rerun_gives_the_same_re
     def skip(key, pid) -> bool:  # the ablation itself, or a finished run
         return pid == os.getpid() or key in _finished(out)
 
-    killer = threading.Thread(target=kill_a_run, args=(out, RUNS, skip, killed))
+    stop = threading.Event()  # the ablation ended: the killer gives up at once, not at HANG_S
+    killer = threading.Thread(
+        target=kill_a_run, args=(out, RUNS, skip, killed), kwargs={"stop": stop}
+    )
     killer.start()
     launcher = LocalLauncher(jobs=2, keep_going=True)
-    with pytest.raises(ablate.RunFailedError) as caught:
-        ablate.ablate(tiny_config(tiny_dataset), out, progress=False, launcher=launcher)
-    killer.join()
+    try:
+        with pytest.raises(ablate.RunFailedError) as caught:
+            ablate.ablate(tiny_config(tiny_dataset), out, progress=False, launcher=launcher)
+    finally:
+        stop.set()
+        killer.join()
+    assert killed, "no run was seen in flight to kill"
     ((key, _),) = killed.items()
     variant, seed = key
     assert str(caught.value).startswith(

@@ -14,13 +14,12 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from clirun import HANG_S, command
+from clirun import HANG_S, command, wait_for
 
 from benchmarks import paired
 from benchmarks.ablate import run_dir
@@ -266,10 +265,9 @@ def test_a_killed_run_resumes_to_the_uninterrupted_numbers(arm, home, tmp_path):
     _generate(config)
     killed = tmp_path / "killed"
     child = _child(config, killed)
-    deadline = time.monotonic() + HANG_S
-    while not _complete_checkpoint(killed) and child.poll() is None:
-        assert time.monotonic() < deadline
-        time.sleep(0.005)
+    wait_for(
+        lambda: _complete_checkpoint(killed), f"a whole checkpoint in {killed}", child, poll=0.005
+    )
     os.kill(child.pid, signal.SIGKILL)
     assert child.wait() == -signal.SIGKILL, "training finished before a checkpoint was seen"
     assert not (killed / "model" / "done").exists()
