@@ -151,7 +151,9 @@ class FeatureCache:
             file = path / f"{key}.npy"
             return np.load(file, mmap_mode="r") if file.exists() else None
 
-        return CachedFeatures(load("pooled"), load("tokens"), load("mask"), path, hit)
+        pooled = load("pooled")
+        assert pooled is not None  # every entry has it, and _check found the entry's files
+        return CachedFeatures(pooled, load("tokens"), load("mask"), path, hit)
 
 
 def _compute(encoder: Encoder, items, batch_size: int, progress: bool, label: str = ""):

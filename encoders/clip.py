@@ -77,7 +77,7 @@ def _find_weights(arch: str, pretrained: bool | str) -> str:
         )
     cfg = open_clip.get_pretrained_cfg(arch, pretrained)
     repo = (cfg.get("hf_hub") or "").strip("/")
-    tried = []
+    tried: list[str] = []
     if repo:
         found, tried = cached_hub_file(
             repo, ("open_clip_model.safetensors", "open_clip_pytorch_model.bin")
@@ -94,6 +94,7 @@ def _find_weights(arch: str, pretrained: bool | str) -> str:
 
 class ClipText(Encoder):
     modality = "text"
+    model: Any  # an open_clip CLIP (untyped): the text tower's attributes are read below
 
     def __init__(self, name: str, arch: str, pretrained: bool | str = False, seed: int = 0):
         model, cfg, weights = build_clip(arch, pretrained, seed)
@@ -133,6 +134,7 @@ class ClipText(Encoder):
 
 class ClipImage(ImageEncoder):
     mean, std = MEAN, STD
+    visual: Any  # open_clip's image tower (untyped)
 
     def __init__(self, name: str, arch: str, pretrained: bool | str = False, seed: int = 0):
         model, cfg, weights = build_clip(arch, pretrained, seed)

@@ -40,7 +40,7 @@ ARCHS: dict[str, dict[str, Any]] = {
         "max_position_embeddings": 128,
     },
 }
-V3_COMMON = {
+V3_COMMON: dict[str, Any] = {
     "relative_attention": True,
     "position_buckets": 256,
     "norm_rel_ebd": "layer_norm",
@@ -73,7 +73,7 @@ def train_tokenizer(corpus: tuple[str, ...] | list[str]):
     specials = ["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]"]
     normalizer = normalizers.Sequence([normalizers.NFKC(), normalizers.Lowercase()])
     pre = pre_tokenizers.Whitespace()
-    words = set()
+    words: set[str] = set()
     for line in corpus:
         words.update(w for w, _ in pre.pre_tokenize_str(normalizer.normalize_str(line)))
     chars = {c for w in words for c in w}
@@ -117,7 +117,7 @@ class DebertaEncoder(Encoder):
                     f"Unknown DeBERTa architecture {arch!r}; built in: {', '.join(ARCHS)} "
                     f"(or pass pretrained=<local folder>)"
                 )
-            sizes = {
+            sizes: dict[str, Any] = {
                 **ARCHS[arch],
                 "vocab_size": len(tokenizer),
                 "pad_token_id": tokenizer.pad_token_id,
@@ -161,19 +161,24 @@ class DebertaEncoder(Encoder):
 
 def vocab_digest(encoder: Encoder) -> str:
     """sha256 of a text encoder's whole vocabulary (token -> id), for its fingerprint."""
-    vocab = sorted(encoder.tokenizer.get_vocab().items())
+    # Any: a plain attribute, which nn.Module's __getattr__ stub types as Tensor | Module
+    tokenizer: Any = encoder.tokenizer
+    vocab = sorted(tokenizer.get_vocab().items())
     return hashlib.sha256(repr(vocab).encode()).hexdigest()
 
 
 def encode_tokens(encoder: Encoder, batch: list[str], max_length: int | None = None):
     """(tokens (B, L, H), mask (B, L), masked mean (B, H)) of a transformers text encoder's
     `model` and `tokenizer` on `batch`, cut at `max_length` tokens (None: the tokenizer's)."""
+    # Any: the subclass's attributes, which nn.Module's __getattr__ stub types as Tensor | Module
+    tokenizer: Any = encoder.tokenizer
+    model: Any = encoder.model
     device = next(encoder.parameters()).device
-    enc = encoder.tokenizer(
+    enc = tokenizer(
         list(batch), padding=True, truncation=True, max_length=max_length, return_tensors="pt"
     )
     enc = {k: v.to(device) for k, v in enc.items() if k in ("input_ids", "attention_mask")}
-    tokens = encoder.model(**enc).last_hidden_state
+    tokens = model(**enc).last_hidden_state
     mask = enc["attention_mask"].bool()
     weights = mask.unsqueeze(-1).to(tokens.dtype)
     mean = (tokens * weights).sum(dim=1) / weights.sum(dim=1).clamp_min(1)

@@ -16,7 +16,7 @@ from __future__ import annotations
 import importlib.util
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 import torch.nn.functional as F
@@ -31,7 +31,7 @@ EXTRA = "pip install 'dialmat[pretrained]'"
 MAX_TOKENS = 256  # sentence_bert_config.json's max_seq_length: the length it was trained at
 # all-MiniLM-L6-v2's config.json, so that a random model has the released shape (its
 # vocabulary is the corpus tokenizer's, so it has fewer embedding rows).
-SIZES = {
+SIZES: dict[str, Any] = {
     "hidden_size": 384,
     "num_hidden_layers": 6,
     "num_attention_heads": 12,
@@ -120,8 +120,10 @@ def _load_folder(folder: Path):
         if model_type != "bert":
             raise ValueError(f"it holds a {model_type!r} model, not BERT")
         tokenizer = AutoTokenizer.from_pretrained(str(folder), local_files_only=True)
-        model, info = BertModel.from_pretrained(
-            str(folder), local_files_only=True, output_loading_info=True
+        # with output_loading_info, a (model, info) pair; transformers annotates the model alone
+        model, info = cast(
+            "tuple[BertModel, dict[str, list[str]]]",
+            BertModel.from_pretrained(str(folder), local_files_only=True, output_loading_info=True),
         )
     except (OSError, ValueError, RuntimeError) as exc:  # missing files, wrong kind or shapes
         raise WeightsNotFoundError(

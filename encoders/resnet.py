@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 
 from encoders.base import Features, ImageEncoder
@@ -18,7 +20,7 @@ from encoders.weights import (
 MEAN = (0.485, 0.456, 0.406)  # ImageNet statistics, as timm's ResNets expect
 STD = (0.229, 0.224, 0.225)
 # One BasicBlock per stage, 8..64 channels: a few thousand parameters, builds in milliseconds.
-TINY = {"layers": (1, 1, 1, 1), "channels": (8, 16, 32, 64), "stem_width": 8}
+TINY: dict[str, Any] = {"layers": (1, 1, 1, 1), "channels": (8, 16, 32, 64), "stem_width": 8}
 
 
 class ResNetEncoder(ImageEncoder):
@@ -46,8 +48,16 @@ class ResNetEncoder(ImageEncoder):
             # grid from the same weights (E.T.'s ResNet features are a 7x7 grid).
             if output_stride not in (8, 16, 32):
                 raise ValueError(f"ResNet output_stride must be 8, 16 or 32, got {output_stride}")
+            # Any: a timm model, whose num_features and forward_features are timm's convention
+            model: Any
             if arch == "tiny":
-                model = ResNet(BasicBlock, num_classes=0, output_stride=output_stride, **TINY)
+                # timm annotates `block` as an instance; it takes the class, as timm's own calls do
+                model = ResNet(
+                    BasicBlock,  # type: ignore[arg-type]
+                    num_classes=0,
+                    output_stride=output_stride,
+                    **TINY,
+                )
             else:
                 model = timm.create_model(
                     arch, pretrained=False, num_classes=0, output_stride=output_stride
@@ -89,7 +99,7 @@ def _find_weights(arch: str, pretrained: bool | str) -> str:
     except Exception:
         cfg = None
     repo = getattr(cfg, "hf_hub_id", None) if cfg is not None else None
-    tried = []
+    tried: list[str] = []
     if repo:
         found, tried = cached_hub_file(repo, ("model.safetensors", "pytorch_model.bin"))
         if found:

@@ -157,9 +157,7 @@ def pgd(
             logits = _run(forward, labels, attacked)
             labels = labels.to(logits.device)
             robust, clean_loss = _correct(logits, labels), _mean(loss(logits, labels))
-        for site in attacked:
-            site.start(eps, norm, random_start, generator)
-        leaves = [site.delta for site in attacked]
+        leaves = [site.start(eps, norm, random_start, generator) for site in attacked]
         for _ in range(steps):
             with torch.enable_grad():  # also under a caller's torch.no_grad()
                 logits = _run(forward, labels, attacked)
@@ -183,7 +181,7 @@ def pgd(
     counted = (labels != IGNORE_INDEX).cpu()
     return AttackResult(
         eps=float(eps),
-        deltas={site.name: site.delta.detach() for site in attacked},
+        deltas={site.name: leaf.detach() for site, leaf in zip(attacked, leaves)},
         robust=robust.cpu() & counted,
         counted=counted,
         clean_loss=clean_loss,
@@ -256,6 +254,7 @@ class _Site:
         if self.delta is None:
             self._record(y)
             return None  # the clean pass: the output is the bare module's
+        assert self.shape is not None  # recorded by the clean pass, which runs first
         if y.shape != self.shape:
             raise ValueError(
                 f"site '{self.name}': output shape {tuple(y.shape)} differs from the clean "
@@ -287,13 +286,18 @@ class _Site:
             self.scale = group_norm(x, self._dims()).clamp_min(tiny)
 
     def _dims(self) -> tuple[int, ...]:
+        assert self.shape is not None  # recorded by the clean pass, which runs first
         return group_dims(self.granularity, len(self.shape))
 
     def _radius(self, eps: float) -> float | torch.Tensor:
         return eps if self.scale is None else eps * self.scale
 
-    def start(self, eps: float, norm: str, random_start: bool, generator: torch.Generator):
-        """delta_0: zeros, or uniform in the ball (drawn on the CPU: same seed, same draws)."""
+    def start(
+        self, eps: float, norm: str, random_start: bool, generator: torch.Generator
+    ) -> torch.Tensor:
+        """delta_0: zeros, or uniform in the ball (drawn on the CPU: same seed, same draws);
+        returns it, the leaf the attack's gradients are taken for."""
+        assert self.shape is not None  # recorded by the clean pass, which runs first
         if not random_start:
             delta = torch.zeros(self.shape, device=self.device)
         elif norm == "linf":
@@ -303,10 +307,12 @@ class _Site:
         if self.weight is not None:
             delta = delta * self.weight
         self.delta = delta.requires_grad_(True)
+        return self.delta
 
     def _uniform_l2(self, eps: float, generator: torch.Generator) -> torch.Tensor:
         """Uniform in each group's L2 ball: a Gaussian direction, a length eps * u^(1/n), n the
         group's real entries (the volume of a ball grows as radius^n)."""
+        assert self.shape is not None  # recorded by the clean pass, which runs first
         dims = self._dims()
         direction = torch.randn(self.shape, generator=generator).to(self.device)
         real = torch.ones(self.shape, device=self.device)
@@ -328,21 +334,25 @@ class _Site:
             raise FloatingPointError(
                 f"site '{self.name}': the loss's gradient is not finite; check the logits"
             )
+        delta = self.delta
+        assert delta is not None  # made by start(), before any step
         dims = self._dims()
         if norm == "linf":
-            normalised_step_(self.delta, grad, step_size, "sign", dims)
-            self.delta.clamp_(-eps, eps)
+            normalised_step_(delta, grad, step_size, "sign", dims)
+            delta.clamp_(-eps, eps)
         else:
             # A confidently right sample's gradient can be 1e-27 (a saturated softmax): divided
             # by its largest entry first, its squares do not underflow and no guard shortens its
             # step, so it moves a full step like any other (a zero gradient stays zero).
             tiny = torch.finfo(torch.float32).tiny
             grad = grad / grad.abs().amax(dim=dims, keepdim=True).clamp_min(tiny)
-            normalised_step_(self.delta, grad, self._radius(step_size), "l2", dims)
-            project_(self.delta, self._radius(eps), dims)
+            normalised_step_(delta, grad, self._radius(step_size), "l2", dims)
+            project_(delta, self._radius(eps), dims)
 
 
-def _check_options(eps, steps, step_size, norm, radius, granularity) -> None:
+def _check_options(
+    eps: Any, steps: Any, step_size: Any, norm: Any, radius: Any, granularity: Any
+) -> None:
     check_number("mat.attack", "eps", eps)
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
         raise ValueError(f"mat.attack config: steps must be an int >= 1, got {steps!r}")
@@ -372,7 +382,7 @@ def _check_eval(model: nn.Module | None) -> None:
         )
 
 
-def _make_sites(sites, masks, granularity: str, relative: bool) -> list[_Site]:
+def _make_sites(sites: Any, masks: Any, granularity: str, relative: bool) -> list[_Site]:
     if not isinstance(sites, Mapping) or not sites:
         raise TypeError(
             f"pgd: sites must be a non-empty mapping of names to modules, e.g. "
@@ -407,7 +417,9 @@ def _make_sites(sites, masks, granularity: str, relative: bool) -> list[_Site]:
     return [_Site(name, m, masks.get(name), granularity, relative) for name, m in sites.items()]
 
 
-def _run(forward: Callable[[], torch.Tensor], labels: torch.Tensor, sites: list[_Site]):
+def _run(
+    forward: Callable[[], torch.Tensor], labels: torch.Tensor, sites: list[_Site]
+) -> torch.Tensor:
     """One forward, its logits checked against the labels and every site seen once."""
     for site in sites:
         site.calls = 0

@@ -82,8 +82,12 @@ def check_number(
     ...
     ValueError: FreeLB config: adv_lr must be a number > 0 and finite, got inf
     """
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-    ok = ok and math.isfinite(value) and (value > minimum if strict else value >= minimum)
+    ok = (
+        isinstance(value, (int, float))
+        and not isinstance(value, bool)
+        and math.isfinite(value)
+        and (value > minimum if strict else value >= minimum)
+    )
     if not ok:
         sign = ">" if strict else ">="
         raise ValueError(

@@ -95,12 +95,13 @@ class FreeLB(Perturbation):
         return delta.mul_(magnitude)
 
     def _step(self, grad: torch.Tensor, scale: torch.Tensor | None) -> None:
-        cfg = self.config
-        dims = group_dims(cfg.granularity, self.delta.ndim)
+        cfg, delta = self.config, self.delta
+        assert delta is not None  # update() steps only after a forward made it
+        dims = group_dims(cfg.granularity, delta.ndim)
         step = cfg.adv_lr if scale is None else cfg.adv_lr * scale
-        normalised_step_(self.delta, grad, step, cfg.norm, dims)
+        normalised_step_(delta, grad, step, cfg.norm, dims)
         if cfg.max_norm > 0:
             if cfg.norm == "linf":
-                self.delta.clamp_(-cfg.max_norm, cfg.max_norm)
+                delta.clamp_(-cfg.max_norm, cfg.max_norm)
             else:
-                project_(self.delta, cfg.max_norm if scale is None else cfg.max_norm * scale, dims)
+                project_(delta, cfg.max_norm if scale is None else cfg.max_norm * scale, dims)

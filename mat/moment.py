@@ -45,6 +45,8 @@ class MomentPerturbation(Perturbation):
     method = "moment"
     config_class = PerturbationConfig
     state_names = ("m", "v")
+    m: torch.Tensor | None  # the moments, shaped like delta: set by Perturbation's state code
+    v: torch.Tensor | None
 
     def __init__(
         self,
@@ -88,18 +90,23 @@ class MomentPerturbation(Perturbation):
         return {"eps": budget, "step_size": budget}
 
     def _step(self, grad: torch.Tensor, scale: torch.Tensor | None) -> None:
-        moment_update_(self.delta, self.m, self.v, grad, self.t, self.config, scale)
+        delta, m, v = self.delta, self.m, self.v
+        # update() steps only after a forward made them
+        assert delta is not None and m is not None and v is not None
+        moment_update_(delta, m, v, grad, self.t, self.config, scale)
         if self.config.direction == "random":
             self._randomise_direction()
 
     def _randomise_direction(self) -> None:
         """The control: delta's norm per group kept, its direction drawn at random (on the CPU
         from this site's generator, so the same seed gives the same draws on any device)."""
-        dims = group_dims(self.config.granularity, self.delta.ndim)
-        noise = self.masked(self.draw(self.delta.shape, "normal", self.delta.device))
+        delta = self.delta
+        assert delta is not None  # called from _step, after a forward made it
+        dims = group_dims(self.config.granularity, delta.ndim)
+        noise = self.masked(self.draw(delta.shape, "normal", delta.device))
         tiny = torch.finfo(noise.dtype).tiny
-        length = group_norm(self.delta, dims)
-        self.delta.copy_(noise.div_(group_norm(noise, dims).clamp_min(tiny)).mul_(length))
+        length = group_norm(delta, dims)
+        delta.copy_(noise.div_(group_norm(noise, dims).clamp_min(tiny)).mul_(length))
 
     def _init_delta(self, y: torch.Tensor) -> torch.Tensor:
         if not self.config.init_std > 0:

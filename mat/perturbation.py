@@ -98,7 +98,8 @@ class Perturbation(abc.ABC):
                 f"{kind}: config must be a {self.config_class.__name__}, "
                 f"got {type(config).__name__}"
             )
-        self.config = config if config is not None else self.make_config(options)
+        # Any: each method's own `config_class`, whose fields its subclass reads.
+        self.config: Any = config if config is not None else self.make_config(options)
         self.module = module
         self.name = name or type(module).__name__
         # Its own generator: switching a method on never shifts the global RNG stream.
@@ -387,7 +388,10 @@ class Perturbation(abc.ABC):
         def cpu(x: torch.Tensor | None) -> torch.Tensor | None:
             return None if x is None else x.detach().cpu().clone()
 
-        state = {"config": dataclasses.asdict(self.config), "delta": cpu(self.delta)}
+        state: dict[str, Any] = {
+            "config": dataclasses.asdict(self.config),
+            "delta": cpu(self.delta),
+        }
         state.update({k: cpu(getattr(self, k)) for k in self.state_names})
         state.update(t=self.t, skipped=self.skipped, generator=self.generator.get_state())
         return state
@@ -485,6 +489,7 @@ class Perturbation(abc.ABC):
             self.delta = self.delta.to(y.device)
             for key in self.state_names:
                 setattr(self, key, getattr(self, key).to(y.device))
+        assert self.delta is not None  # made by _init_state, or checked above
         base = torch.zeros_like(self.delta) if self._clean else self.delta.detach().clone()
         self._leaf = base.requires_grad_(True)
         return self._leaf
@@ -550,6 +555,7 @@ class Perturbation(abc.ABC):
     def _mask_for(self, y: torch.Tensor) -> torch.Tensor:
         """The mask with trailing singleton axes, checked against the output's leading axes."""
         mask = self._mask
+        assert mask is not None  # every caller checks `self._mask is not None` first
         lead = tuple(y.shape[: mask.ndim])
         if mask.ndim >= y.ndim or tuple(mask.shape) != lead:
             raise ValueError(

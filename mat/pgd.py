@@ -88,15 +88,16 @@ class PGD(Perturbation):
         return {"eps": budget, "step_size": cls.step_fraction * budget}
 
     def _step(self, grad: torch.Tensor, scale: torch.Tensor | None) -> None:
-        cfg = self.config
-        dims = group_dims(cfg.granularity, self.delta.ndim)
+        cfg, delta = self.config, self.delta
+        assert delta is not None  # update() steps only after a forward made it
+        dims = group_dims(cfg.granularity, delta.ndim)
         if cfg.norm == "linf":
-            normalised_step_(self.delta, grad, cfg.step, "sign", dims)
-            self.delta.clamp_(-cfg.eps, cfg.eps)
+            normalised_step_(delta, grad, cfg.step, "sign", dims)
+            delta.clamp_(-cfg.eps, cfg.eps)
             return
         step = cfg.step if scale is None else cfg.step * scale
-        normalised_step_(self.delta, grad, step, "l2", dims)
-        project_(self.delta, cfg.eps if scale is None else cfg.eps * scale, dims)
+        normalised_step_(delta, grad, step, "l2", dims)
+        project_(delta, cfg.eps if scale is None else cfg.eps * scale, dims)
 
 
 class FGM(PGD):

@@ -13,6 +13,7 @@ forward; training only.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
@@ -29,11 +30,11 @@ class _ZeroGradient(torch.autograd.Function):
     """The identity forward, a zero gradient backward: a detach that keeps the graph."""
 
     @staticmethod
-    def forward(ctx, y: torch.Tensor) -> torch.Tensor:
+    def forward(ctx: Any, y: torch.Tensor) -> torch.Tensor:
         return y.view_as(y)
 
     @staticmethod
-    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+    def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:
         return torch.zeros_like(grad)
 
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import difflib
 import importlib.metadata
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -127,7 +127,7 @@ def get_method(name: str) -> Method:
     return methods[name]
 
 
-def unknown_name(kind: str, name: str, names) -> str:
+def unknown_name(kind: str, name: str, names: Collection[str]) -> str:
     """The one wording of an unknown name in dialmat, lm-eval's; `encoders.shared.registry`
     words its registries' (encoders, tasks, variants, presets) the same way, and a test holds
     the two to it (mat cannot import that torch-free layer's code, nor it mat's).

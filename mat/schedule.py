@@ -227,6 +227,7 @@ class Ascent(Schedule):
         return f"ascent K={self.steps}"
 
     def run(self, trainer: AdversarialTrainer, closure: Closure) -> Passes:
+        assert self.steps is not None  # the trainer runs configured schedules only
         sites = trainer.sites.values()
         clean = all(p.clean_start for p in sites)
         done = Passes(clean=clean)
@@ -244,6 +245,7 @@ class Ascent(Schedule):
                 else:
                     weight = 1.0 / self.steps
                     if self.kl_weight > 0:
+                        assert clean_logits is not None  # pass 0 asked for them, as this one
                         kl = symmetric_kl(logits, clean_logits)
                         done.kls.append(kl.detach())
                         # the KL is this batch's mean: its share of the step, as the loss
@@ -366,6 +368,7 @@ class Regularised(Schedule):
         return f"{self.name}, {self.probes} probe{'s' if self.probes != 1 else ''}"
 
     def run(self, trainer: AdversarialTrainer, closure: Closure) -> Passes:
+        assert self.probes is not None and self.weight is not None  # configured schedules only
         sites = trainer.sites
         for pert in sites.values():
             pert.disarm()  # the clean pass: every hook an exact no-op

@@ -102,7 +102,8 @@ class SMART(Perturbation):
         return noise.mul_(self.config.noise_var * _rms(self._scale, self.entries(noise)))
 
     def _step(self, grad: torch.Tensor, scale: torch.Tensor | None) -> None:
-        cfg = self.config
+        cfg, delta = self.config, self.delta
+        assert delta is not None  # update() steps only after a forward made it
         dims = group_dims(cfg.granularity, grad.ndim)
         if not cfg.raw_step:
             # Scaled to O(1) first: a confident model's KL gradient can be 1e-20, below the guard.
@@ -110,9 +111,9 @@ class SMART(Perturbation):
             grad = grad / grad.abs().amax(dim=dims, keepdim=True).clamp_min(tiny)
             grad = _unit(grad, cfg.norm_p, dims, tiny)
         step = cfg.step_size if scale is None else cfg.step_size * scale
-        x = self.delta + grad * step
+        x = delta + grad * step
         direction = _unit(x, cfg.norm_p, dims, cfg.guard)
-        self.delta.copy_(direction.mul_(cfg.eps if scale is None else cfg.eps * scale))
+        delta.copy_(direction.mul_(cfg.eps if scale is None else cfg.eps * scale))
 
 
 def _unit(x: torch.Tensor, norm_p: str, dims: tuple[int, ...], guard: float) -> torch.Tensor:

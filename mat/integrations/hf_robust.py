@@ -96,8 +96,15 @@ def classifier_robust_accuracy(
         model.eval()
         for i, batch in enumerate(batches):
             inputs, labels, mask = _split(batch, i, device)
+
+            # a def, not a lambda: mypy cannot type a lambda with defaults as Callable[[], ...]
+            def forward(
+                inputs: dict = inputs, i: int = i, labels: torch.Tensor = labels
+            ) -> torch.Tensor:
+                return _logits(model(**inputs), i, labels)
+
             result = robust_accuracy(
-                lambda inputs=inputs, i=i, labels=labels: _logits(model(**inputs), i, labels),
+                forward,
                 labels,
                 {name: module},
                 radii,

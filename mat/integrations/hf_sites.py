@@ -7,7 +7,7 @@ transformers' own NEFTune does; the trainer in `mat.integrations.transformers` u
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 from torch import nn
 
@@ -31,12 +31,12 @@ def unwrap(model: nn.Module) -> nn.Module:
     """
     seen = [model]
     while True:
-        if isinstance(getattr(model, "_orig_mod", None), nn.Module):
-            model = model._orig_mod
-        elif callable(getattr(model, "get_base_model", None)):  # a PEFT model
-            model = model.get_base_model()
+        if isinstance(compiled := getattr(model, "_orig_mod", None), nn.Module):
+            model = compiled
+        elif callable(get_base := getattr(model, "get_base_model", None)):  # a PEFT model
+            model = get_base()
         elif _is_wrapper(model):
-            model = model.module
+            model = cast(nn.Module, model.module)  # _is_wrapper checked that it is one
         else:
             return model
         if any(model is m for m in seen):  # a wrapper that returns itself: nothing more inside
@@ -110,7 +110,8 @@ def attach(
 def default_config(method: str) -> dict[str, Any]:
     """`DEFAULT_CONFIG` for a method that takes a budget; {} (its own defaults) for one that
     does not (a plugin's may not). An unknown name is left for `attach` to report."""
-    factory = getattr(_method_or_none(method), "factory", None)
+    # Any: None for an unknown name, or a factory without budget_options (AttributeError)
+    factory: Any = getattr(_method_or_none(method), "factory", None)
     try:
         factory.budget_options(DEFAULT_CONFIG["budget"], {})
     except (AttributeError, TypeError, ValueError):

@@ -121,7 +121,7 @@ def checkpointed_layers(model: nn.Module) -> dict[str, tuple[nn.Module, bool]]:
         from transformers.modeling_layers import GradientCheckpointingLayer
     except ImportError:  # older transformers checkpoint inside each model's own layer loop
         return {}
-    layers = {}
+    layers: dict[str, tuple[nn.Module, bool]] = {}
     for name, module in model.named_modules():
         if isinstance(module, GradientCheckpointingLayer) and module.gradient_checkpointing:
             func = getattr(module, "_gradient_checkpointing_func", None)

@@ -65,7 +65,7 @@ import io
 import os
 import warnings
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal, cast
 
 import torch
 from torch import nn
@@ -105,8 +105,15 @@ ADVERSARIAL_OPTIONS = ("steps", "mode", "clean_weight", "kl_weight", "freeze_bn"
 STATE_FILE = "mat_state.pt"  # in each checkpoint folder: every site's state, for exact resume
 LARGE = 0.5  # a realised perturbation above this share of the clean norm r gets a warning
 
+if TYPE_CHECKING:  # the mixin goes before a Trainer in the bases: type-check it as one
+    from transformers.trainer_utils import TrainOutput
 
-class AdversarialTrainingMixin:
+    _TrainerBase = Trainer
+else:  # at run time a plain mixin; the class that uses it names the Trainer
+    _TrainerBase = object
+
+
+class AdversarialTrainingMixin(_TrainerBase):
     """The adversarial training step, for any `transformers.Trainer` subclass: put it first.
 
         class AdversarialSFTTrainer(AdversarialTrainingMixin, trl.SFTTrainer): ...
@@ -202,6 +209,7 @@ class AdversarialTrainingMixin:
         schedule = None if model is None else self._check_sites(model)
         super().__init__(*args, **kwargs)
         hf_stacks.refuse_unsupported(who, self)
+        assert self.model is not None  # the Trainer refuses neither a model nor a model_init
         if schedule is None:  # model_init: the model exists only now
             schedule = self._check_sites(self.model)
         hf_stacks.refuse_schedule(who, type(self), self.args, schedule)
@@ -237,8 +245,8 @@ class AdversarialTrainingMixin:
         records = hf_stacks.first_pass_records(self)
         with cp_context(), offload or contextlib.nullcontext(), records:
             model.train()
-            if callable(getattr(self.optimizer, "train", None)):  # schedule-free optimizers
-                self.optimizer.train()
+            if callable(train := getattr(self.optimizer, "train", None)):  # schedule-free ones
+                train()
             inputs = self._prepare_inputs(inputs)
             self._check_inputs(inputs)
             divisor = self._ga_divisor(num_items_in_batch)
@@ -273,7 +281,9 @@ class AdversarialTrainingMixin:
         loss = stats.clean_loss if stats.clean_loss is not None else stats.adv_loss
         return torch.tensor(loss, device=self.args.device)
 
-    def train(self, resume_from_checkpoint: str | bool | None = None, *args: Any, **kwargs: Any):
+    def train(
+        self, resume_from_checkpoint: str | bool | None = None, *args: Any, **kwargs: Any
+    ) -> TrainOutput:
         """The Trainer's `train`; resuming from a checkpoint also restores every site's state
         (its generator, a persistent delta and moments, the update count) from the
         checkpoint's `mat_state.pt`, so the resumed run is the uninterrupted one."""
@@ -353,7 +363,11 @@ class AdversarialTrainingMixin:
             # optimizer steps since the last log; the same scale in every accumulation mode.
             steps = max(1, self.state.global_step - self._logged_step)
             logs = {**logs, "adv_loss": sum(entry[0] for entry in self._since_log) / steps}
-            for key, column in (("delta_norm", 1), ("delta_norm_relative", 2)):
+            columns: tuple[tuple[str, Literal[1, 2]], ...] = (
+                ("delta_norm", 1),
+                ("delta_norm_relative", 2),
+            )
+            for key, column in columns:
                 for name in self._since_log[-1][column]:
                     norms = [entry[column].get(name, 0.0) for entry in self._since_log]
                     logs[f"{key}/{name}"] = sum(norms) / n
@@ -381,7 +395,8 @@ class AdversarialTrainingMixin:
                 # an extra forward when asked.
                 out = self.compute_loss(model, dict(inputs), return_outputs=needs_logits, **extra)
             if not needs_logits:
-                return out / divisor if divisor != 1 else out
+                loss = cast(torch.Tensor, out)  # annotated as a union; without outputs, the loss
+                return loss / divisor if divisor != 1 else loss
             loss, outputs = out
             if divisor != 1:
                 loss = loss / divisor
