@@ -166,7 +166,9 @@ def test_robust_accuracy_is_compared_demo_by_demo_and_tabled(tmp_path):
     text = report.format_table(results)
     arm_a = f"{(6 / 12 + 8 / 12) / 2:.3f}"  # a's mean: seed 0 6 of 12 steps, seed 1 8 of 12
     assert f"| A (`a`) | 2 | 1.000 [1.000, 1.000] | {arm_a} [" in text
-    assert f"| A | B | +0.000 [+0.000, +0.000] | {rows['a', 'rob@0.01']['delta']:+.3f} [" in text
+    # a and b step alike on every demo at clean accuracy: a comparison with no variation says so
+    assert rows["a", "acc"]["no_variation"] and rows["a", "acc"]["ci_low"] is None
+    assert f"| A | B | +0.000 (no variation) | {rows['a', 'rob@0.01']['delta']:+.3f} [" in text
     report.write_csv(results, tmp_path / "results.csv")
     header, first, *_ = (tmp_path / "results.csv").read_text().splitlines()
     assert header.endswith(",acc,rob@0.01") and first.endswith(f",1.0,{6 / 12}")

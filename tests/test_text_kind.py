@@ -135,7 +135,11 @@ def test_ablation_results_are_the_eval_files_and_pairs_are_example_by_example(ab
         assert (row["seeds"], row["episodes"]) == (len(SEEDS), len(heldout))
         again = paired.difference(np.array(arrays[0], float), np.array(arrays[1], float))
         assert {k: row[k] for k in again} == pytest.approx(again)
-        assert row["ci_low"] <= row["delta"] <= row["ci_high"]
+        if row["no_variation"]:  # every example differs by the same amount: no interval
+            assert len({x - y for x, y in zip(*map(np.ravel, arrays))}) == 1
+            assert row["ci_low"] is row["ci_high"] is row["mde"] is None
+        else:
+            assert row["ci_low"] <= row["delta"] <= row["ci_high"]
     assert differs, "no two arms differed on any example: the pairing went untested"
     assert any(row["delta"] != 0 for row in rows)
 
