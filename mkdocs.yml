@@ -24,6 +24,9 @@ theme:
     - navigation.top
     - content.code.copy
 
+extra_css:
+  - stylesheets/extra.css  # long code lines wrap (text blocks scroll)
+
 # a broken link or anchor, an absolute link or a page left out of the nav fails the strict build
 validation:
   omitted_files: warn
@@ -39,7 +42,8 @@ markdown_extensions:
   - tables
   - toc:
       permalink: true
-  - pymdownx.highlight
+  - pymdownx.highlight:
+      pygments_lang_class: true  # a block's language as a class (language-text), for extra.css
   - pymdownx.superfences
   - pymdownx.snippets:  # docs/changelog.md includes the CHANGELOG from the root
       base_path: ["."]
@@ -63,7 +67,12 @@ plugins:
             members_order: source
             merge_init_into_class: true
             separate_signature: true
-            show_signature_annotations: false
+            # types in the signatures, each linked to its page here where it has one; an Args:
+            # (or Attributes:, Returns:, Raises:) section renders as a table
+            show_signature_annotations: true
+            signature_crossrefs: true
+            modernize_annotations: true  # Optional[int] reads int | None, as we write it
+            docstring_section_style: table
 
 nav:
   - Home: index.md
@@ -86,7 +95,7 @@ nav:
       - Budget sweep: results/budgets.md
       - Robust accuracy: results/robust.md
   - API reference:
-      - api/index.md
+      - Overview: api/index.md
       - mat: api/mat.md
       - encoders: api/encoders.md
       - policies: api/policies.md
