@@ -22,8 +22,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
+CHANGELOG = ROOT / "CHANGELOG.md"
 DOCS = ROOT / "docs"
-PAGES = [README, ROOT / "CHANGELOG.md", *sorted(DOCS.rglob("*.md"))]
+PAGES = [README, CHANGELOG, *sorted(DOCS.rglob("*.md"))]
 LANGUAGES = ("python", "bash", "sh", "text", "toml")  # sh: a whole script (sbatch)
 FENCE = re.compile(r"^```(\S*)\n(.*?)^```$", re.M | re.S)
 
@@ -322,16 +323,36 @@ def slug(heading: str) -> str:
     return re.sub(r"[\s]+", "-", text)
 
 
+def resolves(target: str, base: Path) -> None:
+    """A relative link's file exists from `base`, and its anchor is one of the file's headings."""
+    if re.match(r"[a-z]+:", target):
+        return
+    path, _, anchor = target.partition("#")
+    file = base / path
+    assert file.exists(), target
+    if anchor:
+        headings = re.findall(r"^#+ (.*)$", file.read_text(), re.M)
+        assert anchor in {slug(h) for h in headings}, target
+
+
 def test_the_readmes_links_resolve():
     for target in re.findall(r"\]\(([^)\s]+)\)", README.read_text()):
-        if re.match(r"[a-z]+:", target):
-            continue
-        path, _, anchor = target.partition("#")
-        file = ROOT / path
-        assert file.exists(), target
-        if anchor:
-            headings = re.findall(r"^#+ (.*)$", file.read_text(), re.M)
-            assert anchor in {slug(h) for h in headings}, target
+        resolves(target, ROOT)
+
+
+def test_the_changelogs_links_resolve_on_github_and_on_the_site():
+    """Each label is defined twice: a repository's Markdown (CommonMark) takes the first
+    definition, read from the root; the site's (Python-Markdown, through docs/changelog.md's
+    include) the last, read from docs/. The strict site build checks the last; this, both."""
+    definitions: dict[str, list[str]] = {}
+    for label, target in re.findall(r"^\[([\w-]+)\]: (\S+)$", CHANGELOG.read_text(), re.M):
+        definitions.setdefault(label, []).append(target)
+    used = set(re.findall(r"\]\[([\w-]+)\]", CHANGELOG.read_text()))
+    assert used and used <= set(definitions), sorted(used - set(definitions))
+    for label, targets in definitions.items():
+        assert len(targets) == 2, (label, targets)
+        resolves(targets[0], ROOT)
+        resolves(targets[-1], DOCS)
 
 
 NUMBER = r"[+-]?\d\.\d{3}"
