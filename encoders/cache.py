@@ -25,8 +25,6 @@ from encoders.base import Encoder
 from encoders.shared.atomic import atomic_open, sha256_file, temp_dir
 from encoders.shared.progress import progress_bar
 
-ARRAYS = ("pooled", "tokens", "mask")
-
 
 @dataclass
 class CachedFeatures:

@@ -36,8 +36,6 @@ from policies.config import PolicyConfig
 from policies.hookspecs import hookimpl
 from policies.overrides import apply, check_keys
 
-VariantInfo = Entry  # .value is the overrides; .label and .paper as registered
-
 NO_MAT = {"mat": {"sites": ()}}
 BUILTIN = (  # name, overrides, Table 1 label, the paper's (SR, PWSR) or None, description
     (

@@ -23,8 +23,6 @@ from typing import Any, Protocol
 from benchmarks.kinds import DEFAULT, get_kind
 from benchmarks.tracking import Tracking
 
-LAUNCHERS = ("local", "ray")
-
 
 @dataclass(frozen=True)
 class RunTask:

@@ -44,7 +44,6 @@ ACTIONS = (
 )
 ACTION_INDEX = {name: i for i, name in enumerate(ACTIONS)}
 LEFT, RIGHT, FORWARD, PICKUP, DROP, TOGGLE, STOP = range(7)
-INTERACTIONS = (PICKUP, DROP, TOGGLE)
 OBJECTS = ("ball", "box", "door", "key")  # the object classes an interaction can be about
 VERBS = {GoToInstr: "goto", PickupInstr: "pickup", OpenInstr: "open", PutNextInstr: "putnext"}
 
