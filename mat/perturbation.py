@@ -67,8 +67,6 @@ class Perturbation(abc.ABC):
     clean_start: ClassVar[bool] = True
     default_steps: ClassVar[int | None] = 3
     state_names: ClassVar[tuple[str, ...]] = ()
-    legacy: ClassVar[dict[str, Any]] = {}  # config fields added since states were first saved,
-    # with what the saving code did before they existed (a missing field is read as that)
 
     def __init__(
         self,
@@ -398,14 +396,20 @@ class Perturbation(abc.ABC):
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore what `state_dict()` returned; the config must match this site's."""
-        # Fields added since a state was saved take what the saving code did: the default, or
-        # for a field that changed the method's behaviour, its `legacy` value.
-        defaults = {**dataclasses.asdict(self.config_class()), **self.legacy}
-        saved = {**defaults, **dict(state.get("config", {}))}
+        saved = dict(state.get("config", {}))
+        mine = dataclasses.asdict(self.config)
+        # A state carries every field of its config: a missing one is refused, not guessed,
+        # since its default may not be what the saving code did.
+        missing = sorted(set(mine) - set(saved))
+        if missing:
+            raise ValueError(
+                f"site '{self.name}': the saved {type(self).__name__} state lacks config "
+                f"field(s) {', '.join(missing)}; a state holds every field of "
+                f"{self.config_class.__name__}"
+            )
         for key, value in saved.items():
             if isinstance(value, list):
                 saved[key] = tuple(value)
-        mine = dataclasses.asdict(self.config)
         if saved != mine:
             diff = sorted(k for k in set(saved) | set(mine) if saved.get(k) != mine.get(k))
             raise ValueError(

@@ -82,7 +82,6 @@ class R3F(Perturbation):
 
     method = "r3f"
     config_class = R3FConfig
-    legacy = {"detach": False, "size": "entry"}  # what states saved before these fields did
     schedule = R3F_SCHEDULE
     default_steps = None
 

@@ -86,7 +86,6 @@ class SMART(Perturbation):
 
     method = "smart"
     config_class = SMARTConfig
-    legacy = {"raw_step": True}  # what states saved before the field did (mt-dnn's step)
     schedule = SMART_SCHEDULE
     default_steps = None
 

@@ -573,13 +573,25 @@ def test_a_plugin_on_an_equal_schedule_shares_a_trainer_and_neutral_weights_are_
         mat.AdversarialTrainer({"x": pert}, clean_weight=1.0, kl_weight=0.0)
 
 
-def test_states_saved_before_smarts_and_r3fs_fixes_are_refused_not_switched():
-    for name, field in (("smart", "raw_step"), ("r3f", "detach")):
-        pert = mat.create_perturbation(name, nn.Linear(4, 4))
-        state = pert.state_dict()
-        del state["config"][field]  # as the code before the field wrote it
-        with pytest.raises(ValueError, match=f"differs in: {field}"):
-            mat.create_perturbation(name, nn.Linear(4, 4)).load_state_dict(state)
+def test_a_state_missing_a_config_field_is_refused_naming_the_method_and_the_field():
+    # No missing field is read as its default, not even where this site's value is the default
+    # (pgd's eps here): the code that saved the state may not have done what the default does.
+    cases = (
+        ("smart", ("raw_step",), "SMART state lacks config field(s) raw_step; ", "SMARTConfig"),
+        ("r3f", ("size", "detach"), "R3F state lacks config field(s) detach, size; ", "R3FConfig"),
+        ("pgd", ("eps",), "PGD state lacks config field(s) eps; ", "PGDConfig"),
+    )
+    for name, fields, lacks, config in cases:
+        state = mat.create_perturbation(name, nn.Linear(4, 4), seed=3).state_dict()
+        for field in fields:
+            del state["config"][field]
+        fresh = mat.create_perturbation(name, nn.Linear(4, 4), site="emb", seed=9)
+        before = fresh.generator.get_state()
+        with pytest.raises(ValueError) as err:
+            fresh.load_state_dict(state)
+        want = f"site 'emb': the saved {lacks}a state holds every field of {config}"
+        assert str(err.value) == want
+        assert fresh.generator.get_state().equal(before)  # nothing of it was loaded
 
 
 def test_a_universal_relative_delta_survives_an_all_padded_batch():
