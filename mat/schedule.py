@@ -32,14 +32,11 @@ import abc
 import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar
 
 from mat.config import check_number
 from mat.consistency import symmetric_kl
-
-if TYPE_CHECKING:  # the trainer imports this module; the schedules only call its methods
-    from mat.perturbation import Perturbation
-    from mat.trainer import AdversarialTrainer, Closure
+from mat.steps import Closure, Site, Trainer
 
 MODES = ("ascent", "free")
 
@@ -73,7 +70,8 @@ class Schedule(abc.ABC):
       return the configured copy (`dataclasses.replace(self, ...)`); the default accepts the
       declared options and fills fields of the same names.
     - `needs_logits`: whether the closure must return `(loss, logits)`.
-    - `run(trainer, closure)`: the passes of one batch, with the trainer's tools: `share` (the
+    - `run(trainer, closure)`: the passes of one batch, with the trainer's tools (all a
+      schedule may use of it: `mat.steps.Trainer`, its sites' `mat.steps.Site`): `share` (the
       batch's share of the optimizer step under gradient accumulation: multiply every term the
       schedule adds to the loss by it, as the closure's loss comes divided already), `forward`
       (the closure, its output checked), `backward` (weighted, through the loss scaler or the
@@ -112,7 +110,7 @@ class Schedule(abc.ABC):
     options: ClassVar[tuple[str, ...]] = ()
     hint: ClassVar[str] = ""  # added to the error for an option it does not read
 
-    def configure(self, sites: Mapping[str, Perturbation], given: Mapping[str, Any]) -> Schedule:
+    def configure(self, sites: Mapping[str, Site], given: Mapping[str, Any]) -> Schedule:
         """The copy of this schedule that the trainer runs, `given` checked and filled in."""
         refuse_unknown(self, sites, given)
         fields = {f.name for f in dataclasses.fields(self)}
@@ -125,7 +123,7 @@ class Schedule(abc.ABC):
         return False
 
     @abc.abstractmethod
-    def run(self, trainer: AdversarialTrainer, closure: Closure) -> Passes:
+    def run(self, trainer: Trainer, closure: Closure) -> Passes:
         """Run one batch's passes; the trainer has reset and masked the sites, and disarms them
         afterwards."""
 
@@ -133,9 +131,7 @@ class Schedule(abc.ABC):
         return self.name
 
 
-def refuse_unknown(
-    schedule: Schedule, sites: Mapping[str, Perturbation], given: Mapping[str, Any]
-) -> None:
+def refuse_unknown(schedule: Schedule, sites: Mapping[str, Site], given: Mapping[str, Any]) -> None:
     """An error naming the options `schedule` does not read, the methods and what it reads."""
     unknown = [k for k in given if k not in schedule.options]
     if unknown:
@@ -148,7 +144,7 @@ def refuse_unknown(
         )
 
 
-def common(sites: Mapping[str, Perturbation], attribute: str, what: str) -> Any:
+def common(sites: Mapping[str, Site], attribute: str, what: str) -> Any:
     """The one value of `attribute` (dotted) that every site has; an error naming them if not."""
     values: dict[str, Any] = {}
     for name, pert in sites.items():
@@ -189,7 +185,7 @@ class Ascent(Schedule):
     clean_weight: float = 1.0
     kl_weight: float = 0.0
 
-    def configure(self, sites: Mapping[str, Perturbation], given: Mapping[str, Any]) -> Schedule:
+    def configure(self, sites: Mapping[str, Site], given: Mapping[str, Any]) -> Schedule:
         refuse_unknown(self, sites, given)
         mode = given.get("mode", "ascent")
         if mode not in MODES:
@@ -226,7 +222,7 @@ class Ascent(Schedule):
     def describe(self) -> str:
         return f"ascent K={self.steps}"
 
-    def run(self, trainer: AdversarialTrainer, closure: Closure) -> Passes:
+    def run(self, trainer: Trainer, closure: Closure) -> Passes:
         assert self.steps is not None  # the trainer runs configured schedules only
         sites = trainer.sites.values()
         clean = all(p.clean_start for p in sites)
@@ -270,7 +266,7 @@ class Free(Schedule):
     name: ClassVar[str] = "free"
     options: ClassVar[tuple[str, ...]] = ("steps", "clean_weight", "kl_weight")
 
-    def configure(self, sites: Mapping[str, Perturbation], given: Mapping[str, Any]) -> Schedule:
+    def configure(self, sites: Mapping[str, Site], given: Mapping[str, Any]) -> Schedule:
         refuse_unknown(self, sites, given)
         if given.get("steps", 1) != 1:
             raise ValueError(
@@ -296,7 +292,7 @@ class Free(Schedule):
     def steps(self) -> int:
         return 1
 
-    def run(self, trainer: AdversarialTrainer, closure: Closure) -> Passes:
+    def run(self, trainer: Trainer, closure: Closure) -> Passes:
         for pert in trainer.sites.values():
             pert.arm()
         loss, _ = trainer.forward(closure, need_logits=False)
@@ -312,7 +308,7 @@ class Noise(Schedule):
 
     name: ClassVar[str] = "noise"
 
-    def run(self, trainer: AdversarialTrainer, closure: Closure) -> Passes:
+    def run(self, trainer: Trainer, closure: Closure) -> Passes:
         for pert in trainer.sites.values():
             pert.arm()
         loss, _ = trainer.forward(closure, need_logits=False)
@@ -343,7 +339,7 @@ class Regularised(Schedule):
     weight: float | None = None  # from the sites' `config.weight`
     clean_weight: float = 1.0
 
-    def configure(self, sites: Mapping[str, Perturbation], given: Mapping[str, Any]) -> Schedule:
+    def configure(self, sites: Mapping[str, Site], given: Mapping[str, Any]) -> Schedule:
         refuse_unknown(self, sites, given)
         first = next(iter(sites.values()))
         probes = (
@@ -367,7 +363,7 @@ class Regularised(Schedule):
             return self.name
         return f"{self.name}, {self.probes} probe{'s' if self.probes != 1 else ''}"
 
-    def run(self, trainer: AdversarialTrainer, closure: Closure) -> Passes:
+    def run(self, trainer: Trainer, closure: Closure) -> Passes:
         assert self.probes is not None and self.weight is not None  # configured schedules only
         sites = trainer.sites
         for pert in sites.values():
@@ -417,7 +413,7 @@ class R3FSchedule(Regularised):
     hint: ClassVar[str] = "its KL weight is the config's weight"
 
 
-def _zeros(sites: Mapping[str, Perturbation]) -> dict[str, tuple[float, float]]:
+def _zeros(sites: Mapping[str, Site]) -> dict[str, tuple[float, float]]:
     return {n: (0.0, 0.0) for n in sites}
 
 

@@ -15,12 +15,11 @@ from torch import nn
 from mat.batchnorm import frozen_batchnorm_stats
 from mat.perturbation import Perturbation
 from mat.schedule import MODES, Schedule
+from mat.steps import Closure  # re-exported: its home was here
 
 __all__ = ["MODES", "AdversarialTrainer", "Closure", "LossNotFiniteError", "StepStats"]
 
 NEUTRAL = {("clean_weight", 1.0), ("kl_weight", 0.0)}  # options that change nothing when given
-
-Closure = Callable[[], "torch.Tensor | tuple[torch.Tensor, torch.Tensor]"]
 
 
 class LossNotFiniteError(FloatingPointError, ValueError):

@@ -1,5 +1,6 @@
-"""The house's two rules: imports go one way (benchmarks -> policies -> encoders -> mat), and the
-shared, torch-free infrastructure (`encoders.shared`) imports no torch."""
+"""The house's rules: imports go one way (benchmarks -> policies -> encoders -> mat), no files of
+one package import each other in a circle, and the shared, torch-free infrastructure
+(`encoders.shared`) imports no torch."""
 
 import ast
 import subprocess
@@ -40,6 +41,97 @@ def test_imports_go_one_way(package):
     assert not wrong, sorted(wrong)
     if package != "mat":  # the walk sees the layers below: a package uses the one under it
         assert any(imports_of(path) & (below - {package}) for path in modules(package))
+
+
+def module_name(path: Path) -> str:
+    parts = path.relative_to(ROOT).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def imported_modules(path: Path, known: set[str]) -> set[str]:
+    """The modules of `known` that `path` imports by name: `from a.b import c` is a.b.c when
+    that is a module, else a.b; the package __init__s Python runs on the way are not counted
+    (every module would otherwise import its package's __init__, which imports it)."""
+    here = module_name(path)
+    package = here if path.name == "__init__.py" else here.rpartition(".")[0]
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            found |= {alias.name for alias in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:  # relative: from the package, up level - 1
+                up = package.rsplit(".", node.level - 1)[0]
+                base = f"{up}.{base}" if base else up
+            found |= {
+                f"{base}.{alias.name}" if f"{base}.{alias.name}" in known else base
+                for alias in node.names
+            }
+    return (found & known) - {here}
+
+
+def cycles(package: str) -> list[str]:
+    """One shortest circle per group of `package`'s modules that import each other (a strongly
+    connected component), as "a -> b -> a", from the group's first module by name."""
+    paths = {module_name(p): p for p in modules(package)}
+    graph = {name: sorted(imported_modules(p, set(paths))) for name, p in paths.items()}
+
+    def reach(start: str) -> set[str]:
+        seen, todo = set(), [start]
+        while todo:
+            for nxt in graph[todo.pop()]:
+                if nxt not in seen:
+                    seen.add(nxt)
+                    todo.append(nxt)
+        return seen
+
+    reached = {name: reach(name) for name in graph}
+    found, placed = [], set()
+    for start in sorted(graph):
+        if start in placed or start not in reached[start]:
+            continue
+        group = {n for n in reached[start] if start in reached[n]}
+        placed |= group
+        # breadth first inside the group, from start, until a module imports start
+        way = {start: [start]}
+        frontier = [start]
+        while not (closing := [n for n in frontier if start in graph[n]]):
+            ahead = []
+            for name in frontier:
+                for n in graph[name]:
+                    if n in group and n not in way:
+                        way[n] = [*way[name], n]
+                        ahead.append(n)
+            frontier = ahead
+        found.append(" -> ".join([*way[closing[0]], start]))
+    return found
+
+
+@pytest.mark.parametrize("package", LAYERS)
+def test_no_modules_of_a_package_import_each_other_in_a_circle(package):
+    """Every import counts, at any depth: those under `if TYPE_CHECKING:` (a circle there is a
+    circle of dependencies to the reader and to the type checker) and those inside functions
+    (a lazy import postpones the circle, it does not remove it)."""
+    found = cycles(package)
+    assert not found, found
+
+
+def test_the_circle_finder_names_a_circle(tmp_path, monkeypatch):
+    """A made-up package: a imports b, b imports a under TYPE_CHECKING, c imports a (into a
+    circle, not in one); d imports a name of the package's __init__ inside a function, and the
+    __init__ imports d."""
+    files = {
+        "__init__.py": "from pkg.d import D\n",
+        "a.py": "from pkg import b\n",
+        "b.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from . import a\n",
+        "c.py": "import pkg.a\n",
+        "d.py": "D = 1\ndef f():\n    from pkg import D\n",
+    }
+    (tmp_path / "pkg").mkdir()
+    for name, text in files.items():
+        (tmp_path / "pkg" / name).write_text(text)
+    monkeypatch.setitem(globals(), "ROOT", tmp_path)
+    assert cycles("pkg") == ["pkg -> pkg.d -> pkg", "pkg.a -> pkg.b -> pkg.a"]
 
 
 def test_mat_needs_torch_alone():
