@@ -54,14 +54,6 @@ def _check(ok: bool, message: str) -> None:
         raise ValueError(message)
 
 
-# Fields MatConfig had before a method's options became one mapping: the error names the key
-# that replaced them.
-RENAMED = {
-    name: f"policy.mat.options (with policy.mat.method={name}), e.g. policy.mat.options.budget"
-    for name in ("freelb", "pgd", "fgm", "smart", "r3f", "neftune")
-}
-
-
 @dataclass(frozen=True)
 class MatConfig:
     """The adversarial method in MAPer: which inputs get a delta, the method, and its options.
@@ -82,7 +74,6 @@ class MatConfig:
     """
 
     BROADCAST: ClassVar[tuple[str, ...]] = MAT_SITES
-    RENAMED: ClassVar[dict[str, str]] = RENAMED
 
     sites: tuple[str, ...] = MAT_SITES  # the sites that get a delta; () is no MAT
     method: str = "moment"  # a registered perturbation method (mat.list_perturbations())

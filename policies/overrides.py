@@ -51,7 +51,7 @@ def apply(config: Any, overrides: Mapping[str, Any], path: str = "") -> Any:
         if key not in hints:
             targets = _broadcast_targets(type(config), key)
             if not targets:
-                raise ConfigError(_unknown(where, key, _valid_keys(type(config)), type(config)))
+                raise ConfigError(_unknown(where, key, _valid_keys(type(config))))
             try:
                 for target in targets:  # a field of every site: set it on each of them
                     current = changes.get(target, getattr(config, target))
@@ -84,7 +84,7 @@ def check_keys(cls: type, overrides: Mapping[str, Any], path: str = "") -> None:
         if key not in hints:
             targets = _broadcast_targets(cls, key)
             if not targets:
-                raise ConfigError(_unknown(where, key, _valid_keys(cls), cls))
+                raise ConfigError(_unknown(where, key, _valid_keys(cls)))
             check_keys(hints[targets[0]], {key: value}, path)
         elif dataclasses.is_dataclass(hints[key]) and isinstance(value, Mapping):
             check_keys(hints[key], value, where)
@@ -150,7 +150,7 @@ def coerce(value: Any, hint: Any, path: str) -> Any:
         hints = _hints(hint)
         unknown = [k for k in value if k not in hints]
         if unknown:
-            raise ConfigError(_unknown(_join(path, unknown[0]), unknown[0], hints, hint))
+            raise ConfigError(_unknown(_join(path, unknown[0]), unknown[0], hints))
         fields = {k: coerce(v, hints[k], _join(path, k)) for k, v in value.items()}
         try:
             return hint(**fields)
@@ -296,10 +296,7 @@ def _join(path: str, key: str) -> str:
     return f"{path}.{key}" if path else key
 
 
-def _unknown(where: str, key: str, valid: Iterable[str], cls: type | None = None) -> str:
-    renamed = getattr(cls, "RENAMED", {}).get(key)  # a key a class retired names its successor
-    if renamed:
-        return f"config key {where!r} was replaced by {renamed}"
+def _unknown(where: str, key: str, valid: Iterable[str]) -> str:
     valid = sorted(valid)
     close = difflib.get_close_matches(key, valid, n=3, cutoff=0.6)
     hint = f" Did you mean: {', '.join(close)}?" if close else ""

@@ -162,6 +162,9 @@ def test_every_override_the_docs_show_reaches_its_field(pair):
 
 
 def test_errors_name_the_dotted_path_the_type_and_the_choices():
+    # policy.mat's keys: its own fields and, broadcast to every site, a site config's
+    mat_keys = {f.name for cls in (MatConfig, PerturbationConfig) for f in dataclasses.fields(cls)}
+    mat_valid = ", ".join(sorted(mat_keys))
     cases = [
         ({"policy.mat.txt.epz": 1}, "unknown config key 'policy.mat.txt.epz'. Did you mean: eps?"),
         ({"train.epoch": 3}, "unknown config key 'train.epoch'. Did you mean: epochs?"),
@@ -183,7 +186,7 @@ def test_errors_name_the_dotted_path_the_type_and_the_choices():
         ),
         (
             {"policy.mat.freelb.adv_lr": 0.1},
-            "'policy.mat.freelb' was replaced by policy.mat.options (with policy.mat.method=",
+            f"unknown config key 'policy.mat.freelb'. Valid keys there: {mat_valid}",
         ),
         (
             {"policy.mat.options.budget": -1},
