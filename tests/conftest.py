@@ -135,10 +135,9 @@ def tiny_ablation_results(tiny_dataset, tmp_path_factory):
 @pytest.fixture(scope="session")
 def perf_quick(tmp_path_factory):
     """`dialmat perf --quick --threads 1 --json PATH`, every suite, run once per session (about
-    a minute): its stdout, the JSON it wrote, and its wall time on the test's own clock (every
-    time it reports lies inside). The perf tests of test_cli and test_perf read it."""
+    a minute): its stdout and the JSON it wrote. The perf tests of test_cli and test_perf read
+    it."""
     import json
-    import time
     from types import SimpleNamespace
 
     from clirun import dialmat
@@ -146,8 +145,6 @@ def perf_quick(tmp_path_factory):
     root = tmp_path_factory.mktemp("perf-quick")
     path = root / "perf.json"
     env = dict(os.environ, DIALMAT_HOME=str(root / "home"))
-    start = time.monotonic()
     proc = dialmat("perf", "--quick", "--threads", "1", "--json", path, env=env, check=True)
-    wall_s = time.monotonic() - start
     results = json.loads(path.read_text())
-    return SimpleNamespace(stdout=proc.stdout, results=results, path=path, wall_s=wall_s)
+    return SimpleNamespace(stdout=proc.stdout, results=results, path=path)

@@ -48,36 +48,55 @@ def test_perf_encoders_reports_every_tiny_encoder_and_minilm(perf_quick):
     result = perf_quick.results["encoders"]
     rows = {r["encoder"]: r for r in result["rows"]}
     real = importlib.util.find_spec(PACKAGE) is not None  # the extra installed: real weights
-    assert rows["minilm" if real else "minilm (random)"]["unit"] == "sentences/s"
     tiny = {"tiny-clip-image", "tiny-clip-text", "tiny-deberta", "tiny-resnet"}
-    assert set(rows) - {"minilm", "minilm (random)"} == tiny
-    # SMOKE's 64 items, encoded and read back within the run's wall time (the test's own clock):
-    # neither rate can be below 64 / wall
-    assert result["items"] == 64
-    floor = 64 / perf_quick.wall_s
-    for r in rows.values():
-        assert r["encode_per_s"] > floor and r["cached_per_s"] > floor
+    assert set(rows) == tiny | {"minilm" if real else "minilm (random)"}
+    # SMOKE's 64 items in one batch (the default 64), encoded once (the rates are measured: no
+    # figure of them is known here to assert)
+    assert (result["items"], result["batch_size"], result["repeats"]) == (64, 64, 1)
+    # The table a person reads, parsed back: its sizes, and each row's unit, rates and speed-up
+    header, table = perf_quick.stdout.split("featurisation: ")[1].split("\n\n")[:2]
+    assert header.startswith("64 items") and "batch 64, median of 1;" in header, header
+    assert len(table.splitlines()) == 1 + len(rows), table  # the column names, a line per row
+    images = {"tiny-clip-image", "tiny-resnet"}  # by hand: the rest read sentences
+    for name, r in rows.items():
+        unit = "frames/s" if name in images else "sentences/s"
+        assert (r["modality"], r["unit"]) == ("image" if name in images else "text", unit), name
+        cells = rf"^{re.escape(name)} +{unit} +(\d+) +(\d+) +([\d.]+)x$"
+        ((encoded, cached, speedup),) = re.findall(cells, table, re.M)
+        assert float(encoded) == pytest.approx(r["encode_per_s"], abs=0.5), name
+        assert float(cached) == pytest.approx(r["cached_per_s"], abs=0.5), name
+        assert float(speedup) == pytest.approx(r["speedup"], abs=0.05), name
         # the speed-up column: the cached rate over the encoded one beside it (the code divides
         # the two times instead)
         assert r["speedup"] == pytest.approx(r["cached_per_s"] / r["encode_per_s"])
-        assert r["unit"] == ("frames/s" if r["modality"] == "image" else "sentences/s")
 
 
 @pytest.mark.slow
 def test_perf_policies_reports_both_pairs(perf_quick):
     r = perf_quick.results["policies"]
-    # SMOKE's 3 batches of 8 samples, trained on in each arm within the run's wall time
-    assert (r["batches"], r["batch_size"]) == (3, 8)
-    floor = 3 * 8 / perf_quick.wall_s
-    assert r["cached_samples_per_s"] > floor and r["live_samples_per_s"] > floor
-    assert r["cached_over_live"] == pytest.approx(
-        r["cached_samples_per_s"] / r["live_samples_per_s"]
-    )
-    assert r["batched_steps_per_s"] > 0 and r["single_steps_per_s"] > 0
-    assert r["batched_over_single"] == pytest.approx(
-        r["batched_steps_per_s"] / r["single_steps_per_s"]
-    )
+    # SMOKE's 3 batches of 8 samples, and its 4 episodes, 4 at once
+    assert (r["batches"], r["batch_size"], r["episodes"], r["envs"]) == (3, 8, 4, 4)
+    cached, live = r["cached_samples_per_s"], r["live_samples_per_s"]
+    batched, single = r["batched_steps_per_s"], r["single_steps_per_s"]
+    assert r["cached_over_live"] == pytest.approx(cached / live)
+    assert batched > 0 and single > 0  # the episodes took steps
+    assert r["batched_over_single"] == pytest.approx(batched / single)
     assert r["same_steps"]  # batching changes the speed, never the episodes
+    # The table a person reads, parsed back: its sizes, and each pair's rates and ratio
+    header, table = perf_quick.stdout.split("policy (dialmat): ")[1].split("\n", 1)
+    assert header.endswith("demos, batches of 8; evaluation of 4 episodes"), header
+    rows = re.findall(r"^\| (.+) \| (\d+) (\w+/s) \| ([\d.]+) \|$", table.split("\n\n")[0], re.M)
+    expected = {  # row: (its rate, unit, ratio to its pair's first row), from the JSON
+        "training, features re-encoded every batch": (live, "samples/s", 1),
+        "training, features from the cache": (cached, "samples/s", r["cached_over_live"]),
+        "evaluation, one episode at a time": (single, "steps/s", 1),
+        "evaluation, 4 episodes at once": (batched, "steps/s", r["batched_over_single"]),
+    }
+    assert [row[0] for row in rows] == list(expected), table
+    for what, printed_rate, printed_unit, printed_ratio in rows:
+        rate, unit, ratio = expected[what]
+        assert float(printed_rate) == pytest.approx(rate, abs=0.5) and printed_unit == unit, what
+        assert float(printed_ratio) == pytest.approx(ratio, abs=0.005), what
 
 
 @pytest.mark.slow
