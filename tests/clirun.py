@@ -4,6 +4,7 @@ that start processes share."""
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -101,3 +102,10 @@ def kill_a_run(out, keys, skip, killed: dict, poll: float = 0.05, stop=None) -> 
             killed[key] = pid
             return
         time.sleep(poll)
+
+
+def closed_port() -> int:
+    """A port of 127.0.0.1 that nothing listens on (bound, then let go)."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import psutil
 import pytest
-from clirun import HANG_S, command, dialmat, refused
+from clirun import HANG_S, closed_port, command, dialmat, refused
 from test_ray import SocketWatch, _ray_worker, tiny_argv, user_env
 from tiny_ablation import RUNS, outcomes
 
@@ -172,13 +172,6 @@ def _watched(argv: list, environ: dict, timeout: float):
     return subprocess.CompletedProcess(argv, proc.returncode, "", stderr), watch
 
 
-def _closed_port() -> int:
-    """A port of 127.0.0.1 that nothing listens on (one just let go of)."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("auth", ["token", "disabled"])
 def test_an_address_nothing_answers_at_is_one_line_at_once_and_stays_on_loopback(
@@ -188,7 +181,7 @@ def test_an_address_nothing_answers_at_is_one_line_at_once_and_stays_on_loopback
     before Ray's own retries would end (a traceback with token authentication, a hang of
     300 s without), and no socket of the command off 127.0.0.1 (Ray turns 127.0.0.1 into
     this machine's interface address and retries there)."""
-    out, address = tmp_path / "results", f"127.0.0.1:{_closed_port()}"
+    out, address = tmp_path / "results", f"127.0.0.1:{closed_port()}"
     environ = user_env(env, tmp_path / "user")
     if auth == "disabled":
         environ["RAY_AUTH_MODE"] = "disabled"
@@ -205,7 +198,7 @@ def loopback_head(env):
     127.0.0.1 alone): its address and its token. Ended by the launcher's own watchdog code,
     which kills every process started in its folder (the agents outlive `ray start`)."""
     folder = tempfile.mkdtemp(prefix="dialmat-ray-test-")  # short: socket paths
-    port = _closed_port()
+    port = closed_port()
     argv = [Path(sys.executable).with_name("ray"), "start", "--head", "--port", port]
     argv += ["--num-cpus", "2", "--include-dashboard", "false", "--block"]
     argv += ["--temp-dir", Path(folder, "ray"), "--disable-usage-stats"]

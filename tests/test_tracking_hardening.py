@@ -19,7 +19,7 @@ import urllib.request
 
 import psutil
 import pytest
-from clirun import HANG_S, command, dialmat, refused
+from clirun import HANG_S, closed_port, command, dialmat, refused
 
 from benchmarks import ablate
 from benchmarks.tracking import QUIET
@@ -54,13 +54,6 @@ def _statuses(uri) -> dict[str, list[str]]:
 
 def _store(out) -> str:
     return f"sqlite:///{out / 'mlflow.db'}"
-
-
-def _closed_port() -> int:
-    """A port of 127.0.0.1 that nothing listens on (bound, then let go)."""
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 @pytest.fixture
@@ -110,7 +103,7 @@ def _bad_uri(case: str, tmp_path, request) -> tuple[str, list[str]]:
     if case == "folder path":
         return str(tmp_path), [str(tmp_path), f"sqlite:///{tmp_path}/mlflow.db"]
     if case == "closed port":
-        uri = f"http://127.0.0.1:{_closed_port()}"
+        uri = f"http://127.0.0.1:{closed_port()}"
         return uri, [uri, "no MLflow server answers", "cannot connect"]
     if case == "silent server":
         uri = f"http://127.0.0.1:{request.getfixturevalue('silent_server')}"
@@ -163,7 +156,7 @@ def test_a_bad_tracking_uri_is_refused_before_any_work(
 def mlflow_server(tmp_path):
     """A real `mlflow server` on 127.0.0.1 (a SQLite store of its own), once it answers; its
     URI. Every socket that it and its children listen on is on 127.0.0.1."""
-    port = _closed_port()
+    port = closed_port()
     uri = f"http://127.0.0.1:{port}"
     argv = [sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1", "--port", str(port)]
     argv += ["--backend-store-uri", f"sqlite:///{tmp_path / 'server.db'}", "--workers", "1"]
