@@ -16,7 +16,7 @@ Depends on torch alone.
 
 from mat import attack
 from mat.batchnorm import frozen_batchnorm_stats
-from mat.config import GRANULARITIES, PerturbationConfig
+from mat.config import GRANULARITIES, MomentConfig
 from mat.consistency import symmetric_kl
 from mat.freelb import FreeLB, FreeLBConfig
 from mat.moment import MomentPerturbation
@@ -70,7 +70,7 @@ __all__ = [
     "PGDConfig",
     "Passes",
     "Perturbation",
-    "PerturbationConfig",
+    "MomentConfig",
     "R3FConfig",
     "Regularised",
     "SMARTConfig",

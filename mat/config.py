@@ -1,4 +1,4 @@
-"""The hyper-parameters of one MAT site, as a frozen dataclass."""
+"""MAT's hyper-parameters (`MomentConfig`), and the checks every method's config shares."""
 
 from __future__ import annotations
 
@@ -11,10 +11,10 @@ DIRECTIONS = ("moment", "random")
 
 
 @dataclass(frozen=True)
-class PerturbationConfig:
-    """What one perturbation site does; see `MomentPerturbation` for the update.
+class MomentConfig:
+    """MAT's options for one site; see `MomentPerturbation` for the update.
 
-    >>> PerturbationConfig(eps=0.5).granularity
+    >>> MomentConfig(eps=0.5).granularity
     'sample'
     """
 
@@ -42,23 +42,13 @@ class PerturbationConfig:
     def __post_init__(self) -> None:
         for field in ("eps", "step_size", "lr", "eps_div"):
             check_number("MAT", field, getattr(self, field))
-        if self.granularity not in GRANULARITIES:
-            raise ValueError(
-                f"MAT config: unknown granularity {self.granularity!r}; "
-                f"valid: {', '.join(GRANULARITIES)}"
-            )
+        check_choice("MAT", "granularity", self.granularity, GRANULARITIES)
         betas = self.betas if isinstance(self.betas, (tuple, list)) else ()
         numbers = all(isinstance(b, (int, float)) and not isinstance(b, bool) for b in betas)
         if len(betas) != 2 or not (numbers and all(0.0 <= b < 1.0 for b in betas)):
             raise ValueError(f"MAT config: betas must be two numbers in [0, 1), got {self.betas!r}")
-        if self.radius not in RADII:
-            raise ValueError(
-                f"MAT config: unknown radius {self.radius!r}; valid: {', '.join(RADII)}"
-            )
-        if self.direction not in DIRECTIONS:
-            raise ValueError(
-                f"MAT config: unknown direction {self.direction!r}; valid: {', '.join(DIRECTIONS)}"
-            )
+        check_choice("MAT", "radius", self.radius, RADII)
+        check_choice("MAT", "direction", self.direction, DIRECTIONS)
         check_number("MAT", "init_std", self.init_std, strict=False)
         object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))
 

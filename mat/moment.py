@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from mat.config import PerturbationConfig
+from mat.config import MomentConfig
 from mat.perturbation import Perturbation
 from mat.update import group_dims, group_norm, moment_update_, project_
 
@@ -20,7 +20,7 @@ class MomentPerturbation(Perturbation):
     Adam-style moments with bias correction by the number of updates, then a step of length
     `step_size` (alpha) along D_t / ||D_t||_F and a projection onto the ball of radius `eps`.
     Because the step is normalised, `lr` (the paper's eta) cancels; it is kept so the maths
-    reads like the paper. The hyper-parameters are `PerturbationConfig`'s (defaults: eps 1.0,
+    reads like the paper. The hyper-parameters are `MomentConfig`'s (defaults: eps 1.0,
     step_size 1.0, lr 1.0, betas (0.9, 0.999), eps_div 1e-8, granularity "sample", init_std
     0, radius "absolute", direction "moment"): pass them as keywords or as one `config=`, not
     both; `budget=eps` sets eps and step_size both. `direction="random"` is a control: the
@@ -43,7 +43,7 @@ class MomentPerturbation(Perturbation):
     """
 
     method = "moment"
-    config_class = PerturbationConfig
+    config_class = MomentConfig
     state_names = ("m", "v")
     m: torch.Tensor | None  # the moments, shaped like delta: set by Perturbation's state code
     v: torch.Tensor | None
@@ -64,7 +64,7 @@ class MomentPerturbation(Perturbation):
         budget: float | None = None,
         seed: int = 0,
         name: str | None = None,
-        config: PerturbationConfig | None = None,
+        config: MomentConfig | None = None,
     ) -> None:
         super().__init__(
             module,

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import torch
 
-from mat.config import PerturbationConfig
+from mat.config import MomentConfig
 
 
 def group_dims(granularity: str, ndim: int) -> tuple[int, ...]:
@@ -59,7 +59,7 @@ def moment_update_(
     v: torch.Tensor,
     grad: torch.Tensor,
     t: int,
-    config: PerturbationConfig,
+    config: MomentConfig,
     scale: torch.Tensor | None = None,
 ) -> None:
     """One MAT step, in place on delta, m and v. `t` is the 1-based count of this update.
@@ -69,7 +69,7 @@ def moment_update_(
     correction never compounds from one step to the next (HLSM-MAT overwrote them).
 
     >>> d, m, v = torch.zeros(1, 2), torch.zeros(1, 2), torch.zeros(1, 2)
-    >>> moment_update_(d, m, v, torch.tensor([[3.0, 4.0]]), 1, PerturbationConfig(eps=10.0))
+    >>> moment_update_(d, m, v, torch.tensor([[3.0, 4.0]]), 1, MomentConfig(eps=10.0))
     >>> [round(x, 4) for x in d[0].tolist()]  # D_1 = sign(g) here, then normalised to length 1
     [0.7071, 0.7071]
     """

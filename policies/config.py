@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 from encoders.perturbations import get_method  # mat's registry, plugins' methods in it
-from mat import MomentPerturbation, Perturbation, PerturbationConfig
+from mat import MomentConfig, MomentPerturbation, Perturbation
 
 WORDS = "words"  # the baseline's text "encoder": trainable word embeddings, as in E.T.
 MAT_SITES = ("txt", "ans", "img", "act")  # h_txt, h_ans, h_img, h_act of the paper
@@ -66,7 +66,7 @@ class MatConfig:
     every site's (`{"eps": 0.3}`) is set on all four (see `policies.overrides`). "random" is
     MAT's control: the same per-site configs, random directions.
 
-    >>> mat = MatConfig(sites=("act",), act=PerturbationConfig(eps=0.5))
+    >>> mat = MatConfig(sites=("act",), act=MomentConfig(eps=0.5))
     >>> {site: cfg.eps for site, cfg in mat.on().items()}
     {'act': 0.5}
     >>> MatConfig(method="freelb", options=(("budget", 0.01),)).site_config("txt").max_norm
@@ -82,10 +82,10 @@ class MatConfig:
     # updates, the fewest at which the moments act: after one (t=1), m_hat = g and
     # v_hat = g^2, so the step is sign(g) normalised whatever the betas (dialmat-fgm is that).
     # smart, r3f and neftune run their own schedules and do not read it
-    txt: PerturbationConfig = PerturbationConfig()
-    ans: PerturbationConfig = PerturbationConfig()
-    img: PerturbationConfig = PerturbationConfig()
-    act: PerturbationConfig = PerturbationConfig()
+    txt: MomentConfig = MomentConfig()
+    ans: MomentConfig = MomentConfig()
+    img: MomentConfig = MomentConfig()
+    act: MomentConfig = MomentConfig()
     options: tuple[tuple[str, Any], ...] = ()  # the method's options for every site, e.g.
     # (("budget", 0.003), ("radius", "relative")); over the per-site configs for MAT
 
@@ -106,7 +106,7 @@ class MatConfig:
                 except (TypeError, ValueError) as exc:
                     raise ValueError(f"mat.options ({self.method!r}): {exc}") from None
 
-    def _mat_site(self, site: str) -> PerturbationConfig:
+    def _mat_site(self, site: str) -> MomentConfig:
         """MAT's config at `site`: its own, with `options` over it. A field both set (to
         different values; a site's at its default sets nothing) is an error, not a silent win."""
         base, options = getattr(self, site), dict(self.options)
@@ -116,7 +116,7 @@ class MatConfig:
                 "mat.options: 'random' sets direction='random' itself; leave direction out",
             )
             base = dataclasses.replace(base, direction="random")
-        default = PerturbationConfig()
+        default = MomentConfig()
         for key, value in MomentPerturbation.expand_options(options).items():
             mine = getattr(base, key)
             if mine != getattr(default, key) and mine != value and key != "direction":

@@ -9,11 +9,11 @@ that a key it does not have falls through to (`BROADCAST`): `MatConfig`'s `{"eps
 the radius of all four sites. Errors name the full dotted path, the expected type or the valid
 keys, with close matches.
 
->>> from mat import PerturbationConfig
->>> cfg = apply(PerturbationConfig(eps=0.3, step_size=0.3), {"eps": 0.5})
+>>> from mat import MomentConfig
+>>> cfg = apply(MomentConfig(eps=0.3, step_size=0.3), {"eps": 0.5})
 >>> cfg.eps, cfg.step_size
 (0.5, 0.3)
->>> from_data(PerturbationConfig, to_data(cfg)) == cfg
+>>> from_data(MomentConfig, to_data(cfg)) == cfg
 True
 >>> parse_assignments(["train.epochs=4", "policy.mat.txt.eps=0.3"])
 {'train': {'epochs': 4}, 'policy': {'mat': {'txt': {'eps': 0.3}}}}

@@ -15,7 +15,7 @@ from benchmarks.cli.common import run_overrides
 from benchmarks.config import RunConfig, resolve
 from benchmarks.policy_data import make_spec
 from benchmarks.tasks import create_task
-from mat import PerturbationConfig
+from mat import MomentConfig
 from policies.config import MAT_SITES, MatConfig, PolicyConfig, TrainConfig
 from policies.data import Demo
 from policies.overrides import (
@@ -163,7 +163,7 @@ def test_every_override_the_docs_show_reaches_its_field(pair):
 
 def test_errors_name_the_dotted_path_the_type_and_the_choices():
     # policy.mat's keys: its own fields and, broadcast to every site, a site config's
-    mat_keys = {f.name for cls in (MatConfig, PerturbationConfig) for f in dataclasses.fields(cls)}
+    mat_keys = {f.name for cls in (MatConfig, MomentConfig) for f in dataclasses.fields(cls)}
     mat_valid = ", ".join(sorted(mat_keys))
     cases = [
         ({"policy.mat.txt.epz": 1}, "unknown config key 'policy.mat.txt.epz'. Did you mean: eps?"),
@@ -206,7 +206,7 @@ def test_errors_name_the_dotted_path_the_type_and_the_choices():
 
 def test_apply_merges_and_replaces_as_written():
     # By hand: a mapping merges into a dataclass field, anything else replaces the value.
-    cfg = PolicyConfig(mat=MatConfig(txt=PerturbationConfig(eps=0.3, step_size=0.3)))
+    cfg = PolicyConfig(mat=MatConfig(txt=MomentConfig(eps=0.3, step_size=0.3)))
     out = apply(cfg, {"mat": {"txt": {"eps": 0.5}, "steps": 3}, "d_model": 96})
     assert (out.mat.txt.eps, out.mat.txt.step_size, out.mat.steps, out.d_model) == (0.5, 0.3, 3, 96)
     assert out.mat.ans == cfg.mat.ans and out.heads == cfg.heads

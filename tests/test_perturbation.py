@@ -214,7 +214,7 @@ def test_state_dict_round_trip_and_config_check():
 def test_a_config_and_keywords_together_are_refused():
     emb = nn.Embedding(5, 3)
     with pytest.raises(TypeError, match="config= or the keyword arguments, not both .*eps"):
-        mat.MomentPerturbation(emb, config=mat.PerturbationConfig(eps=0.3), eps=0.5)
+        mat.MomentPerturbation(emb, config=mat.MomentConfig(eps=0.3), eps=0.5)
     pert = mat.MomentPerturbation(emb, step_size=0.25)  # unset keywords: the config's defaults
-    assert pert.config == mat.PerturbationConfig(step_size=0.25)
+    assert pert.config == mat.MomentConfig(step_size=0.25)
     pert.remove()

@@ -188,7 +188,7 @@ def test_a_model_cannot_outgrow_a_relative_radius():
     plain = run_site_on(x, grads, eps=0.5, step_size=0.2)[-1]
     torch.testing.assert_close(run_site_on(10 * x, grads, eps=0.5, step_size=0.2)[-1], plain)
     with pytest.raises(ValueError, match="unknown radius 'proportional'; valid: absolute"):
-        mat.PerturbationConfig(radius="proportional")
+        mat.MomentConfig(radius="proportional")
 
 
 def test_the_random_direction_control_keeps_the_norms_and_nothing_else():
