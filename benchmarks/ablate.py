@@ -36,8 +36,8 @@ from benchmarks.launchers import Launcher, RunTask, describe
 from benchmarks.launchers.local import LocalLauncher
 from benchmarks.lock import folder_lock
 from benchmarks.tracking import Tracking
-from encoders.shared.atomic import DamagedFileError, atomic_write_json, read_json, set_aside
-from encoders.shared.progress import progress_bar
+from encoders.progress import progress_bar
+from mat.shared.atomic import DamagedFileError, atomic_write_json, read_json, set_aside
 from policies.overrides import differences, merge, to_data
 
 

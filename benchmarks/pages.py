@@ -25,7 +25,7 @@ from benchmarks.report import (
     power_line,
     robust_columns,
 )
-from encoders.shared.atomic import atomic_write_text
+from mat.shared.atomic import atomic_write_text
 
 
 def format_page(

@@ -23,7 +23,7 @@ import numpy as np
 from benchmarks import paired
 from benchmarks.kinds import kind_of
 from benchmarks.metrics import CLEAN_ACCURACY, METRIC_LABELS, parse_robust
-from encoders.shared.atomic import atomic_open, atomic_write_text
+from mat.shared.atomic import atomic_open, atomic_write_text
 
 MEAN_ONLY = ("questions_per_episode",)  # shown as a mean: no per-episode values to resample
 

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.metrics import EpisodeOutcome, robust_summary, summarize
-from encoders.shared.atomic import DamagedFileError, atomic_write_text, json_text, read_json
+from mat.shared.atomic import DamagedFileError, atomic_write_text, json_text, read_json
 
 SEEDED = ("seed", "train.seed", "questioner.seed")  # what resolve(seed=) sets in a run's config
 COLUMNS = ("success", "steps", "questions", "invalid_questions", "fails")  # per run

@@ -34,7 +34,7 @@ from benchmarks.tasks import create_task
 from benchmarks.tasks.base import Task, TaskUnsupportedError, VectorEnv
 from benchmarks.tasks.dataset import read_manifest, require_split
 from encoders.perturbations import get_method
-from encoders.shared.atomic import (
+from mat.shared.atomic import (
     DamagedFileError,
     atomic_write_json,
     atomic_write_text,

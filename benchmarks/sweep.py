@@ -266,7 +266,7 @@ def plot_frontier(
     )
     ax.legend(fontsize=8, frameon=False, loc="best")
     ax.grid(alpha=0.3)
-    from encoders.shared.atomic import atomic_open
+    from mat.shared.atomic import atomic_open
 
     with atomic_open(path, "wb") as f:
         fig.savefig(f, format="png", dpi=120)

@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import quote, urlsplit
 
-from encoders.shared.atomic import atomic_write_json, read_json
+from mat.shared.atomic import atomic_write_json, read_json
 
 TRACKERS = ("mlflow", "tensorboard")
 EXTRA = "dialmat[track]"

@@ -1,7 +1,7 @@
 """Text and image encoders behind one interface, registered through pluggy, and the feature cache.
 
-The names below are imported on first use (PEP 562), so that `import encoders.shared.progress`
-and the other shared, torch-free modules do not pull in torch and the encoder libraries.
+The names below are imported on first use (PEP 562), so that `import encoders.progress` and the
+other torch-free modules (the plugin manager) do not pull in torch and the encoder libraries.
 
 >>> import encoders
 >>> enc = encoders.create_encoder("tiny-resnet")

@@ -22,8 +22,8 @@ import numpy as np
 import torch
 
 from encoders.base import Encoder
-from encoders.shared.atomic import atomic_open, sha256_file, temp_dir
-from encoders.shared.progress import progress_bar
+from encoders.progress import progress_bar
+from mat.shared.atomic import atomic_open, sha256_file, temp_dir
 
 
 @dataclass

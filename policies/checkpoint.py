@@ -16,7 +16,7 @@ from typing import Any
 
 import torch
 
-from encoders.shared.atomic import atomic_open, set_aside
+from mat.shared.atomic import atomic_open, set_aside
 
 FORMAT = 1  # bump when what a checkpoint holds changes; older ones are refused, not misread
 

@@ -20,7 +20,7 @@ from typing import Any, Protocol
 
 import torch
 
-from encoders.shared.progress import progress_bar
+from encoders.progress import progress_bar
 from policies.data import QUESTION_TYPES, qa_statement
 from policies.features import Featurizer, TextFeatures
 from policies.maper import Inputs

@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from encoders.shared.progress import progress_bar
+from encoders.progress import progress_bar
 from policies.config import QuestionerConfig
 from policies.data import CHOICES, Demo, Vocab, words
 

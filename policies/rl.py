@@ -16,7 +16,7 @@ from typing import Any
 
 import torch
 
-from encoders.shared.progress import progress_bar
+from encoders.progress import progress_bar
 from policies import checkpoint
 from policies.config import QuestionerConfig
 from policies.data import Vocab

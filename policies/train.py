@@ -26,7 +26,7 @@ import torch
 from torch import nn
 
 import mat
-from encoders.shared.progress import progress_bar
+from encoders.progress import progress_bar
 from policies import checkpoint
 from policies.batch import choose_answers, collate
 from policies.config import TrainConfig

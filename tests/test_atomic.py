@@ -9,7 +9,7 @@ from benchmarks.tasks.dialgrid.config import DialGridConfig, SplitSpec
 from benchmarks.tasks.dialgrid.generate import generate
 from encoders import create_encoder
 from encoders.cache import FeatureCache
-from encoders.shared.atomic import atomic_write_json, atomic_write_text, temp_dir
+from mat.shared.atomic import atomic_write_json, atomic_write_text, temp_dir
 
 
 @pytest.fixture

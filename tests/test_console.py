@@ -8,7 +8,7 @@ import pytest
 from clirun import dialmat
 
 from benchmarks import console
-from encoders.shared.progress import INTERVAL, progress_bar
+from encoders.progress import INTERVAL, progress_bar
 from policies.train import TrainState, _epoch_line
 
 SMALL = ["--set", "train.epochs=2", "--set", "questioner.rl_episodes=4"]

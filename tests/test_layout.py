@@ -1,6 +1,6 @@
 """The house's rules: imports go one way (benchmarks -> policies -> encoders -> mat), no files of
 one package import each other in a circle, and the shared, torch-free infrastructure
-(`encoders.shared`) imports no torch."""
+(`mat.shared`, the plugin manager, progress bars) imports no torch."""
 
 import ast
 import subprocess
@@ -148,12 +148,38 @@ def test_mat_needs_torch_alone():
 
 
 def test_the_shared_infrastructure_imports_no_torch():
-    names = sorted(p.stem for p in (ROOT / "encoders" / "shared").glob("[a-z]*.py"))
-    assert {"atomic", "plugins", "progress", "registry"} <= set(names)
+    """`mat.shared` (atomic writes, lazy exports), the plugin manager and the progress bars:
+    what a CLI that only lists or reports imports, so it starts without torch."""
+    shared = sorted(f"mat.shared.{p.stem}" for p in (ROOT / "mat" / "shared").glob("[a-z]*.py"))
+    assert {"mat.shared.atomic", "mat.shared.lazy"} <= set(shared)
+    names = [*shared, "encoders.shared.plugins", "encoders.shared.registry", "encoders.progress"]
     code = (
-        f"import sys\nimport {', '.join(f'encoders.shared.{n}' for n in names)}\n"
-        "print(sorted(m for m in ('torch', 'numpy', 'transformers', 'mat') if m in sys.modules))"
+        f"import sys\nimport {', '.join(names)}\n"
+        "print(sorted(m for m in ('torch', 'numpy', 'transformers') if m in sys.modules))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+def test_mat_reads_its_exports_from_its_stub_on_first_use():
+    """`import mat` imports no torch; a name, `from mat import` and a submodule do, once; `dir`
+    lists every export and an unknown name is an AttributeError naming the module."""
+    code = (
+        "import sys, mat\n"
+        "before = 'torch' in sys.modules\n"
+        "from mat import FreeLB\n"
+        "import mat.freelb\n"
+        "print(before, mat.MomentPerturbation.__module__, FreeLB is mat.freelb.FreeLB,\n"
+        "      mat.attack.__name__, mat.schedule.__name__, 'PGD' in dir(mat), len(mat.__all__))\n"
+        "try:\n"
+        "    mat.Momentperturbation\n"
+        "except AttributeError as exc:\n"
+        "    print(exc)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.splitlines() == [
+        "False mat.moment True mat.attack mat.schedule True 38",
+        "module 'mat' has no attribute 'Momentperturbation'",
+    ]

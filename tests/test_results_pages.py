@@ -31,7 +31,7 @@ PRINTED = [a for a in ABLATIONS if (RESULTS / a / "results.md").exists()]
 
 
 def _runner_json(results: dict) -> str:
-    """results.json as `dialmat ablate` writes it (encoders.shared.atomic.atomic_write_json)."""
+    """results.json as `dialmat ablate` writes it (mat.shared.atomic.atomic_write_json)."""
     return json.dumps(results, indent=2, sort_keys=True) + "\n"
 
 

@@ -53,7 +53,7 @@ examples:
 
 def run(args: argparse.Namespace) -> int:
     from benchmarks import run as runs
-    from encoders.shared.atomic import atomic_write_json
+    from mat.shared.atomic import atomic_write_json
 
     if args.json and args.json != "-":  # before the evaluation, which may take minutes
         runs.check_file_out(Path(args.json), "--json")

@@ -64,7 +64,7 @@ examples:
 
 def run(args: argparse.Namespace) -> int:
     from benchmarks.perf import run_suites
-    from encoders.shared.atomic import atomic_write_json
+    from mat.shared.atomic import atomic_write_json
 
     results, tables = run_suites(
         args.suite, args.device, args.rounds, args.threads, args.memory, args.quick, args.preset

@@ -152,7 +152,7 @@ def _read(path: Path) -> tuple[Path, dict]:
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist; run dialmat ablate first")
     from benchmarks import results_file
-    from encoders.shared.atomic import DamagedFileError
+    from mat.shared.atomic import DamagedFileError
 
     try:
         return path, results_file.load(path)  # full or compact

@@ -31,7 +31,7 @@ examples:
 
 def run(args: argparse.Namespace) -> int:
     from benchmarks import task_check
-    from encoders.shared.atomic import atomic_write_json
+    from mat.shared.atomic import atomic_write_json
 
     results = task_check.run(args.root, args.splits.split(","), args.episodes)
     print(task_check.format_table(results))

@@ -45,7 +45,7 @@ examples:
 
 def run(args: argparse.Namespace) -> int:
     from benchmarks import sweep
-    from encoders.shared.atomic import atomic_write_text
+    from mat.shared.atomic import atomic_write_text
 
     points, reference, pending = sweep.load(args.folder)
     table = sweep.rows(points, reference)

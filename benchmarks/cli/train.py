@@ -85,7 +85,7 @@ def _tracker(track, config, out: Path):
 
 def _summary(config, out: Path, done_before: bool) -> str:
     """Where the run saved what it trained, and its best epoch by pseudo_valid loss."""
-    from encoders.shared.atomic import read_json
+    from mat.shared.atomic import read_json
 
     fix = f"the same command with --restart trains the run again (or remove {out})"
     state = read_json(out / "performer" / "history.json", fix)

@@ -90,7 +90,7 @@ class EmbodiedKind(RunKind):
     def done(self, folder, config, split, questioner) -> bool:
         """Evaluated, with robust accuracy if the run's config asks for it (an evaluation from
         before it was measured gains it, without training or evaluating online again)."""
-        from encoders.shared.atomic import read_json
+        from mat.shared.atomic import read_json
 
         path = self.eval_file(folder, split, questioner)
         if not path.exists():

@@ -47,7 +47,7 @@ from typing import Any
 from benchmarks.config import home
 from benchmarks.launchers import Finished, RunFailure, RunTask, failed, show_stages
 from benchmarks.lock import LOCK_FILE, FolderLockedError, folder_lock
-from encoders.shared.atomic import atomic_write_json
+from mat.shared.atomic import atomic_write_json
 
 EXTRA = "dialmat[ray]"
 LOCK_WAIT_S = 120.0  # how long a retried run waits for a lock a dead node's run may still hold

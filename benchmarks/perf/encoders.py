@@ -20,7 +20,7 @@ import torch
 
 import encoders
 from encoders.cache import FeatureCache
-from encoders.shared.progress import progress_bar
+from encoders.progress import progress_bar
 
 WORDS = ("red", "green", "blue", "purple", "yellow", "grey")
 OBJECTS = ("ball", "box", "key", "door")

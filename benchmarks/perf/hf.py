@@ -54,7 +54,7 @@ from transformers import (
 from transformers.integrations.neftune import activate_neftune
 
 from benchmarks.perf.mat import _bootstrap_median_ci, _status_mb, _sync
-from encoders.shared.progress import progress_bar
+from encoders.progress import progress_bar
 from mat.integrations.transformers import AdversarialHFTrainer
 from mat.trainer import AdversarialTrainer
 

@@ -21,7 +21,7 @@ import torch.nn.functional as F
 from torch import nn
 
 import mat
-from encoders.shared.progress import progress_bar
+from encoders.progress import progress_bar
 
 
 @dataclass(frozen=True)

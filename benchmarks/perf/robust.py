@@ -44,7 +44,7 @@ from torch import nn
 
 import mat
 from benchmarks.paired import two_level_means
-from encoders.shared.progress import progress_bar
+from encoders.progress import progress_bar
 
 METHODS = ("moment", "freelb", "pgd", "fgm", "smart", "r3f", "neftune", "random")
 REFERENCES = ("clean", "random")  # every arm is compared with each (the random: methods only)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from benchmarks.tasks.episodes import SubgoalEpisode, Trajectory
 from benchmarks.tasks.traj import TrajFormatError, read_trajectory
-from encoders.shared.atomic import sha256_file
+from mat.shared.atomic import sha256_file
 
 SPLITS = ("train", "valid_seen", "valid_unseen", "pseudo_valid", "pseudo_test")
 PSEUDO_SPLITS = ("pseudo_valid", "pseudo_test")  # both halves of valid_unseen

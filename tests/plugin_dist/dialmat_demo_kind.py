@@ -13,7 +13,7 @@ import torch
 
 from benchmarks.hookspecs import hookimpl
 from benchmarks.kinds import RunKind
-from encoders.shared.atomic import atomic_write_json
+from mat.shared.atomic import atomic_write_json
 from policies.overrides import apply, to_data
 
 ARMS = {"narrow": 2, "wide": 16}  # arm -> hidden width

@@ -23,7 +23,7 @@ import torch
 
 from benchmarks.kinds.text.config import TextRunConfig
 from benchmarks.lock import folder_lock
-from encoders.shared.atomic import atomic_write_json, atomic_write_text, read_json
+from mat.shared.atomic import atomic_write_json, atomic_write_text, read_json
 from policies.overrides import ConfigError, differences, from_data, to_data
 
 FORMAT = 1  # of a text run's run.json

@@ -32,7 +32,7 @@ from benchmarks.tasks.dataset import MANIFEST, PSEUDO_SPLITS, damaged_files, fil
 from benchmarks.tasks.dialgrid.config import LEVELS, DialGridConfig
 from benchmarks.tasks.dialgrid.record import Rejected, record
 from benchmarks.tasks.frames import save_frames
-from encoders.shared.atomic import atomic_write_json, temp_dir
+from mat.shared.atomic import atomic_write_json, temp_dir
 
 FORMAT = 3  # bump when the files change meaning, so older datasets are refused (3: grammar)
 
@@ -309,6 +309,6 @@ def _outcome(job: Job, traj: dict) -> Outcome:
 def _bar(total: int, progress: bool):
     if not progress:
         return None
-    from encoders.shared.progress import progress_bar
+    from encoders.progress import progress_bar
 
     return progress_bar(total=total, desc="dialgrid trajectories", unit="traj")

@@ -19,7 +19,7 @@ from pathlib import Path
 from benchmarks.tasks.dataset import MANIFEST
 from benchmarks.tasks.wording.config import SPLITS
 from benchmarks.tasks.wording.grammar import LABELS
-from encoders.shared.atomic import sha256_file
+from mat.shared.atomic import sha256_file
 
 
 @dataclass(frozen=True)

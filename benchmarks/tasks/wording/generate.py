@@ -28,7 +28,7 @@ from benchmarks.tasks.wording.config import PART, SPLITS, WordingConfig
 from benchmarks.tasks.wording.examples import Example, example_line, split_file
 from benchmarks.tasks.wording.grammar import LABELS, TYPES, part_forms, sentence
 from benchmarks.tasks.wording.shift import shift_stats
-from encoders.shared.atomic import atomic_write_json, atomic_write_text, sha256_file
+from mat.shared.atomic import atomic_write_json, atomic_write_text, sha256_file
 from policies.overrides import differences
 
 FORMAT = 1  # bump when the files change meaning, so older datasets are refused

@@ -136,7 +136,7 @@ def read_json(path: str | os.PathLike, fix: str, kind: type | None = dict) -> An
     >>> read_json(p, "remove it")
     Traceback (most recent call last):
     ...
-    encoders.shared.atomic.DamagedFileError: ...run.json is damaged (not valid JSON: ...); remove it
+    mat.shared.atomic.DamagedFileError: ...run.json is damaged (not valid JSON: ...); remove it
     """
     path = Path(path)
     data = path.read_bytes()
