@@ -10,7 +10,7 @@ site_description: >-
 docs_dir: docs
 site_dir: site
 strict: true
-# Not pages: the API reference's griffe extension, the results' notes (each page includes its
+# Not pages: the API reference's griffe extensions, the results' notes (each page includes its
 # own) and the results.md that `dialmat report` writes beside each data file.
 exclude_docs: |
   _ext/
@@ -58,6 +58,8 @@ plugins:
           options:
             extensions:
               - docs/_ext/doctest_blocks.py:DoctestBlocks  # doctests as pycon blocks
+              # a field's comment on its line as its docstring; a dataclass's fields as Args
+              - docs/_ext/field_comments.py:FieldComments
             docstring_style: google
             show_source: false
             show_root_heading: true
