@@ -68,8 +68,8 @@ class RobustAccuracy:
     """Accuracy under attack at each radius, and the per-position outcomes behind it (radius 0
     is the clean point: `robust` is "predicted right" and `loss` the clean loss there)."""
 
-    radii: tuple[float, ...]
-    accuracy: tuple[float, ...]
+    radii: tuple[float, ...]  # as given; 0 is the clean point
+    accuracy: tuple[float, ...]  # per radius: the fraction of counted positions robust there
     robust: tuple[torch.Tensor, ...]  # per radius: bool, the labels' shape, on the CPU
     loss: tuple[float, ...]  # per radius: the mean loss under attack
     counted: torch.Tensor  # bool, the labels' shape: label != -100
@@ -78,6 +78,10 @@ class RobustAccuracy:
 def cross_entropy(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
     """The default objective: the cross-entropy of each counted position, in float32 (the attack
     maximises its sum, so each sample's delta gets its own sample's gradient, unscaled by B).
+
+    Args:
+        logits: scores (..., C), in any floating dtype.
+        labels: class indices of the logits' leading shape; -100 does not count.
 
     >>> cross_entropy(torch.zeros(3, 2), torch.tensor([0, -100, 1])).tolist()  # log 2 twice
     [0.6931471824645996, 0.6931471824645996]
@@ -129,6 +133,22 @@ def pgd(
     for the deltas only, a final one) and returns an `AttackResult`: the final deltas, which
     positions stayed right at the clean point and after every iterate, and the means of what
     `loss` returns at the clean point and at the final iterate.
+
+    Args:
+        forward: runs the model on a fixed batch and returns its logits (..., C).
+        labels: class indices of the logits' leading shape, -100 where a position does not count.
+        sites: the modules whose outputs get a delta, by name; each in eval mode.
+        eps: each group's radius (a fraction of r with `radius="relative"`).
+        steps: gradient steps, one forward and one backward each.
+        step_size: the length of each step; None is 2.5 * eps / steps.
+        norm: "l2" (normalised steps, an L2 ball) or "linf" (signed steps, clamped per entry).
+        random_start: start uniform in the ball, not at zero.
+        radius: "absolute", or "relative": eps and step_size are fractions of r (L2 only).
+        granularity: the groups: "sample" (all axes but the first) or "token" (the last axis).
+        masks: per site, a mask of its output's leading axes: 1 or True where a position is real.
+        seed: seeds the generator of the random start.
+        loss: the per-position objective `loss(logits, labels)`, summed; None is `cross_entropy`.
+        model: the whole model, to check that every module of it is in eval mode.
 
     >>> emb = nn.Embedding(2, 2).eval()
     >>> with torch.no_grad():
@@ -198,6 +218,13 @@ def robust_accuracy(
 ) -> RobustAccuracy:
     """Accuracy under `pgd` at each radius (0: the clean accuracy), each radius attacked afresh
     with the same `options` (pgd's keywords, all but eps).
+
+    Args:
+        forward: runs the model on a fixed batch and returns its logits, as `pgd`'s.
+        labels: class indices of the logits' leading shape, -100 where a position does not count.
+        sites: the modules whose outputs get a delta, by name, as `pgd`'s.
+        radii: the radii to attack at, each afresh; 0 is the clean point.
+        **options: `pgd`'s keywords, all but eps, the same at every radius.
 
     >>> emb = nn.Embedding(2, 2).eval()
     >>> with torch.no_grad():

@@ -19,6 +19,9 @@ def frozen_batchnorm_stats(model: nn.Module | None) -> Iterator[None]:
     any torch version, unlike toggling `track_running_stats`. The normalisation itself still
     uses batch statistics, as in any training-mode pass.
 
+    Args:
+        model: the module whose batch-norm layers (itself included) are restored; None: none.
+
     >>> bn = nn.BatchNorm1d(2)
     >>> with frozen_batchnorm_stats(bn):
     ...     _ = bn(torch.randn(4, 2))

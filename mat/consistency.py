@@ -16,6 +16,11 @@ def symmetric_kl(
     round (HLSM-MAT, SMART). R3F sends the gradient through both (`detach_target=False`).
     float32 as R3F computes it, so it is safe under AMP.
 
+    Args:
+        logits: the perturbed pass's logits, classes on the last axis.
+        target_logits: the clean pass's, of the same shape.
+        detach_target: no gradient through `target_logits`.
+
     >>> x = torch.tensor([[0.0, 1.0]])
     >>> float(symmetric_kl(x, x))
     0.0

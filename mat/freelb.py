@@ -52,6 +52,13 @@ class FreeLBConfig:
 class FreeLB(Perturbation):
     """FreeLB on any module's output: a random start, then normalised ascent steps.
 
+    Args:
+        module: the module whose output gets delta.
+        seed: seeds the random start, drawn from the site's own generator.
+        name: the site's name in messages and stats; None is the module's class name.
+        config: a `FreeLBConfig`, instead of the keywords.
+        **options: `FreeLBConfig`'s fields (adv_lr, init_mag, max_norm, ...), and `budget`.
+
     >>> emb = torch.nn.Embedding(10, 4)
     >>> pert = FreeLB(emb, adv_lr=0.1, init_mag=0.0, max_norm=0.05)
     >>> with pert.armed():
@@ -68,7 +75,12 @@ class FreeLB(Perturbation):
     @classmethod
     def budget_options(cls, budget: float, options: dict) -> dict:
         """The ball, the step, and a start whose expected norm is the budget: max_norm = adv_lr
-        = budget, init_mag = budget * sqrt(3) (a U(-1, 1) draw's RMS is 1 / sqrt(3))."""
+        = budget, init_mag = budget * sqrt(3) (a U(-1, 1) draw's RMS is 1 / sqrt(3)).
+
+        Args:
+            budget: the ball's radius (a fraction of r when relative).
+            options: the options given beside it: an L2 norm, and max_norm not 0.
+        """
         l2_budget_only(cls.__name__, options)
         if options.get("max_norm", budget) == 0:
             raise ValueError(

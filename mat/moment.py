@@ -28,6 +28,22 @@ class MomentPerturbation(Perturbation):
     step_size are fractions of the norm of the module's clean output per group (a sample's, a
     position's), so the model cannot escape the perturbation by scaling its embeddings up.
 
+    Args:
+        module: the module whose output gets delta.
+        eps: the ball's radius.
+        step_size: alpha, each step's length.
+        lr: eta, the paper's (it cancels).
+        betas: rho1, rho2, the moments' smoothing.
+        eps_div: inside sqrt(v_hat + eps_div).
+        granularity: "sample", "token" or "universal" (one delta kept across batches).
+        init_std: when > 0, a fresh delta starts at N(0, init_std^2), projected into the ball.
+        radius: "absolute", or "relative": eps and step_size are fractions of r.
+        direction: "moment", or "random": the control.
+        budget: sets eps and step_size both.
+        seed: seeds the site's own generator (init_std's start, the control's directions).
+        name: the site's name in messages and stats; None is the module's class name.
+        config: a `MomentConfig`, instead of the keywords.
+
     Usually an `AdversarialTrainer` drives it. By hand, one ascent step on a fresh batch is:
 
     >>> emb = nn.Embedding(10, 4)
@@ -45,8 +61,8 @@ class MomentPerturbation(Perturbation):
     method = "moment"
     config_class = MomentConfig
     state_names = ("m", "v")
-    m: torch.Tensor | None  # the moments, shaped like delta: set by Perturbation's state code
-    v: torch.Tensor | None
+    m: torch.Tensor | None  # the first moment, shaped like delta: set by Perturbation's state code
+    v: torch.Tensor | None  # the second moment, likewise
 
     def __init__(
         self,
@@ -86,7 +102,12 @@ class MomentPerturbation(Perturbation):
     @classmethod
     def budget_options(cls, budget: float, options: dict) -> dict:
         """The ball and the step: eps = step_size = budget (one step reaches the ball's edge,
-        as the paper's unit step does its unit ball)."""
+        as the paper's unit step does its unit ball).
+
+        Args:
+            budget: the radius eps (a fraction of r when relative).
+            options: the options given beside it (none changes the map).
+        """
         return {"eps": budget, "step_size": budget}
 
     def _step(self, grad: torch.Tensor, scale: torch.Tensor | None) -> None:

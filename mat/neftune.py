@@ -40,6 +40,13 @@ class NEFTuneConfig:
 class NEFTune(Perturbation):
     """NEFTune's noise on any module's output: a fresh draw every armed training forward.
 
+    Args:
+        module: the module whose output gets the noise.
+        seed: seeds the noise, drawn from the site's own generator.
+        name: the site's name in messages and stats; None is the module's class name.
+        config: a `NEFTuneConfig`, instead of the keywords.
+        **options: `NEFTuneConfig`'s fields (alpha, radius), and `budget`.
+
     >>> emb = torch.nn.Embedding(10, 4)
     >>> pert = NEFTune(emb, alpha=2.0)
     >>> with pert.armed():
@@ -59,7 +66,12 @@ class NEFTune(Perturbation):
         """alpha = budget * sqrt(3): U(-1, 1) * alpha / sqrt(L d) has norm alpha / sqrt(3) over
         a sample's L d entries. L counts padded positions (as Hugging Face's hook does), so a
         padded sample gets less: budget * sqrt(real / all entries); a packed sequence's L is
-        its own length, so each gets the budget."""
+        its own length, so each gets the budget.
+
+        Args:
+            budget: the noise's expected norm per sample (a fraction of r when relative).
+            options: the options given beside it (none changes the map).
+        """
         return {"alpha": budget * 3**0.5}
 
     def _added(self, y: torch.Tensor) -> torch.Tensor:

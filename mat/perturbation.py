@@ -59,6 +59,13 @@ class Perturbation(abc.ABC):
     radius); at most eps for the ascent methods, whose ball it is. Each method maps it onto
     its own parameters (`budget_options`; the table: docs/guides/methods.md); an option given
     explicitly overrides the map.
+
+    Args:
+        module: the module whose output gets delta.
+        seed: seeds this site's own generator (its random starts and noise).
+        name: the site's name in messages and stats; None is the module's class name.
+        config: a `config_class` instance, instead of the keywords.
+        **options: the config's fields, and `budget`; unset ones take its defaults.
     """
 
     method: ClassVar[str] = ""
@@ -126,6 +133,10 @@ class Perturbation(abc.ABC):
         `base` (an instance; default: the class's defaults). `budget` is mapped first, so an
         option given beside it wins; an unknown option names the valid ones.
 
+        Args:
+            options: config fields by name, and `budget`.
+            base: the config the options go over; None is `config_class()`.
+
         >>> from mat.freelb import FreeLB
         >>> FreeLB.make_config({"budget": 0.01, "adv_lr": 0.02}).max_norm
         0.01
@@ -137,6 +148,9 @@ class Perturbation(abc.ABC):
     def expand_options(cls, options: dict[str, Any]) -> dict[str, Any]:
         """The config fields `options` set: `budget` mapped (`budget_options`), then the
         options given beside it; an unknown option names the valid ones.
+
+        Args:
+            options: config fields by name, and `budget`.
 
         >>> from mat.pgd import PGD
         >>> PGD.expand_options({"budget": 0.1, "norm": "l2"})
@@ -160,7 +174,12 @@ class Perturbation(abc.ABC):
     @classmethod
     def budget_options(cls, budget: float, options: dict[str, Any]) -> dict[str, Any]:
         """The config fields `budget=` sets (the method's own map; `options` are the ones given
-        beside it, for methods whose map depends on them). A method without one refuses it."""
+        beside it, for methods whose map depends on them). A method without one refuses it.
+
+        Args:
+            budget: the mean per-group norm of what the hook adds (eps r when relative).
+            options: the options given beside it.
+        """
         raise TypeError(
             f"{cls.__name__}: takes no budget= (it defines no budget_options); "
             f"set its own options instead"
@@ -184,7 +203,11 @@ class Perturbation(abc.ABC):
     # -- arming -----------------------------------------------------------------------------
 
     def arm(self, clean: bool = False) -> None:
-        """Start adding delta (zeros if `clean`) to the module's training-mode outputs."""
+        """Start adding delta (zeros if `clean`) to the module's training-mode outputs.
+
+        Args:
+            clean: add zeros: a clean pass that still gives delta a gradient.
+        """
         self._armed, self._clean, self._leaf = True, clean, None
 
     def disarm(self) -> None:
@@ -193,7 +216,11 @@ class Perturbation(abc.ABC):
 
     @contextlib.contextmanager
     def armed(self, clean: bool = False) -> Iterator[Perturbation]:
-        """Armed inside the block, disarmed after it (also on an exception)."""
+        """Armed inside the block, disarmed after it (also on an exception).
+
+        Args:
+            clean: add zeros, as `arm`'s.
+        """
         self.arm(clean)
         try:
             yield self
@@ -205,6 +232,9 @@ class Perturbation(abc.ABC):
 
         Its shape is the output's leading axes, e.g. (B, L) for a (B, L, D) output. Padded
         positions get no perturbation and so no gradient, and do not count in the norms.
+
+        Args:
+            mask: 1/True where a position is real, of the output's leading axes; None: none.
         """
         if mask is not None and not isinstance(mask, torch.Tensor):
             raise TypeError(f"site '{self.name}': mask must be a tensor, got {type(mask)}")
@@ -220,6 +250,9 @@ class Perturbation(abc.ABC):
         start and NEFTune's L. With a padding mask too, padded positions belong to no sequence.
         The output must be (B, L, features), B and L those of the ids. delta and its state
         have the unpacked shape (S, Lmax, ...), one sequence to a row; `pass_delta` the rows'.
+
+        Args:
+            position_ids: a (B, L) integer tensor, or None for plain rows.
 
         >>> from mat.moment import MomentPerturbation
         >>> emb = nn.Embedding(10, 4)
@@ -292,6 +325,11 @@ class Perturbation(abc.ABC):
         With `sync`, a universal delta's gradient is averaged over the processes of the default
         group, so every rank keeps the same delta. Returns False, changing nothing, when no
         gradient reached the site, or when the gradient is not finite (counted in `skipped`).
+
+        Args:
+            grad_scale: divides the gradient first (a loss scale, a loss weight).
+            sync: average a universal delta's gradient over the default process group.
+            grad: the gradient, when the caller computed it; None is the pass delta's `.grad`.
         """
         leaf, self._leaf = self._leaf, None
         if grad is None:
@@ -395,7 +433,11 @@ class Perturbation(abc.ABC):
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore what `state_dict()` returned; the config must match this site's."""
+        """Restore what `state_dict()` returned; the config must match this site's.
+
+        Args:
+            state: what `state_dict()` returned (here or on another run).
+        """
         saved = dict(state.get("config", {}))
         mine = dataclasses.asdict(self.config)
         # A state carries every field of its config: a missing one is refused, not guessed,
@@ -510,7 +552,13 @@ class Perturbation(abc.ABC):
 
     def draw(self, shape: torch.Size, kind: str, device: torch.device) -> torch.Tensor:
         """Standard normal or U(-1, 1) noise, drawn on the CPU from this site's generator (the
-        same seed gives the same draws on every device) and moved to `device`."""
+        same seed gives the same draws on every device) and moved to `device`.
+
+        Args:
+            shape: the noise's shape.
+            kind: "normal", or anything else for U(-1, 1).
+            device: where the noise goes.
+        """
         if kind == "normal":
             noise = torch.randn(shape, generator=self.generator)
         else:
@@ -521,6 +569,9 @@ class Perturbation(abc.ABC):
         """n, the entries of each group that a size 1 / sqrt(n) spreads over (NEFTune's L d, a
         group's RMS r / sqrt(n)): all of them, padding included (as Hugging Face's NEFTune
         counts), or on packed rows each sequence's own real entries, L_s d, not the view's Lmax d.
+
+        Args:
+            x: a tensor of the pass's (unpacked) output shape.
 
         >>> from mat.neftune import NEFTune
         >>> pert = NEFTune(nn.Embedding(10, 4))
@@ -535,7 +586,11 @@ class Perturbation(abc.ABC):
         return real.sum(dim=dims, keepdim=True).clamp_min(1.0)
 
     def shape_for(self, y: torch.Tensor) -> torch.Size:
-        """delta's shape for output y: y's own, or its feature axis for a universal delta."""
+        """delta's shape for output y: y's own, or its feature axis for a universal delta.
+
+        Args:
+            y: the site's output (unpacked on packed rows).
+        """
         return y.shape[-1:] if self.persistent else y.shape
 
     def _scale_of(self, y: torch.Tensor) -> torch.Tensor:
@@ -551,7 +606,11 @@ class Perturbation(abc.ABC):
         return (norms.sum() / real).clamp_min(tiny)
 
     def masked(self, x: torch.Tensor) -> torch.Tensor:
-        """x with padded positions zeroed (per-batch deltas only; a universal one has none)."""
+        """x with padded positions zeroed (per-batch deltas only; a universal one has none).
+
+        Args:
+            x: a tensor of the pass's (unpacked) output shape.
+        """
         if self._mask is None or self.persistent:
             return x
         return x * self._mask_for(x)
@@ -576,6 +635,12 @@ def split_output(
 ) -> tuple[torch.Tensor, Callable[[torch.Tensor], Any]]:
     """The embedding inside a site's output (the tensor, or a tuple's first element), and how
     to put a changed one back; `who` (a method, "the attack") is named in the errors.
+
+    Args:
+        output: what the site's module returned.
+        site: the site's name, for the errors.
+        module: the site's module, for the errors.
+        who: what perturbs it, for the errors.
 
     >>> y, rebuild = split_output((torch.ones(2), "extra"), "txt", nn.Identity(), "MAT")
     >>> rebuild(y * 2)

@@ -61,11 +61,18 @@ class FGMConfig(PGDConfig):
     (2.0, 0.5)
     """
 
-    step_size: float | None = None
+    step_size: float | None = None  # None: one step of length eps, whatever eps is
 
 
 class PGD(Perturbation):
     """Projected gradient ascent on a module's output, from zero.
+
+    Args:
+        module: the module whose output gets delta.
+        seed: seeds the site's own generator (PGD starts at zero and draws nothing).
+        name: the site's name in messages and stats; None is the module's class name.
+        config: a `PGDConfig` (`FGMConfig` for FGM), instead of the keywords.
+        **options: the config's fields (eps, step_size, norm, ...), and `budget`.
 
     >>> emb = torch.nn.Embedding(10, 4)
     >>> pert = PGD(emb, eps=0.2, step_size=0.5, norm="linf")
@@ -83,7 +90,12 @@ class PGD(Perturbation):
     @classmethod
     def budget_options(cls, budget: float, options: dict) -> dict:
         """The ball and the idiom's step: eps = budget, step_size = 0.3 budget (PGD; FGM's
-        one step is the budget itself)."""
+        one step is the budget itself).
+
+        Args:
+            budget: the ball's radius eps (a fraction of r when relative).
+            options: the options given beside it: an L2 norm only.
+        """
         l2_budget_only(cls.__name__, options)
         return {"eps": budget, "step_size": cls.step_fraction * budget}
 
@@ -101,7 +113,15 @@ class PGD(Perturbation):
 
 
 class FGM(PGD):
-    """FGM: PGD with one step (K = 2 passes: clean, then perturbed) of length eps."""
+    """FGM: PGD with one step (K = 2 passes: clean, then perturbed) of length eps.
+
+    Args:
+        module: the module whose output gets delta.
+        seed: seeds the site's own generator (FGM draws nothing from it).
+        name: the site's name in messages and stats; None is the module's class name.
+        config: an `FGMConfig`, instead of the keywords.
+        **options: `FGMConfig`'s fields (eps, norm, ...), and `budget`.
+    """
 
     method = "fgm"
     config_class = FGMConfig

@@ -71,6 +71,13 @@ class R3FConfig:
 class R3F(Perturbation):
     """R3F's noise on any module's output: a fresh draw every armed training forward.
 
+    Args:
+        module: the module whose output gets the noise.
+        seed: seeds the noise, drawn from the site's own generator.
+        name: the site's name in messages and stats; None is the module's class name.
+        config: an `R3FConfig`, instead of the keywords.
+        **options: `R3FConfig`'s fields (eps, noise, weight, ...), and `budget`.
+
     >>> emb = torch.nn.Embedding(10, 4)
     >>> pert = R3F(emb, eps=0.1)
     >>> with pert.armed():
@@ -87,7 +94,12 @@ class R3F(Perturbation):
 
     @classmethod
     def budget_options(cls, budget: float, options: dict) -> dict:
-        """The noise's expected norm per group: eps = budget, size = "group"."""
+        """The noise's expected norm per group: eps = budget, size = "group".
+
+        Args:
+            budget: the noise's expected norm per group (a fraction of r when relative).
+            options: the options given beside it: size "group" only.
+        """
         if options.get("size", "group") != "group":
             raise ValueError(
                 "R3F: budget= is the noise's norm per group, and size='entry' sizes each entry; "

@@ -52,10 +52,10 @@ class Passes:
     report).
     """
 
-    losses: list[Any] = field(default_factory=list)
-    kls: list[Any] = field(default_factory=list)
-    norms: dict[str, tuple[float, float]] = field(default_factory=dict)
-    clean: bool = False
+    losses: list[Any] = field(default_factory=list)  # every forward's task loss, in order
+    kls: list[Any] = field(default_factory=list)  # the KL terms of the passes that had one
+    norms: dict[str, tuple[float, float]] = field(default_factory=dict)  # per site: (abs, rel)
+    clean: bool = False  # losses[0] is a clean pass's
 
 
 @dataclass(frozen=True)
@@ -111,7 +111,12 @@ class Schedule(abc.ABC):
     hint: ClassVar[str] = ""  # added to the error for an option it does not read
 
     def configure(self, sites: Mapping[str, Site], given: Mapping[str, Any]) -> Schedule:
-        """The copy of this schedule that the trainer runs, `given` checked and filled in."""
+        """The copy of this schedule that the trainer runs, `given` checked and filled in.
+
+        Args:
+            sites: the trainer's sites by name.
+            given: the trainer options the user set (not None, not at a neutral value).
+        """
         refuse_unknown(self, sites, given)
         fields = {f.name for f in dataclasses.fields(self)}
         return dataclasses.replace(self, **{k: v for k, v in given.items() if k in fields})
@@ -125,14 +130,25 @@ class Schedule(abc.ABC):
     @abc.abstractmethod
     def run(self, trainer: Trainer, closure: Closure) -> Passes:
         """Run one batch's passes; the trainer has reset and masked the sites, and disarms them
-        afterwards."""
+        afterwards.
+
+        Args:
+            trainer: the trainer's tools (`mat.steps.Trainer`): forward, backward, update...
+            closure: the user's forward, to be run through `trainer.forward`.
+        """
 
     def describe(self) -> str:
         return self.name
 
 
 def refuse_unknown(schedule: Schedule, sites: Mapping[str, Site], given: Mapping[str, Any]) -> None:
-    """An error naming the options `schedule` does not read, the methods and what it reads."""
+    """An error naming the options `schedule` does not read, the methods and what it reads.
+
+    Args:
+        schedule: the schedule whose `options` are the valid ones.
+        sites: the trainer's sites by name, whose methods the error names.
+        given: the options the user set.
+    """
     unknown = [k for k in given if k not in schedule.options]
     if unknown:
         methods = sorted({p.method or type(p).__name__ for p in sites.values()})
@@ -145,7 +161,13 @@ def refuse_unknown(schedule: Schedule, sites: Mapping[str, Site], given: Mapping
 
 
 def common(sites: Mapping[str, Site], attribute: str, what: str) -> Any:
-    """The one value of `attribute` (dotted) that every site has; an error naming them if not."""
+    """The one value of `attribute` (dotted) that every site has; an error naming them if not.
+
+    Args:
+        sites: the trainer's sites by name.
+        attribute: a site's attribute, dotted: "default_steps", "config.weight".
+        what: the value in words, for the error.
+    """
     values: dict[str, Any] = {}
     for name, pert in sites.items():
         value: Any = pert
@@ -159,6 +181,11 @@ def common(sites: Mapping[str, Site], attribute: str, what: str) -> Any:
 
 
 def check_clean_weight(value: Any) -> float:
+    """`clean_weight` as a float, or an error: it must be a finite number > 0.
+
+    Args:
+        value: the weight given.
+    """
     # > 0, not >= 0: pass 0's gradient is also the first ascent direction.
     check_number("AdversarialTrainer", "clean_weight", value)
     return float(value)
@@ -182,8 +209,8 @@ class Ascent(Schedule):
     name: ClassVar[str] = "ascent"
     options: ClassVar[tuple[str, ...]] = ("steps", "mode", "clean_weight", "kl_weight")
     steps: int | None = None  # K, counting pass 0; None until configured (the methods' own)
-    clean_weight: float = 1.0
-    kl_weight: float = 0.0
+    clean_weight: float = 1.0  # pass 0's weight: its loss is backpropagated times this / K
+    kl_weight: float = 0.0  # each perturbed pass adds this * symmetric_kl(its, clean logits)
 
     def configure(self, sites: Mapping[str, Site], given: Mapping[str, Any]) -> Schedule:
         refuse_unknown(self, sites, given)
@@ -337,7 +364,7 @@ class Regularised(Schedule):
     detach_target: bool = True  # the final KL's clean logits: detached (SMART) or not (R3F)
     probes: int | None = None  # from the sites' `config.ascent_steps` (0 without that field)
     weight: float | None = None  # from the sites' `config.weight`
-    clean_weight: float = 1.0
+    clean_weight: float = 1.0  # the clean loss's weight in the one backward
 
     def configure(self, sites: Mapping[str, Site], given: Mapping[str, Any]) -> Schedule:
         refuse_unknown(self, sites, given)

@@ -75,6 +75,13 @@ class SMARTConfig:
 class SMART(Perturbation):
     """SMART's perturbation on any module's output (the trainer runs its schedule).
 
+    Args:
+        module: the module whose output gets delta.
+        seed: seeds the noise delta starts from, drawn from the site's own generator.
+        name: the site's name in messages and stats; None is the module's class name.
+        config: a `SMARTConfig`, instead of the keywords.
+        **options: `SMARTConfig`'s fields (noise_var, step_size, eps, ...), and `budget`.
+
     >>> emb = torch.nn.Embedding(10, 4)
     >>> pert = SMART(emb, norm_p="l2", eps=0.5)
     >>> with pert.armed():
@@ -92,7 +99,12 @@ class SMART(Perturbation):
     @classmethod
     def budget_options(cls, budget: float, options: dict) -> dict:
         """The length delta is normalised to, in L2, and a step of that length: eps =
-        step_size = budget, norm_p = "l2"."""
+        step_size = budget, norm_p = "l2".
+
+        Args:
+            budget: eps and step_size (fractions of r when relative).
+            options: the options given beside it: norm_p l2 only.
+        """
         l2_budget_only(cls.__name__, options, "norm_p")
         return {"eps": budget, "step_size": budget, "norm_p": "l2"}
 

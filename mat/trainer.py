@@ -101,6 +101,17 @@ class AdversarialTrainer:
     loss goes to it instead of `.backward()`, and since it scales the loss itself, pass the
     scaler it scales with as `scaler` (its scale divided out of the delta gradients), or none.
 
+    Args:
+        sites: the perturbations by name (a mapping or pairs), or one, named by its `name`.
+        steps: K, the ascent schedule's passes; None is the method's own.
+        mode: "ascent" (K passes a batch) or "free" (one pass, the delta carried over).
+        clean_weight: the weight of pass 0, the clean one; None is the schedule's own.
+        kl_weight: the symmetric KL's weight in each perturbed pass (ascent); None is 0.
+        scaler: a `torch.amp.GradScaler`, or the one the caller's `backward` scales with.
+        model: the model, for DDP's `no_sync()` and for `freeze_bn`.
+        freeze_bn: restore batch-norm statistics after each extra pass; None is on with `model`.
+        backward: the caller's backward, given each pass's weighted loss instead of `.backward()`.
+
     >>> from mat.moment import MomentPerturbation
     >>> model = nn.Sequential(nn.Embedding(10, 8), nn.Flatten(), nn.Linear(24, 2))
     >>> pert = MomentPerturbation(model[0], eps=0.1)
@@ -194,6 +205,12 @@ class AdversarialTrainer:
         parameters as one batch of k*b does. The closure's loss is the caller's to divide.
         Under `backward=accelerator.backward` leave both alone (the loss whole, share 1):
         accelerate divides every loss it is given by its `gradient_accumulation_steps`.
+
+        Args:
+            closure: runs the forward on the batch; returns the loss, or `(loss, logits)`.
+            masks: per site, a padding mask of its output's leading axes (1 where real).
+            positions: per site, the position ids (B, L) of packed rows.
+            share: this batch's share of the optimizer step, in (0, 1].
         """
         for what, given in (("masks", masks), ("positions", positions)):
             unknown = sorted(set(given or {}) - set(self.sites))
@@ -244,7 +261,12 @@ class AdversarialTrainer:
 
     def forward(self, closure: Closure, need_logits: bool) -> tuple[torch.Tensor, Any]:
         """Run the closure; its loss, and its logits (None when it returned the loss alone). A
-        loss that is not finite raises `LossNotFiniteError`, before anything backpropagates it."""
+        loss that is not finite raises `LossNotFiniteError`, before anything backpropagates it.
+
+        Args:
+            closure: runs the forward; returns the loss, or `(loss, logits)`.
+            need_logits: the logits must come back: a closure that returns none is an error.
+        """
         loss, logits = _loss_and_logits(closure(), need_logits)
         self._forwards += 1
         # The loss is read on the host once a pass (a device sync; backward's check of the total
@@ -259,7 +281,12 @@ class AdversarialTrainer:
         scales the loss itself, as `accelerator.backward` and Lightning's `manual_backward`
         do), else through the loss scaler, when there is one, and `.backward()`. A total that
         is not finite raises `LossNotFiniteError` instead (the loss is, so a term the schedule
-        added to it is not: a KL term of logits that are not finite)."""
+        added to it is not: a KL term of logits that are not finite).
+
+        Args:
+            total: the pass's objective: its loss and the schedule's terms.
+            weight: the pass's weight in the step.
+        """
         if not bool(torch.isfinite(total.detach())):
             what = "the loss was finite, but the objective (it and the schedule's terms) is"
             raise LossNotFiniteError(self._not_finite(what, total))
@@ -273,7 +300,12 @@ class AdversarialTrainer:
 
     def update(self, weight: float, only_persistent: bool = False) -> None:
         """Step every site (only the persistent ones, if asked) from the last backward of a
-        loss weighted by `weight`."""
+        loss weighted by `weight`.
+
+        Args:
+            weight: the weight that backward's loss had, divided out of the delta gradients.
+            only_persistent: step only the sites whose delta is kept across batches.
+        """
         # Divide out the pass weight and the loss scale: the moments see the gradient of the
         # pass's own objective, the same scale in every pass.
         scale = weight * self._loss_scale()
@@ -288,7 +320,12 @@ class AdversarialTrainer:
         delta alone (`torch.autograd.grad`: no parameter gradient, no graph kept). Under a loss
         scaler the objective itself is scaled and `times` applied to the gradient afterwards,
         so a sum over many rows (`times` = rows, the objective their mean) cannot overflow
-        fp16. False when a site's gradient was not finite (its update skipped and counted)."""
+        fp16. False when a site's gradient was not finite (its update skipped and counted).
+
+        Args:
+            objective: a scalar of the deltas (and the model's output).
+            times: a factor for the gradient, applied after any loss scaling.
+        """
         leaves = {
             n: p._leaf
             for n, p in self.sites.items()
@@ -318,12 +355,20 @@ class AdversarialTrainer:
         return {name: pert.added_norms() for name, pert in self.sites.items()}
 
     def no_sync(self, active: bool = True) -> contextlib.AbstractContextManager:
-        """The model's DDP `no_sync()` (nothing when `active` is False or there is no DDP)."""
+        """The model's DDP `no_sync()` (nothing when `active` is False or there is no DDP).
+
+        Args:
+            active: whether to skip the gradient all-reduce at all.
+        """
         no_sync = getattr(self.model, "no_sync", None)
         return no_sync() if active and callable(no_sync) else contextlib.nullcontext()
 
     def frozen_bn(self, active: bool = True) -> contextlib.AbstractContextManager:
-        """Batch-norm running statistics restored on exit (with `freeze_bn` and `active`)."""
+        """Batch-norm running statistics restored on exit (with `freeze_bn` and `active`).
+
+        Args:
+            active: whether this pass's statistics are to be restored at all.
+        """
         return frozen_batchnorm_stats(self.model if self.freeze_bn and active else None)
 
     def _loss_scale(self) -> float:

@@ -27,6 +27,10 @@ from mat.config import MomentConfig
 def group_dims(granularity: str, ndim: int) -> tuple[int, ...]:
     """The axes one norm is taken over, for a delta with `ndim` axes.
 
+    Args:
+        granularity: "sample" (all axes but the first), "token" (the last) or "universal" (all).
+        ndim: delta's number of axes.
+
     >>> group_dims("sample", 3), group_dims("token", 3), group_dims("universal", 1)
     ((1, 2), (2,), (0,))
     """
@@ -38,7 +42,12 @@ def group_dims(granularity: str, ndim: int) -> tuple[int, ...]:
 
 
 def group_norm(x: torch.Tensor, dims: tuple[int, ...]) -> torch.Tensor:
-    """Frobenius norm of x over `dims`, kept broadcastable against x."""
+    """Frobenius norm of x over `dims`, kept broadcastable against x.
+
+    Args:
+        x: the tensor.
+        dims: the axes of one group (`group_dims`); () is each entry's absolute value.
+    """
     if not dims:  # a (B,) delta: each sample is one number
         return x.abs()
     return torch.linalg.vector_norm(x, dim=dims, keepdim=True)
@@ -46,7 +55,13 @@ def group_norm(x: torch.Tensor, dims: tuple[int, ...]) -> torch.Tensor:
 
 def project_(delta: torch.Tensor, eps: float | torch.Tensor, dims: tuple[int, ...]) -> torch.Tensor:
     """Project each group of delta onto the eps-ball, in place: times min(1, eps / norm); eps
-    is one radius or one per group (broadcastable to delta)."""
+    is one radius or one per group (broadcastable to delta).
+
+    Args:
+        delta: the tensor to project, in place.
+        eps: the radius, or one per group.
+        dims: the axes of one group (`group_dims`).
+    """
     norm = group_norm(delta, dims)
     tiny = torch.finfo(delta.dtype).tiny  # a zero group stays zero instead of 0/0
     return delta.mul_((eps / norm.clamp_min(tiny)).clamp(max=1.0))
@@ -67,6 +82,15 @@ def moment_update_(
 
     m and v keep their raw (uncorrected) values; the bias-corrected ones are temporaries, so the
     correction never compounds from one step to the next (HLSM-MAT overwrote them).
+
+    Args:
+        delta: the perturbation, updated in place.
+        m: the first moment, shaped like delta, updated in place.
+        v: the second moment, shaped like delta, updated in place.
+        grad: g, the gradient of the loss with respect to delta.
+        t: the 1-based count of this update, for the bias correction.
+        config: the site's `MomentConfig` (betas, lr, eps_div, step_size, eps, granularity).
+        scale: r per group for a relative radius; None for an absolute one.
 
     >>> d, m, v = torch.zeros(1, 2), torch.zeros(1, 2), torch.zeros(1, 2)
     >>> moment_update_(d, m, v, torch.tensor([[3.0, 4.0]]), 1, MomentConfig(eps=10.0))
@@ -103,6 +127,14 @@ def normalised_step_(
     """delta += step * g / ||g|| per group, in place: the L2 norm (`norm="l2"`), the largest
     absolute entry (`"linf"`, FreeLB's Linf step), or the sign of g (`"sign"`, PGD's Linf step).
     `guard` bounds the norm from below (FreeLB's clamp at 1e-8), so a zero gradient stays put.
+
+    Args:
+        delta: the tensor to step, in place.
+        grad: g, the gradient with respect to delta.
+        step: the step's length, or one per group.
+        norm: "l2", "linf" or "sign".
+        dims: the axes of one group (`group_dims`).
+        guard: the smallest norm divided by.
 
     >>> d = torch.zeros(1, 2)
     >>> normalised_step_(d, torch.tensor([[3.0, 4.0]]), 0.5, "l2", (1,)).tolist()
