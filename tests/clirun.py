@@ -38,20 +38,23 @@ def refused(proc, command: str, *words: str) -> None:
 
 
 def wait_for(condition, what: str, proc=None, timeout: float = HANG_S, poll: float = 0.05):
-    """Poll `condition()` until it is true. Fail, naming `what`, at once if `proc` (a Popen, the
-    process that should bring it about) exits first, else only at `timeout`: a hang guard, never
-    a judge of speed, so a healthy process is waited for however slow the machine.
+    """Poll `condition()` until it is true, and return what it gave. Fail, naming `what`, at
+    once if `proc` (a Popen, the process that should bring it about) exits first, else only at
+    `timeout`: a hang guard, never a judge of speed, so a healthy process is waited for however
+    slow the machine.
 
-    >>> wait_for(lambda: True, "nothing to wait for")
+    >>> wait_for(lambda: [3], "a list of one")
+    [3]
     """
     deadline = time.monotonic() + timeout
-    while not condition():
+    while not (found := condition()):
         if proc is not None and proc.poll() is not None:
-            if condition():  # it came as the process ended
-                return
+            if found := condition():  # it came as the process ended
+                return found
             raise AssertionError(f"{what}: never came; the process exited first ({_ended(proc)})")
         assert time.monotonic() < deadline, f"{what}: not there after {timeout:g} s (a hang)"
         time.sleep(poll)
+    return found
 
 
 def _ended(proc) -> str:

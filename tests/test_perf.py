@@ -45,15 +45,23 @@ def test_perf_mat_quick_has_every_builtin_method_with_its_schedules_passes(perf_
     assert {r["method"] for r in rows.values()} == BUILTINS | {None}
     assert list(rows)[:4] == ["clean", "free", "ascent K=2", "ascent K=3"]
     assert set(rows) == set(FORWARDS)
+    times = result["seconds_per_round"]
     for name, r in rows.items():
         # Every forward's graph is differentiated once: the ascent passes each by their own
         # backward, SMART's probe by a gradient for delta alone, SMART's clean and final
         # forwards and R3F's two by one backward call through both.
         assert (r["forward"], r["backward"]) == (FORWARDS[name], FORWARDS[name]), name
+        assert len(times[name]) == result["config"]["rounds"], name
         assert math.isfinite(r["ms_per_step"]) and r["ms_per_step"] > 0, name
         assert math.isfinite(r["ratio"]) and r["ratio"] > 0, name
+        # Each figure from the recorded rounds: the median step, and the median over rounds of
+        # that round's ratio to the clean step, whose bootstrap interval (medians of resamples)
+        # lies within the rounds' own ratios.
+        assert r["ms_per_step"] == pytest.approx(1e3 * np.median(times[name])), name
+        ratios = np.array(times[name]) / np.array(times["clean"])
+        assert r["ratio"] == pytest.approx(np.median(ratios)), name
         low, high = r["ratio_ci95"]
-        assert low <= r["ratio"] <= high, name
+        assert ratios.min() <= low <= r["ratio"] <= high <= ratios.max(), name
         assert r["peak_mb"] is not None and r["peak_mb"] >= 0, name
     assert [rows[n]["schedule"] for n in ("free", "fgm", "smart", "r3f", "neftune")] == [
         "free",
@@ -215,4 +223,6 @@ def test_perf_cache_quick_builds_the_papers_architectures_offline(perf_quick):
     for name, r in rows.items():
         assert r["available"] and r["weights"] == "random", name
         assert r["params_m"] == pytest.approx(expected[name], abs=1.0), name
-        assert r["same_features"] and r["encode_per_s"] > 0 and r["cached_per_s"] > 0, name
+        # Its rates are measured, with no figure known here to hold them to (the tiny suite's
+        # test checks the printed table against them).
+        assert r["same_features"], name

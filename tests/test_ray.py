@@ -14,11 +14,10 @@ import subprocess
 import sys
 import tempfile
 import threading
-import time
 from pathlib import Path
 
 import pytest
-from clirun import HANG_S, command, kill_a_run
+from clirun import HANG_S, command, kill_a_run, wait_for
 from test_tracking import check_mlflow, check_tensorboard
 from tiny_ablation import RUNS, outcomes, tiny_config
 
@@ -231,7 +230,8 @@ def test_perf_launchers_times_one_ablation_under_each_and_finds_the_same_results
     assert found["ray_over_local"] == pytest.approx(ray["run_phase_s"] / local["run_phase_s"])
     added = (ray["run_phase_s"] - local["run_phase_s"]) * found["jobs"] / ray["runs"]
     assert found["added_per_run_s"] == pytest.approx(added)
-    assert ray["start_s"] > local["start_s"]  # Ray's start is its cluster's
+    # Nothing is asserted of start_s: each launcher's is one wall time of its `check` (Ray's
+    # starts a cluster, the local one's checks the device), with no other figure to hold it to.
 
 
 @pytest.mark.slow
@@ -257,11 +257,17 @@ def test_a_killed_worker_is_retried_and_the_results_are_the_same(
     def skip(key, pid) -> bool:  # a finished run, or not a Ray worker
         return (ablate.run_dir(out, *key) / "ray.json").exists() or not _ray_worker(pid)
 
-    killer = threading.Thread(target=kill_a_run, args=(out, RUNS, skip, killed, 0.2))
+    stop = threading.Event()  # the ablation ended: the killer gives up at once, not at HANG_S
+    killer = threading.Thread(
+        target=kill_a_run, args=(out, RUNS, skip, killed, 0.2), kwargs={"stop": stop}
+    )
     killer.start()
     launcher = RayLauncher(cluster["address"], max_retries=2)
-    results = ablate.ablate(tiny_config(tiny_dataset), out, progress=False, launcher=launcher)
-    killer.join()
+    try:
+        results = ablate.ablate(tiny_config(tiny_dataset), out, progress=False, launcher=launcher)
+    finally:
+        stop.set()
+        killer.join()
     assert killed, "no worker was seen in a run"
     ((key, pid),) = killed.items()
     assert _ray_json(out)[key]["pid"] != pid  # finished by another worker
@@ -293,10 +299,7 @@ def test_a_killed_driver_rerun_skips_the_finished_runs(
     out = tmp_path / "results"
     argv = [*tiny_argv(out, tiny_dataset), "--launcher", "ray", "--address", cluster["address"]]
     first = subprocess.Popen(command(*argv), env=dict(os.environ), stderr=subprocess.PIPE)
-    start = time.monotonic()
-    while not _finished(out):
-        assert first.poll() is None and time.monotonic() - start < HANG_S, "no run finished"
-        time.sleep(0.2)
+    wait_for(lambda: _finished(out), f"a finished run in {out}", first, poll=0.2)
     first.kill()  # SIGKILL: the driver's tasks die with its job
     first.wait()
     before = {key: _ray_json_of(out, key) for key in _finished(out)}

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import psutil
 import pytest
-from clirun import HANG_S, closed_port, command, dialmat, refused
+from clirun import HANG_S, closed_port, command, dialmat, refused, wait_for
 from test_ray import SocketWatch, _ray_worker, tiny_argv, user_env
 from tiny_ablation import RUNS, outcomes
 
@@ -36,18 +36,19 @@ REFUSED_S = 120
 
 def _wait_for_a_run(out: Path, driver: subprocess.Popen) -> psutil.Process:
     """The Ray worker in one of the ablation's runs (it holds the run folder's lock), once
-    there is one."""
-    deadline = time.monotonic() + HANG_S
-    while time.monotonic() < deadline:
-        assert driver.poll() is None, "the ablation ended before a run was seen under way"
-        for key in RUNS:
-            lock = ablate.run_dir(out, *key) / ".dialmat.lock"
-            with contextlib.suppress(OSError, ValueError, KeyError):
-                pid = json.loads(lock.read_text())["pid"]
-                if _ray_worker(pid):
-                    return psutil.Process(pid)
-        time.sleep(0.2)
-    raise AssertionError("no run started")
+    there is one; failing at once if the driver ends first."""
+    return wait_for(lambda: _a_run_worker(out), f"a Ray worker in a run of {out}", driver, poll=0.2)
+
+
+def _a_run_worker(out: Path) -> psutil.Process | None:
+    """The Ray worker that holds the lock of one of the ablation's runs, if any does now."""
+    for key in RUNS:
+        lock = ablate.run_dir(out, *key) / ".dialmat.lock"
+        with contextlib.suppress(OSError, ValueError, KeyError, psutil.NoSuchProcess):
+            pid = json.loads(lock.read_text())["pid"]
+            if _ray_worker(pid):
+                return psutil.Process(pid)
+    return None
 
 
 def _alive(proc: psutil.Process) -> bool:
@@ -147,10 +148,8 @@ def test_a_folder_left_by_a_driver_killed_with_its_watchdog_goes_with_the_next_r
         driver.wait()
         assert Path(folder, "auth_token").exists()  # nobody left to remove it
         rerun = subprocess.Popen(command(*argv), env=environ, stderr=stderr)
-        deadline = time.monotonic() + HANG_S
-        while Path(folder).exists():
-            assert rerun.poll() is None and time.monotonic() < deadline, f"{folder} stayed"
-            time.sleep(0.2)
+        what = f"{folder} removed by the next run"
+        wait_for(lambda: not Path(folder).exists(), what, rerun, poll=0.2)
         left = [p for p in cluster if _alive(p)] + _marked(folder)
         assert not left, f"alive once its folder had gone: {sorted({p.name() for p in left})}"
         assert rerun.wait(timeout=HANG_S) == 0, (tmp_path / "stderr").read_text()
@@ -209,17 +208,21 @@ def loopback_head(env):
         stderr=subprocess.DEVNULL,
     )
     try:
-        deadline = time.monotonic() + HANG_S
-        while True:
-            assert head.poll() is None and time.monotonic() < deadline, "the head did not start"
-            with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port)):
-                break
-            time.sleep(0.5)
+        wait_for(lambda: _accepts(port), f"the head listening on 127.0.0.1:{port}", head, poll=0.5)
         yield {"address": f"127.0.0.1:{port}", "token": str(Path(folder, "auth_token"))}
     finally:
         head.kill()
         head.wait()
         subprocess.run([sys.executable, "-I", "-c", WATCHDOG, folder], stdin=subprocess.DEVNULL)
+
+
+def _accepts(port: int) -> bool:
+    """Something accepts a connection on 127.0.0.1:`port`."""
+    try:
+        with socket.create_connection(("127.0.0.1", port)):
+            return True
+    except OSError:
+        return False
 
 
 @pytest.mark.slow

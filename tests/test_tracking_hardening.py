@@ -14,12 +14,11 @@ import socket
 import subprocess
 import sys
 import threading
-import time
 import urllib.request
 
 import psutil
 import pytest
-from clirun import HANG_S, closed_port, command, dialmat, refused
+from clirun import HANG_S, closed_port, command, dialmat, refused, wait_for
 
 from benchmarks import ablate
 from benchmarks.tracking import QUIET
@@ -163,11 +162,8 @@ def mlflow_server(tmp_path):
     env = dict(os.environ, **QUIET)
     server = subprocess.Popen(argv, cwd=tmp_path, env=env, start_new_session=True)
     try:
-        start = time.monotonic()
-        while not _answers(f"{uri}/health"):  # a minute on a busy machine
-            assert server.poll() is None, "mlflow server exited"
-            assert time.monotonic() - start < HANG_S, "mlflow server never answered"
-            time.sleep(0.5)
+        health = f"{uri}/health"  # it answers after a minute on a busy machine
+        wait_for(lambda: _answers(health), f"an answer from {health}", server, poll=0.5)
         assert _listening(server) == {"127.0.0.1"}
         yield uri
     finally:
@@ -245,10 +241,7 @@ def _once_logged(argv, env, record, then):
     """`dialmat ARGV` started, and `then(proc)` called once `record`, a run's tracking.json,
     shows an epoch logged; its exit code and stderr."""
     proc = subprocess.Popen(command(*argv), env=env, stderr=subprocess.PIPE, text=True)
-    start = time.monotonic()
-    while _logged(record) < 1:
-        assert proc.poll() is None and time.monotonic() - start < HANG_S, "no epoch logged"
-        time.sleep(0.05)
+    wait_for(lambda: _logged(record) >= 1, f"an epoch logged in {record}", proc)
     then(proc)
     _, err = proc.communicate(timeout=HANG_S)
     return proc.returncode, err
