@@ -56,6 +56,8 @@ plugins:
         python:
           paths: [.]
           options:
+            # encoders re-exports mat.shared.registry's Registry, Entry and errors: load mat too
+            preload_modules: [mat]
             extensions:
               - docs/_ext/doctest_blocks.py:DoctestBlocks  # doctests as pycon blocks
               # a field's comment on its line as its docstring; a dataclass's fields as Args

@@ -27,7 +27,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from encoders.shared.registry import Entry, RegistrationError, Registry, UnknownNameError
+from encoders.plugins import PluginSource
+from mat.shared.registry import Entry, RegistrationError, Registry, UnknownNameError
 from policies.config import PolicyConfig, QuestionerConfig, TrainConfig
 from policies.overrides import ConfigError, apply, check_keys, merge
 from policies.variants import BUILTIN_VARIANTS, make_config
@@ -151,9 +152,13 @@ def _check_preset(entry: Entry) -> None:
 
 PRESETS = Registry(
     "preset",
-    "presets",
-    "benchmarks.hookspecs",
-    ("benchmarks.presets", "benchmarks.kinds.text.presets"),
+    sources=[
+        PluginSource(
+            "presets",
+            "benchmarks.hookspecs",
+            ("benchmarks.presets", "benchmarks.kinds.text.presets"),
+        )
+    ],
     check=_check_preset,
     # optional: how many seeds, and which variants, an ablation runs by default, overrides of
     # the preset's own for some of them (e.g. each method at its own budget), and the arms its

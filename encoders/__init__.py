@@ -31,15 +31,15 @@ _EXPORTS = {
     "encoder_info": "encoders.create",
     "encoder_infos": "encoders.create",
     "list_encoders": "encoders.create",
-    "hookimpl": "encoders.shared.plugins",
-    "hookspec": "encoders.shared.plugins",
-    "load_plugins": "encoders.shared.plugins",
-    "plugin_errors": "encoders.shared.plugins",
-    "plugin_manager": "encoders.shared.plugins",
-    "Entry": "encoders.shared.registry",
-    "RegistrationError": "encoders.shared.registry",
-    "Registry": "encoders.shared.registry",
-    "UnknownNameError": "encoders.shared.registry",
+    "hookimpl": "encoders.plugins",
+    "hookspec": "encoders.plugins",
+    "load_plugins": "encoders.plugins",
+    "plugin_errors": "encoders.plugins",
+    "plugin_manager": "encoders.plugins",
+    "Entry": "mat.shared.registry",
+    "RegistrationError": "mat.shared.registry",
+    "Registry": "mat.shared.registry",
+    "UnknownNameError": "mat.shared.registry",
     "WeightsNotFoundError": "encoders.weights",
 }
 __all__ = [  # the names of _EXPORTS, written out for tools that read them statically
@@ -96,12 +96,12 @@ if TYPE_CHECKING:  # for type checkers and IDEs, which do not run __getattr__
         encoder_infos,
         list_encoders,
     )
-    from encoders.shared.plugins import (
+    from encoders.plugins import (
         hookimpl,
         hookspec,
         load_plugins,
         plugin_errors,
         plugin_manager,
     )
-    from encoders.shared.registry import Entry, RegistrationError, Registry, UnknownNameError
     from encoders.weights import WeightsNotFoundError
+    from mat.shared.registry import Entry, RegistrationError, Registry, UnknownNameError

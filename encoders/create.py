@@ -11,7 +11,8 @@ import inspect
 from typing import Any
 
 from encoders.base import MODALITIES, Encoder
-from encoders.shared.registry import (
+from encoders.plugins import PluginSource
+from mat.shared.registry import (
     Entry,
     RegistrationError,
     Registry,
@@ -46,9 +47,7 @@ def _check(entry: Entry) -> None:
 
 ENCODERS = Registry(
     "encoder",
-    "encoders",
-    "encoders.hookspecs",
-    DEFAULT_PLUGINS,
+    sources=[PluginSource("encoders", "encoders.hookspecs", DEFAULT_PLUGINS)],
     check=_check,
     info={"modality": None},  # required: "text" or "image" (checked)
     errors=(EncoderRegistrationError, UnknownEncoderError),

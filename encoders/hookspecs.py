@@ -1,7 +1,7 @@
 """The encoder hook: plugins hand over names and factories, so listing never builds a model."""
 
-from encoders.shared.plugins import hookimpl as hookimpl
-from encoders.shared.plugins import hookspec
+from encoders.plugins import hookimpl as hookimpl
+from encoders.plugins import hookspec
 
 
 @hookspec

@@ -7,6 +7,11 @@ from mat.config import MomentConfig as MomentConfig
 from mat.consistency import symmetric_kl as symmetric_kl
 from mat.freelb import FreeLB as FreeLB
 from mat.freelb import FreeLBConfig as FreeLBConfig
+from mat.methods import create_perturbation as create_perturbation
+from mat.methods import get_method as get_method
+from mat.methods import list_perturbations as list_perturbations
+from mat.methods import register_perturbation as register_perturbation
+from mat.methods import unregister_perturbation as unregister_perturbation
 from mat.moment import MomentPerturbation as MomentPerturbation
 from mat.neftune import NEFTune as NEFTune
 from mat.neftune import NEFTuneConfig as NEFTuneConfig
@@ -17,11 +22,6 @@ from mat.pgd import FGMConfig as FGMConfig
 from mat.pgd import PGDConfig as PGDConfig
 from mat.r3f import R3F as R3F
 from mat.r3f import R3FConfig as R3FConfig
-from mat.registry import create_perturbation as create_perturbation
-from mat.registry import get_method as get_method
-from mat.registry import list_perturbations as list_perturbations
-from mat.registry import register_perturbation as register_perturbation
-from mat.registry import unregister_perturbation as unregister_perturbation
 from mat.schedule import ASCENT as ASCENT
 from mat.schedule import FREE as FREE
 from mat.schedule import NOISE as NOISE

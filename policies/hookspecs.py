@@ -4,8 +4,8 @@ A plugin marks its implementation with this package's `hookimpl`.
 """
 
 # dialmat's one pair of markers (project "dialmat"), exported here for this package's plugins
-from encoders.shared.plugins import hookimpl as hookimpl
-from encoders.shared.plugins import hookspec
+from encoders.plugins import hookimpl as hookimpl
+from encoders.plugins import hookspec
 
 
 @hookspec

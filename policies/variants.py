@@ -31,7 +31,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from encoders.shared.registry import Entry, RegistrationError, Registry, UnknownNameError
+from encoders.plugins import PluginSource
+from mat.shared.registry import Entry, RegistrationError, Registry, UnknownNameError
 from policies.config import PolicyConfig
 from policies.hookspecs import hookimpl
 from policies.overrides import apply, check_keys
@@ -156,9 +157,7 @@ def _check(entry: Entry) -> None:
 
 VARIANTS = Registry(
     "policy variant",
-    "policies",
-    "policies.hookspecs",
-    ("policies.variants",),
+    sources=[PluginSource("policies", "policies.hookspecs", ("policies.variants",))],
     check=_check,
     info={"label": None, "paper": None},  # optional: the Table 1 row (None: the name), numbers
     errors=(VariantRegistrationError, UnknownVariantError),

@@ -231,7 +231,7 @@ def test_an_ablation_runs_its_presets_variants_unless_told(register_plugin):
     import benchmarks
     from benchmarks.cli.ablate import _variants
     from benchmarks.config import preset_info
-    from encoders.shared.registry import UnknownNameError
+    from mat.shared.registry import UnknownNameError
     from policies.variants import BUILTIN_VARIANTS, PAPER_VARIANTS
 
     table1 = ("baseline", "dialmat-no-mat", "dialmat-clip-text", "dialmat-mat-action", "dialmat")

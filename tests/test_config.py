@@ -320,7 +320,7 @@ def test_a_presets_arms_give_one_variant_its_own_overrides(register_plugin):
     --set (which still wins); arms for a variant the preset does not run are refused."""
     import benchmarks
     from benchmarks.config import preset_info
-    from encoders.shared.registry import UnknownNameError
+    from mat.shared.registry import UnknownNameError
 
     class Arms:
         @benchmarks.hookimpl

@@ -31,7 +31,7 @@ from mat.integrations.transformers import (
     attach,
     input_embeddings,
 )
-from mat.registry import UnknownPerturbation
+from mat.methods import UnknownPerturbation
 
 PAD = 0
 # A test config per built-in: perturbations small next to BERT's embeddings (entries ~0.02),

@@ -148,11 +148,11 @@ def test_mat_needs_torch_alone():
 
 
 def test_the_shared_infrastructure_imports_no_torch():
-    """`mat.shared` (atomic writes, lazy exports), the plugin manager and the progress bars:
-    what a CLI that only lists or reports imports, so it starts without torch."""
+    """`mat.shared` (the registry, atomic writes, lazy exports), the plugin manager and the
+    progress bars: what a CLI that only lists or reports imports, so it starts without torch."""
     shared = sorted(f"mat.shared.{p.stem}" for p in (ROOT / "mat" / "shared").glob("[a-z]*.py"))
-    assert {"mat.shared.atomic", "mat.shared.lazy"} <= set(shared)
-    names = [*shared, "encoders.shared.plugins", "encoders.shared.registry", "encoders.progress"]
+    assert {"mat.shared.atomic", "mat.shared.lazy", "mat.shared.registry"} <= set(shared)
+    names = [*shared, "encoders.plugins", "encoders.progress"]
     code = (
         f"import sys\nimport {', '.join(names)}\n"
         "print(sorted(m for m in ('torch', 'numpy', 'transformers') if m in sys.modules))"

@@ -62,7 +62,7 @@ def test_a_duplicate_name_names_both_plugins(register_plugin):
             register("tiny-resnet", lambda pretrained=False: None, modality="image")
 
     register_plugin(Clash(), "clash")
-    # The third party yields (pluggy called it first) and every other name still works.
+    # The third party yields (built-ins register first) and every other name still works.
     with pytest.warns(UserWarning, match="'tiny-resnet' is registered twice") as caught:
         names = encoders.list_encoders()
     message = str(caught[0].message)
@@ -478,26 +478,6 @@ print(json.dumps({{"passes": stats.passes, "kl": stats.kl is not None,
 """
     got = run_installed(installed, code)
     assert got == {"passes": 3, "kl": True, "norm": pytest.approx(0.1, rel=1e-4), "schedule": "vat"}
-
-
-@pytest.mark.parametrize(
-    "name, names",
-    [
-        ("freelbb", ["freelb", "pgd", "moment"]),
-        ("zzz", ["a", "b"]),
-        ("tiny-resnt", ["tiny-resnet"]),
-    ],
-)
-def test_an_unknown_name_is_worded_one_way_by_every_registry(name, names):
-    """mat's registry and the shared one cannot import each other's code, so each words the
-    error itself: held here to one format, lm-eval's."""
-    from encoders.shared.registry import unknown_name as shared
-    from mat.registry import unknown_name as of_mat
-
-    close = [n for n in names if n.startswith(name[:3])]
-    hint = f" Did you mean: {', '.join(close)}?" if close else ""
-    expected = f"Unknown thing {name!r}.{hint} Available: {', '.join(sorted(names))}"
-    assert of_mat("thing", name, names) == shared("thing", name, names) == expected
 
 
 @pytest.mark.slow  # pip-installs a distribution, and runs an ablation in its own process

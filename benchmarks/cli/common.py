@@ -88,7 +88,7 @@ def user_errors() -> tuple[type[Exception], ...]:
     caught, so that --help stays fast.)"""
     from benchmarks.ablate import RunFailedError
     from benchmarks.lock import FolderLockedError
-    from encoders.shared.registry import UnknownNameError
+    from mat.shared.registry import UnknownNameError
     from policies.train import NonFiniteLossError
 
     return (
@@ -188,7 +188,7 @@ def given_names(option: str, text: str | None, what: str) -> list[str] | None:
 def check_references(refs: Sequence[str], arms: Sequence[str]) -> None:
     """--compare-to: every reference must be an arm of the ablation (with did-you-mean), or its
     paired table would silently be left out."""
-    from encoders.shared.registry import unknown_name
+    from mat.shared.registry import unknown_name
 
     for ref in refs:
         if ref not in arms:

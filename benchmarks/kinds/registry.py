@@ -13,7 +13,8 @@ from __future__ import annotations
 from typing import Any
 
 from benchmarks.kinds.base import RunKind
-from encoders.shared.registry import Entry, RegistrationError, Registry, UnknownNameError
+from encoders.plugins import PluginSource
+from mat.shared.registry import Entry, RegistrationError, Registry, UnknownNameError
 
 DEFAULT = "embodied"  # a preset's kind unless it says, and a results.json's that does not
 
@@ -33,9 +34,13 @@ def _check(entry: Entry) -> None:
 
 KINDS = Registry(
     "kind",
-    "kinds",
-    "benchmarks.kinds.hookspecs",
-    ("benchmarks.kinds.embodied", "benchmarks.kinds.text"),
+    sources=[
+        PluginSource(
+            "kinds",
+            "benchmarks.kinds.hookspecs",
+            ("benchmarks.kinds.embodied", "benchmarks.kinds.text"),
+        )
+    ],
     check=_check,
     errors=(KindRegistrationError, UnknownKindError),
 )

@@ -7,7 +7,8 @@ installed distribution's `dialmat.tasks` entry point, the same way.
 from __future__ import annotations
 
 from benchmarks.tasks.base import Task
-from encoders.shared.registry import (
+from encoders.plugins import PluginSource
+from mat.shared.registry import (
     Entry,
     RegistrationError,
     Registry,
@@ -34,9 +35,7 @@ class UnknownTaskError(UnknownNameError):
 
 TASKS = Registry(
     "task",
-    "tasks",
-    "benchmarks.tasks.hookspecs",
-    DEFAULT_PLUGINS,
+    sources=[PluginSource("tasks", "benchmarks.tasks.hookspecs", DEFAULT_PLUGINS)],
     check=require_callable,
     errors=(TaskRegistrationError, UnknownTaskError),
 )

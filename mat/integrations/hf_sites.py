@@ -11,8 +11,8 @@ from typing import Any, cast
 
 from torch import nn
 
+from mat.methods import create_perturbation, get_method
 from mat.perturbation import Perturbation
-from mat.registry import create_perturbation, get_method
 
 DEFAULT_SITE = "input_embeddings"  # the site name `attach` and the trainer use by default
 # What a method named without perturbation_config gets: 5% of each sample's clean embedding

@@ -1,11 +1,10 @@
 """Perturbation methods by name: `create_perturbation("freelb", module, adv_lr=0.1)`.
 
-The built-ins are registered here; `register_perturbation` adds one in-process. Third-party
-methods come from pluggy plugins in the entry-point group `dialmat.perturbations`, through the
-same plugin manager as encoders (`encoders.perturbations`): that layer hands mat a *source* of
-extra names when it is imported (`policies` looks methods up through it), so `mat` itself needs
-torch alone. This is the one registry of methods: every lookup, the plugin layer's included,
-ends in `get_method` here.
+The one registry of methods, `METHODS`: an instance of the one `Registry` class
+(`mat.shared.registry`), holding mat's built-ins and those `register_perturbation` adds in-process.
+Third-party methods come from pluggy plugins in the entry-point group `dialmat.perturbations`:
+importing `encoders.perturbations` (`policies` looks methods up through it) adds the plugin
+manager as a source of this same registry, so `mat` itself needs torch alone.
 
 >>> list_perturbations()[:4]
 ['fgm', 'freelb', 'moment', 'neftune']
@@ -17,10 +16,9 @@ ends in `get_method` here.
 
 from __future__ import annotations
 
-import difflib
 import importlib.metadata
-from collections.abc import Callable, Collection, Mapping
-from dataclasses import dataclass
+import inspect
+from collections.abc import Callable
 from typing import Any
 
 from torch import nn
@@ -31,26 +29,32 @@ from mat.neftune import NEFTune
 from mat.perturbation import Perturbation
 from mat.pgd import FGM, PGD
 from mat.r3f import R3F
+from mat.shared.registry import Entry, RegistrationError, Registry, UnknownNameError
 from mat.smart import SMART
 
 ENTRY_POINT_GROUP = "dialmat.perturbations"  # where encoders.perturbations finds plugins
 
 
-class UnknownPerturbation(KeyError):
+class MethodRegistrationError(RegistrationError):
+    """A method registered wrongly (a built-in's name, a class with abstract methods left)."""
+
+
+class UnknownPerturbation(UnknownNameError):
     """A method name nothing registered."""
 
-    def __str__(self) -> str:  # KeyError would quote the whole message
-        return str(self.args[0])
 
+class Method(Entry):
+    """One registered method: its `factory` `(module, *, seed, name, **config) -> Perturbation`
+    (the entry's value) and its `source`: "mat" for the built-ins, "register_perturbation" for
+    one added in-process, else the plugin that registered it."""
 
-@dataclass(frozen=True)
-class Method:
-    """One registered method: a factory `(module, *, seed, name, **config) -> Perturbation`."""
+    @property
+    def factory(self) -> Callable[..., Perturbation]:
+        return self.value
 
-    name: str
-    factory: Callable[..., Perturbation]
-    description: str = ""
-    source: str = "mat"  # "mat" for the built-ins, else the plugin that registered it
+    @property
+    def source(self) -> str:
+        return self.plugin
 
     @property
     def schedule(self) -> str:
@@ -73,21 +77,37 @@ class RandomDirection(MomentPerturbation):
         super().__init__(module, direction="random", **config)
 
 
+def _check(entry: Entry) -> None:
+    if not callable(entry.value):
+        raise TypeError(f"its factory must be callable, got {entry.value!r}")
+    if entry.name in BUILTINS and entry.plugin != "mat":
+        raise ValueError(f"{entry.name!r} is a built-in method of mat; pick another name")
+    missing = sorted(getattr(entry.value, "__abstractmethods__", ()))
+    if inspect.isclass(entry.value) and missing:  # it would fail only when a run builds it
+        raise TypeError(
+            f"its class {entry.value.__name__} does not implement {', '.join(missing)} "
+            "(mat.Perturbation's abstract methods)"
+        )
+
+
+METHODS = Registry(
+    "perturbation",
+    check=_check,
+    errors=(MethodRegistrationError, UnknownPerturbation),
+    entry=Method,
+)
 BUILTINS = {
-    m.name: m
-    for m in (
-        Method("moment", MomentPerturbation, "MAT: moment-based adversarial steps (the paper)"),
-        Method("freelb", FreeLB, "FreeLB: K ascent passes from a random start (Zhu et al. 2020)"),
-        Method("pgd", PGD, "PGD: signed or L2-normalised projected ascent"),
-        Method("fgm", FGM, "FGM: one L2-normalised step of length eps (K=2)"),
-        Method("smart", SMART, "SMART/ALUM: one step on the KL to the clean logits (Jiang 2020)"),
-        Method("r3f", R3F, "R3F: noise and a symmetric KL to the clean logits (Aghajanyan 2021)"),
-        Method("neftune", NEFTune, "NEFTune: uniform noise alpha/sqrt(L*d) (Jain et al. 2024)"),
-        Method("random", RandomDirection, "MAT's norms along random directions (a control)"),
-    )
+    "moment": (MomentPerturbation, "MAT: moment-based adversarial steps (the paper)"),
+    "freelb": (FreeLB, "FreeLB: K ascent passes from a random start (Zhu et al. 2020)"),
+    "pgd": (PGD, "PGD: signed or L2-normalised projected ascent"),
+    "fgm": (FGM, "FGM: one L2-normalised step of length eps (K=2)"),
+    "smart": (SMART, "SMART/ALUM: one step on the KL to the clean logits (Jiang 2020)"),
+    "r3f": (R3F, "R3F: noise and a symmetric KL to the clean logits (Aghajanyan 2021)"),
+    "neftune": (NEFTune, "NEFTune: uniform noise alpha/sqrt(L*d) (Jain et al. 2024)"),
+    "random": (RandomDirection, "MAT's norms along random directions (a control)"),
 }
-_registered: dict[str, Method] = {}
-_sources: list[Callable[[], Mapping[str, Method]]] = []
+for _name, (_factory, _description) in BUILTINS.items():
+    METHODS.register(_name, _factory, description=_description, plugin="mat")
 
 
 def register_perturbation(
@@ -96,54 +116,38 @@ def register_perturbation(
     """Add a method under `name`, for this process (plugins use the entry-point group)."""
     if not callable(factory):
         raise TypeError(f"perturbation {name!r}: factory must be callable, got {factory!r}")
-    if name in _methods():
+    if name in METHODS.names():
         raise ValueError(f"perturbation {name!r} is registered already; pick another name")
-    _registered[name] = Method(name, factory, description, source="register_perturbation")
+    METHODS.register(name, factory, description=description, plugin="register_perturbation")
 
 
 def unregister_perturbation(name: str) -> None:
     """Remove a method `register_perturbation` added (built-ins and plugins' stay)."""
-    if name not in _registered:
+    if name not in METHODS.names() or METHODS.get(name).plugin != "register_perturbation":
         raise KeyError(f"perturbation {name!r} was not added by register_perturbation")
-    del _registered[name]
-
-
-def add_source(source: Callable[[], Mapping[str, Method]]) -> None:
-    """Let `source()` add methods (the plugin layer does, once); it is asked on each lookup."""
-    if source not in _sources:
-        _sources.append(source)
+    METHODS.unregister(name)
 
 
 def list_perturbations() -> list[str]:
     """Every method's name, sorted: the built-ins, registered ones and plugins'."""
-    return sorted(_methods())
+    return METHODS.names()
 
 
 def get_method(name: str) -> Method:
     """The registration of `name`; an unknown one names close matches and every method."""
-    methods = _methods()
-    if name not in methods:
-        raise UnknownPerturbation(unknown_name("perturbation", name, methods) + _unloaded_plugins())
-    return methods[name]
-
-
-def unknown_name(kind: str, name: str, names: Collection[str]) -> str:
-    """The one wording of an unknown name in dialmat, lm-eval's; `encoders.shared.registry`
-    words its registries' (encoders, tasks, variants, presets) the same way, and a test holds
-    the two to it (mat cannot import that torch-free layer's code, nor it mat's).
-
-    >>> unknown_name("perturbation", "freelbb", ["freelb", "pgd"])
-    "Unknown perturbation 'freelbb'. Did you mean: freelb? Available: freelb, pgd"
-    """
-    close = difflib.get_close_matches(name, list(names), n=3, cutoff=0.5)
-    hint = f" Did you mean: {', '.join(close)}?" if close else ""
-    return f"Unknown {kind} {name!r}.{hint} Available: {', '.join(sorted(names))}"
+    try:
+        return METHODS.get(name)  # type: ignore[return-value]
+    except UnknownPerturbation as exc:
+        hint = _unloaded_plugins()
+        if not hint:
+            raise
+        raise UnknownPerturbation(f"{exc}{hint}") from None
 
 
 def _unloaded_plugins() -> str:
     """A hint when plugin distributions are installed but the layer that loads them is not
     (mat needs torch alone, so it reads no entry points itself)."""
-    if _sources:
+    if METHODS.sources:
         return ""
     try:
         found = importlib.metadata.entry_points(group=ENTRY_POINT_GROUP)
@@ -171,11 +175,3 @@ def create_perturbation(
             f"not a mat.Perturbation"
         )
     return pert
-
-
-def _methods() -> dict[str, Method]:
-    found = {**BUILTINS, **_registered}
-    for source in _sources:
-        for name, method in source().items():
-            found.setdefault(name, method)  # the plugin layer reports clashes itself
-    return found

@@ -1,9 +1,12 @@
-"""The one pluggy plugin manager of dialmat: built-ins and entry points, loaded lazily.
+"""The one pluggy plugin manager of dialmat: built-ins and entry points, loaded lazily, and the
+source it offers each `mat.shared.registry.Registry` (encoders, methods, tasks, policy variants,
+presets, kinds of run).
 
-Each `encoders.shared.registry.Registry` (encoders, tasks, policy variants, presets) adds its
-hook spec, its entry-point group (`dialmat.encoders`, ...) and its built-in plugins here the first
-time it is read; built-ins are registered through the same hook as third-party plugins. Loading
-happens on first use, once per new group. Environment switches (as pytest and llm have):
+A registry's `PluginSource(plural, hookspecs, defaults)` adds its hook spec
+(`register_<plural>`, in the module `hookspecs`), its entry-point group (`dialmat.<plural>`) and
+its built-in plugins here the first time the registry is read; built-ins are registered through
+the same hook as third-party plugins. Loading happens on first use, once per new group.
+Environment switches (as pytest and llm have):
 
 - `DIALMAT_DISABLE_PLUGIN_AUTOLOAD=1`: load no entry-point plugins (built-ins still load);
 - `DIALMAT_LOAD_PLUGINS=a,b`: load only the entry-point plugins named a and b ('' for none).
@@ -11,7 +14,19 @@ happens on first use, once per new group. Environment switches (as pytest and ll
 A plugin that fails to import, raises in its hook, or registers wrongly (a name taken, a bad
 value) is reported by plugin and distribution name, with its error, and skipped; the others
 still load. `plugin_errors()` lists the failures. A built-in's failure, or that of a plugin
-`DIALMAT_LOAD_PLUGINS` names, is an error instead.
+`DIALMAT_LOAD_PLUGINS` names, is an error instead; and those plugins register first, so a
+built-in never yields its name to a third party's.
+
+This is `encoders`' because `encoders` is the lowest package that may use pluggy (`mat` needs
+torch alone); it imports no torch.
+
+>>> from encoders.create import ENCODERS
+>>> source = ENCODERS.sources[0]
+>>> source.hook, source.group
+('register_encoders', 'dialmat.encoders')
+>>> entry = ENCODERS.get("tiny-resnet")
+>>> entry.plugin, entry.modality
+('encoders.resnet', 'image')
 """
 
 from __future__ import annotations
@@ -19,10 +34,15 @@ from __future__ import annotations
 import importlib
 import os
 import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
 from importlib import metadata
 from types import ModuleType
+from typing import Any
 
 import pluggy
+
+from mat.shared.registry import Register, RegistrationError
 
 PROJECT = "dialmat"
 
@@ -125,22 +145,56 @@ def plugin_errors() -> list[str]:
     return list(plugin_manager().errors)
 
 
-def call_register_hook(hook: str, make_register, reraise: type[Exception]) -> None:
-    """Call every plugin's `hook(register)`, with `make_register(plugin, distribution)` handing
-    each its own `register`; a plugin that raises is reported and skipped (its `reraise`
-    errors, which are the registering code's own, propagate)."""
-    load_plugins()
-    pm = plugin_manager()
-    for impl in getattr(pm.hook, hook).get_hookimpls():
-        plugin_name = pm.get_name(impl.plugin) or repr(impl.plugin)
-        dist = pm.distributions.get(plugin_name)
+@dataclass(frozen=True)
+class PluginSource:
+    """A registry's source: every plugin's `register_<plural>(register)` hook, whose spec is in
+    the module `hookspecs`, third parties' declared in the entry-point group `dialmat.<plural>`;
+    `defaults` are the built-in plugins (module names)."""
+
+    plural: str
+    hookspecs: str
+    defaults: tuple[str, ...] = ()
+
+    @property
+    def hook(self) -> str:
+        return f"register_{self.plural}"
+
+    @property
+    def group(self) -> str:
+        return f"dialmat.{self.plural}"
+
+    def __call__(self, register: Register) -> None:
+        """Hand each plugin's hook its own `register`; a plugin that raises, or registers
+        wrongly, is reported and skipped, unless it must load (then the error propagates)."""
+        add_hookspecs(importlib.import_module(self.hookspecs), self.group, self.defaults)
+        load_plugins()
+        pm = plugin_manager()
+        impls = getattr(pm.hook, self.hook).get_hookimpls()
+        named = [(pm.get_name(impl.plugin) or repr(impl.plugin), impl) for impl in impls]
+        # Those that must load first (a stable sort): a built-in never yields to a third party.
+        for plugin_name, impl in sorted(named, key=lambda pair: not must_load(pair[0])):
+            dist = pm.distributions.get(plugin_name)
+            try:
+                impl.function(_register_of(register, plugin_name, dist))
+            except RegistrationError:  # refused, and the plugin must load: an error
+                raise
+            except Exception as exc:  # report the plugin, keep the others
+                where = f" from distribution {dist!r}" if dist else ""
+                report(
+                    f"dialmat plugin {plugin_name!r}{where} failed in {self.hook}: "
+                    f"{type(exc).__name__}: {exc}"
+                )
+
+
+def _register_of(register: Register, plugin: str, dist: str | None) -> Callable[..., None]:
+    """The `register(name, value, description=..., **info)` one plugin's hook is handed."""
+
+    def plugin_register(name: str, value: Any, *, description: str = "", **info: Any) -> None:
         try:
-            impl.function(make_register(plugin_name, dist))
-        except reraise:
-            raise
-        except Exception as exc:  # report the plugin, keep the others
-            where = f" from distribution {dist!r}" if dist else ""
-            report(
-                f"dialmat plugin {plugin_name!r}{where} failed in {hook}: "
-                f"{type(exc).__name__}: {exc}"
-            )
+            register(name, value, description=description, plugin=plugin, distribution=dist, **info)
+        except RegistrationError as exc:
+            if must_load(plugin):
+                raise
+            report(f"{exc} (skipped)")
+
+    return plugin_register
