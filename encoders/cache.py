@@ -23,7 +23,7 @@ import torch
 
 from encoders.base import Encoder
 from encoders.progress import progress_bar
-from mat.shared.atomic import atomic_open, sha256_file, temp_dir
+from mat.shared.atomic import atomic_dir, atomic_open, sha256_file
 
 
 @dataclass
@@ -115,9 +115,8 @@ class FeatureCache:
         return None
 
     def _write(self, path: Path, arrays: dict, encoder: Encoder, data_fp: str, count: int) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = temp_dir(path.parent, ".tmp-")
-        try:
+        # keep_existing: another process that finished the same entry first keeps its own
+        with atomic_dir(path, prefix=".tmp-", keep_existing=True) as tmp:
             files = {}
             for key, arr in arrays.items():
                 file = tmp / f"{key}.npy"
@@ -136,13 +135,6 @@ class FeatureCache:
                 "files": files,
             }
             (tmp / "meta.json").write_text(json.dumps(meta, indent=2))
-            try:
-                os.replace(tmp, path)
-            except OSError:  # another process finished the same entry first: keep theirs
-                if not path.exists():
-                    raise
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
 
     def _open(self, path: Path, hit: bool) -> CachedFeatures:
         def load(key: str) -> np.ndarray | None:

@@ -9,7 +9,7 @@ from benchmarks.tasks.dialgrid.config import DialGridConfig, SplitSpec
 from benchmarks.tasks.dialgrid.generate import generate
 from encoders import create_encoder
 from encoders.cache import FeatureCache
-from mat.shared.atomic import atomic_write_json, atomic_write_text, temp_dir
+from mat.shared.atomic import atomic_dir, atomic_write_json, atomic_write_text, temp_dir
 
 
 @pytest.fixture
@@ -56,3 +56,25 @@ def test_atomic_write_leaves_the_old_file_on_failure(tmp_path):
         atomic_write_text(path, 123)  # fails while writing
     assert path.read_text() == "old"
     assert [p.name for p in tmp_path.iterdir()] == ["a.txt"]  # no temporary file left behind
+
+
+def test_an_atomic_folder_appears_whole_or_not_at_all(tmp_path):
+    with pytest.raises(RuntimeError), atomic_dir(tmp_path / "entry") as tmp:
+        (tmp / "a.npy").write_bytes(b"half")
+        raise RuntimeError("killed midway")
+    assert list(tmp_path.iterdir()) == []  # neither the folder nor its temporary one
+    with atomic_dir(tmp_path / "entry") as tmp:
+        (tmp / "a.npy").write_bytes(b"whole")
+    assert [p.name for p in tmp_path.iterdir()] == ["entry"]
+    assert (tmp_path / "entry" / "a.npy").read_bytes() == b"whole"
+
+
+def test_an_atomic_folder_another_writer_finished_first_is_kept_only_when_asked(tmp_path):
+    (tmp_path / "entry").mkdir()
+    (tmp_path / "entry" / "theirs").write_text("first")
+    with atomic_dir(tmp_path / "entry", keep_existing=True) as tmp:
+        (tmp / "ours").write_text("second")
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["entry", "theirs"]
+    with pytest.raises(OSError), atomic_dir(tmp_path / "entry") as tmp:
+        (tmp / "ours").write_text("second")  # a folder with files is not replaced
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["entry", "theirs"]

@@ -83,6 +83,7 @@ from mat.integrations.hf_sites import (  # re-exported: this module is the publi
 )
 from mat.perturbation import Perturbation
 from mat.schedule import Schedule
+from mat.shared.atomic import atomic_open
 from mat.trainer import AdversarialTrainer, StepStats
 
 __all__ = [
@@ -300,22 +301,13 @@ class AdversarialTrainingMixin(_TrainerBase):
         super()._save_rng_state(output_dir)
         state = {name: pert.state_dict() for name, pert in self.sites.items()}
         path = os.path.join(output_dir, self._state_file())
-        tmp = f"{path}.tmp-{os.getpid()}"
         # To memory, then written: torch's writer turns a refused write (a full disk) into a
-        # RuntimeError naming neither file nor cause, where Python's write raises the OSError.
+        # RuntimeError naming neither file nor cause, where Python's write raises the OSError
+        # (atomic_open names the file). Atomic: a killed save leaves the old file or none.
         buffer = io.BytesIO()
         torch.save(state, buffer)
-        try:
-            with open(tmp, "wb") as f:
-                f.write(buffer.getbuffer())
-            os.replace(tmp, path)  # atomic: a killed save leaves the old file or none
-        except OSError as exc:
-            if exc.filename is None:  # a failed write names no file: name the one being saved
-                raise OSError(exc.errno, exc.strerror, path) from exc
-            raise
-        finally:
-            if os.path.exists(tmp):
-                os.remove(tmp)
+        with atomic_open(path, "wb") as f:
+            f.write(buffer.getbuffer())
 
     def _load_sites(self, checkpoint: str) -> None:
         path = os.path.join(checkpoint, self._state_file())

@@ -1,5 +1,5 @@
-"""Atomic file writes (every file this project writes is written through these), and the
-checksum that verifies a written file.
+"""Atomic writes of files and folders (every file and folder this project writes is written
+through these), and the checksum that verifies a written file.
 
 `tempfile` makes its files 0600 and its folders 0700 (private, as a temporary file should be);
 a file renamed into place keeps that mode, which would leave results unreadable by teammates.
@@ -13,6 +13,7 @@ import contextlib
 import hashlib
 import json
 import os
+import shutil
 import tempfile
 import warnings
 from collections.abc import Iterator
@@ -49,6 +50,36 @@ def atomic_open(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+@contextlib.contextmanager
+def atomic_dir(
+    path: str | os.PathLike, *, prefix: str | None = None, keep_existing: bool = False
+) -> Iterator[Path]:
+    """A new folder to fill, renamed to `path` when the block ends without an exception (a
+    reader sees the folder whole or not at all), and removed otherwise. `prefix`: the temporary
+    folder's, beside `path` (`.NAME.` unless given); `keep_existing`: when `path` exists by then
+    (another process finished the same folder first), keep it and drop this one.
+
+    >>> import tempfile, pathlib
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "entry"
+    >>> with atomic_dir(p) as tmp:
+    ...     _ = (tmp / "a.txt").write_text("a")
+    >>> sorted(f.name for f in p.parent.iterdir()), (p / "a.txt").read_text()
+    (['entry'], 'a')
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temp_dir(path.parent, f".{path.name}." if prefix is None else prefix)
+    try:
+        yield tmp
+        try:
+            os.replace(tmp, path)
+        except OSError:
+            if not (keep_existing and path.exists()):
+                raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def temp_dir(parent: str | os.PathLike, prefix: str) -> Path:

@@ -23,7 +23,7 @@ import torch
 
 from benchmarks.kinds.text.config import TextRunConfig
 from benchmarks.lock import folder_lock
-from mat.shared.atomic import atomic_write_json, atomic_write_text, read_json
+from mat.shared.atomic import atomic_dir, atomic_write_json, atomic_write_text, read_json
 from policies.overrides import ConfigError, differences, from_data, to_data
 
 FORMAT = 1  # of a text run's run.json
@@ -51,12 +51,12 @@ def train(config: TextRunConfig, out: str | Path, progress: bool = False, device
         trainer = _trainer(config, model, tokenizer, examples, out / "trainer", progress, device)
         with _quiet_transformers():  # its "mtime may not be reliable", on every resume
             trainer.train(resume_from_checkpoint=_last_checkpoint(out / "trainer"))
-        staging = out / "model.partial"
-        shutil.rmtree(staging, ignore_errors=True)
-        trainer.save_model(str(staging))
-        tokenizer.save_pretrained(str(staging))
-        shutil.rmtree(out / "model", ignore_errors=True)
-        staging.rename(out / "model")
+        for killed in out.glob(".model.*"):  # a save that was killed midway
+            shutil.rmtree(killed, ignore_errors=True)
+        shutil.rmtree(out / "model", ignore_errors=True)  # saved, then killed before TRAINED
+        with atomic_dir(out / "model") as staging:
+            trainer.save_model(str(staging))
+            tokenizer.save_pretrained(str(staging))
         atomic_write_text(out / "model" / "done", "")
         # the Trainer's log, and a mark that outlives the weights (deleted once evaluated)
         atomic_write_json(out / "history.json", {"log": trainer.state.log_history})

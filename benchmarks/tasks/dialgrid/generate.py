@@ -32,7 +32,7 @@ from benchmarks.tasks.dataset import MANIFEST, PSEUDO_SPLITS, damaged_files, fil
 from benchmarks.tasks.dialgrid.config import LEVELS, DialGridConfig
 from benchmarks.tasks.dialgrid.record import Rejected, record
 from benchmarks.tasks.frames import save_frames
-from mat.shared.atomic import atomic_write_json, temp_dir
+from mat.shared.atomic import atomic_dir, atomic_write_json
 
 FORMAT = 3  # bump when the files change meaning, so older datasets are refused (3: grammar)
 
@@ -287,15 +287,9 @@ def _work(job: Job) -> Outcome:
     except Rejected as exc:
         _mark_rejected(out, job.split, task_id, str(exc), None)
         return Outcome(job, task_id, None, reason=str(exc))
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temp_dir(folder.parent, f".{task_id}.")
-    try:
+    with atomic_dir(folder) as tmp:  # the folder appears complete or not at all
         (tmp / "traj_data.json").write_text(json.dumps(traj, indent=1) + "\n")
         save_frames(tmp / "frames.npz", frames)
-        os.replace(tmp, folder)  # the folder appears complete or not at all
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return _outcome(job, traj)
 
 
