@@ -3,6 +3,8 @@ one package import each other in a circle, and the shared, torch-free infrastruc
 (`mat.shared`, the plugin manager, progress bars) imports no torch."""
 
 import ast
+import importlib
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -183,3 +185,35 @@ def test_mat_reads_its_exports_from_its_stub_on_first_use():
         "False mat.moment True mat.attack mat.schedule True 38",
         "module 'mat' has no attribute 'Momentperturbation'",
     ]
+
+
+# each package's exports, counted by hand from the lists its __init__.py used to write out
+EXPORTS = {"mat": 38, "encoders": 23, "policies": 26}
+
+
+@pytest.mark.parametrize("package", sorted(EXPORTS))
+def test_a_package_lists_its_exports_once_in_its_stub(package):
+    """The stub holds one `from module import name as name` per export and nothing else, and
+    `from package import *` gives exactly those names, each the object its module defines."""
+    stub = ast.parse((ROOT / package / "__init__.pyi").read_text())
+    listed = [(node.module, a.name, a.asname) for node in stub.body for a in node.names]
+    assert all(isinstance(node, ast.ImportFrom) for node in stub.body)
+    assert all(name == alias for _, name, alias in listed)  # a redundant alias: re-exported
+    assert len(listed) == len({name for _, name, _ in listed}) == EXPORTS[package]
+    code = (
+        f"import importlib, json, sys\nfrom {package} import *\nimport {package}\n"
+        f"names = sorted(n for n in dir() if not n.startswith('_') and n not in "
+        f"('importlib', 'json', 'sys', {package!r}))\n"
+        f"print(json.dumps([names, sorted({package}.__all__)]))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    names, exported = json.loads(out.stdout)
+    assert names == exported == sorted(name for _, name, _ in listed)
+    module = importlib.import_module(package)
+    for source, name, _ in listed:
+        if source == package:  # a submodule: `from mat import attack as attack`
+            expected = importlib.import_module(f"{package}.{name}")
+        else:
+            expected = getattr(importlib.import_module(source), name)
+        assert getattr(module, name) is expected, name
