@@ -91,8 +91,9 @@ def metric(reference: dict[str, Any]) -> str:
 
 def rows(points: list[Point], reference: dict[str, Any]) -> list[dict[str, Any]]:
     """Per point: its mean of the sweep's `metric` (`value`) with its interval, its paired
-    difference from the reference arm (`paired.difference`: interval, p and MDE), and its
-    robust accuracy per radius where measured (`robust`: metric -> (mean, interval))."""
+    difference from the reference arm (`paired.difference`: interval, p and MDE), its robust
+    accuracy per radius where measured (`robust`: metric -> (mean, interval)) and that
+    accuracy's paired difference from the reference arm's (`robust_vs_reference`)."""
     ref, name = reference["config"]["variants"][0], metric(reference)
     out = []
     for point in points:
@@ -100,6 +101,11 @@ def rows(points: list[Point], reference: dict[str, Any]) -> list[dict[str, Any]]
         (arm,) = [r for r in report.table_rows(merged) if r["variant"] == point.variant]
         mine, theirs = paired.paired_arrays(merged, point.variant, ref, name)
         robust = {m: (arm[m], arm[m + "_ci"]) for m in report.robust_columns(merged)}
+        robust = {m: v for m, v in robust.items() if v[0] is not None}
+        robust_vs = {
+            m: paired.difference(*paired.paired_arrays(merged, point.variant, ref, m))
+            for m in robust
+        }
         out.append(
             {
                 "method": point.method,
@@ -109,8 +115,9 @@ def rows(points: list[Point], reference: dict[str, Any]) -> list[dict[str, Any]]
                 "metric": name,
                 "value": arm[name],
                 "value_ci": arm[name + "_ci"],
-                "robust": {m: v for m, v in robust.items() if v[0] is not None},
+                "robust": robust,
                 "vs_reference": paired.difference(mine, theirs),
+                "robust_vs_reference": robust_vs,
             }
         )
     return out
@@ -215,17 +222,24 @@ def format_sweep(
     return "\n".join(lines)
 
 
+CONTROL = "random"  # the method drawn in every panel of the frontier: noise of the same size
+
+
 def plot_frontier(
     table: list[dict[str, Any]], reference: dict[str, Any], path: str | Path, robust: str
 ) -> bool:
-    """The trade-off each budget buys, as a PNG: per method a line through its budgets, the
-    sweep's metric (held-out accuracy, SR) against robust accuracy at one radius (`robust`, a
-    metric name such as "rob@0.01"), each point with its two intervals; the reference arm a
-    star with its own. False without matplotlib, or when no point measured `robust`. A point
-    up and to the right of the star is both more robust and better."""
-    points = [row for row in table if robust in row["robust"]]
-    ref = report.table_rows(reference)[0]
-    if not points or ref.get(robust) is None:
+    """The trade-off each budget buys, as a PNG of one panel per method: each budget a point,
+    its paired difference from the reference arm in the sweep's metric (held-out accuracy,
+    SR) against its paired difference in robust accuracy at one radius (`robust`, a metric
+    name such as "rob@0.01"), both with their 95% intervals, the budgets joined in order.
+    The reference arm is the origin; the random control's points (noise of the same size),
+    where the sweep has them, are drawn grey in every other panel. A point above and right of
+    the origin, its intervals clear of the dashed lines, is both more robust and better.
+    Differences, not means: the seeds move every arm together far more than one arm moves
+    from another, so unpaired intervals would hide what the pairs show. False without
+    matplotlib, or when no point measured `robust`."""
+    points = [row for row in table if robust in row["robust_vs_reference"]]
+    if not points:
         return False
     try:
         import matplotlib
@@ -234,38 +248,39 @@ def plot_frontier(
         import matplotlib.pyplot as plt
     except ImportError:
         return False
+    methods = list(dict.fromkeys(row["method"] for row in points))
+    columns = min(4, len(methods))
+    lines = -(-len(methods) // columns)
+    fig, axes = plt.subplots(lines, columns, figsize=(3.2 * columns, 2.9 * lines), sharex=True,
+                             sharey=True, layout="constrained", squeeze=False)  # fmt: skip
+    tab10 = plt.get_cmap("tab10").colors
+    colours = [c for i, c in enumerate(tab10) if i != 7]  # tab10's 8th is the control's grey
+    for i, method in enumerate(methods):
+        ax = axes.flat[i]
+        ax.axhline(0, color="0.5", lw=0.8, ls="--")
+        ax.axvline(0, color="0.5", lw=0.8, ls="--")
+        if method != CONTROL and CONTROL in methods:
+            _frontier_line(ax, points, CONTROL, robust, "0.65", labels=False)
+        _frontier_line(ax, points, method, robust, colours[i % 9], labels=True)
+        ax.plot([0], [0], "*", ms=10, color="k")
+        ax.set_title(method, fontsize=9)
+        ax.grid(alpha=0.3)
+    for ax in axes.flat[len(methods) :]:
+        ax.set_visible(False)
     name = metric(reference)
-    fig, ax = plt.subplots(figsize=(9, 6.5), layout="constrained")
-    colours = plt.get_cmap("tab10")
-    for i, method in enumerate(dict.fromkeys(row["method"] for row in points)):
-        rows = sorted((r for r in points if r["method"] == method), key=lambda r: r["budget"])
-        x = [r["robust"][robust][0] for r in rows]
-        y = [r["value"] for r in rows]
-        xerr = _errors(x, [r["robust"][robust][1] for r in rows])
-        yerr = _errors(y, [r["value_ci"] for r in rows])
-        ax.errorbar(x, y, xerr=xerr, yerr=yerr, fmt="o-", ms=4, lw=1, capsize=2, alpha=0.85,
-                    color=colours(i % 10), label=method)  # fmt: skip
-        for r, xi, yi in zip(rows, x, y):
-            ax.annotate(f"{r['budget']:g}", (xi, yi), fontsize=6, xytext=(3, 3),
-                        textcoords="offset points", color=colours(i % 10))  # fmt: skip
-    rx, ry = ref[robust], ref[name]
-    ax.errorbar([rx], [ry], xerr=_errors([rx], [ref[robust + "_ci"]]),
-                yerr=_errors([ry], [ref[name + "_ci"]]), fmt="*", ms=14, color="k",
-                capsize=3, label=ref["label"])  # fmt: skip
-    ax.axhline(ry, color="0.5", lw=0.8, ls="--")
-    ax.axvline(rx, color="0.5", lw=0.8, ls="--")
-    split = reference["config"]["split"]
-    ax.set_xlabel(
-        f"{report.metric_label(robust)} on {split} (L2 PGD on {kind_of(reference).attacked})"
-    )
-    ax.set_ylabel(f"{report.metric_label(name)} on {split}")
-    ax.set_title(
-        "each method's budgets (labels: a fraction of r): mean over seeds, 95% two-level CI; "
-        "up and right of the star is better on both",
+    ref, split = report.table_rows(reference)[0], reference["config"]["split"]
+    fig.supxlabel(
+        f"{report.metric_label(robust)} - {ref['label']}'s, on {split} "
+        f"(L2 PGD on {kind_of(reference).attacked})",
         fontsize=9,
     )
-    ax.legend(fontsize=8, frameon=False, loc="best")
-    ax.grid(alpha=0.3)
+    fig.supylabel(f"{report.metric_label(name)} - {ref['label']}'s, on {split}", fontsize=9)
+    control = f"; grey: the {CONTROL} control" if CONTROL in methods else ""
+    fig.suptitle(
+        f"each budget (labels: a fraction of r), paired with {ref['label']} (the star) on the "
+        f"same seeds and {kind_of(reference).unit}s, 95% two-level CIs{control}",
+        fontsize=9,
+    )
     from encoders.shared.atomic import atomic_open
 
     with atomic_open(path, "wb") as f:
@@ -274,9 +289,23 @@ def plot_frontier(
     return True
 
 
-def _errors(values: list[float], intervals: list) -> list[list[float]] | None:
-    """Matplotlib's (below, above) error bars from intervals; None when one has none."""
-    if any(ci is None for ci in intervals):
-        return None
-    return [[v - lo for v, (lo, _) in zip(values, intervals)],
-            [hi - v for v, (_, hi) in zip(values, intervals)]]  # fmt: skip
+def _frontier_line(ax, points, method: str, robust: str, colour, labels: bool) -> None:
+    """One method's budgets in one panel of the frontier, in budget order."""
+    rows = sorted((r for r in points if r["method"] == method), key=lambda r: r["budget"])
+    x = [r["robust_vs_reference"][robust] for r in rows]
+    y = [r["vs_reference"] for r in rows]
+    alpha = 0.9 if labels else 0.6
+    ax.errorbar([d["delta"] for d in x], [d["delta"] for d in y], xerr=_bars(x), yerr=_bars(y),
+                fmt="o-", ms=3, lw=1, capsize=2, color=colour, alpha=alpha)  # fmt: skip
+    if labels:
+        for r, dx, dy in zip(rows, x, y):
+            ax.annotate(f"{r['budget']:g}", (dx["delta"], dy["delta"]), fontsize=6,
+                        xytext=(3, 3), textcoords="offset points", color=colour)  # fmt: skip
+
+
+def _bars(differences: list[dict[str, Any]]) -> list[list[float]]:
+    """Matplotlib's (below, above) error bars of paired differences; none for a difference
+    with no interval (no variation, or one seed)."""
+    below = [0.0 if d["ci_low"] is None else d["delta"] - d["ci_low"] for d in differences]
+    above = [0.0 if d["ci_high"] is None else d["ci_high"] - d["delta"] for d in differences]
+    return [below, above]

@@ -42,13 +42,15 @@ def test_the_quick_and_decisive_pages_are_generated():
 
 @pytest.mark.parametrize("name", PAGES)
 def test_a_page_is_what_its_command_makes_from_the_committed_data(name, tmp_path, monkeypatch):
-    """The command the page names, run on a copy of docs/results/, writes the page byte for
-    byte: every number on it comes from the data."""
+    """The command the page names, run on a copy of docs/results/ (and docs/notes/, the
+    protocols a page links), writes the page byte for byte: every number on it comes from the
+    data."""
     page = (RESULTS / name).read_text()
     command = COMMAND.search(page).group(1)
     argv = shlex.split(command)[1:]
     assert all(a.startswith("docs/results/") for a in argv if "/" in a), command
     shutil.copytree(RESULTS, tmp_path / "docs" / "results")
+    shutil.copytree(RESULTS.parent / "notes", tmp_path / "docs" / "notes")
     monkeypatch.chdir(tmp_path)
     assert main(argv) == 0
     assert (tmp_path / "docs" / "results" / name).read_text() == page, (

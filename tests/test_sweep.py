@@ -2,6 +2,7 @@
 reference arm, the rule of docs/notes/budgets.md, unfinished points named and left out."""
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -144,7 +145,9 @@ def _text_ablation(folder, variant, correct, robust):
     (folder / "results.json").write_text(json.dumps(results))
 
 
-def test_a_text_sweep_chooses_by_held_out_accuracy_and_draws_its_frontier(tmp_path, capsys):
+def test_a_text_sweep_chooses_by_held_out_accuracy_and_draws_its_frontier(
+    tmp_path, tmp_path_factory, capsys
+):
     """A text sweep pairs each point with plain fine-tuning example by example, chooses by
     held-out accuracy, says where the choice lies, and draws accuracy against robust accuracy."""
     ref = np.array([[1, 0, 0, 0], [0, 1, 0, 0]])
@@ -160,6 +163,11 @@ def test_a_text_sweep_chooses_by_held_out_accuracy_and_draws_its_frontier(tmp_pa
     # freelb 0.01 - plain: seed 0 gets 2 more of 4 right, seed 1 one more: (2/4 + 1/4) / 2
     assert table[1]["vs_reference"]["delta"] == pytest.approx(0.375)
     assert table[1]["robust"]["rob@0.01"][0] == pytest.approx((2 / 4 + 1 / 4) / 2)
+    # ... and its robust correctness, paired with plain's (0 everywhere): the same figure, and
+    # freelb 0.1 has plain's own (1 where plain is right): +1/4 in each seed
+    assert table[1]["robust_vs_reference"]["rob@0.01"]["delta"] == pytest.approx(0.375)
+    assert table[2]["robust_vs_reference"]["rob@0.01"]["delta"] == pytest.approx(0.25)
+    assert table[0]["robust_vs_reference"]["rob@0.01"]["no_variation"]  # 0 against 0
     means = sweep.means_of(table)
     assert sweep.choose(means) == {"freelb": 0.01}
     assert sweep.edge(means["freelb"], 0.01) == "interior"
@@ -175,6 +183,18 @@ def test_a_text_sweep_chooses_by_held_out_accuracy_and_draws_its_frontier(tmp_pa
     )
     assert "No variation (freelb 0.1): the point differs from plain by the same amount" in out
     assert (tmp_path / "frontier.png").read_bytes()[:4] == b"\x89PNG"
+    # a page beside docs/results/<name>/ links the protocol docs/notes/<name>.md, where it is
+    docs = tmp_path_factory.mktemp("docs")
+    sweep_folder = docs / "results" / "text-budgets"
+    shutil.copytree(tmp_path, sweep_folder, ignore=shutil.ignore_patterns("*.png"))
+    page = docs / "results" / "text-budgets.md"
+    assert main(["sweep", str(sweep_folder), "--page", str(page)]) == 0
+    assert "protocol" not in page.read_text()
+    (docs / "notes").mkdir()
+    (docs / "notes" / "text-budgets.md").write_text("# The protocol\n")
+    assert main(["sweep", str(sweep_folder), "--page", str(page)]) == 0
+    link = "The protocol: [docs/notes/text-budgets.md](../notes/text-budgets.md)."
+    assert link in page.read_text()
 
 
 TEXT_SWEEP = SWEEP.parent / "text-budgets"
