@@ -93,6 +93,7 @@ nav:
       - Quick: results/quick.md
       - Decisive: results/decisive.md
       - Budget sweep: results/budgets.md
+      - Text budget sweep: results/text-budgets.md
       - Robust accuracy: results/robust.md
   - API reference:
       - Overview: api/index.md

@@ -1,7 +1,8 @@
 """The text kind's presets: tables of overrides over `TextRunConfig`'s defaults.
 
 - `text`: all-MiniLM-L6-v2's pretrained weights fine-tuned on the wording data's 2000
-  training sentences, every arm at the shared budget, 10 seeds, evaluated on heldout_test.
+  training sentences, every arm at the budget its sweep chose, 10 seeds, evaluated on
+  heldout_test.
 - `text-sweep`: the same runs on heldout_valid, with fewer seeds, for choosing budgets.
 - `text-tiny`: a 2-layer model of width 32 from a config (no weights) on the tiny data, for
   tests and smoke runs: seconds.
@@ -17,11 +18,23 @@ from benchmarks.hookspecs import hookimpl
 from benchmarks.kinds.text.config import ARMS
 
 REFERENCES = ("plain", "random")  # every arm against plain fine-tuning and the random control
-# arm -> its budget in the decisive run, as the sweep chose it on heldout_valid
-# (docs/results/text-budgets, the rule in docs/notes/text-budgets.md; tests/test_sweep.py
-# applies the rule again to the committed points). Empty until the sweep has finished: every
-# arm then runs at the shared default.
-CHOSEN: dict[str, dict] = {}
+# arm -> its budget in the decisive run, as the sweep chose it on heldout_valid, seeds 0 to 2
+# (docs/results/text-budgets.md, the rule in docs/notes/text-budgets.md; tests/test_sweep.py
+# applies the rule again to the committed points). r3f and random are best at the floor,
+# 0.0003 r: no budget of theirs beat their smallest.
+CHOSEN: dict[str, dict] = {
+    arm: {"method": {"budget": budget}}
+    for arm, budget in {
+        "moment": 0.03,
+        "random": 0.0003,
+        "freelb": 0.03,
+        "pgd": 0.1,
+        "fgm": 0.003,
+        "smart": 0.1,
+        "r3f": 0.0003,
+        "neftune": 0.03,
+    }.items()
+}
 
 BUILTIN = {  # name -> (overrides, seeds, description)
     "text": (
