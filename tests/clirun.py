@@ -112,3 +112,12 @@ def closed_port() -> int:
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         return probe.getsockname()[1]
+
+
+def as_in_a_terminal() -> None:
+    """A child's Ctrl-C as a terminal's foreground job has it (`Popen(preexec_fn=...)`):
+    Python's KeyboardInterrupt. A process started in the background by a non-interactive shell
+    (`cmd &`, as a CI script may start the suite) ignores SIGINT, and its children inherit
+    that: under it, every Ctrl-C test failed, the signal ignored and the command run to its
+    end."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)

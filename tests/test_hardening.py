@@ -10,7 +10,7 @@ import subprocess
 
 import pytest
 import torch
-from clirun import HANG_S, command, dialmat, refused, wait_for
+from clirun import HANG_S, as_in_a_terminal, command, dialmat, refused, wait_for
 
 SMALL = ["--set", "train.epochs=1", "--set", "questioner.rl_episodes=4", "--no-progress"]
 
@@ -276,14 +276,6 @@ def test_a_scene_field_of_the_wrong_kind_is_named_when_the_split_loads(tiny_data
     assert proc.returncode == 0, proc.stderr
     assert f"{bad['pseudo_test']}: field 'scene.seed': must be int, got str" in proc.stderr
     assert "invalid literal" not in proc.stderr and "Traceback" not in proc.stderr
-
-
-def as_in_a_terminal() -> None:
-    """A child's Ctrl-C as a terminal's foreground job has it: Python's KeyboardInterrupt.
-    A process started in the background by a non-interactive shell (`cmd &`, as a CI script
-    may start the suite) ignores SIGINT, and its children inherit that: under it, both
-    Ctrl-C tests failed, the signal ignored and the command run to its end."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def gone(proc) -> bool:

@@ -18,7 +18,7 @@ import urllib.request
 
 import psutil
 import pytest
-from clirun import HANG_S, closed_port, command, dialmat, refused, wait_for
+from clirun import HANG_S, as_in_a_terminal, closed_port, command, dialmat, refused, wait_for
 
 from benchmarks import ablate
 from benchmarks.tracking import QUIET
@@ -240,7 +240,8 @@ def _logged(record) -> int:
 def _once_logged(argv, env, record, then):
     """`dialmat ARGV` started, and `then(proc)` called once `record`, a run's tracking.json,
     shows an epoch logged; its exit code and stderr."""
-    proc = subprocess.Popen(command(*argv), env=env, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(command(*argv), env=env, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=as_in_a_terminal)  # fmt: skip
     wait_for(lambda: _logged(record) >= 1, f"an epoch logged in {record}", proc)
     then(proc)
     _, err = proc.communicate(timeout=HANG_S)
