@@ -8,6 +8,9 @@ mistake prints one line naming the command and the thing, not a traceback.
 from __future__ import annotations
 
 import argparse
+import os
+import signal
+import sys
 import warnings
 
 from benchmarks.cli import (
@@ -63,6 +66,13 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 0
-    with warnings.catch_warnings():  # restores Python's format after an in-process call
-        one_line_warnings()
-        return run_command(args)
+    try:
+        with warnings.catch_warnings():  # restores Python's format after an in-process call
+            one_line_warnings()
+            return run_command(args)
+    except BrokenPipeError:
+        # The reader left (`dialmat perturbations | head`): stop quietly, with the status of a
+        # tool that SIGPIPE ended, and point stdout at /dev/null, else Python's flush of it at
+        # exit fails a second time.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
