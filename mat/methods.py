@@ -29,7 +29,13 @@ from mat.neftune import NEFTune
 from mat.perturbation import Perturbation
 from mat.pgd import FGM, PGD
 from mat.r3f import R3F
-from mat.shared.registry import Entry, RegistrationError, Registry, UnknownNameError
+from mat.shared.registry import (
+    Entry,
+    RegistrationError,
+    Registry,
+    UnknownNameError,
+    require_callable,
+)
 from mat.smart import SMART
 
 ENTRY_POINT_GROUP = "dialmat.perturbations"  # where encoders.perturbations finds plugins
@@ -78,8 +84,7 @@ class RandomDirection(MomentPerturbation):
 
 
 def _check(entry: Entry) -> None:
-    if not callable(entry.value):
-        raise TypeError(f"its factory must be callable, got {entry.value!r}")
+    require_callable(entry)
     if entry.name in BUILTINS and entry.plugin != "mat":
         raise ValueError(f"{entry.name!r} is a built-in method of mat; pick another name")
     missing = sorted(getattr(entry.value, "__abstractmethods__", ()))
