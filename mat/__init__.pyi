@@ -34,6 +34,7 @@ from mat.schedule import Schedule as Schedule
 from mat.smart import SMART as SMART
 from mat.smart import SMARTConfig as SMARTConfig
 from mat.trainer import MODES as MODES
+from mat.trainer import TRAINER_OPTIONS as TRAINER_OPTIONS
 from mat.trainer import AdversarialTrainer as AdversarialTrainer
 from mat.trainer import LossNotFiniteError as LossNotFiniteError
 from mat.trainer import StepStats as StepStats

@@ -16,6 +16,7 @@ manager as a source of this same registry, so `mat` itself needs torch alone.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.metadata
 import inspect
 from collections.abc import Callable
@@ -71,16 +72,30 @@ class Method(Entry):
 class RandomDirection(MomentPerturbation):
     """MAT's control: the moment update's norms along random directions (`direction="random"`).
 
+    Its config is MAT's with `direction="random"`, set here and nowhere else: `make_config`
+    (which the run config uses too) sets it and refuses `direction` among the options.
+
     >>> RandomDirection(nn.Linear(2, 2)).config.direction
+    'random'
+    >>> RandomDirection.make_config({"budget": 0.1}).direction
     'random'
     """
 
     method = "random"
 
-    def __init__(self, module: nn.Module, **config: Any) -> None:
-        if "direction" in config:
+    def __init__(self, module: nn.Module, *, config: Any = None, **options: Any) -> None:
+        if getattr(config, "direction", "random") != "random":
+            raise TypeError(
+                f"perturbation 'random' runs direction='random'; its config has "
+                f"direction={config.direction!r} (use 'moment' for MAT itself)"
+            )
+        super().__init__(module, config=config, **options)
+
+    @classmethod
+    def make_config(cls, options: dict[str, Any], base: Any = None) -> Any:
+        if "direction" in options:
             raise TypeError("perturbation 'random' sets direction='random' itself; leave it out")
-        super().__init__(module, direction="random", **config)
+        return dataclasses.replace(super().make_config(options, base=base), direction="random")
 
 
 def _check(entry: Entry) -> None:

@@ -17,8 +17,19 @@ from mat.perturbation import Perturbation
 from mat.schedule import MODES, Schedule
 from mat.steps import Closure  # re-exported: its home was here
 
-__all__ = ["MODES", "AdversarialTrainer", "Closure", "LossNotFiniteError", "StepStats"]
+__all__ = [
+    "MODES",
+    "TRAINER_OPTIONS",
+    "AdversarialTrainer",
+    "Closure",
+    "LossNotFiniteError",
+    "StepStats",
+]
 
+# AdversarialTrainer's options that a user sets, the same words wherever a method is configured:
+# its keywords, the run config's `mat.steps`, and the Hugging Face trainer's `trainer_options`.
+# (sites, model, scaler and backward are what an integration that builds the trainer supplies.)
+TRAINER_OPTIONS = ("steps", "mode", "clean_weight", "kl_weight", "freeze_bn")
 NEUTRAL = {("clean_weight", 1.0), ("kl_weight", 0.0)}  # options that change nothing when given
 
 
@@ -61,6 +72,12 @@ class StepStats:
     """Forwards run (ascent: K; free mode and NEFTune: 1; SMART: 2 + its probes; R3F: 2).
     Backwards: the same in ascent and free mode, 1 for R3F and NEFTune, and for SMART one
     plus a delta-only gradient per probe."""
+
+    @property
+    def loss(self) -> float:
+        """The step's loss for a training log: the clean pass's, the number plain training
+        logs for the batch; the perturbed passes' mean where there is no clean pass."""
+        return self.adv_loss if self.clean_loss is None else self.clean_loss
 
 
 class AdversarialTrainer:

@@ -18,7 +18,7 @@ laptop and with the real ones on a GPU.
 
 from __future__ import annotations
 
-import dataclasses
+import functools
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -97,51 +97,54 @@ class MatConfig:
             self.steps is None or self.steps >= 2,
             "mat.steps counts the clean pass too: it must be >= 2 (or null: the method's own)",
         )
-        if self.sites:
-            for site in self.sites:  # a plugin's options get the checks a built-in's get
-                try:
-                    self.site_config(site)
-                except KeyError as exc:  # did-you-mean and every method, as a config error
-                    raise ValueError(f"mat.method: {exc}") from None
-                except (TypeError, ValueError) as exc:
-                    raise ValueError(f"mat.options ({self.method!r}): {exc}") from None
+        try:  # a plugin's options get the checks a built-in's get
+            self._configs  # noqa: B018 (made here, once, and kept for the run)
+        except KeyError as exc:  # did-you-mean and every method, as a config error
+            raise ValueError(f"mat.method: {exc}") from None
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"mat.options ({self.method!r}): {exc}") from None
 
-    def _mat_site(self, site: str) -> MomentConfig:
-        """MAT's config at `site`: its own, with `options` over it. A field both set (to
-        different values; a site's at its default sets nothing) is an error, not a silent win."""
+    def _mat_site(self, factory: type[MomentPerturbation], site: str) -> MomentConfig:
+        """MAT's config at `site` (MAT's or its random control's: `factory.make_config`): the
+        site's own, with `options` over it. A field both set (to different values; a site's at
+        its default sets nothing) is an error, not a silent win."""
         base, options = getattr(self, site), dict(self.options)
-        if self.method == "random":
-            _check(
-                "direction" not in options,
-                "mat.options: 'random' sets direction='random' itself; leave direction out",
-            )
-            base = dataclasses.replace(base, direction="random")
         default = MomentConfig()
-        for key, value in MomentPerturbation.expand_options(options).items():
+        for key, value in factory.expand_options(options).items():
             mine = getattr(base, key)
-            if mine != getattr(default, key) and mine != value and key != "direction":
+            if mine != getattr(default, key) and mine != value:
                 via = key if key in options else "budget"
                 raise ValueError(
                     f"mat.options sets {key}={value!r} (by {via}) at every site, and "
                     f"mat.{site}.{key} is {mine!r} (a preset's or a --set): set MAT's {key} in "
                     f"one place (policy.mat.{key} sets every site's)"
                 )
-        return MomentPerturbation.make_config(options, base=base)
+        return factory.make_config(options, base=base)
 
     def on(self) -> dict[str, Any]:
         """The config every site that is on gets, in `sites` order (see `site_config`)."""
-        return {site: self.site_config(site) for site in self.sites}
+        return dict(self._configs)
 
     def site_config(self, site: str) -> Any:
         """The config `method` gets at `site`, `options` applied: MAT's per-site one for
-        "moment" and "random", the method's `config_class` for others, or None for a plugin
-        whose factory is not a `mat.Perturbation` class (its options go in as keywords)."""
-        if self.method in ("moment", "random"):
-            return self._mat_site(site)
+        "moment" and every method built on it ("random"), the method's `config_class` for
+        others, or None for a plugin whose factory is not a `mat.Perturbation` class (its
+        options go in as keywords)."""
+        if site not in self._configs:
+            raise KeyError(f"MAT site {site!r} is not on; on: {', '.join(self.sites) or 'none'}")
+        return self._configs[site]
+
+    @functools.cached_property  # not a field: equality and the JSON see the fields alone
+    def _configs(self) -> dict[str, Any]:
+        """Every site's config, made once: checked when the config is made, built from after."""
+        if not self.sites:  # no MAT: no method to look up
+            return {}
         factory = get_method(self.method).factory
-        if isinstance(factory, type) and issubclass(factory, Perturbation):
-            return factory.make_config(dict(self.options))
-        return None
+        if not (isinstance(factory, type) and issubclass(factory, Perturbation)):
+            return dict.fromkeys(self.sites)
+        if issubclass(factory, MomentPerturbation):
+            return {site: self._mat_site(factory, site) for site in self.sites}
+        return dict.fromkeys(self.sites, factory.make_config(dict(self.options)))
 
 
 @dataclass(frozen=True)

@@ -197,9 +197,8 @@ def make_mat(
     for i, name in enumerate(cfg.sites):
         site_config = cfg.site_config(name)
         options = {"config": site_config} if site_config is not None else dict(cfg.options)
-        method = "moment" if cfg.method == "random" else cfg.method  # random: its config says so
         sites[name] = mat.create_perturbation(
-            method, modules[name], seed=seed * 10 + i, site=name, **options
+            cfg.method, modules[name], seed=seed * 10 + i, site=name, **options
         )
     if not sites:
         return sites, None
@@ -285,8 +284,7 @@ class _Trainer:
                     state.epoch_relative.setdefault(name, []).append(
                         stats.delta_norm_relative[name]
                     )
-                # NEFTune and FreeLB have no clean pass: their loss is that of the perturbed ones.
-                loss_value = stats.adv_loss if stats.clean_loss is None else stats.clean_loss
+                loss_value = stats.loss
         else:
             loss = closure()
             loss.backward()

@@ -125,9 +125,9 @@ def test_a_window_of_two_batches_of_4_moves_parameters_as_one_batch_of_8(mode, n
             model=model,
             args=_sgd_args(tmp_path / f"{batch}x{accumulate}", batch, accumulate),
             train_dataset=data,
-            perturbation=method_of(name),
-            perturbation_config=options,
-            adversarial_config=adversarial,
+            method=method_of(name),
+            options=options,
+            trainer_options=adversarial,
             **extra,
         )
         if accepts is not None:

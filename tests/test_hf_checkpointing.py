@@ -199,8 +199,8 @@ def test_the_trainers_checkpointed_step_is_the_step_by_hand(method, model_name, 
             model=model,
             args=args,
             train_dataset=data,
-            perturbation=method,
-            perturbation_config=CONFIGS[method],
+            method=method,
+            options=CONFIGS[method],
         )
         if reentrant and method in PROBES_NEED_NON_REENTRANT:
             # refused in one line when the trainer is made, before the Trainer turns it on
@@ -239,7 +239,7 @@ def test_smart_with_reentrant_checkpointing_is_refused_before_a_forward(route, t
     model.register_forward_hook(lambda *_: forwards.append(1))
     with pytest.raises(ValueError, match=r"smart with reentrant.*use_reentrant") as err:
         AdversarialHFTrainer(
-            model=model, args=args, train_dataset=CausalSeven(8), perturbation="smart"
+            model=model, args=args, train_dataset=CausalSeven(8), method="smart"
         ).train()
     assert not forwards and "\n" not in str(err.value)
 

@@ -24,21 +24,21 @@ def same_state(a: dict, b: dict) -> bool:
 @pytest.mark.parametrize(
     ("options", "error", "match"),
     [
-        ({"perturbation_config": {"budget": math.inf}}, ValueError, "budget must be .* finite"),
-        ({"perturbation_config": {"eps": math.nan}}, ValueError, "eps must be .* finite"),
+        ({"options": {"budget": math.inf}}, ValueError, "budget must be .* finite"),
+        ({"options": {"eps": math.nan}}, ValueError, "eps must be .* finite"),
         (
-            {"perturbation_config": [1, 2]},
+            {"options": [1, 2]},
             TypeError,
-            r"perturbation_config must be a mapping of the method's options .* got list \[1, 2\]",
+            r"options must be a mapping of the method's options .* got list \[1, 2\]",
         ),
-        ({"adversarial_config": [1, 2]}, TypeError, "adversarial_config must be a mapping"),
-        ({"adversarial_config": {"steps": 0}}, ValueError, "steps >= 2"),
-        ({"adversarial_config": {"kl_weight": math.inf}}, ValueError, "kl_weight must be"),
-        ({"adversarial_config": {"clean_weight": math.nan}}, ValueError, "clean_weight must be"),
-        ({"adversarial_config": {"freeze_bn": "yes"}}, TypeError, "freeze_bn must be True"),
-        ({"perturbation": "smart", "adversarial_config": {"steps": 3}}, ValueError, "not an opt"),
+        ({"trainer_options": [1, 2]}, TypeError, "trainer_options must be a mapping"),
+        ({"trainer_options": {"steps": 0}}, ValueError, "steps >= 2"),
+        ({"trainer_options": {"kl_weight": math.inf}}, ValueError, "kl_weight must be"),
+        ({"trainer_options": {"clean_weight": math.nan}}, ValueError, "clean_weight must be"),
+        ({"trainer_options": {"freeze_bn": "yes"}}, TypeError, "freeze_bn must be True"),
+        ({"method": "smart", "trainer_options": {"steps": 3}}, ValueError, "not an opt"),
         ({"perturbation_seed": 1.5}, TypeError, "perturbation_seed must be an int"),
-        ({"args_extra": {"neftune_noise_alpha": 5.0}}, ValueError, "perturbation='neftune'"),
+        ({"args_extra": {"neftune_noise_alpha": 5.0}}, ValueError, "method='neftune'"),
     ],
 )
 def test_a_failed_construction_leaves_the_model_as_it_was(options, error, match, tmp_path):
@@ -70,7 +70,7 @@ def test_a_bad_option_with_model_init_attaches_nothing_either(tmp_path):
             model_init=model_init,
             args=make_args(tmp_path),
             train_dataset=ContainsSeven(4),
-            adversarial_config={"steps": 1},
+            trainer_options={"steps": 1},
         )
     assert made and all(hooks(m) == (0, 0) for m in made)
 
@@ -86,8 +86,8 @@ def test_a_step_that_is_not_finite_is_never_logged_with_a_finite_loss(tmp_path):
         model=model,
         args=args,
         train_dataset=ContainsSeven(32),
-        perturbation="smart",
-        perturbation_config={"eps": 1e38},
+        method="smart",
+        options={"eps": 1e38},
     )
     with pytest.raises(LossNotFiniteError, match=r"perturbed at 'input_embeddings'"):
         trainer.train()

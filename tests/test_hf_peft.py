@@ -64,8 +64,8 @@ def test_a_lora_model_trains_only_its_adapter_by_the_methods_step(method, tmp_pa
         model=model,
         args=sgd_args(tmp_path, max_steps=2),
         train_dataset=data,
-        perturbation=method,
-        perturbation_config=CONFIGS[method],
+        method=method,
+        options=CONFIGS[method],
     )
     base = model.get_base_model()
     assert trainer.sites["input_embeddings"].module is base.get_input_embeddings()
@@ -110,8 +110,8 @@ def test_a_lora_classifier_trains_its_adapter_and_the_head_peft_saves_with_it(me
         model=model,
         args=make_args(tmp_path, max_steps=2, per_device_train_batch_size=8),
         train_dataset=ContainsSeven(16, seed=1),
-        perturbation=method,
-        perturbation_config=CONFIGS[method],
+        method=method,
+        options=CONFIGS[method],
     )
     embeddings = model.get_base_model().bert.embeddings.word_embeddings
     assert trainer.sites["input_embeddings"].module is embeddings
@@ -142,8 +142,8 @@ def test_a_resumed_lora_run_is_the_uninterrupted_one_bit_for_bit(method, tmp_pat
             model=copy.deepcopy(start),
             args=args,
             train_dataset=data,
-            perturbation=method,
-            perturbation_config=CONFIGS[method],
+            method=method,
+            options=CONFIGS[method],
         )
 
     whole = trainer()

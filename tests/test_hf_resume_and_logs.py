@@ -29,8 +29,8 @@ def test_a_resumed_run_is_the_uninterrupted_one_bit_for_bit(method, tmp_path):
             model=copy.deepcopy(start),
             args=args,
             train_dataset=data,
-            perturbation=method,
-            perturbation_config=CONFIGS[method],
+            method=method,
+            options=CONFIGS[method],
         )
 
     whole = trainer("whole")
@@ -47,13 +47,9 @@ def test_a_checkpoint_without_the_sites_state_is_resumed_with_a_warning(tmp_path
     args = make_args(
         tmp_path, max_steps=2, per_device_train_batch_size=8, save_strategy="steps", save_steps=1
     )
-    AdversarialHFTrainer(
-        model=tiny_bert(), args=args, train_dataset=data, perturbation="smart"
-    ).train()
+    AdversarialHFTrainer(model=tiny_bert(), args=args, train_dataset=data, method="smart").train()
     (tmp_path / "checkpoint-1" / STATE_FILE).unlink()
-    again = AdversarialHFTrainer(
-        model=tiny_bert(), args=args, train_dataset=data, perturbation="smart"
-    )
+    again = AdversarialHFTrainer(model=tiny_bert(), args=args, train_dataset=data, method="smart")
     with pytest.warns(UserWarning, match="mat_state.pt is missing"):
         again.train(resume_from_checkpoint=str(tmp_path / "checkpoint-1"))
 
@@ -83,8 +79,8 @@ def test_adv_loss_is_on_the_scale_of_loss_in_every_accumulation_mode(
         model=tiny_bert(dropout=0.0),
         args=args,
         train_dataset=data,
-        perturbation="moment",
-        perturbation_config={"budget": 1e-6, "radius": "relative"},
+        method="moment",
+        options={"budget": 1e-6, "radius": "relative"},
         **extra,
     )
     trainer.train()
@@ -95,7 +91,7 @@ def test_adv_loss_is_on_the_scale_of_loss_in_every_accumulation_mode(
 
 
 GUIDE = Path(__file__).resolve().parents[1] / "docs" / "guides" / "huggingface.md"
-EXAMPLE = 'perturbation="freelb",\n    perturbation_config={"budget": 0.05, "radius": "relative"},'
+EXAMPLE = 'method="freelb",\n    options={"budget": 0.05, "radius": "relative"},'
 
 
 def test_the_guides_example_learns_as_the_plain_trainer_does(tmp_path):
@@ -117,8 +113,8 @@ def test_the_guides_example_learns_as_the_plain_trainer_does(tmp_path):
     plain = accuracy(Trainer)
     ours = accuracy(
         AdversarialHFTrainer,
-        perturbation="freelb",
-        perturbation_config={"budget": 0.05, "radius": "relative"},
+        method="freelb",
+        options={"budget": 0.05, "radius": "relative"},
     )
     assert plain > 0.9  # the task is learnable in these steps
     assert ours >= plain - 0.05, (ours, plain)
@@ -130,19 +126,19 @@ def test_a_perturbation_as_large_as_the_signal_is_warned_about(tmp_path):
         model=tiny_bert(),
         args=args,
         train_dataset=ContainsSeven(8),
-        perturbation="freelb",
-        perturbation_config={"adv_lr": 0.1},  # absolute: about the embeddings' own norm here
+        method="freelb",
+        options={"adv_lr": 0.1},  # absolute: about the embeddings' own norm here
     )
     with pytest.warns(UserWarning, match=r"adds a perturbation of \d+\.\d+ r"):
         trainer.train()
 
 
-def test_trainer_options_in_perturbation_config_are_pointed_to_adversarial_config(tmp_path):
-    with pytest.raises(TypeError, match="steps in perturbation_config are AdversarialTrainer's"):
+def test_trainer_options_in_options_are_pointed_to_trainer_options(tmp_path):
+    with pytest.raises(TypeError, match="steps in options are AdversarialTrainer's"):
         AdversarialHFTrainer(
             model=tiny_bert(),
             args=make_args(tmp_path),
             train_dataset=ContainsSeven(8),
-            perturbation="freelb",
-            perturbation_config={"steps": 2},
+            method="freelb",
+            options={"steps": 2},
         )

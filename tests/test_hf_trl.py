@@ -83,7 +83,7 @@ def sft_args(path, **overrides) -> "trl.SFTConfig":
 def run_sft(cls, path, model, method=None, **args):
     extra = {} if method is None else {"perturbation": method}
     if method is not None:
-        extra["perturbation_config"] = SFT_CONFIGS[method]
+        extra["options"] = SFT_CONFIGS[method]
     trainer = cls(
         model=model,
         args=sft_args(path, **args),
@@ -126,8 +126,8 @@ def test_sft_trainer_takes_the_adversarial_step_and_logs_each_batch_once(method,
         args=sft_args(tmp_path),
         train_dataset=sequences(),
         processing_class=tokenizer(),
-        perturbation=method,
-        perturbation_config=SFT_CONFIGS[method],
+        method=method,
+        options=SFT_CONFIGS[method],
     )
     assert isinstance(trainer, trl.SFTTrainer) and isinstance(trainer, AdversarialTrainingMixin)
     assert trainer.perturbation.module is embedding  # the site: the model's input embeddings
@@ -158,7 +158,7 @@ def test_sft_trainers_fused_head_cannot_serve_a_kl_term_and_says_so_in_one_line(
             args=sft_args(tmp_path, max_steps=1),
             train_dataset=sequences(8),
             processing_class=tokenizer(),
-            perturbation=method,
+            method=method,
         )
     assert "\n" not in str(err.value) and "fused LM head" in str(err.value)
 
@@ -176,8 +176,8 @@ def test_a_kl_term_through_a_compute_loss_that_drops_the_logits_graph_is_refused
         args=sft_args(tmp_path, max_steps=1),
         train_dataset=sequences(8),
         processing_class=tokenizer(),
-        perturbation="moment",
-        adversarial_config={"kl_weight": 1.0},
+        method="moment",
+        trainer_options={"kl_weight": 1.0},
     )
     with pytest.raises(ValueError, match="logits without a gradient") as err:
         trainer.train()
@@ -185,13 +185,13 @@ def test_a_kl_term_through_a_compute_loss_that_drops_the_logits_graph_is_refused
 
 
 def test_sft_trainer_refuses_its_own_neftune_alongside(tmp_path):
-    with pytest.raises(ValueError, match="perturbation='neftune'"):
+    with pytest.raises(ValueError, match="method='neftune'"):
         adversarial(trl.SFTTrainer)(
             model=tiny_llama(),
             args=sft_args(tmp_path, neftune_noise_alpha=5.0),
             train_dataset=sequences(8),
             processing_class=tokenizer(),
-            perturbation="freelb",
+            method="freelb",
         )
 
 
@@ -208,8 +208,8 @@ def test_a_resumed_sft_run_is_the_uninterrupted_one_bit_for_bit(method, tmp_path
         args=sft_args(tmp_path / "run", **options),
         train_dataset=sequences(),
         processing_class=tokenizer(),
-        perturbation=method,
-        perturbation_config=SFT_CONFIGS[method],
+        method=method,
+        options=SFT_CONFIGS[method],
     )
     resumed.train(resume_from_checkpoint=str(checkpoint))
     assert torch.equal(weights(resumed.model), weights(whole.model))
@@ -238,8 +238,8 @@ def test_seq2seq_trainer_takes_the_same_step_as_the_plain_one(tmp_path):
             model=model,
             args=args,
             train_dataset=data,
-            perturbation="pgd",
-            perturbation_config=CONFIGS["pgd"],
+            method="pgd",
+            options=CONFIGS["pgd"],
         ).train()
         return weights(model)
 
@@ -287,8 +287,8 @@ def test_padding_free_rows_give_each_sequence_its_own_neftune_scale(tmp_path):
         args=sft_args(tmp_path, max_steps=2, padding_free=True),
         train_dataset=sequences(),
         processing_class=tokenizer(),
-        perturbation="neftune",
-        perturbation_config={"alpha": alpha},
+        method="neftune",
+        options={"alpha": alpha},
     )
     embedding.register_forward_hook(spy)
     trainer.train()

@@ -157,8 +157,8 @@ def test_each_method_trains_and_perturbs_what_the_model_sees(method, tmp_path):
         args=args,
         train_dataset=data,
         eval_dataset=data,
-        perturbation=method,
-        perturbation_config=CONFIGS[method],
+        method=method,
+        options=CONFIGS[method],
     )
     spy = Spy(model.get_input_embeddings())
     before = trainer.evaluate()["eval_loss"]
@@ -209,8 +209,8 @@ def test_gradient_accumulation_of_two_batches_of_b_equals_one_batch_of_2b(tmp_pa
             model=model,
             args=_sgd_args(tmp_path / f"{batch}x{accumulate}", batch, accumulate),
             train_dataset=data,
-            perturbation="moment",
-            perturbation_config={"eps": 0.1},
+            method="moment",
+            options={"eps": 0.1},
         )
         # BERT's classification head takes **kwargs but ignores num_items_in_batch, so the
         # Trainer would not divide its loss by the window (transformers issue 47688); this
@@ -251,8 +251,8 @@ def test_gradient_accumulation_divides_as_the_trainers_own_step(tmp_path):
         return torch.linalg.vector_norm(flat(model) - flat(start))
 
     plain = float(update(Trainer, 2) / update(Trainer, 1))
-    ours = update(AdversarialHFTrainer, 2, perturbation="fgm") / update(
-        AdversarialHFTrainer, 1, perturbation="fgm"
+    ours = update(AdversarialHFTrainer, 2, method="fgm") / update(
+        AdversarialHFTrainer, 1, method="fgm"
     )
     assert round(plain, 2) in (1.0, 2.0)  # the window's loss divided by 2, or not
     assert float(ours) == pytest.approx(plain, rel=1e-3)
@@ -269,7 +269,7 @@ def test_the_trainers_compute_loss_is_honoured_label_smoothing(tmp_path):
     )
     # FGM runs two passes: the second would find no labels had the first popped them.
     trainer = AdversarialHFTrainer(
-        model=model, args=args, train_dataset=data, perturbation="fgm", perturbation_config={}
+        model=model, args=args, train_dataset=data, method="fgm", options={}
     )
     trainer.train()
     batch = data.batch()
@@ -319,8 +319,8 @@ def test_under_ddp_a_step_all_reduces_once(tmp_path):
         model=model,
         args=make_args(tmp_path),
         train_dataset=data,
-        perturbation="moment",
-        perturbation_config={"eps": 0.1},
+        method="moment",
+        options={"eps": 0.1},
     )
     dist.init_process_group(
         "gloo", init_method=f"file://{tmp_path / 'store'}", rank=0, world_size=1
@@ -409,8 +409,8 @@ def test_model_init_gets_the_site_on_the_model_it_makes(tmp_path):
         model_init=lambda: tiny_bert(),
         args=make_args(tmp_path, max_steps=1),
         train_dataset=data,
-        perturbation="pgd",
-        perturbation_config={"eps": 0.1},
+        method="pgd",
+        options={"eps": 0.1},
     )
     first = trainer.perturbation.module
     trainer.train()  # model_init makes a new model here
@@ -422,13 +422,16 @@ def test_model_init_gets_the_site_on_the_model_it_makes(tmp_path):
 @pytest.mark.parametrize(
     ("options", "error", "match"),
     [
-        (dict(perturbation="momentum"), UnknownPerturbation, "Did you mean: moment"),
-        (dict(adversarial_config={"scaler": None}), TypeError, "scaler: set by the trainer"),
-        (dict(adversarial_config={"stepz": 3}), TypeError, "valid: steps, mode"),
-        (dict(adversarial_config={"steps": 1}), ValueError, "steps >= 2"),
-        (dict(perturbation="smart", adversarial_config={"steps": 3}), ValueError, "not an option"),
-        (dict(perturbation_config={"eps": 2.0}, perturbation=None), TypeError, "made already"),
-        (dict(args_extra={"neftune_noise_alpha": 5.0}), ValueError, "perturbation='neftune'"),
+        (dict(method="momentum"), UnknownPerturbation, "Did you mean: moment"),
+        (dict(trainer_options={"scaler": None}), TypeError, "scaler: set by the trainer"),
+        (dict(trainer_options={"stepz": 3}), TypeError, "valid: steps, mode"),
+        (dict(trainer_options={"steps": 1}), ValueError, "steps >= 2"),
+        (dict(method="smart", trainer_options={"steps": 3}), ValueError, "not an option"),
+        (dict(options={"eps": 2.0}, perturbation=None), TypeError, "made already"),
+        (dict(method="moment", perturbation=None), TypeError, "pass one or the other"),
+        (dict(perturbation="freelb"), TypeError, "a method's name goes in method="),
+        (dict(method=attach), TypeError, "method must be a registered method's name"),
+        (dict(args_extra={"neftune_noise_alpha": 5.0}), ValueError, "method='neftune'"),
         (dict(args_extra={"fsdp": True}), ValueError, "FSDP is refused: not tested"),
         (dict(perturbation=None), ValueError, "not part of the BertForSequenceClassification"),
     ],

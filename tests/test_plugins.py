@@ -470,7 +470,7 @@ data = [{{"input_ids": torch.randint(1, 50, (6,)), "attention_mask": ones,
 args = TrainingArguments({str(tmp_path)!r}, max_steps=2, per_device_train_batch_size=4,
     report_to=[], use_cpu=True, logging_steps=1, save_strategy="no")
 trainer = AdversarialHFTrainer(model=model, args=args, train_dataset=data,
-    perturbation="demo-vat", perturbation_config={{"eps": 0.1}})
+    method="demo-vat", options={{"eps": 0.1}})
 trainer.train()
 stats = trainer.last_stats
 print(json.dumps({{"passes": stats.passes, "kl": stats.kl is not None,

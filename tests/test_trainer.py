@@ -1,6 +1,7 @@
 """AdversarialTrainer: the schedules, what happens to the caller's gradients, AMP, BN, resume."""
 
 import copy
+import inspect
 import itertools
 
 import pytest
@@ -74,6 +75,7 @@ def test_ascent_raises_the_loss_of_a_fixed_model():
     with torch.no_grad():
         assert stats.clean_loss == pytest.approx(float(closure_for(model, batch())()), rel=1e-6)
     assert stats.adv_loss == pytest.approx(sum(losses[1:]) / 3, rel=1e-6)
+    assert stats.loss == stats.clean_loss == losses[0]  # what a training log shows
     # Three updates of length 0.5 in roughly one direction: a little under 1.5, inside eps = 2.
     assert 1.0 < stats.delta_norm["txt"] <= 1.5 + 1e-6
     assert stats.skipped == {"txt": 0, "act": 0}
@@ -122,6 +124,7 @@ def test_free_mode_is_one_pass_with_a_persistent_universal_delta():
     trainer = mat.AdversarialTrainer({"txt": pert}, mode="free")
     first = trainer.step(closure_for(model, batch(0)))
     assert first.passes == 1 and first.clean_loss is None
+    assert first.loss == first.adv_loss == first.losses[0]  # no clean pass: the perturbed one
     assert first.delta_norm["txt"] == 0.0  # the first pass used the fresh delta
     assert pert.t == 1 and pert.delta.shape == (8,)
     second = trainer.step(closure_for(model, batch(1, b=3, length=4)))  # another batch shape
@@ -231,6 +234,15 @@ def test_resume_from_state_dict_continues_the_same_trajectory():
     assert whole_pert.t == resumed_pert.t == 12
     for a, b in zip(whole.parameters(), resumed.parameters()):
         assert torch.equal(a, b)
+
+
+def test_trainer_options_are_the_keywords_a_user_sets():
+    # The one list the HF trainer's trainer_options and the docs use: AdversarialTrainer's
+    # keywords, less what an integration supplies (the sites, the model, the scaler, backward).
+    keywords = inspect.signature(mat.AdversarialTrainer).parameters
+    supplied = {"sites", "model", "scaler", "backward"}
+    assert set(mat.TRAINER_OPTIONS) == set(keywords) - supplied
+    assert len(mat.TRAINER_OPTIONS) == len(set(mat.TRAINER_OPTIONS))
 
 
 def test_bad_trainer_input_gets_clear_errors():

@@ -8,10 +8,10 @@ clipping, the optimizer's and the scheduler's steps, `zero_grad`; the batch's to
 (`get_batch_samples`) is taken before the clock starts.
 
 The peers, each with the issue's ceiling of 1.02:
-- NEFTune: `AdversarialHFTrainer(perturbation="neftune")` against `Trainer` with
+- NEFTune: `AdversarialHFTrainer(method="neftune")` against `Trainer` with
   `neftune_noise_alpha` (its hook switched on as `Trainer.train` does, `activate_neftune`), at
   one alpha. Both arms' realised noise is measured at the first step (`noise_norm`).
-- FreeLB at K=3: the hook (`perturbation="freelb"`) against `PlainFreeLBTrainer`, FreeLB's
+- FreeLB at K=3: the hook (`method="freelb"`) against `PlainFreeLBTrainer`, FreeLB's
   loop written out in plain PyTorch from the paper (Zhu et al. 2020, Algorithm 1) in a Trainer
   subclass, where FreeLB's reference code runs it (the Hugging Face example's loop). Same
   hyper-parameters and the same draws: the two compute the same parameter update
@@ -170,7 +170,7 @@ class PlainFreeLBTrainer(Trainer):
     between passes delta takes a step of length adv_lr along its gradient normalised per sample
     (its Frobenius norm, at least 1e-8), then is projected onto the ball of radius max_norm (none
     when 0). The draws come from a generator of its own seeded with `freelb_seed`, so the same
-    seed gives `AdversarialHFTrainer(perturbation="freelb")`'s draws.
+    seed gives `AdversarialHFTrainer(method="freelb")`'s draws.
     """
 
     def __init__(
@@ -258,7 +258,7 @@ class Arm:
             )
         else:
             self.trainer = AdversarialHFTrainer(
-                model=model, args=args, perturbation=name, **_method_options(name, cfg)
+                model=model, args=args, method=name, **_method_options(name, cfg)
             )
         self.trainer.create_optimizer_and_scheduler(num_training_steps=steps)
         self.trainer.current_gradient_accumulation_steps = 1  # what the loop sets per window
@@ -270,7 +270,7 @@ class Arm:
     def schedule(self) -> str:
         """What the arm runs, in words: "clean", "noise", "ascent K=3", "smart, 1 probe"."""
         if self.build == "method":
-            options = self.trainer.adversarial_config
+            options = self.trainer.trainer_options
             return AdversarialTrainer(self.trainer.sites, **options).schedule.describe()
         if self.build == "plain-freelb":
             return f"ascent K={self.trainer.adv_steps}"
@@ -304,9 +304,9 @@ def _method_options(name: str, cfg: HFPerfConfig) -> dict[str, Any]:
     for a method given by name."""
     if name == "freelb":
         steps = {"steps": cfg.freelb_steps}
-        return {"perturbation_config": dict(cfg.freelb), "adversarial_config": steps}
+        return {"options": dict(cfg.freelb), "trainer_options": steps}
     if name == "neftune":
-        return {"perturbation_config": {"alpha": cfg.neftune_alpha}}
+        return {"options": {"alpha": cfg.neftune_alpha}}
     return {}
 
 

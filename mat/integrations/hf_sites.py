@@ -15,7 +15,7 @@ from mat.methods import create_perturbation, get_method
 from mat.perturbation import Perturbation
 
 DEFAULT_SITE = "input_embeddings"  # the site name `attach` and the trainer use by default
-# What a method named without perturbation_config gets: 5% of each sample's clean embedding
+# What a method named without options gets: 5% of each sample's clean embedding
 # norm, whatever the model's scale (a from-config BERT's embeddings have a norm near 0.16, and
 # the anchors' absolute sizes would swamp them).
 DEFAULT_CONFIG = {"budget": 0.05, "radius": "relative"}

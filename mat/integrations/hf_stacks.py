@@ -55,7 +55,7 @@ def refuse_unsupported(who: str, trainer: Any) -> None:
     if getattr(args, "neftune_noise_alpha", None) is not None:
         raise ValueError(
             f"{who}: TrainingArguments.neftune_noise_alpha adds the Trainer's own NEFTune "
-            f"hook on top; use perturbation='neftune', perturbation_config={{'alpha': ...}} "
+            f"hook on top; use method='neftune', options={{'alpha': ...}} "
             f"instead"
         )
 

@@ -5,21 +5,24 @@ What a user writes (model, `TrainingArguments` and data as for a plain `Trainer`
     from mat.integrations.transformers import AdversarialHFTrainer
 
     trainer = AdversarialHFTrainer(model=model, args=args, train_dataset=train_dataset,
-                                   perturbation="freelb",
-                                   perturbation_config={"budget": 0.05, "radius": "relative"})
+                                   method="freelb",
+                                   options={"budget": 0.05, "radius": "relative"})
     trainer.train()
 
-`perturbation` is a registered method's name (`mat.list_perturbations()`: moment, freelb, pgd,
-fgm, smart, r3f, neftune, random, and plugins' once `encoders` is imported), its options in
-`perturbation_config` (`budget=` among them; `dialmat perturbations -v` lists each method's;
-without one, a method that takes a budget gets `DEFAULT_CONFIG`, 0.05 of each sample's clean
-embedding norm, and `{}` asks for the anchor's own defaults); or a `mat.Perturbation` made
-already, e.g. by `attach`. The method's `mat.Schedule` decides the passes and whether the
-loss needs logits. `AdversarialTrainer`'s options (steps, mode, clean_weight, kl_weight,
-freeze_bn) go in `adversarial_config`, not `perturbation_config` (which says so). Each
-`training_step` runs the method's whole schedule on its micro-batch, the attention mask as the
-padding mask; the optimizer step, clipping, scheduler, logging and checkpoints stay the
-Trainer's. Evaluation and prediction run in eval mode, where the hook is an exact no-op.
+The words are the library's everywhere (`mat.create_perturbation(method, module, **options)`,
+the run config's `mat.method` and `mat.options`): `method` is a registered method's name
+(`mat.list_perturbations()`: moment, freelb, pgd, fgm, smart, r3f, neftune, random, and
+plugins' once `encoders` is imported), `options` its options (`budget=` among them; `dialmat
+perturbations -v` lists each method's; without them, a method that takes a budget gets
+`DEFAULT_CONFIG`, 0.05 of each sample's clean embedding norm, and `{}` asks for the anchor's
+own defaults). `AdversarialTrainer`'s options (`mat.TRAINER_OPTIONS`: steps, mode,
+clean_weight, kl_weight, freeze_bn) go in `trainer_options`. A `mat.Perturbation` made already
+(e.g. by `attach`), or a mapping of site names to them, goes in `perturbation` instead of a
+method's name. The method's `mat.Schedule` decides the passes and whether the loss needs
+logits. Each `training_step` runs the method's whole schedule on its micro-batch, the
+attention mask as the padding mask; the optimizer step, clipping, scheduler, logging and
+checkpoints stay the Trainer's. Evaluation and prediction run in eval mode, where the hook is
+an exact no-op.
 
 How it meets the Trainer's machinery:
 - Gradient accumulation: every pass's loss is divided as the installed Trainer's own
@@ -42,7 +45,7 @@ How it meets the Trainer's machinery:
 - Refused, with the reason: DeepSpeed and Megatron-LM (their engines own backward), FSDP (not
   tested yet), DataParallel (replicas in threads would share one delta), LOMO optimizers (a
   fused backward), `TrainingArguments.neftune_noise_alpha` alongside (use
-  `perturbation="neftune"`), and SMART, R3F or `kl_weight` through TRL's fused LM head.
+  `method="neftune"`), and SMART, R3F or `kl_weight` through TRL's fused LM head.
 
 Any Trainer subclass (`Seq2SeqTrainer`, TRL's `SFTTrainer`) takes the same step through
 `AdversarialTrainingMixin` (first in the bases) or `adversarial(SFTTrainer)`. Packed rows
@@ -84,10 +87,9 @@ from mat.integrations.hf_sites import (  # re-exported: this module is the publi
 from mat.perturbation import Perturbation
 from mat.schedule import Schedule
 from mat.shared.atomic import atomic_open
-from mat.trainer import AdversarialTrainer, StepStats
+from mat.trainer import TRAINER_OPTIONS, AdversarialTrainer, StepStats
 
 __all__ = [
-    "ADVERSARIAL_OPTIONS",
     "DEFAULT_CONFIG",
     "DEFAULT_SITE",
     "STATE_FILE",
@@ -102,7 +104,6 @@ __all__ = [
     "unwrap",
 ]
 
-ADVERSARIAL_OPTIONS = ("steps", "mode", "clean_weight", "kl_weight", "freeze_bn")
 STATE_FILE = "mat_state.pt"  # in each checkpoint folder: every site's state, for exact resume
 LARGE = 0.5  # a realised perturbation above this share of the clean norm r gets a warning
 
@@ -130,19 +131,20 @@ class AdversarialTrainingMixin(_TrainerBase):
     carry no gradient (TRL's fused LM head recomputes them under no_grad) cannot serve SMART,
     R3F or `kl_weight`: TRL's is refused when the trainer is made, any other at the first step.
 
-    Takes the Trainer's arguments, and: `perturbation` (a method's name, default "moment", the
-    paper's MAT; or a `mat.Perturbation`, or a mapping of site names to them, already attached
-    to this model), `perturbation_config` (the named method's options), `adversarial_config`
-    (`AdversarialTrainer`'s: steps, mode, clean_weight, kl_weight, freeze_bn) and
-    `perturbation_seed` (the site's own generator; default `args.seed`). `sites` maps site names
-    to perturbations; `last_stats` is the `StepStats` of the latest micro-batch.
+    Takes the Trainer's arguments, and: `method` (a registered method's name; default "moment",
+    the paper's MAT) with its `options`, or `perturbation` (a `mat.Perturbation`, or a mapping
+    of site names to them, already attached to this model); `trainer_options`
+    (`AdversarialTrainer`'s, `mat.TRAINER_OPTIONS`: steps, mode, clean_weight, kl_weight,
+    freeze_bn) and `perturbation_seed` (a named method's own generator; default `args.seed`).
+    `sites` maps site names to perturbations; `last_stats` is the `StepStats` of the latest
+    micro-batch.
 
     The loss a step returns (and the Trainer logs as `loss`) is the clean pass's, the number a
     plain Trainer logs for that batch; methods without a clean pass (NEFTune, FreeLB's random
     start) return the perturbed passes' mean.
 
         trainer = AdversarialHFTrainer(model=model, args=args, train_dataset=data,
-                                       perturbation="smart", perturbation_config={"weight": 10})
+                                       method="smart", options={"weight": 10})
         trainer.train()
         trainer.last_stats.kl, trainer.sites["input_embeddings"].norm()
     """
@@ -168,9 +170,10 @@ class AdversarialTrainingMixin(_TrainerBase):
     def __init__(
         self,
         *args: Any,
-        perturbation: str | Perturbation | Mapping[str, Perturbation] = "moment",
-        perturbation_config: Mapping[str, Any] | None = None,
-        adversarial_config: Mapping[str, Any] | None = None,
+        method: str | None = None,
+        options: Mapping[str, Any] | None = None,
+        perturbation: Perturbation | Mapping[str, Perturbation] | None = None,
+        trainer_options: Mapping[str, Any] | None = None,
         perturbation_seed: int | None = None,
         **kwargs: Any,
     ) -> None:
@@ -186,20 +189,29 @@ class AdversarialTrainingMixin(_TrainerBase):
         given = kwargs.get("args", args[1] if len(args) > 1 else None)
         if getattr(given, "fsdp", None):  # before the Trainer starts one
             hf_stacks.refuse_engine(who, "FSDP")
-        self.adversarial_config = _check_options(adversarial_config)
+        self.trainer_options = _trainer_options(who, trainer_options)
         if not (perturbation_seed is None or _is_int(perturbation_seed)):
             raise TypeError(f"{who}: perturbation_seed must be an int, got {perturbation_seed!r}")
-        if isinstance(perturbation, str):
-            self._method: str | None = perturbation
-            self._method_config = _method_config(who, perturbation, perturbation_config)
+        if perturbation is None:
+            if not isinstance(method, (str, type(None))):
+                raise TypeError(
+                    f"{who}: method must be a registered method's name "
+                    f"(mat.list_perturbations()), got {type(method).__name__}; a "
+                    f"mat.Perturbation made already goes in perturbation="
+                )
+            self._method: str | None = "moment" if method is None else method
+            self._options = _method_options(who, self._method, options)
             self.sites: dict[str, Perturbation] = {}
         else:
-            if perturbation_config:
-                raise TypeError(
-                    f"{who}: perturbation_config configures a method given by name; this "
-                    f"perturbation is made already (set its options when creating it)"
+            if method is not None or options is not None:
+                given = " and ".join(
+                    n for n, v in (("method", method), ("options", options)) if v is not None
                 )
-            self._method, self._method_config = None, {}
+                raise TypeError(
+                    f"{who}: {given} name and configure a method to attach; this perturbation "
+                    f"is made already (set its options when creating it): pass one or the other"
+                )
+            self._method, self._options = None, {}
             self.sites = _named(perturbation)
         self._model: nn.Module | None = None  # the unwrapped model the sites were checked on
         self._embeddings: nn.Module | None = None
@@ -257,7 +269,7 @@ class AdversarialTrainingMixin(_TrainerBase):
                 self.sites,
                 model=model,
                 scaler=getattr(self.accelerator, "scaler", None),
-                **self.adversarial_config,
+                **self.trainer_options,
             )
             if self._checked is not self._model:  # once per model: not a walk every step
                 hf_stacks.refuse_checkpointing_conflicts(
@@ -279,8 +291,7 @@ class AdversarialTrainingMixin(_TrainerBase):
             self._logged_step = self.state.global_step
         self._since_log.append((stats.adv_loss, stats.delta_norm, stats.delta_norm_relative))
         self._warn_if_large(stats)
-        loss = stats.clean_loss if stats.clean_loss is not None else stats.adv_loss
-        return torch.tensor(loss, device=self.args.device)
+        return torch.tensor(stats.loss, device=self.args.device)
 
     def train(
         self, resume_from_checkpoint: str | bool | None = None, *args: Any, **kwargs: Any
@@ -340,7 +351,7 @@ class AdversarialTrainingMixin(_TrainerBase):
                 warnings.warn(
                     f"{type(self).__name__}: site {name!r} adds a perturbation of "
                     f"{share:.2f} r, r the norm of its clean output: as large as the signal, "
-                    f"the model may not learn; a relative budget (perturbation_config="
+                    f"the model may not learn; a relative budget (options="
                     f"{{'budget': 0.05, 'radius': 'relative'}}) keeps it a fraction of r",
                     stacklevel=3,
                 )
@@ -467,11 +478,11 @@ class AdversarialTrainingMixin(_TrainerBase):
         not at the first training step), with nothing left attached."""
         if self._method is None:
             self._check_inside(unwrap(model))
-            return AdversarialTrainer(self.sites, model=model, **self.adversarial_config).schedule
-        probe = attach(unwrap(model), self._method, **self._method_config)
+            return AdversarialTrainer(self.sites, model=model, **self.trainer_options).schedule
+        probe = attach(unwrap(model), self._method, **self._options)
         try:
             sites = {probe.name: probe}
-            return AdversarialTrainer(sites, model=model, **self.adversarial_config).schedule
+            return AdversarialTrainer(sites, model=model, **self.trainer_options).schedule
         finally:
             probe.remove()
 
@@ -501,7 +512,7 @@ class AdversarialTrainingMixin(_TrainerBase):
         if self._method is not None:
             for pert in self.sites.values():
                 pert.remove()
-            pert = attach(inner, self._method, seed=self.perturbation_seed, **self._method_config)
+            pert = attach(inner, self._method, seed=self.perturbation_seed, **self._options)
             self.sites = {pert.name: pert}
         else:
             self._check_inside(inner)
@@ -549,44 +560,45 @@ def adversarial(trainer_class: type[Trainer]) -> type[Trainer]:
     return _MADE[trainer_class]
 
 
-def _check_options(options: Mapping[str, Any] | None) -> dict[str, Any]:
+def _trainer_options(who: str, options: Mapping[str, Any] | None) -> dict[str, Any]:
+    """`trainer_options`, checked to be a mapping of `AdversarialTrainer`'s options."""
     if not isinstance(options, (Mapping, type(None))):
         raise TypeError(
-            f"AdversarialHFTrainer: adversarial_config must be a mapping of AdversarialTrainer's "
-            f"options ({', '.join(ADVERSARIAL_OPTIONS)}), e.g. {{'steps': 3}}, got "
+            f"{who}: trainer_options must be a mapping of AdversarialTrainer's options "
+            f"({', '.join(TRAINER_OPTIONS)}), e.g. {{'steps': 3}}, got "
             f"{type(options).__name__} {options!r}"
         )
     options = dict(options or {})
-    unknown = sorted(set(options) - set(ADVERSARIAL_OPTIONS))
+    unknown = sorted(set(options) - set(TRAINER_OPTIONS))
     if unknown:
         taken = [k for k in unknown if k in ("model", "scaler")]
         why = f" ({', '.join(taken)}: set by the trainer)" if taken else ""
         raise TypeError(
-            f"AdversarialHFTrainer: unknown adversarial_config option(s) "
-            f"{', '.join(unknown)}{why}; valid: {', '.join(ADVERSARIAL_OPTIONS)}"
+            f"{who}: unknown trainer_options option(s) {', '.join(unknown)}{why}; "
+            f"valid: {', '.join(TRAINER_OPTIONS)}"
         )
     return options
 
 
-def _method_config(who: str, method: str, config: Mapping[str, Any] | None) -> dict[str, Any]:
-    """The named method's options: `config`, checked to be a mapping of its own options, or
+def _method_options(who: str, method: str, options: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The named method's options: `options`, checked to be a mapping of its own options, or
     by default `default_config(method)`."""
-    if config is None:
+    if options is None:
         return default_config(method)
-    if not isinstance(config, Mapping):
+    if not isinstance(options, Mapping):
         raise TypeError(
-            f"{who}: perturbation_config must be a mapping of the method's options (e.g. "
+            f"{who}: options must be a mapping of the method's options (e.g. "
             f"{DEFAULT_CONFIG}; `dialmat perturbations -v` lists each method's), got "
-            f"{type(config).__name__} {config!r}"
+            f"{type(options).__name__} {options!r}"
         )
-    misplaced = sorted(set(config) & set(ADVERSARIAL_OPTIONS))
+    misplaced = sorted(set(options) & set(TRAINER_OPTIONS))
     if misplaced:
         raise TypeError(
-            f"{who}: {', '.join(misplaced)} in perturbation_config are AdversarialTrainer's "
-            f"options: pass them in adversarial_config (perturbation_config holds the method's "
-            f"own, `dialmat perturbations -v`)"
+            f"{who}: {', '.join(misplaced)} in options are AdversarialTrainer's options: pass "
+            f"them in trainer_options (options holds the method's own, `dialmat perturbations "
+            f"-v`)"
         )
-    return dict(config)
+    return dict(options)
 
 
 def _is_int(value: Any) -> bool:
@@ -599,8 +611,8 @@ def _named(sites: Perturbation | Mapping[str, Perturbation]) -> dict[str, Pertur
     if isinstance(sites, Mapping) and sites:
         return dict(sites)
     raise TypeError(
-        f"AdversarialHFTrainer: perturbation must be a method's name, a mat.Perturbation or a "
-        f"mapping of site names to them, got {type(sites).__name__}"
+        f"AdversarialHFTrainer: perturbation must be a mat.Perturbation or a mapping of site "
+        f"names to them (a method's name goes in method=), got {type(sites).__name__}"
     )
 
 

@@ -104,15 +104,17 @@ class MethodConfig:
 
     name: str = ""  # the arm sets it (ARMS)
     budget: float = 0.003
-    options: tuple[tuple[str, Any], ...] = ()  # more of the method's options, e.g. steps
+    options: tuple[tuple[str, Any], ...] = ()  # more of the method's own options
 
     def __post_init__(self) -> None:
         if not self.budget > 0:
             raise ValueError(f"method.budget must be > 0 (a fraction of r), got {self.budget}")
 
-    def perturbation_config(self) -> dict[str, Any]:
-        """What `AdversarialHFTrainer(perturbation_config=)` gets."""
-        return {"budget": self.budget, "radius": "relative", **dict(self.options)}
+    def trainer_kwargs(self) -> dict[str, Any]:
+        """What `AdversarialHFTrainer` gets: `method`, and its `options` (the budget relative
+        to r, `options` over it)."""
+        options = {"budget": self.budget, "radius": "relative", **dict(self.options)}
+        return {"method": self.name, "options": options}
 
 
 @dataclass(frozen=True)

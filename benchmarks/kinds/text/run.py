@@ -324,11 +324,7 @@ def _trainer(config, model, tokenizer, examples, folder: Path, progress: bool, d
     if not config.method.name:
         trainer = Trainer(**kwargs)
     else:
-        trainer = AdversarialHFTrainer(
-            **kwargs,
-            perturbation=config.method.name,
-            perturbation_config=config.method.perturbation_config(),
-        )
+        trainer = AdversarialHFTrainer(**kwargs, **config.method.trainer_kwargs())
     if not progress:  # without its bar the Trainer prints every log dict: the history has them
         trainer.remove_callback(PrinterCallback)
     return trainer
