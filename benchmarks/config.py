@@ -51,13 +51,11 @@ class EvalConfig:
     """
 
     envs: int = 64  # episodes stepped together (one batched policy forward per tick)
-    # L2 PGD radii, fractions of each sample's clean norm r at each input projection: from
-    # below the decisive preset's training radius (0.003) to where clean training loses a
-    # quarter of its accuracy
-    robust_radii: tuple[float, ...] = (0.001, 0.003, 0.01, 0.03, 0.1)
-    # PGD steps of 2.5 radius / steps: 3 costs 0.7x of 5; on quick's DialMAT and w/o MAT, 10
-    # lowered the accuracy at 0.1 r by 0.009 and at the other radii by at most 0.0003
-    attack_steps: int = 3
+    robust_radii: tuple[float, ...] = (0.001, 0.003, 0.01, 0.03, 0.1)  # L2 PGD radii, as
+    # fractions of each sample's clean norm r at each input projection: from below the decisive
+    # preset's training radius (0.003) to where clean training loses a quarter of its accuracy
+    attack_steps: int = 3  # PGD steps of 2.5 radius / steps: 3 costs 0.7x of 5; on quick's
+    # DialMAT and w/o MAT, 10 lowered the accuracy at 0.1 r by 0.009, elsewhere by <= 0.0003
     attack_batch: int = 64  # demos attacked together, of similar lengths
 
     def __post_init__(self) -> None:

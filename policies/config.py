@@ -235,23 +235,22 @@ class TrainConfig:
 class QuestionerConfig:
     """DialFRED's Questioner: LSTM encoder, attention decoder, supervised then actor-critic."""
 
-    embed: int = 256
-    hidden: int = 512
-    pretrain_epochs: int = 10
+    embed: int = 256  # width of the word and choice-token embeddings
+    hidden: int = 512  # width of the LSTM encoder and decoder
+    pretrain_epochs: int = 10  # supervised epochs on each demo's necessary question
     pretrain_lr: float = 3e-3
     rl_episodes: int = 1000  # episodes of actor-critic against the frozen performer
     rl_batch: int = 32  # episodes stepped together; one update per batch
     rl_lr: float = 1e-3
-    gamma: float = 0.99
-    entropy: float = 0.01
-    value_weight: float = 0.5
+    gamma: float = 0.99  # the return's discount
+    entropy: float = 0.01  # weight of the entropy bonus
+    value_weight: float = 0.5  # weight of the critic's loss
     ask_every: int = 5  # performer steps between questions, after the one at the start
-    max_questions: int = 100
-    # DialFRED's rewards
-    reward_success: float = 1.0
-    reward_valid: float = -0.05
-    reward_invalid: float = -0.1
-    reward_step: float = -0.01
+    max_questions: int = 100  # per episode
+    reward_success: float = 1.0  # DialFRED's rewards: the episode succeeded,
+    reward_valid: float = -0.05  # each valid question asked,
+    reward_invalid: float = -0.1  # each invalid one,
+    reward_step: float = -0.01  # and each performer step
     seed: int = 0
 
     def __post_init__(self) -> None:

@@ -57,9 +57,9 @@ class TrainState:
     best: dict | None = None  # {"epoch", "val_loss"} of the weights kept
     epoch_losses: list[float] = field(default_factory=list)  # of the epoch in progress, so the
     epoch_norms: list[float] = field(default_factory=list)  # history is exact across a resume
-    # each MAT site's realised perturbation per step of the epoch, and relative to r
-    epoch_deltas: dict[str, list[float]] = field(default_factory=dict)
-    epoch_relative: dict[str, list[float]] = field(default_factory=dict)
+    epoch_deltas: dict[str, list[float]] = field(default_factory=dict)  # each MAT site's
+    # realised perturbation per step of the epoch
+    epoch_relative: dict[str, list[float]] = field(default_factory=dict)  # the same, over r
 
 
 def make_batch(

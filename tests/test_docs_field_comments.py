@@ -60,7 +60,9 @@ def test_field_comments_become_docstrings_and_a_dataclass_gets_args(tmp_path):
     extensions = griffe.load_extensions(EXTENSION)
     module = griffe.load("fieldmod", search_paths=[tmp_path], extensions=extensions)
     config, plain = module["Config"], module["Plain"]
-    fields = {name: docstring(config[name]) for name in config.members if name != "__init__"}
+    # Each field once: a row of the table, no longer an attribute entry of the class.
+    assert [name for name in config.members if name != "__init__"] == []
+    fields = {p.name: docstring(p) for p in config["__init__"].parameters if p.name != "self"}
     assert fields == {
         "size": "items a batch holds, the last one too",  # the comma: it goes on below
         "rate": None,
@@ -95,8 +97,8 @@ def test_mat_configs_fields_read_their_comments():
     cfg = griffe.load("mat.config", search_paths=[ROOT], extensions=extensions)["MomentConfig"]
     source = (ROOT / "mat" / "config.py").read_text().splitlines()
     eps_line = next(line for line in source if line.startswith("    eps: float = "))
-    assert docstring(cfg["eps"]) == eps_line.split("# ", 1)[1]
     args = docstring(cfg).split("Args:\n", 1)[1].split("\n\n", 1)[0].splitlines()
+    assert f"    eps: {eps_line.split('# ', 1)[1]}" in args
     assert [row.split(":", 1)[0].strip() for row in args] == [
         field.name for field in dataclasses.fields(MomentConfig)
     ]

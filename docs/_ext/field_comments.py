@@ -13,7 +13,8 @@ nothing.
 A dataclass's fields are its constructor's parameters, so its docstring also gets an `Args:`
 section, one row per parameter of griffe's generated `__init__` (inherited fields too), where
 mkdocstrings shows each one's type, default and description; it goes before the first
-example, and not where the docstring has an `Args:` section of its own. Tested in
+example, and not where the docstring has an `Args:` section of its own. The fields are then
+taken out of the class's members, so that each is shown once, in the table. Tested in
 `tests/test_docs_field_comments.py`.
 """
 
@@ -126,9 +127,12 @@ class FieldComments(griffe.Extension):
         if init.lineno != 0 or init.docstring is not None:  # a hand-written __init__
             return
         params = [p for p in init.parameters if p.name != "self"]
-        if not params or (cls.docstring and OWN_SECTION.search(cls.docstring.value)):
+        if not params or cls.docstring is None:  # (every public class of ours has one)
             return
-        if cls.docstring is None:  # (every public class of ours has one)
-            return
-        rows = [f"{p.name}: {describe(p)}".rstrip() for p in params]
-        cls.docstring.value = with_args(cls.docstring.value, rows)
+        if not OWN_SECTION.search(cls.docstring.value):
+            rows = [f"{p.name}: {describe(p)}".rstrip() for p in params]
+            cls.docstring.value = with_args(cls.docstring.value, rows)
+        # Each field once: its row in the table, not also an attribute entry below it.
+        for param in params:
+            if isinstance(cls.members.get(param.name), griffe.Attribute):
+                cls.del_member(param.name)

@@ -85,8 +85,8 @@ class TrainConfig:
     weight_decay: float = 0.01
     warmup_ratio: float = 0.1
     save_steps: int = 25  # a checkpoint every N optimizer steps: a killed run resumes there
-    # the fine-tuned weights (90 MB a MiniLM run) are deleted once the run is evaluated, unless
-    keep_model: bool = False
+    keep_model: bool = False  # keep the fine-tuned weights (90 MB a MiniLM run), which are
+    # otherwise deleted once the run is evaluated
     seed: int = 0  # resolve sets it: the head's weights, the data order, the method's noise
 
     def __post_init__(self) -> None:
