@@ -18,7 +18,6 @@ a lower mean on each side) or at an end of the method's grid.
 
 from __future__ import annotations
 
-import json
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -27,6 +26,7 @@ from typing import Any
 
 from benchmarks import paired, report, results_file
 from benchmarks.kinds import kind_of
+from mat.shared.atomic import read_json
 
 REFERENCES = ("no-mat", "plain")  # the folder of the reference arm: the embodied kind's, text's
 PLAN = "plan.json"  # optional: {method: [budgets]}, the points planned
@@ -77,7 +77,8 @@ def load(folder: str | Path) -> tuple[list[Point], dict[str, Any], list[str]]:
     points.sort(key=lambda p: (p.method, p.budget))
     plan = folder / PLAN
     if plan.is_file():
-        planned = json.loads(plan.read_text())
+        fix = "restore it from git, or delete it to report only the points started"
+        planned = read_json(plan, fix)
         names = {f"{method}-{b:g}" for method, budgets in planned.items() for b in budgets}
         started = {p.folder.name for p in points} | set(pending)
         pending = sorted(set(pending) | (names - started))  # and those not started yet

@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 from pathlib import Path
@@ -223,6 +224,32 @@ def test_multi_room_levels_replay_and_keep_their_limits(tmp_path):
     assert expert["sr"] == expert["pwsr"] == 1.0
     assert env.max_steps == 600
     assert any("room" in a.text for e in episodes for a in e.subgoal.answers)
+
+
+def test_a_damaged_dataset_file_is_named_with_its_fix(tmp_path, tiny_dataset):
+    out = tmp_path / "data"
+    shutil.copytree(tiny_dataset, out)
+    manifest = out / "dataset.json"
+    unfinished = {**json.loads(manifest.read_text()), "complete": False}
+    manifest.write_text(json.dumps(unfinished)[:40])  # truncated by something not dialmat
+    with pytest.raises(ValueError, match=r"dataset.json is damaged \(not valid JSON.*--restart"):
+        generate(preset("tiny"), out, jobs=1, progress=False)
+    # A finished trajectory's file, damaged, in a dataset whose generation goes on.
+    manifest.write_text(json.dumps(unfinished))
+    traj = sorted(out.glob("train/*/traj_data.json"))[0]
+    traj.write_text("")
+    with pytest.raises(
+        ValueError,
+        match=rf"traj_data.json is damaged \(empty\); delete .*{traj.parent.name} and run",
+    ):
+        generate(preset("tiny"), out, jobs=1, progress=False)
+    shutil.rmtree(traj.parent)  # the fix it names: the same command makes the same dataset
+    generate(preset("tiny"), out, jobs=1, progress=False)
+    assert _snapshot(out) == _snapshot(tiny_dataset)
+    # --restart replaces a damaged manifest without asking
+    manifest.write_text("[1, 2]")
+    generate(preset("tiny"), out, jobs=1, progress=False, overwrite=True)
+    assert _snapshot(out) == _snapshot(tiny_dataset)
 
 
 def test_generating_a_finished_dataset_again_writes_nothing(tiny_dataset):

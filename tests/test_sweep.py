@@ -78,6 +78,10 @@ def test_a_folder_that_is_not_a_sweep_is_named(tmp_path):
     (tmp_path / "notes").mkdir()
     with pytest.raises(ValueError, match="notes: not a sweep point"):
         sweep.load(tmp_path)
+    (tmp_path / "notes").rmdir()
+    (tmp_path / "plan.json").write_text('{"moment": [0.1,')  # truncated
+    with pytest.raises(ValueError, match=r"plan.json is damaged \(not valid JSON: .*restore it"):
+        sweep.load(tmp_path)
 
 
 SWEEP = Path(__file__).resolve().parents[1] / "docs" / "results" / "budgets"

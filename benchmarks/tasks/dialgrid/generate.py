@@ -32,7 +32,7 @@ from benchmarks.tasks.dataset import MANIFEST, PSEUDO_SPLITS, damaged_files, fil
 from benchmarks.tasks.dialgrid.config import LEVELS, DialGridConfig
 from benchmarks.tasks.dialgrid.record import Rejected, record
 from benchmarks.tasks.frames import save_frames
-from mat.shared.atomic import atomic_dir, atomic_write_json
+from mat.shared.atomic import DamagedFileError, atomic_dir, atomic_write_json, read_json
 
 FORMAT = 3  # bump when the files change meaning, so older datasets are refused (3: grammar)
 
@@ -176,8 +176,8 @@ def _finished(cfg: DialGridConfig, out: Path) -> dict | None:
     """The manifest of a finished dataset of exactly this config, else None."""
     path = out / MANIFEST
     try:
-        old = json.loads(path.read_text())
-    except (OSError, ValueError):
+        old = read_json(path, "")
+    except (OSError, DamagedFileError):  # none, or damaged: _start says which
         return None
     return old if _same(old, cfg) and old.get("complete") else None
 
@@ -198,7 +198,13 @@ def _start(cfg: DialGridConfig, out: Path, overwrite: bool) -> dict:
     header = _header(cfg)
     path = out / MANIFEST
     if path.exists():
-        old = json.loads(path.read_text())
+        try:
+            fix = "replace the dataset with `dialmat data --restart`, or choose another folder"
+            old = read_json(path, fix)
+        except DamagedFileError:
+            if not overwrite:
+                raise
+            old = {}  # overwritten anyway: what it held does not matter
         same = _same(old, cfg)
         if not same and not overwrite:
             raise DatasetMismatchError(
@@ -274,11 +280,12 @@ def _work(job: Job) -> Outcome:
     task_id = f"{level.name}-{job.seed:07d}"
     folder = out / job.split / task_id
     marker = out / job.split / ".rejected" / f"{task_id}.json"
+    again = "run the same `dialmat data` command again, which makes it anew"
     if marker.exists():
-        info = json.loads(marker.read_text())
-        return Outcome(job, task_id, None, reason=info["reason"])
+        info = read_json(marker, f"delete it and {again}")
+        return Outcome(job, task_id, None, reason=info.get("reason", "rejected"))
     if (folder / "traj_data.json").exists():  # finished earlier: read, never rewrite
-        return _outcome(job, json.loads((folder / "traj_data.json").read_text()))
+        return _outcome(job, read_json(folder / "traj_data.json", f"delete {folder} and {again}"))
     if job.level not in envs:
         envs[job.level] = level.make()
     env = envs[job.level]
