@@ -113,7 +113,13 @@ class ImageEncoder(Encoder):
         return frames_to_input(frames, self.image_size, self.mean, self.std, device)
 
 
-def frames_to_input(frames: torch.Tensor, size: int | None, mean, std, device) -> torch.Tensor:
+def frames_to_input(
+    frames: torch.Tensor,
+    size: int | None,
+    mean: tuple[float, ...],
+    std: tuple[float, ...],
+    device: torch.device | str,
+) -> torch.Tensor:
     """uint8 RGB frames (N, H, W, 3) -> normalised float (N, 3, size, size)."""
     if frames.dtype != torch.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
         raise ValueError(

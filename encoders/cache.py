@@ -146,7 +146,13 @@ class FeatureCache:
         return CachedFeatures(pooled, load("tokens"), load("mask"), path, hit)
 
 
-def _compute(encoder: Encoder, items, batch_size: int, progress: bool, label: str = ""):
+def _compute(
+    encoder: Encoder,
+    items: Sequence[str] | torch.Tensor,
+    batch_size: int,
+    progress: bool,
+    label: str = "",
+) -> dict[str, np.ndarray]:
     pooled, tokens, masks = [], [], []
     starts = range(0, len(items), batch_size)
     what = f"{label} " if label else ""
@@ -161,9 +167,7 @@ def _compute(encoder: Encoder, items, batch_size: int, progress: bool, label: st
             masks.append(out.mask.cpu().numpy())
     arrays = {"pooled": np.concatenate(pooled)}
     if tokens:
-        length = max(
-            t.shape[1] for t in tokens
-        )  # text batches differ in length: pad to the longest
+        length = max(t.shape[1] for t in tokens)  # text batches differ in length: pad to it
         arrays["tokens"] = np.concatenate(
             [np.pad(t, ((0, 0), (0, length - t.shape[1]), (0, 0))) for t in tokens]
         )

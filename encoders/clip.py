@@ -17,6 +17,7 @@ from encoders.weights import (
     looks_like_path,
     wants_weights,
 )
+from mat.shared.registry import Register
 
 # A CLIP small enough for tests and the quick preset: builds in a few milliseconds.
 TINY = {
@@ -159,7 +160,7 @@ class ClipImage(ImageEncoder):
 
 
 @hookimpl
-def register_encoders(register):
+def register_encoders(register: Register) -> None:
     register(
         "clip-text",
         lambda pretrained=False, arch="ViT-B-32", seed=0: ClipText(

@@ -8,13 +8,17 @@ milliseconds) and its vocabulary is part of the fingerprint.
 from __future__ import annotations
 
 import hashlib
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from encoders.base import Encoder, Features
 from encoders.hookspecs import hookimpl
 from encoders.weights import WeightsNotFoundError, hub_cache_dir, wants_weights
+from mat.shared.registry import Register
+
+if TYPE_CHECKING:  # transformers is imported where a tokenizer is built, not at import
+    from transformers import PreTrainedTokenizerBase
 
 # Sizes of the released checkpoints (their config.json), so a random model has the right shape.
 ARCHS: dict[str, dict[str, Any]] = {
@@ -59,7 +63,7 @@ DEFAULT_CORPUS = (
 )
 
 
-def train_tokenizer(corpus: tuple[str, ...] | list[str]):
+def train_tokenizer(corpus: tuple[str, ...] | list[str]) -> PreTrainedTokenizerBase:
     """A WordPiece tokenizer whose vocabulary is built from `corpus`, as a fast tokenizer.
 
     The vocabulary is the corpus's words plus its single characters (as word starts and as
@@ -167,7 +171,9 @@ def vocab_digest(encoder: Encoder) -> str:
     return hashlib.sha256(repr(vocab).encode()).hexdigest()
 
 
-def encode_tokens(encoder: Encoder, batch: list[str], max_length: int | None = None):
+def encode_tokens(
+    encoder: Encoder, batch: list[str], max_length: int | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(tokens (B, L, H), mask (B, L), masked mean (B, H)) of a transformers text encoder's
     `model` and `tokenizer` on `batch`, cut at `max_length` tokens (None: the tokenizer's)."""
     # Any: the subclass's attributes, which nn.Module's __getattr__ stub types as Tensor | Module
@@ -192,7 +198,7 @@ _HUB_NAMES = {
 
 
 @hookimpl
-def register_encoders(register):
+def register_encoders(register: Register) -> None:
     register(
         "deberta",
         lambda pretrained=False, arch="deberta-v3-base", corpus=DEFAULT_CORPUS, seed=0: (

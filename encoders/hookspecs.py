@@ -2,8 +2,9 @@
 
 from encoders.plugins import hookimpl as hookimpl
 from encoders.plugins import hookspec
+from mat.shared.registry import Register
 
 
 @hookspec
-def register_encoders(register):
+def register_encoders(register: Register) -> None:
     """Call register(name, factory, modality=..., description=...) for each encoder."""

@@ -28,12 +28,13 @@ from __future__ import annotations
 
 from encoders.plugins import PluginSource, hookspec
 from mat.methods import METHODS, create_perturbation, get_method, list_perturbations
+from mat.shared.registry import Register
 
 __all__ = ["create_perturbation", "get_method", "list_perturbations"]
 
 
 @hookspec
-def register_perturbations(register):
+def register_perturbations(register: Register) -> None:
     """Call register(name, factory, description=...) for each perturbation method; factory is
     called as factory(module, seed=..., name=..., **config) and returns a mat.Perturbation."""
 

@@ -31,6 +31,7 @@ torch alone); it imports no torch.
 
 from __future__ import annotations
 
+import functools
 import importlib
 import os
 import warnings
@@ -95,7 +96,7 @@ def load_plugins() -> None:
     pm.loaded = True
     for name in pm.default_plugins:
         if pm.get_plugin(name) is None:
-            _register(pm, name, lambda name=name: importlib.import_module(name), None)
+            _register(pm, name, functools.partial(importlib.import_module, name), None)
     if os.environ.get("DIALMAT_DISABLE_PLUGIN_AUTOLOAD"):
         return
     only = os.environ.get("DIALMAT_LOAD_PLUGINS")
@@ -110,7 +111,7 @@ def load_plugins() -> None:
             _register(pm, ep.name, ep.load, dist)
 
 
-def _register(pm: PluginManager, name: str, load, dist: str | None) -> None:
+def _register(pm: PluginManager, name: str, load: Callable[[], Any], dist: str | None) -> None:
     try:
         plugin = load()
     except Exception as exc:  # one broken plugin must not take the others down

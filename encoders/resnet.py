@@ -16,6 +16,7 @@ from encoders.weights import (
     looks_like_path,
     wants_weights,
 )
+from mat.shared.registry import Register
 
 MEAN = (0.485, 0.456, 0.406)  # ImageNet statistics, as timm's ResNets expect
 STD = (0.229, 0.224, 0.225)
@@ -113,7 +114,7 @@ def _find_weights(arch: str, pretrained: bool | str) -> str:
 
 
 @hookimpl
-def register_encoders(register):
+def register_encoders(register: Register) -> None:
     register(
         "resnet",
         lambda pretrained=False, arch="resnet18", image_size=224, seed=0, output_stride=32: (

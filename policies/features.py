@@ -34,6 +34,14 @@ from policies.data import Demo, Vocab
 TextFeatures = tuple[torch.Tensor, torch.Tensor, "torch.Tensor | None"]
 
 
+def sentences(features: dict[str, TextFeatures], role: str) -> torch.Tensor:
+    """A text role's sentence vectors (B, D): every encoder's role has them, `words` none."""
+    pooled = features[role][2]
+    if pooled is None:
+        raise ValueError(f"text role {role!r} has no sentence vectors (`words` has none)")
+    return pooled
+
+
 class Featurizer:
     """The frozen encoders of a config's roles, run on raw strings and frames."""
 
@@ -81,6 +89,12 @@ class Featurizer:
                 out[role] = _pad_ids([self.vocab.encode(s) for s in strings], self.device)
             else:
                 f = self.encoders[role].encode(list(strings))
+                if f.tokens is None or f.mask is None:  # a plugin's encoder that pools alone
+                    raise TypeError(
+                        f"text encoder {self.config.encoder_for(role)!r} (role {role!r}) "
+                        f"returned no token features; a text role needs Features.tokens and "
+                        f"Features.mask"
+                    )
                 out[role] = (f.tokens.float(), f.mask, f.pooled.float())
         return out
 
@@ -136,7 +150,7 @@ class FeatureTables:
                 torch.from_numpy(np.array(c.mask, bool)),
                 torch.from_numpy(np.array(c.pooled, np.float32)),
             )
-        all_frames = np.concatenate([d.frames for d in demos]) if demos else None
+        all_frames = np.concatenate([d.frames for d in demos])
         self._frames: dict[str, np.ndarray] = {}
         for role in config.image:
             enc = featurizer.encoders[role]
@@ -153,7 +167,8 @@ class FeatureTables:
 
     def text(self, strings: Sequence[str]) -> dict[str, TextFeatures]:
         rows = torch.tensor([self.row[s] for s in strings], dtype=torch.long)
-        on = {}  # the rows, once per device the tables are on (a table made here: the model's)
+        # the rows, once per device the tables are on (a table made here: the model's)
+        on: dict[torch.device, torch.Tensor] = {}
         out = {}
         for role, (tokens, mask, pooled) in self._text.items():
             here = on.setdefault(mask.device, rows.to(mask.device))

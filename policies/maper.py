@@ -24,13 +24,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from typing import cast
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from policies.config import WORDS, PolicyConfig
-from policies.features import TextFeatures
+from policies.features import TextFeatures, sentences
 from policies.transformer import NEVER, Transformer
 
 
@@ -86,7 +87,10 @@ class TextInput(nn.Module):
             # axis with the earlier encoders' sentence vectors (CLIP's text embedding is one
             # vector per sentence, as in the reference code).
             tokens, mask, _ = feats[self.roles[-1]]
-            parts = [feats[r][2][:, None].expand(-1, tokens.shape[1], -1) for r in self.roles[:-1]]
+            parts = [
+                sentences(feats, r)[:, None].expand(-1, tokens.shape[1], -1)
+                for r in self.roles[:-1]
+            ]
             return self.proj(torch.cat([*parts, tokens], -1)), mask
         hs = [self.projs[r](feats[r][0]) for r in self.roles]
         return torch.cat(hs, 1), self.mask(feats)
@@ -120,8 +124,9 @@ class PooledAnswerInput(nn.Module):
             pooled = (self.words(ids) * w).sum(1) / w.sum(1).clamp_min(1)
             return self.proj(pooled).view(b, a, -1)
         if self.per_answer == 1:
-            return self.proj(torch.cat([feats[r][2] for r in self.roles], -1)).view(b, a, -1)
-        hs = [self.projs[r](feats[r][2]).view(b, a, 1, -1) for r in self.roles]
+            vectors = [sentences(feats, r) for r in self.roles]
+            return self.proj(torch.cat(vectors, -1)).view(b, a, -1)
+        hs = [self.projs[r](sentences(feats, r)).view(b, a, 1, -1) for r in self.roles]
         return torch.cat(hs, 2).view(b, a * len(self.roles), -1)
 
 
@@ -177,15 +182,19 @@ class ImageInput(nn.Module):
             -1,
         )
 
-    def _attend(self, role: str, frames: torch.Tensor, language: torch.Tensor) -> torch.Tensor:
+    def _attend(
+        self, role: str, frames: torch.Tensor, language: torch.Tensor | None
+    ) -> torch.Tensor:
         """Attention pooling of a frame's grid cells (W x_p + b + place_p), queried by the
         language. Computed without building the (B, T, P, d) cells: a cell's score is
         x_p . (W^T q) + (b + place_p) . q, and since the weights sum to 1 the pooled cell is
         W (sum_p w_p x_p) + b + sum_p w_p place_p."""
+        if language is None:
+            raise ValueError("ImageInput: grid attention is queried by the language; pass it")
         p, c = self.grids[role]
         b, t, _ = frames.shape
         x = frames[..., -p * c :].reshape(b, t, p, c)
-        lin, places = self.cells[role], self.places[role]
+        lin, places = cast(nn.Linear, self.cells[role]), self.places[role]
         q = self.query(language)  # (B, d)
         scores = x @ (q @ lin.weight)[:, None, :, None]  # (B, T, P, 1)
         scores = scores.squeeze(-1) + (q @ (lin.bias + places).T)[:, None, :]
@@ -229,12 +238,13 @@ class MAPer(nn.Module):
         # h_ans: the QA statements' tokens, joined like the instruction's (the reference code
         # appends the QA text to the instruction), or one pooled vector per statement
         if config.answers == "tokens":
-            self.ans_in: nn.Module = TextInput(config, text_dims, words)
+            self.ans_in: TextInput | PooledAnswerInput = TextInput(config, text_dims, words)
         else:
             self.ans_in = PooledAnswerInput(config, text_dims, words)
         self.img_in = ImageInput(config, frame_dims, frame_grids)
         self.act_in = ActionInput(d, num_actions, num_objects)
         self.modality = nn.Embedding(4, d)  # txt, ans, img, act
+        self.pe: torch.Tensor  # a buffer: it follows the model's device, never its state_dict
         self.register_buffer("pe", _sinusoid(config.max_len, d), persistent=False)
         self.drop = nn.Dropout(config.input_dropout)
         self.encoder = Transformer(

@@ -241,7 +241,8 @@ class TextMemo:
             tokens = torch.nn.utils.rnn.pad_sequence([t for t, _ in parts], batch_first=True)
             lengths = torch.tensor([len(t) for t, _ in parts], device=tokens.device)
             mask = torch.arange(tokens.shape[1], device=tokens.device) < lengths[:, None]
-            pooled = None if parts[0][1] is None else torch.stack([p for _, p in parts])
+            vectors = [p for _, p in parts if p is not None]  # one encoder: all or none
+            pooled = torch.stack(vectors) if vectors else None
             out[role] = (tokens, mask, pooled)
         return out
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import functools
 import json
 import types
 import typing
@@ -142,7 +141,7 @@ def coerce(value: Any, hint: Any, path: str) -> Any:
             except ConfigError as exc:
                 errors.append(exc)
         raise errors[0]
-    if dataclasses.is_dataclass(hint):
+    if isinstance(hint, type) and dataclasses.is_dataclass(hint):
         if isinstance(value, hint):
             return value
         if not isinstance(value, Mapping):
@@ -280,10 +279,14 @@ def _merge_rows(rows: tuple, value: Mapping[str, Any], hint: Any, path: str) -> 
     return coerce([[*key, leaf] for key, leaf in table.items()], hint, path)
 
 
-@functools.cache  # a class's annotations do not change; resolving them is the slow part
+_HINTS: dict[type, dict[str, Any]] = {}  # a class's annotations do not change; resolving is slow
+
+
 def _hints(cls: type) -> dict[str, Any]:
-    names = {f.name for f in dataclasses.fields(cls)}
-    return {k: v for k, v in typing.get_type_hints(cls).items() if k in names}
+    if cls not in _HINTS:
+        names = {f.name for f in dataclasses.fields(cls)}
+        _HINTS[cls] = {k: v for k, v in typing.get_type_hints(cls).items() if k in names}
+    return _HINTS[cls]
 
 
 def _frozen(value: Any) -> Any:

@@ -157,7 +157,7 @@ class LearnedQuestioner:
             )
         if self.sample:
             self.trace.append((step, list(slots or range(len(instructions))), d))
-        out = []
+        out: list[list[tuple[str, str | None]]] = []
         for choice, noun in zip(d.choice.tolist(), d.noun.tolist()):
             if choice == 0:
                 out.append([])

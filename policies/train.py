@@ -290,8 +290,8 @@ class _Trainer:
             loss.backward()
             loss_value = float(loss.detach())
         if _all_finite(loss_value, self.params, self.world):
-            norm = torch.nn.utils.clip_grad_norm_(self.params, config.grad_clip)
-            state.epoch_norms.append(float(norm))
+            grad_norm = torch.nn.utils.clip_grad_norm_(self.params, config.grad_clip)
+            state.epoch_norms.append(float(grad_norm))
             self.optimizer.step()
             state.epoch_losses.append(global_sum(loss_value, self.world))
         else:  # counted in the epoch's history row; too many fail the run
@@ -443,7 +443,7 @@ def _generator(seed: int, epoch: int, batch: int) -> torch.Generator:
     return torch.Generator().manual_seed(((seed * 1_000_003 + epoch) * 1_000_003 + batch) % 2**63)
 
 
-def _all_finite(loss: float, params: list[torch.Tensor], world: int) -> bool:
+def _all_finite(loss: float, params: Sequence[torch.Tensor], world: int) -> bool:
     ok = math.isfinite(loss) and all(
         p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params
     )

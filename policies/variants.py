@@ -38,7 +38,8 @@ from policies.hookspecs import hookimpl
 from policies.overrides import apply, check_keys
 
 NO_MAT = {"mat": {"sites": ()}}
-BUILTIN = (  # name, overrides, Table 1 label, the paper's (SR, PWSR) or None, description
+# name, overrides, Table 1 label, the paper's (SR, PWSR) or None, description
+BUILTIN: tuple[tuple[str, dict[str, Any], str, tuple[float, float] | None, str], ...] = (
     (
         "baseline",
         {"text": ("words",), "image": ("resnet",), **NO_MAT},

@@ -182,13 +182,13 @@ def test_mat_reads_its_exports_from_its_stub_on_first_use():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     assert out.stdout.splitlines() == [
-        "False mat.moment True mat.attack mat.schedule True 38",
+        "False mat.moment True mat.attack mat.schedule True 39",
         "module 'mat' has no attribute 'Momentperturbation'",
     ]
 
 
 # each package's exports, counted by hand from the lists its __init__.py used to write out
-EXPORTS = {"mat": 38, "encoders": 23, "policies": 26}
+EXPORTS = {"mat": 39, "encoders": 23, "policies": 26}
 
 
 @pytest.mark.parametrize("package", sorted(EXPORTS))
