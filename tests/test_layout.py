@@ -188,14 +188,20 @@ def test_mat_reads_its_exports_from_its_stub_on_first_use():
 
 
 # each package's exports, counted by hand from the lists its __init__.py used to write out
-EXPORTS = {"mat": 39, "encoders": 23, "policies": 26}
+EXPORTS = {
+    "mat": 39,
+    "encoders": 23,
+    "policies": 26,
+    "benchmarks.tasks": 24,
+    "benchmarks.kinds": 7,
+}
 
 
 @pytest.mark.parametrize("package", sorted(EXPORTS))
 def test_a_package_lists_its_exports_once_in_its_stub(package):
     """The stub holds one `from module import name as name` per export and nothing else, and
     `from package import *` gives exactly those names, each the object its module defines."""
-    stub = ast.parse((ROOT / package / "__init__.pyi").read_text())
+    stub = ast.parse((ROOT / package.replace(".", "/") / "__init__.pyi").read_text())
     listed = [(node.module, a.name, a.asname) for node in stub.body for a in node.names]
     assert all(isinstance(node, ast.ImportFrom) for node in stub.body)
     assert all(name == alias for _, name, alias in listed)  # a redundant alias: re-exported
@@ -203,7 +209,7 @@ def test_a_package_lists_its_exports_once_in_its_stub(package):
     code = (
         f"import importlib, json, sys\nfrom {package} import *\nimport {package}\n"
         f"names = sorted(n for n in dir() if not n.startswith('_') and n not in "
-        f"('importlib', 'json', 'sys', {package!r}))\n"
+        f"('importlib', 'json', 'sys', {package.split('.')[0]!r}))\n"
         f"print(json.dumps([names, sorted({package}.__all__)]))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)

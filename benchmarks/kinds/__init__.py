@@ -5,8 +5,6 @@
 'heldout_test'
 """
 
-from benchmarks.kinds.base import RunKind
-from benchmarks.kinds.hookspecs import hookimpl
-from benchmarks.kinds.registry import DEFAULT, KINDS, UnknownKindError, get_kind, kind_of
+from mat.shared import lazy
 
-__all__ = ["DEFAULT", "KINDS", "RunKind", "UnknownKindError", "get_kind", "hookimpl", "kind_of"]
+__getattr__, __dir__, __all__ = lazy.exports(__name__, __file__)
