@@ -87,7 +87,7 @@ def kill_a_run(out, keys, skip, killed: dict, poll: float = 0.05, stop=None) -> 
     (a finished run's lock file still names the process it had). Records it in `killed`, as
     {key: pid}; for a thread beside the ablation, which gives up at once when `stop` (a
     threading.Event) is set, as the ablation ends without it, else after HANG_S."""
-    from benchmarks.ablate import run_dir
+    from benchmarks.runner.ablate import run_dir
 
     deadline = time.monotonic() + HANG_S
     while not killed and not (stop and stop.is_set()) and time.monotonic() < deadline:

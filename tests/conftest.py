@@ -72,7 +72,7 @@ def dialgrid_env():
 @pytest.fixture(scope="session")
 def tiny_demos(tiny_dataset):
     """(task, train demos, pseudo_valid demos, pseudo_test episodes) of the tiny dataset."""
-    from benchmarks.policy_data import demos_from_episodes
+    from benchmarks.kinds.embodied.data import demos_from_episodes
     from benchmarks.tasks import create_task
 
     task = create_task("dialgrid")
@@ -89,7 +89,7 @@ def make_performer(tiny_demos):
     import torch
 
     from benchmarks.config import resolve
-    from benchmarks.policy_data import make_spec
+    from benchmarks.kinds.embodied.data import make_spec
     from policies.features import FeatureTables
     from policies.policy import Performer
 
@@ -121,7 +121,7 @@ def tiny_ablation_results(tiny_dataset, tmp_path_factory):
     every interrupted and resumed ablation, must give."""
     from tiny_ablation import tiny_config
 
-    from benchmarks import ablate
+    from benchmarks.runner import ablate
 
     saved = os.environ.get("DIALMAT_HOME")
     os.environ["DIALMAT_HOME"] = str(tmp_path_factory.mktemp("tiny-ablation-home"))

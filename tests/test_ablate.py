@@ -12,9 +12,11 @@ import numpy as np
 import pytest
 from clirun import command, wait_for
 
-from benchmarks import ablate, report, run
 from benchmarks.cli import main
 from benchmarks.config import RunConfig
+from benchmarks.kinds.embodied.folder import read_run
+from benchmarks.results import estimates, report
+from benchmarks.runner import ablate
 from policies.overrides import from_data
 
 SMALL = {"train.epochs": 1, "questioner.rl_episodes": 4}
@@ -32,11 +34,11 @@ def test_bootstrap_ci_matches_every_resample_enumerated():
     # of the mean; its 2.5% and 97.5% quantiles (0.3 and 0.5: each extreme has mass 1/27).
     means = [np.mean(c) for c in itertools.product(values, repeat=3)]
     lo, hi = np.quantile(means, [0.025, 0.975], method="inverted_cdf")
-    ci = report.bootstrap_ci(values, resamples=200_000, seed=1)
+    ci = estimates.bootstrap_ci(values, resamples=200_000, seed=1)
     assert ci == pytest.approx((lo, hi), abs=1e-9)
-    narrow = report.bootstrap_ci([0.30, 0.31, 0.32, 0.33, 0.34, 0.35, 0.36, 0.37])
+    narrow = estimates.bootstrap_ci([0.30, 0.31, 0.32, 0.33, 0.34, 0.35, 0.36, 0.37])
     assert 0.30 < narrow[0] < 0.335 < narrow[1] < 0.37
-    assert report.bootstrap_ci([0.7]) == (0.7, 0.7)
+    assert estimates.bootstrap_ci([0.7]) == (0.7, 0.7)
 
 
 def test_ablation_writes_table_csv_json_and_resumes(
@@ -56,11 +58,11 @@ def test_ablation_writes_table_csv_json_and_resumes(
     resolved = _config(tiny_dataset).runs()
     for entry in results["runs"]:
         key = (entry["variant"], entry["seed"])
-        assert run.read_run(ablate.run_dir(out, *key)) == resolved[key]
+        assert read_run(ablate.run_dir(out, *key)) == resolved[key]
         assert from_data(RunConfig, entry["config"]) == resolved[key]
     assert [v["label"] for v in results["variants"]] == ["Baseline", "DialMAT"]
     assert results["git_commit"] and results["versions"]["torch"]
-    rows = report.table_rows(results)
+    rows = estimates.table_rows(results)
     assert [r["variant"] for r in rows] == ["baseline", "dialmat"]  # the paper's order
     for row in rows:
         per_seed = [r["summary"]["sr"] for r in results["runs"] if r["variant"] == row["variant"]]
@@ -84,7 +86,7 @@ def test_ablation_writes_table_csv_json_and_resumes(
     assert "| DialMAT | Baseline | SR |" in table and "| DialMAT | Baseline | +" in table
     assert len((out / "comparisons.csv").read_text().splitlines()) == 1 + len(metrics)
     # The plot (`make` installs the plot extra): a PNG of 16 x 3.2 inches at 120 dpi, by hand
-    # from report.plot's layout: three panels (SR, PWSR, the paired SR difference), half an
+    # from plots.plot's layout: three panels (SR, PWSR, the paired SR difference), half an
     # inch per arm (2) plus 2.2 for the titles and legend.
     png = (out / "results.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
@@ -134,7 +136,7 @@ def test_workers_run_the_config_the_parent_resolved(tiny_dataset, tmp_path, env,
     (entry,) = results["runs"]
     assert entry["summary"]["episodes"] > 0 and config.seeds == (0,)
     folder = ablate.run_dir(tmp_path / "results", "dialmat-no-mat", 0)
-    assert run.read_run(folder) == config.runs()[("dialmat-no-mat", 0)]
+    assert read_run(folder) == config.runs()[("dialmat-no-mat", 0)]
 
 
 def test_a_folder_of_another_ablation_is_refused(tiny_dataset, tmp_path, env):
@@ -311,7 +313,7 @@ def test_the_shared_stage_caches_what_a_capped_run_reads(tiny_dataset, tmp_path,
     training set, so a run's own tables read the cache and encode nothing."""
     from benchmarks.config import home as dialmat_home
     from benchmarks.kinds import embodied
-    from benchmarks.policy_data import demos_from_episodes
+    from benchmarks.kinds.embodied.data import demos_from_episodes
     from benchmarks.tasks import create_task
     from policies.data import Vocab, all_texts, cap_demos
     from policies.features import FeatureTables, Featurizer

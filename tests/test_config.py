@@ -13,7 +13,7 @@ import pytest
 from benchmarks.cli import build_parser
 from benchmarks.cli.common import run_overrides
 from benchmarks.config import RunConfig, resolve
-from benchmarks.policy_data import make_spec
+from benchmarks.kinds.embodied.data import make_spec
 from benchmarks.tasks import create_task
 from mat import MomentConfig
 from policies.config import MAT_SITES, MatConfig, PolicyConfig, TrainConfig

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from clirun import command, wait_for
 
-from benchmarks.metrics import summarize
+from benchmarks.stats.metrics import summarize
 from benchmarks.tasks import SPLITS, VectorEnv, create_task, load_split
 from benchmarks.tasks.dialgrid.config import DialGridConfig, SplitSpec, preset
 from benchmarks.tasks.dialgrid.env import DialGridEnv

@@ -2,7 +2,7 @@
 
 import pytest
 
-from benchmarks.metrics import EpisodeOutcome, summarize
+from benchmarks.stats.metrics import EpisodeOutcome, summarize
 
 
 def test_hand_computed_case():

@@ -102,13 +102,13 @@ def test_without_the_extra_installed(tmp_path):
 import sys
 sys.modules[{minilm.PACKAGE!r}] = None  # importlib then finds no such package
 import encoders
-from benchmarks import run
+from benchmarks.kinds.embodied.preflight import check_encoders
 from benchmarks.config import resolve
 from benchmarks.perf import encoders as perf
 assert encoders.create_encoder("minilm").weights == "random"
 for attempt in (
     lambda: encoders.create_encoder("minilm", pretrained=True),
-    lambda: run.check_encoders([resolve("quick-pretrained", "dialmat")]),
+    lambda: check_encoders([resolve("quick-pretrained", "dialmat")]),
 ):
     try:
         attempt()

@@ -6,8 +6,9 @@ import itertools
 import numpy as np
 import pytest
 
-from benchmarks import paired, report
 from benchmarks.kinds import get_kind
+from benchmarks.results import estimates, plots, report
+from benchmarks.stats import paired
 
 
 def _exact_two_level(d: np.ndarray) -> np.ndarray:
@@ -149,7 +150,7 @@ def test_the_report_prints_the_paired_table_and_warns_of_low_power(tmp_path):
     assert lines[0].startswith("variant,reference,metric,delta") and len(lines) == 3
     # an arm's interval is the two-level one of its episodes, wider than its 2 seeds' range
     # (a bootstrap of the seeds alone stays inside it)
-    (row,) = [r for r in report.table_rows(results) if r["variant"] == "dialmat"]
+    (row,) = [r for r in estimates.table_rows(results) if r["variant"] == "dialmat"]
     lo, hi = row["sr_ci"]
     assert lo < var.mean(axis=1).min() and var.mean(axis=1).max() < hi
     again = np.percentile(_plain_two_level(var, 4000, seed=5), [2.5, 97.5])
@@ -170,7 +171,7 @@ def test_a_partial_ablation_marks_what_is_missing_and_one_seed_has_no_interval(t
     results["runs"] += [{"variant": "one", "seed": s} for s in (1, 2)]
     results["runs"] += [{"variant": "none", "seed": s} for s in (0, 1, 2)]
     results["config"] = {"split": "pseudo_test", "preset": "tiny", "questioner": "never"}
-    rows = {r["variant"]: r for r in report.table_rows(results)}
+    rows = {r["variant"]: r for r in estimates.table_rows(results)}
     assert list(rows) == ["ref", "one", "none"]
     assert (rows["one"]["seeds"], rows["one"]["planned"], rows["one"]["missing"]) == (1, 3, [1, 2])
     assert rows["one"]["sr"] == ref[0].mean() and rows["one"]["sr_ci"] is None
@@ -234,9 +235,9 @@ def test_the_plot_zooms_to_the_data_and_marks_baseline_paper_and_few_seeds(tmp_p
     for run in results["runs"]:
         run["summary"] |= {"pwsr": run["summary"]["sr"] / 2, "questions_per_episode": 1.0}
     results["variants"] = get_kind("embodied").arm_rows(["baseline", "dialmat"])
-    rows = report.table_rows(results)
+    rows = estimates.table_rows(results)
     ax = plt.figure().add_subplot()
-    report._plot_arms(ax, rows, "sr", 0)
+    plots._plot_arms(ax, rows, "sr", 0)
     lo, hi = ax.get_xlim()
     drawn = [v for r in rows for v in (*r["sr_ci"], *r["sr_values"], r["paper"][0])]
     assert 0 < lo < min(drawn) and max(drawn) < hi < 1  # zoomed in, everything inside
@@ -246,5 +247,5 @@ def test_the_plot_zooms_to_the_data_and_marks_baseline_paper_and_few_seeds(tmp_p
     assert [float(d.get_xdata()[0]) for d in diamonds] == [0.31, 0.39]  # the paper's SR
     plt.close("all")
     results["config"] = {"split": "pseudo_test", "preset": "quick", "questioner": "learned"}
-    assert report.plot(results, tmp_path / "p.png")
+    assert plots.plot(results, tmp_path / "p.png")
     assert (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG"

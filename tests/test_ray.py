@@ -21,10 +21,10 @@ from clirun import HANG_S, command, kill_a_run, wait_for
 from test_tracking import check_mlflow, check_tensorboard
 from tiny_ablation import RUNS, outcomes, tiny_config
 
-from benchmarks import ablate
 from benchmarks.cli import main
 from benchmarks.launchers.ray import PROXIES, LauncherError, RayLauncher, private_env
-from benchmarks.tracking import Tracking
+from benchmarks.runner import ablate
+from benchmarks.runner.tracking import Tracking
 
 
 def _loopback(ip: str) -> bool:

@@ -10,9 +10,11 @@ import pytest
 import torch
 
 import mat
-from benchmarks import paired, report, results_file, run
 from benchmarks.cli import main
-from benchmarks.metrics import robust_summary
+from benchmarks.kinds.embodied.evaluate import eval_file, eval_run
+from benchmarks.results import plots, report, store
+from benchmarks.stats import paired
+from benchmarks.stats.metrics import robust_summary
 from policies.batch import choose_answers
 from policies.config import MAT_SITES
 from policies.robust import demo_robustness, site_sets
@@ -93,7 +95,7 @@ def test_every_evaluation_file_has_each_demos_outcome(tiny_dataset, tmp_path, en
     gains it without evaluating online again; `eval.robust_radii=[]` turns it off."""
     out = tmp_path / "run"
     _train(tiny_dataset, out)
-    result = run.eval_run(out, "pseudo_test", "never", progress=False)
+    result = eval_run(out, "pseudo_test", "never", progress=False)
     block = result["robust"]
     assert block["attack"]["radii"] == [0.001, 0.003, 0.01, 0.03, 0.1]
     assert block["attack"]["sets"] == {"all": list(MAT_SITES)}  # a baseline has no MAT sites
@@ -105,19 +107,19 @@ def test_every_evaluation_file_has_each_demos_outcome(tiny_dataset, tmp_path, en
     last = [d["robust"]["all"][-1] / d["steps"] for d in demos]
     assert result["summary"]["rob@0.1"] == pytest.approx(np.mean(last))
     # an evaluation from before robust accuracy: it is added, the episodes kept as they were
-    path = run.eval_file(out, "pseudo_test", "never")
+    path = eval_file(out, "pseudo_test", "never")
     old = {k: v for k, v in result.items() if k != "robust"}
     old["summary"] = {k: v for k, v in result["summary"].items() if k not in robust_summary(block)}
     old["episodes"][0]["steps"] = 999  # a mark: an online evaluation would not keep it
     path.write_text(json.dumps(old))
-    again = run.eval_run(out, "pseudo_test", "never", progress=False)
+    again = eval_run(out, "pseudo_test", "never", progress=False)
     assert again["episodes"][0]["steps"] == 999
     assert again["robust"] == block
     assert list(again["seconds"]) == ["robust"]  # its cost, kept apart from the summary
     assert json.loads(path.read_text())["summary"]["acc"] == result["summary"]["acc"]
     off = tmp_path / "off"
     _train(tiny_dataset, off, "eval.robust_radii=[]")
-    plain = run.eval_run(off, "pseudo_test", "never", progress=False)
+    plain = eval_run(off, "pseudo_test", "never", progress=False)
     assert "robust" not in plain and "acc" not in plain["summary"]
 
 
@@ -172,16 +174,16 @@ def test_robust_accuracy_is_compared_demo_by_demo_and_tabled(tmp_path):
     report.write_csv(results, tmp_path / "results.csv")
     header, first, *_ = (tmp_path / "results.csv").read_text().splitlines()
     assert header.endswith(",acc,rob@0.01") and first.endswith(f",1.0,{6 / 12}")
-    packed = results_file.compact(results)
+    packed = store.compact(results)
     assert "robust" not in json.dumps(packed["runs"][0].get("summary", {}))
-    assert results_file.expand(json.loads(json.dumps(packed))) == results
+    assert store.expand(json.loads(json.dumps(packed))) == results
     # robust.png: 16 x 5.5 inches at 120 dpi with the paired panel beside the arms' curves (from
-    # report.plot_robust's layout), 9 x 5.5 with no comparison to draw
+    # plots.plot_robust's layout), 9 x 5.5 with no comparison to draw
     for pairs, width in ((results["comparisons"], 16), ([], 9)):
         png = tmp_path / f"robust-{width}.png"
-        assert report.plot_robust(results | {"comparisons": pairs}, png)
+        assert plots.plot_robust(results | {"comparisons": pairs}, png)
         assert struct.unpack(">II", png.read_bytes()[16:24]) == (width * 120, round(5.5 * 120))
-    assert not report.plot_robust({**results, "runs": []}, tmp_path / "none.png")
+    assert not plots.plot_robust({**results, "runs": []}, tmp_path / "none.png")
     results["runs"][0]["robust"]["attack"]["steps"] = 10
     with pytest.warns(UserWarning, match="attacked differently"):
         left = paired.compare(results, ("b",))

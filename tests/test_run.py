@@ -10,9 +10,11 @@ import pytest
 import torch
 from clirun import HANG_S, command, wait_for
 
-from benchmarks import run
 from benchmarks.cli import main
 from benchmarks.config import resolve
+from benchmarks.kinds.embodied.evaluate import eval_run, split_loss
+from benchmarks.kinds.embodied.folder import RunFolderError, read_run
+from benchmarks.kinds.embodied.train import train_run
 
 NO_DROPOUT = ["--set", "policy.dropout=0.0", "--set", "policy.input_dropout=0.0"]
 NO_DROPOUT += ["--set", "policy.attention_dropout=0.0"]
@@ -108,7 +110,7 @@ def test_train_and_eval_through_the_cli(tiny_dataset, tmp_path, env, capsys):
     assert info["config"]["variant"] == "baseline"
     assert info["config"]["policy"]["text"] == ["words"]
     # run.json rebuilds the very config the command resolved from its arguments
-    assert run.read_run(out) == resolve("tiny", "baseline", 0, {"data": str(tiny_dataset)})
+    assert read_run(out) == resolve("tiny", "baseline", 0, {"data": str(tiny_dataset)})
     assert "torch" in info["versions"]
     for questioner in ("never", "all"):
         assert main(["eval", "--run", str(out), "--questioner", questioner, "--no-progress"]) == 0
@@ -130,7 +132,7 @@ def test_train_and_eval_through_the_cli(tiny_dataset, tmp_path, env, capsys):
     assert f"loss {best:.4f}" in capsys.readouterr().out
     saved = json.loads((out / "eval" / "pseudo_valid-never.json").read_text())
     assert saved["summary"]["loss"] == pytest.approx(best, rel=1e-5)
-    assert run.split_loss(out, "valid_seen") != pytest.approx(best, rel=1e-3)
+    assert split_loss(out, "valid_seen") != pytest.approx(best, rel=1e-3)
     # Trained already: a rerun with the same arguments does nothing and changes nothing.
     before = (out / "questioner.pt").stat().st_mtime_ns
     assert main([*args, "--variant", "baseline", "--no-progress"]) == 0
@@ -140,15 +142,15 @@ def test_train_and_eval_through_the_cli(tiny_dataset, tmp_path, env, capsys):
 def test_a_run_folder_of_another_run_is_refused(tiny_dataset, tmp_path, env):
     out = tmp_path / "run"
     short = {"train.epochs": 1, "questioner.rl_episodes": 4, "data": str(tiny_dataset)}
-    run.train_run(resolve("tiny", "dialmat-no-mat", 0, short), out, progress=False)
-    with pytest.raises(run.RunFolderError, match="differs in: .*policy.mat.sites.*variant"):
-        run.train_run(resolve("tiny", "dialmat", 0, short), out, progress=False)
-    with pytest.raises(run.RunFolderError, match="differs in: questioner.seed, seed, train.seed"):
-        run.train_run(resolve("tiny", "dialmat-no-mat", 1, short), out, progress=False)
+    train_run(resolve("tiny", "dialmat-no-mat", 0, short), out, progress=False)
+    with pytest.raises(RunFolderError, match="differs in: .*policy.mat.sites.*variant"):
+        train_run(resolve("tiny", "dialmat", 0, short), out, progress=False)
+    with pytest.raises(RunFolderError, match="differs in: questioner.seed, seed, train.seed"):
+        train_run(resolve("tiny", "dialmat-no-mat", 1, short), out, progress=False)
     info = json.loads((out / "run.json").read_text())
     (out / "run.json").write_text(json.dumps({**info, "format": 0}))
-    with pytest.raises(run.RunFolderError, match="run format 0"):
-        run.eval_run(out, "pseudo_test", progress=False)
+    with pytest.raises(RunFolderError, match="run format 0"):
+        eval_run(out, "pseudo_test", progress=False)
 
 
 def test_bad_input_gets_a_clear_error(tiny_dataset, tmp_path, env, capsys):
@@ -174,7 +176,7 @@ def test_bad_input_gets_a_clear_error(tiny_dataset, tmp_path, env, capsys):
 def test_an_unknown_split_is_named(tiny_dataset, tmp_path, env):
     out = tmp_path / "run"
     short = {"train.epochs": 1, "questioner.rl_episodes": 4, "data": str(tiny_dataset)}
-    run.train_run(resolve("tiny", "dialmat-no-mat", 0, short), out, progress=False)
+    train_run(resolve("tiny", "dialmat-no-mat", 0, short), out, progress=False)
     with pytest.raises(SystemExit, match="pseudo_tset"):
         main(["eval", "--run", str(out), "--split", "pseudo_tset"])
 
@@ -190,7 +192,7 @@ def test_policies_lists_every_variant(capsys):
 def test_a_demo_cap_trains_every_run_on_the_same_few_demos(tiny_dataset, tmp_path, env):
     """train.max_demos=5: each epoch is ceil(5 / batch) updates; two seeds (and two arms)
     pick the same demos, whatever order they are listed in."""
-    from benchmarks.policy_data import demos_from_episodes
+    from benchmarks.kinds.embodied.data import demos_from_episodes
     from benchmarks.tasks import create_task
     from policies.data import cap_demos
 
@@ -202,7 +204,7 @@ def test_a_demo_cap_trains_every_run_on_the_same_few_demos(tiny_dataset, tmp_pat
     short = {"data": str(tiny_dataset), "train.max_demos": 5, "questioner.rl_episodes": 4}
     for seed in (0, 1):
         out = tmp_path / f"capped-{seed}"
-        config = run.train_run(resolve("tiny", "dialmat-no-mat", seed, short), out, progress=False)
+        config = train_run(resolve("tiny", "dialmat-no-mat", seed, short), out, progress=False)
         history = json.loads((out / "performer" / "history.json").read_text())
         per_epoch = -(-5 // config.train.batch_size)
         assert history["step"] == per_epoch * config.train.epochs

@@ -1,4 +1,4 @@
-"""A budget sweep's tables (benchmarks.sweep, `dialmat sweep`): every point paired with one
+"""A budget sweep's tables (benchmarks.results.sweep, `dialmat sweep`): every point paired with one
 reference arm, the rule of docs/notes/budgets.md, unfinished points named and left out."""
 
 import json
@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from benchmarks import sweep
 from benchmarks.cli import main
+from benchmarks.results import sweep
 
 
 def _ablation(folder, variant, success):

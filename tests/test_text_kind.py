@@ -21,11 +21,11 @@ import numpy as np
 import pytest
 from clirun import HANG_S, command, wait_for
 
-from benchmarks import paired
-from benchmarks.ablate import run_dir
 from benchmarks.cli import main
 from benchmarks.kinds.text.config import TextRunConfig, TrainConfig, resolve
 from benchmarks.kinds.text.run import evaluate, train
+from benchmarks.runner.ablate import run_dir
+from benchmarks.stats import paired
 from policies.overrides import from_data, to_data
 
 ARMS = ("plain", "freelb", "random")

@@ -3,7 +3,7 @@ what they compare of its runs. Its uninterrupted results, under the local launch
 session fixture `tiny_ablation_results` (conftest), made once for test_local_launcher and
 test_ray."""
 
-from benchmarks import ablate
+from benchmarks.runner import ablate
 
 SMALL = {"train.epochs": 1, "questioner.rl_episodes": 4}
 RUNS = [("baseline", 0), ("baseline", 1), ("dialmat", 0), ("dialmat", 1)]

@@ -132,8 +132,8 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from benchmarks import ablate
     from benchmarks.config import preset_info
+    from benchmarks.runner import ablate
 
     if args.jobs is not None and args.jobs < 1:
         raise ValueError(f"--jobs must be >= 1, got {args.jobs}")

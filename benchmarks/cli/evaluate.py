@@ -52,12 +52,13 @@ examples:
 
 
 def run(args: argparse.Namespace) -> int:
-    from benchmarks import run as runs
+    from benchmarks.kinds.embodied.evaluate import eval_run
+    from benchmarks.runner.folders import check_file_out
     from mat.shared.atomic import atomic_write_json
 
     if args.json and args.json != "-":  # before the evaluation, which may take minutes
-        runs.check_file_out(Path(args.json), "--json")
-    result = runs.eval_run(
+        check_file_out(Path(args.json), "--json")
+    result = eval_run(
         args.run,
         args.split,
         args.questioner,
@@ -69,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
         args.data,
         args.restart,
     )
-    from benchmarks.metrics import robust_metric
+    from benchmarks.stats.metrics import robust_metric
 
     s = result["summary"]
     if args.json == "-":

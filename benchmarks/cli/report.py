@@ -85,14 +85,14 @@ examples:
 
 
 def run(args: argparse.Namespace) -> int:
-    from benchmarks import report
+    from benchmarks.results import estimates, report
 
     if args.notes and not args.page:
         raise ValueError("--notes is what a page holds: give --page too")
     if args.compact and args.others:
         raise ValueError("--compact writes one ablation: compact each, then give them to --with")
     if args.compact or args.page:  # before any work, as every output file is
-        from benchmarks.run import check_file_out
+        from benchmarks.runner.folders import check_file_out
 
         for option, out in (("--compact", args.compact), ("--page", args.page)):
             if out is not None:
@@ -105,13 +105,13 @@ def run(args: argparse.Namespace) -> int:
     sources = [(path, results)]  # each ablation as read, for the page's "what was run"
     for other in args.others:  # its own errors name the folder and what differs
         sources.append(_read(Path(other)))
-        results = report.merge(results, sources[-1][1], other)
+        results = estimates.merge(results, sources[-1][1], other)
     refs = given_names("--compare-to", args.compare_to, "arm")
     if refs is not None:  # named: each must be an arm of these results, before any write
         check_references(refs, list(dict.fromkeys(r["variant"] for r in results["runs"])))
     try:
         if refs is not None or args.others:
-            from benchmarks import paired
+            from benchmarks.stats import paired
 
             refs = None if refs is None else tuple(refs)  # None: the kind's references
             results = results | {"comparisons": paired.compare(results, refs)}
@@ -129,9 +129,9 @@ def run(args: argparse.Namespace) -> int:
 
 def _write(args: argparse.Namespace, results: dict, sources: list) -> list[Path]:
     """--compact's file and --page's page."""
-    from benchmarks import pages, results_file
+    from benchmarks.results import pages, store
 
-    written = [results_file.write_compact(results, args.compact)] if args.compact else []
+    written = [store.write_compact(results, args.compact)] if args.compact else []
     if args.page:
         notes = args.notes.read_text() if args.notes else None
         written.append(pages.write_page(args.page, results, sources, page_command(args), notes))
@@ -151,15 +151,15 @@ def _read(path: Path) -> tuple[Path, dict]:
     path = path / "results.json" if path.is_dir() else path
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist; run dialmat ablate first")
-    from benchmarks import results_file
+    from benchmarks.results import store
     from mat.shared.atomic import DamagedFileError
 
     try:
-        return path, results_file.load(path)  # full or compact
+        return path, store.load(path)  # full or compact
     except DamagedFileError as exc:  # another file, or results damaged: the two look alike
         raise ValueError(
             f"{path} is not an ablation's results ({exc.problem}); give an ablation's folder or "
-            f"its results.json, and if this is one, damaged, {results_file.REBUILD}"
+            f"its results.json, and if this is one, damaged, {store.REBUILD}"
         ) from None
     except (KeyError, TypeError) as exc:  # runs, but not of results' shape
         raise ValueError(f"{path} is not an ablation's results ({exc!r})") from None
@@ -167,11 +167,14 @@ def _read(path: Path) -> tuple[Path, dict]:
 
 def print_results(results: dict, fmt: str, out) -> None:
     """The finished table as markdown (what results.md holds), CSV or JSON."""
-    from benchmarks import report
+    from benchmarks.results import estimates, report
 
     if fmt == "json":
         summary = {k: v for k, v in results.items() if k != "runs"}
-        table = {"table": report.table_rows(results), "comparisons": report.comparisons(results)}
+        table = {
+            "table": estimates.table_rows(results),
+            "comparisons": estimates.comparisons(results),
+        }
         print(json.dumps(summary | table, indent=2))
     elif fmt == "csv":
         print((Path(out) / "results.csv").read_text(), end="")

@@ -30,11 +30,11 @@ examples:
 
 
 def run(args: argparse.Namespace) -> int:
-    from benchmarks import task_check
+    from benchmarks.tasks.dialgrid import check
     from mat.shared.atomic import atomic_write_json
 
-    results = task_check.run(args.root, args.splits.split(","), args.episodes)
-    print(task_check.format_table(results))
+    results = check.run(args.root, args.splits.split(","), args.episodes)
+    print(check.format_table(results))
     if args.json:
         atomic_write_json(args.json, results)
     return 0

@@ -1,5 +1,5 @@
 """`dialmat sweep`: a budget sweep's tables from its finished points, and the budget the rule
-picks for each method (benchmarks.sweep); a page links the sweep's protocol,
+picks for each method (benchmarks.results.sweep); a page links the sweep's protocol,
 docs/notes/<folder's name>.md, where it is."""
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ examples:
 
 
 def run(args: argparse.Namespace) -> int:
-    from benchmarks import sweep
+    from benchmarks.results import sweep
     from mat.shared.atomic import atomic_write_text
 
     points, reference, pending = sweep.load(args.folder)

@@ -51,8 +51,8 @@ def run(args: argparse.Namespace) -> int:
     track = tracking_of(args)
     if track:  # its library, and a given store answering and taking a write: before any work
         track.check()
-    from benchmarks import run as runs
     from benchmarks.config import resolve
+    from benchmarks.kinds.embodied.train import train_run
     from policies.distributed import check_device, distributed
 
     config = resolve(args.preset, args.variant, args.seed, run_overrides(args))
@@ -64,9 +64,9 @@ def run(args: argparse.Namespace) -> int:
     with tracker or contextlib.nullcontext():  # its MLflow run ends as this block does
         with distributed(args.device) as device:
             on_epoch = tracker.epochs if tracker else None
-            runs.train_run(config, out, args.progress, device, args.restart, on_epoch=on_epoch)
+            train_run(config, out, args.progress, device, args.restart, on_epoch=on_epoch)
         if tracker:
-            from benchmarks.tracking import catch_up
+            from benchmarks.runner.tracking import catch_up
 
             catch_up(tracker, out)
     if lead:
@@ -78,7 +78,7 @@ def _tracker(track, config, out: Path):
     """The run's tracker (--track), or None; it opens once the run has claimed `out`."""
     if track is None:
         return None
-    from benchmarks.tracking import open_tracker
+    from benchmarks.runner.tracking import open_tracker
 
     return open_tracker(track.under(out), out, config)
 

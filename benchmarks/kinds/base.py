@@ -1,13 +1,13 @@
 """What a kind of run is to the ablation runner: its arms, one run, and that run's outcomes.
 
-The runner (`benchmarks.ablate`) is the same for every kind: the launchers, resume, locks,
+The runner (`benchmarks.runner.ablate`) is the same for every kind: the launchers, resume, locks,
 Ctrl-C, tracking, `results.json`, the paired bootstrap, tables, plots and pages. A kind says
 only what differs: how a (preset, arm, seed) becomes a config, what is checked and prepared
 once before the runs, how one run trains and evaluates into its folder, and what an evaluation
 file holds. That file has a `summary` and per-unit outcomes, which are what pairing pairs
-within a seed: `episodes` (the embodied kind's, `benchmarks.metrics.EpisodeOutcome`s) or
+within a seed: `episodes` (the embodied kind's, `benchmarks.stats.metrics.EpisodeOutcome`s) or
 `units` (any kind's: per metric, the units' keys and values), and optionally `robust`, the
-per-unit robust accuracy block `benchmarks.metrics.demo_values` reads.
+per-unit robust accuracy block `benchmarks.stats.metrics.demo_values` reads.
 
 A plugin adds a kind through the `register_kinds` hook (entry-point group `dialmat.kinds`)
 and runs it from a preset registered with `kind="<name>"`.

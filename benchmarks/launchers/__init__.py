@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from benchmarks.kinds import DEFAULT, get_kind
-from benchmarks.tracking import Tracking
+from benchmarks.runner.tracking import Tracking
 
 
 @dataclass(frozen=True)
@@ -35,7 +35,7 @@ class RunTask:
     split: str
     questioner: str
     device: str = "cpu"
-    track: Tracking | None = None  # MLflow or TensorBoard, as it trains (benchmarks.tracking)
+    track: Tracking | None = None  # MLflow or TensorBoard as it trains (benchmarks.runner.tracking)
     kind: str = DEFAULT  # of benchmarks.kinds
 
     @property

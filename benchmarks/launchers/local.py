@@ -1,7 +1,7 @@
 """The local launcher: each run in a fresh process of its own on this machine, `jobs` at a time.
 
 Each process is forked from a server that has imported the libraries and done nothing else. A
-kill -9 of the ablation takes them with it (`benchmarks.orphans`); Ctrl-C or a failed run
+kill -9 of the ablation takes them with it (`benchmarks.runner.orphans`); Ctrl-C or a failed run
 starts no other run and stops those in flight, which resume from their checkpoints next time.
 The launcher starts and stops these processes itself, not through a `ProcessPoolExecutor`:
 Python before 3.14 cannot stop a pool's running workers, and a pool stopped by hand while its
@@ -21,11 +21,19 @@ from multiprocessing import get_context
 from multiprocessing.connection import Connection, wait
 from typing import Any
 
-from benchmarks import orphans
 from benchmarks.launchers import Finished, RunFailure, RunTask, failed, show_stages
+from benchmarks.runner import orphans
 from policies.distributed import check_device
 
-PRELOAD = ("benchmarks.run", "open_clip", "transformers", "timm", "minigrid")
+# imported once by the server the workers fork from, so that no run imports them again
+PRELOAD = (
+    "benchmarks.kinds.embodied.train",
+    "benchmarks.kinds.embodied.evaluate",
+    "open_clip",
+    "transformers",
+    "timm",
+    "minigrid",
+)
 GRACE_S = 10.0  # a stopped run's time to unwind after SIGTERM, before SIGKILL
 
 
@@ -148,8 +156,8 @@ def run_task(task: RunTask, threads: int = 1) -> float:
     config as resolved by the parent, with `threads` torch threads. Returns the seconds."""
     import torch
 
-    from benchmarks.console import one_line_warnings
     from benchmarks.kinds import get_kind
+    from benchmarks.runner.console import one_line_warnings
 
     start = time.perf_counter()
     one_line_warnings()  # a worker's warnings read as the parent's do
@@ -157,7 +165,7 @@ def run_task(task: RunTask, threads: int = 1) -> float:
     if task.track is None:
         get_kind(task.kind).run(task)
     else:
-        from benchmarks.tracking import open_tracker
+        from benchmarks.runner.tracking import open_tracker
 
         # its MLflow run ends as this block does: FINISHED, FAILED, or KILLED when stopped
         with open_tracker(task.track, task.folder, task.config) as tracker:

@@ -46,7 +46,7 @@ from typing import Any
 
 from benchmarks.config import home
 from benchmarks.launchers import Finished, RunFailure, RunTask, failed, show_stages
-from benchmarks.lock import LOCK_FILE, FolderLockedError, folder_lock
+from benchmarks.runner.lock import LOCK_FILE, FolderLockedError, folder_lock
 from mat.shared.atomic import atomic_write_json
 
 EXTRA = "dialmat[ray]"
@@ -363,7 +363,7 @@ def run_on_ray(task: RunTask, cwd: str, threads: int) -> dict[str, Any]:
     import torch
 
     from benchmarks.launchers.local import run_task
-    from benchmarks.lock import FolderLockedError
+    from benchmarks.runner.lock import FolderLockedError
 
     with contextlib.suppress(OSError):  # a node without that path reads absolute paths only
         os.chdir(cwd)

@@ -31,9 +31,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from benchmarks import ablate
 from benchmarks.launchers import Finished, RunFailure, RunTask
 from benchmarks.launchers.local import LocalLauncher
+from benchmarks.runner import ablate
 
 
 @dataclass(frozen=True)

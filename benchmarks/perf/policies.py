@@ -19,7 +19,7 @@ import time
 import torch
 
 from benchmarks.config import resolve
-from benchmarks.policy_data import demos_from_episodes, make_spec
+from benchmarks.kinds.embodied.data import demos_from_episodes, make_spec
 from benchmarks.tasks import create_task
 from benchmarks.tasks.base import VectorEnv
 from policies.features import FeatureTables, LiveSource

@@ -21,8 +21,8 @@ clean validation accuracy (the largest radius if none is). `eps=` fixes eps inst
 
 Statistics: a paired difference, arm - reference, is taken test sample by test sample within a
 seed. Its estimate is the mean over seeds of each seed's mean difference; its 95% interval is
-the two-level percentile bootstrap of `benchmarks.paired` (the seeds with replacement, then the
-test samples with replacement within each drawn seed) from a generator seeded by
+the two-level percentile bootstrap of `benchmarks.stats.paired` (the seeds with replacement,
+then the test samples with replacement within each drawn seed) from a generator seeded by
 `bootstrap_seed`. The references are clean training and the random control (MAT's norms along
 random directions: does the adversarial direction matter, or would any noise of that size do?).
 
@@ -43,7 +43,7 @@ import torch.nn.functional as F
 from torch import nn
 
 import mat
-from benchmarks.paired import two_level_means
+from benchmarks.stats.paired import two_level_means
 from encoders.progress import progress_bar
 
 METHODS = ("moment", "freelb", "pgd", "fgm", "smart", "r3f", "neftune", "random")

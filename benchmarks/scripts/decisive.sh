@@ -8,7 +8,7 @@
 # It outlives a session: the ablation runs in RUNS, and every minute its results.json so far is
 # compacted into docs/results/NAME/ beside ablate.json (both committed). On a fresh clone,
 # RUNS is seeded from those two files and the same ablation resumes: a run they hold finished is
-# restored, not run again (benchmarks.ablate). Each finished run's console line (arm, seed, its
+# restored, not run again (benchmarks.runner.ablate). Each finished run's console line (arm, seed, its
 # metrics, wall time) is kept in runs.txt there too: the cost per arm. At the end the page
 # docs/results/NAME.md is made from the committed data.
 #

@@ -11,7 +11,7 @@ from typing import Protocol
 
 import numpy as np
 
-from benchmarks.metrics import EpisodeOutcome
+from benchmarks.stats.metrics import EpisodeOutcome
 from benchmarks.tasks.base import SubgoalEnv, VectorEnv
 from benchmarks.tasks.episodes import SubgoalEpisode
 

@@ -74,7 +74,7 @@ class TextKind(RunKind):
         _check_data(first)
 
     def prepare(self, runs: Runs, split: str, progress: bool) -> None:
-        from benchmarks.console import stage
+        from benchmarks.runner.console import stage
         from benchmarks.tasks import create_task
 
         first = next(iter(runs.values()))

@@ -7,7 +7,7 @@ log) and the mark `trained` once training has finished, then `eval/<split>.json`
 are deleted once evaluated unless `train.keep_model`. The evaluation file has, per example,
 clean correctness on the evaluated split (`heldout_acc`) and on the seen test (`seen_acc`), as
 `units`, and robust correctness at each radius of `eval.robust_radii` (`robust`, in the block
-`benchmarks.metrics.demo_values` reads, one step per example). Every file is written
+`benchmarks.stats.metrics.demo_values` reads, one step per example). Every file is written
 atomically.
 """
 
@@ -22,7 +22,7 @@ from typing import Any
 import torch
 
 from benchmarks.kinds.text.config import TextRunConfig
-from benchmarks.lock import folder_lock
+from benchmarks.runner.lock import folder_lock
 from mat.shared.atomic import atomic_dir, atomic_write_json, atomic_write_text, read_json
 from policies.overrides import ConfigError, differences, from_data, to_data
 
@@ -69,7 +69,7 @@ def evaluate(
 ):
     """Measure the trained run on `split` (and the seen test) on `device`; writes and returns
     its eval file. A finished evaluation is read back, not repeated."""
-    from benchmarks.metrics import robust_summary
+    from benchmarks.stats.metrics import robust_summary
     from mat.integrations.transformers import classifier_robust_accuracy
 
     out = Path(out)
@@ -332,7 +332,7 @@ def _trainer(config, model, tokenizer, examples, folder: Path, progress: bool, d
 
 def _claim(out: Path, config: TextRunConfig) -> None:
     """Write run.json, or check that the one there is this run's."""
-    from benchmarks.run import versions
+    from benchmarks.runner.folders import versions
 
     path = out / "run.json"
     if path.exists():

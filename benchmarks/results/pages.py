@@ -11,9 +11,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from benchmarks import paired
 from benchmarks.kinds import kind_of
-from benchmarks.report import (
+from benchmarks.results.report import (
     arm_labels,
     comparisons,
     format_arms,
@@ -25,6 +24,7 @@ from benchmarks.report import (
     power_line,
     robust_columns,
 )
+from benchmarks.stats import paired
 from mat.shared.atomic import atomic_write_text
 
 

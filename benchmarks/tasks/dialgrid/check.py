@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from benchmarks.metrics import summarize
+from benchmarks.stats.metrics import summarize
 from benchmarks.tasks.dataset import load_split
 from benchmarks.tasks.dialgrid.env import DialGridEnv
 from benchmarks.tasks.dialgrid.scripted import (

@@ -5,9 +5,9 @@ episodes, or a language model fine-tuned through the Hugging Face Trainer); ever
 the same for every kind. `RESULTS/ablate.json` is the ablation's config; a folder holding
 another is refused unless asked to start over. Shared stages come first, once (the kind's: for
 the embodied kind the dataset, then the feature cache of every encoder the variants use). Each
-run lives in `RESULTS/runs/<variant>-s<seed>/` (resumable on its
-own, see `benchmarks.run`) and counts as done when its evaluation file exists, so a killed
-ablation rerun with the same arguments skips finished runs and resumes the others.
+run lives in `RESULTS/runs/<variant>-s<seed>/` (resumable on its own, as its kind makes it:
+`benchmarks.kinds.embodied.train`) and counts as done when its evaluation file exists, so a
+killed ablation rerun with the same arguments skips finished runs and resumes the others.
 `results.json` is rewritten (atomically) as runs finish; the table, CSV and plot come from it.
 A folder carried to another machine without its runs/ (results.json alone, either form, with
 ablate.json) resumes too: a run results.json holds, finished and of the config resolved now,
@@ -28,14 +28,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from benchmarks import paired, report, results_file, run
 from benchmarks.config import preset_info
-from benchmarks.console import run_line, say, stage
 from benchmarks.kinds import RunKind, get_kind
+from benchmarks.kinds.embodied.folder import FORMAT
 from benchmarks.launchers import Launcher, RunTask, describe
 from benchmarks.launchers.local import LocalLauncher
-from benchmarks.lock import folder_lock
-from benchmarks.tracking import Tracking
+from benchmarks.results import report, store
+from benchmarks.runner.console import run_line, say, stage
+from benchmarks.runner.folders import check_out, versions
+from benchmarks.runner.lock import folder_lock
+from benchmarks.runner.tracking import Tracking
+from benchmarks.stats import paired
 from encoders.progress import progress_bar
 from mat.shared.atomic import DamagedFileError, atomic_write_json, read_json, set_aside
 from policies.overrides import differences, merge, to_data
@@ -129,7 +132,7 @@ def ablate(
     if references is None:
         references = preset_info(config.preset).references or config.kind.references
     out = Path(out)
-    run.check_out(out)
+    check_out(out)
     if track:
         track.check()  # its library installed, before any work
     launcher = launcher or LocalLauncher(jobs)
@@ -227,7 +230,7 @@ def _restore(
     if not path.is_file():
         return []
     restored = []
-    for entry in results_file.load(path)["runs"]:  # of this ablation: _claim checked
+    for entry in store.load(path)["runs"]:  # of this ablation: _claim checked
         key = (entry["variant"], entry["seed"])
         if key not in runs or not entry.get("summary"):
             continue
@@ -235,7 +238,7 @@ def _restore(
         if target.exists() or entry.get("config") != to_data(runs[key]):
             continue
         result = {
-            "run": {"format": run.FORMAT, "config": entry["config"]},
+            "run": {"format": FORMAT, "config": entry["config"]},
             "split": config.split,
             "questioner": config.questioner,
             **{k: entry[k] for k in OUTCOMES if k in entry},
@@ -271,7 +274,7 @@ def collect(
         "config": config.to_dict(),
         "variants": kind.arm_rows(config.variants),
         "runs": entries,
-        "versions": run.versions(),
+        "versions": versions(),
         "git_commit": _git_commit(),
         "machine": {
             "platform": platform.platform(),
@@ -337,7 +340,7 @@ def _recorded(out: Path, config: AblationConfig, runs: dict, restart: bool, writ
         complete = all(_eval_file(config, run_dir(out, *key)).exists() for key in runs)
         fix = REBUILT if complete else RESULTS_FIX
         try:
-            found[record] = results_file.load(record, fix)["config"]
+            found[record] = store.load(record, fix)["config"]
             intact = True
         except DamagedFileError as exc:
             if not (complete or restart):

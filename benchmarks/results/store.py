@@ -15,7 +15,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from benchmarks.metrics import EpisodeOutcome, robust_summary, summarize
+from benchmarks.stats.metrics import EpisodeOutcome, robust_summary, summarize
 from mat.shared.atomic import DamagedFileError, atomic_write_text, json_text, read_json
 
 SEEDED = ("seed", "train.seed", "questioner.seed")  # what resolve(seed=) sets in a run's config

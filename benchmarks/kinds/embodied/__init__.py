@@ -1,5 +1,6 @@
 """The embodied kind: an arm is a policy variant; a run trains the performer and the Questioner
-of one variant x seed (`benchmarks.run`), then evaluates episodes online on the simulator.
+of one variant x seed (`train`), then evaluates episodes online on the simulator (`evaluate`).
+Its run folder is `folder`'s, and `preflight` checks a run before any work.
 
 Its units are subgoal episodes, its metrics SR and PWSR, and robust accuracy is measured on the
 evaluated episodes' expert demos. Before the runs, the dataset is generated (resuming) and the
@@ -47,38 +48,37 @@ class EmbodiedKind(RunKind):
         return resolve(preset, arm, seed, overrides)
 
     def check(self, runs: Runs, split: str, questioner: str) -> None:
-        from benchmarks import run
+        from benchmarks.kinds.embodied.preflight import check_data, check_encoders, check_split
+        from benchmarks.kinds.embodied.train import QUESTIONERS
         from benchmarks.tasks import TaskUnsupportedError, create_task
 
-        if questioner not in run.QUESTIONERS:
-            raise ValueError(
-                f"unknown questioner {questioner!r}; valid: {', '.join(run.QUESTIONERS)}"
-            )
+        if questioner not in QUESTIONERS:
+            raise ValueError(f"unknown questioner {questioner!r}; valid: {', '.join(QUESTIONERS)}")
         first = next(iter(runs.values()))
         task = create_task(first.task.name)  # an unknown task fails here
         try:
             task.make_env()  # every run evaluates online: a task without an env fails now
         except TaskUnsupportedError as exc:
             raise ValueError(f"the ablation evaluates online, and {exc}") from None
-        run.check_data(first, task)
-        run.check_split(first, split)  # a misspelt split fails now, not after training
-        run.check_encoders(runs.values())
+        check_data(first, task)
+        check_split(first, split)  # a misspelt split fails now, not after training
+        check_encoders(runs.values())
 
     def prepare(self, runs: Runs, split: str, progress: bool) -> None:
-        from benchmarks import run
-        from benchmarks.console import stage
+        from benchmarks.kinds.embodied.preflight import prepare_data
+        from benchmarks.runner.console import stage
         from benchmarks.tasks import create_task
 
         first = next(iter(runs.values()))
         task = create_task(first.task.name)
         with stage("data", f"{first.task.name} {first.task.preset} in {first.data}", progress):
-            run.prepare_data(first, task, progress)
+            prepare_data(first, task, progress)
         splits = feature_splits(split, first)
         with stage("features", f"every encoder's, of {' and '.join(splits)}, cached", progress):
             features(task, runs.values(), splits, progress)
 
     def eval_file(self, folder, split, questioner) -> Path:
-        from benchmarks.run import eval_file
+        from benchmarks.kinds.embodied.evaluate import eval_file
 
         return eval_file(folder, split, questioner)
 
@@ -102,16 +102,15 @@ class EmbodiedKind(RunKind):
         return bool(config.policy.mat.sites)  # MAT's extra passes: the longest runs
 
     def run(self, task, tracker=None) -> dict[str, Any]:
-        from benchmarks import run
-        from benchmarks.tracking import catch_up
+        from benchmarks.kinds.embodied.evaluate import eval_run
+        from benchmarks.kinds.embodied.train import train_run
+        from benchmarks.runner.tracking import catch_up
 
         on_epoch = tracker.epochs if tracker else None
-        run.train_run(
-            task.config, task.folder, progress=False, device=task.device, on_epoch=on_epoch
-        )
+        train_run(task.config, task.folder, progress=False, device=task.device, on_epoch=on_epoch)
         if tracker:
             catch_up(tracker, task.folder)
-        return run.eval_run(
+        return eval_run(
             task.folder, task.split, task.questioner, progress=False, device=task.device
         )
 
@@ -141,9 +140,9 @@ def features(task, configs, splits: Sequence[str], progress: bool) -> None:
     and the robust evaluation build (train as capped), so that every run's lookups are cache
     hits (and no two runs in parallel encode the same split). Every variant's performer and
     MAT sites are built once too, so that one that cannot be fails before any run starts."""
-    from benchmarks import run
     from benchmarks.config import home
-    from benchmarks.policy_data import demos_from_episodes, make_spec
+    from benchmarks.kinds.embodied.data import demos_from_episodes, make_spec
+    from benchmarks.kinds.embodied.preflight import check_mat
     from policies.data import Vocab, all_texts, cap_demos
     from policies.features import FeatureTables, Featurizer
     from policies.policy import Performer
@@ -168,7 +167,7 @@ def features(task, configs, splits: Sequence[str], progress: bool) -> None:
             built.add(config.variant)
             train = cap_demos(splits["train"], config.train.max_demos)
             spec = make_spec(config.variant, config.policy, task, train)
-            run.check_mat(Performer(spec), config.seed)
+            check_mat(Performer(spec), config.seed)
 
 
 @hookimpl

@@ -16,12 +16,12 @@ together (the same seeds, the same episodes), which is what pairing buys: what t
   deviation (a normal approximation with the observed seed and episode variance).
 
 A per-arm interval is the same bootstrap of one arm's per-episode values. Robust accuracy
-(`benchmarks.metrics.demo_values`) has one value per expert demo, keyed by its episode's key, so
-it pairs the same way, demo by demo within a seed, when both arms were attacked alike.
+(`benchmarks.stats.metrics.demo_values`) has one value per expert demo, keyed by its episode's
+key, so it pairs the same way, demo by demo within a seed, when both arms were attacked alike.
 
 The statistics take (seeds, episodes) arrays and return numbers, as rliable's interval
 estimates do; `arm_matrix`, `paired_arrays` and `compare` only pull those arrays out of a
-results.json. Rendering them is `benchmarks.report`'s.
+results.json. Rendering them is `benchmarks.results.report`'s.
 
 >>> d = np.array([[1.0, 0.0], [0.0, 0.0]])  # 2 seeds x 2 episodes
 >>> round(float(two_level_means(d, 20_000, seed=0).mean()), 2)  # the mean of the means: 0.25
@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.kinds import kind_of
-from benchmarks.metrics import (
+from benchmarks.stats.metrics import (
     ALL_SITES,
     CLEAN_ACCURACY,
     PER_EPISODE,

@@ -24,8 +24,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from benchmarks import paired, report, results_file
 from benchmarks.kinds import kind_of
+from benchmarks.results import report, store
+from benchmarks.stats import paired
 from mat.shared.atomic import read_json
 
 REFERENCES = ("no-mat", "plain")  # the folder of the reference arm: the embodied kind's, text's
@@ -65,7 +66,7 @@ def load(folder: str | Path) -> tuple[list[Point], dict[str, Any], list[str]]:
                 f"{sub}: not a sweep point; a point is a folder <method>-<budget> (e.g. "
                 f"freelb-0.03) holding an ablation's results.json"
             )
-        results = results_file.load(sub) if (sub / "results.json").is_file() else None
+        results = store.load(sub) if (sub / "results.json").is_file() else None
         if results is None or not all(r.get("summary") for r in results["runs"]):
             pending.append(sub.name)
             continue
@@ -82,7 +83,7 @@ def load(folder: str | Path) -> tuple[list[Point], dict[str, Any], list[str]]:
         names = {f"{method}-{b:g}" for method, budgets in planned.items() for b in budgets}
         started = {p.folder.name for p in points} | set(pending)
         pending = sorted(set(pending) | (names - started))  # and those not started yet
-    return points, results_file.load(reference), pending
+    return points, store.load(reference), pending
 
 
 def metric(reference: dict[str, Any]) -> str:
