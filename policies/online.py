@@ -74,28 +74,37 @@ def run_episodes(
     model.eval()
     records: list[EpisodeRecord] = []
     bar = progress_bar(total=len(episodes), desc="episodes", unit="ep", disable=not progress)
+    run = _Episodes(
+        performer, venv, episodes, instructions, questioner, on_done, max_questions, bar,
+        repeat_failed,
+    )  # fmt: skip
     for start in range(0, len(episodes), venv.num_envs):
-        chunk = range(start, min(start + venv.num_envs, len(episodes)))
-        records += _run_chunk(
-            performer,
-            venv,
-            episodes,
-            instructions,
-            questioner,
-            chunk,
-            on_done,
-            max_questions,
-            bar,
-            repeat_failed,
-        )
+        records += _run_chunk(run, range(start, min(start + venv.num_envs, len(episodes))))
     bar.close()
     model.train(was)
     return records
 
 
-def _run_chunk(
-    performer, venv, episodes, instructions, questioner, chunk, on_done, limit, bar, repeat_failed
-):
+@dataclass(frozen=True)
+class _Episodes:
+    """What every chunk of `run_episodes` shares (its arguments, and the progress bar)."""
+
+    performer: Performer
+    venv: Any
+    episodes: Sequence[Any]
+    instructions: Sequence[str]
+    questioner: Questioner
+    on_done: Callable[[EpisodeRecord, Any, int], None] | None
+    max_questions: int
+    bar: Any
+    repeat_failed: bool
+
+
+def _run_chunk(run: _Episodes, chunk: range) -> list[EpisodeRecord]:
+    """The episodes of `chunk` (indices into `run.episodes`), one environment each, to their end."""
+    performer, venv, episodes, questioner = run.performer, run.venv, run.episodes, run.questioner
+    instructions, on_done, limit, bar = run.instructions, run.on_done, run.max_questions, run.bar
+    repeat_failed = run.repeat_failed
     model, featurizer, spec = performer.model, performer.featurizer, performer.spec
     m = len(chunk)
     texts = [instructions[j] for j in chunk]
@@ -160,9 +169,10 @@ def _run_chunk(
             r = results[i]
             failed[row] = r is not None and r.failed
             if r is not None and r.done:
-                records[i] = EpisodeRecord(chunk[i], bool(r.success), r.steps, r.fails, asked[i])
+                record = EpisodeRecord(chunk[i], bool(r.success), r.steps, r.fails, asked[i])
+                records[i] = record
                 if on_done is not None:
-                    on_done(records[i], venv, i)
+                    on_done(record, venv, i)
                 bar.update(1)
             else:
                 keep.append(row)
@@ -177,7 +187,7 @@ def _run_chunk(
             ]
             caches = _select_rows(caches, rows) if live else None
         t += 1
-    return records
+    return [r for r in records if r is not None]  # every one: the loop ends when none is live
 
 
 def _select_rows(caches: list[dict], rows: torch.Tensor) -> list[dict]:

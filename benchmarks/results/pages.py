@@ -12,17 +12,14 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.kinds import kind_of
+from benchmarks.results.estimates import arm_labels, comparisons, metric_label, robust_columns
 from benchmarks.results.report import (
-    arm_labels,
-    comparisons,
     format_arms,
     format_comparisons,
     format_difference,
     format_robust_arms,
     format_robust_comparisons,
-    metric_label,
     power_line,
-    robust_columns,
 )
 from benchmarks.stats import paired
 from mat.shared.atomic import atomic_write_text

@@ -4,7 +4,7 @@ rule that picks each method's budget (docs/notes/budgets.md; the text kind's: th
 A sweep is a folder of ablations, one per point, named `<method>-<budget>` (`freelb-0.03`), and
 the reference's (`no-mat` for the embodied kind, `plain` for text), all on the same split,
 seeds and units. A point holds one arm, which is paired with the reference arm
-(`report.merge`), unit by unit within a seed, on the kind's first metric (SR; held-out
+(`estimates.merge`), unit by unit within a seed, on the kind's first metric (SR; held-out
 accuracy). An optional `plan.json` ({method: [budgets]}) names the points planned, so that a
 point not started yet counts as unfinished and its method gets no budget before it has run.
 
@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.kinds import kind_of
-from benchmarks.results import report, store
+from benchmarks.results import estimates, report, store
 from benchmarks.stats import paired
 from mat.shared.atomic import read_json
 
@@ -88,7 +88,7 @@ def load(folder: str | Path) -> tuple[list[Point], dict[str, Any], list[str]]:
 
 def metric(reference: dict[str, Any]) -> str:
     """What the sweep chooses by: the kind's first metric (SR; held-out accuracy)."""
-    return report.main_metrics(reference)[0]
+    return estimates.main_metrics(reference)[0]
 
 
 def rows(points: list[Point], reference: dict[str, Any]) -> list[dict[str, Any]]:
@@ -99,10 +99,10 @@ def rows(points: list[Point], reference: dict[str, Any]) -> list[dict[str, Any]]
     ref, name = reference["config"]["variants"][0], metric(reference)
     out = []
     for point in points:
-        merged = report.merge(point.results, reference, str(point.folder))
-        (arm,) = [r for r in report.table_rows(merged) if r["variant"] == point.variant]
+        merged = estimates.merge(point.results, reference, str(point.folder))
+        (arm,) = [r for r in estimates.table_rows(merged) if r["variant"] == point.variant]
         mine, theirs = paired.paired_arrays(merged, point.variant, ref, name)
-        robust = {m: (arm[m], arm[m + "_ci"]) for m in report.robust_columns(merged)}
+        robust = {m: (arm[m], arm[m + "_ci"]) for m in estimates.robust_columns(merged)}
         robust = {m: v for m, v in robust.items() if v[0] is not None}
         robust_vs = {
             m: paired.difference(*paired.paired_arrays(merged, point.variant, ref, m))
@@ -180,8 +180,8 @@ def format_sweep(
     }
     budgets = sorted({row["budget"] for row in table})
     name = metric(reference)
-    label, units = report.metric_label(name), kind_of(reference).unit + "s"
-    ref = report.table_rows(reference)[0]
+    label, units = estimates.metric_label(name), kind_of(reference).unit + "s"
+    ref = estimates.table_rows(reference)[0]
     split = reference["config"]["split"]
     lines = [
         f"mean {label} on {split} per budget (a fraction of the clean norm r; `-`: not a point "
@@ -270,13 +270,13 @@ def plot_frontier(
     for ax in axes.flat[len(methods) :]:
         ax.set_visible(False)
     name = metric(reference)
-    ref, split = report.table_rows(reference)[0], reference["config"]["split"]
+    ref, split = estimates.table_rows(reference)[0], reference["config"]["split"]
     fig.supxlabel(
-        f"{report.metric_label(robust)} - {ref['label']}'s, on {split} "
+        f"{estimates.metric_label(robust)} - {ref['label']}'s, on {split} "
         f"(L2 PGD on {kind_of(reference).attacked})",
         fontsize=9,
     )
-    fig.supylabel(f"{report.metric_label(name)} - {ref['label']}'s, on {split}", fontsize=9)
+    fig.supylabel(f"{estimates.metric_label(name)} - {ref['label']}'s, on {split}", fontsize=9)
     control = f"; grey: the {CONTROL} control" if CONTROL in methods else ""
     fig.suptitle(
         f"each budget (labels: a fraction of r), paired with {ref['label']} (the star) on the "
