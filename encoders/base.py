@@ -37,6 +37,11 @@ class Encoder(nn.Module, metaclass=abc.ABCMeta):
     tensor (N, H, W, 3) of RGB frames for images. Preprocessing (tokenising, resizing,
     normalising) happens inside `encode` and is described by `preprocessing()`, which is part of
     the fingerprint, as are the architecture and the exact weights.
+
+    Args:
+        name: the registered name, part of the fingerprint and of cache paths.
+        arch: the architecture config, JSON-ready (part of the fingerprint).
+        weights: where the weights came from: "random", a path or a cache tag.
     """
 
     modality: str = ""
@@ -52,7 +57,11 @@ class Encoder(nn.Module, metaclass=abc.ABCMeta):
 
     @abc.abstractmethod
     def encode(self, batch: Any) -> Features:
-        """Features of a batch (see the class docstring for what a batch is)."""
+        """Features of a batch (see the class docstring for what a batch is).
+
+        Args:
+            batch: a list of strings (text) or a uint8 tensor (N, H, W, 3) of RGB frames (images).
+        """
 
     def preprocessing(self) -> dict[str, Any]:
         """Everything that turns raw input into model input (sizes, statistics, tokenizer)."""

@@ -38,7 +38,11 @@ class CachedFeatures:
 
 
 def data_fingerprint(items: Sequence[str] | torch.Tensor | np.ndarray) -> str:
-    """sha256 of a collection of sentences or of a frame array (shape, dtype and bytes)."""
+    """sha256 of a collection of sentences or of a frame array (shape, dtype and bytes).
+
+    Args:
+        items: sentences, or a frame array (a torch tensor or a numpy array).
+    """
     h = hashlib.sha256()
     if isinstance(items, (torch.Tensor, np.ndarray)):
         arr = np.ascontiguousarray(
@@ -56,6 +60,10 @@ def data_fingerprint(items: Sequence[str] | torch.Tensor | np.ndarray) -> str:
 class FeatureCache:
     """Features of frozen encoders on disk under `root`.
 
+    Args:
+        root: the directory the entries live under.
+        verify: check every file's sha256 when an entry is opened.
+
     >>> import tempfile, encoders
     >>> cache = FeatureCache(tempfile.mkdtemp())
     >>> enc = encoders.create_encoder("tiny-clip-text")
@@ -70,6 +78,12 @@ class FeatureCache:
         self.verify = verify  # check sha256 of every file on opening
 
     def entry(self, encoder: Encoder, data_fp: str) -> Path:
+        """The directory of one entry: the encoder's name and fingerprint, then the data's.
+
+        Args:
+            encoder: the encoder whose features the entry holds.
+            data_fp: the items' fingerprint (`data_fingerprint`).
+        """
         return self.root / f"{encoder.name}-{encoder.fingerprint[:16]}" / data_fp[:32]
 
     def features(
@@ -82,7 +96,16 @@ class FeatureCache:
         label: str = "",
     ) -> CachedFeatures:
         """The cached features of `items`, computing and storing them on a miss (`label` says
-        what they are in the progress bar, e.g. "train frames")."""
+        what they are in the progress bar, e.g. "train frames").
+
+        Args:
+            encoder: the frozen encoder to run, named with its fingerprint in the entry's path.
+            items: sentences, or a uint8 tensor (N, H, W, 3) of frames.
+            data_fp: the items' fingerprint; None computes `data_fingerprint(items)`.
+            batch_size: items per `encode` call on a miss.
+            progress: show a progress bar while computing.
+            label: what the items are, in the progress bar.
+        """
         data_fp = data_fp or data_fingerprint(items)
         path = self.entry(encoder, data_fp)
         if path.exists():

@@ -55,17 +55,29 @@ ENCODERS = Registry(
 
 
 def encoder_infos(pattern: str | None = None) -> list[Entry]:
-    """The registrations whose names match the fnmatch `pattern`, sorted by name."""
+    """The registrations whose names match the fnmatch `pattern`, sorted by name.
+
+    Args:
+        pattern: an fnmatch filter on the names; None matches every name.
+    """
     return ENCODERS.by_name(pattern)
 
 
 def list_encoders(pattern: str | None = None) -> list[str]:
-    """Registered encoder names, sorted; `pattern` is an fnmatch filter. Builds nothing."""
+    """Registered encoder names, sorted; `pattern` is an fnmatch filter. Builds nothing.
+
+    Args:
+        pattern: an fnmatch filter on the names; None matches every name.
+    """
     return ENCODERS.names(pattern)
 
 
 def encoder_info(name: str) -> Entry:
-    """The registration of one encoder; an unknown name lists close matches and every name."""
+    """The registration of one encoder; an unknown name lists close matches and every name.
+
+    Args:
+        name: a registered encoder's name.
+    """
     return ENCODERS.get(name)
 
 
@@ -75,6 +87,11 @@ def create_encoder(name: str, pretrained: bool | str = False, **overrides: Any) 
     `pretrained=False` (the default) gives random weights; a path (or a tag of a local cache)
     loads real ones, or fails naming what it looked for. `overrides` change the architecture
     config (None values are dropped, so unset CLI options can be passed straight through).
+
+    Args:
+        name: a registered encoder's name.
+        pretrained: False for random weights, or a path or local cache tag of real ones.
+        **overrides: architecture options of the encoder's factory; None values are dropped.
 
     >>> enc = create_encoder("tiny-clip-text")
     >>> enc.encode(["go to the red ball"]).tokens.shape[-1] == enc.embed_dim
