@@ -31,7 +31,13 @@ QUESTIONS = {  # DialFRED's question templates, in words
 
 
 def qa_statement(qtype: str, noun: str | None, answer: str) -> str:
-    """One (question, answer) pair of the dialogue D, as one string the encoders read."""
+    """One (question, answer) pair of the dialogue D, as one string the encoders read.
+
+    Args:
+        qtype: the question type: "location", "appearance" or "direction".
+        noun: the object asked about; None for direction.
+        answer: the oracle's answer.
+    """
     if qtype not in QUESTIONS:
         raise ValueError(f"unknown question type {qtype!r}; valid: {', '.join(QUESTION_TYPES)}")
     return f"{QUESTIONS[qtype].format(noun=noun)} {answer}"
@@ -81,6 +87,11 @@ class Vocab:
 
     @classmethod
     def build(cls, texts: Iterable[str]) -> Vocab:
+        """The vocabulary of every word in `texts`, sorted, after the pad and unknown entries.
+
+        Args:
+            texts: the strings whose words are indexed.
+        """
         seen = sorted({w for text in texts for w in words(text)})
         return cls(("<pad>", "<unk>", *seen))
 
@@ -88,6 +99,11 @@ class Vocab:
         return len(self.words)
 
     def encode(self, text: str) -> list[int]:
+        """The word indices of `text`; 1 for an unknown word, and `[1]` for no words.
+
+        Args:
+            text: the string to index, lower-cased and split into words.
+        """
         index = self._index
         return [index.get(w, 1) for w in words(text)] or [1]
 

@@ -217,7 +217,17 @@ class ActionInput(nn.Module):
 
 class MAPer(nn.Module):
     """The performer. `forward(inputs)` gives (action logits, object logits) per step; for
-    online use, `begin(...)` caches the language and `extend(...)` feeds new steps."""
+    online use, `begin(...)` caches the language and `extend(...)` feeds new steps.
+
+    Args:
+        config: the policy's config (sizes, inputs, MAT sites).
+        text_dims: each text encoder's feature size, by role.
+        frame_dims: each image encoder's feature size, by role.
+        num_actions: the low-level actions the action head scores.
+        num_objects: the object classes the object head scores; 0 for no object head.
+        vocab_size: the word embeddings' vocabulary size, when the config reads words.
+        frame_grids: each image encoder's grid (cells, channels), for grid attention.
+    """
 
     def __init__(
         self,
@@ -258,7 +268,11 @@ class MAPer(nn.Module):
         return {"txt": self.txt_in, "ans": self.ans_in, "img": self.img_in, "act": self.act_in}
 
     def site_masks(self, inputs: Inputs) -> dict[str, torch.Tensor]:
-        """Padding masks of each site's output, for `AdversarialTrainer.step(masks=...)`."""
+        """Padding masks of each site's output, for `AdversarialTrainer.step(masks=...)`.
+
+        Args:
+            inputs: the batch the model is run on.
+        """
         return {
             "txt": self.txt_in.mask(inputs.text),
             "ans": self._answer_token_mask(inputs),
@@ -341,7 +355,11 @@ class MAPer(nn.Module):
 
     @torch.no_grad()
     def begin(self, inputs: Inputs) -> list[dict]:
-        """Run the language (instruction + answers) once; the caches `extend` appends to."""
+        """Run the language (instruction + answers) once; the caches `extend` appends to.
+
+        Args:
+            inputs: the batch whose language (instruction and answers) is read.
+        """
         caches = self.encoder.new_caches()
         lang, q, k, summary = self._language(inputs)
         self.encoder(lang, q, k, caches)
@@ -352,14 +370,26 @@ class MAPer(nn.Module):
     def extend(
         self, caches: list[dict], inputs: Inputs, t0: int
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Feed steps t0.. (frames, previous actions of `inputs`); their logits (B, T_new, ...)."""
+        """Feed steps t0.. (frames, previous actions of `inputs`); their logits (B, T_new, ...).
+
+        Args:
+            caches: what `begin` returned, appended to in place.
+            inputs: the new steps' frames and previous actions.
+            t0: the time step of the first new step.
+        """
         steps, times = self._steps(inputs, t0, caches[0]["language"])
         return self._heads(self.encoder(steps, times, times, caches))
 
     def step(
         self, caches: list[dict], inputs: Inputs, t: int
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """One online step: `inputs` holds step t alone; logits (B, actions), (B, objects)."""
+        """One online step: `inputs` holds step t alone; logits (B, actions), (B, objects).
+
+        Args:
+            caches: what `begin` returned, appended to in place.
+            inputs: step t's frames and previous action, alone.
+            t: the time step fed.
+        """
         if inputs.prev_actions.shape[1] != 1:
             raise ValueError(
                 f"MAPer.step feeds one step, got {inputs.prev_actions.shape[1]}; use extend()"

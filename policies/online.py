@@ -66,6 +66,17 @@ def run_episodes(
     imitating it has never seen what to do after a failure, and greedy decoding in an unchanged
     state repeats the failed action until max_fails. This generalises the reference code's
     obstruction detection (a failed MoveAhead becomes a rotation) to every action.
+
+    Args:
+        performer: the performer that acts, in eval mode while the episodes run.
+        venv: the vector environment the episodes run in, `num_envs` at a time.
+        episodes: what `venv.reset` starts each episode from.
+        instructions: each episode's instruction.
+        questioner: what decides the questions asked at each step.
+        on_done: called as each episode ends with its record, the venv and its env index.
+        max_questions: the most questions one episode may ask.
+        progress: show a progress bar.
+        repeat_failed: let the performer repeat an action that just failed.
     """
     if len(episodes) != len(instructions):
         raise ValueError(f"{len(episodes)} episodes but {len(instructions)} instructions")

@@ -61,7 +61,12 @@ class PolicySpec:
 
 
 class Performer:
-    """The spec's frozen encoders and a MAPer on top (weights from `torch.manual_seed` now)."""
+    """The spec's frozen encoders and a MAPer on top (weights from `torch.manual_seed` now).
+
+    Args:
+        spec: the policy's config, vocabulary, actions, objects and frame shape.
+        device: where the encoders and the model live, e.g. "cpu" or "cuda".
+    """
 
     def __init__(self, spec: PolicySpec, device: str = "cpu") -> None:
         self.spec, self.device = spec, device

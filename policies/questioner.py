@@ -40,6 +40,15 @@ class Decision:
 
 
 class QuestionerNet(nn.Module):
+    """The learned Questioner's network (see the module docstring).
+
+    Args:
+        vocab_size: the word embeddings' vocabulary size (index 0 pads).
+        frame_dim: the size of the current frame's feature vector.
+        num_objects: the object classes a question can be about.
+        config: the embedding and hidden sizes.
+    """
+
     def __init__(
         self, vocab_size: int, frame_dim: int, num_objects: int, config: QuestionerConfig
     ) -> None:
@@ -121,6 +130,14 @@ class LearnedQuestioner:
 
     With `sample=True` it draws from its distributions (`generator`) and keeps every decision
     in `trace` as (step, episode slots, Decision), with gradients, for actor-critic.
+
+    Args:
+        net: the Questioner's network.
+        vocab: the instructions' word indices.
+        objects: the object class names, in the net's noun order.
+        ask_every: steps between asks (it asks at step 0 and every multiple).
+        sample: draw from the distributions (and keep a trace) rather than take the argmax.
+        generator: the random generator of the draws.
     """
 
     def __init__(
@@ -176,7 +193,11 @@ class NeverAsk:
 
 class AskAll:
     """At the start, all three questions: location and appearance of the instruction's first
-    object word, and direction."""
+    object word, and direction.
+
+    Args:
+        objects: the object class names the instruction's words are matched against.
+    """
 
     def __init__(self, objects: Sequence[str]) -> None:
         self.objects = tuple(objects)
@@ -193,7 +214,11 @@ class AskAll:
 
 
 class AskAppearance:
-    """At the start, the appearance of the instruction's first object word, once."""
+    """At the start, the appearance of the instruction's first object word, once.
+
+    Args:
+        objects: the object class names the instruction's words are matched against.
+    """
 
     def __init__(self, objects: Sequence[str]) -> None:
         self.objects = tuple(objects)

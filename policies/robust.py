@@ -77,6 +77,9 @@ def site_sets(mat_sites: Sequence[str]) -> dict[str, tuple[str, ...]]:
     """The attacked sets of a variant: all four input projections, and its MAT sites when it
     has any (a baseline and w/o MAT have none: `ALL` alone).
 
+    Args:
+        mat_sites: the variant's MAT sites; empty for none.
+
     >>> site_sets(("act",))
     {'all': ('txt', 'ans', 'img', 'act'), 'mat': ('act',)}
     >>> site_sets(())
@@ -106,6 +109,17 @@ def demo_robustness(
     answers each demo shows are drawn as `policies.train.validation_loss` draws them, from
     `answer_rate` and `answer_seed` (the run's `train.answer_rate` and `train.seed`). The model
     is put in eval mode for the attack and left as it was found.
+
+    Args:
+        performer: the performer attacked.
+        demos: the expert demos it is scored on, teacher-forced.
+        source: the demos' features.
+        sets: site-set name -> the sites attacked together.
+        radii: the attack's radii, fractions of the clean norm, all > 0.
+        steps: PGD steps per radius.
+        batch_size: demos per attacked batch.
+        answer_rate: the chance each answer is shown, as in validation.
+        answer_seed: the seed of the answers drawn.
     """
     if any(r <= 0 for r in radii) or not radii:
         raise ValueError(f"robust radii must be > 0 (the clean point is always measured): {radii}")
@@ -183,7 +197,18 @@ def robustness(
     answer_seed: int = 0,
 ) -> dict:
     """The JSON block an evaluation file keeps: the attack (its norm, radius kind, steps, radii
-    and each site set of the performer's variant, `site_sets`) and every demo's outcome."""
+    and each site set of the performer's variant, `site_sets`) and every demo's outcome.
+
+    Args:
+        performer: the performer attacked; its variant's MAT sites give the site sets.
+        demos: the expert demos it is scored on, teacher-forced.
+        source: the demos' features.
+        radii: the attack's radii, fractions of the clean norm, all > 0.
+        steps: PGD steps per radius.
+        batch_size: demos per attacked batch.
+        answer_rate: the chance each answer is shown, as in validation.
+        answer_seed: the seed of the answers drawn.
+    """
     sets = site_sets(performer.spec.config.mat.sites)
     found = demo_robustness(
         performer, demos, source, sets, radii, steps, batch_size, answer_rate, answer_seed

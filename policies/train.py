@@ -105,6 +105,18 @@ def train_performer(
     `on_epoch(history)` gets the history as each epoch ends, on rank 0 (a run's tracking): per
     epoch, train and validation loss, learning rate, gradient norm and, per MAT site, the mean
     realised perturbation (`delta_norm`, `delta_norm_relative`).
+
+    Args:
+        performer: the performer whose model is trained in place.
+        config: the training config (epochs, batch size, optimiser, seed).
+        demos: the training demos.
+        source: the training demos' features.
+        val_demos: the validation demos that select the weights.
+        val_source: the validation demos' features.
+        out: the directory of `last.pt` and `best.pt`.
+        progress: show a progress bar (on rank 0).
+        max_batches: stop after this many batches, without selecting; None trains to the end.
+        on_epoch: called with the history as each epoch ends, on rank 0.
     """
     trainer = _Trainer(performer, config, len(demos), Path(out))
     trainer.resume()

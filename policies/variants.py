@@ -166,16 +166,31 @@ VARIANTS = Registry(
 
 
 def variant_infos(pattern: str | None = None) -> list[Entry]:
-    """Registrations whose names match the fnmatch `pattern`, in registration order."""
+    """Registrations whose names match the fnmatch `pattern`, in registration order.
+
+    Args:
+        pattern: an fnmatch filter on the names; None matches every name.
+    """
     return VARIANTS.entries(pattern)
 
 
 def variant_info(name: str) -> Entry:
+    """The registration of one policy variant.
+
+    Args:
+        name: a registered variant's name.
+    """
     return VARIANTS.get(name)
 
 
 def make_config(name: str, base: PolicyConfig | None = None, **overrides: Any) -> PolicyConfig:
     """The variant's config: `base` (a preset's) with the variant's overrides, then `overrides`
-    (nested or dotted keys, e.g. `**{"mat.txt.eps": 0.3}`)."""
+    (nested or dotted keys, e.g. `**{"mat.txt.eps": 0.3}`).
+
+    Args:
+        name: a registered variant's name.
+        base: the config the variant's overrides apply to; None is `PolicyConfig()`.
+        **overrides: further overrides, applied last: nested or dotted keys.
+    """
     config = apply(base or PolicyConfig(), variant_info(name).value, "policy")
     return apply(config, overrides, "policy")
