@@ -47,10 +47,18 @@ KINDS = Registry(
 
 
 def get_kind(name: str) -> RunKind:
-    """The registered kind of run `name`."""
+    """The registered kind of run `name`.
+
+    Args:
+        name: a registered kind's name, e.g. "embodied".
+    """
     return KINDS.get(name).value
 
 
 def kind_of(results: dict[str, Any]) -> RunKind:
-    """The kind of run a results.json holds (one from before kinds: embodied)."""
+    """The kind of run a results.json holds (one from before kinds: embodied).
+
+    Args:
+        results: an ablation's results, as in results.json.
+    """
     return get_kind(results.get("kind", DEFAULT))

@@ -35,7 +35,15 @@ def format_page(
     """A results page in markdown, every number on it from `results`: the arms of `sources`
     ((results file, its contents) of each ablation, merged). A title, `command` (what makes the
     page again), each ablation's command and setup, the headline differences, `notes` (hand-
-    written, verbatim), the arms, the paired differences and the power line."""
+    written, verbatim), the arms, the paired differences and the power line.
+
+    Args:
+        results: the merged results of `sources`.
+        sources: (results file, its contents) of each ablation on the page.
+        command: the command that makes the page again.
+        page: where the page goes, which its links are relative to.
+        notes: hand-written markdown put in verbatim; None for none.
+    """
     cfg, pairs, labels = results["config"], comparisons(results), arm_labels(results)
     kind = kind_of(results)
     links = ", ".join(f"[{_link(p, page)}]({_link(p, page)})" for p, _ in sources)
@@ -67,13 +75,26 @@ def format_page(
 
 
 def write_page(page: Path, results: dict[str, Any], sources, command: str, notes=None) -> Path:
-    """`format_page` to `page`; the path."""
+    """`format_page` to `page`; the path.
+
+    Args:
+        page: the markdown file written.
+        results: the merged results of `sources`.
+        sources: (results file, its contents) of each ablation on the page.
+        command: the command that makes the page again.
+        notes: hand-written markdown put in verbatim; None for none.
+    """
     return atomic_write_text(page, format_page(results, sources, command, page, notes))
 
 
 def ablate_command(results: dict[str, Any], path: Path) -> str:
     """The `dialmat ablate` command that runs these results again, every option explicit, into
-    results/NAME (NAME: the folder of results.json at `path`)."""
+    results/NAME (NAME: the folder of results.json at `path`).
+
+    Args:
+        results: an ablation's results, as in results.json.
+        path: the results file (or a file named after the ablation) they came from.
+    """
     cfg = results["config"]
     name = path.parent.name if path.name == "results.json" else path.stem
     references = dict.fromkeys(c["reference"] for c in results.get("comparisons", []))

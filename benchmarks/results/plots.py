@@ -31,7 +31,12 @@ def plot(results: dict[str, Any], path: str | Path) -> bool:
     seed's value (dots) on an axis zoomed to the data, not bars from zero; the baseline's mean
     as a dashed line and the paper's number as a red diamond; a note when fewer than
     `FEW_SEEDS` seeds make the interval little more than the seeds' range. A third panel
-    holds the paired SR differences against a zero line."""
+    holds the paired SR differences against a zero line.
+
+    Args:
+        results: an ablation's results, as in results.json.
+        path: the PNG file written.
+    """
     try:
         import matplotlib
 
@@ -158,7 +163,12 @@ def plot_robust(results: dict[str, Any], path: str | Path) -> bool:
     reference (w/o MAT by default), as a PNG; False without matplotlib or without robust
     accuracy in `results`. The radii (a 1-3-10 ladder) are evenly spaced, the clean point
     first. The arms' bands share the seeds' spread and overlap; the paired panel is the one to
-    read a difference from."""
+    read a difference from.
+
+    Args:
+        results: an ablation's results, as in results.json.
+        path: the PNG file written.
+    """
     columns = robust_columns(results)
     rows = [r for r in table_rows(results) if columns and r[CLEAN_ACCURACY + "_values"]]
     if not rows:

@@ -32,6 +32,9 @@ def compact(results: dict[str, Any]) -> dict[str, Any]:
     """`results` in columns (what `compact_json` writes); what a run does not share (another
     config, other episodes, a summary its episodes do not give) stays in that run's row.
 
+    Args:
+        results: an ablation's results, in full form.
+
     >>> outcomes = [EpisodeOutcome("t:0", True, steps=3, expert_steps=2)]
     >>> run = {"variant": "a", "seed": 0, "summary": summarize(outcomes),
     ...        "episodes": [o.to_dict() for o in outcomes]}
@@ -77,7 +80,11 @@ def compact(results: dict[str, Any]) -> dict[str, Any]:
 
 
 def expand(data: dict[str, Any]) -> dict[str, Any]:
-    """results.json as the runner writes it, from `compact`'s form (or as it is, if full)."""
+    """results.json as the runner writes it, from `compact`'s form (or as it is, if full).
+
+    Args:
+        data: results in compact or full form.
+    """
     if data.get("layout") != "columns":
         return data
     runs = []
@@ -120,13 +127,23 @@ def compact_json(data: dict[str, Any], indent: str = "") -> str:
 
 
 def write_compact(results: dict[str, Any], path: str | Path) -> Path:
-    """`compact(results)` as `compact_json` to `path`; the path."""
+    """`compact(results)` as `compact_json` to `path`; the path.
+
+    Args:
+        results: an ablation's results, in full form.
+        path: the file written.
+    """
     return atomic_write_text(path, compact_json(compact(results)) + "\n")
 
 
 def load(path: str | Path, fix: str = REBUILD) -> dict[str, Any]:
     """An ablation's results from its folder or results file, full or compact, in full form;
-    a damaged file is a `DamagedFileError` that ends with `fix`."""
+    a damaged file is a `DamagedFileError` that ends with `fix`.
+
+    Args:
+        path: an ablation's folder, or its results file.
+        fix: what to do about a damaged file, ending its error.
+    """
     path = Path(path)
     file = path / "results.json" if path.is_dir() else path
     data = read_json(file, fix)

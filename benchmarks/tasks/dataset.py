@@ -132,6 +132,11 @@ def require_split(root: str | Path, split: str, manifest: dict | None = None) ->
 def load_split(root: str | Path, split: str, annotation: int = 0) -> LoadResult:
     """Every trajectory of `split` under `root`, bad files reported in `.errors`.
 
+    Args:
+        root: the dataset's folder.
+        split: the split's name.
+        annotation: which of a trajectory's annotations gives its instructions.
+
     >>> import tempfile
     >>> try:
     ...     load_split(tempfile.mkdtemp(), "test")

@@ -42,7 +42,11 @@ TASKS = Registry(
 
 
 def task_infos(pattern: str | None = None) -> list[Entry]:
-    """Registrations whose names match the fnmatch `pattern`, sorted by name."""
+    """Registrations whose names match the fnmatch `pattern`, sorted by name.
+
+    Args:
+        pattern: an fnmatch filter on the names; None matches every name.
+    """
     return TASKS.by_name(pattern)
 
 
@@ -53,6 +57,9 @@ def task_presets(entry: Entry) -> tuple[str, ...]:
 
 def create_task(name: str) -> Task:
     """Build a registered task.
+
+    Args:
+        name: a registered task's name.
 
     >>> create_task("dialgrid").name
     'dialgrid'

@@ -53,7 +53,20 @@ def eval_run(
     episodes' expert demos (`robust`, per demo; `acc` and `rob@R` in the summary). An evaluation
     done before is read back, not repeated, unless `restart`; one without what is asked for now
     gains it, keeping its episodes. With `loss`, the summary also has the split's teacher-forced
-    loss (`split_loss`). `data`: where the run's dataset is now, if it moved since training."""
+    loss (`split_loss`). `data`: where the run's dataset is now, if it moved since training.
+
+    Args:
+        out: the trained run's folder.
+        split: the split evaluated on.
+        questioner: "learned", "never", "all" or "appearance".
+        episodes: evaluate the split's first this many episodes; None for all.
+        envs: episodes stepped together; None for the run's `eval.envs`.
+        progress: show progress bars.
+        loss: add the split's teacher-forced loss to the summary.
+        device: where the performer runs, e.g. "cpu" or "cuda".
+        data: where the run's dataset is now; None for where it was trained.
+        restart: evaluate again, instead of reading back an earlier evaluation.
+    """
     if questioner not in QUESTIONERS:
         raise ValueError(f"unknown questioner {questioner!r}; valid: {', '.join(QUESTIONERS)}")
     if episodes is not None and episodes < 1:
@@ -109,7 +122,13 @@ def eval_run(
 def split_loss(out: str | Path, split: str, progress: bool = False) -> float:
     """A trained run's teacher-forced loss on a split's expert demos: the loss its checkpoint
     was chosen by (on pseudo_valid), measured on any split, in eval mode, answers as in
-    training's validation."""
+    training's validation.
+
+    Args:
+        out: the trained run's folder.
+        split: the split whose expert demos are scored.
+        progress: show progress bars (the features).
+    """
     out = Path(out)
     config = read_run(out)
     if not (out / "performer" / "done").exists():
@@ -141,7 +160,15 @@ def _robustness(performer, task, episodes: Sequence, config: RunConfig, progress
 def evaluate(
     performer, venv, episodes: Sequence, questioner, progress=False
 ) -> list[EpisodeOutcome]:
-    """Episodes online, `venv.num_envs` at a time, as `EpisodeOutcome`s in episode order."""
+    """Episodes online, `venv.num_envs` at a time, as `EpisodeOutcome`s in episode order.
+
+    Args:
+        performer: the performer that acts.
+        venv: the vector environment the episodes run in.
+        episodes: the split's episodes to run.
+        questioner: what decides the questions asked.
+        progress: show a progress bar.
+    """
     records = run_episodes(
         performer,
         venv,
