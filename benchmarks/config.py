@@ -178,6 +178,9 @@ def preset_info(name: str) -> Entry:
     ablation's defaults), `.arms` (per variant, overrides over the preset's), `.references`
     (what its ablation compares with by default; () for the runner's), `.description`.
 
+    Args:
+        name: a registered preset's name.
+
     >>> preset_info("quick").seeds, preset_info("quick").value["train"]["epochs"]
     (3, 3)
     """
@@ -191,7 +194,14 @@ def resolve(
     overrides: Mapping[str, Any] | None = None,
 ) -> RunConfig:
     """The run's config: defaults, then the preset, the variant, the preset's table for that
-    variant (its `arms`, if it has one) and `overrides` (see above)."""
+    variant (its `arms`, if it has one) and `overrides` (see above).
+
+    Args:
+        preset: the preset's name (one of the embodied kind).
+        variant: the policy variant's name.
+        seed: the run's seed (also the training's and the Questioner's).
+        overrides: nested or dotted keys over the config, applied last; None for none.
+    """
     info = preset_info(preset)
     if info.kind != "embodied":
         raise ConfigError(

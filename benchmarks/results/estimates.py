@@ -73,7 +73,11 @@ def table_rows(results: dict[str, Any]) -> list[dict[str, Any]]:
     (`seeds`) of those planned (`planned`), and each metric's mean and CI; the label and the
     paper's numbers come from results.json. A variant with no finished run keeps its row, with
     None for every metric; one finished seed has None for its intervals (there is no spread to
-    estimate: an interval of the episodes alone would pass one seed's luck off as certainty)."""
+    estimate: an interval of the episodes alone would pass one seed's luck off as certainty).
+
+    Args:
+        results: an ablation's results, as in results.json.
+    """
     runs = results["runs"]
     rows = []
     for variant in _variants(results):
@@ -108,7 +112,13 @@ def _arm_ci(results, variant: str, metric: str, values: list[float]) -> tuple[fl
 def merge(results: dict[str, Any], other: dict[str, Any], name: str) -> dict[str, Any]:
     """`results` with `other`'s arms added: another ablation on the same split with the same
     questioner, of other variants (a sweep's points share one reference arm this way). Pairing
-    then checks that the seeds' episodes are the same ones."""
+    then checks that the seeds' episodes are the same ones.
+
+    Args:
+        results: an ablation's results, as in results.json.
+        other: another ablation's results, of other variants.
+        name: what `other` is called in an error, e.g. its file.
+    """
     for key in ("split", "questioner"):
         mine, theirs = results["config"][key], other["config"][key]
         if mine != theirs:
@@ -128,7 +138,11 @@ def merge(results: dict[str, Any], other: dict[str, Any], name: str) -> dict[str
 
 
 def comparisons(results: dict[str, Any]) -> list[dict[str, Any]]:
-    """The paired differences results.json holds, or computed now (an older results.json)."""
+    """The paired differences results.json holds, or computed now (an older results.json).
+
+    Args:
+        results: an ablation's results, as in results.json.
+    """
     if "comparisons" in results:
         return results["comparisons"]
     return paired.compare(results)

@@ -34,7 +34,11 @@ from mat.shared.atomic import atomic_write_text
 
 def format_table(results: dict[str, Any]) -> str:
     """The tables as printed and as written to results.md: the arms, then their differences;
-    then, where it was measured, robust accuracy per arm and its paired differences."""
+    then, where it was measured, robust accuracy per arm and its paired differences.
+
+    Args:
+        results: an ablation's results, as in results.json.
+    """
     tables = [format_arms(results)]
     pairs, labels, kind = comparisons(results), arm_labels(results), kind_of(results)
     if pairs:
@@ -279,7 +283,12 @@ def write_comparisons_csv(results: dict[str, Any], path: str | Path) -> None:
 def render(results: dict[str, Any], out: str | Path) -> list[Path]:
     """results.md, results.csv, comparisons.csv, results.png and (where robust accuracy was
     measured) robust.png next to results.json; the paths written. Comparisons an older
-    results.json lacks are computed once and kept in `results`."""
+    results.json lacks are computed once and kept in `results`.
+
+    Args:
+        results: an ablation's results, as in results.json. Comparisons it lacks are added.
+        out: the folder the files are written to.
+    """
     out = Path(out)
     if "comparisons" not in results:  # an older results.json: bootstrap once, not per output
         results["comparisons"] = paired.compare(results)

@@ -108,6 +108,13 @@ class AblationConfig:
 
 
 def run_dir(out: Path, variant: str, seed: int) -> Path:
+    """The folder of one run of an ablation: `out/runs/VARIANT-sSEED`.
+
+    Args:
+        out: the ablation's folder.
+        variant: the run's variant.
+        seed: the run's seed.
+    """
     return out / "runs" / f"{variant}-s{seed}"
 
 
@@ -127,7 +134,19 @@ def ablate(
     preset's, else its kind's). Every run
     trains and evaluates on `device`, `jobs` at a time in local processes, or as `launcher`
     places them (`benchmarks.launchers`: a Ray cluster's tasks). With `track`, each run logs
-    to MLflow (by default a SQLite store, `out/mlflow.db`) or TensorBoard as it trains."""
+    to MLflow (by default a SQLite store, `out/mlflow.db`) or TensorBoard as it trains.
+
+    Args:
+        config: the ablation: preset, variants, seeds, split, questioner and overrides.
+        out: the ablation's folder (results.json, runs/).
+        jobs: runs at a time in local processes (without `launcher`).
+        restart: start over in a folder of another ablation's config, instead of refusing it.
+        progress: print each stage and show progress bars.
+        references: the arms compared against; None for the preset's, else its kind's.
+        device: where each run trains and evaluates, e.g. "cpu" or "cuda".
+        launcher: where the runs go (e.g. a Ray cluster); None for `jobs` local processes.
+        track: MLflow or TensorBoard logging of each run; None for none.
+    """
     runs = config.check()
     if references is None:
         references = preset_info(config.preset).references or config.kind.references

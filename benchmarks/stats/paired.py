@@ -64,7 +64,14 @@ def two_level_means(
     values: np.ndarray, resamples: int = 10_000, seed: int = 0, chunk: int = 500
 ) -> np.ndarray:
     """Bootstrap means of a (seeds, episodes) array: seeds with replacement, then episodes with
-    replacement within each drawn seed. In chunks, so 10 seeds x 550 episodes stay small."""
+    replacement within each drawn seed. In chunks, so 10 seeds x 550 episodes stay small.
+
+    Args:
+        values: a (seeds, episodes) array.
+        resamples: the bootstrap resamples.
+        seed: the random generator's seed.
+        chunk: resamples drawn at once.
+    """
     s, e = values.shape
     rng = np.random.default_rng(seed)
     out = np.empty(resamples)
@@ -77,7 +84,14 @@ def two_level_means(
 
 
 def interval(values: np.ndarray, resamples: int = 10_000, seed: int = 0, level: float = 0.95):
-    """(low, high) of the two-level bootstrap of `values`' mean."""
+    """(low, high) of the two-level bootstrap of `values`' mean.
+
+    Args:
+        values: a (seeds, episodes) array.
+        resamples: the bootstrap resamples.
+        seed: the random generator's seed.
+        level: the interval's coverage.
+    """
     values = np.ascontiguousarray(values, dtype=float)
     return _interval(values.shape, values.tobytes(), resamples, seed, level)
 
@@ -104,6 +118,12 @@ def difference(
     outcome everywhere): every resample is then that amount, and an interval of width 0 with
     "MDE 0" would read as perfect power where the data say nothing about it.
 
+    Args:
+        variant: the variant's (seeds, episodes) values.
+        reference: the reference's, paired with them place by place.
+        resamples: the bootstrap resamples.
+        seed: the random generator's seed.
+
     >>> difference(np.zeros((3, 4)), np.zeros((3, 4)))["no_variation"]
     True
     """
@@ -128,6 +148,10 @@ def pairs(names: Sequence[str], references: Sequence[str]) -> list[tuple[str, st
     """(variant, reference) of every name against every reference among `names`, reference by
     reference. Two references are compared once, the earlier against the later (w/o MAT -
     baseline, not its mirror).
+
+    Args:
+        names: the arms, in order.
+        references: the arms compared against, in order; those not in `names` are ignored.
 
     >>> pairs(["baseline", "dialmat-no-mat", "dialmat"], ["dialmat-no-mat", "baseline"])
     [('dialmat', 'dialmat-no-mat'), ('dialmat-no-mat', 'baseline'), ('dialmat', 'baseline')]
@@ -178,7 +202,15 @@ def compare(
     same episodes (or, for robust accuracy, the same demos under the same attack) is left out
     with a warning that names it. `references` default to the kind's (`benchmarks.kinds`: w/o
     MAT and the baseline for the embodied kind, plain fine-tuning and the random control for
-    text)."""
+    text).
+
+    Args:
+        results: an ablation's results, as in results.json.
+        references: the arms compared against, in order.
+        metrics: the metrics compared; None for `compared_metrics(results)`.
+        resamples: the bootstrap resamples of each difference.
+        seed: the random generator's seed.
+    """
     if references is None:
         references = kind_of(results).references
     names = [v["name"] for v in results.get("variants", [])] or sorted(
@@ -222,7 +254,13 @@ def run_values(run: dict[str, Any], metric: str) -> dict[str, float]:
 
 
 def arm_matrix(results: dict[str, Any], variant: str, metric: str) -> np.ndarray:
-    """(seeds, episodes) of one arm's values, seeds in order, episodes by key."""
+    """(seeds, episodes) of one arm's values, seeds in order, episodes by key.
+
+    Args:
+        results: an ablation's results, as in results.json.
+        variant: the arm's name.
+        metric: the metric's name, e.g. "sr".
+    """
     runs = _finished(results, variant)
     rows = [run_values(runs[s], metric) for s in sorted(runs)]
     keys = sorted(rows[0]) if rows else []
@@ -239,7 +277,14 @@ def paired_arrays(
     results: dict[str, Any], variant: str, reference: str, metric: str
 ) -> tuple[np.ndarray, np.ndarray]:
     """(shared seeds, episodes) of the two arms' values, the same seed and episode at the same
-    place in both: what `difference` takes."""
+    place in both: what `difference` takes.
+
+    Args:
+        results: an ablation's results, as in results.json.
+        variant: the arm whose values come first.
+        reference: the arm they are paired with.
+        metric: the metric's name, e.g. "sr".
+    """
     mine, theirs = _finished(results, variant), _finished(results, reference)
     rows: tuple[list, list] = ([], [])
     for seed in sorted(set(mine) & set(theirs)):

@@ -65,6 +65,15 @@ def train_run(
 
     Under torchrun, every rank trains the performer (DDP) and rank 0 alone then trains the
     Questioner; rank 0 makes the data and the feature cache first, the others then read them.
+
+    Args:
+        config: the run's resolved config.
+        out: the run's folder.
+        progress: print each stage and show progress bars.
+        device: where it trains, e.g. "cpu" or "cuda".
+        restart: empty a folder of another run and start over, instead of refusing it.
+        on_stage: called with each stage's name as it is done.
+        on_epoch: called with the performer's history as each epoch ends.
     """
     # every check before the first write: a failed start leaves nothing behind
     check_device(device)
@@ -233,6 +242,13 @@ def _trained(path: Path, kind: str, variant: str | None) -> dict:
 
 
 def load_performer(out: str | Path, variant: str | None = None, device: str = "cpu") -> Performer:
+    """The run's trained performer, with the weights of its `performer/best.pt`.
+
+    Args:
+        out: the run's folder.
+        variant: the variant the checkpoint must be of; None checks none.
+        device: where the performer is built.
+    """
     saved = _trained(Path(out) / "performer" / "best.pt", "performer", variant)
     performer = Performer(PolicySpec.from_dict(saved["spec"]), device)
     performer.model.load_state_dict(saved["model"])
@@ -243,7 +259,13 @@ QUESTIONERS = ("learned", "never", "all", "appearance")
 
 
 def load_questioner(out: str | Path, performer: Performer, name: str):
-    """The run's learned Questioner (greedy), or one of the simple ones by name."""
+    """The run's learned Questioner (greedy), or one of the simple ones by name.
+
+    Args:
+        out: the run's folder (its questioner.pt, for the learned one).
+        performer: the run's performer, whose spec gives the vocabulary and objects.
+        name: "learned", "never", "all" or "appearance".
+    """
     spec = performer.spec
     if name == "never":
         return NeverAsk()
