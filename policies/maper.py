@@ -347,6 +347,11 @@ class MAPer(nn.Module):
     # -- training and inference -----------------------------------------------------------------
 
     def forward(self, inputs: Inputs) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Action logits (B, T, actions) and object logits (B, T, objects; None without objects).
+
+        Args:
+            inputs: the batch of episodes, every step at once.
+        """
         lang, lang_q, lang_k, summary = self._language(inputs)
         steps, times = self._steps(inputs, 0, summary)
         x = torch.cat([lang, steps], 1)

@@ -76,7 +76,17 @@ class QuestionerNet(nn.Module):
         generator: torch.Generator | None = None,
         greedy: bool = False,
     ) -> Decision:
-        """Choose (or, given `choice`/`noun`, score) a question for each of B instructions."""
+        """Choose (or, given `choice`/`noun`, score) a question for each of B instructions.
+
+        Args:
+            ids: the instructions' word indices (B, L), 0 padding.
+            mask: (B, L) bool, True at real words.
+            frame: the current frames' features (B, frame_dim).
+            choice: given choices (B,) to score; None chooses.
+            noun: given objects (B,) to score; None chooses.
+            generator: the random generator of the draws.
+            greedy: take the argmax rather than draw.
+        """
         lengths = mask.sum(1).clamp_min(1).cpu()
         packed = nn.utils.rnn.pack_padded_sequence(
             self.words(ids), lengths, batch_first=True, enforce_sorted=False
@@ -160,6 +170,14 @@ class LearnedQuestioner:
         step: int,
         slots: Sequence[int] | None = None,
     ) -> list[list[tuple[str, str | None]]]:
+        """For each episode, the (type, noun) questions to ask now: none between asks.
+
+        Args:
+            instructions: each episode's instruction.
+            frames: the current frames' features (B, frame_dim).
+            step: the episodes' time step.
+            slots: the episodes' indices, kept in `trace`; None for 0..B-1.
+        """
         if step % self.ask_every:
             return [[] for _ in instructions]
         ids, mask = instruction_ids(self.vocab, instructions)
@@ -188,6 +206,14 @@ class NeverAsk:
     """Asks nothing: the performer alone."""
 
     def questions(self, instructions, frames, step, slots=None):
+        """No questions for any episode.
+
+        Args:
+            instructions: each episode's instruction.
+            frames: the current frames' features (unused).
+            step: the episodes' time step.
+            slots: the episodes' indices (unused).
+        """
         return [[] for _ in instructions]
 
 
@@ -203,6 +229,14 @@ class AskAll:
         self.objects = tuple(objects)
 
     def questions(self, instructions, frames, step, slots=None):
+        """For each episode, the (type, noun) questions to ask now: at step 0 only.
+
+        Args:
+            instructions: each episode's instruction.
+            frames: the current frames' features (unused).
+            step: the episodes' time step.
+            slots: the episodes' indices (unused).
+        """
         if step:
             return [[] for _ in instructions]
         out = []
@@ -224,6 +258,14 @@ class AskAppearance:
         self.objects = tuple(objects)
 
     def questions(self, instructions, frames, step, slots=None):
+        """For each episode, the (type, noun) questions to ask now: at step 0 only.
+
+        Args:
+            instructions: each episode's instruction.
+            frames: the current frames' features (unused).
+            step: the episodes' time step.
+            slots: the episodes' indices (unused).
+        """
         if step:
             return [[] for _ in instructions]
         nouns = [first_object(text, self.objects) for text in instructions]
