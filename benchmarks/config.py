@@ -122,7 +122,7 @@ def _check_preset(entry: Entry) -> None:
         or not all(isinstance(v, str) for v in variants)
     ):
         raise ValueError(f"variants must be a non-empty tuple of names, got {variants!r}")
-    from benchmarks.kinds import get_kind  # its plugins: once a preset is read
+    from benchmarks.kinds.registry import get_kind  # its plugins: once a preset is read
 
     config_class = get_kind(entry.kind).config_class  # an unknown kind fails here
     check_keys(config_class, entry.value)  # every key and type, at registration

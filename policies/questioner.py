@@ -209,10 +209,10 @@ class NeverAsk:
         """No questions for any episode.
 
         Args:
-            instructions: each episode's instruction.
-            frames: the current frames' features (unused).
-            step: the episodes' time step.
-            slots: the episodes' indices (unused).
+            instructions (Sequence[str]): each episode's instruction.
+            frames (torch.Tensor | None): the current frames' features (unused).
+            step (int): the episodes' time step.
+            slots (Sequence[int] | None): the episodes' indices (unused).
         """
         return [[] for _ in instructions]
 
@@ -232,10 +232,10 @@ class AskAll:
         """For each episode, the (type, noun) questions to ask now: at step 0 only.
 
         Args:
-            instructions: each episode's instruction.
-            frames: the current frames' features (unused).
-            step: the episodes' time step.
-            slots: the episodes' indices (unused).
+            instructions (Sequence[str]): each episode's instruction.
+            frames (torch.Tensor | None): the current frames' features (unused).
+            step (int): the episodes' time step.
+            slots (Sequence[int] | None): the episodes' indices (unused).
         """
         if step:
             return [[] for _ in instructions]
@@ -261,10 +261,10 @@ class AskAppearance:
         """For each episode, the (type, noun) questions to ask now: at step 0 only.
 
         Args:
-            instructions: each episode's instruction.
-            frames: the current frames' features (unused).
-            step: the episodes' time step.
-            slots: the episodes' indices (unused).
+            instructions (Sequence[str]): each episode's instruction.
+            frames (torch.Tensor | None): the current frames' features (unused).
+            step (int): the episodes' time step.
+            slots (Sequence[int] | None): the episodes' indices (unused).
         """
         if step:
             return [[] for _ in instructions]

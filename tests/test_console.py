@@ -7,7 +7,7 @@ import re
 import pytest
 from clirun import dialmat
 
-from benchmarks.runner import console
+from benchmarks.infra import console
 from encoders.progress import INTERVAL, progress_bar
 from policies.train import TrainState, _epoch_line
 

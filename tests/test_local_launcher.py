@@ -14,8 +14,8 @@ import pytest
 from clirun import kill_a_run
 from tiny_ablation import RUNS, outcomes, tiny_config
 
-from benchmarks.launchers.local import LocalLauncher
 from benchmarks.runner import ablate
+from benchmarks.runner.launchers.local import LocalLauncher
 
 
 def _finished(out) -> list:

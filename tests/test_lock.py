@@ -10,12 +10,12 @@ import sys
 import pytest
 from clirun import HANG_S, command, dialmat, wait_for
 
-from benchmarks.runner.lock import LOCK_FILE, FolderLockedError, folder_lock
+from benchmarks.infra.lock import LOCK_FILE, FolderLockedError, folder_lock
 
 SMALL = ["--set", "train.epochs=1", "--set", "questioner.rl_episodes=4"]
 HOLD = """
 import sys, time
-from benchmarks.runner.lock import folder_lock
+from benchmarks.infra.lock import folder_lock
 with folder_lock(sys.argv[1], "dialmat holder --out x"):
     print("held", flush=True)
     time.sleep(600)

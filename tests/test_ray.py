@@ -3,8 +3,8 @@ local launcher run for run, retries of killed workers, a killed driver's rerun, 
 pretend GPUs, and every socket on 127.0.0.1.
 
 One cluster serves the module (two nodes, the second with two pretend GPUs), started under
-`benchmarks.launchers.ray.private_env` before ray is first imported; the test of a cluster the
-command starts for itself runs `dialmat` in a process of its own, as a user does.
+`benchmarks.runner.launchers.ray.private_env` before ray is first imported; the test of a
+cluster the command starts for itself runs `dialmat` in a process of its own, as a user does.
 """
 
 import ipaddress
@@ -22,9 +22,9 @@ from test_tracking import check_mlflow, check_tensorboard
 from tiny_ablation import RUNS, outcomes, tiny_config
 
 from benchmarks.cli import main
-from benchmarks.launchers.ray import PROXIES, LauncherError, RayLauncher, private_env
+from benchmarks.infra.tracking import Tracking
 from benchmarks.runner import ablate
-from benchmarks.runner.tracking import Tracking
+from benchmarks.runner.launchers.ray import PROXIES, LauncherError, RayLauncher, private_env
 
 
 def _loopback(ip: str) -> bool:

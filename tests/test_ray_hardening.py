@@ -23,8 +23,8 @@ from clirun import HANG_S, closed_port, command, dialmat, refused, wait_for
 from test_ray import SocketWatch, _ray_worker, tiny_argv, user_env
 from tiny_ablation import RUNS, outcomes
 
-from benchmarks.launchers.ray import WATCHDOG, private_env
 from benchmarks.runner import ablate
+from benchmarks.runner.launchers.ray import WATCHDOG, private_env
 
 # What a killed cluster may take to go: far above the second the watchdog needs, even on a busy
 # machine, and below the 60-90 s that Ray's own agents took to notice their raylet had gone.

@@ -374,7 +374,7 @@ def test_the_ray_launcher_gives_the_local_runs(ablation, tmp_path):
         pytest.skip("ray is not installed (the ray extra)")  # must be its first import
     from test_ray import SocketWatch
 
-    from benchmarks.launchers.ray import PROXIES
+    from benchmarks.runner.launchers.ray import PROXIES
 
     out = tmp_path / "results"
     environ = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}

@@ -11,8 +11,8 @@ import pytest
 from clirun import HANG_S, command, wait_for
 
 from benchmarks.cli import main
+from benchmarks.infra.tracking import QUIET, Tracking, epoch_metrics, flatten
 from benchmarks.runner import ablate
-from benchmarks.runner.tracking import QUIET, Tracking, epoch_metrics, flatten
 from policies.overrides import to_data
 
 ARGS = {"train.epochs": 3, "questioner.rl_episodes": 4}

@@ -20,8 +20,8 @@ import psutil
 import pytest
 from clirun import HANG_S, as_in_a_terminal, closed_port, command, dialmat, refused, wait_for
 
+from benchmarks.infra.tracking import QUIET
 from benchmarks.runner import ablate
-from benchmarks.runner.tracking import QUIET
 
 # A hang guard for a refused URI, far above the probe's few seconds and a loaded machine's start
 # of the command; never a judge of speed. Before the check, a closed port took 255 s to fail.

@@ -28,7 +28,7 @@ from benchmarks.cli import (
     train,
 )
 from benchmarks.cli.common import EXAMPLES, run_command, version
-from benchmarks.runner.console import one_line_warnings
+from benchmarks.infra.console import one_line_warnings
 
 COMMANDS = (
     perf,

@@ -197,9 +197,9 @@ def _launcher(args: argparse.Namespace, jobs: int):
         if given:
             flags = ", ".join(f"--{name.replace('_', '-')}" for name in given)
             raise ValueError(f"{flags}: the Ray launcher's; add --launcher ray")
-        from benchmarks.launchers.local import LocalLauncher
+        from benchmarks.runner.launchers.local import LocalLauncher
 
         return LocalLauncher(jobs, args.keep_going)
-    from benchmarks.launchers.ray import RayLauncher
+    from benchmarks.runner.launchers.ray import RayLauncher
 
     return RayLauncher(keep_going=args.keep_going, jobs=args.jobs, **given)  # its defaults

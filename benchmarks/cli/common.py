@@ -86,8 +86,8 @@ def user_errors() -> tuple[type[Exception], ...]:
     task that cannot do it, training that diverged, a failed run of an ablation. One line, no
     traceback; anything else is a bug and keeps its traceback. (Imported when an error is
     caught, so that --help stays fast.)"""
+    from benchmarks.infra.lock import FolderLockedError
     from benchmarks.runner.ablate import RunFailedError
-    from benchmarks.runner.lock import FolderLockedError
     from mat.shared.registry import UnknownNameError
     from policies.train import NonFiniteLossError
 
@@ -217,12 +217,12 @@ def add_tracking(parser: argparse.ArgumentParser, store: str) -> None:
 
 
 def tracking(args: argparse.Namespace):
-    """The `benchmarks.runner.tracking.Tracking` that --track and --track-uri ask for, or None;
+    """The `benchmarks.infra.tracking.Tracking` that --track and --track-uri ask for, or None;
     a URI without MLflow is refused."""
     if args.track_uri is not None and args.track != "mlflow":
         raise ValueError("--track-uri is MLflow's tracking URI; add --track mlflow")
     if args.track is None:
         return None
-    from benchmarks.runner.tracking import Tracking
+    from benchmarks.infra.tracking import Tracking
 
     return Tracking(args.track, args.track_uri)

@@ -49,7 +49,7 @@ examples:
 
 
 def run(args: argparse.Namespace) -> int:
-    from benchmarks.runner.folders import check_out
+    from benchmarks.infra.folders import check_out
     from benchmarks.tasks import SPLITS, create_task
     from benchmarks.tasks.shift import format_stats, shift_stats
     from policies.overrides import parse_assignments

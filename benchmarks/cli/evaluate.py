@@ -52,8 +52,8 @@ examples:
 
 
 def run(args: argparse.Namespace) -> int:
+    from benchmarks.infra.folders import check_file_out
     from benchmarks.kinds.embodied.evaluate import eval_run
-    from benchmarks.runner.folders import check_file_out
     from mat.shared.atomic import atomic_write_json
 
     if args.json and args.json != "-":  # before the evaluation, which may take minutes

@@ -92,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
     if args.compact and args.others:
         raise ValueError("--compact writes one ablation: compact each, then give them to --with")
     if args.compact or args.page:  # before any work, as every output file is
-        from benchmarks.runner.folders import check_file_out
+        from benchmarks.infra.folders import check_file_out
 
         for option, out in (("--compact", args.compact), ("--page", args.page)):
             if out is not None:
@@ -111,9 +111,10 @@ def run(args: argparse.Namespace) -> int:
         check_references(refs, list(dict.fromkeys(r["variant"] for r in results["runs"])))
     try:
         if refs is not None or args.others:
+            from benchmarks.kinds import kind_of
             from benchmarks.stats import paired
 
-            refs = None if refs is None else tuple(refs)  # None: the kind's references
+            refs = kind_of(results).references if refs is None else tuple(refs)
             results = results | {"comparisons": paired.compare(results, refs)}
         if args.page or args.compact:
             written = _write(args, results, sources)

@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
             on_epoch = tracker.epochs if tracker else None
             train_run(config, out, args.progress, device, args.restart, on_epoch=on_epoch)
         if tracker:
-            from benchmarks.runner.tracking import catch_up
+            from benchmarks.infra.tracking import catch_up
 
             catch_up(tracker, out)
     if lead:
@@ -78,7 +78,7 @@ def _tracker(track, config, out: Path):
     """The run's tracker (--track), or None; it opens once the run has claimed `out`."""
     if track is None:
         return None
-    from benchmarks.runner.tracking import open_tracker
+    from benchmarks.infra.tracking import open_tracker
 
     return open_tracker(track.under(out), out, config)
 

@@ -43,6 +43,7 @@ class RunKind(ABC):
     robust_unit: str = "demo"  # what robust accuracy pairs within a seed
     robust_axis: str = "accuracy"  # the robust plot's y axis
     attacked: str = "the input embeddings"  # where the robust attack perturbs, in words
+    run_format: int = 1  # the version of the kind's run.json, which evaluation files record
 
     @property
     @abstractmethod
@@ -69,7 +70,7 @@ class RunKind(ABC):
 
     @abstractmethod
     def run(self, task: Any, tracker: Any = None) -> dict[str, Any]:
-        """Train (resuming) and evaluate one `benchmarks.launchers.RunTask` in its folder, in
+        """Train (resuming) and evaluate one `benchmarks.runner.launchers.RunTask` in its folder, in
         this process; returns the evaluation file's contents."""
 
     def stage_marks(self, folder: str | Path, split: str, questioner: str) -> list[Path]:

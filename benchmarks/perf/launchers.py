@@ -31,9 +31,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from benchmarks.launchers import Finished, RunFailure, RunTask
-from benchmarks.launchers.local import LocalLauncher
 from benchmarks.runner import ablate
+from benchmarks.runner.launchers import Finished, RunFailure, RunTask
+from benchmarks.runner.launchers.local import LocalLauncher
 
 
 @dataclass(frozen=True)
@@ -76,7 +76,7 @@ class _Timed:
 
 def run(config: LauncherPerfConfig = LauncherPerfConfig()) -> dict[str, Any]:
     """Both launchers on the preset's ablation; the figures of each and the ratio."""
-    from benchmarks.launchers.ray import RayLauncher
+    from benchmarks.runner.launchers.ray import RayLauncher
 
     ab = ablate.AblationConfig(config.preset, config.variants, config.seeds, dict(config.overrides))
     rows, outcomes = [], []

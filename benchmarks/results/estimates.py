@@ -145,7 +145,7 @@ def comparisons(results: dict[str, Any]) -> list[dict[str, Any]]:
     """
     if "comparisons" in results:
         return results["comparisons"]
-    return paired.compare(results)
+    return paired.compare(results, kind_of(results).references)
 
 
 def arm_labels(results: dict[str, Any]) -> dict[str, str]:

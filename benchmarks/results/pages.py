@@ -80,9 +80,10 @@ def write_page(page: Path, results: dict[str, Any], sources, command: str, notes
     Args:
         page: the markdown file written.
         results: the merged results of `sources`.
-        sources: (results file, its contents) of each ablation on the page.
+        sources (Sequence[tuple[Path, dict[str, Any]]]): (results file, its contents) of each
+            ablation on the page.
         command: the command that makes the page again.
-        notes: hand-written markdown put in verbatim; None for none.
+        notes (str | None): hand-written markdown put in verbatim; None for none.
     """
     return atomic_write_text(page, format_page(results, sources, command, page, notes))
 

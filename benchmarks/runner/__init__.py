@@ -1,12 +1,5 @@
-"""The ablation runner: every arm x seed a run, whatever its kind, and what keeps the runs safe.
-
-- `ablate`: the ablation (its folder, resume, the results as runs finish);
-- `lock`: one command per folder at a time;
-- `orphans`: workers that die with the ablation that started them;
-- `tracking`: MLflow or TensorBoard as runs train;
-- `console`: the one-line progress and warnings a command prints;
-- `folders`: an output path checked before any work.
-
-The launchers that run each arm x seed (in processes here, or as Ray tasks) are
-`benchmarks.launchers`; what a run is comes from its kind (`benchmarks.kinds`).
+"""The ablation runner, the same for every kind of run: the ablation itself (`ablate`: its
+folder, resume, results.json as runs finish) and where each arm x seed runs (`launchers`: a
+process of its own here, or a Ray task). What a run is comes from its kind (`benchmarks.kinds`);
+what keeps runs safe (locks, orphaned workers, tracking, the console) is `benchmarks.infra`.
 """

@@ -29,15 +29,14 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.config import preset_info
+from benchmarks.infra.console import run_line, say, stage
+from benchmarks.infra.folders import check_out, versions
+from benchmarks.infra.lock import folder_lock
+from benchmarks.infra.tracking import Tracking
 from benchmarks.kinds import RunKind, get_kind
-from benchmarks.kinds.embodied.folder import FORMAT
-from benchmarks.launchers import Launcher, RunTask, describe
-from benchmarks.launchers.local import LocalLauncher
 from benchmarks.results import report, store
-from benchmarks.runner.console import run_line, say, stage
-from benchmarks.runner.folders import check_out, versions
-from benchmarks.runner.lock import folder_lock
-from benchmarks.runner.tracking import Tracking
+from benchmarks.runner.launchers import Launcher, RunTask, describe
+from benchmarks.runner.launchers.local import LocalLauncher
 from benchmarks.stats import paired
 from encoders.progress import progress_bar
 from mat.shared.atomic import DamagedFileError, atomic_write_json, read_json, set_aside
@@ -133,7 +132,7 @@ def ablate(
     every variant's paired differences against each of `references` that it ran (default: the
     preset's, else its kind's). Every run
     trains and evaluates on `device`, `jobs` at a time in local processes, or as `launcher`
-    places them (`benchmarks.launchers`: a Ray cluster's tasks). With `track`, each run logs
+    places them (`benchmarks.runner.launchers`: a Ray cluster's tasks). With `track`, each run logs
     to MLflow (by default a SQLite store, `out/mlflow.db`) or TensorBoard as it trains.
 
     Args:
@@ -257,7 +256,7 @@ def _restore(
         if target.exists() or entry.get("config") != to_data(runs[key]):
             continue
         result = {
-            "run": {"format": FORMAT, "config": entry["config"]},
+            "run": {"format": config.kind.run_format, "config": entry["config"]},
             "split": config.split,
             "questioner": config.questioner,
             **{k: entry[k] for k in OUTCOMES if k in entry},

@@ -40,7 +40,6 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.kinds import kind_of
 from benchmarks.stats.metrics import (
     ALL_SITES,
     CLEAN_ACCURACY,
@@ -192,7 +191,7 @@ def is_robust(metric: str) -> bool:
 
 def compare(
     results: dict[str, Any],
-    references: Sequence[str] | None = None,
+    references: Sequence[str],
     metrics: Sequence[str] | None = None,
     resamples: int = 10_000,
     seed: int = 0,
@@ -200,9 +199,9 @@ def compare(
     """`difference` of every finished variant against every finished reference (`pairs`), per
     metric (by default `compared_metrics`), from a results.json. A pair not evaluated on the
     same episodes (or, for robust accuracy, the same demos under the same attack) is left out
-    with a warning that names it. `references` default to the kind's (`benchmarks.kinds`: w/o
-    MAT and the baseline for the embodied kind, plain fine-tuning and the random control for
-    text).
+    with a warning that names it. `references` are usually the kind's
+    (`benchmarks.kinds.kind_of(results).references`: w/o MAT and the baseline for the embodied
+    kind, plain fine-tuning and the random control for text).
 
     Args:
         results: an ablation's results, as in results.json.
@@ -211,8 +210,6 @@ def compare(
         resamples: the bootstrap resamples of each difference.
         seed: the random generator's seed.
     """
-    if references is None:
-        references = kind_of(results).references
     names = [v["name"] for v in results.get("variants", [])] or sorted(
         {r["variant"] for r in results["runs"]}
     )

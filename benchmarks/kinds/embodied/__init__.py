@@ -65,8 +65,8 @@ class EmbodiedKind(RunKind):
         check_encoders(runs.values())
 
     def prepare(self, runs: Runs, split: str, progress: bool) -> None:
+        from benchmarks.infra.console import stage
         from benchmarks.kinds.embodied.preflight import prepare_data
-        from benchmarks.runner.console import stage
         from benchmarks.tasks import create_task
 
         first = next(iter(runs.values()))
@@ -76,6 +76,12 @@ class EmbodiedKind(RunKind):
         splits = feature_splits(split, first)
         with stage("features", f"every encoder's, of {' and '.join(splits)}, cached", progress):
             features(task, runs.values(), splits, progress)
+
+    @property
+    def run_format(self) -> int:
+        from benchmarks.kinds.embodied.folder import FORMAT
+
+        return FORMAT
 
     def eval_file(self, folder, split, questioner) -> Path:
         from benchmarks.kinds.embodied.evaluate import eval_file
@@ -102,9 +108,9 @@ class EmbodiedKind(RunKind):
         return bool(config.policy.mat.sites)  # MAT's extra passes: the longest runs
 
     def run(self, task, tracker=None) -> dict[str, Any]:
+        from benchmarks.infra.tracking import catch_up
         from benchmarks.kinds.embodied.evaluate import eval_run
         from benchmarks.kinds.embodied.train import train_run
-        from benchmarks.runner.tracking import catch_up
 
         on_epoch = tracker.epochs if tracker else None
         train_run(task.config, task.folder, progress=False, device=task.device, on_epoch=on_epoch)

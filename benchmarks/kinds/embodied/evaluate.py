@@ -163,11 +163,11 @@ def evaluate(
     """Episodes online, `venv.num_envs` at a time, as `EpisodeOutcome`s in episode order.
 
     Args:
-        performer: the performer that acts.
-        venv: the vector environment the episodes run in.
+        performer (policies.Performer): the performer that acts.
+        venv (VectorEnv): the vector environment the episodes run in.
         episodes: the split's episodes to run.
-        questioner: what decides the questions asked.
-        progress: show a progress bar.
+        questioner (policies.online.Questioner): what decides the questions asked.
+        progress (bool): show a progress bar.
     """
     records = run_episodes(
         performer,

@@ -13,8 +13,8 @@ import warnings
 from pathlib import Path
 
 from benchmarks.config import RunConfig
-from benchmarks.runner.folders import versions
-from benchmarks.runner.lock import LOCK_FILE
+from benchmarks.infra.folders import versions
+from benchmarks.infra.lock import LOCK_FILE
 from benchmarks.tasks.base import Task
 from mat.shared.atomic import (
     DamagedFileError,

@@ -18,6 +18,8 @@ from pathlib import Path
 import torch
 
 from benchmarks.config import RunConfig, home
+from benchmarks.infra.folders import check_out
+from benchmarks.infra.lock import folder_lock
 from benchmarks.kinds.embodied.data import demos_from_episodes, make_spec
 from benchmarks.kinds.embodied.folder import claim, load_split
 from benchmarks.kinds.embodied.preflight import (
@@ -27,8 +29,6 @@ from benchmarks.kinds.embodied.preflight import (
     check_online,
     prepare_data,
 )
-from benchmarks.runner.folders import check_out
-from benchmarks.runner.lock import folder_lock
 from benchmarks.tasks import create_task
 from benchmarks.tasks.base import Task, VectorEnv
 from mat.shared.atomic import (

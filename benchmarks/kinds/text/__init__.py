@@ -74,7 +74,7 @@ class TextKind(RunKind):
         _check_data(first)
 
     def prepare(self, runs: Runs, split: str, progress: bool) -> None:
-        from benchmarks.runner.console import stage
+        from benchmarks.infra.console import stage
         from benchmarks.tasks import create_task
 
         first = next(iter(runs.values()))
@@ -83,6 +83,12 @@ class TextKind(RunKind):
                 create_task(first.task.name).generate(
                     first.task.preset, first.data, progress=progress
                 )
+
+    @property
+    def run_format(self) -> int:
+        from benchmarks.kinds.text.run import FORMAT
+
+        return FORMAT
 
     def eval_file(self, folder, split, questioner) -> Path:
         from benchmarks.kinds.text.run import eval_file

@@ -21,8 +21,8 @@ from typing import Any
 
 import torch
 
+from benchmarks.infra.lock import folder_lock
 from benchmarks.kinds.text.config import TextRunConfig
-from benchmarks.runner.lock import folder_lock
 from mat.shared.atomic import atomic_dir, atomic_write_json, atomic_write_text, read_json
 from policies.overrides import ConfigError, differences, from_data, to_data
 
@@ -332,7 +332,7 @@ def _trainer(config, model, tokenizer, examples, folder: Path, progress: bool, d
 
 def _claim(out: Path, config: TextRunConfig) -> None:
     """Write run.json, or check that the one there is this run's."""
-    from benchmarks.runner.folders import versions
+    from benchmarks.infra.folders import versions
 
     path = out / "run.json"
     if path.exists():

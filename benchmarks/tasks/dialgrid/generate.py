@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
 
-from benchmarks.runner.lock import LOCK_FILE, folder_lock
+from benchmarks.infra.lock import LOCK_FILE, folder_lock
 from benchmarks.tasks.dataset import MANIFEST, PSEUDO_SPLITS, damaged_files, file_records
 from benchmarks.tasks.dialgrid.config import LEVELS, DialGridConfig
 from benchmarks.tasks.dialgrid.record import Rejected, record

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.runner.lock import LOCK_FILE, folder_lock
+from benchmarks.infra.lock import LOCK_FILE, folder_lock
 from benchmarks.tasks.dataset import MANIFEST, damaged_files
 from benchmarks.tasks.dialgrid.language import Draw
 from benchmarks.tasks.wording.config import PART, SPLITS, WordingConfig

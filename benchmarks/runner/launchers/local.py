@@ -1,7 +1,7 @@
 """The local launcher: each run in a fresh process of its own on this machine, `jobs` at a time.
 
 Each process is forked from a server that has imported the libraries and done nothing else. A
-kill -9 of the ablation takes them with it (`benchmarks.runner.orphans`); Ctrl-C or a failed run
+kill -9 of the ablation takes them with it (`benchmarks.infra.orphans`); Ctrl-C or a failed run
 starts no other run and stops those in flight, which resume from their checkpoints next time.
 The launcher starts and stops these processes itself, not through a `ProcessPoolExecutor`:
 Python before 3.14 cannot stop a pool's running workers, and a pool stopped by hand while its
@@ -21,8 +21,8 @@ from multiprocessing import get_context
 from multiprocessing.connection import Connection, wait
 from typing import Any
 
-from benchmarks.launchers import Finished, RunFailure, RunTask, failed, show_stages
-from benchmarks.runner import orphans
+from benchmarks.infra import orphans
+from benchmarks.runner.launchers import Finished, RunFailure, RunTask, failed, show_stages
 from policies.distributed import check_device
 
 # imported once by the server the workers fork from, so that no run imports them again
@@ -156,8 +156,8 @@ def run_task(task: RunTask, threads: int = 1) -> float:
     config as resolved by the parent, with `threads` torch threads. Returns the seconds."""
     import torch
 
+    from benchmarks.infra.console import one_line_warnings
     from benchmarks.kinds import get_kind
-    from benchmarks.runner.console import one_line_warnings
 
     start = time.perf_counter()
     one_line_warnings()  # a worker's warnings read as the parent's do
@@ -165,7 +165,7 @@ def run_task(task: RunTask, threads: int = 1) -> float:
     if task.track is None:
         get_kind(task.kind).run(task)
     else:
-        from benchmarks.runner.tracking import open_tracker
+        from benchmarks.infra.tracking import open_tracker
 
         # its MLflow run ends as this block does: FINISHED, FAILED, or KILLED when stopped
         with open_tracker(task.track, task.folder, task.config) as tracker:

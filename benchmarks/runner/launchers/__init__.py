@@ -1,5 +1,5 @@
 """Where an ablation's runs execute: `local`, a fresh process per run on this machine (the
-default), or `ray`, tasks on a Ray cluster (`benchmarks.launchers.ray`, the `dialmat[ray]`
+default), or `ray`, tasks on a Ray cluster (`benchmarks.runner.launchers.ray`, the `dialmat[ray]`
 extra). Either way the run folders are the record: a run is done when its evaluation file
 exists, a rerun skips it, and an interrupted run resumes from its checkpoints.
 
@@ -20,8 +20,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
+from benchmarks.infra.tracking import Tracking
 from benchmarks.kinds import DEFAULT, get_kind
-from benchmarks.runner.tracking import Tracking
 
 
 @dataclass(frozen=True)
@@ -35,7 +35,7 @@ class RunTask:
     split: str
     questioner: str
     device: str = "cpu"
-    track: Tracking | None = None  # MLflow or TensorBoard as it trains (benchmarks.runner.tracking)
+    track: Tracking | None = None  # MLflow or TensorBoard as it trains (benchmarks.infra.tracking)
     kind: str = DEFAULT  # of benchmarks.kinds
 
     @property

@@ -45,8 +45,8 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.config import home
-from benchmarks.launchers import Finished, RunFailure, RunTask, failed, show_stages
-from benchmarks.runner.lock import LOCK_FILE, FolderLockedError, folder_lock
+from benchmarks.infra.lock import LOCK_FILE, FolderLockedError, folder_lock
+from benchmarks.runner.launchers import Finished, RunFailure, RunTask, failed, show_stages
 from mat.shared.atomic import atomic_write_json
 
 EXTRA = "dialmat[ray]"
@@ -362,8 +362,8 @@ def run_on_ray(task: RunTask, cwd: str, threads: int) -> dict[str, Any]:
     import ray
     import torch
 
-    from benchmarks.launchers.local import run_task
-    from benchmarks.runner.lock import FolderLockedError
+    from benchmarks.infra.lock import FolderLockedError
+    from benchmarks.runner.launchers.local import run_task
 
     with contextlib.suppress(OSError):  # a node without that path reads absolute paths only
         os.chdir(cwd)
