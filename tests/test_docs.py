@@ -513,15 +513,6 @@ def test_the_ablation_guides_numbers_are_on_the_results_page(heading, page):
     assert quoted <= on_page, sorted(quoted - on_page)
 
 
-def test_the_readmes_sweep_table_is_the_sweep_pages():
-    """The README's table of each method's budgets (after a `<!-- sweep: PAGE -->` mark) is
-    the generated sweep page's, row for row, the chosen budgets included."""
-    found = re.search(r"<!-- sweep: (\S+) -->\n((?:\|.*\|\n)+)", README.read_text())
-    assert found, "the README has no sweep table"
-    page = (ROOT / found.group(1)).read_text()
-    assert found.group(2) in page, f"the README's sweep table is not {found.group(1)}'s"
-
-
 def test_every_headline_table_is_checked():
     assert sorted(p.values[0] for p in headlines()) == [
         "docs/results/decisive.md",

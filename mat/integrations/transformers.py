@@ -204,12 +204,9 @@ class AdversarialTrainingMixin(_TrainerBase):
             self.sites: dict[str, Perturbation] = {}
         else:
             if method is not None or options is not None:
-                given = " and ".join(
-                    n for n, v in (("method", method), ("options", options)) if v is not None
-                )
                 raise TypeError(
-                    f"{who}: {given} name and configure a method to attach; this perturbation "
-                    f"is made already (set its options when creating it): pass one or the other"
+                    f"{who}: pass a method by name (method=, options=) or a perturbation made "
+                    f"already (perturbation=), not both; a made one takes its options when made"
                 )
             self._method, self._options = None, {}
             self.sites = _named(perturbation)
