@@ -24,6 +24,7 @@ from typing import Any, ClassVar
 
 from encoders.perturbations import get_method  # mat's registry, plugins' methods in it
 from mat import MomentConfig, MomentPerturbation, Perturbation
+from mat.methods import BUILTINS
 
 WORDS = "words"  # the baseline's text "encoder": trainable word embeddings, as in E.T.
 MAT_SITES = ("txt", "ans", "img", "act")  # h_txt, h_ans, h_img, h_act of the paper
@@ -139,7 +140,10 @@ class MatConfig:
         """Every site's config, made once: checked when the config is made, built from after."""
         if not self.sites:  # no MAT: no method to look up
             return {}
-        factory = get_method(self.method).factory
+        # A built-in's factory is known without reading the plugins (none may take its name),
+        # so a config of one, the class defaults made at import among them, loads no plugin.
+        builtin = BUILTINS.get(self.method)
+        factory = builtin[0] if builtin else get_method(self.method).factory
         if not (isinstance(factory, type) and issubclass(factory, Perturbation)):
             return dict.fromkeys(self.sites)
         if issubclass(factory, MomentPerturbation):
