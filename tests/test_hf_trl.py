@@ -81,7 +81,7 @@ def sft_args(path, **overrides) -> "trl.SFTConfig":
 
 
 def run_sft(cls, path, model, method=None, **args):
-    extra = {} if method is None else {"perturbation": method}
+    extra = {} if method is None else {"method": method}
     if method is not None:
         extra["options"] = SFT_CONFIGS[method]
     trainer = cls(
