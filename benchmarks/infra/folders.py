@@ -9,6 +9,8 @@ from pathlib import Path
 
 
 def versions() -> dict[str, str]:
+    """What a run records of its software in run.json: Python's version and each library's
+    that can change its numbers ("not installed" where one is absent)."""
     out = {"python": platform.python_version()}
     for dist in ("dialmat", "torch", "minigrid", "open_clip_torch", "timm", "transformers"):
         try:
