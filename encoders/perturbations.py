@@ -13,7 +13,7 @@ how `policies` reaches them. A plugin module implements:
     def register_perturbations(register):
         register("my-method", MyPerturbation, description="...")
 
-where `MyPerturbation(module, *, seed, name, **config)` returns a `mat.Perturbation`. A name
+where `MyPerturbation(module, *, seed, name, **options)` returns a `mat.Perturbation`. A name
 that a built-in has, or that two plugins take, or a class with abstract methods left, is
 reported naming the plugin and skipped, as a plugin that fails to import is
 (`encoders.plugin_errors()`); the others still load.
@@ -36,7 +36,7 @@ __all__ = ["create_perturbation", "get_method", "list_perturbations"]
 @hookspec
 def register_perturbations(register: Register) -> None:
     """Call register(name, factory, description=...) for each perturbation method; factory is
-    called as factory(module, seed=..., name=..., **config) and returns a mat.Perturbation."""
+    called as factory(module, seed=..., name=..., **options) and returns a mat.Perturbation."""
 
 
 PLUGINS = PluginSource("perturbations", "encoders.perturbations")

@@ -51,7 +51,7 @@ class UnknownPerturbation(UnknownNameError):
 
 
 class Method(Entry):
-    """One registered method: its `factory` `(module, *, seed, name, **config) -> Perturbation`
+    """One registered method: its `factory` `(module, *, seed, name, **options) -> Perturbation`
     (the entry's value) and its `source`: "mat" for the built-ins, "register_perturbation" for
     one added in-process, else the plugin that registered it."""
 
@@ -72,8 +72,9 @@ class Method(Entry):
 class RandomDirection(MomentPerturbation):
     """MAT's control: the moment update's norms along random directions (`direction="random"`).
 
-    Its config is MAT's with `direction="random"`, set here and nowhere else: `make_config`
-    (which the run config uses too) sets it and refuses `direction` among the options.
+    Its config is MAT's with `direction="random"`, set by this class for the `random` method:
+    `make_config` (which the run config uses too) sets it and refuses `direction` among the
+    options.
 
     >>> RandomDirection(nn.Linear(2, 2)).config.direction
     'random'
@@ -184,11 +185,11 @@ def _unloaded_plugins() -> str:
 
 
 def create_perturbation(
-    name: str, module: nn.Module, *, seed: int = 0, site: str | None = None, **config: Any
+    name: str, module: nn.Module, *, seed: int = 0, site: str | None = None, **options: Any
 ) -> Perturbation:
-    """A `name` perturbation on `module`'s output; `config` is the method's options, `site`
+    """A `name` perturbation on `module`'s output with the method's `options`; `site`
     the name errors and the trainer use, `seed` its own generator's."""
-    pert = get_method(name).factory(module, seed=seed, name=site, **config)
+    pert = get_method(name).factory(module, seed=seed, name=site, **options)
     if not isinstance(pert, Perturbation):
         raise TypeError(
             f"perturbation {name!r}: its factory returned {type(pert).__name__}, "

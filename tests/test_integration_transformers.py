@@ -429,6 +429,7 @@ def test_model_init_gets_the_site_on_the_model_it_makes(tmp_path):
         (dict(method="smart", trainer_options={"steps": 3}), ValueError, "not an option"),
         (dict(options={"eps": 2.0}, perturbation=None), TypeError, "not both"),
         (dict(method="moment", perturbation=None), TypeError, "not both"),
+        (dict(perturbation_seed=3, perturbation=None), TypeError, "took its seed when made"),
         (dict(perturbation="freelb"), TypeError, "a method's name goes in method="),
         (dict(method=attach), TypeError, "method must be a registered method's name"),
         (dict(args_extra={"neftune_noise_alpha": 5.0}), ValueError, "method='neftune'"),

@@ -110,12 +110,12 @@ def run(args: argparse.Namespace) -> int:
     if refs is not None:  # named: each must be an arm of these results, before any write
         check_references(refs, list(dict.fromkeys(r["variant"] for r in results["runs"])))
     try:
-        if refs is not None or args.others:
-            from benchmarks.kinds import kind_of
+        if refs is not None:
             from benchmarks.stats import paired
 
-            refs = kind_of(results).references if refs is None else tuple(refs)
-            results = results | {"comparisons": paired.compare(results, refs)}
+            results = results | {"comparisons": paired.compare(results, tuple(refs))}
+        elif args.others:  # the merge dropped each part's comparisons: the kind's, for all
+            results = results | {"comparisons": estimates.comparisons(results)}
         if args.page or args.compact:
             written = _write(args, results, sources)
         else:

@@ -24,6 +24,19 @@ from benchmarks.stats.metrics import CLEAN_ACCURACY
 from mat.shared.atomic import atomic_open
 
 
+def pyplot() -> Any:
+    """matplotlib's pyplot on the file-only Agg backend, or None without matplotlib (the
+    `plot` extra): a plot is then skipped, and the table, JSON and CSV still come."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    return plt
+
+
 def plot(results: dict[str, Any], path: str | Path) -> bool:
     """SR and PWSR per variant as interval estimates, as a PNG; False without matplotlib.
 
@@ -37,12 +50,8 @@ def plot(results: dict[str, Any], path: str | Path) -> bool:
         results: an ablation's results, as in results.json.
         path: the PNG file written.
     """
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
+    plt = pyplot()
+    if plt is None:
         return False
     rows, metrics = table_rows(results), main_metrics(results)[:2]
     if not metrics:
@@ -173,12 +182,8 @@ def plot_robust(results: dict[str, Any], path: str | Path) -> bool:
     rows = [r for r in table_rows(results) if columns and r[CLEAN_ACCURACY + "_values"]]
     if not rows:
         return False
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
+    plt = pyplot()
+    if plt is None:
         return False
     pairs = [c for c in comparisons(results) if c["metric"] in columns and _drawable(c)]
     reference = pairs[0]["reference"] if pairs else None

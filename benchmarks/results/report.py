@@ -290,8 +290,7 @@ def render(results: dict[str, Any], out: str | Path) -> list[Path]:
         out: the folder the files are written to.
     """
     out = Path(out)
-    if "comparisons" not in results:  # an older results.json: bootstrap once, not per output
-        results["comparisons"] = paired.compare(results, kind_of(results).references)
+    results["comparisons"] = comparisons(results)  # an older results.json: bootstrap once
     written = [atomic_write_text(out / "results.md", format_table(results) + "\n")]
     write_csv(results, out / "results.csv")
     write_comparisons_csv(results, out / "comparisons.csv")

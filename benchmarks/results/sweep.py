@@ -26,6 +26,7 @@ from typing import Any
 
 from benchmarks.kinds import kind_of
 from benchmarks.results import estimates, report, store
+from benchmarks.results.plots import pyplot
 from benchmarks.stats import paired
 from mat.shared.atomic import read_json
 
@@ -243,12 +244,8 @@ def plot_frontier(
     points = [row for row in table if robust in row["robust_vs_reference"]]
     if not points:
         return False
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
+    plt = pyplot()
+    if plt is None:
         return False
     methods = list(dict.fromkeys(row["method"] for row in points))
     columns = min(4, len(methods))

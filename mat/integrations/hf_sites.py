@@ -1,6 +1,6 @@
 """Where a method goes on a Hugging Face model: its input embeddings, through any wrapper.
 
-`attach(model, method, **config)` puts a registered method on `get_input_embeddings()` of the
+`attach(model, method, **options)` puts a registered method on `get_input_embeddings()` of the
 model inside DDP, DataParallel, FSDP, DeepSpeed, `torch.compile` and PEFT wrappers, as
 transformers' own NEFTune does; the trainer in `mat.integrations.transformers` uses it.
 """
@@ -89,10 +89,10 @@ def attach(
     *,
     seed: int = 0,
     site: str = DEFAULT_SITE,
-    **config: Any,
+    **options: Any,
 ) -> Perturbation:
-    """A `method` perturbation (any registered name) on `model`'s input embeddings, `config`
-    its options. Wrappers (DDP, accelerate, torch.compile, PEFT) are looked through; the model
+    """A `method` perturbation (any registered name) on `model`'s input embeddings with its
+    `options`. Wrappers (DDP, accelerate, torch.compile, PEFT) are looked through; the model
     is untouched but for the hook (`.remove()` takes it off).
 
     >>> from transformers import BertConfig, BertModel
@@ -104,7 +104,7 @@ def attach(
     (True, 'input_embeddings', 0.1)
     >>> pert.remove()
     """
-    return create_perturbation(method, input_embeddings(model), seed=seed, site=site, **config)
+    return create_perturbation(method, input_embeddings(model), seed=seed, site=site, **options)
 
 
 def default_config(method: str) -> dict[str, Any]:

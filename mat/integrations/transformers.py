@@ -135,9 +135,9 @@ class AdversarialTrainingMixin(_TrainerBase):
     the paper's MAT) with its `options`, or `perturbation` (a `mat.Perturbation`, or a mapping
     of site names to them, already attached to this model); `trainer_options`
     (`AdversarialTrainer`'s, `mat.TRAINER_OPTIONS`: steps, mode, clean_weight, kl_weight,
-    freeze_bn) and `perturbation_seed` (a named method's own generator; default `args.seed`).
-    `sites` maps site names to perturbations; `last_stats` is the `StepStats` of the latest
-    micro-batch.
+    freeze_bn) and `perturbation_seed` (the generator's of a method named by `method`; default
+    `args.seed`). `sites` maps site names to perturbations; `last_stats` is the `StepStats` of
+    the latest micro-batch.
 
     The loss a step returns (and the Trainer logs as `loss`) is the clean pass's, the number a
     plain Trainer logs for that batch; methods without a clean pass (NEFTune, FreeLB's random
@@ -207,6 +207,11 @@ class AdversarialTrainingMixin(_TrainerBase):
                 raise TypeError(
                     f"{who}: pass a method by name (method=, options=) or a perturbation made "
                     f"already (perturbation=), not both; a made one takes its options when made"
+                )
+            if perturbation_seed is not None:  # it would be ignored: say so, not drop it
+                raise TypeError(
+                    f"{who}: perturbation_seed seeds a method named by method=; a perturbation "
+                    f"made already took its seed when made (create_perturbation(..., seed=))"
                 )
             self._method, self._options = None, {}
             self.sites = _named(perturbation)

@@ -362,7 +362,6 @@ def run_on_ray(task: RunTask, cwd: str, threads: int) -> dict[str, Any]:
     import ray
     import torch
 
-    from benchmarks.infra.lock import FolderLockedError
     from benchmarks.runner.launchers.local import run_task
 
     with contextlib.suppress(OSError):  # a node without that path reads absolute paths only
