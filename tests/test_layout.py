@@ -164,6 +164,27 @@ def test_the_shared_infrastructure_imports_no_torch():
     assert out.stdout.strip() == "[]"
 
 
+def test_what_reads_and_reports_results_imports_no_torch():
+    """benchmarks' infrastructure, statistics and results (what `dialmat report`, `sweep` and
+    a refusal before any work import) start without torch: reading a results.json must not
+    cost a torch import (numpy they may use)."""
+    names = sorted(
+        ".".join(p.relative_to(ROOT).with_suffix("").parts)
+        for room in ("infra", "stats", "results")
+        for p in (ROOT / "benchmarks" / room).glob("[a-z]*.py")
+    )
+    assert {"benchmarks.infra.lock", "benchmarks.stats.paired", "benchmarks.results.store"} <= set(
+        names
+    )
+    code = (
+        f"import sys\nimport {', '.join(names)}\n"
+        "print(sorted(m for m in ('torch', 'transformers') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
+
+
 def test_mat_reads_its_exports_from_its_stub_on_first_use():
     """`import mat` imports no torch; a name, `from mat import` and a submodule do, once; `dir`
     lists every export and an unknown name is an AttributeError naming the module."""
