@@ -152,6 +152,30 @@ def _results(arms: dict[str, np.ndarray], radii=(0.01,)) -> dict:
     return {"config": config, "variants": variants, "runs": runs}
 
 
+def test_arms_attacked_at_different_ladders_pair_at_the_radii_both_measured():
+    """A budget sweep measures each point at its own radius and the reference at every radius:
+    each radius is attacked afresh, so two ladders pair wherever both measured, and a radius
+    one arm lacks is named, not paired."""
+    a = np.array([[4, 2, 0], [4, 4, 0]])
+    b = np.array([[2, 2, 0], [4, 0, 0]])
+    results = _results({"a": a, "b": b})
+    for run in results["runs"]:
+        if run["variant"] == "b":  # b measured 0.1 r as well, where no demo step survived
+            run["robust"]["attack"]["radii"] = [0.01, 0.1]
+            for demo in run["robust"]["demos"]:
+                demo["robust"]["all"].append(0)
+    mine, theirs = paired.paired_arrays(results, "a", "b", "rob@0.01")
+    assert (mine * 4).tolist() == a.tolist() and (theirs * 4).tolist() == b.tolist()
+    with pytest.raises(
+        paired.UnpairedError, match=r"a was not attacked at 0.1 r \(its radii: 0.01\)"
+    ):
+        paired.paired_arrays(results, "a", "b", "rob@0.1")
+    with pytest.warns(UserWarning, match="not attacked at 0.1 r"):
+        left = paired.compare(results, ("b",), metrics=["rob@0.01", "rob@0.1"])
+    assert [r["metric"] for r in left] == ["rob@0.01"]
+    assert left[0]["delta"] == pytest.approx((1 / 6 + 1 / 3) / 2)  # as one ladder gives it
+
+
 def test_robust_accuracy_is_compared_demo_by_demo_and_tabled(tmp_path):
     """Differences worked out by hand, per arm and paired; the tables and the CSV show them;
     results.json's compact form keeps them; arms attacked differently are not paired."""

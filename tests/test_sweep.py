@@ -119,23 +119,28 @@ def test_the_decisive_preset_runs_each_method_at_the_budget_its_sweep_chose():
 
 
 def _text_ablation(folder, variant, correct, robust):
-    """A text ablation's results.json of one arm: (seeds, examples) clean and robust (at 0.01 r)
-    correctness on heldout_valid, as the text kind records them."""
+    """A text ablation's results.json of one arm: (seeds, examples) clean and robust
+    correctness on heldout_valid, as the text kind records them. `robust` is that correctness
+    at 0.01 r, or {radius: it} at several radii."""
+    robust = robust if isinstance(robust, dict) else {0.01: robust}
+    radii = sorted(robust)
     runs = []
-    for seed, (row, rob) in enumerate(zip(correct, robust)):
+    for seed, row in enumerate(correct):
         keys = [f"e{k}" for k in range(len(row))]
         demos = [
-            {"key": k, "steps": 1, "clean": int(c), "robust": {"all": [int(r)]}}
-            for k, c, r in zip(keys, row, rob)
-        ]
+            {"key": k, "steps": 1, "clean": int(c),
+             "robust": {"all": [int(robust[r][seed][i]) for r in radii]}}
+            for i, (k, c) in enumerate(zip(keys, row))
+        ]  # fmt: skip
         values = [int(v) for v in row]
         summary = {"examples": len(row), "heldout_acc": float(np.mean(row)), "seen_acc": 1.0}
-        summary |= {"acc": float(np.mean(row)), "rob@0.01": float(np.mean(rob))}
+        summary |= {"acc": float(np.mean(row))}
+        summary |= {f"rob@{r:g}": float(np.mean(robust[r][seed])) for r in radii}
         runs.append(
             {"variant": variant, "seed": seed, "summary": summary,
              "units": {"heldout_acc": {"keys": keys, "values": values},
                        "seen_acc": {"keys": keys, "values": [1] * len(row)}},
-             "robust": {"attack": {"radii": [0.01], "steps": 3, "norm": "l2",
+             "robust": {"attack": {"radii": radii, "steps": 3, "norm": "l2",
                                    "sets": {"all": ["input_embeddings"]}}, "demos": demos}}
         )  # fmt: skip
     config = {"split": "heldout_valid", "questioner": "learned", "preset": "text-sweep"}
@@ -199,6 +204,39 @@ def test_a_text_sweep_chooses_by_held_out_accuracy_and_draws_its_frontier(
     assert main(["sweep", str(sweep_folder), "--page", str(page)]) == 0
     link = "The protocol: [docs/notes/text-budgets.md](../notes/text-budgets.md)."
     assert link in page.read_text()
+
+
+def test_a_frontier_at_each_points_own_budget_and_at_one_radius_on_one_page(tmp_path, capsys):
+    """Each point measured at its own budget and at 0.1 r, the reference at every radius: the
+    own-budget frontier pairs each point at its own radius, and a page shows every frontier
+    drawn, in the order given, with the command that made it."""
+    right = np.array([[1, 1, 0, 0], [1, 0, 0, 0]])
+    none, ref_rob = np.zeros_like(right), np.array([[1, 0, 0, 0], [0, 0, 0, 0]])
+    sweep_folder = tmp_path / "sweep"
+    _text_ablation(sweep_folder / "plain", "plain", right,
+                   {0.001: ref_rob, 0.01: ref_rob, 0.1: none})  # fmt: skip
+    _text_ablation(sweep_folder / "pgd-0.001", "pgd", right, {0.001: right, 0.1: none})
+    _text_ablation(sweep_folder / "pgd-0.01", "pgd", right, {0.01: none, 0.1: ref_rob})
+    table = sweep.rows(*sweep.load(sweep_folder)[:2])
+    assert [sweep.robust_at(row, "own") for row in table] == ["rob@0.001", "rob@0.01"]
+    own = [row["robust_vs_reference"][sweep.robust_at(row, "own")]["delta"] for row in table]
+    # pgd 0.001 - plain at 0.001 r: (2/4 - 1/4 + 1/4 - 0) / 2; pgd 0.01 at 0.01 r: -1/4 / 2
+    assert own == [pytest.approx(0.25), pytest.approx(-0.125)]
+    at_tenth = [row["robust_vs_reference"]["rob@0.1"]["delta"] for row in table]
+    assert at_tenth == [pytest.approx(0.0), pytest.approx(0.125)]
+    page, a, b = tmp_path / "page.md", tmp_path / "plots" / "a.png", tmp_path / "plots" / "b.png"
+    a.parent.mkdir()
+    plots = ["--plot", str(a), "--robust", "rob@0.1", "--plot", str(b), "--robust", "own"]
+    argv = ["sweep", str(sweep_folder), "--page", str(page), *plots]
+    assert main(argv) == 0
+    assert a.read_bytes()[:4] == b.read_bytes()[:4] == b"\x89PNG"
+    text = page.read_text()
+    assert f"--plot {a} --robust rob@0.1 --plot {b} --robust own`" in text
+    assert text.index("![The frontier: acc. at 0.1 r](plots/a.png)") < text.index(
+        "![The frontier: acc. at each point's own budget](plots/b.png)"
+    )
+    with pytest.raises(SystemExit, match="--robust: 1 given for 2 --plot; give one per --plot"):
+        main(["sweep", str(sweep_folder), "--plot", str(a), "--plot", str(b), "--robust", "own"])
 
 
 TEXT_SWEEP = SWEEP.parent / "text-budgets"

@@ -28,6 +28,7 @@ from benchmarks.kinds import kind_of
 from benchmarks.results import estimates, report, store
 from benchmarks.results.plots import pyplot
 from benchmarks.stats import paired
+from benchmarks.stats.metrics import robust_metric
 from mat.shared.atomic import read_json
 
 REFERENCES = ("no-mat", "plain")  # the folder of the reference arm: the embodied kind's, text's
@@ -226,6 +227,22 @@ def format_sweep(
 
 
 CONTROL = "random"  # the method drawn in every panel of the frontier: noise of the same size
+OWN = "own"  # the frontier's robust accuracy at each point's own budget, its training radius
+
+
+def robust_at(row: Mapping[str, Any], robust: str) -> str:
+    """The robust metric the frontier reads for `row`: `robust` itself, or, for `OWN`, robust
+    accuracy at the row's own budget.
+
+    >>> robust_at({"budget": 0.003}, "own"), robust_at({"budget": 0.003}, "rob@0.1")
+    ('rob@0.003', 'rob@0.1')
+    """
+    return robust_metric(row["budget"]) if robust == OWN else robust
+
+
+def frontier_label(robust: str) -> str:
+    """The frontier's robust accuracy in words: "acc. at 0.1 r", or at each point's own budget."""
+    return "acc. at each point's own budget" if robust == OWN else estimates.metric_label(robust)
 
 
 def plot_frontier(
@@ -234,14 +251,15 @@ def plot_frontier(
     """The trade-off each budget buys, as a PNG of one panel per method: each budget a point,
     its paired difference from the reference arm in the sweep's metric (held-out accuracy,
     SR) against its paired difference in robust accuracy at one radius (`robust`, a metric
-    name such as "rob@0.01"), both with their 95% intervals, the budgets joined in order.
+    name such as "rob@0.01", or `OWN`: each point at its own budget), both with their 95%
+    intervals, the budgets joined in order.
     The reference arm is the origin; the random control's points (noise of the same size),
     where the sweep has them, are drawn grey in every other panel. A point above and right of
     the origin, its intervals clear of the dashed lines, is both more robust and better.
     Differences, not means: the seeds move every arm together far more than one arm moves
     from another, so unpaired intervals would hide what the pairs show. False without
     matplotlib, or when no point measured `robust`."""
-    points = [row for row in table if robust in row["robust_vs_reference"]]
+    points = [row for row in table if robust_at(row, robust) in row["robust_vs_reference"]]
     if not points:
         return False
     plt = pyplot()
@@ -269,7 +287,7 @@ def plot_frontier(
     name = metric(reference)
     ref, split = estimates.table_rows(reference)[0], reference["config"]["split"]
     fig.supxlabel(
-        f"{estimates.metric_label(robust)} - {ref['label']}'s, on {split} "
+        f"{frontier_label(robust)} - {ref['label']}'s, on {split} "
         f"(L2 PGD on {kind_of(reference).attacked})",
         fontsize=9,
     )
@@ -291,7 +309,7 @@ def plot_frontier(
 def _frontier_line(ax, points, method: str, robust: str, colour, labels: bool) -> None:
     """One method's budgets in one panel of the frontier, in budget order."""
     rows = sorted((r for r in points if r["method"] == method), key=lambda r: r["budget"])
-    x = [r["robust_vs_reference"][robust] for r in rows]
+    x = [r["robust_vs_reference"][robust_at(r, robust)] for r in rows]
     y = [r["vs_reference"] for r in rows]
     alpha = 0.9 if labels else 0.6
     ax.errorbar([d["delta"] for d in x], [d["delta"] for d in y], xerr=_bars(x), yerr=_bars(y),

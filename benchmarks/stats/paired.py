@@ -302,17 +302,27 @@ def paired_arrays(
 
 
 def _same_attack(mine: dict[str, Any], theirs: dict[str, Any], metric: str) -> None:
-    """Robust accuracies pair only under one attack (steps, radii, norm; the sites are named
-    by the metric)."""
+    """Robust accuracies pair only under one attack: the same steps and norm (the sites are
+    named by the metric), at a radius both runs measured. Their ladders of radii may differ:
+    each radius is attacked afresh from the clean point (`mat.attack.robust_accuracy`), so the
+    outcome at one radius does not depend on the others measured beside it."""
+    blocks = [r.get("robust") or {} for r in (mine, theirs)]
     attacks = [
-        {k: v for k, v in (r.get("robust") or {}).get("attack", {}).items() if k != "sets"}
-        for r in (mine, theirs)
+        {k: v for k, v in b.get("attack", {}).items() if k not in ("sets", "radii")} for b in blocks
     ]
     if attacks[0] and attacks[1] and attacks[0] != attacks[1]:
         raise UnpairedError(
             f"seed {mine['seed']}: {mine['variant']} and {theirs['variant']} were attacked "
             f"differently ({attacks[0]} and {attacks[1]}): {metric} does not pair"
         )
+    parsed = parse_robust(metric)
+    for run, block in zip((mine, theirs), blocks):
+        radii = block.get("attack", {}).get("radii", [])
+        if parsed and block and parsed[1] not in radii:
+            raise UnpairedError(
+                f"seed {run['seed']}: {run['variant']} was not attacked at {parsed[1]:g} r "
+                f"(its radii: {', '.join(f'{r:g}' for r in radii)}): {metric} does not pair"
+            )
 
 
 def _finished(results: dict[str, Any], variant: str) -> dict[int, dict[str, Any]]:
