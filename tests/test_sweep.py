@@ -98,17 +98,19 @@ ARMS = {
 }
 
 
+ROUND_ONE = 0.003  # every method's budget on round one's grid (docs/notes/budgets.md)
+
+
 def test_the_decisive_preset_runs_each_method_at_the_budget_its_sweep_chose():
     """The rule applied again to the committed sweep (pseudo_valid only) gives the budget that
-    every arm of the decisive preset resolves to, on every MAT site."""
+    every arm of the decisive preset resolves to, on every MAT site. A method with points of
+    round two still to run keeps round one's budget until they have run."""
     from benchmarks.config import resolve
 
     points, reference, pending = sweep.load(SWEEP)
-    assert not pending, f"the sweep has points to run: {pending}"
-    means: dict = {}
-    for row in sweep.rows(points, reference):
-        means.setdefault(row["method"], {})[row["budget"]] = row["value"]
-    chosen = sweep.choose(means)
+    waiting = {sweep.POINT.match(name)["method"] for name in pending}
+    chosen = sweep.choose(sweep.means_of(sweep.rows(points, reference)))
+    chosen |= {method: ROUND_ONE for method in waiting}
     for method, (variants, mat_family) in ARMS.items():
         for variant in variants:
             mat = resolve("decisive", variant).policy.mat
