@@ -219,6 +219,29 @@ def test_padding_changes_nothing():
     assert len(set(pair.loss)) == len(RADII)  # the losses grow with the radius: a real check
 
 
+def test_skipping_the_wrong_examples_changes_no_outcome():
+    """`skip_wrong` attacks only what the clean point gets right: every flag and accuracy is
+    the full attack's, and its loss under attack is the full attack's on those examples alone
+    (a second route: the right examples in a loader of their own)."""
+    model = tiny_bert()
+    data = sentences()
+    full = classifier_robust_accuracy(model, loader(5, data), RADII)
+    skipped = classifier_robust_accuracy(model, loader(5, data), RADII, skip_wrong=True)
+    assert 0 < full.accuracy[0] < 1  # some examples are wrong: there is something to skip
+    assert torch.equal(skipped.correct, full.correct) and skipped.accuracy == full.accuracy
+    assert skipped.loss[0] == pytest.approx(full.loss[0], rel=1e-5)  # clean: every example
+    right = [e for e, ok in zip(data, full.correct[:, 0]) if ok]
+    alone = classifier_robust_accuracy(model, loader(5, right), RADII)
+    assert skipped.loss[1:] == pytest.approx(alone.loss[1:], rel=1e-5)
+    # the clean point alone attacks nothing, and a data set it gets all wrong has no loss
+    # under attack
+    clean = classifier_robust_accuracy(model, loader(5, data), [0.0], skip_wrong=True)
+    assert torch.equal(clean.correct[:, 0], full.correct[:, 0])
+    wrong = [e for e, ok in zip(data, full.correct[:, 0]) if not ok]
+    none = classifier_robust_accuracy(model, loader(5, wrong), RADII, skip_wrong=True)
+    assert not none.correct.any() and all(math.isnan(x) for x in none.loss[1:])
+
+
 def test_the_model_is_left_as_it_was():
     model = tiny_bert()
     model.train()

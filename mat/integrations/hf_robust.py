@@ -18,7 +18,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from mat.attack import robust_accuracy
+from mat.attack import RobustAccuracy, robust_accuracy
 from mat.integrations.hf_sites import input_embeddings
 
 WHO = "classifier_robust_accuracy"
@@ -48,6 +48,7 @@ def classifier_robust_accuracy(
     site: nn.Module | str | None = None,
     seed: int = 0,
     device: torch.device | str | None = None,
+    skip_wrong: bool = False,
 ) -> ClassifierRobustness:
     """Accuracy of a classifier under an L2 (or Linf) PGD attack on its input embeddings, at
     each radius in `radii` (0: the clean accuracy).
@@ -67,6 +68,12 @@ def classifier_robust_accuracy(
     2.5 * eps / steps), `norm`, `random_start` and `seed` are `mat.attack.pgd`'s; batch i's
     random start is drawn with seed + i. Without a random start the attack is deterministic and
     each example's outcome is its own: batch sizes and padding change nothing but float noise.
+
+    `skip_wrong=True` attacks only the examples the model gets right at the clean point: one
+    it gets wrong cannot be robust at any radius, so `correct` and `accuracy` are the same, in a
+    fraction of the time where clean accuracy is low (float noise aside, as for batch sizes;
+    with a random start the draws differ). `loss` at a radius > 0 is then the mean over the
+    examples attacked (nan if none was).
 
     The model is measured in eval mode: every module is set to eval for the measurement and its
     own training flag is restored afterwards. Parameters, their `.grad` and the global RNG are
@@ -91,35 +98,43 @@ def classifier_robust_accuracy(
     if device is None:
         device = next((p.device for p in model.parameters()), torch.device("cpu"))
     flags = [(m, m.training) for m in model.modules()]
-    rows, losses, seen = [], [], 0
+
+    def attack(
+        i: int, inputs: dict, labels: torch.Tensor, mask: Any, at: list[float]
+    ) -> RobustAccuracy:
+        def forward() -> torch.Tensor:
+            return _logits(model(**inputs), i, labels)
+
+        return robust_accuracy(
+            forward,
+            labels,
+            {name: module},
+            at,
+            steps=steps,
+            step_size=step_size,
+            norm=norm,
+            radius=radius,
+            random_start=random_start,
+            granularity="sample",
+            masks=None if mask is None else {name: mask},
+            seed=seed + i,
+            model=model,
+        )
+
+    rows, losses, seen, attacked = [], [], 0, 0
     try:
         model.eval()
         for i, batch in enumerate(batches):
             inputs, labels, mask = _split(batch, i, device)
-
-            # a def, not a lambda: mypy cannot type a lambda with defaults as Callable[[], ...]
-            def forward(
-                inputs: dict = inputs, i: int = i, labels: torch.Tensor = labels
-            ) -> torch.Tensor:
-                return _logits(model(**inputs), i, labels)
-
-            result = robust_accuracy(
-                forward,
-                labels,
-                {name: module},
-                radii,
-                steps=steps,
-                step_size=step_size,
-                norm=norm,
-                radius=radius,
-                random_start=random_start,
-                granularity="sample",
-                masks=None if mask is None else {name: mask},
-                seed=seed + i,
-                model=model,
-            )
-            rows.append(torch.stack(result.robust, dim=1))
-            losses.append([loss * len(labels) for loss in result.loss])  # batch means: weigh
+            if not skip_wrong:
+                result = attack(i, inputs, labels, mask, radii)
+                rows.append(torch.stack(result.robust, dim=1))
+                losses.append([loss * len(labels) for loss in result.loss])  # batch means: weigh
+            else:
+                row, loss, right = _right_only(attack, i, inputs, labels, mask, radii)
+                rows.append(row)
+                losses.append(loss)
+                attacked += right
             seen += len(labels)
     finally:
         for m, training in flags:  # each module's own flag: a model may mix train and eval
@@ -130,13 +145,44 @@ def classifier_robust_accuracy(
             f"model's inputs, e.g. a DataLoader"
         )
     correct = torch.cat(rows)
+    counts = [seen if r == 0 or not skip_wrong else attacked for r in radii]
     return ClassifierRobustness(
         radii=tuple(radii),
         accuracy=tuple(correct.double().mean(dim=0).tolist()),  # 0.8, not 0.800000011
-        loss=tuple(sum(column) / seen for column in zip(*losses)),
+        loss=tuple(sum(c) / n if n else math.nan for c, n in zip(zip(*losses), counts)),
         correct=correct,
         examples=seen,
     )
+
+
+def _right_only(
+    attack: Any, i: int, inputs: dict, labels: torch.Tensor, mask: Any, radii: list[float]
+) -> tuple[torch.Tensor, list[float], int]:
+    """One batch with `skip_wrong`: the clean pass, then the attack on the examples it got
+    right alone. Each example's outcome per radius (False where wrong at the clean point), the
+    summed loss per radius (clean: every example; attacked: those attacked) and how many were
+    attacked."""
+    clean = attack(i, inputs, labels, mask, [0.0])
+    right = clean.robust[0]
+    row = torch.zeros(len(labels), len(radii), dtype=torch.bool)
+    loss = [clean.loss[0] * len(labels) if r == 0 else 0.0 for r in radii]
+    at = [r for r in radii if r > 0]
+    index = right.nonzero().squeeze(1)
+    if at and len(index):
+        on = index.to(labels.device)
+        part = {k: v[on] if _per_example(v, len(labels)) else v for k, v in inputs.items()}
+        result = attack(i, part, labels[on], None if mask is None else mask[on], at)
+        for j, r in enumerate(radii):
+            if r > 0:
+                row[index, j] = result.robust[at.index(r)]
+                loss[j] = result.loss[at.index(r)] * len(index)
+    row[:, [j for j, r in enumerate(radii) if r == 0]] = right.unsqueeze(1)
+    return row, loss, len(index)
+
+
+def _per_example(value: Any, batch: int) -> bool:
+    """Whether a model input has one row per example (it is sliced with them)."""
+    return isinstance(value, torch.Tensor) and value.ndim > 0 and value.shape[0] == batch
 
 
 def _check_radii(radii: Any) -> list[float]:

@@ -93,6 +93,7 @@ def evaluate(
             radii if attacked else [0.0],
             steps=e.attack_steps,
             seed=config.seed,
+            skip_wrong=True,  # the same outcomes; most held-out examples are wrong unattacked
         )
         correct = measured.correct.to(torch.int64)
         keys = [x.key for x in examples]
