@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from benchmarks.kinds import get_kind
-from benchmarks.results import estimates, plots, report
+from benchmarks.results import estimates, pages, plots, report
 from benchmarks.stats import paired
 
 
@@ -170,7 +170,9 @@ def test_a_partial_ablation_marks_what_is_missing_and_one_seed_has_no_interval(t
         run["summary"]["pwsr"] = run["summary"]["sr"] / 2
     results["runs"] += [{"variant": "one", "seed": s} for s in (1, 2)]
     results["runs"] += [{"variant": "none", "seed": s} for s in (0, 1, 2)]
-    results["config"] = {"split": "pseudo_test", "preset": "tiny", "questioner": "never"}
+    results["config"] = {"split": "pseudo_test", "preset": "tiny", "questioner": "never",
+                         "variants": ["ref", "twin", "near", "nil"], "seeds": [0, 1, 2],
+                         "overrides": {}}  # fmt: skip
     rows = {r["variant"]: r for r in estimates.table_rows(results)}
     assert list(rows) == ["ref", "one", "none"]
     assert (rows["one"]["seeds"], rows["one"]["planned"], rows["one"]["missing"]) == (1, 3, [1, 2])
@@ -202,7 +204,9 @@ def test_a_comparison_without_variation_says_so_instead_of_a_zero_width_interval
     results = _results({"ref": same, "twin": same.copy(), "near": other, "nil": zero})
     for run in results["runs"]:
         run["summary"] |= {"pwsr": 0.0, "questions_per_episode": 1.0}
-    results["config"] = {"split": "pseudo_test", "preset": "tiny", "questioner": "never"}
+    results["config"] = {"split": "pseudo_test", "preset": "tiny", "questioner": "never",
+                         "variants": ["ref", "twin", "near", "nil"], "seeds": [0, 1, 2],
+                         "overrides": {}}  # fmt: skip
     rows = {(r["variant"], r["metric"]): r for r in paired.compare(results, ("ref",))}
     twin, near = rows["twin", "sr"], rows["near", "sr"]
     assert twin["no_variation"] is True and twin["delta"] == 0.0
@@ -213,6 +217,12 @@ def test_a_comparison_without_variation_says_so_instead_of_a_zero_width_interval
     text = report.format_table(results)
     assert "| twin | ref | SR | +0.000 (no variation) | - | - | 3 x 50 |" in text
     assert "comparisons show no variation" in text and "MDE 0.000" not in text
+    # a page says it once, after the table, whether or not power is short
+    for mdes in (False, True):
+        shown = results | {"comparisons": [r | ({"mde": 0.001} if mdes and r["mde"] else {})
+                                           for r in results["comparisons"]]}  # fmt: skip
+        page = pages.format_page(shown, [(tmp_path / "r.json", shown)], "c", tmp_path / "p.md")
+        assert page.count("comparisons show no variation") == 1, page
     report.write_comparisons_csv(results, tmp_path / "c.csv")
     csv = {tuple(line.split(",")[:3]): line for line in (tmp_path / "c.csv").read_text().split()}
     assert ",True,3,50" in csv["twin", "ref", "sr"] and ",False,3,50" in csv["near", "ref", "sr"]

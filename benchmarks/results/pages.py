@@ -19,6 +19,7 @@ from benchmarks.results.report import (
     format_difference,
     format_robust_arms,
     format_robust_comparisons,
+    power_in_table,
     power_line,
 )
 from benchmarks.stats import paired
@@ -65,8 +66,8 @@ def format_page(
     shown = [r for r in pairs if not paired.is_robust(r["metric"])]  # robust: its own table
     if pairs:
         lines += ["## Paired differences", "", format_comparisons(pairs, labels, kind.unit), ""]
-        if not any(r["mde"] is not None and r["mde"] > paired.MDE_TARGET for r in shown):
-            lines += [power_line(shown), ""]  # the table has the line when power is short
+        if not power_in_table(shown):  # else the table has the line already
+            lines += [power_line(shown), ""]
     if robust_columns(results):
         lines += ["## Robust accuracy", "", format_robust_arms(results), ""]
         if len(pairs) > len(shown):

@@ -189,10 +189,16 @@ def format_comparisons(
             f"{labels.get(r['reference'], r['reference'])} | {metric_label(r['metric'])} | "
             f"{stats} | {r['seeds']} x {r['episodes']} |"
         )
-    weak = [r for r in rows if r["mde"] is not None and r["mde"] > paired.MDE_TARGET]
-    if weak or any(r.get("no_variation") for r in rows):
+    if power_in_table(rows):
         lines += ["", power_line(rows)]
     return "\n".join(lines)
+
+
+def power_in_table(rows: Sequence[dict[str, Any]]) -> bool:
+    """Whether the paired table carries the power line: an MDE is above `paired.MDE_TARGET`,
+    or a comparison has no variation (a page shows the line after the table otherwise)."""
+    weak = any(r["mde"] is not None and r["mde"] > paired.MDE_TARGET for r in rows)
+    return weak or any(r.get("no_variation") for r in rows)
 
 
 def power_line(rows: Sequence[dict[str, Any]]) -> str:
