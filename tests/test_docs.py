@@ -377,23 +377,21 @@ def tables(text: str) -> list[list[dict[str, str]]]:
     return out
 
 
-def arms(text: str) -> dict[str, list[str]]:
-    """variant name -> the SR means of every table row naming it as `(\\`variant\\`)`."""
-    found: dict[str, list[str]] = {}
-    for table in tables(text):
-        for row in table:
-            first = next(iter(row.values()), "")
-            variant = re.search(r"\(`([\w-]+)`\)", first)
-            if variant and "SR" in row:
-                found.setdefault(variant.group(1), []).append(re.match(NUMBER, row["SR"]).group())
-    return found
+def arms(text: str, metric: str = "SR") -> dict[str, list[str]]:
+    """variant name -> the `metric` means of every table row naming it as `(\\`variant\\`)`."""
+    return {
+        variant: [re.match(NUMBER, row[metric]).group() for row in rows]
+        for variant, rows in arm_rows(text, metric).items()
+    }
 
 
-def paired(text: str, variant: str, reference: str) -> tuple[str, str, str, str] | None:
-    """(difference, low, high, MDE) of variant - reference in SR, from either direction."""
+def paired(
+    text: str, variant: str, reference: str, metric: str = "SR"
+) -> tuple[str, str, str, str] | None:
+    """(difference, low, high, MDE) of variant - reference in `metric`, from either direction."""
     for table in tables(text):
         for row in table:
-            if row.get("metric") != "SR" or "difference" not in row:
+            if row.get("metric") != metric or "difference" not in row:
                 continue
             pair = (row.get("variant"), row.get("reference"))
             values = re.findall(NUMBER, row["difference"])
@@ -412,13 +410,14 @@ def test_the_readmes_headline_numbers_are_the_results_pages(page, section):
     results = ROOT / page
     assert results.exists(), f"the README quotes {page}, which is not committed"
     text = results.read_text()
-    on_page = arms(text)
     rows = tables(section)[0]
     assert rows, section
+    metric = list(rows[0])[1]  # the kind's main metric, the first column after the method's
+    on_page = arms(text, metric)
     for row in rows:
         variant = re.search(r"\(`([\w-]+)`\)", row["method"]).group(1)
         assert variant in on_page, f"{variant} is not on {page}"
-        assert row["SR"] in on_page[variant], (variant, row["SR"], on_page[variant])
+        assert row[metric] in on_page[variant], (variant, row[metric], on_page[variant])
         if "PWSR" in row:
             pwsr = [r["PWSR"].split(" ")[0] for r in arm_rows(text)[variant]]
             assert row["PWSR"] in pwsr, (variant, row["PWSR"], pwsr)
@@ -427,19 +426,22 @@ def test_the_readmes_headline_numbers_are_the_results_pages(page, section):
 
             paper = variant_info(variant).paper
             assert row["paper SR"] == ("-" if paper is None else f"{paper[0]:.2f}"), variant
-        robust = robust_arms(text).get(variant, {})
+        robust = robust_arms(text, metric).get(variant, {})
         for header, cell in row.items():
             if header.startswith(ROBUST):  # "robust acc. 0.1 r": the page's "0.1 r" column
                 radius = header.removeprefix(ROBUST)
                 assert robust.get(radius, "").startswith(cell), (variant, header, cell, robust)
-    claim = re.search(rf"DialMAT - w/o MAT: ({NUMBER}) SR \[({NUMBER}), ({NUMBER})\]", section)
+    # the bold claim: "**A - B: +0.006 SR [-0.008, +0.020]**", A and B the page's labels
+    said = rf"\*\*([^*]+?) - ([^*]+?): ({NUMBER}) {re.escape(metric)} \[({NUMBER}), ({NUMBER})\]"
+    claim = re.search(said, section)
     assert claim, section
-    found = paired(text, "DialMAT", "w/o MAT")
-    assert found is not None and found[:3] == claim.groups(), (found, claim.groups())
+    claimed, against = claim.group(1, 2)
+    found = paired(text, claimed, against, metric)
+    assert found is not None and found[:3] == claim.groups()[2:], (found, claim.groups())
     mde = re.search(r"MDE (\d\.\d{3})", section[claim.end() :])
     if mde:
         assert found[3] == mde.group(1)
-    for table in tables(section)[1:]:  # tables of paired differences, a column per pair
+    for table in tables(section):  # paired differences, a column per pair, in any table
         for row in table:
             variant = re.sub(r" \(`[\w-]+`\)$", "", row["method"])
             for header, cell in row.items():
@@ -449,24 +451,26 @@ def test_the_readmes_headline_numbers_are_the_results_pages(page, section):
                         continue  # an arm against itself: no pair
                     on = page_pair(text, variant, reference, metric.removeprefix(ROBUST))
                     assert cell == on, (variant, header, cell, on)
-    said = rf"DialMAT - w/o MAT at (\S+ r): ({NUMBER}) \[({NUMBER}), ({NUMBER})\]"
+    said = rf"{re.escape(claimed)} - {re.escape(against)} at (\S+ r): "
+    said += rf"({NUMBER}) \[({NUMBER}), ({NUMBER})\]"
     for radius, *numbers in re.findall(said, section):  # in the robust paired table
-        cells = [r for t in tables(text) for r in t if r.get("variant") == "DialMAT"
-                 and r.get("reference") == "w/o MAT" and radius in r]  # fmt: skip
+        cells = [r for t in tables(text) for r in t if r.get("variant") == claimed
+                 and r.get("reference") == against and radius in r]  # fmt: skip
         assert cells and re.findall(NUMBER, cells[0][radius]) == numbers, (radius, numbers)
 
 
 ROBUST = "robust acc. "  # a README column of robust accuracy at a radius
-PAIR = re.compile(r"^(SR|PWSR|robust acc\. \S+ r) - (.+)$")  # a README column "SR - w/o MAT"
+# a README column of paired differences: "SR - w/o MAT", "held-out acc. - plain fine-tuning"
+PAIR = re.compile(r"^(SR|PWSR|held-out acc\.|robust acc\. \S+ r) - (.+)$")
 
 
-def arm_rows(text: str) -> dict[str, list[dict[str, str]]]:
-    """variant name -> every row of the page's arms tables (those with an SR column)."""
+def arm_rows(text: str, metric: str = "SR") -> dict[str, list[dict[str, str]]]:
+    """variant name -> every row of the page's arms tables (those with a `metric` column)."""
     found: dict[str, list[dict[str, str]]] = {}
     for table in tables(text):
         for row in table:
             variant = re.search(r"\(`([\w-]+)`\)", next(iter(row.values()), ""))
-            if variant and "SR" in row:
+            if variant and metric in row:
                 found.setdefault(variant.group(1), []).append(row)
     return found
 
@@ -485,26 +489,30 @@ def page_pair(text: str, variant: str, reference: str, metric: str) -> str | Non
     return None
 
 
-def robust_arms(text: str) -> dict[str, dict[str, str]]:
-    """variant name -> {radius column ("0.1 r"): cell} of the page's robust accuracy table."""
+def robust_arms(text: str, metric: str = "SR") -> dict[str, dict[str, str]]:
+    """variant name -> {radius column ("0.1 r"): cell} of the page's robust accuracy table (the
+    one with a clean column and no `metric` one)."""
     found: dict[str, dict[str, str]] = {}
     for table in tables(text):
         for row in table:
             variant = re.search(r"\(`([\w-]+)`\)", next(iter(row.values()), ""))
-            if variant and "clean" in row and "SR" not in row:
+            if variant and "clean" in row and metric not in row:
                 found[variant.group(1)] = row
     return found
 
 
 @pytest.mark.parametrize(
-    "heading, page",
-    [("## The quick ablation", "quick.md"), ("## The decisive test of MAT", "decisive.md")],
+    "guide, heading, page",
+    [
+        ("ablation.md", "## The quick ablation", "quick.md"),
+        ("ablation.md", "## The decisive test of MAT", "decisive.md"),
+    ],
 )
-def test_the_ablation_guides_numbers_are_on_the_results_page(heading, page):
-    """The guide says in words what a results page shows: each result it quotes (a number with
+def test_the_guides_numbers_are_on_the_results_page(guide, heading, page):
+    """A guide says in words what a results page shows: each result it quotes (a number with
     three decimals; a pair may be quoted the other way round, so the magnitude) is on the
     generated page, so a rerun that moves one fails here until the words are read again."""
-    guide = (DOCS / "guides" / "ablation.md").read_text()
+    guide = (DOCS / "guides" / guide).read_text()
     section = guide.split(heading, 1)[1].split("\n## ", 1)[0]
     text = (DOCS / "results" / page).read_text()
     on_page = {n.lstrip("+-") for n in re.findall(NUMBER, text)}
