@@ -97,6 +97,7 @@ nav:
       - Quick: results/quick.md
       - Decisive: results/decisive.md
       - Budget sweep: results/budgets.md
+      - Text: results/text.md
       - Text budget sweep: results/text-budgets.md
       - Robust accuracy: results/robust.md
   - API reference:

@@ -506,6 +506,7 @@ def robust_arms(text: str, metric: str = "SR") -> dict[str, dict[str, str]]:
     [
         ("ablation.md", "## The quick ablation", "quick.md"),
         ("ablation.md", "## The decisive test of MAT", "decisive.md"),
+        ("text.md", "## The decisive run", "text.md"),
     ],
 )
 def test_the_guides_numbers_are_on_the_results_page(guide, heading, page):
@@ -525,6 +526,7 @@ def test_every_headline_table_is_checked():
     assert sorted(p.values[0] for p in headlines()) == [
         "docs/results/decisive.md",
         "docs/results/quick.md",
+        "docs/results/text.md",
     ]
 
 

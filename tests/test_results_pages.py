@@ -35,9 +35,9 @@ def _runner_json(results: dict) -> str:
     return json.dumps(results, indent=2, sort_keys=True) + "\n"
 
 
-def test_the_quick_and_decisive_pages_are_generated():
-    assert {"quick.md", "decisive.md"} <= set(PAGES)
-    assert {"quick", "decisive"} <= set(PRINTED)
+def test_the_quick_decisive_and_text_pages_are_generated():
+    assert {"quick.md", "decisive.md", "text.md"} <= set(PAGES)
+    assert {"quick", "decisive", "text"} <= set(PRINTED)
 
 
 @pytest.mark.parametrize("name", PAGES)
@@ -151,7 +151,9 @@ def test_a_page_says_what_ran_and_its_headline_is_its_table(name):
     assert args.compare_to.split(",") == list(
         dict.fromkeys(c["reference"] for c in results["comparisons"])
     )
-    table = re.findall(r"^\| (.+?) \| (.+?) \| (SR|PWSR) \| (\S+ \[\S+, \S+\]) \|", page, re.M)
+    # the paired table's rows: variant, reference, a metric's label (SR, held-out acc.), difference
+    row = r"^\| (.+?) \| (.+?) \| ([a-zA-Z][^|]*?) \| ([+-]\d\.\d{3} \[\S+, \S+\]) \|"
+    table = re.findall(row, page, re.M)
     assert table
     for variant, reference, metric, difference in table:
         (line,) = [x for x in page.splitlines() if x.startswith(f"- {variant} - {reference}:")]
