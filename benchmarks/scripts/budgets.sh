@@ -19,7 +19,8 @@ cd "$(dirname "$0")/../.."
 runs=${1:-results/budgets}
 data=docs/results/budgets
 bin=${DIALMAT_BIN:-.venv/bin}
-common=(--preset decisive --split pseudo_valid --seeds 0,1,2,3 --jobs 2 --no-progress)
+# progress on: --no-progress would also silence each finished run's line, runs.txt's source
+common=(--preset decisive --split pseudo_valid --seeds 0,1,2,3 --jobs 2)
 ladder='[0.0003,0.001,0.003,0.01,0.03,0.1,0.3,3]'  # w/o MAT's radii: each point's own, and 0.1
 ROUND_ONE=6ef9fbcf6907953e736d853f0b41e41fef5606fa  # the last commit of round one's points
 methods=(moment random fgm freelb smart r3f neftune pgd)
@@ -63,7 +64,7 @@ point() {  # point NAME RADII ABLATE-ARGS...: run one point unless it is committ
     echo "$name: $(date -u +%H:%M:%S) starting"
     mkdir -p "$runs/$name"
     "$bin/dialmat" ablate "${common[@]}" --set "eval.robust_radii=$radii" "$@" \
-        --out "$runs/$name" 2> "$runs/$name/console.log"
+        --out "$runs/$name" 2>> "$runs/$name/console.log"  # appended: a resumed point keeps its lines
     mkdir -p "$data/$name"
     "$bin/dialmat" report "$runs/$name" --compact "$data/$name/results.json" > /dev/null
     cp "$runs/$name/results.md" "$data/$name/results.md"
