@@ -170,9 +170,7 @@ def test_a_partial_ablation_marks_what_is_missing_and_one_seed_has_no_interval(t
         run["summary"]["pwsr"] = run["summary"]["sr"] / 2
     results["runs"] += [{"variant": "one", "seed": s} for s in (1, 2)]
     results["runs"] += [{"variant": "none", "seed": s} for s in (0, 1, 2)]
-    results["config"] = {"split": "pseudo_test", "preset": "tiny", "questioner": "never",
-                         "variants": ["ref", "twin", "near", "nil"], "seeds": [0, 1, 2],
-                         "overrides": {}}  # fmt: skip
+    results["config"] = {"split": "pseudo_test", "preset": "tiny", "questioner": "never"}
     rows = {r["variant"]: r for r in estimates.table_rows(results)}
     assert list(rows) == ["ref", "one", "none"]
     assert (rows["one"]["seeds"], rows["one"]["planned"], rows["one"]["missing"]) == (1, 3, [1, 2])
@@ -218,8 +216,9 @@ def test_a_comparison_without_variation_says_so_instead_of_a_zero_width_interval
     assert "| twin | ref | SR | +0.000 (no variation) | - | - | 3 x 50 |" in text
     assert "comparisons show no variation" in text and "MDE 0.000" not in text
     # a page says it once, after the table, whether or not power is short
-    for mdes in (False, True):
-        shown = results | {"comparisons": [r | ({"mde": 0.001} if mdes and r["mde"] else {})
+    for within_target in (False, True):  # the MDEs as measured, then all set below the target
+        small = {"mde": 0.001} if within_target else {}
+        shown = results | {"comparisons": [r | (small if r["mde"] else {})
                                            for r in results["comparisons"]]}  # fmt: skip
         page = pages.format_page(shown, [(tmp_path / "r.json", shown)], "c", tmp_path / "p.md")
         assert page.count("comparisons show no variation") == 1, page

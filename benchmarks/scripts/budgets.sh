@@ -64,7 +64,7 @@ point() {  # point NAME RADII ABLATE-ARGS...: run one point unless it is committ
     echo "$name: $(date -u +%H:%M:%S) starting"
     mkdir -p "$runs/$name"
     "$bin/dialmat" ablate "${common[@]}" --set "eval.robust_radii=$radii" "$@" \
-        --out "$runs/$name" 2>> "$runs/$name/console.log"  # appended: a resumed point keeps its lines
+        --out "$runs/$name" 2>> "$runs/$name/console.log"  # appended: a resumed point keeps all
     mkdir -p "$data/$name"
     "$bin/dialmat" report "$runs/$name" --compact "$data/$name/results.json" > /dev/null
     cp "$runs/$name/results.md" "$data/$name/results.md"
