@@ -43,23 +43,34 @@ def test_the_sweep_pairs_each_point_and_applies_the_rule(tmp_path, capsys):
     # r3f: two budgets at the same SR to three decimals; the smaller wins
     _ablation(tmp_path / "r3f-0.0003", "dialmat-r3f", np.array([[1, 1, 0, 0], [0, 1, 0, 0]]))
     _ablation(tmp_path / "r3f-0.003", "dialmat-r3f", np.array([[1, 0, 0, 0], [1, 1, 0, 0]]))
+    # fgm: best at its lowest point, which beats w/o MAT in every seed: not the floor
+    _ablation(tmp_path / "fgm-0.0003", "dialmat-fgm", np.ones((2, 4), dtype=int))
+    _ablation(tmp_path / "fgm-0.003", "dialmat-fgm", ref)
     (tmp_path / "smart-3").mkdir()  # started, no results.json yet
     points, reference, pending = sweep.load(tmp_path)
     assert [(p.method, p.budget) for p in points] == [
-        ("freelb", 0.003), ("freelb", 0.03), ("r3f", 0.0003), ("r3f", 0.003)
+        ("fgm", 0.0003), ("fgm", 0.003), ("freelb", 0.003), ("freelb", 0.03), ("r3f", 0.0003),
+        ("r3f", 0.003)
     ]  # fmt: skip
     assert pending == ["smart-3"]
     table = sweep.rows(points, reference)
     # freelb 0.03 - w/o MAT: seed 0 solves 2 more of 4, seed 1 none: (2/4 + 0) / 2
-    assert table[1]["vs_reference"]["delta"] == pytest.approx(0.25)
-    assert table[1]["value"] == pytest.approx((3 / 4 + 1 / 4) / 2) and table[1]["metric"] == "sr"
+    assert table[3]["vs_reference"]["delta"] == pytest.approx(0.25)
+    assert table[3]["value"] == pytest.approx((3 / 4 + 1 / 4) / 2) and table[3]["metric"] == "sr"
+    # r3f 0.0003 ties w/o MAT in seed 1 (+1/4 in seed 0): an interval from 0; fgm's lies above
+    assert sweep.at_floor(table[4]["vs_reference"]) and not sweep.at_floor(table[0]["vs_reference"])
+    assert sweep.placements(table) == {
+        "fgm": (0.0003, "lowest"), "freelb": (0.03, "highest"), "r3f": (0.0003, "floor")
+    }  # fmt: skip
     means = {"freelb": {0.003: 0.375, 0.03: 0.5}, "r3f": {0.0003: 0.375, 0.003: 0.375}}
     assert sweep.choose(means) == {"freelb": 0.03, "r3f": 0.0003}
     assert main(["sweep", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "| freelb | - | 0.375 | 0.500 | 0.03 (highest of its grid) |" in out
-    assert "| r3f | 0.375 | 0.375 | - | 0.0003 (lowest of its grid) |" in out
+    assert "| fgm | 1.000 | 0.250 | - | 0.0003 (lowest of its grid) |" in out
+    assert "| r3f | 0.375 | 0.375 | - | 0.0003 (best at the floor) |" in out
     assert "Not finished: smart-3." in out
+    assert "not at the floor): fgm at 0.0001 r, freelb at 0.1 r." in out
     # a plan names a point not started: its method gets no budget yet
     (tmp_path / "plan.json").write_text(json.dumps({"freelb": [0.003, 0.03, 0.3]}))
     assert sweep.load(tmp_path)[2] == ["freelb-0.3", "smart-3"]
@@ -101,15 +112,32 @@ ARMS = {
 ROUND_ONE = 0.003  # every method's budget on round one's grid (docs/notes/budgets.md)
 
 
-def test_the_decisive_preset_runs_each_method_at_the_budget_its_sweep_chose():
+@pytest.fixture(scope="module")
+def committed():
+    """The committed sweep's placements (`sweep.placements`) and the methods with points still
+    to run."""
+    points, reference, pending = sweep.load(SWEEP)
+    waiting = {sweep.POINT.match(name)["method"] for name in pending}
+    return sweep.placements(sweep.rows(points, reference)), waiting
+
+
+def test_every_finished_method_is_chosen_inside_its_grid_or_at_the_floor(committed):
+    """Round two's rule (docs/notes/budgets.md): a choice at an end of its grid, not at the
+    floor, asks for the next point, which plan.json must hold (so its method waits for it)."""
+    placed, waiting = committed
+    ends = {m: v for m, v in placed.items() if m not in waiting and v[1] in ("lowest", "highest")}
+    steps = {m: sweep.next_step(b, where == "lowest") for m, (b, where) in ends.items()}
+    assert not steps, f"add these points to {SWEEP / sweep.PLAN}: {steps}"
+
+
+def test_the_decisive_preset_runs_each_method_at_the_budget_its_sweep_chose(committed):
     """The rule applied again to the committed sweep (pseudo_valid only) gives the budget that
     every arm of the decisive preset resolves to, on every MAT site. A method with points of
     round two still to run keeps round one's budget until they have run."""
     from benchmarks.config import resolve
 
-    points, reference, pending = sweep.load(SWEEP)
-    waiting = {sweep.POINT.match(name)["method"] for name in pending}
-    chosen = sweep.choose(sweep.means_of(sweep.rows(points, reference)))
+    placed, waiting = committed
+    chosen = {method: budget for method, (budget, _) in placed.items()}
     chosen |= {method: ROUND_ONE for method in waiting}
     for method, (variants, mat_family) in ARMS.items():
         for variant in variants:

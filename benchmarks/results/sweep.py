@@ -10,7 +10,9 @@ point not started yet counts as unfinished and its method gets no budget before 
 
 The rule: a method's budget is the point with the highest mean of that metric, a tie at three
 decimals going to the smaller budget. `edge` says whether the choice is interior (a point with
-a lower mean on each side) or at an end of the method's grid.
+a lower mean on each side) or at an end of the method's grid; `placements` adds the floor (a
+choice at the lowest point that cannot be told from the reference, `at_floor`), and the page
+names the next point (`next_step`) for a choice at an end that is not at the floor.
 
 >>> choose({"moment": {0.003: 0.3504, 0.03: 0.3496}, "r3f": {0.0003: 0.31, 0.003: 0.3102}})
 {'moment': 0.003, 'r3f': 0.0003}
@@ -153,10 +155,54 @@ def edge(by: Mapping[float, float], chosen: float) -> str:
     return "lowest" if not below else "highest"
 
 
+def at_floor(difference: Mapping[str, Any]) -> bool:
+    """Whether a point cannot be told from the reference: the 95% interval of its paired
+    difference (`paired.difference`) contains 0, or, with no variation, the difference is 0.
+    A choice at the lowest point of its grid stands there ("best at the floor") only then;
+    otherwise the grid goes a step lower (docs/notes/budgets.md).
+
+    >>> at_floor({"delta": 0.02, "ci_low": -0.01, "ci_high": 0.05, "no_variation": False})
+    True
+    """
+    if difference.get("no_variation"):
+        return difference["delta"] == 0
+    return difference["ci_low"] <= 0 <= difference["ci_high"]
+
+
+LADDER = sorted(round(m * 10.0**e, 12) for e in range(-9, 4) for m in (1, 3))  # 1-3-10
+
+
+def next_step(budget: float, down: bool) -> float:
+    """The grid's next budget below (`down`) or above `budget`, on the 1-3-10 ladder.
+
+    >>> next_step(0.0003, down=True), next_step(0.0001, down=True), next_step(0.3, down=False)
+    (0.0001, 3e-05, 1.0)
+    """
+    if down:
+        return max(b for b in LADDER if b < budget * (1 - 1e-9))
+    return min(b for b in LADDER if b > budget * (1 + 1e-9))
+
+
+def placements(table: list[dict[str, Any]]) -> dict[str, tuple[float, str]]:
+    """method -> (its chosen budget, where it lies): `edge`'s, except that a choice at the
+    lowest point that `at_floor` says cannot be told from the reference is "floor"."""
+    means = means_of(table)
+    by_point = {(row["method"], row["budget"]): row for row in table}
+    out = {}
+    for method, budget in choose(means).items():
+        where = edge(means[method], budget)
+        if where == "lowest" and at_floor(by_point[method, budget]["vs_reference"]):
+            where = "floor"
+        out[method] = (budget, where)
+    return out
+
+
 def _chosen(budget: float, where: str) -> str:
     """A chosen budget as the table shows it, with where it lies when not interior."""
     if where == "only":
         return f"{budget:g} (its only point)"
+    if where == "floor":
+        return f"{budget:g} (best at the floor)"
     return f"{budget:g}" + ("" if where == "interior" else f" ({where} of its grid)")
 
 
@@ -176,10 +222,8 @@ def format_sweep(
     reference."""
     means = means_of(table)
     waiting = {POINT.match(name)["method"] for name in pending}
-    chosen = {
-        m: "not yet" if m in waiting else _chosen(b, edge(means[m], b))
-        for m, b in choose(means).items()
-    }
+    placed = {m: v for m, v in placements(table).items() if m not in waiting}
+    chosen = {m: "not yet" if m in waiting else _chosen(*placed[m]) for m in means}
     budgets = sorted({row["budget"] for row in table})
     name = metric(reference)
     label, units = estimates.metric_label(name), kind_of(reference).unit + "s"
@@ -223,6 +267,14 @@ def format_sweep(
         ]
     if pending:
         lines += ["", f"Not finished: {', '.join(pending)}."]
+    ends = {m: v for m, v in placed.items() if v[1] in ("lowest", "highest")}
+    if ends:
+        steps = (f"{m} at {next_step(b, where == 'lowest'):g} r" for m, (b, where) in ends.items())
+        lines += [
+            "",
+            "The rule asks for a point more (a choice at an end of its grid, not at the "
+            f"floor): {', '.join(steps)}.",
+        ]
     return "\n".join(lines)
 
 

@@ -3,7 +3,7 @@
 # seeds 0-3, beside one w/o MAT reference, with robust accuracy for the frontier (each point at
 # 0.1 r and at its own budget, w/o MAT at every radius a point uses). In the order the note
 # fixed: w/o MAT, then the new points a budget at a time (0.001, 0.0003, 0.01 r), then round
-# one's points again, which had robust accuracy off.
+# one's points again, which had robust accuracy off, then any point plan.json adds.
 #
 # Each point, once its four runs finish, is compacted into docs/results/budgets/<point>/ (a few
 # kB, committed, beside the table the runner printed and its runs' console lines with their
@@ -97,3 +97,7 @@ for budget in 0.001 0.0003 0.01 0.003 0.03 0.3; do  # round two's budgets, then 
     done
 done
 method smart 3
+# then any extension the rule asks for: a point added to plan.json (its method's next ladder step)
+"$bin/python" -c 'import json, sys
+for m, bs in json.load(open(sys.argv[1])).items(): print("\n".join(f"{m} {b:g}" for b in bs))' \
+    "$data/plan.json" | while read -r name budget; do method "$name" "$budget" < /dev/null; done
