@@ -93,6 +93,12 @@ def test_a_folder_that_is_not_a_sweep_is_named(tmp_path):
     (tmp_path / "plan.json").write_text('{"moment": [0.1,')  # truncated
     with pytest.raises(ValueError, match=r"plan.json is damaged \(not valid JSON: .*restore it"):
         sweep.load(tmp_path)
+    (tmp_path / "plan.json").unlink()
+    _ablation(tmp_path / "fgm-0.001", "dialmat-fgm", np.array([[1, 1]]))  # one seed of two
+    _ablation(tmp_path / "fgm-0.003", "dialmat-fgm", np.array([[0, 0], [0, 1]]))  # chose 0.001
+    points, reference, _ = sweep.load(tmp_path)
+    with pytest.raises(ValueError, match="fgm-0.001: one seed has no interval"):
+        sweep.format_sweep(sweep.rows(points, reference), reference)  # its floor, or its row
 
 
 SWEEP = Path(__file__).resolve().parents[1] / "docs" / "results" / "budgets"

@@ -220,6 +220,10 @@ def format_sweep(
     """The sweep's two tables: SR per method and budget with the budget chosen (none yet for a
     method with a point in `pending`), then every point's paired difference from the
     reference."""
+    for row in table:  # the floor and the tables read every point's interval
+        d = row["vs_reference"]
+        if d["ci_low"] is None and not d.get("no_variation"):
+            raise ValueError(f"{row['method']}-{row['budget']:g}: one seed has no interval")
     means = means_of(table)
     waiting = {POINT.match(name)["method"] for name in pending}
     placed = {m: v for m, v in placements(table).items() if m not in waiting}
@@ -249,8 +253,6 @@ def format_sweep(
     ]
     for row in table:
         d = row["vs_reference"]
-        if d["ci_low"] is None and not d.get("no_variation"):
-            raise ValueError(f"{row['method']}-{row['budget']:g}: one seed has no interval")
         lo, hi = row["value_ci"]
         power = "- | -" if d.get("no_variation") else f"{d['p_value']:.3f} | {d['mde']:.3f}"
         lines.append(
