@@ -251,13 +251,14 @@ def test_a_frontier_at_each_points_own_budget_and_at_one_radius_on_one_page(tmp_
     sweep_folder = tmp_path / "sweep"
     _text_ablation(sweep_folder / "plain", "plain", right,
                    {0.001: ref_rob, 0.01: ref_rob, 0.1: none})  # fmt: skip
-    _text_ablation(sweep_folder / "pgd-0.001", "pgd", right, {0.001: right, 0.1: none})
+    ones = np.ones_like(right)
+    _text_ablation(sweep_folder / "pgd-0.001", "pgd", right, {0.001: ones, 0.1: none})
     _text_ablation(sweep_folder / "pgd-0.01", "pgd", right, {0.01: none, 0.1: ref_rob})
     table = sweep.rows(*sweep.load(sweep_folder)[:2])
     assert [sweep.robust_at(row, "own") for row in table] == ["rob@0.001", "rob@0.01"]
     own = [row["robust_vs_reference"][sweep.robust_at(row, "own")]["delta"] for row in table]
-    # pgd 0.001 - plain at 0.001 r: (2/4 - 1/4 + 1/4 - 0) / 2; pgd 0.01 at 0.01 r: -1/4 / 2
-    assert own == [pytest.approx(0.25), pytest.approx(-0.125)]
+    # pgd 0.001 - plain at 0.001 r: (4/4 - 1/4 + 4/4 - 0) / 2; pgd 0.01 at 0.01 r: -1/4 / 2
+    assert own == [pytest.approx(0.875), pytest.approx(-0.125)]
     at_tenth = [row["robust_vs_reference"]["rob@0.1"]["delta"] for row in table]
     assert at_tenth == [pytest.approx(0.0), pytest.approx(0.125)]
     page, a, b = tmp_path / "page.md", tmp_path / "plots" / "a.png", tmp_path / "plots" / "b.png"
@@ -271,6 +272,15 @@ def test_a_frontier_at_each_points_own_budget_and_at_one_radius_on_one_page(tmp_
     assert text.index("![The frontier: acc. at 0.1 r](plots/a.png)") < text.index(
         "![The frontier: acc. at each point's own budget](plots/b.png)"
     )
+    # each frontier's question answered: at its own budget pgd 0.001 is robust in every demo
+    # of seed 1 (an interval above 0) and gets plain's held-out outcome on every sentence;
+    # at 0.1 r pgd 0.01's +1/8 rests on one demo of one seed, an interval from 0
+    answers = [line for line in text.splitlines() if line.startswith("More robust than plain")]
+    assert answers[0].endswith("of the 2 points that measured it: none.")
+    assert "own budget (interval above 0) and not shown worse in held-out acc." in answers[1]
+    found = answers[1].split("measured it: ")[1]
+    assert found.startswith("pgd 0.001 r (robust +0.875 [+")  # the interval's lower end > 0
+    assert found.endswith("; held-out acc. +0.000 (no variation)).")
     with pytest.raises(SystemExit, match="--robust: 1 given for 2 --plot; give one per --plot"):
         main(["sweep", str(sweep_folder), "--plot", str(a), "--plot", str(b), "--robust", "own"])
 

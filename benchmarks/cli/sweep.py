@@ -63,7 +63,6 @@ def run(args: argparse.Namespace) -> int:
         )
     points, reference, pending = sweep.load(args.folder)
     table = sweep.rows(points, reference)
-    text = sweep.format_sweep(table, reference, pending)
     measured = [m for row in table for m in row["robust"] if m != "acc"]
     first = measured[0] if measured else None
     plots = list(zip(args.plot, args.robust or [first] * len(args.plot)))
@@ -75,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
                 + " (or matplotlib is missing: the plot extra)"
             )
         print(f"wrote {plot}", file=sys.stderr)
+    text = sweep.format_sweep(table, reference, pending, [robust for _, robust in plots])
     if args.page:
         title = f"# The budget sweep, from `{args.folder}`"
         drawn = "".join(f" --plot {plot} --robust {robust}" for plot, robust in plots)

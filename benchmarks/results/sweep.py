@@ -21,7 +21,7 @@ names the next point (`next_step`) for a choice at an end that is not at the flo
 from __future__ import annotations
 
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -215,11 +215,15 @@ def means_of(table: list[dict[str, Any]]) -> dict[str, dict[float, float]]:
 
 
 def format_sweep(
-    table: list[dict[str, Any]], reference: dict[str, Any], pending: list[str] = ()
+    table: list[dict[str, Any]],
+    reference: dict[str, Any],
+    pending: list[str] = (),
+    frontiers: Sequence[str] = (),
 ) -> str:
     """The sweep's two tables: SR per method and budget with the budget chosen (none yet for a
     method with a point in `pending`), then every point's paired difference from the
-    reference."""
+    reference; and for each robust metric in `frontiers` (a frontier drawn), its question
+    answered (`frontier_answer`)."""
     for row in table:  # the floor and the tables read every point's interval
         d = row["vs_reference"]
         if d["ci_low"] is None and not d.get("no_variation"):
@@ -277,6 +281,8 @@ def format_sweep(
             "The rule asks for a point more (a choice at an end of its grid, not at the "
             f"floor): {', '.join(steps)}.",
         ]
+    for robust in frontiers:
+        lines += ["", frontier_answer(table, robust, ref["label"])]
     return "\n".join(lines)
 
 
@@ -297,6 +303,46 @@ def robust_at(row: Mapping[str, Any], robust: str) -> str:
 def frontier_label(robust: str) -> str:
     """The frontier's robust accuracy in words: "acc. at 0.1 r", or at each point's own budget."""
     return "acc. at each point's own budget" if robust == OWN else estimates.metric_label(robust)
+
+
+def _above(d: Mapping[str, Any]) -> bool:  # the interval lies above 0 (no variation: > 0)
+    return d["delta"] > 0 if d.get("no_variation") else d["ci_low"] > 0
+
+
+def _not_worse(d: Mapping[str, Any]) -> bool:  # the interval reaches above 0 (no variation: >= 0)
+    return d["delta"] >= 0 if d.get("no_variation") else d["ci_high"] > 0
+
+
+def frontier_answer(table: list[dict[str, Any]], robust: str, against: str) -> str:
+    """The frontier's question in one line, read from the same pairs the picture draws: which
+    budgets are more robust than the reference (the robust difference's interval above 0) and
+    not shown worse in the sweep's metric (its interval reaching above 0), each with both
+    differences (`against`: the reference's label); the lower end of the metric's interval
+    says how much worse it could be.
+
+    >>> d = {"delta": 0.02, "ci_low": 0.01, "ci_high": 0.03, "no_variation": False}
+    >>> row = {"method": "moment", "budget": 0.001, "metric": "sr", "vs_reference": d,
+    ...        "robust_vs_reference": {"rob@0.1": d}}
+    >>> frontier_answer([row], "rob@0.1", "w/o MAT").split(": ", 1)[1]
+    'moment 0.001 r (robust +0.020 [+0.010, +0.030]; SR +0.020 [+0.010, +0.030]).'
+    """
+    measured = [
+        (row, row["robust_vs_reference"][robust_at(row, robust)])
+        for row in table
+        if robust_at(row, robust) in row["robust_vs_reference"]
+    ]
+    label = estimates.metric_label(table[0]["metric"]) if table else ""
+    found = ", ".join(
+        f"{row['method']} {row['budget']:g} r (robust {report.format_difference(rob)}; "
+        f"{label} {report.format_difference(row['vs_reference'])})"
+        for row, rob in measured
+        if _above(rob) and _not_worse(row["vs_reference"])
+    )
+    return (
+        f"More robust than {against} in {frontier_label(robust)} (interval above 0) and not shown "
+        f"worse in {label} (interval reaching above 0), of the {len(measured)} points that "
+        f"measured it: {found or 'none'}."
+    )
 
 
 def plot_frontier(
