@@ -121,9 +121,12 @@ ROUND_ONE = 0.003  # every method's budget on round one's grid (docs/notes/budge
 @pytest.fixture(scope="module")
 def committed():
     """The committed sweep's placements (`sweep.placements`) and the methods with points still
-    to run."""
+    to run: not started, or round one's, to be run again with robust accuracy on (round two's
+    rule reads the reruns, docs/notes/budgets.md)."""
     points, reference, pending = sweep.load(SWEEP)
     waiting = {sweep.POINT.match(name)["method"] for name in pending}
+    evals = [p.results["config"]["overrides"].get("eval", {}) for p in points]
+    waiting |= {p.method for p, e in zip(points, evals) if not e.get("robust_radii")}  # a rerun
     return sweep.placements(sweep.rows(points, reference)), waiting
 
 
@@ -139,7 +142,7 @@ def test_every_finished_method_is_chosen_inside_its_grid_or_at_the_floor(committ
 def test_the_decisive_preset_runs_each_method_at_the_budget_its_sweep_chose(committed):
     """The rule applied again to the committed sweep (pseudo_valid only) gives the budget that
     every arm of the decisive preset resolves to, on every MAT site. A method with points of
-    round two still to run keeps round one's budget until they have run."""
+    round two still to run (reruns included) keeps round one's budget until they have run."""
     from benchmarks.config import resolve
 
     placed, waiting = committed
