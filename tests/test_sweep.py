@@ -134,8 +134,7 @@ def test_every_finished_method_is_chosen_inside_its_grid_or_at_the_floor(committ
     """Round two's rule (docs/notes/budgets.md): a choice at an end of its grid, not at the
     floor, asks for the next point, which plan.json must hold (so its method waits for it)."""
     placed, waiting = committed
-    ends = {m: v for m, v in placed.items() if m not in waiting and v[1] in ("lowest", "highest")}
-    steps = {m: sweep.next_step(b, where == "lowest") for m, (b, where) in ends.items()}
+    steps = sweep.asked_for({m: v for m, v in placed.items() if m not in waiting})
     assert not steps, f"add these points to {SWEEP / sweep.PLAN}: {steps}"
 
 

@@ -12,7 +12,7 @@ The rule: a method's budget is the point with the highest mean of that metric, a
 decimals going to the smaller budget. `edge` says whether the choice is interior (a point with
 a lower mean on each side) or at an end of the method's grid; `placements` adds the floor (a
 choice at the lowest point that cannot be told from the reference, `at_floor`), and the page
-names the next point (`next_step`) for a choice at an end that is not at the floor.
+names the next point (`asked_for`) for a choice at an end that is not at the floor.
 
 >>> choose({"moment": {0.003: 0.3504, 0.03: 0.3496}, "r3f": {0.0003: 0.31, 0.003: 0.3102}})
 {'moment': 0.003, 'r3f': 0.0003}
@@ -183,6 +183,17 @@ def next_step(budget: float, down: bool) -> float:
     return min(b for b in LADDER if b > budget * (1 + 1e-9))
 
 
+def asked_for(placed: Mapping[str, tuple[float, str]]) -> dict[str, float]:
+    """method -> the point the rule asks for next (`next_step`), for each choice of `placed`
+    (`placements`) at an end of its grid that is not at the floor.
+
+    >>> asked_for({"fgm": (0.0003, "lowest"), "r3f": (0.0003, "floor"), "pgd": (0.3, "highest")})
+    {'fgm': 0.0001, 'pgd': 1.0}
+    """
+    ends = {m: v for m, v in placed.items() if v[1] in ("lowest", "highest")}
+    return {m: next_step(budget, where == "lowest") for m, (budget, where) in ends.items()}
+
+
 def placements(table: list[dict[str, Any]]) -> dict[str, tuple[float, str]]:
     """method -> (its chosen budget, where it lies): `edge`'s, except that a choice at the
     lowest point that `at_floor` says cannot be told from the reference is "floor"."""
@@ -273,13 +284,12 @@ def format_sweep(
         ]
     if pending:
         lines += ["", f"Not finished: {', '.join(pending)}."]
-    ends = {m: v for m, v in placed.items() if v[1] in ("lowest", "highest")}
-    if ends:
-        steps = (f"{m} at {next_step(b, where == 'lowest'):g} r" for m, (b, where) in ends.items())
+    steps = asked_for(placed)
+    if steps:
         lines += [
             "",
             "The rule asks for a point more (a choice at an end of its grid, not at the "
-            f"floor): {', '.join(steps)}.",
+            f"floor): {', '.join(f'{m} at {b:g} r' for m, b in steps.items())}.",
         ]
     for robust in frontiers:
         lines += ["", frontier_answer(table, robust, ref["label"])]
