@@ -188,16 +188,16 @@ def _at(budget: float, mat: bool) -> dict:
 
 # preset -> {variant: overrides over the preset's}. The decisive arms run each method at the
 # budget its sweep chose on pseudo_valid (docs/results/budgets.md; the rule, docs/notes/budgets.md;
-# tests/test_sweep.py applies it again to the committed points). Every method chose 0.003 r, the
-# preset's shared budget, which is the smallest point of the grid but for R3F's extra 0.0003.
+# tests/test_sweep.py applies it again to the committed points). Round two (0.0003 to 0.3 r, 3 for
+# SMART) chose inside the grid for all but FGM, whose best is its floor, 0.0003 r.
 ARMS: dict[str, dict] = {
     "decisive": {
         "dialmat": _at(0.003, mat=True),
         "dialmat-mat-text": _at(0.003, mat=True),  # MAT's budget
         "dialmat-random": _at(0.003, mat=True),
-        "dialmat-fgm": _at(0.003, mat=True),
-        "dialmat-freelb": _at(0.003, mat=False),
-        "dialmat-smart": _at(0.003, mat=False),
+        "dialmat-fgm": _at(0.0003, mat=True),
+        "dialmat-freelb": _at(0.001, mat=False),
+        "dialmat-smart": _at(0.01, mat=False),
         "dialmat-r3f": _at(0.003, mat=False),
         "dialmat-neftune": _at(0.003, mat=False),
     }
