@@ -27,9 +27,12 @@ checkpoint() {  # the ablation's results so far, compact, into the committed fol
     "$bin/dialmat" report "$runs" --compact "$data/results.json.new" > /dev/null 2>&1 || return 0
     mv "$data/results.json.new" "$data/results.json"
     cp "$runs/ablate.json" "$data/ablate.json"
-    # the finished runs' lines so far, with those of earlier sessions (the bar's \r split off)
-    tr '\r' '\n' < "$runs/console.log" | grep -aE '^ +[a-z0-9-]+ seed [0-9]+: ' \
-        | cat - "$data/runs.txt" 2> /dev/null | sort -u > "$data/runs.txt.new" || true
+    # the finished runs' lines so far (the bar's \r split off), the latest first, then those of
+    # earlier sessions; one line per run: a run made again (its arm's config changed) replaces
+    # its old line, and a restored run keeps its own
+    tr '\r' '\n' < "$runs/console.log" | grep -aE '^ +[a-z0-9-]+ seed [0-9]+: ' | tac \
+        | cat - "$data/runs.txt" 2> /dev/null | awk '!seen[$1 " " $3]++' | sort \
+        > "$data/runs.txt.new" || true
     mv "$data/runs.txt.new" "$data/runs.txt"
 }
 
