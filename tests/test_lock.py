@@ -93,12 +93,16 @@ def test_a_restart_cannot_delete_the_runs_of_an_ablation_in_flight(tiny_dataset,
                 "--no-progress", *SMALL),
         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-    wait_for(lambda: list(out.glob("runs/*/eval/*.json")), f"a finished run in {out}", first)
+
+    def finished():  # the first's runs with their evaluation written
+        return {p.parent.parent.name for p in out.glob("runs/*/eval/*.json")}
+
+    wait_for(finished, f"a finished run in {out}", first)
     # Stopped, the first keeps its lock and its unfinished runs however long the second takes to
     # start (a busy machine once let the first finish all four runs before the second asked).
     first.send_signal(signal.SIGSTOP)
     try:
-        assert first.poll() is None and len({p.parts[-3] for p in out.glob("runs/*/eval/*")}) < 4
+        assert first.poll() is None and len(finished()) < 4
         second = dialmat(
             "ablate", "--preset", "tiny", "--out", str(out), "--data", str(tiny_dataset),
             "--variants", "baseline", "--seeds", "0", "--restart", "--no-progress", *SMALL,
